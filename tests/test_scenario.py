@@ -1,0 +1,236 @@
+"""Scenario format: both shipped scenarios load; every class of invalid input is one ScenarioError line."""
+
+import copy
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from autonomy.scenario import (
+    ScenarioError,
+    load_scenario,
+    parse_override,
+    parse_scenario,
+    physical_turn_radius_m,
+    points_in_polygon,
+    polygon_problem,
+)
+from tests.tomlw import SCENARIOS, dumps, scenario_dict
+
+
+def parse(d: dict, **kw):
+    return parse_scenario(dumps(d), source="test.toml", **kw)
+
+
+def expect_error(d: dict, key_fragment: str, problem_fragment: str = ""):
+    with pytest.raises(ScenarioError) as ei:
+        parse(d)
+    msg = str(ei.value)
+    assert "\n" not in msg
+    assert msg.startswith("test.toml: ")
+    assert key_fragment in ei.value.key, msg
+    assert problem_fragment in ei.value.problem, msg
+    return msg
+
+
+def test_shipped_scenarios_load():
+    dtu = load_scenario(SCENARIOS / "dtu-paper.toml")
+    assert dtu.name == "dtu-paper"
+    assert len(dtu.known_cylinders) == 4  # the fifth is unknown and pops up
+    assert len(dtu.spheres) == 1 and dtu.spheres[0].encounter is not None
+    assert abs(dtu.fence.area_m2 - 317_012) / 317_012 < 0.001
+    wide = load_scenario(SCENARIOS / "wide-834x577.toml")
+    assert wide.planner.milestones is None  # "auto"
+    assert len(wide.spheres) == 2 and wide.spheres[0].loop
+
+
+def test_turn_radius_inconsistency_warns_and_uses_physical_radius():
+    d = scenario_dict()
+    s = parse(d)
+    phys = physical_turn_radius_m(30.0, 65.0)
+    assert abs(phys - 42.8) < 0.05
+    assert s.uav.min_turn_radius_m == pytest.approx(phys)
+    assert s.uav.declared_turn_radius_m == 22.0
+    assert any("42.8" in w for w in s.warnings)
+    trusted = parse(d, trust_turn_radius=True)
+    assert trusted.uav.min_turn_radius_m == 22.0
+    d["uav"]["min_turn_radius_m"] = 60.0
+    assert parse(d).warnings == () and parse(d).uav.min_turn_radius_m == 60.0
+
+
+def test_integers_accepted_for_floats():
+    d = scenario_dict()
+    d["uav"]["cruise_speed_mps"] = 30
+    d["home"]["alt_amsl_m"] = 215
+    assert parse(d).uav.cruise_speed_mps == 30.0
+
+
+def test_polygon_winding_either_way_and_ccw_inside():
+    d = scenario_dict()
+    d["geofence"]["polygon"] = list(reversed(d["geofence"]["polygon"]))
+    s = parse(d)
+    x, y = s.fence.polygon_enu_m[:, 0], s.fence.polygon_enu_m[:, 1]
+    assert 0.5 * (np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))) > 0
+
+
+def test_concave_polygon_accepted():
+    d = scenario_dict()
+    a, b, dd, c = d["geofence"]["polygon"]
+    mid = [(a[0] + c[0]) / 2 - 0.0015, (a[1] + c[1]) / 2]  # a notch pushed into the top edge
+    d["geofence"]["polygon"] = [a, b, dd, c, mid]
+    s = parse(d)
+    assert len(s.fence.polygon_enu_m) == 5
+
+
+@pytest.mark.parametrize(
+    "mutate, key, problem",
+    [
+        (lambda d: d.pop("schema"), "schema", "missing"),
+        (lambda d: d.update(schema=2), "schema", "unsupported"),
+        (lambda d: d.update(schema=True), "schema", "integer"),
+        (lambda d: d.pop("name"), "name", "missing"),
+        (lambda d: d.update(name=""), "name", "non-empty"),
+        (lambda d: d.update(bogus=1), "bogus", "unknown key"),
+        (lambda d: d.pop("uav"), "[uav]", "missing table"),
+        (lambda d: d["uav"].pop("cruise_speed_mps"), "uav.cruise_speed_mps", "missing key"),
+        (lambda d: d["uav"].update(cruise_sped_mps=30.0), "uav.cruise_sped_mps", "unknown key"),
+        (lambda d: d["uav"].update(cruise_speed_mps="fast"), "uav.cruise_speed_mps", "expected a number"),
+        (lambda d: d["uav"].update(cruise_speed_mps=True), "uav.cruise_speed_mps", "expected a number"),
+        (lambda d: d["uav"].update(cruise_speed_mps=math.nan), "uav.cruise_speed_mps", "finite"),
+        (lambda d: d["uav"].update(cruise_speed_mps=math.inf), "uav.cruise_speed_mps", "finite"),
+        (lambda d: d["uav"].update(cruise_speed_mps=-3.0), "uav.cruise_speed_mps", "> 0"),
+        (lambda d: d["uav"].update(max_roll_deg=90.0), "uav.max_roll_deg", "within"),
+        (lambda d: d["uav"].update(min_pitch_deg=5.0), "uav.min_pitch_deg", "within"),
+        (lambda d: d["uav"].update(max_climb_rate_mps=40.0), "uav.max_climb_rate_mps", "below cruise"),
+        (lambda d: d["home"].update(lat=91.0), "home.lat", "latitude"),
+        (lambda d: d["home"].update(lon=-181.0), "home.lon", "longitude"),
+        (lambda d: d["geofence"].update(polygon=d["geofence"]["polygon"][:2]), "geofence.polygon", "at least 3"),
+        (
+            lambda d: d["geofence"].update(polygon=[d["geofence"]["polygon"][i] for i in (0, 2, 1, 3)]),
+            "geofence.polygon",
+            "self-intersects",
+        ),
+        (
+            lambda d: d["geofence"].update(polygon=[[28.75, 77.11], [28.751, 77.111], [28.752, 77.112]]),
+            "geofence.polygon",
+            "no area",
+        ),
+        (
+            lambda d: d["geofence"].update(polygon=[d["geofence"]["polygon"][0]] * 2 + d["geofence"]["polygon"][1:]),
+            "geofence.polygon",
+            "coincide",
+        ),
+        (lambda d: d["geofence"].update(polygon=[[28.7, 77.1, 3.0]] * 3), "geofence.polygon[0]", "expected [lat, lon]"),
+        (lambda d: d["geofence"].update(polygon="square"), "geofence.polygon", "list"),
+        (lambda d: d["geofence"].update(min_alt_m=300.0), "geofence.min_alt_m", "below max_alt_m"),
+        (lambda d: d["geofence"].update(min_alt_m=-10.0, max_alt_m=300.0), "geofence.min_alt_m", ">= 0"),
+        (lambda d: d["entry"].update(lat=28.76), "entry", "outside the geofence"),
+        (lambda d: d["entry"].update(alt_m=30.0), "entry.alt_m", "altitude band"),
+        (lambda d: d["camera"].update(survey_alt_m=400.0), "camera.survey_alt_m", "altitude band"),
+        (lambda d: d["camera"].update(fov_deg=180.0), "camera.fov_deg", "within"),
+        (lambda d: d["planner"].update(collision_risk_threshold=1.5), "planner.collision_risk_threshold", "within"),
+        (lambda d: d["planner"].update(milestones="many"), "planner.milestones", "auto"),
+        (lambda d: d["planner"].update(milestones=0), "planner.milestones", "positive"),
+        (lambda d: d["planner"].update(milestones=2.5), "planner.milestones", "integer"),
+        (lambda d: d["planner"].update(prm_neighbors=0), "planner.prm_neighbors", "positive"),
+        (lambda d: d["planner"].update(seed=1.5), "planner.seed", "integer"),
+        (lambda d: d["planner"].update(strategy="spiral"), "planner.strategy", "one of"),
+        (lambda d: d["wind"].update(speed_mps=35.0), "wind.speed_mps", "below"),
+        (lambda d: d.update(arbiter="coin"), "arbiter", "one of"),
+        (lambda d: d["obstacle"][0].update(radius_m=0.0), "obstacle[0].radius_m", "> 0"),
+        (lambda d: d["obstacle"][0].update(radius_m=-5.0), "obstacle[0].radius_m", "> 0"),
+        (lambda d: d["obstacle"][0].update(height_m=math.nan), "obstacle[0].height_m", "finite"),
+        (lambda d: d["obstacle"][0].pop("lat"), "obstacle[0].lat", "missing"),
+        (lambda d: d["obstacle"][0].update(known="yes"), "obstacle[0].known", "true or false"),
+        (lambda d: d["obstacle"][0].update(speed_mps=3.0), "obstacle[0].speed_mps", "unknown key"),
+        (lambda d: d["obstacle"][0].update(kind="cube"), "obstacle[0].kind", "cylinder"),
+        (lambda d: d["obstacle"][0].pop("kind"), "obstacle[0].kind", "missing"),
+        (lambda d: d["obstacle"][5].pop("encounter"), "obstacle[5]", "exactly one of path or encounter"),
+        (lambda d: d["obstacle"][5]["encounter"].pop("at_s"), "obstacle[5].encounter.at_s", "missing"),
+        (lambda d: d["obstacle"][5]["encounter"].update(when=3), "obstacle[5].encounter.when", "unknown"),
+        (lambda d: d["obstacle"][5].update(loop=True), "obstacle[5].loop", "only allowed with path"),
+        (lambda d: d["obstacle"][5].update(radius_m=-1.0), "obstacle[5].radius_m", "> 0"),
+        (lambda d: d["obstacle"][5].update(path=[[28.75, 77.11, 100.0]]), "obstacle[5]", "exactly one"),
+    ],
+)
+def test_invalid_scenarios_give_one_line(mutate, key, problem):
+    d = copy.deepcopy(scenario_dict())
+    mutate(d)
+    expect_error(d, key, problem)
+
+
+def test_sphere_path_validation():
+    d = scenario_dict("wide-834x577")
+    d["obstacle"][6]["path"] = [[28.75, 77.11]]
+    expect_error(d, "obstacle[6].path[0]", "expected [lat, lon, alt_m]")
+    d = scenario_dict("wide-834x577")
+    d["obstacle"][6]["path"] = []
+    expect_error(d, "obstacle[6].path", "expected a list")
+
+
+def test_not_toml_and_unreadable(tmp_path):
+    with pytest.raises(ScenarioError) as ei:
+        parse_scenario("schema = = 1", source="x.toml")
+    assert "not valid TOML" in str(ei.value) and "\n" not in str(ei.value)
+    with pytest.raises(ScenarioError) as ei:
+        load_scenario(tmp_path / "missing.toml")
+    assert "cannot read" in str(ei.value)
+    p = tmp_path / "bin.toml"
+    p.write_bytes(b"\xff\xfe\x00")
+    with pytest.raises(ScenarioError) as ei:
+        load_scenario(p)
+    assert "UTF-8" in str(ei.value)
+
+
+def test_overrides():
+    k, v = parse_override("planner.collision_risk_threshold=0.3")
+    assert (k, v) == ("planner.collision_risk_threshold", 0.3)
+    assert parse_override("planner.strategy=lawnmower") == ("planner.strategy", "lawnmower")
+    s = load_scenario(SCENARIOS / "dtu-paper.toml", overrides=dict([k_v for k_v in [(k, v)]]))
+    assert s.planner.collision_risk_threshold == 0.3
+    with pytest.raises(ScenarioError):
+        load_scenario(SCENARIOS / "dtu-paper.toml", overrides={"planner.colision": 0.3})
+    with pytest.raises(ScenarioError):
+        load_scenario(SCENARIOS / "dtu-paper.toml", overrides={"nope.x": 1})
+    with pytest.raises(ScenarioError):
+        parse_override("no-equals-sign")
+
+
+# -- property tests of the polygon helpers ---------------------------------
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.lists(st.tuples(st.floats(-1000, 1000), st.floats(-1000, 1000)), min_size=3, max_size=8),
+)
+def test_polygon_problem_never_raises(pts):
+    polygon_problem(np.array(pts))
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-50, 150), st.floats(-50, 150))
+def test_point_in_square(x, y):
+    sq = np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 100.0], [0.0, 100.0]])
+    inside = bool(points_in_polygon(np.array([x, y]), sq))
+    margin = min(abs(x), abs(x - 100), abs(y), abs(y - 100))
+    if margin > 1e-6:  # within 1 micrometre the boundary counts as inside by design
+        assert inside == (0 <= x <= 100 and 0 <= y <= 100)
+    elif 0 - 1e-6 <= x <= 100 + 1e-6 and 0 - 1e-6 <= y <= 100 + 1e-6:
+        assert inside
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-10, 10), st.floats(-10, 10), st.integers(0, 5))
+def test_random_mutations_never_traceback(a, b, which):
+    """Any numeric perturbation of any key either parses or raises ScenarioError, nothing else."""
+    d = scenario_dict()
+    tables = ["uav", "camera", "sensor", "planner", "geofence", "entry", "home"]
+    t = tables[which % len(tables)]
+    key = sorted(d[t])[int(abs(a)) % len(d[t])]
+    d[t][key] = b
+    try:
+        parse(d)
+    except ScenarioError as exc:
+        assert "\n" not in str(exc)
