@@ -1,0 +1,180 @@
+"""Plan invariants: the one checker every planner's output passes before it may fly.
+
+A planned path is a polyline of waypoints (ENU metres) that the aircraft flies
+with a turn of at least R_min at each corner (the fillet).  The checks:
+
+* fence / band: every waypoint, every segment and every fillet inside the
+  polygon and the altitude band;
+* clearance: every segment and every fillet keeps >= clearance_m from every
+  obstacle of the world it is checked against;
+* turns: at each corner the fillet's tangent length R tan(dpsi / 2) and the
+  next corner's fit on the segment between them (t_i + t_{i+1} <= L_h);
+  a reversal (dpsi = pi) or a vertical segment never fits;
+* climb: every segment's flight-path angle within the climb / descent limit;
+* milestone order: the milestones appear among the waypoints in tour order.
+
+The planner raises PlanValidationError when its own output breaks one; the
+tests use the same function, so a planner and its tests cannot disagree on
+what "valid" means.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import PlanValidationError
+from .scenario import UavLimits
+from .world import World
+
+_EPS_M = 1e-6
+
+
+@dataclass(frozen=True)
+class Violation:
+    kind: str  # "fence" | "clearance" | "turn" | "climb" | "order" | "shape"
+    index: int  # waypoint (corner) or segment index
+    detail: str
+
+    def __str__(self) -> str:
+        return f"{self.kind} at {self.index}: {self.detail}"
+
+
+def corner_geometry(waypoints_m: np.ndarray):
+    """Per interior corner: horizontal turn angle dpsi [rad] (0..pi), and unit headings in/out."""
+    d = np.diff(waypoints_m[:, :2], axis=0)
+    lh = np.linalg.norm(d, axis=1)
+    u = d / np.maximum(lh, 1e-12)[:, None]
+    if len(u) < 2:
+        return np.zeros(0), u, lh
+    cosang = np.clip(np.einsum("ij,ij->i", u[:-1], u[1:]), -1.0, 1.0)
+    return np.arccos(cosang), u, lh
+
+
+def fillet_tangent_lengths_m(waypoints_m: np.ndarray, radius_m: float) -> np.ndarray:
+    """Tangent length R tan(dpsi/2) at each waypoint (0 at both ends) (N,) [m]."""
+    dpsi, _, _ = corner_geometry(waypoints_m)
+    t = np.zeros(len(waypoints_m))
+    if len(dpsi):
+        with np.errstate(over="ignore"):
+            t[1:-1] = np.where(dpsi < math.pi - 1e-9, radius_m * np.tan(dpsi / 2.0), np.inf)
+    return t
+
+
+def fillet_arcs_m(waypoints_m: np.ndarray, radius_m: float, max_step_rad: float = math.radians(10.0)):
+    """Chord polylines approximating each corner's fillet arc, and each chord's sagitta [m].
+
+    Returns a list of (corner_index, points (M,3), sagitta_m).  z varies
+    linearly along the arc between the two tangent points.
+    """
+    dpsi, u, lh = corner_geometry(waypoints_m)
+    arcs = []
+    for k, ang in enumerate(dpsi):
+        i = k + 1
+        if ang < 1e-9 or ang >= math.pi - 1e-9:
+            continue
+        t = radius_m * math.tan(ang / 2.0)
+        p = waypoints_m[i]
+        u1, u2 = u[k], u[k + 1]
+        t1 = p[:2] - t * u1
+        t2 = p[:2] + t * u2
+        cross = u1[0] * u2[1] - u1[1] * u2[0]
+        normal = np.array([-u1[1], u1[0]]) * (1.0 if cross > 0 else -1.0)
+        centre = t1 + radius_m * normal
+        a0 = math.atan2(t1[1] - centre[1], t1[0] - centre[0])
+        a1 = math.atan2(t2[1] - centre[1], t2[0] - centre[0])
+        sweep = (a1 - a0 + math.pi) % (2 * math.pi) - math.pi
+        n = max(2, int(math.ceil(abs(sweep) / max_step_rad)) + 1)
+        angles = a0 + np.linspace(0.0, sweep, n)
+        xy = centre + radius_m * np.column_stack([np.cos(angles), np.sin(angles)])
+        # Altitude at the tangent points, interpolated on the adjacent segments.
+        z_in = p[2] + (waypoints_m[i - 1][2] - p[2]) * (t / max(lh[k], 1e-12))
+        z_out = p[2] + (waypoints_m[i + 1][2] - p[2]) * (t / max(lh[k + 1], 1e-12))
+        z = np.linspace(z_in, z_out, n)
+        sag = radius_m * (1.0 - math.cos(abs(sweep) / (n - 1) / 2.0))
+        arcs.append((i, np.column_stack([xy, z]), sag))
+    return arcs
+
+
+def check_path(
+    waypoints_m,
+    world: World,
+    uav: UavLimits,
+    clearance_m: float,
+    *,
+    milestones_m=None,
+    check_fillets: bool = True,
+) -> tuple[Violation, ...]:
+    """All invariant violations of a waypoint path (empty tuple when valid). See the module docstring."""
+    w = np.asarray(waypoints_m, float)
+    out: list[Violation] = []
+    if w.ndim != 2 or w.shape[1] != 3 or len(w) < 2:
+        return (Violation("shape", 0, f"need an (N>=2, 3) array of waypoints, got shape {w.shape}"),)
+    if not np.all(np.isfinite(w)):
+        return (Violation("shape", int(np.argmax(~np.isfinite(w).all(axis=1))), "non-finite waypoint"),)
+    a, b = w[:-1], w[1:]
+    radius = uav.min_turn_radius_m
+
+    inside = world.inside(w)
+    for i in np.nonzero(~inside)[0]:
+        out.append(Violation("fence", int(i), f"waypoint {w[i].round(1).tolist()} outside the fence or band"))
+    seg_in = world.segment_inside(a, b)
+    for i in np.nonzero(~seg_in & inside[:-1] & inside[1:])[0]:
+        out.append(Violation("fence", int(i), "segment leaves the fence polygon"))
+
+    clear = world.segment_clearance_m(a, b)
+    for i in np.nonzero(clear < clearance_m - _EPS_M)[0]:
+        out.append(Violation("clearance", int(i), f"segment clearance {clear[i]:.2f} m < {clearance_m:.2f} m"))
+
+    lh = np.linalg.norm(b[:, :2] - a[:, :2], axis=1)
+    dz = b[:, 2] - a[:, 2]
+    climb_max = math.tan(uav.max_flight_path_angle_rad)
+    descent_max = math.tan(uav.max_descent_angle_rad)
+    for i in range(len(lh)):
+        if lh[i] < 1e-9:
+            # A fixed-wing aircraft cannot fly a vertical (or zero-length) segment.
+            out.append(Violation("climb", i, "segment has no horizontal extent"))
+            continue
+        slope = dz[i] / lh[i]
+        if slope > climb_max + 1e-9:
+            out.append(Violation("climb", i, f"climb {math.degrees(math.atan(slope)):.1f} deg > limit"))
+        if -slope > descent_max + 1e-9:
+            out.append(Violation("climb", i, f"descent {math.degrees(math.atan(-slope)):.1f} deg > limit"))
+
+    t = fillet_tangent_lengths_m(w, radius)
+    need = t[:-1] + t[1:]
+    for i in np.nonzero(need > lh + 1e-6)[0]:
+        out.append(
+            Violation("turn", int(i), f"fillets need {need[i]:.1f} m on a {lh[i]:.1f} m segment at R = {radius:.1f} m")
+        )
+
+    if check_fillets and len(w) > 2:
+        for i, pts, sag in fillet_arcs_m(w, radius):
+            if not np.isfinite(t[i]) or t[i] > min(lh[i - 1], lh[i]) + 1e-6:
+                continue  # already a turn violation; its arc is not meaningful
+            c = world.segment_clearance_m(pts[:-1], pts[1:]).min() - sag
+            if c < clearance_m - _EPS_M:
+                out.append(Violation("clearance", int(i), f"turn arc clearance {c:.2f} m < {clearance_m:.2f} m"))
+            if not np.all(world.inside(pts)) or not np.all(world.segment_inside(pts[:-1], pts[1:])):
+                out.append(Violation("fence", int(i), "turn arc leaves the fence or band"))
+
+    if milestones_m is not None and len(milestones_m):
+        m = np.asarray(milestones_m, float)
+        pos = 0
+        for k, ms in enumerate(m):
+            hits = np.nonzero(np.linalg.norm(w[pos:] - ms, axis=1) < 1e-3)[0]
+            if len(hits) == 0:
+                out.append(Violation("order", k, f"milestone {k} not visited in tour order"))
+                continue
+            pos += int(hits[0])
+    return tuple(out)
+
+
+def require_valid(waypoints_m, world: World, uav: UavLimits, clearance_m: float, *, what: str = "plan", **kw) -> None:
+    """Raise PlanValidationError (one line, the first few violations) if the path breaks an invariant."""
+    v = check_path(waypoints_m, world, uav, clearance_m, **kw)
+    if v:
+        more = f" (+{len(v) - 3} more)" if len(v) > 3 else ""
+        raise PlanValidationError(f"{what} is not flyable: " + "; ".join(str(x) for x in v[:3]) + more, v)
