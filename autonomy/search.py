@@ -1,0 +1,363 @@
+"""A* over the roadmap with risk and revisit costs, kinematic successors (paper Eq. 15-18).
+
+Cost (a correction of the paper).  Eq. 15-18 write the evaluation function as
+f = h + d with h = C_risk + K e^(V_count - 1) and d the Euclidean step: a
+greedy rule with no accumulated cost, which is not A* (no optimality, no
+consistency).  Here the cost of a path accumulates, per step into node n,
+
+    c(n) = length_m + risk_weight_m * C_risk(n) + revisit(n),
+    revisit(n) = 0                          if V_count(n) == 0
+               = K * exp(V_count(n) - 1)    otherwise,
+
+where V_count(n) counts how often earlier legs of the tour used node n (the
+caller passes the array) and K = ``revisit_penalty``.  The paper's formula
+gives K/e (368 with K = 1000) to every never-visited node too: a constant
+offset per step that only punishes paths with many nodes and defeats its
+purpose of steering the tour off used nodes; the zero case fixes that.  The
+heuristic is the Euclidean distance to the goal: admissible and consistent,
+because every step costs at least its length (the added terms are >= 0).
+
+Kinematic successors (the paper's "only successors reachable from the current
+heading").  The search state is (node, predecessor) so the arrival heading is
+known.  A successor m of n reached from p is allowed only when the corner
+p -> n -> m is flyable at the turn radius R: with dpsi in [0, pi] the
+horizontal heading change, the fillet's tangent length R tan(dpsi / 2) must
+fit in half the horizontal length of each of the two segments, so
+consecutive fillets never overlap.  (Roadmap edges already respect the climb
+limit.)  Equivalently dpsi <= 2 atan(l_h / (2 R)) for both segments, checked
+as ``cos(dpsi) >= cos(2 atan(l_h / 2R))`` with the unit heading vectors, so
+the inner loop does one dot product.  A reversal (m == p) has dpsi = pi and
+is never allowed for R > 0.  With R <= 0 and no start heading the constraint
+is void and the search runs over nodes alone (the same optimum, fewer states).
+
+A state-level optimum may pass a node twice (a loop to change heading); that
+is a legitimate flyable path.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .prm import Roadmap
+
+# Slack of the corner test, so a corner exactly at the limit (e.g. a straight line) passes.
+_COS_EPS = 1e-12
+
+
+@dataclass(frozen=True, eq=False)
+class SearchResult:
+    """Outcome of one A* query.
+
+    ``nodes``: roadmap node indices (M,) from start to goal for
+    :func:`astar_roadmap`; cell indices (M, 3) for :func:`astar_grid`; empty
+    unless status == "found".  ``cost`` is the accumulated cost (inf when not
+    found), ``length_m`` the Euclidean path length.
+    """
+
+    status: str  # "found" | "no_path" | "budget"
+    nodes: np.ndarray
+    cost: float
+    length_m: float
+    expansions: int
+
+    @property
+    def found(self) -> bool:
+        return self.status == "found"
+
+
+def revisit_cost(visit_counts, revisit_penalty: float) -> np.ndarray:
+    """Corrected Eq. 16: 0 for never-used nodes, K e^(V_count - 1) otherwise (N,)."""
+    v = np.asarray(visit_counts, float)
+    with np.errstate(over="ignore"):
+        return np.where(v <= 0, 0.0, revisit_penalty * np.exp(v - 1.0))
+
+
+def corner_cos_limit(horizontal_length_m, turn_radius_m: float) -> np.ndarray:
+    """cos of the largest heading change a segment allows at each of its ends (...,).
+
+    The tangent R tan(dpsi/2) fits in half of a segment of horizontal length l when
+    dpsi <= 2 atan(l / 2R); cos(2 atan x) = (1 - x^2) / (1 + x^2).  R <= 0: -1 (any turn).
+    """
+    l = np.asarray(horizontal_length_m, float)
+    if turn_radius_m <= 0:
+        return np.full(l.shape, -1.0)
+    x2 = (l / (2.0 * turn_radius_m)) ** 2
+    with np.errstate(invalid="ignore"):
+        c = np.where(np.isinf(x2), -1.0, (1.0 - x2) / (1.0 + x2))
+    return c
+
+
+def corner_ok(heading_in_rad: float, len_in_m: float, heading_out_rad: float, len_out_m: float, turn_radius_m: float) -> bool:
+    """Reference (scalar) form of the corner rule: R tan(dpsi/2) <= l/2 for both horizontal lengths."""
+    dpsi = abs((heading_out_rad - heading_in_rad + math.pi) % (2.0 * math.pi) - math.pi)
+    if turn_radius_m <= 0:
+        return True
+    if dpsi >= math.pi - 1e-12:
+        return False
+    t = turn_radius_m * math.tan(0.5 * dpsi)
+    return t <= 0.5 * len_in_m + 1e-9 and t <= 0.5 * len_out_m + 1e-9
+
+
+def astar_roadmap(
+    roadmap: Roadmap,
+    start: int,
+    goal: int,
+    *,
+    node_risk,
+    visit_counts,
+    revisit_penalty: float,
+    risk_weight_m: float,
+    turn_radius_m: float,
+    start_heading_rad: float | None = None,
+    start_straight_m: float = math.inf,
+    max_expansions: int = 2_000_000,
+) -> SearchResult:
+    """A* from node ``start`` to node ``goal`` (see the module docstring for cost and successors).
+
+    ``node_risk`` (N,) is C_risk (Eq. 12) at each node, ``visit_counts`` (N,)
+    V_count.  ``start_heading_rad`` (ENU, from +x counter-clockwise) is the
+    heading the aircraft arrives at ``start`` with, on a straight of
+    horizontal length ``start_straight_m`` (pass the full length of the
+    previous leg's last segment; the rule uses half of it); None leaves the
+    first heading free.  The goal heading is free.  No path is a status, not
+    an exception: the caller raises NoPathError with the milestone index.
+    """
+    n_nodes = roadmap.n_nodes
+    if not (0 <= start < n_nodes and 0 <= goal < n_nodes):
+        raise ValueError(f"start {start} / goal {goal} outside the roadmap (N = {n_nodes})")
+    risk = np.asarray(node_risk, float).reshape(-1)
+    visits = np.asarray(visit_counts).reshape(-1)
+    if len(risk) != n_nodes or len(visits) != n_nodes:
+        raise ValueError("node_risk and visit_counts must have one entry per roadmap node")
+    if start == goal:
+        return SearchResult("found", np.array([start], np.int64), 0.0, 0.0, 0)
+
+    pts = roadmap.points_m
+    node_cost = (risk_weight_m * risk + revisit_cost(visits, revisit_penalty)).tolist()
+    h = np.linalg.norm(pts - pts[goal], axis=1).tolist()
+    indptr = roadmap.indptr.tolist()
+    indices = roadmap.indices.tolist()
+    length = roadmap.length_m.tolist()
+
+    if turn_radius_m <= 0 and start_heading_rad is None:
+        return _astar_nodes(start, goal, indptr, indices, length, node_cost, h, pts, max_expansions)
+
+    # Per directed edge: unit horizontal heading and the corner limit of the segment.
+    src = roadmap.edge_sources()
+    d = pts[roadmap.indices] - pts[src]
+    hlen = np.hypot(d[:, 0], d[:, 1])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ux = np.where(hlen > 0, d[:, 0] / hlen, 0.0)
+        uy = np.where(hlen > 0, d[:, 1] / hlen, 0.0)
+    cmin = corner_cos_limit(hlen, turn_radius_m) - _COS_EPS
+    if start_heading_rad is None:
+        start_ux = start_uy = 0.0
+        start_c = -2.0  # no incoming segment: every first edge allowed
+    else:
+        start_ux, start_uy = math.cos(start_heading_rad), math.sin(start_heading_rad)
+        start_c = float(corner_cos_limit(start_straight_m, turn_radius_m)) - _COS_EPS
+    return _astar_states(
+        start, goal, indptr, indices, length, node_cost, h, ux.tolist(), uy.tolist(), cmin.tolist(),
+        (start_ux, start_uy, start_c), pts, max_expansions,
+    )
+
+
+def _astar_nodes(start, goal, indptr, indices, length, node_cost, h, pts, max_expansions) -> SearchResult:
+    """Plain A* over nodes (heading constraint void)."""
+    n = len(h)
+    inf = math.inf
+    g = [inf] * n
+    parent = [-1] * n
+    closed = bytearray(n)
+    g[start] = 0.0
+    heap = [(h[start], start)]
+    pop, push = heapq.heappop, heapq.heappush
+    expansions = 0
+    while heap:
+        _, u = pop(heap)
+        if closed[u]:
+            continue
+        if u == goal:
+            path = _unwind(parent, u)
+            return SearchResult("found", np.array(path, np.int64), g[u], _polyline_length(pts[path]), expansions)
+        closed[u] = 1
+        expansions += 1
+        if expansions > max_expansions:
+            return _fail("budget", expansions)
+        gu = g[u]
+        for e in range(indptr[u], indptr[u + 1]):
+            v = indices[e]
+            if closed[v]:
+                continue
+            ng = gu + length[e] + node_cost[v]
+            if ng < g[v]:
+                g[v] = ng
+                parent[v] = u
+                push(heap, (ng + h[v], v))
+    return _fail("no_path", expansions)
+
+
+def _astar_states(start, goal, indptr, indices, length, node_cost, h, ux, uy, cmin, start_dir, pts, max_expansions):
+    """A* over (node, predecessor) states; state e < 2E is the directed edge arrived by, 2E the start."""
+    n_states = len(indices) + 1
+    s0 = n_states - 1
+    inf = math.inf
+    g = [inf] * n_states
+    parent = [-1] * n_states
+    closed = bytearray(n_states)
+    g[s0] = 0.0
+    heap = [(h[start], s0)]
+    pop, push = heapq.heappop, heapq.heappush
+    sux, suy, sc = start_dir
+    expansions = 0
+    while heap:
+        _, s = pop(heap)
+        if closed[s]:
+            continue
+        if s == s0:
+            u, hx, hy, cl = start, sux, suy, sc
+        else:
+            u, hx, hy, cl = indices[s], ux[s], uy[s], cmin[s]
+        if u == goal:
+            states = _unwind(parent, s)
+            path = [start] + [indices[t] for t in states[1:]]
+            return SearchResult("found", np.array(path, np.int64), g[s], _polyline_length(pts[path]), expansions)
+        closed[s] = 1
+        expansions += 1
+        if expansions > max_expansions:
+            return _fail("budget", expansions)
+        gs = g[s]
+        for e in range(indptr[u], indptr[u + 1]):
+            if closed[e]:
+                continue
+            dot = hx * ux[e] + hy * uy[e]
+            if dot < cl or dot < cmin[e]:
+                continue
+            v = indices[e]
+            ng = gs + length[e] + node_cost[v]
+            if ng < g[e]:
+                g[e] = ng
+                parent[e] = s
+                push(heap, (ng + h[v], e))
+    return _fail("no_path", expansions)
+
+
+# -- grid baseline (Table II) ---------------------------------------------------
+
+
+def astar_grid(
+    risk,
+    resolution_m: float,
+    start,
+    goal,
+    *,
+    risk_weight_m: float,
+    blocked_threshold: float = 1.0,
+    visit_counts=None,
+    revisit_penalty: float = 0.0,
+    max_expansions: int = 20_000_000,
+) -> SearchResult:
+    """A* over every cell of a risk grid (nx, ny, nz), 26-connected: the Table II baseline.
+
+    The step into cell c costs ``step length + risk_weight_m * C_risk(c) +
+    revisit(c)`` (the same cost as :func:`astar_roadmap`); cells with
+    ``risk >= blocked_threshold`` are impassable; heuristic: Euclidean
+    distance.  No heading constraint (a 26-connected lattice cannot honour a
+    turn radius above the cell size without a (cell, direction) state; see
+    sitl/bench_table2.py).  ``nodes`` of the result are cell indices (M, 3).
+    """
+    r = np.asarray(risk, float)
+    if r.ndim != 3:
+        raise ValueError(f"risk must be (nx, ny, nz), got shape {r.shape}")
+    nx, ny, nz = r.shape
+    s = tuple(int(v) for v in start)
+    t = tuple(int(v) for v in goal)
+    for name, c in (("start", s), ("goal", t)):
+        if len(c) != 3 or not all(0 <= c[i] < r.shape[i] for i in range(3)):
+            raise ValueError(f"{name} {c} outside the grid {r.shape}")
+    # Pad by one blocked cell on every side so neighbour offsets never leave the array.
+    py, pz = ny + 2, nz + 2
+    cost = risk_weight_m * r
+    if visit_counts is not None:
+        cost = cost + revisit_cost(np.asarray(visit_counts).reshape(r.shape), revisit_penalty)
+    blocked = np.ones((nx + 2, ny + 2, nz + 2), bool)
+    blocked[1:-1, 1:-1, 1:-1] = r >= blocked_threshold
+    cost_p = np.zeros(blocked.shape)
+    cost_p[1:-1, 1:-1, 1:-1] = cost
+    flat = lambda c: ((c[0] + 1) * py + (c[1] + 1)) * pz + (c[2] + 1)  # noqa: E731
+    fs, ft = flat(s), flat(t)
+    if blocked.flat[fs] or blocked.flat[ft]:
+        return _fail("no_path", 0)
+    if fs == ft:
+        return SearchResult("found", np.array([s], np.int64), 0.0, 0.0, 0)
+    ii, jj, kk = np.meshgrid(*(np.arange(m) - 1 for m in blocked.shape), indexing="ij", sparse=True)
+    hgrid = resolution_m * np.sqrt((ii - t[0]) ** 2 + (jj - t[1]) ** 2 + (kk - t[2]) ** 2)
+    h = hgrid.ravel().tolist()
+    node_cost = cost_p.ravel().tolist()
+    closed = bytearray(blocked.ravel().astype(np.uint8).tobytes())  # blocked cells count as closed
+    offsets = []
+    steps = []
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            for dk in (-1, 0, 1):
+                if di or dj or dk:
+                    offsets.append((di * py + dj) * pz + dk)
+                    steps.append(resolution_m * math.sqrt(di * di + dj * dj + dk * dk))
+    moves = list(zip(offsets, steps))
+    size = len(h)
+    inf = math.inf
+    g = [inf] * size
+    parent = [-1] * size
+    g[fs] = 0.0
+    heap = [(h[fs], fs)]
+    pop, push = heapq.heappop, heapq.heappush
+    expansions = 0
+    while heap:
+        _, u = pop(heap)
+        if closed[u]:
+            continue
+        if u == ft:
+            path = _unwind(parent, u)
+            cells = np.array([np.unravel_index(p, blocked.shape) for p in path], np.int64) - 1
+            length = _polyline_length(cells * resolution_m)
+            return SearchResult("found", cells, g[u], length, expansions)
+        closed[u] = 1
+        expansions += 1
+        if expansions > max_expansions:
+            return _fail("budget", expansions)
+        gu = g[u]
+        for off, step in moves:
+            v = u + off
+            if closed[v]:
+                continue
+            ng = gu + step + node_cost[v]
+            if ng < g[v]:
+                g[v] = ng
+                parent[v] = u
+                push(heap, (ng + h[v], v))
+    return _fail("no_path", expansions)
+
+
+# -- helpers -------------------------------------------------------------------
+
+
+def _unwind(parent: list, s: int) -> list:
+    out = [s]
+    while parent[s] != -1:
+        s = parent[s]
+        out.append(s)
+    out.reverse()
+    return out
+
+
+def _polyline_length(p: np.ndarray) -> float:
+    p = np.asarray(p, float)
+    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) if len(p) > 1 else 0.0
+
+
+def _fail(status: str, expansions: int) -> SearchResult:
+    return SearchResult(status, np.zeros(0, np.int64), math.inf, math.inf, expansions)
