@@ -154,15 +154,13 @@ def astar_roadmap(
         ux = np.where(hlen > 0, d[:, 0] / hlen, 0.0)
         uy = np.where(hlen > 0, d[:, 1] / hlen, 0.0)
     cmin = corner_cos_limit(hlen, turn_radius_m) - _COS_EPS
-    if start_heading_rad is None:
-        start_ux = start_uy = 0.0
-        start_c = -2.0  # no incoming segment: every first edge allowed
-    else:
-        start_ux, start_uy = math.cos(start_heading_rad), math.sin(start_heading_rad)
+    start_dir = None  # free first heading
+    if start_heading_rad is not None:
         start_c = float(corner_cos_limit(start_straight_m, turn_radius_m)) - _COS_EPS
+        start_dir = (math.cos(start_heading_rad), math.sin(start_heading_rad), start_c)
     return _astar_states(
         start, goal, indptr, indices, length, node_cost, h, ux.tolist(), uy.tolist(), cmin.tolist(),
-        (start_ux, start_uy, start_c), pts, max_expansions,
+        start_dir, pts, max_expansions,
     )
 
 
@@ -210,18 +208,27 @@ def _astar_states(start, goal, indptr, indices, length, node_cost, h, ux, uy, cm
     parent = [-1] * n_states
     closed = bytearray(n_states)
     g[s0] = 0.0
-    heap = [(h[start], s0)]
+    closed[s0] = 1
     pop, push = heapq.heappop, heapq.heappush
-    sux, suy, sc = start_dir
-    expansions = 0
+    # Expand the start state here: its incoming heading may be free (start_dir None), which the
+    # main loop's dot-product test cannot express.
+    heap = []
+    for e in range(indptr[start], indptr[start + 1]):
+        if start_dir is not None:
+            dot = start_dir[0] * ux[e] + start_dir[1] * uy[e]
+            if dot < start_dir[2] or dot < cmin[e]:
+                continue
+        v = indices[e]
+        ng = length[e] + node_cost[v]
+        g[e] = ng
+        parent[e] = s0
+        push(heap, (ng + h[v], e))
+    expansions = 1
     while heap:
         _, s = pop(heap)
         if closed[s]:
             continue
-        if s == s0:
-            u, hx, hy, cl = start, sux, suy, sc
-        else:
-            u, hx, hy, cl = indices[s], ux[s], uy[s], cmin[s]
+        u = indices[s]
         if u == goal:
             states = _unwind(parent, s)
             path = [start] + [indices[t] for t in states[1:]]
@@ -231,6 +238,7 @@ def _astar_states(start, goal, indptr, indices, length, node_cost, h, ux, uy, cm
         if expansions > max_expansions:
             return _fail("budget", expansions)
         gs = g[s]
+        hx, hy, cl = ux[s], uy[s], cmin[s]
         for e in range(indptr[u], indptr[u + 1]):
             if closed[e]:
                 continue
