@@ -72,6 +72,8 @@ import numpy as np
 TWO_PI = 2.0 * math.pi
 _ANGLE_SNAP_RAD = 1e-10  # normalised segment angles this close to 2 pi are 0 (round-off)
 _FEASIBLE_EPS = 1e-10  # tolerance on squared normalised distances / acos arguments
+_CONCENTRIC_EPS = 1e-15  # squared normalised centre distance below which LSL/RSR circles coincide
+_PHI_GRID = 33  # grid seeding the extra-turn root finder (medium altitude)
 _WORDS = ("LSL", "RSR", "LSR", "RSL", "RLR", "LRL")
 
 __all__ = [
@@ -104,7 +106,7 @@ def _mod2pi(x: float) -> float:
 
 def _lsl(a, b, d, sa, ca, sb, cb, cab):
     p2 = 2.0 + d * d - 2.0 * cab + 2.0 * d * (sa - sb)
-    if p2 < _FEASIBLE_EPS:  # circles concentric: a pure left arc
+    if p2 < _CONCENTRIC_EPS:  # circles concentric: a pure left arc
         return _mod2pi(b - a), 0.0, 0.0
     tmp = math.atan2(cb - ca, d + sa - sb)
     return _mod2pi(tmp - a), math.sqrt(p2), _mod2pi(b - tmp)
@@ -112,7 +114,7 @@ def _lsl(a, b, d, sa, ca, sb, cb, cab):
 
 def _rsr(a, b, d, sa, ca, sb, cb, cab):
     p2 = 2.0 + d * d - 2.0 * cab + 2.0 * d * (sb - sa)
-    if p2 < _FEASIBLE_EPS:
+    if p2 < _CONCENTRIC_EPS:
         return _mod2pi(a - b), 0.0, 0.0
     tmp = math.atan2(ca - cb, d - sa + sb)
     return _mod2pi(a - tmp), math.sqrt(p2), _mod2pi(tmp - b)
@@ -191,6 +193,11 @@ def _all_words(start, goal, radius_m):
         if r is not None:
             out.append((r[0] + r[1] + r[2], word, r))
     return out
+
+
+def _word_length_m(start, goal, radius_m, w: int) -> float:
+    r = _WORD_FUNCS[w](*_normalised(start, goal, radius_m))
+    return math.inf if r is None else radius_m * (r[0] + r[1] + r[2])
 
 
 def _shortest_length_m(start, goal, radius_m) -> float:
@@ -327,8 +334,8 @@ def dubins_all(start, goal, radius_m: float) -> list[DubinsPath]:
     r = _check_radius(radius_m)
     s = _check_config(start, 3, "start")
     g = _check_config(goal, 3, "goal")
-    words = sorted(_all_words(s, g, r), key=lambda w: w[0])
-    return [_make_path(s, g, r, word, tpq) for _, word, tpq in words]
+    paths = [_make_path(s, g, r, word, tpq) for _, word, tpq in _all_words(s, g, r)]
+    return sorted(paths, key=lambda p: p.length_m)
 
 
 def dubins_shortest(start, goal, radius_m: float) -> DubinsPath:
@@ -358,6 +365,12 @@ def dubins_length_batch_m(starts, goals, radius_m: float) -> np.ndarray:
     p1 = np.atleast_2d(np.asarray(goals, float))
     if not (np.isfinite(p0).all() and np.isfinite(p1).all()):
         raise ValueError("configurations must be finite")
+    return np.min(_word_lengths_batch_m(p0, p1, r), axis=0)
+
+
+def _word_lengths_batch_m(p0: np.ndarray, p1: np.ndarray, r: float) -> np.ndarray:
+    """Length [m] of each word (rows in ``_WORDS`` order, inf if infeasible): (6, N)."""
+    p0, p1 = np.broadcast_arrays(p0, p1)
     dx, dy = p1[:, 0] - p0[:, 0], p1[:, 1] - p0[:, 1]
     d = np.hypot(dx, dy) / r
     theta = np.where(d > 0.0, np.arctan2(dy, dx), 0.0)
@@ -375,7 +388,7 @@ def dubins_length_batch_m(starts, goals, radius_m: float) -> np.ndarray:
         p2 = 2.0 + d * d - 2.0 * cab + 2.0 * sgn * d * (sa - sb)
         tmp = np.arctan2(sgn * (cb - ca), d + sgn * (sa - sb))
         full = m2p(sgn * (tmp - a)) + np.sqrt(np.maximum(p2, 0.0)) + m2p(sgn * (b - tmp))
-        cands.append(np.where(p2 < _FEASIBLE_EPS, m2p(sgn * (b - a)), full))
+        cands.append(np.where(p2 < _CONCENTRIC_EPS, m2p(sgn * (b - a)), full))
     # LSR
     p2 = -2.0 + d * d + 2.0 * cab + 2.0 * d * (sa + sb)
     p = np.sqrt(np.maximum(p2, 0.0))
@@ -397,7 +410,7 @@ def dubins_length_batch_m(starts, goals, radius_m: float) -> np.ndarray:
             t = m2p(-a + np.arctan2(-ca + cb, d + sa - sb) + 0.5 * p)
             q = m2p(b - a - t + p)
         cands.append(np.where(np.abs(c) > 1.0 + _FEASIBLE_EPS, inf, t + p + q))
-    return r * np.min(np.stack(cands), axis=0)
+    return r * np.stack(cands)
 
 
 # ---------------------------------------------------------------------------
@@ -474,7 +487,8 @@ def _solve_bracket(f, a: float, b: float, fa: float, fb: float, xtol: float, fto
     for i in range(200):
         if abs(b - a) <= xtol or fb <= ftol:
             break
-        c = b - fb * (b - a) / (fb - fa) if i % 3 != 2 else 0.5 * (a + b)
+        secant = i % 3 != 2 and math.isfinite(fb) and fb != fa
+        c = b - fb * (b - a) / (fb - fa) if secant else 0.5 * (a + b)
         if not (min(a, b) < c < max(a, b)):
             c = 0.5 * (a + b)
         fc = f(c)
@@ -491,36 +505,84 @@ def _solve_bracket(f, a: float, b: float, fa: float, fb: float, xtol: float, fto
     return b, f(b)
 
 
+def _turned(start, kind: str, phi_rad: float, radius_m: float):
+    return _segment_end(start[0], start[1], start[2], kind, phi_rad * radius_m, radius_m)
+
+
+def _extra_turn(start, goal, radius_m, l_fill_m, ftol):
+    """Best ``(excess_m, kind, phi_rad, word_index)`` so that
+    ``radius*phi + L_word(turn(start, phi), goal) >= l_fill_m`` as tightly as possible.
+
+    The shortest Dubins length jumps (by up to a circle) as the intermediate
+    configuration moves, and a jump can step over ``l_fill_m``; each word's
+    own length is continuous between its wraps and feasibility limits.  So a
+    coarse grid over phi in [0, 2 pi], on each side (left, right) and for each
+    of the six words, seeds every bracket where the horizontal length crosses
+    ``l_fill_m``; the first exact fit wins (excess 0: flown at the limit),
+    else the tightest.  A full circle then the shortest word always fits.
+    """
+    phis = np.linspace(0.0, TWO_PI, _PHI_GRID)
+    best = (math.inf, "L", TWO_PI, None)  # fallback: a full circle then the shortest word
+    for sign, kind in ((1.0, "L"), (-1.0, "R")):
+        th = start[2] + sign * phis
+        mids = np.column_stack(
+            [
+                start[0] + sign * radius_m * (np.sin(th) - math.sin(start[2])),
+                start[1] - sign * radius_m * (np.cos(th) - math.cos(start[2])),
+                th,
+            ]
+        )
+        words = _word_lengths_batch_m(mids, np.array([goal], float), radius_m)
+        # rows: the six words, then the shortest (index len(_WORDS)), whose
+        # crossings at a jump are still the tightest fit in some cases
+        fvals = radius_m * phis + np.vstack([words, words.min(axis=0)]) - l_fill_m
+        fvals[-1, -1] = max(fvals[-1, -1], 0.0)  # a full circle is above the need by construction
+        rows = range(fvals.shape[0])
+        brackets = [(j, w) for w in rows for j in np.flatnonzero((fvals[w, :-1] < 0.0) & (fvals[w, 1:] >= 0.0))]
+        for j, w in sorted(brackets):
+
+            def f(phi, kind=kind, w=w):
+                mid = _turned(start, kind, phi, radius_m)
+                if w == len(_WORDS):
+                    return radius_m * phi + _shortest_length_m(mid, goal, radius_m) - l_fill_m
+                return radius_m * phi + _word_length_m(mid, goal, radius_m, w) - l_fill_m
+
+            phi, excess = _solve_bracket(f, phis[j], phis[j + 1], fvals[w, j], fvals[w, j + 1], 1e-13, ftol)
+            excess = max(excess, 0.0)
+            if excess < best[0]:
+                best = (excess, kind, phi, None if w == len(_WORDS) else w)
+            if best[0] <= ftol:
+                return best
+    return best
+
+
 def _climb_path(start, goal, radius_m, l_req_m, l0_m):
     """Horizontal chain (word, lengths, radius, extra_turn, loops) for a climb needing ``l_req_m``.
 
     ``start``/``goal`` are 2D configurations; ``l0_m`` the 2D Dubins length.
     The extra turn / loops go at the start.
     """
-    xtol = 1e-13
     ftol = 1e-12 * max(l_req_m, radius_m)
-    if l_req_m <= l0_m + TWO_PI * radius_m:
-        # medium: turn phi at the start, then the shortest Dubins path on.
-        best = None
-        for sign, kind in ((1.0, "L"), (-1.0, "R")):
 
-            def turned(phi, sign=sign, kind=kind):
-                return _segment_end(start[0], start[1], start[2], kind, phi * radius_m, radius_m)
-
-            def f(phi, turned=turned):
-                return radius_m * phi + _shortest_length_m(turned(phi), goal, radius_m) - l_req_m
-
-            fa, fb = l0_m - l_req_m, f(TWO_PI)
-            phi, excess = _solve_bracket(f, 0.0, TWO_PI, fa, max(fb, 0.0), xtol, ftol)
-            if best is None or excess < best[0] - ftol:
-                best = (excess, sign, kind, phi, turned(phi))
-        _, sign, kind, phi, mid = best
-        dp = dubins_shortest(mid, goal, radius_m)
-        word, lengths = kind + dp.word, (phi * radius_m,) + dp.segment_lengths_m
+    def with_turn(loops: int):
+        # `loops` full circles at the minimum radius, then a turn phi, then Dubins.
+        excess, kind, phi, w = _extra_turn(start, goal, radius_m, l_req_m - TWO_PI * loops * radius_m, ftol)
+        sign = 1.0 if kind == "L" else -1.0
+        mid = _turned(start, kind, phi, radius_m)
+        if w is None:
+            dp = dubins_shortest(mid, goal, radius_m)
+            excess = radius_m * phi + dp.length_m - (l_req_m - TWO_PI * loops * radius_m)
+        else:
+            dp = _make_path(mid, goal, radius_m, _WORDS[w], _WORD_FUNCS[w](*_normalised(mid, goal, radius_m)))
+        word, lengths = kind + dp.word, ((phi + TWO_PI * loops) * radius_m,) + dp.segment_lengths_m
         if dp.word[0] == kind:  # merge the extra turn into the first arc
             word, lengths = dp.word, (lengths[0] + lengths[1],) + lengths[2:]
-        return "medium", word, lengths, radius_m, sign * phi, 0
-    # high: k full loops, radius enlarged so that the climb fits exactly.
+        return excess, word, lengths, sign * phi
+
+    if l_req_m <= l0_m + TWO_PI * radius_m:
+        _, word, lengths, phi = with_turn(0)
+        return "medium", word, lengths, radius_m, phi, 0
+    # High: k full loops, radius enlarged so that the climb fits exactly.
     k = int(math.floor((l_req_m - l0_m) / (TWO_PI * radius_m)))
 
     def g(r):
@@ -532,10 +594,14 @@ def _climb_path(start, goal, radius_m, l_req_m, l0_m):
     while fhi < 0.0:
         lo, flo, hi = hi, fhi, hi * 2.0
         fhi = g(hi)
-    if flo >= 0.0:
-        r = lo
-    else:
-        r, _ = _solve_bracket(g, lo, hi, flo, fhi, xtol * radius_m, ftol)
+    r, excess = (lo, flo) if flo >= 0.0 else _solve_bracket(g, lo, hi, flo, fhi, 1e-13 * radius_m, ftol)
+    if excess > ftol:
+        # The enlarged-radius length jumped over the need (a discontinuity of
+        # the Dubins length in the radius): k loops at the minimum radius plus
+        # an extra turn may fit better.
+        alt = with_turn(k)
+        if alt[0] < excess:
+            return "high", alt[1], alt[2], radius_m, alt[3], k
     dp = dubins_shortest(start, goal, r)
     lengths = (dp.segment_lengths_m[0] + TWO_PI * k * r,) + dp.segment_lengths_m[1:]
     return "high", dp.word, lengths, r, 0.0, k
