@@ -497,6 +497,26 @@ class _Reader:
         return out
 
 
+BUILTIN_SCENARIOS_DIR = Path(__file__).resolve().parent / "data" / "scenarios"
+DEFAULT_SCENARIO = "dtu-paper"
+
+
+def builtin_scenario_path(name: str = DEFAULT_SCENARIO) -> Path:
+    """Path of a scenario shipped with the package (``dtu-paper``, ``wide-834x577``)."""
+    return BUILTIN_SCENARIOS_DIR / f"{name}.toml"
+
+
+def resolve_scenario_path(arg: str | None) -> Path:
+    """A command-line scenario argument: a file path, or the name of a built-in scenario, or None for the default."""
+    if arg is None:
+        return builtin_scenario_path()
+    p = Path(arg)
+    if p.exists() or p.suffix == ".toml":
+        return p
+    builtin = builtin_scenario_path(arg)
+    return builtin if builtin.exists() else p
+
+
 def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None, trust_turn_radius: bool = False) -> Scenario:
     """Read, validate and convert a scenario file. Raises ScenarioError (one line) on any problem."""
     p = Path(path)

@@ -8,7 +8,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
+SCENARIOS = Path(__file__).resolve().parent.parent / "autonomy" / "data" / "scenarios"
 
 
 def _value(v: Any) -> str:

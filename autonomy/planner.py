@@ -1,0 +1,367 @@
+"""The global planner: the explicit stages of Algorithm 1 with value types between them.
+
+    scenario -> World (known map) -> RiskGrid (Eq. 10-12) -> SafeSamples
+    -> milestones (K-medoids, Eq. 13-14) -> TourOrder (greedy + 2-opt/Or-opt)
+    -> Roadmap (kNN PRM) -> A* legs (Eq. 15-18, heading-constrained)
+    -> shortcut smoothing -> validated GlobalPlan
+
+Stages the paper leaves open, and what is done here:
+
+* Milestones are medoids of the samples at survey altitude (the camera
+  survey is flown there); the roadmap uses all samples, so legs may climb
+  over a low building.
+* Legs are chained with the heading constraint: each leg starts with the
+  heading the previous one arrived with, so the whole tour is flyable at
+  R_min, milestone corners included.
+* A milestone that no leg can reach (boxed in by obstacles, or cut off by
+  the heading constraint) is dropped with a warning rather than failing the
+  whole survey; when no milestone is reachable the plan fails with
+  NoPathError naming the first one.
+* A* paths through random samples zig-zag; each leg is shortcut greedily
+  (the farthest later node reachable by a valid straight segment), and the
+  shortcut is kept only if the whole path still passes the invariants.
+* The final path goes through :func:`autonomy.validate.require_valid`: a
+  plan that breaks an invariant is never returned.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import NoPathError, NoSafeSamplesError, StartInvalidError
+from .milestones import (
+    Clustering,
+    SafeSamples,
+    TourOrder,
+    cluster_milestones,
+    draw_safe_samples,
+    milestone_count_heuristic,
+    order_tour,
+)
+from .prm import Roadmap, build_roadmap, connect_points, max_edge_angle_rad
+from .risk import RiskGrid, build_risk_grid
+from .scenario import Scenario
+from .search import astar_roadmap
+from .validate import fillet_arcs_m, fillet_tangent_lengths_m, require_valid
+from .world import World
+
+
+@dataclass(frozen=True)
+class GlobalPlan:
+    """A validated survey tour in ENU metres, with what produced it (for plots and reports)."""
+
+    waypoints_m: np.ndarray  # (N, 3), starts at the entry and ends back at it
+    roles: tuple[str, ...]  # per waypoint: "entry" | "path" | "milestone" | "return"
+    milestones_m: np.ndarray  # (K', 3) in tour order (dropped ones removed)
+    milestone_waypoint_index: tuple[int, ...]  # index in waypoints_m of each milestone
+    length_m: float  # 3D polyline length
+    grid: RiskGrid
+    samples: SafeSamples
+    clustering: Clustering
+    tour: TourOrder
+    roadmap: Roadmap
+    all_milestones_m: np.ndarray  # (K, 3) every medoid, cluster order
+    dropped_milestones: tuple[int, ...]  # indices into all_milestones_m
+    warnings: tuple[str, ...] = ()
+
+
+def polyline_length_m(points_m: np.ndarray) -> float:
+    """3D length of a polyline (N, 3) [m]."""
+    p = np.asarray(points_m, float)
+    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) if len(p) > 1 else 0.0
+
+
+def heading_rad(a: np.ndarray, b: np.ndarray) -> float:
+    """ENU yaw of the horizontal direction a -> b [rad]."""
+    return math.atan2(b[1] - a[1], b[0] - a[0])
+
+
+def node_clearance_m(scenario: Scenario) -> float:
+    """Clearance demanded of every roadmap node [m].
+
+    A corner of turn angle dpsi is flown on a fillet that cuts inside it; a
+    node that keeps safety_clearance plus a quarter of R_min gives the fillet
+    room before the segment clearance test even starts.
+    """
+    return scenario.planner.safety_clearance_m + 0.25 * scenario.uav.min_turn_radius_m
+
+
+def plan_global(scenario: Scenario, world: World | None = None) -> GlobalPlan:
+    """The whole global plan for a scenario (known obstacles only, or ``world`` if given)."""
+    world = world or World.known_from(scenario)
+    p = scenario.planner
+    uav = scenario.uav
+    entry = np.asarray(scenario.entry_enu_m, float)
+    if world.clearance_m(entry) < p.safety_clearance_m:
+        raise StartInvalidError(
+            f"the entry point is {float(world.clearance_m(entry)):.1f} m from an obstacle "
+            f"(< safety clearance {p.safety_clearance_m:g} m)"
+        )
+    resolution = p.grid_resolution_m or 2.0 * uav.min_turn_radius_m
+    grid = build_risk_grid(world, resolution)
+    samples = draw_safe_samples(
+        grid,
+        world,
+        threshold=p.collision_risk_threshold,
+        n_samples=p.samples,
+        survey_alt_m=scenario.camera.survey_alt_m,
+        min_clearance_m=node_clearance_m(scenario),
+        seed=p.seed,
+    )
+    k = p.milestones or milestone_count_heuristic(scenario.fence.area_m2, scenario.camera.survey_alt_m, scenario.camera.fov_deg)
+    survey = samples.survey_points_m
+    if len(survey) < k:
+        raise NoSafeSamplesError(
+            f"only {len(survey)} safe samples at the survey altitude for {k} milestones "
+            f"(collision_risk_threshold {p.collision_risk_threshold:g}); lower planner.milestones or raise the threshold"
+        )
+    clustering = cluster_milestones(survey[:, :2], k, seed=p.seed)
+    milestones = survey[clustering.medoid_indices]
+    tour = order_tour(entry, milestones)
+
+    # Roadmap over every sample, then the entry joined to it.
+    roadmap = build_roadmap(samples.points_m, world, uav, k_neighbors=p.prm_neighbors, clearance_m=p.safety_clearance_m)
+    roadmap = connect_points(roadmap, entry[None, :], world, uav, p.prm_neighbors, p.safety_clearance_m)
+    entry_node = roadmap.n_nodes - 1
+    survey_idx = np.nonzero(samples.is_survey)[0]
+    milestone_nodes = survey_idx[clustering.medoid_indices]
+    node_risk = grid.risk_at(roadmap.points_m)
+    visits = np.zeros(roadmap.n_nodes, dtype=np.int64)
+    if roadmap.degree()[entry_node] == 0:
+        raise StartInvalidError("the entry point connects to no roadmap node (boxed in, or at the fence edge)")
+
+    warnings: list[str] = list(scenario.warnings)
+    search = _LegSearch(roadmap, node_risk, p.revisit_penalty, resolution, uav.min_turn_radius_m)
+    legs: list[np.ndarray] = []  # node index arrays, each starting where the previous ended
+    leg_starts: list[tuple[float | None, float]] = []  # (heading, straight) each leg started with
+    dropped: list[int] = []
+    current = entry_node
+    heading: float | None = None
+    straight = math.inf
+    plan_order = [int(i) for i in tour.order]
+    for rank, m in enumerate(plan_order + [None]):
+        goal = entry_node if m is None else int(milestone_nodes[m])
+        nodes = search.leg(current, goal, visits, heading, straight)
+        if nodes is None and legs:
+            # Dead end at the previous milestone: arrive there another way.
+            redo = search.rearrive(legs[-1], leg_starts[-1], goal, visits)
+            if redo is not None:
+                prev_nodes, nodes = redo
+                visits[legs[-1][1:]] -= 1
+                visits[prev_nodes[1:]] += 1
+                legs[-1] = prev_nodes
+                nodes = search.leg(current, goal, visits, *_arrival(roadmap, prev_nodes))
+        if nodes is None:
+            if m is None:
+                raise NoPathError(
+                    "no flyable path back to the entry from the last milestone "
+                    f"({plan_order[rank - 1] if rank else '-'}); the aircraft could not turn back in the space left",
+                    milestone_index=None,
+                )
+            dropped.append(m)
+            warnings.append(f"milestone {m} dropped: no flyable path to it from the previous one")
+            continue
+        if len(nodes) > 1:
+            legs.append(nodes)
+            leg_starts.append((heading, straight))
+            visits[nodes[1:]] += 1
+            heading, straight = _arrival(roadmap, nodes)
+        current = goal
+    kept = [m for m in plan_order if m not in dropped]
+    if not kept:
+        raise NoPathError(
+            f"no milestone is reachable on a flyable path from the entry (first: milestone {plan_order[0]})",
+            milestone_index=plan_order[0],
+        )
+
+    waypoints, roles, ms_index = _assemble(roadmap, legs, milestone_nodes[kept], entry_node)
+    waypoints, roles, ms_index = _shortcut(waypoints, roles, world, scenario)
+    ms_pts = waypoints[list(ms_index)]
+    require_valid(waypoints, world, uav, p.safety_clearance_m, milestones_m=ms_pts, what="global plan")
+    return GlobalPlan(
+        waypoints_m=waypoints,
+        roles=tuple(roles),
+        milestones_m=ms_pts,
+        milestone_waypoint_index=tuple(ms_index),
+        length_m=polyline_length_m(waypoints),
+        grid=grid,
+        samples=samples,
+        clustering=clustering,
+        tour=tour,
+        roadmap=roadmap,
+        all_milestones_m=milestones,
+        dropped_milestones=tuple(dropped),
+        warnings=tuple(warnings),
+    )
+
+
+def _arrival(roadmap: Roadmap, nodes: np.ndarray) -> tuple[float, float]:
+    """Heading [rad] and horizontal length [m] of a leg's last segment."""
+    a, b = roadmap.points_m[nodes[-2]], roadmap.points_m[nodes[-1]]
+    return heading_rad(a, b), float(np.linalg.norm((b - a)[:2]))
+
+
+def _corner_fits(a: np.ndarray, b: np.ndarray, c: np.ndarray, radius_m: float) -> bool:
+    """The search's successor rule at corner b: R tan(dpsi/2) within half of each horizontal segment."""
+    u = (b - a)[:2]
+    v = (c - b)[:2]
+    lu, lv = float(np.linalg.norm(u)), float(np.linalg.norm(v))
+    if lu < 1e-9 or lv < 1e-9:
+        return False
+    dpsi = math.acos(max(-1.0, min(1.0, float(np.dot(u, v)) / (lu * lv))))
+    return dpsi < math.pi - 1e-9 and radius_m * math.tan(dpsi / 2.0) <= 0.5 * min(lu, lv) + 1e-9
+
+
+@dataclass(frozen=True)
+class _LegSearch:
+    """A* legs with the planner's fixed cost parameters, and the re-arrival used on dead ends."""
+
+    roadmap: Roadmap
+    node_risk: np.ndarray
+    revisit_penalty: float
+    risk_weight_m: float
+    turn_radius_m: float
+    max_rearrivals: int = 16
+
+    def leg(self, start: int, goal: int, visits, heading, straight) -> np.ndarray | None:
+        res = astar_roadmap(
+            self.roadmap, start, goal,
+            node_risk=self.node_risk, visit_counts=visits, revisit_penalty=self.revisit_penalty,
+            risk_weight_m=self.risk_weight_m, turn_radius_m=self.turn_radius_m,
+            start_heading_rad=heading, start_straight_m=straight,
+        )
+        return np.asarray(res.nodes, dtype=np.int64) if res.status == "found" else None
+
+    def rearrive(self, prev_leg: np.ndarray, prev_start, next_goal: int, visits):
+        """Re-plan the previous leg so that it reaches its goal g from a neighbour p of g
+        from which the next leg (g -> next_goal) is flyable.  Returns (new previous leg,
+        next leg) or None.  Tries the neighbours whose approach is most aligned with
+        the next goal first, at most ``max_rearrivals`` of them."""
+        rm = self.roadmap
+        g = int(prev_leg[-1])
+        s = int(prev_leg[0])
+        pts = rm.points_m
+        want = pts[next_goal] - pts[g]
+        cands = [int(n) for n in rm.neighbors(g) if int(n) != int(prev_leg[-2])]
+        if np.linalg.norm(want[:2]) > 1e-9:
+            cands.sort(key=lambda n: -float(np.dot((pts[g] - pts[n])[:2], want[:2]) / max(np.linalg.norm((pts[g] - pts[n])[:2]), 1e-9)))
+        base = visits.copy()
+        base[prev_leg[1:]] -= 1
+        for p_node in cands[: self.max_rearrivals]:
+            hd, st = heading_rad(pts[p_node], pts[g]), float(np.linalg.norm((pts[g] - pts[p_node])[:2]))
+            nxt = self.leg(g, next_goal, base, hd, st)
+            if nxt is None:
+                continue
+            if p_node == s:
+                to_p = np.array([s], dtype=np.int64)
+            else:
+                to_p = self.leg(s, p_node, base, *prev_start)
+                if to_p is None:
+                    continue
+            before = pts[to_p[-2]] if len(to_p) > 1 else None
+            if before is None:
+                h0, st0 = prev_start
+                if h0 is not None:
+                    before = pts[s] - np.array([math.cos(h0), math.sin(h0), 0.0]) * min(st0, 1e6)
+            if before is not None and not _corner_fits(before, pts[p_node], pts[g], self.turn_radius_m):
+                continue
+            if g in set(int(x) for x in to_p):
+                continue
+            return np.concatenate([to_p, [g]]), nxt
+        return None
+
+
+def _assemble(roadmap: Roadmap, legs, milestone_nodes, entry_node: int):
+    """Concatenate legs into one waypoint list with roles."""
+    ms_set = {int(n) for n in milestone_nodes}
+    nodes: list[int] = [entry_node]
+    for leg in legs:
+        nodes.extend(int(n) for n in leg[1:])
+    pts = roadmap.points_m[nodes]
+    roles = []
+    ms_index = []
+    returning = False
+    seen_ms: set[int] = set()
+    for i, n in enumerate(nodes):
+        if i == 0:
+            roles.append("entry")
+        elif n in ms_set and n not in seen_ms:
+            roles.append("milestone")
+            ms_index.append(i)
+            seen_ms.add(n)
+            returning = len(seen_ms) == len(ms_set)
+        elif i == len(nodes) - 1:
+            roles.append("return")
+        else:
+            roles.append("return" if returning else "path")
+    return pts.copy(), roles, ms_index
+
+
+def _segment_ok(world: World, scenario: Scenario, a: np.ndarray, b: np.ndarray) -> bool:
+    lh = float(np.linalg.norm((b - a)[:2]))
+    if lh < 1e-6:
+        return False
+    if abs(b[2] - a[2]) / lh > math.tan(max_edge_angle_rad(scenario.uav)):
+        return False
+    if not bool(world.segment_inside(a[None], b[None])[0]):
+        return False
+    return float(world.segment_clearance_m(a[None], b[None])[0]) >= scenario.planner.safety_clearance_m
+
+
+def _local_turns_ok(pts: np.ndarray, a: int, b: int, world: World, scenario: Scenario) -> bool:
+    """Whether the corners at positions a and b = a + 1 of ``pts`` (just joined) are flyable.
+
+    Checks the fillet tangent sums on the three segments touching a or b and
+    the clearance and containment of the two fillet arcs; tangents are taken
+    on a window wide enough that every one used has both its neighbours.
+    """
+    radius = scenario.uav.min_turn_radius_m
+    lo = max(0, a - 2)
+    hi = min(len(pts), b + 3)
+    win = pts[lo:hi]
+    t = fillet_tangent_lengths_m(win, radius)
+    if lo > 0:
+        t[0] = 0.0  # not used: only segments from a - 1 on are checked
+    lh = np.linalg.norm(np.diff(win[:, :2], axis=0), axis=1)
+    for seg in (a - 1, a, b):
+        k = seg - lo
+        if 0 <= k < len(lh) and seg >= 0 and t[k] + t[k + 1] > lh[k] + 1e-6:
+            return False
+    c = scenario.planner.safety_clearance_m
+    for i, arc, sag in fillet_arcs_m(win, radius):
+        if i + lo not in (a, b):
+            continue
+        if world.segment_clearance_m(arc[:-1], arc[1:]).min() - sag < c:
+            return False
+        if not np.all(world.inside(arc)) or not np.all(world.segment_inside(arc[:-1], arc[1:])):
+            return False
+    return True
+
+
+def _shortcut(waypoints: np.ndarray, roles: list[str], world: World, scenario: Scenario):
+    """Greedy shortcutting between fixed points (entry, milestones, end), keeping the invariants.
+
+    From each kept waypoint, jump to the farthest later waypoint of the same
+    leg that a valid straight segment reaches with both new corners flyable.
+    """
+    fixed = [i for i, r in enumerate(roles) if r in ("entry", "milestone")] + [len(roles) - 1]
+    keep = list(range(len(waypoints)))
+    for s_i in range(len(fixed) - 1):
+        i, hi = fixed[s_i], fixed[s_i + 1]
+        while i < hi:
+            j = hi
+            while j > i + 1:
+                if _segment_ok(world, scenario, waypoints[i], waypoints[j]):
+                    trial = [k for k in keep if not (i < k < j)]
+                    a = trial.index(i)
+                    if _local_turns_ok(waypoints[trial], a, a + 1, world, scenario):
+                        keep = trial
+                        break
+                j -= 1
+            i = j
+    new_roles = [roles[k] for k in keep]
+    ms_index = [n for n, r in enumerate(new_roles) if r == "milestone"]
+    return waypoints[keep].copy(), new_roles, ms_index

@@ -1,0 +1,193 @@
+"""The `uav-survey` command.
+
+Exit status: 0 success; 2 bad input (scenario, config, arguments: one line
+on stderr naming the file, the key and the problem); 3 the planner found no
+safe plan (one line: which milestone, why); 1 an internal error (one line;
+``--debug`` shows the traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+EXIT_OK = 0
+EXIT_INTERNAL = 1
+EXIT_BAD_INPUT = 2
+EXIT_NO_PLAN = 3
+
+log = logging.getLogger("uav-survey")
+
+
+class CliError(Exception):
+    """A user-facing failure with an exit status and one line of text."""
+
+    def __init__(self, message: str, status: int = EXIT_BAD_INPUT):
+        super().__init__(message)
+        self.status = status
+
+
+def _load(args) -> "object":
+    from autonomy.scenario import load_scenario, parse_override, resolve_scenario_path
+
+    overrides = dict(parse_override(s) for s in (getattr(args, "set", None) or []))
+    scenario = load_scenario(
+        resolve_scenario_path(args.scenario), overrides=overrides, trust_turn_radius=getattr(args, "trust_turn_radius", False)
+    )
+    for w in scenario.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    return scenario
+
+
+# -- plan ---------------------------------------------------------------------
+
+
+def _plan_outputs(scenario, plan, plan_time_s: float):
+    from autonomy import mission
+
+    wps = mission.waypoints_geodetic(scenario, plan.waypoints_m, plan.roles)
+    ms = [scenario.frame.enu_to_point(m) for m in plan.milestones_m]
+    items = mission.mission_items(scenario, wps)
+    extra = {
+        "scenario": scenario.name,
+        "tour_length_greedy_m": plan.tour.greedy_length_m,
+        "tour_length_improved_m": plan.tour.improved_length_m,
+        "dropped_milestones": list(plan.dropped_milestones),
+        "warnings": list(plan.warnings),
+    }
+    return {
+        "json": mission.dumps(mission.plan_json(wps, ms, plan.length_m, plan_time_s, extra)),
+        "plan": mission.dumps(mission.qgc_plan(scenario, items)),
+        "waypoints": mission.waypoints_file(items),
+        "geojson": mission.dumps(mission.geojson(scenario, wps, ms)),
+    }
+
+
+def cmd_plan(args) -> int:
+    from autonomy.planner import plan_global
+
+    scenario = _load(args)
+    t0 = time.perf_counter()
+    plan = plan_global(scenario)
+    plan_time_s = time.perf_counter() - t0
+    outputs = _plan_outputs(scenario, plan, plan_time_s)
+    for w in plan.warnings[len(scenario.warnings):]:
+        print(f"warning: {w}", file=sys.stderr)
+    if args.out_dir:
+        out = Path(args.out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        suffix = {"json": ".json", "plan": ".plan", "waypoints": ".waypoints", "geojson": ".geojson"}
+        for fmt, text in outputs.items():
+            (out / f"{scenario.name}{suffix[fmt]}").write_text(text)
+        png = out / f"{scenario.name}-plan.png"
+        _plot_plan(png, scenario, plan)
+        print(
+            f"{scenario.name}: {len(plan.milestones_m)} milestones, {len(plan.waypoints_m)} waypoints, "
+            f"{plan.length_m:.0f} m, planned in {plan_time_s:.3f} s; wrote {out}/ "
+            f"({', '.join(scenario.name + s for s in suffix.values())}, {png.name})"
+        )
+    text = outputs[args.format]
+    if args.output:
+        Path(args.output).write_text(text)
+    elif not args.out_dir:
+        sys.stdout.write(text)
+    if args.plot:
+        _plot_plan(args.plot, scenario, plan)
+    return EXIT_OK
+
+
+def _plot_plan(path, scenario, plan):
+    from sitl.plots import plot_plan
+
+    plot_plan(path, scenario, plan)
+
+
+# -- bench --------------------------------------------------------------------
+
+
+def cmd_bench(args) -> int:
+    from sitl import bench
+
+    names = [args.name] if args.name else list(bench.BENCHMARKS)
+    results = {}
+    for name in names:
+        fn = bench.BENCHMARKS.get(name)
+        if fn is None:
+            raise CliError(f"bench: unknown benchmark {name!r} (have: {', '.join(bench.BENCHMARKS)})")
+        results[name] = fn()
+        if not args.json:
+            print(bench.format_result(name, results[name]))
+    if args.json:
+        print(json.dumps(results[names[0]] if len(names) == 1 else results, indent=2))
+    return EXIT_OK
+
+
+# -- wiring -------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="uav-survey", description=__doc__.splitlines()[0])
+    ap.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
+    ap.add_argument("-v", "--verbose", action="count", default=0)
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    def scenario_args(p, optional=False):
+        if optional:
+            p.add_argument("scenario", nargs="?", default=None, help="scenario TOML (default: the built-in dtu-paper)")
+        else:
+            p.add_argument("scenario", help="scenario TOML, or a built-in name (dtu-paper, wide-834x577)")
+        p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override one scenario key")
+        p.add_argument("--trust-turn-radius", action="store_true",
+                       help="plan with the declared uav.min_turn_radius_m even if the bank limit cannot fly it")
+
+    p = sub.add_parser("plan", help="global plan only")
+    scenario_args(p, optional=True)
+    p.add_argument("-o", "--output", help="write the plan in --format to this file (default: stdout)")
+    p.add_argument("--format", choices=("json", "plan", "waypoints", "geojson"), default="json")
+    p.add_argument("--plot", metavar="PNG", help="write a figure of the plan")
+    p.add_argument("--out-dir", metavar="DIR", help="write every export and the plot into DIR")
+    p.set_defaults(func=cmd_plan)
+
+    p = sub.add_parser("bench", help="performance benchmarks")
+    p.add_argument("name", nargs="?", help="one benchmark (default: all)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_bench)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    from autonomy.errors import PlanningError
+    from autonomy.scenario import ScenarioError
+
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2), format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except ScenarioError as exc:
+        print(f"uav-survey: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except PlanningError as exc:
+        print(f"uav-survey: no safe plan: {exc}", file=sys.stderr)
+        return EXIT_NO_PLAN
+    except CliError as exc:
+        print(f"uav-survey: {exc}", file=sys.stderr)
+        return exc.status
+    except KeyboardInterrupt:
+        print("uav-survey: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return EXIT_OK
+    except Exception as exc:  # the last line of defence: one line, never a bare traceback
+        if args.debug:
+            raise
+        print(f"uav-survey: internal error: {type(exc).__name__}: {exc} (run with --debug for the traceback)", file=sys.stderr)
+        return EXIT_INTERNAL
+
+
+if __name__ == "__main__":
+    sys.exit(main())
