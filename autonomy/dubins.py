@@ -35,13 +35,16 @@ horizontal arc length at one constant flight-path angle ``gamma``:
   fly the 2D Dubins path, ``tan(gamma) = dz / L``;
 * medium altitude: ``L tan(gamma_max) < |dz| <= (L + 2 pi R) tan(gamma_max)``:
   an extra turn of angle ``phi`` (at the minimum radius) is inserted at the
-  start (climb) or end (descent), followed (preceded) by the shortest Dubins
-  path from the intermediate configuration; ``phi`` is found by a bracketing
-  root finder so that the horizontal length is ``|dz| / tan(gamma_max)``;
+  start (climb) or end (descent), followed (preceded) by a Dubins word from
+  the intermediate configuration; ``phi`` (and the word) are found by a
+  grid-seeded bracketing root finder so that the horizontal length is
+  ``|dz| / tan(gamma_max)``;
 * high altitude: ``k = floor((|dz|/tan(gamma_max) - L) / (2 pi R))`` full
   helix loops are flown at the start (climb) or end (descent), and the radius
   of the whole path is enlarged to ``R' >= R`` (root finding again) so that
-  ``(L(R') + 2 pi k R') tan(gamma_max) = |dz|``.
+  ``(L(R') + 2 pi k R') tan(gamma_max) = |dz|`` (where that root finder
+  lands on a jump of ``L(R')``, k loops at the minimum radius plus an extra
+  turn as in the medium case are tried instead).
 
 The root finders keep a bracket and return its feasible side, so the flight
 path angle never exceeds the limit even where the Dubins length is
