@@ -36,7 +36,10 @@ from .world import World
 _MAX_ROUNDS = 16
 _BATCH_MARGIN = 1.25
 _MIN_BATCH = 64
-_MAX_BATCH = 200_000
+# Total candidates per requested sample (at least _MIN_BUDGET): an acceptance
+# rate below about 1 / _BUDGET_PER_SAMPLE gives up with what it has.
+_BUDGET_PER_SAMPLE = 50
+_MIN_BUDGET = 5000
 # Above this many points the full N x N dissimilarity matrix gets large
 # (4000^2 float64 = 128 MB); FasterPAM then runs on random subsets of this
 # size (CLARA) and every initialisation is scored on all points.
@@ -96,7 +99,8 @@ def draw_safe_samples(
     A candidate is kept only if it lies inside the fence polygon and band,
     has obstacle clearance >= ``min_clearance_m``, and its cell is safe.
     Rejected candidates are redrawn in vectorised batches, for at most
-    ``_MAX_ROUNDS`` rounds.
+    ``_MAX_ROUNDS`` rounds and ``_BUDGET_PER_SAMPLE`` candidates per
+    requested sample; if that runs out, fewer samples are returned.
 
     Raises :class:`NoSafeSamplesError` if no cell is below the threshold, if
     survey samples are asked for and no cell of the survey layer is safe, or
@@ -132,10 +136,12 @@ def draw_safe_samples(
         have = 0
         drawn = 0
         rate = 1.0  # acceptance rate seen so far; sizes the next batch
+        budget = max(_MIN_BUDGET, _BUDGET_PER_SAMPLE * count)
         for _ in range(_MAX_ROUNDS):
-            if have >= count:
+            if have >= count or drawn >= budget:
                 break
-            m = int(min(_MAX_BATCH, max(_MIN_BATCH, math.ceil(_BATCH_MARGIN * (count - have) / max(rate, 1e-3)))))
+            want = math.ceil(_BATCH_MARGIN * (count - have) / rate)
+            m = int(min(budget - drawn, max(_MIN_BATCH, want)))
             c = cells[rng.integers(len(cells), size=m)]
             p = corner0 + (c + rng.random((m, 3))) * res
             if fixed_z is not None:
@@ -145,8 +151,7 @@ def draw_safe_samples(
             p = p[ok]
             kept.append(p[: count - have])
             have += len(kept[-1])
-            # Never below 1 / _MAX_BATCH so a hopeless region costs bounded work.
-            rate = max(float(np.count_nonzero(ok)) / m, 1.0 / _MAX_BATCH)
+            rate = max(float(np.count_nonzero(ok)) / m, 1.0 / budget)
         out = np.concatenate(kept) if kept else np.zeros((0, 3))
         return out, drawn
 
@@ -249,6 +254,26 @@ def objective(points, medoid_indices) -> float:
     return float(d.sum())
 
 
+def _complete_medoids(points: np.ndarray, medoids: np.ndarray, k: int) -> np.ndarray:
+    """Pad to k distinct medoids with the farthest points (never raises Eq. 13).
+
+    FasterPAM's BUILD returns fewer than k medoids when points coincide
+    (every further medoid would gain nothing); a caller asking for k
+    milestones gets k distinct sample indices anyway.
+    """
+    med = list(dict.fromkeys(int(i) for i in medoids))
+    if len(med) >= k:
+        return np.array(med[:k], dtype=np.int64)
+    _, d = _assign(points, points[med])
+    d[med] = -1.0
+    while len(med) < k:
+        j = int(np.argmax(d))
+        med.append(j)
+        d = np.minimum(d, np.linalg.norm(points - points[j], axis=1))
+        d[med] = -1.0
+    return np.array(med, dtype=np.int64)
+
+
 def cluster_milestones(points_m, k: int, *, seed: int, n_init: int = 8) -> Clustering:
     """K-medoids (FasterPAM) on Euclidean distance, best of ``n_init`` initialisations.
 
@@ -287,7 +312,8 @@ def cluster_milestones(points_m, k: int, *, seed: int, n_init: int = 8) -> Clust
         med = np.asarray(res.medoids, dtype=np.int64)
         if idx is not None:
             med = idx[med]
-        obj = objective(p, med) if subset else float(res.loss)
+        med = _complete_medoids(p, med, k)
+        obj = objective(p, med)
         if best is None or obj < best[0] - 1e-12:
             best = (obj, med)
     assert best is not None
