@@ -26,6 +26,7 @@ in ``length_m``; every undirected edge appears once in each direction.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -90,6 +91,22 @@ class Roadmap:
     def edge_sources(self) -> np.ndarray:
         """Source node of each directed CSR edge (2E,)."""
         return np.repeat(np.arange(self.n_nodes), self.degree())
+
+    @functools.cached_property
+    def search_lists(self) -> tuple[list, list, list, list, list, np.ndarray]:
+        """CSR as Python lists for the A* inner loop, computed once per roadmap (memoised, derived data).
+
+        (indptr, indices, length_m, unit heading x, unit heading y) of each directed edge, and the
+        edges' horizontal lengths (2E,) [m] as an array.  The search loop runs in plain Python,
+        where list indexing is several times faster than numpy scalar access.
+        """
+        src = self.edge_sources()
+        d = self.points_m[self.indices] - self.points_m[src]
+        hlen = np.hypot(d[:, 0], d[:, 1])
+        safe = np.where(hlen > 0, hlen, 1.0)
+        ux = np.where(hlen > 0, d[:, 0] / safe, 0.0)
+        uy = np.where(hlen > 0, d[:, 1] / safe, 0.0)
+        return (self.indptr.tolist(), self.indices.tolist(), self.length_m.tolist(), ux.tolist(), uy.tolist(), hlen)
 
     def edges(self) -> np.ndarray:
         """Undirected edges (E, 2), i < j."""

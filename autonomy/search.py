@@ -139,27 +139,19 @@ def astar_roadmap(
     pts = roadmap.points_m
     node_cost = (risk_weight_m * risk + revisit_cost(visits, revisit_penalty)).tolist()
     h = np.linalg.norm(pts - pts[goal], axis=1).tolist()
-    indptr = roadmap.indptr.tolist()
-    indices = roadmap.indices.tolist()
-    length = roadmap.length_m.tolist()
+    indptr, indices, length, ux, uy, hlen = roadmap.search_lists
 
     if turn_radius_m <= 0 and start_heading_rad is None:
         return _astar_nodes(start, goal, indptr, indices, length, node_cost, h, pts, max_expansions)
 
-    # Per directed edge: unit horizontal heading and the corner limit of the segment.
-    src = roadmap.edge_sources()
-    d = pts[roadmap.indices] - pts[src]
-    hlen = np.hypot(d[:, 0], d[:, 1])
-    with np.errstate(invalid="ignore", divide="ignore"):
-        ux = np.where(hlen > 0, d[:, 0] / hlen, 0.0)
-        uy = np.where(hlen > 0, d[:, 1] / hlen, 0.0)
+    # Per directed edge: the corner limit of the segment (depends on the turn radius).
     cmin = corner_cos_limit(hlen, turn_radius_m) - _COS_EPS
     start_dir = None  # free first heading
     if start_heading_rad is not None:
         start_c = float(corner_cos_limit(start_straight_m, turn_radius_m)) - _COS_EPS
         start_dir = (math.cos(start_heading_rad), math.sin(start_heading_rad), start_c)
     return _astar_states(
-        start, goal, indptr, indices, length, node_cost, h, ux.tolist(), uy.tolist(), cmin.tolist(),
+        start, goal, indptr, indices, length, node_cost, h, ux, uy, cmin.tolist(),
         start_dir, pts, max_expansions,
     )
 
