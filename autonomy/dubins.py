@@ -75,7 +75,7 @@ import numpy as np
 TWO_PI = 2.0 * math.pi
 _ANGLE_SNAP_RAD = 1e-10  # normalised segment angles this close to 2 pi are 0 (round-off)
 _FEASIBLE_EPS = 1e-10  # tolerance on squared normalised distances / acos arguments
-_CONCENTRIC_EPS = 1e-15  # squared normalised centre distance below which LSL/RSR circles coincide
+_CONCENTRIC_EPS = 1e-13  # normalised centre distance below which LSL/RSR circles coincide
 _PHI_GRID = 33  # grid seeding the extra-turn root finder (medium altitude)
 _WORDS = ("LSL", "RSR", "LSR", "RSL", "RLR", "LRL")
 
@@ -107,20 +107,28 @@ def _mod2pi(x: float) -> float:
 # ---------------------------------------------------------------------------
 
 
+# For LSL / RSR the straight segment joins the two circle centres, so p is the
+# centre distance; computing it with hypot (not the expanded p^2 of the
+# textbook, which cancels to ~1e-16 absolute and so gives p to only ~1e-8)
+# keeps a tiny offset from being mistaken for concentric circles.
+
+
 def _lsl(a, b, d, sa, ca, sb, cb, cab):
-    p2 = 2.0 + d * d - 2.0 * cab + 2.0 * d * (sa - sb)
-    if p2 < _CONCENTRIC_EPS:  # circles concentric: a pure left arc
+    vx, vy = d + sa - sb, cb - ca
+    p = math.hypot(vx, vy)
+    if p < _CONCENTRIC_EPS:  # circles concentric: a pure left arc
         return _mod2pi(b - a), 0.0, 0.0
-    tmp = math.atan2(cb - ca, d + sa - sb)
-    return _mod2pi(tmp - a), math.sqrt(p2), _mod2pi(b - tmp)
+    tmp = math.atan2(vy, vx)
+    return _mod2pi(tmp - a), p, _mod2pi(b - tmp)
 
 
 def _rsr(a, b, d, sa, ca, sb, cb, cab):
-    p2 = 2.0 + d * d - 2.0 * cab + 2.0 * d * (sb - sa)
-    if p2 < _CONCENTRIC_EPS:
+    vx, vy = d - sa + sb, ca - cb
+    p = math.hypot(vx, vy)
+    if p < _CONCENTRIC_EPS:
         return _mod2pi(a - b), 0.0, 0.0
-    tmp = math.atan2(ca - cb, d - sa + sb)
-    return _mod2pi(a - tmp), math.sqrt(p2), _mod2pi(tmp - b)
+    tmp = math.atan2(vy, vx)
+    return _mod2pi(a - tmp), p, _mod2pi(tmp - b)
 
 
 def _lsr(a, b, d, sa, ca, sb, cb, cab):
@@ -141,21 +149,29 @@ def _rsl(a, b, d, sa, ca, sb, cb, cab):
     return _mod2pi(a - tmp), p, _mod2pi(b - tmp)
 
 
+# CCC: the textbook middle arc is 2 pi - acos((6 - d^2 + ...) / 8), and that
+# argument is 1 - D^2 / 8 with D the distance between the outer circles'
+# centres; acos near 1 loses half the digits, so use the equal 2 asin(D / 4)
+# (feasible when D <= 4, the middle circle touching both).
+
+
 def _rlr(a, b, d, sa, ca, sb, cb, cab):
-    c = (6.0 - d * d + 2.0 * cab + 2.0 * d * (sa - sb)) / 8.0
-    if abs(c) > 1.0 + _FEASIBLE_EPS:
+    vx, vy = d - sa + sb, ca - cb
+    h = 0.25 * math.hypot(vx, vy)
+    if h > 1.0 + _FEASIBLE_EPS:
         return None
-    p = _mod2pi(TWO_PI - math.acos(min(1.0, max(-1.0, c))))
-    t = _mod2pi(a - math.atan2(ca - cb, d - sa + sb) + 0.5 * p)
+    p = _mod2pi(TWO_PI - 2.0 * math.asin(min(1.0, h)))
+    t = _mod2pi(a - math.atan2(vy, vx) + 0.5 * p)
     return t, p, _mod2pi(a - b - t + p)
 
 
 def _lrl(a, b, d, sa, ca, sb, cb, cab):
-    c = (6.0 - d * d + 2.0 * cab + 2.0 * d * (sb - sa)) / 8.0
-    if abs(c) > 1.0 + _FEASIBLE_EPS:
+    vx, vy = d + sa - sb, cb - ca
+    h = 0.25 * math.hypot(vx, vy)
+    if h > 1.0 + _FEASIBLE_EPS:
         return None
-    p = _mod2pi(TWO_PI - math.acos(min(1.0, max(-1.0, c))))
-    t = _mod2pi(-a + math.atan2(-ca + cb, d + sa - sb) + 0.5 * p)
+    p = _mod2pi(TWO_PI - 2.0 * math.asin(min(1.0, h)))
+    t = _mod2pi(-a + math.atan2(vy, vx) + 0.5 * p)
     return t, p, _mod2pi(b - a - t + p)
 
 
@@ -388,10 +404,11 @@ def _word_lengths_batch_m(p0: np.ndarray, p1: np.ndarray, r: float) -> np.ndarra
     cands = []
     # LSL / RSR (always feasible; concentric circles -> pure arc)
     for sgn in (1.0, -1.0):
-        p2 = 2.0 + d * d - 2.0 * cab + 2.0 * sgn * d * (sa - sb)
-        tmp = np.arctan2(sgn * (cb - ca), d + sgn * (sa - sb))
-        full = m2p(sgn * (tmp - a)) + np.sqrt(np.maximum(p2, 0.0)) + m2p(sgn * (b - tmp))
-        cands.append(np.where(p2 < _CONCENTRIC_EPS, m2p(sgn * (b - a)), full))
+        vx, vy = d + sgn * (sa - sb), sgn * (cb - ca)
+        p = np.hypot(vx, vy)
+        tmp = np.arctan2(vy, vx)
+        full = m2p(sgn * (tmp - a)) + p + m2p(sgn * (b - tmp))
+        cands.append(np.where(p < _CONCENTRIC_EPS, m2p(sgn * (b - a)), full))
     # LSR
     p2 = -2.0 + d * d + 2.0 * cab + 2.0 * d * (sa + sb)
     p = np.sqrt(np.maximum(p2, 0.0))
@@ -403,16 +420,13 @@ def _word_lengths_batch_m(p0: np.ndarray, p1: np.ndarray, r: float) -> np.ndarra
     tmp = np.arctan2(ca + cb, d - sa - sb) - np.arctan2(2.0, p)
     cands.append(np.where(p2 < -_FEASIBLE_EPS, inf, m2p(a - tmp) + p + m2p(b - tmp)))
     # RLR / LRL
-    for sgn in (1.0, -1.0):
-        c = (6.0 - d * d + 2.0 * cab + 2.0 * sgn * d * (sa - sb)) / 8.0
-        p = m2p(TWO_PI - np.arccos(np.clip(c, -1.0, 1.0)))
-        if sgn > 0:
-            t = m2p(a - np.arctan2(ca - cb, d - sa + sb) + 0.5 * p)
-            q = m2p(a - b - t + p)
-        else:
-            t = m2p(-a + np.arctan2(-ca + cb, d + sa - sb) + 0.5 * p)
-            q = m2p(b - a - t + p)
-        cands.append(np.where(np.abs(c) > 1.0 + _FEASIBLE_EPS, inf, t + p + q))
+    for sgn in (1.0, -1.0):  # RLR, LRL (centre vectors of RSR, LSL)
+        vx, vy = d - sgn * (sa - sb), sgn * (ca - cb)
+        h = 0.25 * np.hypot(vx, vy)
+        p = m2p(TWO_PI - 2.0 * np.arcsin(np.minimum(h, 1.0)))
+        t = m2p(sgn * (a - np.arctan2(vy, vx)) + 0.5 * p)
+        q = m2p(sgn * (a - b) - t + p)
+        cands.append(np.where(h > 1.0 + _FEASIBLE_EPS, inf, t + p + q))
     return r * np.stack(cands)
 
 

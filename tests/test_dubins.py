@@ -338,3 +338,21 @@ def test_3d_length_vs_ompl_owen():
         print(f"owen {cat}: n={len(rs)} mean={np.mean(rs):.9f} min={np.min(rs):.9f} max={np.max(rs):.9f}")
     print(f"OMPL found no path in {no_ompl_path} of {n} cases")
     assert no_ompl_path < n // 5
+
+
+@pytest.mark.parametrize(
+    "goal",
+    [
+        (0.0, 3.846226782926822e-07, -1.0),  # tiny lateral offset (once mistaken for concentric circles)
+        (-3.8e-7, 0.0, -1.0),  # tiny offset behind
+        (1e-9, -1e-9, -1.0 + 1e-9),
+    ],
+)
+def test_tiny_offsets_reach_the_goal(goal):
+    # the textbook expanded p^2 and acos(1 - D^2/8) lose half the digits
+    # near these configurations; the geometry must still end at the goal
+    for p in dubins_all((0.0, 0.0, -1.0), goal, 19.0):
+        end = p.point_at(p.length_m - 1e-12)
+        assert math.hypot(end[0] - goal[0], end[1] - goal[1]) < 1e-9
+        assert _angle_diff(end[2], goal[2]) < 1e-9
+        assert p.length_m >= math.hypot(goal[0], goal[1]) - 1e-12
