@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import kmedoids
 import numpy as np
+from scipy.spatial.distance import cdist
 
 from .errors import NoSafeSamplesError
 from .risk import RiskGrid
@@ -40,10 +41,14 @@ _MIN_BATCH = 64
 # rate below about 1 / _BUDGET_PER_SAMPLE gives up with what it has.
 _BUDGET_PER_SAMPLE = 50
 _MIN_BUDGET = 5000
-# Above this many points the full N x N dissimilarity matrix gets large
-# (4000^2 float64 = 128 MB); FasterPAM then runs on random subsets of this
-# size (CLARA) and every initialisation is scored on all points.
-_MAX_PAM_POINTS = 4000
+# Above this many points FasterPAM runs on random subsets of this size
+# (CLARA) and every initialisation is scored on all points: the N x N
+# dissimilarity matrix and each FasterPAM pass grow as N^2 (about 0.25 s a
+# run at 2000 points, 0.6 s at 3000 on this machine's class of CPU).
+_MAX_PAM_POINTS = 2000
+# BUILD initialisation costs O(N^2 k) (2 s at 3000 points, k = 14), so it is
+# used as the first initialisation only up to this many points.
+_MAX_BUILD_POINTS = 1000
 # Improvements smaller than this [m] are not moves: it guarantees that the
 # local search terminates on floating-point ties.
 _TOUR_EPS_M = 1e-9
@@ -225,7 +230,8 @@ class Clustering:
 
 
 def _pairwise_m(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1)
+    """Euclidean distance matrix (len(a), len(b)) [m], without an (N, M, d) temporary."""
+    return cdist(a, b)
 
 
 def _assign(points: np.ndarray, medoids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -279,9 +285,10 @@ def cluster_milestones(points_m, k: int, *, seed: int, n_init: int = 8) -> Clust
 
     Pass the survey samples' xy to cluster on horizontal distance, as the
     paper does.  The first initialisation is BUILD (deterministic, usually
-    good), the others random with seeds drawn from ``seed``; the one with
-    the smallest Eq. 13 objective is kept.  Above ``_MAX_PAM_POINTS`` points
-    each run clusters a random subset (CLARA) and is scored on all points.
+    good; up to ``_MAX_BUILD_POINTS`` points), the others random with seeds
+    drawn from ``seed``; the one with the smallest Eq. 13 objective is kept.
+    Above ``_MAX_PAM_POINTS`` points each run clusters a random subset
+    (CLARA) and is scored on all points.
 
     Raises :class:`NoSafeSamplesError` if there are fewer points than ``k``.
     """
@@ -307,7 +314,7 @@ def cluster_milestones(points_m, k: int, *, seed: int, n_init: int = 8) -> Clust
         else:
             idx = None
             d = diss
-        init = "build" if r == 0 else "random"
+        init = "build" if r == 0 and len(d) <= _MAX_BUILD_POINTS else "random"
         res = kmedoids.fasterpam(d, k, init=init, random_state=int(seeds[r]), n_cpu=1)
         med = np.asarray(res.medoids, dtype=np.int64)
         if idx is not None:

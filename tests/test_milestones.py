@@ -214,6 +214,20 @@ def test_clustering_separates_obvious_clusters_and_is_deterministic():
     np.testing.assert_array_equal(c.medoid_indices, c2.medoid_indices)
 
 
+def test_large_inputs_cluster_subsets_and_score_on_all_points(monkeypatch):
+    import autonomy.milestones as milestones
+
+    rng = np.random.default_rng(1)
+    centres = rng.uniform(0, 1000, (5, 2))
+    pts = np.vstack([c + rng.normal(0, 15, (60, 2)) for c in centres])
+    full = cluster_milestones(pts, 5, seed=2)
+    monkeypatch.setattr(milestones, "_MAX_PAM_POINTS", 100)
+    sub = cluster_milestones(pts, 5, seed=2)
+    assert len(sub.labels) == len(pts) and len(set(sub.medoid_indices.tolist())) == 5
+    assert sub.objective == pytest.approx(objective(pts, sub.medoid_indices))
+    assert sub.objective <= 1.05 * full.objective  # subsets of 100 of 300 still find the 5 blobs
+
+
 def test_more_milestones_than_samples_raises():
     with pytest.raises(NoSafeSamplesError, match="only 3 safe samples for 4 milestones"):
         cluster_milestones(np.zeros((3, 2)), 4, seed=0)
