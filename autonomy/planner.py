@@ -89,8 +89,17 @@ def node_clearance_m(scenario: Scenario) -> float:
     return scenario.planner.safety_clearance_m + 0.25 * scenario.uav.min_turn_radius_m
 
 
-def plan_global(scenario: Scenario, world: World | None = None) -> GlobalPlan:
-    """The whole global plan for a scenario (known obstacles only, or ``world`` if given)."""
+def _no_observer(stage: str) -> None:
+    return None
+
+
+def plan_global(scenario: Scenario, world: World | None = None, observer=_no_observer) -> GlobalPlan:
+    """The whole global plan for a scenario (known obstacles only, or ``world`` if given).
+
+    ``observer(stage)`` is called as each stage ends ("risk_grid", "samples",
+    "milestones", "tour", "roadmap", "astar", "shortcut", "validate"), so a
+    benchmark can time the stages without the planner reading a clock.
+    """
     world = world or World.known_from(scenario)
     p = scenario.planner
     uav = scenario.uav
@@ -102,6 +111,7 @@ def plan_global(scenario: Scenario, world: World | None = None) -> GlobalPlan:
         )
     resolution = p.grid_resolution_m or 2.0 * uav.min_turn_radius_m
     grid = build_risk_grid(world, resolution)
+    observer("risk_grid")
     samples = draw_safe_samples(
         grid,
         world,
@@ -111,6 +121,7 @@ def plan_global(scenario: Scenario, world: World | None = None) -> GlobalPlan:
         min_clearance_m=node_clearance_m(scenario),
         seed=p.seed,
     )
+    observer("samples")
     k = p.milestones or milestone_count_heuristic(scenario.fence.area_m2, scenario.camera.survey_alt_m, scenario.camera.fov_deg)
     survey = samples.survey_points_m
     if len(survey) < k:
@@ -120,7 +131,9 @@ def plan_global(scenario: Scenario, world: World | None = None) -> GlobalPlan:
         )
     clustering = cluster_milestones(survey[:, :2], k, seed=p.seed)
     milestones = survey[clustering.medoid_indices]
+    observer("milestones")
     tour = order_tour(entry, milestones)
+    observer("tour")
 
     # Roadmap over every sample, then the entry joined to it.
     roadmap = build_roadmap(samples.points_m, world, uav, k_neighbors=p.prm_neighbors, clearance_m=p.safety_clearance_m)
@@ -130,6 +143,7 @@ def plan_global(scenario: Scenario, world: World | None = None) -> GlobalPlan:
     milestone_nodes = survey_idx[clustering.medoid_indices]
     node_risk = grid.risk_at(roadmap.points_m)
     visits = np.zeros(roadmap.n_nodes, dtype=np.int64)
+    observer("roadmap")
     if roadmap.degree()[entry_node] == 0:
         raise StartInvalidError("the entry point connects to no roadmap node (boxed in, or at the fence edge)")
 
@@ -177,10 +191,13 @@ def plan_global(scenario: Scenario, world: World | None = None) -> GlobalPlan:
             milestone_index=plan_order[0],
         )
 
+    observer("astar")
     waypoints, roles, ms_index = _assemble(roadmap, legs, milestone_nodes[kept], entry_node)
     waypoints, roles, ms_index = _shortcut(waypoints, roles, world, scenario)
+    observer("shortcut")
     ms_pts = waypoints[list(ms_index)]
     require_valid(waypoints, world, uav, p.safety_clearance_m, milestones_m=ms_pts, what="global plan")
+    observer("validate")
     return GlobalPlan(
         waypoints_m=waypoints,
         roles=tuple(roles),

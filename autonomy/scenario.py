@@ -549,6 +549,19 @@ def parse_scenario(
     return _build(data, r, trust_turn_radius)
 
 
+def scenario_from_dict(
+    data: dict, source: str = "<scenario>", overrides: dict[str, Any] | None = None, trust_turn_radius: bool = False
+) -> Scenario:
+    """Validate and convert an already-parsed scenario mapping (as tomllib returns it)."""
+    import copy
+
+    d = copy.deepcopy(data)
+    r = _Reader(source)
+    for dotted, value in (overrides or {}).items():
+        apply_override(d, dotted, value, r)
+    return _build(d, r, trust_turn_radius)
+
+
 def parse_override(text: str) -> tuple[str, Any]:
     """``KEY=VALUE`` from the command line; VALUE parsed as TOML when it can be, else a string."""
     if "=" not in text:

@@ -152,6 +152,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out-dir", metavar="DIR", help="write every export and the plot into DIR")
     p.set_defaults(func=cmd_plan)
 
+    p = sub.add_parser("emulate", help="the ArduPlane-like MAVLink vehicle")
+    p.add_argument("scenario", help="scenario TOML, or a built-in name")
+    p.add_argument("--trust-turn-radius", action="store_true")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE")
+    from sitl.emulator_cli import add_emulate_arguments, run_emulate
+
+    add_emulate_arguments(p)
+    p.set_defaults(func=lambda a: run_emulate(a, _load(a)))
+
     p = sub.add_parser("bench", help="performance benchmarks")
     p.add_argument("name", nargs="?", help="one benchmark (default: all)")
     p.add_argument("--json", action="store_true")

@@ -1,0 +1,66 @@
+"""`uav-survey bench`: the performance benchmarks (wall-clock; never timing asserts in tests).
+
+Each benchmark is a function returning a JSON-able dict; ``format_result``
+renders it for a terminal.  Numbers measured on this project's 2-core machine
+are written into the README.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+
+def bench_plan(repetitions: int = 7) -> dict:
+    """Time each stage of the global plan on the built-in dtu-paper scenario (median of runs)."""
+    from autonomy.planner import plan_global
+    from autonomy.scenario import builtin_scenario_path, load_scenario
+
+    scenario = load_scenario(builtin_scenario_path("dtu-paper"))
+    runs: list[dict[str, float]] = []
+    plan = None
+    for _ in range(repetitions):
+        marks: list[tuple[str, float]] = [("start", time.perf_counter())]
+        plan = plan_global(scenario, observer=lambda stage: marks.append((stage, time.perf_counter())))
+        stages = {name: t - marks[i][1] for i, (name, t) in enumerate(marks[1:])}
+        stages["total"] = marks[-1][1] - marks[0][1]
+        runs.append(stages)
+    med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
+    return {
+        "scenario": scenario.name,
+        "repetitions": repetitions,
+        "stages_s": med,
+        "total_s": med["total"],
+        "max_total_s": max(r["total"] for r in runs),
+        "milestones": len(plan.milestones_m),
+        "waypoints": len(plan.waypoints_m),
+        "length_m": plan.length_m,
+        "roadmap_nodes": plan.roadmap.n_nodes,
+        "roadmap_edges": plan.roadmap.n_edges,
+    }
+
+
+def bench_table2() -> dict:
+    from sitl.bench_table2 import run_table2
+
+    return run_table2()
+
+
+BENCHMARKS = {"table2": bench_table2, "plan": bench_plan}
+
+
+def format_result(name: str, result: dict) -> str:
+    if name == "plan":
+        st = " ".join(f"{k}={v * 1000:.0f}ms" for k, v in result["stages_s"].items() if k != "total")
+        return (f"plan ({result['scenario']}): total {result['total_s']:.3f} s median of {result['repetitions']} "
+                f"(max {result['max_total_s']:.3f} s); {st}; {result['milestones']} milestones, "
+                f"{result['roadmap_nodes']} nodes / {result['roadmap_edges']} edges")
+    if name == "table2":
+        lines = ["table2: C-space   grid A* [s]  PRM-A* [s]  speedup  grid cost  PRM cost"]
+        for r in result["rows"]:
+            lines.append(f"        {r['cspace']:>9}  {r['grid_astar_s']:10.4f}  {r['prm_astar_s']:10.5f}  {r['speedup']:7.1f}  "
+                         f"{r['grid_cost']:9.1f}  {r['prm_cost']:8.1f}")
+        return "\n".join(lines)
+    import json
+
+    return f"{name}: {json.dumps(result)}"

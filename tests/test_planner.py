@@ -1,0 +1,181 @@
+"""The global planner end to end: both shipped scenarios, random scenarios, failures, and the CLI."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from autonomy import mission
+from autonomy.errors import NoSafeSamplesError, PlanningError, StartInvalidError
+from autonomy.planner import plan_global
+from autonomy.scenario import builtin_scenario_path, load_scenario, scenario_from_dict
+from autonomy.validate import check_path
+from autonomy.world import World
+from daemon.cli import main
+from sitl.scenario_gen import random_scenario
+from tests.invariants import assert_path_valid, assert_plan_valid
+from tests.tomlw import scenario_dict
+
+
+@pytest.fixture(scope="module")
+def dtu():
+    s = load_scenario(builtin_scenario_path("dtu-paper"))
+    return s, plan_global(s)
+
+
+@pytest.fixture(scope="module")
+def wide():
+    s = load_scenario(builtin_scenario_path("wide-834x577"))
+    return s, plan_global(s)
+
+
+def test_dtu_paper_plan_is_valid_with_ten_milestones(dtu):
+    s, plan = dtu
+    assert_plan_valid(plan, s)
+    assert len(plan.milestones_m) == 10 and plan.dropped_milestones == ()
+    assert plan.tour.improved_length_m <= plan.tour.greedy_length_m + 1e-9
+
+
+def test_wide_plan_is_valid_with_auto_fourteen_milestones(wide):
+    s, plan = wide
+    assert s.planner.milestones is None
+    assert len(plan.all_milestones_m) == 14
+    assert_plan_valid(plan, s)
+
+
+def test_plan_is_deterministic_for_a_seed(dtu):
+    s, plan = dtu
+    again = plan_global(s)
+    assert np.array_equal(again.waypoints_m, plan.waypoints_m)
+
+
+def test_milestones_fly_at_survey_altitude(dtu):
+    s, plan = dtu
+    assert np.allclose(plan.milestones_m[:, 2], s.camera.survey_alt_m)
+
+
+def test_seeded_success_rate_over_random_scenarios():
+    """>= 20 random scenarios (3-6 buildings, 1-3 aircraft, anywhere on Earth): the planner either
+    returns a valid plan or a typed PlanningError, and succeeds in at least 90% of them."""
+    ok, failures = 0, []
+    for seed in range(20):
+        s = random_scenario(seed)
+        try:
+            plan = plan_global(s)
+        except PlanningError as exc:
+            assert "\n" not in str(exc)
+            failures.append((seed, str(exc)))
+            continue
+        assert_plan_valid(plan, s)
+        ok += 1
+    assert ok >= 18, f"{ok}/20 planned; failures: {failures}"
+
+
+def test_threshold_too_low_is_a_typed_error():
+    d = scenario_dict()
+    d["planner"]["collision_risk_threshold"] = 0.002
+    with pytest.raises(NoSafeSamplesError) as ei:
+        plan_global(scenario_from_dict(d))
+    assert "threshold" in str(ei.value)
+
+
+def test_entry_inside_a_building_is_a_typed_error():
+    d = scenario_dict()
+    d["obstacle"].append({"kind": "cylinder", "lat": d["entry"]["lat"], "lon": d["entry"]["lon"], "radius_m": 20.0,
+                          "height_m": 400.0})
+    with pytest.raises(StartInvalidError):
+        plan_global(scenario_from_dict(d))
+
+
+def test_too_many_milestones_is_a_typed_error():
+    d = scenario_dict()
+    d["planner"]["milestones"] = 400
+    with pytest.raises(NoSafeSamplesError) as ei:
+        plan_global(scenario_from_dict(d))
+    assert "milestones" in str(ei.value)
+
+
+def test_checker_catches_broken_paths(dtu):
+    """The invariant checker is not vacuous: it flags each class of broken path."""
+    s, plan = dtu
+    world = World.known_from(s)
+    w = plan.waypoints_m.copy()
+    c = s.known_cylinders[0]
+    through = np.array([[c.center_enu_m[0] - 150, c.center_enu_m[1], 180.0], [c.center_enu_m[0] + 150, c.center_enu_m[1], 180.0]])
+    assert any(v.kind == "clearance" for v in check_path(through, world, s.uav, 3.0))
+    outside = w.copy()
+    outside[3] = [2000.0, 0.0, 180.0]
+    assert any(v.kind == "fence" for v in check_path(outside, world, s.uav, 3.0))
+    steep = np.array([[0.0, 0.0, 100.0], [50.0, 0.0, 250.0]])
+    assert any(v.kind == "climb" for v in check_path(steep, world, s.uav, 3.0))
+    hairpin = np.array([[0.0, 0.0, 180.0], [60.0, 0.0, 180.0], [0.0, 10.0, 180.0]])
+    assert any(v.kind == "turn" for v in check_path(hairpin, world, s.uav, 3.0))
+    assert any(v.kind == "order" for v in check_path(w, world, s.uav, 3.0, milestones_m=plan.milestones_m[::-1]))
+
+
+# -- exports ------------------------------------------------------------------
+
+
+def test_json_contract_and_exports(dtu, tmp_path):
+    s, plan = dtu
+    assert main(["plan", str(builtin_scenario_path("dtu-paper")), "--out-dir", str(tmp_path)]) == 0
+    data = json.loads((tmp_path / "dtu-paper.json").read_text())
+    assert set(data) >= {"waypoints", "milestones", "length_m", "plan_time_s"}
+    assert all(set(w) == {"lat", "lon", "alt_m", "role"} for w in data["waypoints"])
+    assert {w["role"] for w in data["waypoints"]} <= {"entry", "path", "milestone", "return"}
+    assert data["waypoints"][0]["role"] == "entry" and data["waypoints"][-1]["role"] == "return"
+    assert len(data["milestones"]) == 10
+    # Round trip: the JSON waypoints back into ENU reproduce the plan.
+    e, n, u = s.frame.to_enu([w["lat"] for w in data["waypoints"]], [w["lon"] for w in data["waypoints"]],
+                             [w["alt_m"] for w in data["waypoints"]])
+    assert np.allclose(np.column_stack([e, n, u]), plan.waypoints_m, atol=1e-3)
+    assert_path_valid(np.column_stack([e, n, u]), s)
+
+    items = mission.parse_waypoints_file((tmp_path / "dtu-paper.waypoints").read_text())
+    assert items[0].seq == 0 and items[0].frame == 0 and items[0].z_m == pytest.approx(s.home_alt_amsl_m)
+    assert items[1].command == mission.MAV_CMD_NAV_TAKEOFF
+    assert items[-1].command == mission.MAV_CMD_NAV_RETURN_TO_LAUNCH
+    assert [i.seq for i in items] == list(range(len(items)))
+    assert all(i.frame == 3 for i in items[1:])
+
+    qgc = json.loads((tmp_path / "dtu-paper.plan").read_text())
+    assert qgc["fileType"] == "Plan" and qgc["mission"]["firmwareType"] == 3 and qgc["mission"]["vehicleType"] == 1
+    assert len(qgc["mission"]["items"]) == len(items) - 1
+    assert qgc["mission"]["plannedHomePosition"][2] == pytest.approx(s.home_alt_amsl_m)
+    assert qgc["geoFence"]["polygons"][0]["inclusion"] is True
+
+    gj = json.loads((tmp_path / "dtu-paper.geojson").read_text())
+    kinds = [f["properties"]["kind"] for f in gj["features"]]
+    assert kinds.count("geofence") == 1 and kinds.count("tour") == 1 and kinds.count("milestone") == 10
+    assert kinds.count("cylinder") == 5
+    ring = gj["features"][0]["geometry"]["coordinates"][0]
+    assert ring[0] == ring[-1]
+    assert (tmp_path / "dtu-paper-plan.png").stat().st_size > 10_000
+
+
+def test_cli_bad_scenario_is_one_line_exit_2(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("schema = 1\nname = 'x'\n")
+    r = subprocess.run([sys.executable, "-m", "daemon.cli", "plan", str(bad)], capture_output=True, text=True)
+    assert r.returncode == 2
+    assert r.stderr.strip().count("\n") == 0 and "bad.toml" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_cli_no_safe_plan_is_one_line_exit_3():
+    r = subprocess.run([sys.executable, "-m", "daemon.cli", "plan", "dtu-paper", "--set", "planner.collision_risk_threshold=0.002"],
+                       capture_output=True, text=True)
+    assert r.returncode == 3
+    lines = [ln for ln in r.stderr.splitlines() if not ln.startswith("warning:")]
+    assert len(lines) == 1 and "threshold" in lines[0] and "Traceback" not in r.stderr
+
+
+def test_cli_formats_to_stdout():
+    for fmt in ("json", "plan", "waypoints", "geojson"):
+        r = subprocess.run([sys.executable, "-m", "daemon.cli", "plan", "dtu-paper", "--format", fmt], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        if fmt == "waypoints":
+            assert r.stdout.startswith("QGC WPL 110")
+        else:
+            json.loads(r.stdout)
