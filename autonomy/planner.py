@@ -149,41 +149,11 @@ def plan_global(scenario: Scenario, world: World | None = None, observer=_no_obs
 
     warnings: list[str] = list(scenario.warnings)
     search = _LegSearch(roadmap, node_risk, p.revisit_penalty, resolution, uav.min_turn_radius_m)
-    legs: list[np.ndarray] = []  # node index arrays, each starting where the previous ended
-    leg_starts: list[tuple[float | None, float]] = []  # (heading, straight) each leg started with
-    dropped: list[int] = []
-    current = entry_node
-    heading: float | None = None
-    straight = math.inf
     plan_order = [int(i) for i in tour.order]
-    for rank, m in enumerate(plan_order + [None]):
-        goal = entry_node if m is None else int(milestone_nodes[m])
-        nodes = search.leg(current, goal, visits, heading, straight)
-        if nodes is None and legs:
-            # Dead end at the previous milestone: arrive there another way.
-            redo = search.rearrive(legs[-1], leg_starts[-1], goal, visits)
-            if redo is not None:
-                prev_nodes, nodes = redo
-                visits[legs[-1][1:]] -= 1
-                visits[prev_nodes[1:]] += 1
-                legs[-1] = prev_nodes
-                nodes = search.leg(current, goal, visits, *_arrival(roadmap, prev_nodes))
-        if nodes is None:
-            if m is None:
-                raise NoPathError(
-                    "no flyable path back to the entry from the last milestone "
-                    f"({plan_order[rank - 1] if rank else '-'}); the aircraft could not turn back in the space left",
-                    milestone_index=None,
-                )
-            dropped.append(m)
-            warnings.append(f"milestone {m} dropped: no flyable path to it from the previous one")
-            continue
-        if len(nodes) > 1:
-            legs.append(nodes)
-            leg_starts.append((heading, straight))
-            visits[nodes[1:]] += 1
-            heading, straight = _arrival(roadmap, nodes)
-        current = goal
+    legs, dropped = _chain_legs(search, entry_node, [int(milestone_nodes[m]) for m in plan_order], visits)
+    dropped = [plan_order[i] for i in dropped]
+    for m in dropped:
+        warnings.append(f"milestone {m} dropped: no flyable path to it and on from it")
     kept = [m for m in plan_order if m not in dropped]
     if not kept:
         raise NoPathError(
@@ -221,74 +191,85 @@ def _arrival(roadmap: Roadmap, nodes: np.ndarray) -> tuple[float, float]:
     return heading_rad(a, b), float(np.linalg.norm((b - a)[:2]))
 
 
-def _corner_fits(a: np.ndarray, b: np.ndarray, c: np.ndarray, radius_m: float) -> bool:
-    """The search's successor rule at corner b: R tan(dpsi/2) within half of each horizontal segment."""
-    u = (b - a)[:2]
-    v = (c - b)[:2]
-    lu, lv = float(np.linalg.norm(u)), float(np.linalg.norm(v))
-    if lu < 1e-9 or lv < 1e-9:
-        return False
-    dpsi = math.acos(max(-1.0, min(1.0, float(np.dot(u, v)) / (lu * lv))))
-    return dpsi < math.pi - 1e-9 and radius_m * math.tan(dpsi / 2.0) <= 0.5 * min(lu, lv) + 1e-9
-
-
 @dataclass(frozen=True)
 class _LegSearch:
-    """A* legs with the planner's fixed cost parameters, and the re-arrival used on dead ends."""
+    """A* legs with the planner's fixed cost parameters."""
 
     roadmap: Roadmap
     node_risk: np.ndarray
     revisit_penalty: float
     risk_weight_m: float
     turn_radius_m: float
-    max_rearrivals: int = 16
+    arrivals: int = 8
 
-    def leg(self, start: int, goal: int, visits, heading, straight) -> np.ndarray | None:
+    def leg(self, start: int, goal: int, visits, arrived_by: np.ndarray | None) -> tuple[np.ndarray, ...]:
+        """Candidate paths start -> goal (cheapest first, distinct final edges), flown on from the
+        heading of ``arrived_by`` (the previous leg's nodes; None = free heading). Empty if none."""
+        heading, straight = (None, math.inf) if arrived_by is None or len(arrived_by) < 2 else _arrival(self.roadmap, arrived_by)
         res = astar_roadmap(
             self.roadmap, start, goal,
             node_risk=self.node_risk, visit_counts=visits, revisit_penalty=self.revisit_penalty,
             risk_weight_m=self.risk_weight_m, turn_radius_m=self.turn_radius_m,
-            start_heading_rad=heading, start_straight_m=straight,
+            start_heading_rad=heading, start_straight_m=straight, goal_arrivals=self.arrivals,
         )
-        return np.asarray(res.nodes, dtype=np.int64) if res.status == "found" else None
+        if res.status != "found":
+            return ()
+        return res.alternatives or (np.asarray(res.nodes, dtype=np.int64),)
 
-    def rearrive(self, prev_leg: np.ndarray, prev_start, next_goal: int, visits):
-        """Re-plan the previous leg so that it reaches its goal g from a neighbour p of g
-        from which the next leg (g -> next_goal) is flyable.  Returns (new previous leg,
-        next leg) or None.  Tries the neighbours whose approach is most aligned with
-        the next goal first, at most ``max_rearrivals`` of them."""
-        rm = self.roadmap
-        g = int(prev_leg[-1])
-        s = int(prev_leg[0])
-        pts = rm.points_m
-        want = pts[next_goal] - pts[g]
-        cands = [int(n) for n in rm.neighbors(g) if int(n) != int(prev_leg[-2])]
-        if np.linalg.norm(want[:2]) > 1e-9:
-            cands.sort(key=lambda n: -float(np.dot((pts[g] - pts[n])[:2], want[:2]) / max(np.linalg.norm((pts[g] - pts[n])[:2]), 1e-9)))
-        base = visits.copy()
-        base[prev_leg[1:]] -= 1
-        for p_node in cands[: self.max_rearrivals]:
-            hd, st = heading_rad(pts[p_node], pts[g]), float(np.linalg.norm((pts[g] - pts[p_node])[:2]))
-            nxt = self.leg(g, next_goal, base, hd, st)
-            if nxt is None:
-                continue
-            if p_node == s:
-                to_p = np.array([s], dtype=np.int64)
-            else:
-                to_p = self.leg(s, p_node, base, *prev_start)
-                if to_p is None:
-                    continue
-            before = pts[to_p[-2]] if len(to_p) > 1 else None
-            if before is None:
-                h0, st0 = prev_start
-                if h0 is not None:
-                    before = pts[s] - np.array([math.cos(h0), math.sin(h0), 0.0]) * min(st0, 1e6)
-            if before is not None and not _corner_fits(before, pts[p_node], pts[g], self.turn_radius_m):
-                continue
-            if g in set(int(x) for x in to_p):
-                continue
-            return np.concatenate([to_p, [g]]), nxt
-        return None
+
+def _chain_legs(search: _LegSearch, entry_node: int, goals: list[int], visits: np.ndarray):
+    """Chain heading-constrained legs entry -> goals[0] -> ... -> entry.
+
+    Each leg keeps its alternative arrivals; the next leg is tried from each
+    until one is flyable (and that arrival is committed).  A milestone no
+    arrival can fly to is dropped; when the way back to the entry fails, the
+    last milestone is dropped and the return is tried from the one before.
+    Returns (legs as node arrays, indices into ``goals`` of dropped ones).
+    """
+    # Stack of (goal index, alternatives of the leg that reached it); the entry is the base.
+    stack: list[tuple[int, tuple[np.ndarray, ...]]] = [(-1, (np.array([entry_node], np.int64),))]
+    dropped: list[int] = []
+
+    def node_of(i: int) -> int:
+        return entry_node if i < 0 else goals[i]
+
+    def try_from(alts, goal: int):
+        for k, prev in enumerate(alts):
+            trial_visits = visits.copy()  # every leg below the top is counted in ``visits``
+            trial_visits[prev[1:]] += 1
+            nxt = search.leg(int(prev[-1]), goal, trial_visits, prev if len(prev) > 1 else None)
+            if nxt:
+                return k, nxt
+        return None, ()
+
+    for gi in list(range(len(goals))) + [None]:
+        while True:
+            top_i, alts = stack[-1]
+            target = entry_node if gi is None else goals[gi]
+            k, nxt = try_from(alts, target)
+            if nxt:
+                chosen = alts[k]
+                visits[chosen[1:]] += 1
+                stack[-1] = (top_i, (chosen,))
+                if gi is not None:
+                    stack.append((gi, nxt))
+                else:
+                    stack.append((len(goals), (nxt[0],)))
+                    visits[nxt[0][1:]] += 1
+                break
+            if gi is not None:
+                dropped.append(gi)
+                break
+            # No way back to the entry from the last milestone: drop it, retry from the one before.
+            if len(stack) == 1:
+                return [], list(range(len(goals)))
+            last_i, last_alts = stack.pop()
+            dropped.append(last_i)
+            # The new top's arrival was committed when the dropped leg was chosen; un-commit it
+            # (the top of the stack is never counted in ``visits``).
+            visits[stack[-1][1][0][1:]] -= 1
+    legs = [alts[0] for _, alts in stack[1:]]
+    return legs, sorted(dropped)
 
 
 def _assemble(roadmap: Roadmap, legs, milestone_nodes, entry_node: int):

@@ -63,6 +63,9 @@ class SearchResult:
     cost: float
     length_m: float
     expansions: int
+    # With goal_arrivals > 1: the best path of each distinct final edge into the goal,
+    # cheapest first (alternatives[0] is ``nodes``).
+    alternatives: tuple = ()
 
     @property
     def found(self) -> bool:
@@ -115,8 +118,16 @@ def astar_roadmap(
     start_heading_rad: float | None = None,
     start_straight_m: float = math.inf,
     max_expansions: int = 2_000_000,
+    goal_arrivals: int = 1,
 ) -> SearchResult:
     """A* from node ``start`` to node ``goal`` (see the module docstring for cost and successors).
+
+    ``goal_arrivals`` > 1 keeps the search going after the first arrival, for
+    the best paths that reach the goal by up to that many distinct final edges
+    (returned in ``alternatives``, cheapest first): the heading the aircraft
+    arrives with decides whether the next leg is flyable, so a tour planner
+    chains legs by trying them in turn.  The extra search is bounded by
+    ``4 x`` the expansions of the first arrival (plus 200).
 
     ``node_risk`` (N,) is C_risk (Eq. 12) at each node, ``visit_counts`` (N,)
     V_count.  ``start_heading_rad`` (ENU, from +x counter-clockwise) is the
@@ -152,7 +163,7 @@ def astar_roadmap(
         start_dir = (math.cos(start_heading_rad), math.sin(start_heading_rad), start_c)
     return _astar_states(
         start, goal, indptr, indices, length, node_cost, h, ux, uy, cmin.tolist(),
-        start_dir, pts, max_expansions,
+        start_dir, pts, max_expansions, max(1, int(goal_arrivals)),
     )
 
 
@@ -191,7 +202,8 @@ def _astar_nodes(start, goal, indptr, indices, length, node_cost, h, pts, max_ex
     return _fail("no_path", expansions)
 
 
-def _astar_states(start, goal, indptr, indices, length, node_cost, h, ux, uy, cmin, start_dir, pts, max_expansions):
+def _astar_states(start, goal, indptr, indices, length, node_cost, h, ux, uy, cmin, start_dir, pts, max_expansions,
+                  goal_arrivals=1):
     """A* over (node, predecessor) states; state e < 2E is the directed edge arrived by, 2E the start."""
     n_states = len(indices) + 1
     s0 = n_states - 1
@@ -216,19 +228,35 @@ def _astar_states(start, goal, indptr, indices, length, node_cost, h, ux, uy, cm
         parent[e] = s0
         push(heap, (ng + h[v], e))
     expansions = 1
+    found: list[tuple[list[int], float]] = []
+    extra_budget = math.inf
+
+    def result(exp):
+        path0, cost0 = found[0]
+        alts = tuple(np.array(p, np.int64) for p, _ in found)
+        return SearchResult("found", alts[0], cost0, _polyline_length(pts[path0]), exp, alts)
+
     while heap:
         _, s = pop(heap)
         if closed[s]:
             continue
         u = indices[s]
         if u == goal:
+            # Goal states are terminal: never expanded, so each one found is a distinct final edge.
+            closed[s] = 1
             states = _unwind(parent, s)
-            path = [start] + [indices[t] for t in states[1:]]
-            return SearchResult("found", np.array(path, np.int64), g[s], _polyline_length(pts[path]), expansions)
+            found.append(([start] + [indices[t] for t in states[1:]], g[s]))
+            if len(found) >= goal_arrivals:
+                return result(expansions)
+            if len(found) == 1:
+                extra_budget = expansions + 4 * expansions + 200
+            continue
+        if expansions > extra_budget:
+            return result(expansions)
         closed[s] = 1
         expansions += 1
         if expansions > max_expansions:
-            return _fail("budget", expansions)
+            return result(expansions) if found else _fail("budget", expansions)
         gs = g[s]
         hx, hy, cl = ux[s], uy[s], cmin[s]
         for e in range(indptr[u], indptr[u + 1]):
@@ -243,7 +271,7 @@ def _astar_states(start, goal, indptr, indices, length, node_cost, h, ux, uy, cm
                 g[e] = ng
                 parent[e] = s
                 push(heap, (ng + h[v], e))
-    return _fail("no_path", expansions)
+    return result(expansions) if found else _fail("no_path", expansions)
 
 
 # -- grid baseline (Table II) ---------------------------------------------------
