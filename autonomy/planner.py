@@ -27,7 +27,7 @@ Stages the paper leaves open, and what is done here:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -148,7 +148,7 @@ def plan_global(scenario: Scenario, world: World | None = None, observer=_no_obs
         raise StartInvalidError("the entry point connects to no roadmap node (boxed in, or at the fence edge)")
 
     warnings: list[str] = list(scenario.warnings)
-    search = _LegSearch(roadmap, node_risk, p.revisit_penalty, resolution, uav.min_turn_radius_m)
+    search = _LegSearch(roadmap, node_risk, p.revisit_penalty, resolution, uav.min_turn_radius_m, world, scenario)
     plan_order = [int(i) for i in tour.order]
     legs, dropped = _chain_legs(search, entry_node, [int(milestone_nodes[m]) for m in plan_order], visits)
     dropped = [plan_order[i] for i in dropped]
@@ -162,7 +162,7 @@ def plan_global(scenario: Scenario, world: World | None = None, observer=_no_obs
         )
 
     observer("astar")
-    waypoints, roles, ms_index = _assemble(roadmap, legs, milestone_nodes[kept], entry_node)
+    waypoints, roles, ms_index = _assemble(search.points(), legs, milestone_nodes[kept], entry_node)
     waypoints, roles, ms_index = _shortcut(waypoints, roles, world, scenario)
     observer("shortcut")
     ms_pts = waypoints[list(ms_index)]
@@ -193,19 +193,50 @@ def _arrival(roadmap: Roadmap, nodes: np.ndarray) -> tuple[float, float]:
 
 @dataclass(frozen=True)
 class _LegSearch:
-    """A* legs with the planner's fixed cost parameters."""
+    """A* legs with the planner's fixed cost parameters, and Dubins bridges where the roadmap fails.
+
+    Bridge points are not roadmap nodes: they get indices from N on
+    (``extra_points``, filled during one planning call only).
+    """
 
     roadmap: Roadmap
     node_risk: np.ndarray
     revisit_penalty: float
     risk_weight_m: float
     turn_radius_m: float
+    world: World
+    scenario: Scenario
+    extra_points: list = field(default_factory=list)
     arrivals: int = 8
+
+    def points(self) -> np.ndarray:
+        if not self.extra_points:
+            return self.roadmap.points_m
+        return np.vstack([self.roadmap.points_m, np.asarray(self.extra_points, float)])
+
+    def heading_of(self, nodes: np.ndarray) -> tuple[float, float]:
+        """Heading [rad] and horizontal length [m] of the last segment of a node path."""
+        pts = self.points()
+        a, b = pts[nodes[-2]], pts[nodes[-1]]
+        return heading_rad(a, b), float(np.linalg.norm((b - a)[:2]))
+
+    def bridge(self, prev: np.ndarray, goal: int, *, run_in_m: float) -> np.ndarray | None:
+        """A Dubins bridge from the end of ``prev`` (flying its last heading) to node ``goal``, as a node path."""
+        if len(prev) < 2:
+            return None
+        hd, _ = self.heading_of(prev)
+        pts = self.points()
+        br = dubins_bridge_m(self.world, self.scenario, pts[prev[-1]], hd, pts[goal], run_in_m=run_in_m)
+        if br is None:
+            return None
+        first = self.roadmap.n_nodes + len(self.extra_points)
+        self.extra_points.extend(br[:-1].tolist())
+        return np.concatenate([[int(prev[-1])], np.arange(first, first + len(br) - 1), [goal]]).astype(np.int64)
 
     def leg(self, start: int, goal: int, visits, arrived_by: np.ndarray | None) -> tuple[np.ndarray, ...]:
         """Candidate paths start -> goal (cheapest first, distinct final edges), flown on from the
         heading of ``arrived_by`` (the previous leg's nodes; None = free heading). Empty if none."""
-        heading, straight = (None, math.inf) if arrived_by is None or len(arrived_by) < 2 else _arrival(self.roadmap, arrived_by)
+        heading, straight = (None, math.inf) if arrived_by is None or len(arrived_by) < 2 else self.heading_of(arrived_by)
         res = astar_roadmap(
             self.roadmap, start, goal,
             node_risk=self.node_risk, visit_counts=visits, revisit_penalty=self.revisit_penalty,
@@ -230,13 +261,18 @@ def _chain_legs(search: _LegSearch, entry_node: int, goals: list[int], visits: n
     stack: list[tuple[int, tuple[np.ndarray, ...]]] = [(-1, (np.array([entry_node], np.int64),))]
     dropped: list[int] = []
 
-    def node_of(i: int) -> int:
-        return entry_node if i < 0 else goals[i]
+    n_roadmap = len(visits)
+
+    def count(nodes: np.ndarray, delta: int, into: np.ndarray | None = None) -> None:
+        """V_count over roadmap nodes only (bridge points are not searchable nodes)."""
+        v = visits if into is None else into
+        idx = nodes[1:]
+        v[idx[idx < n_roadmap]] += delta
 
     def try_from(alts, goal: int):
         for k, prev in enumerate(alts):
             trial_visits = visits.copy()  # every leg below the top is counted in ``visits``
-            trial_visits[prev[1:]] += 1
+            count(prev, 1, trial_visits)
             nxt = search.leg(int(prev[-1]), goal, trial_visits, prev if len(prev) > 1 else None)
             if nxt:
                 return k, nxt
@@ -247,15 +283,23 @@ def _chain_legs(search: _LegSearch, entry_node: int, goals: list[int], visits: n
             top_i, alts = stack[-1]
             target = entry_node if gi is None else goals[gi]
             k, nxt = try_from(alts, target)
+            if not nxt:
+                # The roadmap has no flyable way from any arrival: try a Dubins bridge.
+                run_in = 0.0 if gi is None else search.turn_radius_m
+                for k, prev in enumerate(alts):
+                    br = search.bridge(prev, target, run_in_m=run_in)
+                    if br is not None:
+                        nxt = (br,)
+                        break
             if nxt:
                 chosen = alts[k]
-                visits[chosen[1:]] += 1
+                count(chosen, 1)
                 stack[-1] = (top_i, (chosen,))
                 if gi is not None:
                     stack.append((gi, nxt))
                 else:
                     stack.append((len(goals), (nxt[0],)))
-                    visits[nxt[0][1:]] += 1
+                    count(nxt[0], 1)
                 break
             if gi is not None:
                 dropped.append(gi)
@@ -267,18 +311,18 @@ def _chain_legs(search: _LegSearch, entry_node: int, goals: list[int], visits: n
             dropped.append(last_i)
             # The new top's arrival was committed when the dropped leg was chosen; un-commit it
             # (the top of the stack is never counted in ``visits``).
-            visits[stack[-1][1][0][1:]] -= 1
+            count(stack[-1][1][0], -1)
     legs = [alts[0] for _, alts in stack[1:]]
     return legs, sorted(dropped)
 
 
-def _assemble(roadmap: Roadmap, legs, milestone_nodes, entry_node: int):
-    """Concatenate legs into one waypoint list with roles."""
+def _assemble(points_m: np.ndarray, legs, milestone_nodes, entry_node: int):
+    """Concatenate legs (node paths over ``points_m``) into one waypoint list with roles."""
     ms_set = {int(n) for n in milestone_nodes}
     nodes: list[int] = [entry_node]
     for leg in legs:
         nodes.extend(int(n) for n in leg[1:])
-    pts = roadmap.points_m[nodes]
+    pts = points_m[nodes]
     roles = []
     ms_index = []
     returning = False
@@ -363,3 +407,98 @@ def _shortcut(waypoints: np.ndarray, roles: list[str], world: World, scenario: S
     new_roles = [roles[k] for k in keep]
     ms_index = [n for n, r in enumerate(new_roles) if r == "milestone"]
     return waypoints[keep].copy(), new_roles, ms_index
+
+
+# -- Dubins bridges: heading-constrained connections the roadmap cannot make ----------------
+
+_BRIDGE_MAX_ARC_STEP_RAD = math.radians(30.0)
+_BRIDGE_GOAL_HEADINGS = 12
+
+
+def dubins_polyline_m(start_xy_yaw, goal_xy_yaw, turn_radius_m: float, max_step_rad: float = _BRIDGE_MAX_ARC_STEP_RAD):
+    """A 2D Dubins path as a polyline flyable by fillets at ``turn_radius_m`` (M, 2) [m], end points excluded.
+
+    Each arc of the Dubins path of radius R' is replaced by the vertices of
+    its circumscribed polygon (one per turn of at most ``max_step_rad``): a
+    corner turning D has fillet tangent R tan(D/2) and the polygon's sides
+    are 2 R' tan(D/2), so with R' >= R every corner's fillet fits in half of
+    each side.  Straight parts are the lines between the polygons.
+    """
+    from .dubins import dubins_shortest
+
+    path = dubins_shortest(tuple(start_xy_yaw), tuple(goal_xy_yaw), turn_radius_m)
+    x, y, yaw = start_xy_yaw
+    verts = []
+    for kind, seg in zip(path.word, path.segment_lengths_m):
+        if kind == "S":
+            x += seg * math.cos(yaw)
+            y += seg * math.sin(yaw)
+            continue
+        theta = seg / turn_radius_m
+        if theta < 1e-9:
+            continue
+        k = max(1, int(math.ceil(theta / max_step_rad - 1e-9)))
+        d = theta / k
+        side = 1.0 if kind == "L" else -1.0
+        cx = x - side * turn_radius_m * math.sin(yaw)
+        cy = y + side * turn_radius_m * math.cos(yaw)
+        a0 = math.atan2(y - cy, x - cx)
+        rv = turn_radius_m / math.cos(d / 2.0)
+        for i in range(k):
+            a = a0 + side * (i + 0.5) * d
+            verts.append((cx + rv * math.cos(a), cy + rv * math.sin(a)))
+        a_end = a0 + side * theta
+        x, y = cx + turn_radius_m * math.cos(a_end), cy + turn_radius_m * math.sin(a_end)
+        yaw += side * theta
+    return np.array(verts, float).reshape(-1, 2)
+
+
+def dubins_bridge_m(
+    world: World,
+    scenario: Scenario,
+    start_m: np.ndarray,
+    heading_rad: float,
+    goal_m: np.ndarray,
+    *,
+    run_in_m: float,
+) -> np.ndarray | None:
+    """Shortest valid Dubins-based polyline from ``start_m`` (flying ``heading_rad``) to ``goal_m``.
+
+    Tries ``_BRIDGE_GOAL_HEADINGS`` arrival headings; each candidate ends with a
+    straight run-in of ``run_in_m`` into the goal (room for the next leg's first
+    turn).  Altitude varies linearly with horizontal distance.  Every segment must
+    pass the roadmap's edge tests and every corner the fillet rule.  Returns the
+    points after ``start_m`` up to and including ``goal_m`` (M, 3), or None.
+    """
+    radius = scenario.uav.min_turn_radius_m
+    # A little larger than R_min: the polygon corners then fit strictly, never on the limit.
+    r_arc = radius * 1.05
+    best = None
+    best_len = math.inf
+    for j in range(_BRIDGE_GOAL_HEADINGS):
+        h = 2.0 * math.pi * j / _BRIDGE_GOAL_HEADINGS
+        pre = goal_m[:2] - run_in_m * np.array([math.cos(h), math.sin(h)])
+        mid = dubins_polyline_m((float(start_m[0]), float(start_m[1]), heading_rad), (float(pre[0]), float(pre[1]), h), r_arc)
+        xy = np.vstack([start_m[:2], mid, [pre] if run_in_m > 1e-6 else np.zeros((0, 2)), goal_m[:2]])
+        # Drop consecutive duplicates (a zero-length arc or run-in).
+        keep = np.concatenate([[True], np.linalg.norm(np.diff(xy, axis=0), axis=1) > 1e-6])
+        xy = xy[keep]
+        if len(xy) < 2:
+            continue
+        seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+        length = float(seg.sum())
+        if length >= best_len:
+            continue
+        s = np.concatenate([[0.0], np.cumsum(seg)]) / max(length, 1e-9)
+        pts = np.column_stack([xy, start_m[2] + s * (goal_m[2] - start_m[2])])
+        if abs(goal_m[2] - start_m[2]) / max(length, 1e-9) > math.tan(max_edge_angle_rad(scenario.uav)):
+            continue
+        a, b = pts[:-1], pts[1:]
+        if not np.all(world.segment_inside(a, b)):
+            continue
+        if np.min(world.segment_clearance_m(a, b)) < scenario.planner.safety_clearance_m:
+            continue
+        if not all(_local_turns_ok(pts, i, i + 1, world, scenario) for i in range(1, len(pts) - 1)):
+            continue
+        best, best_len = pts[1:], length
+    return best

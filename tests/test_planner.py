@@ -58,7 +58,8 @@ def test_milestones_fly_at_survey_altitude(dtu):
 
 def test_seeded_success_rate_over_random_scenarios():
     """>= 20 random scenarios (3-6 buildings, 1-3 aircraft, anywhere on Earth): the planner either
-    returns a valid plan or a typed PlanningError, and succeeds in at least 90% of them."""
+    returns a valid plan or a typed PlanningError (one line), and in at least 90% of them a valid
+    plan that keeps >= 70% of its milestones (small fences leave no room to turn for some)."""
     ok, failures = 0, []
     for seed in range(20):
         s = random_scenario(seed)
@@ -69,7 +70,10 @@ def test_seeded_success_rate_over_random_scenarios():
             failures.append((seed, str(exc)))
             continue
         assert_plan_valid(plan, s)
-        ok += 1
+        if len(plan.milestones_m) >= 0.7 * len(plan.all_milestones_m):
+            ok += 1
+        else:
+            failures.append((seed, f"kept {len(plan.milestones_m)}/{len(plan.all_milestones_m)} milestones"))
     assert ok >= 18, f"{ok}/20 planned; failures: {failures}"
 
 
