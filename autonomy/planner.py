@@ -41,12 +41,12 @@ from .milestones import (
     milestone_count_heuristic,
     order_tour,
 )
-from .prm import Roadmap, build_roadmap, connect_points, max_edge_angle_rad
+from .prm import Roadmap, build_roadmap, connect_points, max_edge_angle_rad, roadmap_from_edges
 from .risk import RiskGrid, build_risk_grid
 from .scenario import Scenario
 from .search import astar_roadmap
 from .validate import fillet_arcs_m, fillet_tangent_lengths_m, require_valid
-from .world import World
+from .world import ObstacleSet, World
 
 
 @dataclass(frozen=True)
@@ -66,6 +66,9 @@ class GlobalPlan:
     all_milestones_m: np.ndarray  # (K, 3) every medoid, cluster order
     dropped_milestones: tuple[int, ...]  # indices into all_milestones_m
     warnings: tuple[str, ...] = ()
+    milestone_nodes: tuple[int, ...] = ()  # roadmap node of each milestone (cluster order)
+    entry_node: int = -1
+    tour_milestones: tuple[int, ...] = ()  # milestone ids (into all_milestones_m) in the order flown
 
 
 def polyline_length_m(points_m: np.ndarray) -> float:
@@ -150,7 +153,7 @@ def plan_global(scenario: Scenario, world: World | None = None, observer=_no_obs
     warnings: list[str] = list(scenario.warnings)
     search = _LegSearch(roadmap, node_risk, p.revisit_penalty, resolution, uav.min_turn_radius_m, world, scenario)
     plan_order = [int(i) for i in tour.order]
-    legs, dropped = _chain_legs(search, entry_node, [int(milestone_nodes[m]) for m in plan_order], visits)
+    legs, dropped = _chain_legs(search, np.array([entry_node]), [int(milestone_nodes[m]) for m in plan_order], entry_node, visits)
     dropped = [plan_order[i] for i in dropped]
     for m in dropped:
         warnings.append(f"milestone {m} dropped: no flyable path to it and on from it")
@@ -182,6 +185,9 @@ def plan_global(scenario: Scenario, world: World | None = None, observer=_no_obs
         all_milestones_m=milestones,
         dropped_milestones=tuple(dropped),
         warnings=tuple(warnings),
+        milestone_nodes=tuple(int(n) for n in milestone_nodes),
+        entry_node=entry_node,
+        tour_milestones=tuple(kept),
     )
 
 
@@ -248,8 +254,9 @@ class _LegSearch:
         return res.alternatives or (np.asarray(res.nodes, dtype=np.int64),)
 
 
-def _chain_legs(search: _LegSearch, entry_node: int, goals: list[int], visits: np.ndarray):
-    """Chain heading-constrained legs entry -> goals[0] -> ... -> entry.
+def _chain_legs(search: _LegSearch, base: np.ndarray, goals: list[int], return_node: int, visits: np.ndarray):
+    """Chain heading-constrained legs from ``base`` (a node path ending at the start; one node = free
+    heading) -> goals[0] -> ... -> return_node.
 
     Each leg keeps its alternative arrivals; the next leg is tried from each
     until one is flyable (and that arrival is committed).  A milestone no
@@ -258,7 +265,7 @@ def _chain_legs(search: _LegSearch, entry_node: int, goals: list[int], visits: n
     Returns (legs as node arrays, indices into ``goals`` of dropped ones).
     """
     # Stack of (goal index, alternatives of the leg that reached it); the entry is the base.
-    stack: list[tuple[int, tuple[np.ndarray, ...]]] = [(-1, (np.array([entry_node], np.int64),))]
+    stack: list[tuple[int, tuple[np.ndarray, ...]]] = [(-1, (np.asarray(base, np.int64),))]
     dropped: list[int] = []
 
     n_roadmap = len(visits)
@@ -281,7 +288,7 @@ def _chain_legs(search: _LegSearch, entry_node: int, goals: list[int], visits: n
     for gi in list(range(len(goals))) + [None]:
         while True:
             top_i, alts = stack[-1]
-            target = entry_node if gi is None else goals[gi]
+            target = return_node if gi is None else goals[gi]
             k, nxt = try_from(alts, target)
             if not nxt:
                 # The roadmap has no flyable way from any arrival: try a Dubins bridge.
@@ -314,6 +321,18 @@ def _chain_legs(search: _LegSearch, entry_node: int, goals: list[int], visits: n
             count(stack[-1][1][0], -1)
     legs = [alts[0] for _, alts in stack[1:]]
     return legs, sorted(dropped)
+
+
+def _edges_clear_of(roadmap: Roadmap, obstacles: ObstacleSet, clearance_m: float) -> Roadmap:
+    """The roadmap without the edges that come closer than ``clearance_m`` to ``obstacles``."""
+    if obstacles.count == 0 or roadmap.n_edges == 0:
+        return roadmap
+    e = roadmap.edges()
+    pts = roadmap.points_m
+    ok = obstacles.segment_clearance_m(pts[e[:, 0]], pts[e[:, 1]]) >= clearance_m
+    if ok.all():
+        return roadmap
+    return roadmap_from_edges(roadmap.points_m, e[ok], roadmap.stats)
 
 
 def _assemble(points_m: np.ndarray, legs, milestone_nodes, entry_node: int):
@@ -502,3 +521,90 @@ def dubins_bridge_m(
             continue
         best, best_len = pts[1:], length
     return best
+
+
+@dataclass(frozen=True)
+class Route:
+    """A replanned remainder of the tour, from (not including) the aircraft's position."""
+
+    waypoints_m: np.ndarray  # (N, 3)
+    roles: tuple[str, ...]
+    milestone_ids: tuple[int | None, ...]  # per waypoint: the milestone it is, or None
+    dropped: tuple[int, ...]  # milestone ids that could not be reached
+    unsafe: tuple[int, ...]  # milestone ids inside the new obstacles' buffers
+
+
+def replan_route(
+    plan: GlobalPlan,
+    scenario: Scenario,
+    world: World,
+    new_obstacles: ObstacleSet,
+    start_m,
+    heading_rad: float,
+    milestone_ids,
+) -> Route:
+    """Global path amendment in flight: from the aircraft (position, heading) through the given
+    unvisited milestones (re-ordered nearest first, then 2-opt / Or-opt) and back to the entry,
+    avoiding ``new_obstacles`` too (``world`` must already contain them).
+
+    Milestones that now lie within the node clearance of an obstacle are unsafe and skipped
+    (the paper: "marked unsafe"); the rest are chained as in the initial plan.  Raises
+    NoPathError when not even the way back to the entry is flyable.
+    """
+    p = scenario.planner
+    uav = scenario.uav
+    start = np.asarray(start_m, float)
+    roadmap = _edges_clear_of(plan.roadmap, new_obstacles, p.safety_clearance_m)
+    # The aircraft's position as a node; a virtual point behind it gives the search its heading.
+    roadmap = connect_points(roadmap, start[None, :], world, uav, p.prm_neighbors, p.safety_clearance_m)
+    start_node = roadmap.n_nodes - 1
+    if roadmap.degree()[start_node] == 0:
+        raise StartInvalidError("the aircraft's position connects to no roadmap node")
+    node_risk = np.concatenate([plan.grid.risk_at(roadmap.points_m[:-1]), plan.grid.risk_at(start[None, :])])
+    ids = [int(m) for m in milestone_ids]
+    clear = world.clearance_m(plan.all_milestones_m[ids]) if ids else np.zeros(0)
+    unsafe = tuple(m for m, c in zip(ids, clear) if c < node_clearance_m(scenario))
+    safe = [m for m in ids if m not in unsafe]
+    if safe:
+        order = order_tour(start, plan.all_milestones_m[safe], return_to_start=False).order
+        safe = [safe[int(i)] for i in order]
+    resolution = plan.grid.resolution_m
+    search = _LegSearch(roadmap, node_risk, p.revisit_penalty, resolution, uav.min_turn_radius_m, world, scenario)
+    behind = start - np.array([math.cos(heading_rad), math.sin(heading_rad), 0.0]) * (2.0 * uav.min_turn_radius_m)
+    search.extra_points.append(behind.tolist())
+    base = np.array([roadmap.n_nodes, start_node], np.int64)
+    visits = np.zeros(roadmap.n_nodes, dtype=np.int64)
+    legs, dropped_idx = _chain_legs(search, base, [plan.milestone_nodes[m] for m in safe], plan.entry_node, visits)
+    dropped = tuple(safe[i] for i in dropped_idx)
+    kept = [m for m in safe if m not in dropped]
+    if not legs:
+        raise NoPathError("no flyable path from the aircraft back to the entry", milestone_index=None)
+    pts_all = search.points()
+    nodes = [start_node] + [int(n) for leg in legs for n in leg[1:]]
+    pts = pts_all[nodes]
+    node_to_ms = {plan.milestone_nodes[m]: m for m in kept}
+    roles, ms_ids = ["path"], [None]
+    seen: set[int] = set()
+    for n in nodes[1:]:
+        m = node_to_ms.get(n)
+        if m is not None and m not in seen:
+            roles.append("milestone")
+            ms_ids.append(m)
+            seen.add(m)
+        else:
+            roles.append("return" if len(seen) == len(kept) else "path")
+            ms_ids.append(None)
+    roles[-1] = "return"
+    # Shortcut between the fixed points (the start counts as fixed).
+    roles_fixed = ["entry"] + roles[1:]
+    pts2, roles2, _ = _shortcut(pts, roles_fixed, world, scenario)
+    keep_ms = [m for m in ms_ids if m is not None]
+    ms_iter = iter(keep_ms)
+    ms_ids2 = [next(ms_iter) if r == "milestone" else None for r in roles2]
+    require_valid(pts2, world, uav, p.safety_clearance_m, what="amended path")
+    # The start turn: the aircraft flies ``heading_rad`` into the start point (the virtual point
+    # behind it only gives the heading; it is not flown, so it enters no clearance check).
+    t = fillet_tangent_lengths_m(np.vstack([behind[None, :], pts2]), uav.min_turn_radius_m)
+    if len(pts2) > 1 and t[1] + t[2] > float(np.linalg.norm((pts2[1] - pts2[0])[:2])) + 1e-6:
+        raise NoPathError("the amended path's first turn is tighter than R_min", milestone_index=None)
+    return Route(pts2[1:].copy(), tuple(roles2[1:]), tuple(ms_ids2[1:]), dropped, unsafe)

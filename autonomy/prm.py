@@ -152,6 +152,11 @@ def connect_points(
     return _csr(pts, np.vstack([old, kept]), roadmap.stats + stats)
 
 
+def roadmap_from_edges(points_m, edges, stats: EdgeStats = EdgeStats()) -> Roadmap:
+    """A roadmap over ``points_m`` with exactly the undirected ``edges`` (E, 2) (e.g. a filtered subset)."""
+    return _csr(_as_points(points_m), edges, stats)
+
+
 # -- internals -------------------------------------------------------------
 
 

@@ -1,0 +1,156 @@
+"""Camera coverage and the flight-report metrics (DESIGN.md "Flight report").
+
+Coverage: the nadir camera sees a disc of radius alt_above_home * tan(fov/2)
+under the UAV.  The fence polygon is rasterised at ``resolution_m`` (5 m or
+finer, the contract); a cell counts as seen when its centre lies inside the
+disc at some instant of the flight after entry.  Between two track samples
+the disc sweeps a capsule (the segment dilated by the smaller of the two
+radii), which is what is marked, so the result does not depend on the
+sampling rate of the track.
+
+Interval metrics (collisions, clearance violations, fence breaches) count
+separate intervals: a run of consecutive samples with the condition true is
+one interval, however long.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .scenario import Camera, Fence
+
+
+@dataclass
+class CoverageRaster:
+    """Which cells of the fence polygon the camera footprint has swept (mutable accumulator).
+
+    ``inside`` marks the cells whose centre lies in the polygon; ``seen`` the
+    cells swept so far.  Use :meth:`for_fence` to build one.
+    """
+
+    origin_xy_m: np.ndarray  # centre of cell (0, 0)
+    resolution_m: float
+    inside: np.ndarray  # (nx, ny) bool
+    seen: np.ndarray = field(default=None)  # (nx, ny) bool
+
+    def __post_init__(self):
+        if self.seen is None:
+            self.seen = np.zeros_like(self.inside)
+
+    @staticmethod
+    def for_fence(fence: Fence, resolution_m: float = 5.0) -> "CoverageRaster":
+        if not 0 < resolution_m <= 5.0:
+            raise ValueError("coverage resolution must be in (0, 5] m (the flight report's contract)")
+        lo = fence.polygon_enu_m.min(axis=0)
+        hi = fence.polygon_enu_m.max(axis=0)
+        n = np.maximum(1, np.ceil((hi - lo) / resolution_m).astype(int))
+        origin = lo + 0.5 * resolution_m
+        xs = origin[0] + resolution_m * np.arange(n[0])
+        ys = origin[1] + resolution_m * np.arange(n[1])
+        gx, gy = np.meshgrid(xs, ys, indexing="ij")
+        inside = fence.contains_xy(np.stack([gx, gy], axis=-1))
+        return CoverageRaster(origin, float(resolution_m), inside)
+
+    @property
+    def fraction(self) -> float:
+        """Seen cells inside the polygon over cells inside the polygon."""
+        n = int(self.inside.sum())
+        return float((self.seen & self.inside).sum()) / n if n else 0.0
+
+    def sweep(self, p0_xy, p1_xy, radius0_m: float, radius1_m: float) -> None:
+        """Mark the cells within the footprint swept from p0 to p1 (capsule of the smaller radius, discs at both ends)."""
+        p0 = np.asarray(p0_xy, float)[:2]
+        p1 = np.asarray(p1_xy, float)[:2]
+        r_max = max(radius0_m, radius1_m)
+        if r_max <= 0:
+            return
+        lo = np.minimum(p0, p1) - r_max
+        hi = np.maximum(p0, p1) + r_max
+        i0 = np.clip(np.floor((lo - self.origin_xy_m) / self.resolution_m).astype(int), 0, np.array(self.inside.shape) - 1)
+        i1 = np.clip(np.ceil((hi - self.origin_xy_m) / self.resolution_m).astype(int) + 1, 0, np.array(self.inside.shape))
+        if np.any(i1 <= i0):
+            return
+        xs = self.origin_xy_m[0] + self.resolution_m * np.arange(i0[0], i1[0])
+        ys = self.origin_xy_m[1] + self.resolution_m * np.arange(i0[1], i1[1])
+        gx, gy = np.meshgrid(xs, ys, indexing="ij")
+        d = p1 - p0
+        L2 = float(d @ d)
+        if L2 < 1e-12:
+            t = np.zeros_like(gx)
+        else:
+            t = np.clip(((gx - p0[0]) * d[0] + (gy - p0[1]) * d[1]) / L2, 0.0, 1.0)
+        cx = p0[0] + t * d[0]
+        cy = p0[1] + t * d[1]
+        dist2 = (gx - cx) ** 2 + (gy - cy) ** 2
+        r_min = min(radius0_m, radius1_m)
+        hit = dist2 <= r_min * r_min
+        # The end discs at their own radii.
+        hit |= (gx - p0[0]) ** 2 + (gy - p0[1]) ** 2 <= radius0_m * radius0_m
+        hit |= (gx - p1[0]) ** 2 + (gy - p1[1]) ** 2 <= radius1_m * radius1_m
+        self.seen[i0[0]:i1[0], i0[1]:i1[1]] |= hit
+
+    def sweep_track(self, track_m: np.ndarray, camera: Camera) -> None:
+        """Sweep a whole track (N, 3) [m above home]."""
+        t = np.asarray(track_m, float)
+        r = camera.footprint_radius_m(t[:, 2])
+        for k in range(len(t) - 1):
+            self.sweep(t[k], t[k + 1], float(r[k]), float(r[k + 1]))
+
+
+def count_intervals(flags) -> int:
+    """Number of maximal runs of True in a boolean sequence."""
+    f = np.asarray(flags, bool)
+    if f.size == 0:
+        return 0
+    return int(f[0]) + int(np.count_nonzero(f[1:] & ~f[:-1]))
+
+
+def path_length_m(track_m: np.ndarray) -> float:
+    t = np.asarray(track_m, float)
+    return float(np.linalg.norm(np.diff(t, axis=0), axis=1).sum()) if len(t) > 1 else 0.0
+
+
+@dataclass(frozen=True)
+class FlightMetrics:
+    """Every numeric field of the flight report, computed from a recorded flight."""
+
+    coverage_fraction: float
+    path_length_m: float
+    flight_time_s: float
+    min_separation_m: float
+    collisions: int
+    clearance_violations: int
+    fence_breaches: int
+
+
+def flight_metrics(
+    times_s: np.ndarray,
+    track_m: np.ndarray,
+    separation_m: np.ndarray,
+    fence: Fence,
+    camera: Camera,
+    safety_clearance_m: float,
+    coverage_resolution_m: float = 5.0,
+) -> tuple[FlightMetrics, CoverageRaster]:
+    """Metrics of a flight recorded from entry to the end (DESIGN.md "Flight report")."""
+    t = np.asarray(times_s, float)
+    x = np.asarray(track_m, float)
+    sep = np.asarray(separation_m, float)
+    raster = CoverageRaster.for_fence(fence, coverage_resolution_m)
+    raster.sweep_track(x, camera)
+    outside = ~fence.contains(x)
+    return (
+        FlightMetrics(
+            coverage_fraction=raster.fraction,
+            path_length_m=path_length_m(x),
+            flight_time_s=float(t[-1] - t[0]) if len(t) else 0.0,
+            min_separation_m=float(sep.min()) if len(sep) else math.inf,
+            collisions=count_intervals(sep < 0.0),
+            clearance_violations=count_intervals(sep < safety_clearance_m),
+            fence_breaches=count_intervals(outside),
+        ),
+        raster,
+    )
