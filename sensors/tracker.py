@@ -106,7 +106,7 @@ class TrackerParams:
     dynamic_speed_mps: float = 3.5
     static_confidence_sigmas: float = 1.0
     nis_alpha: float = 0.3
-    manoeuvre_nis_ratio: float = 1.8
+    manoeuvre_nis_ratio: float = 2.0
     q_scale_step: float = 3.0
     max_q_scale: float = 50.0
     radius_alpha: float = 0.2
