@@ -1,0 +1,188 @@
+"""sitl.feed: MAVLink pose in, detections out over Zenoh (loopback only)."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from autonomy.scenario import scenario_from_dict
+from sensors.feed import DetectionFeed
+from sensors.zenoh_config import ZenohSettings
+from sitl.feed import MissionClock, Pose, run_sensor_feed
+from tests.tomlw import scenario_dict
+
+DTU = scenario_from_dict(scenario_dict("dtu-paper"))
+VEHICLE = "sim1"
+
+
+def free_port(kind=socket.SOCK_STREAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class FakeVehicle:
+    """A pymavlink position source: HEARTBEAT at 1 Hz, GLOBAL_POSITION_INT at 20 Hz, at home on the ground."""
+
+    def __init__(self, url: str, lat: float, lon: float, relative_alt_m: float = 0.0, armed: bool = True):
+        from pymavlink import mavutil
+
+        self.conn = mavutil.mavlink_connection(url, source_system=1, source_component=1)
+        self.lat, self.lon, self.alt = lat, lon, relative_alt_m
+        self.armed = armed
+        self.sending = threading.Event()
+        self.sending.set()
+        self._stop = threading.Event()
+        self._t0 = time.monotonic()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self.thread.join(2.0)
+        self.conn.close()
+
+    def _run(self):
+        from pymavlink import mavutil
+
+        last_hb = 0.0
+        while not self._stop.is_set():
+            try:
+                while self.conn.recv_match(blocking=False) is not None:  # tcpin accepts here; drain requests
+                    pass
+            except Exception:  # noqa: BLE001 - a feed going away is not this fake's problem
+                pass
+            if self.sending.is_set():
+                now = time.monotonic()
+                boot_ms = int((now - self._t0) * 1000)
+                if now - last_hb >= 1.0:
+                    last_hb = now
+                    mode = mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0
+                    self.conn.mav.heartbeat_send(
+                        mavutil.mavlink.MAV_TYPE_FIXED_WING, mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, mode, 0, 4
+                    )
+                self.conn.mav.global_position_int_send(
+                    boot_ms, int(self.lat * 1e7), int(self.lon * 1e7), int((DTU.home_alt_amsl_m + self.alt) * 1000),
+                    int(self.alt * 1000), 0, 0, 0, 0,
+                )
+            self._stop.wait(0.05)
+
+
+async def collect(feed: DetectionFeed, seconds: float):
+    out = []
+    deadline = time.monotonic() + seconds
+    while (left := deadline - time.monotonic()) > 0:
+        try:
+            out.append(await feed.get(timeout_s=left))
+        except asyncio.TimeoutError:
+            break
+    return out
+
+
+async def test_feed_at_home_publishes_the_two_buildings_at_the_sensor_rate():
+    zport, mport = free_port(), free_port(socket.SOCK_DGRAM)
+    endpoint = f"tcp/127.0.0.1:{zport}"
+    stop = asyncio.Event()
+    async with DetectionFeed(ZenohSettings.listening_on(endpoint), VEHICLE, queue_size=1000) as feed:
+        with FakeVehicle(f"udpout:127.0.0.1:{mport}", DTU.home_lat_deg, DTU.home_lon_deg):
+            task = asyncio.create_task(
+                run_sensor_feed(DTU, f"udpin:127.0.0.1:{mport}", ZenohSettings.connecting_to(endpoint), VEHICLE, seed=1, stop=stop)
+            )
+            first = await feed.get(timeout_s=10.0)
+            msgs = [first] + await collect(feed, 2.0)
+            stop.set()
+            stats = await asyncio.wait_for(task, 5.0)
+        assert feed.stats()["messages_dropped"] == 0  # every message validated (stamps are fresh wall time)
+    assert stats.published >= len(msgs)
+    truth = {o: DTU.obstacles[i] for i, o in enumerate(("cylinder-0", "cylinder-1"))}
+    for m in msgs:
+        assert m.sensor == "sitl.truth"
+        assert sorted(d.id for d in m.detections) == ["cylinder-0", "cylinder-1"]
+        for d in m.detections:
+            c = truth[d.id]
+            assert d.kind == "cylinder" and d.radius_m == c.radius_m and d.height_m == c.height_m and d.sigma_m == 1.0
+            e, n, _ = DTU.frame.to_enu(d.lat_deg, d.lon_deg, 0.0)
+            assert np.hypot(e - c.center_enu_m[0], n - c.center_enu_m[1]) < 6.0  # 1 m sigma per axis
+    # ~10 Hz: the median spacing of the message stamps is the sensor period (loose: a shared 2-core machine).
+    gaps = np.diff([m.stamp_s for m in msgs])
+    assert len(msgs) >= 10
+    assert 0.07 <= float(np.median(gaps)) <= 0.14
+
+
+async def test_feed_stops_on_mavlink_silence_and_resumes():
+    zport, mport = free_port(), free_port(socket.SOCK_DGRAM)
+    endpoint = f"tcp/127.0.0.1:{zport}"
+    stop = asyncio.Event()
+    async with DetectionFeed(ZenohSettings.listening_on(endpoint), VEHICLE, queue_size=1000) as feed:
+        with FakeVehicle(f"udpout:127.0.0.1:{mport}", DTU.home_lat_deg, DTU.home_lon_deg) as vehicle:
+            task = asyncio.create_task(
+                run_sensor_feed(
+                    DTU, f"udpin:127.0.0.1:{mport}", ZenohSettings.connecting_to(endpoint), VEHICLE, silence_s=0.4, stop=stop
+                )
+            )
+            await feed.get(timeout_s=10.0)
+            vehicle.sending.clear()
+            await asyncio.sleep(0.8)  # silence detected after 0.4 s
+            feed.drain()
+            assert await collect(feed, 0.6) == []  # nothing while silent
+            vehicle.sending.set()
+            assert len(await collect(feed, 1.0)) >= 3  # publishing again
+            stop.set()
+            stats = await asyncio.wait_for(task, 5.0)
+    assert stats.silences == 1
+
+
+async def test_feed_over_tcp_mavlink():
+    zport, mport = free_port(), free_port()
+    endpoint = f"tcp/127.0.0.1:{zport}"
+    stop = asyncio.Event()
+    async with DetectionFeed(ZenohSettings.listening_on(endpoint), VEHICLE) as feed:
+        with FakeVehicle(f"tcpin:127.0.0.1:{mport}", DTU.home_lat_deg, DTU.home_lon_deg):
+            task = asyncio.create_task(
+                run_sensor_feed(DTU, f"tcp:127.0.0.1:{mport}", ZenohSettings.connecting_to(endpoint), VEHICLE, stop=stop)
+            )
+            msg = await feed.get(timeout_s=10.0)
+            stop.set()
+            await asyncio.wait_for(task, 5.0)
+    assert sorted(d.id for d in msg.detections) == ["cylinder-0", "cylinder-1"]
+
+
+# -- mission clock (pure) ------------------------------------------------------------
+
+
+def pose(boot_s, armed=None):
+    return Pose(boot_s, 0.0, np.zeros(3), np.zeros(3), armed)
+
+
+def test_mission_clock_start_base_uses_vehicle_time():
+    c = MissionClock("start")
+    assert c.update(pose(100.0)) == 0.0
+    assert c.update(pose(112.5)) == pytest.approx(12.5)
+    # A reboot (boot time back to ~0) continues mission time instead of jumping back.
+    assert c.update(pose(0.2)) == pytest.approx(12.5)
+    assert c.update(pose(2.2)) == pytest.approx(14.5)
+
+
+def test_mission_clock_armed_base_waits_for_arming():
+    c = MissionClock("armed")
+    assert c.update(pose(10.0, armed=False)) == 0.0
+    assert c.update(pose(50.0, armed=False)) == 0.0 and not c.started
+    assert c.update(pose(60.0, armed=True)) == 0.0 and c.started
+    assert c.update(pose(75.0, armed=True)) == pytest.approx(15.0)
+    assert c.update(pose(80.0, armed=False)) == pytest.approx(20.0)  # disarming does not stop the clock
+
+
+def test_mission_clock_boot_base_and_bad_base():
+    c = MissionClock("boot")
+    assert c.update(pose(42.0)) == pytest.approx(42.0)
+    assert c.update(pose(41.9)) == pytest.approx(42.0)  # never backwards
+    with pytest.raises(ValueError):
+        MissionClock("sunrise")
