@@ -144,7 +144,7 @@ class TrackerParams:
                 raise ValueError(f"TrackerParams.{name} must be in (0, 1], got {v!r}")
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, slots=True)
 class Track:
     """A track as seen by its consumers; arrays are read-only copies.
 
