@@ -383,7 +383,7 @@ def plan_static_dodge(
         if np.linalg.norm(q[:2] - c) < r_obst + d_buff_m - 1e-9 and q[2] < tall - 1e-9:
             raise InfeasibleDodgeError(f"{name} {q.round(1).tolist()} is inside the {d_buff_m:g} m buffer of the obstacle at {c.round(1).tolist()}")
     direct = np.vstack([p, f])
-    if not check_path(direct, checker, uav, d_buff_m):
+    if checker.segment_clearance_m(p[None], f[None])[0] >= d_buff_m:
         return DodgeResult("ok", "none", np.zeros((0, 3)), 0.0, _polyline_length_m(direct))
 
     bearing_direct = math.atan2(f[1] - p[1], f[0] - p[0])
@@ -392,25 +392,27 @@ def plan_static_dodge(
     cluster = [(c, r_obst, h_obst)]
     centre, radius, top = c, r_obst, h_obst
     for _merge in range(4):
+        # Geometry of every option first (cheap); then validate in order of preference, stop at the first valid.
         r_buff = max(radius + d_buff_m, uav.min_turn_radius_m)
-        hit_others = []
+        options = []
         for side in (-1, +1):
             pts = _yaw_candidate(p, heading_rad, f, centre, r_buff, side, uav)
-            if pts is None:
-                continue
-            poly = np.vstack([p, pts, f])
-            v = check_path(poly, checker, uav, d_buff_m)
-            if v:
-                hit_others.append(poly)
-                continue
-            delta = abs(float(_wrap(math.atan2(pts[0, 1] - p[1], pts[0, 0] - p[0]) - bearing_direct)))
-            candidates.append((delta, 0, _polyline_length_m(poly), "yaw", pts, side))
+            if pts is not None and len(pts):
+                delta = abs(float(_wrap(math.atan2(pts[0, 1] - p[1], pts[0, 0] - p[0]) - bearing_direct)))
+                options.append((delta, 0, _polyline_length_m(np.vstack([p, pts, f])), "yaw", pts, side))
         pts = _pitch_candidate(p, f, centre, radius + d_buff_m, top + d_buff_m, uav, ceiling)
         if pts is not None and len(pts):
-            poly = np.vstack([p, pts, f])
+            delta = abs(_flight_path_angle(p, pts[0]) - fpa_direct)
+            options.append((delta, 1, _polyline_length_m(np.vstack([p, pts, f])), "pitch", pts, 0))
+        options.sort(key=lambda x: (round(x[0], 9), x[1], x[2]))
+        hit_others = []
+        for opt in options:
+            poly = np.vstack([p, opt[4], f])
             if not check_path(poly, checker, uav, d_buff_m):
-                delta = abs(_flight_path_angle(p, pts[0]) - fpa_direct)
-                candidates.append((delta, 1, _polyline_length_m(poly), "pitch", pts, 0))
+                candidates.append(opt)
+                break
+            if opt[3] == "yaw":
+                hit_others.append(poly)
         if candidates or not hit_others or not len(checker.obstacles.cyl_radius_m):
             break
         # Merge the buildings the yaw candidates ran into with the cluster and try again.
@@ -486,10 +488,13 @@ def _dynamic_sequence(p, psi, speed, target, moving, d_buff_m, uav, z_band, hori
     fpa_up, fpa_dn = uav.max_flight_path_angle_rad, uav.max_descent_angle_rad
     o0 = np.asarray(moving.pos_m, float)
     w = np.asarray(moving.vel_mps, float)
-    t_rel = np.arange(0.0, horizon_s + 1e-9, _DYN_DT_S)
+    # Time samples: fine while the encounter is near, coarser later; each sample's step sets its margin.
+    t_rel = np.concatenate([np.arange(0.0, 8.0, _DYN_DT_S), np.arange(8.0, horizon_s + 1e-9, 2 * _DYN_DT_S)])
+    gaps = np.diff(t_rel)
+    dt_rel = np.maximum(np.concatenate([gaps[:1], gaps]), np.concatenate([gaps, gaps[-1:]]))
     var0 = float(moving.sigma_h_m(0.0)) ** 2
     v_rel = speed + float(np.linalg.norm(w))
-    sample_margin = (v_rel * _DYN_DT_S / 2.0) ** 2 / (2.0 * (moving.radius_m + d_buff_m))
+    sample_margin_all = (v_rel * dt_rel / 2.0) ** 2 / (2.0 * (moving.radius_m + d_buff_m))
     p = p.copy()
     t_abs = 0.0
     points = []
@@ -511,11 +516,14 @@ def _dynamic_sequence(p, psi, speed, target, moving, d_buff_m, uav, z_band, hori
             psi_c = np.full(len(gam) + 1, b)
             gamma_c = np.concatenate([[g_t], gam])
             dev = gamma_c - g_t
-        t = t_rel[t_rel <= horizon_s - t_abs + 1e-9]
+        keep = t_rel <= horizon_s - t_abs + 1e-9
+        t = t_rel[keep]
+        sample_margin = sample_margin_all[keep]
         if len(t) < 2:
             return None
         reach = int(np.searchsorted(t, dist_h / speed + 1e-9)) + 1
         t = t[: max(reach, 2)]  # do not look beyond reaching the target on the direct course
+        sample_margin = sample_margin[: len(t)]
         (x, y, z), t_turn = turn_then_straight_m(p, psi, speed, R, psi_c, gamma_c, t, z_band)
         ta = t_abs + t
         r_eff = moving.radius_m + d_buff_m + K_SIGMA * np.sqrt(var0 + PROCESS_NOISE_M2PS * ta)
