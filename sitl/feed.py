@@ -31,7 +31,10 @@ Pieces:
   the link comes back.
 
 Altitude is ``relative_alt`` (above the autopilot's home); the scenario's
-frame is centred on the scenario's home, so start the vehicle there.
+frame is centred on the scenario's home, so start the vehicle there (poses
+more than ``MAX_HOME_DISTANCE_M`` away are ignored, with one warning).
+Poses with lat = lon = 0 are "no position yet" (ArduPilot before its EKF
+has a fix) and ignored.
 """
 
 from __future__ import annotations
@@ -60,6 +63,8 @@ MAV_TYPE_ONBOARD_CONTROLLER = 18
 MAV_AUTOPILOT_INVALID = 8
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
 MSG_ID_GLOBAL_POSITION_INT = 33
+# A pose farther than this from the scenario's home means the vehicle was not started there.
+MAX_HOME_DISTANCE_M = 100_000.0
 
 
 @dataclass(frozen=True)
@@ -138,6 +143,8 @@ class MavlinkPoseReader:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.poses = 0
+        self.no_fix = 0
+        self._far_logged = False
         self.reopens = 0
         self.errors = 0
 
@@ -209,8 +216,19 @@ class MavlinkPoseReader:
                     requested.add(sysid)
                     self._request_position(conn, sysid, msg.get_srcComponent())
             elif kind == "GLOBAL_POSITION_INT":
+                if msg.lat == 0 and msg.lon == 0:
+                    # ArduPilot (and the emulator) send zeros until the EKF has a position.
+                    self.no_fix += 1
+                    continue
+                pose = pose_from_global_position_int(msg, self.frame, time.monotonic(), self._armed)
+                if float(np.hypot(pose.pos_enu_m[0], pose.pos_enu_m[1])) > MAX_HOME_DISTANCE_M:
+                    if not self._far_logged:
+                        log.warning("MAVLink %s: vehicle is %.0f km from the scenario's home; poses ignored",
+                                    self.url, np.hypot(pose.pos_enu_m[0], pose.pos_enu_m[1]) / 1e3)
+                        self._far_logged = True
+                    continue
                 with self._lock:
-                    self._pose = pose_from_global_position_int(msg, self.frame, time.monotonic(), self._armed)
+                    self._pose = pose
                     self.poses += 1
 
     def _request_position(self, conn, sysid: int, compid: int) -> None:

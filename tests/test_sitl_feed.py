@@ -186,3 +186,27 @@ def test_mission_clock_boot_base_and_bad_base():
     assert c.update(pose(41.9)) == pytest.approx(42.0)  # never backwards
     with pytest.raises(ValueError):
         MissionClock("sunrise")
+
+
+async def test_feed_against_the_emulator_at_home():
+    emulator = pytest.importorskip("sitl.emulator")
+    zport, mport = free_port(), free_port(socket.SOCK_DGRAM)
+    endpoint = f"tcp/127.0.0.1:{zport}"
+    stop = asyncio.Event()
+    # Short boot and GPS-fix delays: before the fix the emulator (like ArduPilot) reports lat = lon = 0.
+    options = emulator.EmulatorOptions(boot_s=0.2, gps_fix_s=0.5)
+    emu = emulator.ArduPlaneEmulator(DTU, [f"udpout:127.0.0.1:{mport}"], options=options).start()
+    try:
+        async with DetectionFeed(ZenohSettings.listening_on(endpoint), VEHICLE, queue_size=1000) as feed:
+            task = asyncio.create_task(
+                run_sensor_feed(DTU, f"udpin:127.0.0.1:{mport}", ZenohSettings.connecting_to(endpoint), VEHICLE, stop=stop)
+            )
+            msgs = [await feed.get(timeout_s=10.0)] + await collect(feed, 1.5)
+            stop.set()
+            await asyncio.wait_for(task, 5.0)
+            assert feed.stats()["messages_dropped"] == 0
+    finally:
+        await asyncio.to_thread(emu.stop)
+    assert len(msgs) >= 8
+    assert all(sorted(d.id for d in m.detections) == ["cylinder-0", "cylinder-1"] for m in msgs)
+    assert 0.07 <= float(np.median(np.diff([m.stamp_s for m in msgs]))) <= 0.14
