@@ -455,7 +455,8 @@ def _densify(poly, step_m):
 def turn_then_straight_m(p0, psi0, speed_mps, radius_m, psi_c, gamma_c, t_s, z_band=(-math.inf, math.inf)):
     """Positions of a point mass turning at ``radius_m`` from ``psi0`` onto each ``psi_c``, then straight.
 
-    Returns (x, y, z) each (N, T) [m] and the turn durations (N,) [s].  The
+    Returns (x, y, z), each (N, T) [m] (z (1, T) when every gamma is equal),
+    and the turn durations (N,) [s].  The
     horizontal speed is V cos(gamma), the altitude changes at V sin(gamma)
     clipped to the band.  This is exactly the path of a point mass pursuing a
     point on the final straight line at a bounded turn rate.
@@ -463,22 +464,33 @@ def turn_then_straight_m(p0, psi0, speed_mps, radius_m, psi_c, gamma_c, t_s, z_b
     psi_c = np.asarray(psi_c, float)[:, None]
     gamma = np.asarray(gamma_c, float)[:, None]
     t = np.asarray(t_s, float)[None, :]
-    d = _wrap(psi_c - psi0)
+    d = (psi_c - psi0 + math.pi) % (2.0 * math.pi) - math.pi
     s = np.sign(d)
-    vh = speed_mps * np.cos(gamma)
-    t_turn = np.abs(d) * radius_m / vh
+    cos_g = np.cos(gamma)
+    vh = speed_mps * cos_g
+    t_turn = np.abs(d) * (radius_m / vh)
     tt = np.minimum(t, t_turn)
-    rest = t - tt
+    # Arc about the centre p0 + s R n(psi0): displacement along / across (left +) the initial heading.
+    # (A straight start has t_turn = 0, so tt = 0 and the arc terms vanish.)
+    if np.ptp(gamma) == 0.0:
+        # One turn rate for all: trig of the time grid and of the turn ends only (T + N evaluations, not N T).
+        omega = float(vh[0, 0]) / radius_m
+        in_turn = t < t_turn
+        sin_a = np.where(in_turn, np.sin(omega * t), np.sin(omega * t_turn))
+        cos_a = np.where(in_turn, np.cos(omega * t), np.cos(omega * t_turn))
+    else:
+        ang = tt * (vh / radius_m)
+        sin_a, cos_a = np.sin(ang), np.cos(ang)
+    along = radius_m * sin_a
+    across = (s * radius_m) * (1.0 - cos_a)
+    run = (t - tt) * vh
     c0, s0 = math.cos(psi0), math.sin(psi0)
-    # Arc: centre p0 + s R n(psi0); a straight start (s = 0) is the same formula in the limit, written out.
-    ang = (vh / radius_m) * tt
-    sin_a, cos_a = np.sin(ang), np.cos(ang)
-    # Displacement along / across the initial heading after turning through ang (left positive).
-    along = np.where(s != 0, radius_m * sin_a, vh * tt)
-    across = s * radius_m * (1.0 - cos_a)
-    x = p0[0] + along * c0 - across * s0 + vh * rest * np.cos(psi_c)
-    y = p0[1] + along * s0 + across * c0 + vh * rest * np.sin(psi_c)
-    z = np.clip(p0[2] + (speed_mps * np.sin(gamma)) * t, z_band[0], z_band[1])
+    x = p0[0] + along * c0 - across * s0 + run * np.cos(psi_c)
+    y = p0[1] + along * s0 + across * c0 + run * np.sin(psi_c)
+    if np.ptp(gamma) == 0.0:
+        z = np.minimum(np.maximum(p0[2] + (speed_mps * math.sin(float(gamma[0, 0]))) * t, z_band[0]), z_band[1])
+    else:
+        z = np.minimum(np.maximum(p0[2] + (speed_mps * np.sin(gamma)) * t, z_band[0]), z_band[1])
     return (x, y, z), t_turn[:, 0]
 
 
@@ -509,9 +521,11 @@ def _dynamic_sequence(p, psi, speed, target, moving, d_buff_m, uav, z_band, hori
         dist_h = float(np.linalg.norm(target[:2] - p[:2]))
         g_t = float(np.clip(math.atan2(target[2] - p[2], max(dist_h, 1e-9)), -fpa_dn, fpa_up))
         if mode == "yaw":
-            psi_c = np.concatenate([[b], b + offs])
+            # After the first dodge point, courses more than 90 deg off the target are not worth evaluating.
+            fan = offs if k == 0 else offs[np.abs(offs) <= math.pi / 2]
+            psi_c = np.concatenate([[b], b + fan])
             gamma_c = np.full(len(psi_c), g_t)
-            dev = np.concatenate([[0.0], offs])
+            dev = np.concatenate([[0.0], fan])
         else:
             psi_c = np.full(len(gam) + 1, b)
             gamma_c = np.concatenate([[g_t], gam])
@@ -552,7 +566,7 @@ def _dynamic_sequence(p, psi, speed, target, moving, d_buff_m, uav, z_band, hori
         if first_delta is None:
             first_delta = float(abs(dev[j]))
             first_side = int(np.sign(_wrap(psi_c[j] - psi))) if mode == "yaw" else 0
-        p = np.array([x[j, i], y[j, i], z[j, i]])
+        p = np.array([x[j, i], y[j, i], z[min(j, len(z) - 1), i]])
         points.append(p)
         psi = float(psi_c[j]) if t[i] >= t_turn[j] else float(psi + np.sign(_wrap(psi_c[j] - psi)) * speed * math.cos(gamma_c[j]) * t[i] / R)
         t_abs += float(t[i])
