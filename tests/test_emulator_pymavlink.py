@@ -326,3 +326,30 @@ def test_flies_mission_with_pymavlink(make_emulator):
         assert nco is not None
     finally:
         cli.close()
+
+
+def test_cli_emulate_answers_and_stops_on_sigterm(tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    from sitl.emulator import free_port
+    from tests.conftest_emulator import SCENARIO_PATH
+
+    port = free_port()
+    cli = Client(port)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", "import sys; from daemon.cli import main; sys.exit(main(sys.argv[1:]))",
+         "emulate", str(SCENARIO_PATH), "--mavlink", f"udpout:127.0.0.1:{port}", "--speedup", "5"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        hb = cli.recv({"HEARTBEAT"}, 5.0)
+        assert hb is not None and hb.autopilot == M.MAV_AUTOPILOT_ARDUPILOTMEGA
+        assert cli.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == M.MAV_RESULT_ACCEPTED
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=5) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        cli.close()
