@@ -62,19 +62,31 @@ PRM_REPS = 9
 _SCENARIO = Path(__file__).resolve().parents[1] / "scenarios" / "dtu-paper.toml"
 
 
-def synthetic_world(shape: tuple[int, int, int], rng: np.random.Generator) -> World:
-    """Box fence of shape * RES_M, band [MIN_ALT_M, MIN_ALT_M + nz RES_M], random buildings."""
+def synthetic_world(
+    shape: tuple[int, int, int], rng: np.random.Generator, buildings_per_km2: float = BUILDINGS_PER_KM2
+) -> World:
+    """Box fence of shape * RES_M, band [MIN_ALT_M, MIN_ALT_M + nz RES_M], random buildings.
+
+    ``buildings_per_km2`` cylinders of radius 8-25 m (70 % taller than the
+    ceiling), centres in the middle 80 % of each side and >= 20 m apart; a
+    centre that cannot be placed in 200 draws is dropped (``buildings`` of a
+    row says how many stand).
+    """
     sx, sy, sz = (n * RES_M for n in shape)
     poly = np.array([[0.0, 0.0], [sx, 0.0], [sx, sy], [0.0, sy]])
     fence = Fence(poly, (), MIN_ALT_M, MIN_ALT_M + sz)
-    n_cyl = max(1, int(round(BUILDINGS_PER_KM2 * sx * sy / 1e6)))
+    n_cyl = max(1, int(round(buildings_per_km2 * sx * sy / 1e6)))
     cyl = []
+    centres = np.zeros((0, 2))
     for _ in range(n_cyl):
         # Keep the corners (start and goal) clear of buildings.
-        while True:
+        for _attempt in range(200):
             c = rng.uniform([0.1 * sx, 0.1 * sy], [0.9 * sx, 0.9 * sy])
-            if all(np.linalg.norm(c - o.center_enu_m) > 20.0 for o in cyl):
+            if not len(centres) or np.min(np.linalg.norm(centres - c, axis=1)) > 20.0:
                 break
+        else:
+            continue
+        centres = np.vstack([centres, c])
         tall = rng.random() < 0.7
         h = MIN_ALT_M + sz + 50.0 if tall else rng.uniform(MIN_ALT_M + 0.3 * sz, MIN_ALT_M + 0.8 * sz)
         cyl.append(Cylinder(c, float(rng.uniform(8.0, 25.0)), float(h)))
@@ -110,6 +122,143 @@ def path_metric(points_m: np.ndarray, grid, risk_weight_m: float) -> float:
     return total
 
 
+def segments_miss_inflated_cylinders(a_m, b_m, obstacles: ObstacleSet, margin_m: float) -> np.ndarray:
+    """Whether each segment a -> b ((N, 3) each, or one (3,) broadcast) misses every cylinder grown by ``margin_m`` (N,).
+
+    Closed form per segment-cylinder pair: on the part of the segment whose
+    height lies in [-margin, height + margin], the horizontal distance to the
+    axis is a quadratic in the segment parameter, minimised by clamping.  The
+    grown cylinder (radius + margin, height + margin) contains every point
+    closer than ``margin_m`` to the cylinder, so a miss proves clearance >=
+    ``margin_m``; a hit may still clear a top rim (the caller decides those
+    with the exact World.segment_clearance_m).  Spheres are not handled.
+    """
+    b = np.atleast_2d(np.asarray(b_m, float))
+    a = np.broadcast_to(np.asarray(a_m, float), b.shape)
+    if len(obstacles.cyl_radius_m) == 0:
+        return np.ones(len(b), bool)
+    d = b - a  # (N, 3)
+    dz = d[:, 2:3]  # (N, 1)
+    az = a[:, 2:3]
+    top = obstacles.cyl_height_m[None, :] + margin_m  # (1, C)
+    flat = np.abs(dz) < 1e-12
+    dz_safe = np.where(flat, 1.0, dz)
+    t_bot = (-margin_m - az) / dz_safe
+    t_top = (top - az) / dz_safe
+    up = dz > 0
+    in_band = (az > -margin_m) & (az < top)  # (N, C): decides a level segment
+    lo = np.where(flat, np.where(in_band, 0.0, 1.0), np.maximum(0.0, np.where(up, t_bot, t_top)))
+    hi = np.where(flat, np.where(in_band, 1.0, 0.0), np.minimum(1.0, np.where(up, t_top, t_bot)))
+    rel_x = a[:, None, 0] - obstacles.cyl_xy_m[None, :, 0]  # (N, C)
+    rel_y = a[:, None, 1] - obstacles.cyl_xy_m[None, :, 1]
+    dx, dy = d[:, 0:1], d[:, 1:2]
+    dd = np.maximum(dx * dx + dy * dy, 1e-12)
+    t = np.clip(-(rel_x * dx + rel_y * dy) / dd, lo, hi)
+    qx, qy = rel_x + t * dx, rel_y + t * dy
+    hit = (lo <= hi) & (qx * qx + qy * qy < (obstacles.cyl_radius_m + margin_m) ** 2)
+    return ~hit.any(axis=1)
+
+
+def segments_risk_profile(a_m, b_m, grid) -> tuple[np.ndarray, np.ndarray]:
+    """Exact C_risk along each segment a -> b: (max over the cells it crosses (N,), integral of C_risk ds (N,) [m]).
+
+    a, b: (N, 3) each, or a single a (3,); both ends inside the grid's box
+    (the fence box: then every point between is).  The cells a segment
+    crosses are found exactly, not by sampling: the parameters where it
+    meets a cell face on each axis, sorted, split it into intervals that each
+    lie in one cell, and the cell of an interval is the one containing its
+    midpoint (a (N, K) broadcast, padded with t = 1).
+    """
+    b = np.atleast_2d(np.asarray(b_m, float))
+    a = np.broadcast_to(np.asarray(a_m, float), b.shape)
+    inv = 1.0 / grid.resolution_m
+    f0 = (a - (grid.origin_m - 0.5 * grid.resolution_m)) * inv  # cell units: cell k spans [k, k + 1)
+    fd = (b - a) * inv
+    parts = [np.zeros((len(b), 1)), np.ones((len(b), 1))]
+    for ax in range(3):
+        lo = np.minimum(f0[:, ax], f0[:, ax] + fd[:, ax])
+        hi = np.maximum(f0[:, ax], f0[:, ax] + fd[:, ax])
+        first = np.floor(lo) + 1.0
+        k = int(np.max(np.floor(hi) - np.floor(lo))) if len(b) else 0
+        if k == 0:
+            continue
+        planes = first[:, None] + np.arange(k)[None, :]  # (N, k) candidate integer planes
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (planes - f0[:, ax : ax + 1]) / fd[:, ax : ax + 1]
+        parts.append(np.where((planes < hi[:, None]) & np.isfinite(t), np.clip(t, 0.0, 1.0), 1.0))
+    t = np.sort(np.concatenate(parts, axis=1), axis=1)
+    mid = 0.5 * (t[:, 1:] + t[:, :-1])  # (N, K - 1), one per interval
+    nx, ny, nz = grid.shape
+    ix = np.clip((f0[:, 0:1] + mid * fd[:, 0:1]).astype(np.int64), 0, nx - 1)
+    iy = np.clip((f0[:, 1:2] + mid * fd[:, 1:2]).astype(np.int64), 0, ny - 1)
+    iz = np.clip((f0[:, 2:3] + mid * fd[:, 2:3]).astype(np.int64), 0, nz - 1)
+    r = grid.risk.ravel()[(ix * ny + iy) * nz + iz]
+    length = np.linalg.norm(b - a, axis=1)
+    return r.max(axis=1), (r * np.diff(t, axis=1)).sum(axis=1) * length
+
+
+def segments_risk_free(a_m, b_m, grid) -> np.ndarray:
+    """Whether every cell a segment a -> b crosses has C_risk < DELTA (N,) (see :func:`segments_risk_profile`)."""
+    return segments_risk_profile(a_m, b_m, grid)[0] < DELTA
+
+
+def segments_free(a_m, b_m, grid, world: World) -> np.ndarray:
+    """Whether each straight segment a -> b is free for the shortcut step (N,).
+
+    Free = every crossed cell has C_risk < DELTA (the benchmark's free space)
+    and the segment misses every building grown by CLEARANCE_M in radius and
+    height (:func:`segments_miss_inflated_cylinders`): a sufficient test for
+    World.segment_clearance_m >= CLEARANCE_M (stricter only within
+    CLEARANCE_M of a roof rim), in closed form.  Spheres: the exact search.
+    """
+    b = np.atleast_2d(np.asarray(b_m, float))
+    a = np.broadcast_to(np.asarray(a_m, float), b.shape)
+    ok = segments_risk_free(a, b, grid)
+    if len(world.obstacles.sph_radius_m):
+        idx = np.nonzero(ok)[0]
+        ok[idx] = world.segment_clearance_m(a[idx], b[idx]) >= CLEARANCE_M
+        return ok
+    return ok & segments_miss_inflated_cylinders(a, b, world.obstacles, CLEARANCE_M)
+
+
+def shortcut_path(points_m: np.ndarray, grid, world: World, risk_weight_m: float) -> np.ndarray:
+    """Greedy shortcut smoothing of a roadmap path (M, 3) -> (M', 3) [m], M' <= M, same ends.
+
+    The benchmark's relaxed (no turn radius, no climb limit) form of the
+    real planner's ``autonomy.planner._shortcut``: from each kept waypoint
+    jump to the farthest later waypoint that a free straight segment
+    (:func:`segments_free`) reaches at no more cost than the roadmap
+    sub-path it replaces (cost = length + (w / resolution) * integral of
+    C_risk, exact over the crossed cells: the A* objective, so smoothing
+    never trades a shorter path for a riskier one); the next waypoint is
+    always reachable (a roadmap edge).
+    """
+    n = len(points_m)
+    if n < 3:
+        return points_m.copy()
+    # Every pair i < j in one vectorised pass (a few numpy calls beat one call per kept waypoint).
+    ii, jj = np.triu_indices(n, 1)
+    pa, pb = points_m[ii], points_m[jj]
+    r_max, r_int = segments_risk_profile(pa, pb, grid)
+    cost = np.linalg.norm(pb - pa, axis=1) + risk_weight_m / grid.resolution_m * r_int
+    edge = jj == ii + 1
+    cum = np.concatenate([[0.0], np.cumsum(cost[edge])])  # roadmap path cost up to each waypoint (ii sorted)
+    ok = (r_max < DELTA) & (cost <= cum[jj] - cum[ii] + 1e-9) & ~edge
+    idx = np.nonzero(ok)[0]
+    if len(idx):
+        if len(world.obstacles.sph_radius_m):
+            ok[idx] = world.segment_clearance_m(pa[idx], pb[idx]) >= CLEARANCE_M
+        else:
+            ok[idx] = segments_miss_inflated_cylinders(pa[idx], pb[idx], world.obstacles, CLEARANCE_M)
+    best = np.arange(1, n + 1)  # farthest free jump from each waypoint (default: the next one)
+    best[-1] = n - 1
+    np.maximum.at(best, ii[ok], jj[ok])
+    keep = [0]
+    while keep[-1] < n - 1:
+        keep.append(int(best[keep[-1]]))
+    return points_m[keep]
+
+
 def _median_time(fn, reps: int):
     times, out = [], None
     for _ in range(reps):
@@ -126,9 +275,19 @@ def _relaxed(uav: UavLimits) -> UavLimits:
     )
 
 
-def run_row(shape, seed: int, uav: UavLimits, samples: int = SAMPLES, k: int = K_NEIGHBORS) -> dict:
+def run_row(
+    shape,
+    seed: int,
+    uav: UavLimits,
+    samples: int = SAMPLES,
+    k: int = K_NEIGHBORS,
+    buildings_per_km2: float = BUILDINGS_PER_KM2,
+    grid_reps: int = GRID_REPS,
+    kinematic: bool = True,
+) -> dict:
+    """One C-space, one seed: both planners on the same world and query (see the module docstring)."""
     # Separate streams: the world of a row does not depend on the sample count.
-    world = synthetic_world(shape, np.random.default_rng([seed, *shape]))
+    world = synthetic_world(shape, np.random.default_rng([seed, *shape]), buildings_per_km2)
     rng = np.random.default_rng([seed, *shape, 1])
     grid = build_risk_grid(world, RES_M)
     assert grid.shape == tuple(shape), (grid.shape, shape)
@@ -137,7 +296,7 @@ def run_row(shape, seed: int, uav: UavLimits, samples: int = SAMPLES, k: int = K
     g_cell = nearest_safe_cell(safe, np.array(shape) - 1)
     w = RES_M
     t_grid, gres = _median_time(
-        lambda: astar_grid(grid.risk, RES_M, s_cell, g_cell, risk_weight_m=w, blocked_threshold=DELTA), GRID_REPS
+        lambda: astar_grid(grid.risk, RES_M, s_cell, g_cell, risk_weight_m=w, blocked_threshold=DELTA), grid_reps
     )
     ends = np.array([grid.cell_center_m(s_cell), grid.cell_center_m(g_cell)])
     pts = safe_samples(grid, world, samples, rng)
@@ -153,15 +312,31 @@ def run_row(shape, seed: int, uav: UavLimits, samples: int = SAMPLES, k: int = K
     node_risk = grid.risk_at(rm.points_m)
     visits = np.zeros(rm.n_nodes, np.int64)
     q = dict(node_risk=node_risk, visit_counts=visits, revisit_penalty=1000.0, risk_weight_m=w)
-    t_prm, pres = _median_time(lambda: astar_roadmap(rm, s, g, turn_radius_m=0.0, **q), PRM_REPS)
-    # The kinematic PRM (information only): real climb limit, R_min corners.
-    t_kbuild, krm = _median_time(lambda: build(uav), 1)
-    kq = dict(q, node_risk=grid.risk_at(krm.points_m))
-    t_kin, kres = _median_time(lambda: astar_roadmap(krm, s, g, turn_radius_m=uav.min_turn_radius_m, **kq), PRM_REPS)
 
+    def query():
+        # The query the planner flies: A* over the roadmap, then shortcut smoothing.
+        res = astar_roadmap(rm, s, g, turn_radius_m=0.0, **q)
+        return res, (shortcut_path(rm.points_m[res.nodes], grid, world, w) if res.found else None)
+
+    t_search, _ = _median_time(lambda: astar_roadmap(rm, s, g, turn_radius_m=0.0, **q), PRM_REPS)
+    t_prm, (pres, smooth) = _median_time(query, PRM_REPS)
     grid_cost = path_metric(grid.cell_center_m(gres.nodes), grid, w) if gres.found else math.inf
-    prm_cost = path_metric(rm.points_m[pres.nodes], grid, w) if pres.found else math.inf
-    kin_cost = path_metric(krm.points_m[kres.nodes], grid, w) if kres.found else math.inf
+    prm_cost = path_metric(smooth, grid, w) if pres.found else math.inf
+    raw_cost = path_metric(rm.points_m[pres.nodes], grid, w) if pres.found else math.inf
+    extra = {}
+    if kinematic:
+        # The kinematic PRM (information only): real climb limit, R_min corners, no smoothing.
+        t_kbuild, krm = _median_time(lambda: build(uav), 1)
+        kq = dict(q, node_risk=grid.risk_at(krm.points_m))
+        t_kin, kres = _median_time(lambda: astar_roadmap(krm, s, g, turn_radius_m=uav.min_turn_radius_m, **kq), PRM_REPS)
+        extra = {
+            "kin_prm_astar_s": t_kin,
+            "kin_prm_build_s": t_kbuild,
+            "kin_prm_edges": krm.n_edges,
+            "kin_prm_status": kres.status,
+            "kin_prm_cost": path_metric(krm.points_m[kres.nodes], grid, w) if kres.found else math.inf,
+            "kin_prm_expansions": kres.expansions,
+        }
     return {
         "cspace": "x".join(str(n) for n in shape),
         "grid_astar_s": t_grid,
@@ -170,6 +345,11 @@ def run_row(shape, seed: int, uav: UavLimits, samples: int = SAMPLES, k: int = K
         "grid_cost": grid_cost,
         "prm_cost": prm_cost,
         "cost_ratio": prm_cost / grid_cost,
+        "prm_search_s": t_search,
+        "prm_smooth_s": max(0.0, t_prm - t_search),
+        "prm_raw_cost": raw_cost,
+        "prm_waypoints": len(pres.nodes),
+        "prm_smoothed_waypoints": 0 if smooth is None else len(smooth),
         "prm_build_s": t_build,
         "prm_nodes": rm.n_nodes,
         "prm_edges": rm.n_edges,
@@ -183,12 +363,8 @@ def run_row(shape, seed: int, uav: UavLimits, samples: int = SAMPLES, k: int = K
         "prm_length_m": pres.length_m,
         "buildings": world.obstacles.count,
         "safe_cells": int(safe.sum()),
-        "kin_prm_astar_s": t_kin,
-        "kin_prm_build_s": t_kbuild,
-        "kin_prm_edges": krm.n_edges,
-        "kin_prm_status": kres.status,
-        "kin_prm_cost": kin_cost,
-        "kin_prm_expansions": kres.expansions,
+        "seed": seed,
+        **extra,
     }
 
 
