@@ -33,12 +33,11 @@ import asyncio
 import dataclasses
 import logging
 import math
-import os
 import select
 import socket
 import threading
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
