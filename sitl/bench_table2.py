@@ -27,8 +27,31 @@ paths: length + (w / RES_M) * integral of C_risk along the path (per-node
 risk charges differ between a path of 10 m grid steps and one of 50 m
 roadmap edges, so the native A* costs are reported too but are not
 comparable).  Times are medians of a few repetitions (time.perf_counter);
-the roadmap build (sampling, kNN, edge checks, connecting start and goal) is
-timed separately from the query.
+the roadmap build (sampling, kNN, edge checks, connecting start and goal,
+the edge risk filter) is timed separately from the query (the paper's
+"precomputed PRM").
+
+Choices made for the reproduction (each also in the JSON ``setup``):
+
+* the PRM query is what the planner flies: A* over the roadmap followed by
+  greedy shortcut smoothing (:func:`shortcut_path`, the relaxed form of
+  autonomy.planner._shortcut), both timed inside ``prm_astar_s``;
+  ``prm_search_s`` is the A* alone.  A shortcut is taken only when every
+  cell it crosses has C_risk < delta (exact cell traversal), it misses every
+  building grown by CLEARANCE_M (closed form; sufficient for the clearance),
+  and it costs no more than the roadmap sub-path it replaces;
+* roadmap edges are kept only when every cell they cross has C_risk < delta,
+  so both planners search the same free space (before this filter the PRM
+  could cut through cells the grid treats as blocked, and found paths where
+  the grid had none);
+* the world is a highly cluttered urban area: BUILDINGS_PER_KM2 = 300
+  buildings per km^2 (radius 8-25 m, >= 20 m apart, 70 % above the ceiling),
+  the same density for the three C-spaces; at 450 the 25x30x27 corridor is
+  mostly closed (no grid path);
+* one roadmap density for all: SAMPLES = 600 safe samples, K = 12;
+* the default report is over SEEDS = 5 seeds (:func:`run_table2_seeds`):
+  median times and speedup, the worst seed's costs; seeds where neither
+  planner finds a path are left out of the aggregates and counted.
 """
 
 from __future__ import annotations
@@ -42,7 +65,7 @@ from pathlib import Path
 
 import numpy as np
 
-from autonomy.prm import build_roadmap, connect_points
+from autonomy.prm import build_roadmap, connect_points, roadmap_from_edges
 from autonomy.risk import build_risk_grid
 from autonomy.scenario import Cylinder, Fence, UavLimits, load_scenario
 from autonomy.search import astar_grid, astar_roadmap
@@ -53,11 +76,13 @@ RES_M = 10.0
 MIN_ALT_M = 30.0
 DELTA = 0.5  # collision-risk threshold (the scenarios' value)
 CLEARANCE_M = 3.0
-BUILDINGS_PER_KM2 = 70.0
-SAMPLES = 400  # PRM nodes (safe samples), the same for every C-space
-K_NEIGHBORS = 15
+BUILDINGS_PER_KM2 = 300.0  # highly cluttered (see the module docstring); 70 was the first, sparse setting
+SAMPLES = 600  # PRM nodes (safe samples), the same for every C-space
+K_NEIGHBORS = 12
 GRID_REPS = 5
 PRM_REPS = 9
+SEEDS = 5
+SEED_GRID_REPS = 3  # per seed: the median over seeds absorbs the rest of the timing noise
 
 _SCENARIO = Path(__file__).resolve().parents[1] / "scenarios" / "dtu-paper.toml"
 
@@ -304,6 +329,9 @@ def run_row(
     def build(limits):
         rm = build_roadmap(pts, world, limits, k_neighbors=k, clearance_m=CLEARANCE_M)
         rm = connect_points(rm, ends, world, limits, k, CLEARANCE_M)
+        # The grid's free space for the edges too: every cell an edge crosses has C_risk < delta.
+        e = rm.edges()
+        rm = roadmap_from_edges(rm.points_m, e[segments_risk_free(rm.points_m[e[:, 0]], rm.points_m[e[:, 1]], grid)], rm.stats)
         rm.search_lists  # the memoised list form of the CSR belongs to the build, not the query
         return rm
 
@@ -401,33 +429,111 @@ def run_scenario_query(seed: int = 0, samples: int = 600) -> dict:
     return out
 
 
-def run_table2(seed: int = 0, samples: int = SAMPLES, k_neighbors: int = K_NEIGHBORS) -> dict:
-    """Table II rows (see the module docstring); seconds, metres."""
-    uav = load_scenario(_SCENARIO).uav
-    rows = [run_row(shape, seed, uav, samples, k_neighbors) for shape in CSPACES]
+def _setup(samples: int, k_neighbors: int, buildings_per_km2: float, uav: UavLimits, grid_reps: int) -> dict:
     return {
-        "rows": rows,
-        "scenario_600": run_scenario_query(seed),
-        "setup": {
-            "resolution_m": RES_M,
-            "delta": DELTA,
-            "clearance_m": CLEARANCE_M,
-            "samples": samples,
-            "k_neighbors": k_neighbors,
-            "risk_weight_m": RES_M,
-            "grid_reps": GRID_REPS,
-            "prm_reps": PRM_REPS,
-            "turn_radius_m": uav.min_turn_radius_m,
-            "comparison": "same free space (C_risk < delta), same step cost, no heading/climb constraint on "
-            "either (a 10 m 26-connected lattice cannot honour R_min or the climb limit); kin_prm_* = "
-            "roadmap with the real climb limit and A* with the R_min corner rule, for information",
-            "cost_metric": "length + (w / resolution) * integral of C_risk along the path, both paths alike",
-        },
+        "resolution_m": RES_M,
+        "delta": DELTA,
+        "clearance_m": CLEARANCE_M,
+        "buildings_per_km2": buildings_per_km2,
+        "building_radius_m": [8.0, 25.0],
+        "samples": samples,
+        "k_neighbors": k_neighbors,
+        "risk_weight_m": RES_M,
+        "grid_reps": grid_reps,
+        "prm_reps": PRM_REPS,
+        "turn_radius_m": uav.min_turn_radius_m,
+        "comparison": "same free space (C_risk < delta: grid cells; PRM samples and every cell a roadmap edge "
+        "crosses), same step cost, no heading/climb constraint on either (a 10 m 26-connected lattice cannot "
+        "honour R_min or the climb limit); kin_prm_* = roadmap with the real climb limit and A* with the R_min "
+        "corner rule, for information",
+        "prm_query": "A* over the precomputed roadmap + greedy shortcut smoothing (farthest later waypoint reachable "
+        "by a straight segment whose crossed cells all have C_risk < delta, that misses every building grown by "
+        "clearance_m, at no more cost than the roadmap sub-path it replaces), both inside prm_astar_s; "
+        "prm_search_s = A* alone; prm_build_s = sampling, kNN, edge checks, start/goal connection, edge risk filter",
+        "cost_metric": "length + (w / resolution) * integral of C_risk along the path, both paths alike",
     }
+
+
+def run_table2(
+    seed: int | None = None,
+    samples: int = SAMPLES,
+    k_neighbors: int = K_NEIGHBORS,
+    buildings_per_km2: float = BUILDINGS_PER_KM2,
+    scenario: bool = True,
+) -> dict:
+    """Table II (see the module docstring); seconds, metres.
+
+    ``seed=None`` (the default, what ``uav-survey bench table2`` prints):
+    the summary over ``SEEDS`` seeds of :func:`run_table2_seeds`; an integer
+    seed: the single-seed rows (with the kinematic PRM column).
+    """
+    uav = load_scenario(_SCENARIO).uav
+    if seed is None:
+        out = run_table2_seeds(range(SEEDS), samples, k_neighbors, buildings_per_km2)
+    else:
+        rows = [run_row(shape, seed, uav, samples, k_neighbors, buildings_per_km2) for shape in CSPACES]
+        out = {"rows": rows, "setup": _setup(samples, k_neighbors, buildings_per_km2, uav, GRID_REPS)}
+    if scenario:
+        out["scenario_600"] = run_scenario_query(0 if seed is None else seed)
+    return out
+
+
+def run_table2_seeds(
+    seeds=range(SEEDS),
+    samples: int = SAMPLES,
+    k_neighbors: int = K_NEIGHBORS,
+    buildings_per_km2: float = BUILDINGS_PER_KM2,
+    grid_reps: int = SEED_GRID_REPS,
+) -> dict:
+    """Table II over several seeds (one world and one roadmap per seed and C-space); seconds, metres.
+
+    ``rows`` holds one summary per C-space: grid_astar_s, prm_astar_s and
+    speedup are medians over the seeds (the speedup median is of the per-seed
+    ratios); grid_cost and prm_cost are those of the seed with the worst
+    cost ratio (``cost_seed``), so the printed costs show the worst case the
+    10 % target is judged on; ``cost_ratio_median`` and ``speedup_min`` beside
+    them.  ``per_seed`` keeps every single-seed row.
+    """
+    uav = load_scenario(_SCENARIO).uav
+    seeds = list(seeds)
+    per_seed, rows = [], []
+    for shape in CSPACES:
+        rs = [run_row(shape, sd, uav, samples, k_neighbors, buildings_per_km2, grid_reps, kinematic=False) for sd in seeds]
+        per_seed.extend(rs)
+        # A world where neither planner finds a path (the clutter can close the corridor) says nothing
+        # about either; one where only one of them fails is kept and shows as an inf/0 cost ratio.
+        solved = [r for r in rs if "found" in (r["grid_status"], r["prm_status"])] or rs
+        rs_all, rs = rs, solved
+        worst = max(rs, key=lambda r: r["cost_ratio"] if r["prm_status"] == "found" else math.inf)
+        med = lambda key: statistics.median(r[key] for r in rs)  # noqa: E731
+        rows.append({
+            "cspace": rs[0]["cspace"],
+            "grid_astar_s": med("grid_astar_s"),
+            "prm_astar_s": med("prm_astar_s"),
+            "speedup": med("speedup"),
+            "grid_cost": worst["grid_cost"],
+            "prm_cost": worst["prm_cost"],
+            "cost_ratio": worst["cost_ratio"],
+            "cost_seed": worst["seed"],
+            "cost_ratio_median": med("cost_ratio"),
+            "speedup_min": min(r["speedup"] for r in rs),
+            "speedup_max": max(r["speedup"] for r in rs),
+            "prm_search_s": med("prm_search_s"),
+            "prm_build_s": med("prm_build_s"),
+            "grid_expansions": med("grid_expansions"),
+            "buildings": med("buildings"),
+            "found": sum(r["grid_status"] == r["prm_status"] == "found" for r in rs_all),
+            "both_no_path": sum(r["grid_status"] == r["prm_status"] == "no_path" for r in rs_all),
+            "seeds": len(rs_all),
+        })
+    setup = _setup(samples, k_neighbors, buildings_per_km2, uav, grid_reps)
+    setup["seeds"] = seeds
+    setup["summary"] = "times and speedup: median over seeds; costs: the seed with the worst prm/grid cost ratio"
+    return {"rows": rows, "per_seed": per_seed, "setup": setup}
 
 
 if __name__ == "__main__":
     import sys
 
-    out = run_table2(int(sys.argv[1]) if len(sys.argv) > 1 else 0)
+    out = run_table2(int(sys.argv[1]) if len(sys.argv) > 1 else None)
     print(json.dumps(out, indent=2))

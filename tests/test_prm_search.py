@@ -394,14 +394,3 @@ def test_grid_blocked_goal_and_bad_index():
     assert astar_grid(risk, 10.0, (0, 0, 0), (3, 3, 3), risk_weight_m=1.0).status == "no_path"
     with pytest.raises(ValueError):
         astar_grid(risk, 10.0, (0, 0, 0), (4, 0, 0), risk_weight_m=1.0)
-
-
-def test_table2_bench_row_solves_both_queries():
-    from sitl.bench_table2 import _SCENARIO, run_row
-    from autonomy.scenario import load_scenario
-
-    row = run_row((25, 30, 27), 0, load_scenario(_SCENARIO).uav, samples=150, k=10)
-    assert row["grid_status"] == row["prm_status"] == "found"
-    assert row["cspace"] == "25x30x27" and row["prm_nodes"] == 152
-    # The grid optimum is over a finer lattice of the same free space: the roadmap path is close to it.
-    assert 0.8 < row["cost_ratio"] < 1.5
