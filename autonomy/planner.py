@@ -45,6 +45,7 @@ from .prm import Roadmap, build_roadmap, connect_points, max_edge_angle_rad, roa
 from .risk import RiskGrid, build_risk_grid
 from .scenario import Scenario
 from .search import astar_roadmap
+from .turns import densify_corners
 from .validate import fillet_arcs_m, fillet_tangent_lengths_m, require_valid
 from .world import ObstacleSet, World
 
@@ -69,6 +70,11 @@ class GlobalPlan:
     milestone_nodes: tuple[int, ...] = ()  # roadmap node of each milestone (cluster order)
     entry_node: int = -1
     tour_milestones: tuple[int, ...] = ()  # milestone ids (into all_milestones_m) in the order flown
+    # The mission the autopilot flies: waypoints_m with every sharp corner as a turn polygon
+    # (autonomy.turns), validated as a whole; roles add "turn"; the milestone id per waypoint.
+    mission_waypoints_m: np.ndarray | None = None
+    mission_roles: tuple[str, ...] = ()
+    mission_milestones: tuple[int | None, ...] = ()
 
 
 def polyline_length_m(points_m: np.ndarray) -> float:
@@ -89,7 +95,7 @@ def node_clearance_m(scenario: Scenario) -> float:
     node that keeps safety_clearance plus a quarter of R_min gives the fillet
     room before the segment clearance test even starts.
     """
-    return scenario.planner.safety_clearance_m + 0.25 * scenario.uav.min_turn_radius_m
+    return scenario.planner.planning_clearance_m + 0.25 * scenario.uav.min_turn_radius_m
 
 
 def _no_observer(stage: str) -> None:
@@ -107,10 +113,10 @@ def plan_global(scenario: Scenario, world: World | None = None, observer=_no_obs
     p = scenario.planner
     uav = scenario.uav
     entry = np.asarray(scenario.entry_enu_m, float)
-    if world.clearance_m(entry) < p.safety_clearance_m:
+    if world.clearance_m(entry) < p.planning_clearance_m:
         raise StartInvalidError(
             f"the entry point is {float(world.clearance_m(entry)):.1f} m from an obstacle "
-            f"(< safety clearance {p.safety_clearance_m:g} m)"
+            f"(< planning clearance {p.planning_clearance_m:g} m)"
         )
     resolution = p.grid_resolution_m or 2.0 * uav.min_turn_radius_m
     grid = build_risk_grid(world, resolution)
@@ -139,8 +145,8 @@ def plan_global(scenario: Scenario, world: World | None = None, observer=_no_obs
     observer("tour")
 
     # Roadmap over every sample, then the entry joined to it.
-    roadmap = build_roadmap(samples.points_m, world, uav, k_neighbors=p.prm_neighbors, clearance_m=p.safety_clearance_m)
-    roadmap = connect_points(roadmap, entry[None, :], world, uav, p.prm_neighbors, p.safety_clearance_m)
+    roadmap = build_roadmap(samples.points_m, world, uav, k_neighbors=p.prm_neighbors, clearance_m=p.planning_clearance_m)
+    roadmap = connect_points(roadmap, entry[None, :], world, uav, p.prm_neighbors, p.planning_clearance_m)
     entry_node = roadmap.n_nodes - 1
     survey_idx = np.nonzero(samples.is_survey)[0]
     milestone_nodes = survey_idx[clustering.medoid_indices]
@@ -169,7 +175,10 @@ def plan_global(scenario: Scenario, world: World | None = None, observer=_no_obs
     waypoints, roles, ms_index = _shortcut(waypoints, roles, world, scenario)
     observer("shortcut")
     ms_pts = waypoints[list(ms_index)]
-    require_valid(waypoints, world, uav, p.safety_clearance_m, milestones_m=ms_pts, what="global plan")
+    require_valid(waypoints, world, uav, p.planning_clearance_m, milestones_m=ms_pts, what="global plan")
+    ms_of_wp = {idx: m for idx, m in zip(ms_index, kept)}
+    m_pts, m_roles, m_ms = mission_from_corners(waypoints, roles, [ms_of_wp.get(i) for i in range(len(roles))], uav.min_turn_radius_m)
+    require_valid(m_pts, world, uav, p.planning_clearance_m, what="global plan's mission")
     observer("validate")
     return GlobalPlan(
         waypoints_m=waypoints,
@@ -188,7 +197,29 @@ def plan_global(scenario: Scenario, world: World | None = None, observer=_no_obs
         milestone_nodes=tuple(int(n) for n in milestone_nodes),
         entry_node=entry_node,
         tour_milestones=tuple(kept),
+        mission_waypoints_m=m_pts,
+        mission_roles=tuple(m_roles),
+        mission_milestones=tuple(m_ms),
     )
+
+
+def mission_from_corners(points_m, roles, milestones, radius_m: float, first: int = 1):
+    """Densify sharp corners (autonomy.turns) keeping per-waypoint roles and milestone ids.
+
+    A replaced corner's middle polygon vertex keeps its role and milestone; the other
+    vertices are "turn" waypoints.
+    """
+    pts, origin, middle = densify_corners(points_m, radius_m, first=first)
+    mids = {v: k for k, v in middle.items()}
+    out_roles, out_ms = [], []
+    for j, o in enumerate(origin):
+        if o in middle and mids.get(j) is None:
+            out_roles.append("turn")
+            out_ms.append(None)
+        else:
+            out_roles.append(roles[o])
+            out_ms.append(milestones[o])
+    return pts, out_roles, out_ms
 
 
 def _arrival(roadmap: Roadmap, nodes: np.ndarray) -> tuple[float, float]:
@@ -369,7 +400,7 @@ def _segment_ok(world: World, scenario: Scenario, a: np.ndarray, b: np.ndarray) 
         return False
     if not bool(world.segment_inside(a[None], b[None])[0]):
         return False
-    return float(world.segment_clearance_m(a[None], b[None])[0]) >= scenario.planner.safety_clearance_m
+    return float(world.segment_clearance_m(a[None], b[None])[0]) >= scenario.planner.planning_clearance_m
 
 
 def _local_turns_ok(pts: np.ndarray, a: int, b: int, world: World, scenario: Scenario) -> bool:
@@ -391,7 +422,7 @@ def _local_turns_ok(pts: np.ndarray, a: int, b: int, world: World, scenario: Sce
         k = seg - lo
         if 0 <= k < len(lh) and seg >= 0 and t[k] + t[k + 1] > lh[k] + 1e-6:
             return False
-    c = scenario.planner.safety_clearance_m
+    c = scenario.planner.planning_clearance_m
     for i, arc, sag in fillet_arcs_m(win, radius):
         if i + lo not in (a, b):
             continue
@@ -515,7 +546,7 @@ def dubins_bridge_m(
         a, b = pts[:-1], pts[1:]
         if not np.all(world.segment_inside(a, b)):
             continue
-        if np.min(world.segment_clearance_m(a, b)) < scenario.planner.safety_clearance_m:
+        if np.min(world.segment_clearance_m(a, b)) < scenario.planner.planning_clearance_m:
             continue
         if not all(_local_turns_ok(pts, i, i + 1, world, scenario) for i in range(1, len(pts) - 1)):
             continue
@@ -542,10 +573,14 @@ def replan_route(
     start_m,
     heading_rad: float,
     milestone_ids,
+    *,
+    reorder: bool = False,
 ) -> Route:
     """Global path amendment in flight: from the aircraft (position, heading) through the given
-    unvisited milestones (re-ordered nearest first, then 2-opt / Or-opt) and back to the entry,
-    avoiding ``new_obstacles`` too (``world`` must already contain them).
+    unvisited milestones and back to the entry, avoiding ``new_obstacles`` too (``world`` must
+    already contain them).  The milestones keep the given (tour) order; ``reorder`` re-orders them
+    nearest first then 2-opt / Or-opt, as after a skipped milestone (the paper: "route to the
+    nearest unvisited safe milestone").
 
     Milestones that now lie within the node clearance of an obstacle are unsafe and skipped
     (the paper: "marked unsafe"); the rest are chained as in the initial plan.  Raises
@@ -554,9 +589,12 @@ def replan_route(
     p = scenario.planner
     uav = scenario.uav
     start = np.asarray(start_m, float)
-    roadmap = _edges_clear_of(plan.roadmap, new_obstacles, p.safety_clearance_m)
+    roadmap = _edges_clear_of(plan.roadmap, new_obstacles, p.planning_clearance_m)
     # The aircraft's position as a node; a virtual point behind it gives the search its heading.
-    roadmap = connect_points(roadmap, start[None, :], world, uav, p.prm_neighbors, p.safety_clearance_m)
+    # Already closer than the planning clearance to something (it is flying away from it), its
+    # own edges may keep what it has now, never less than the safety clearance.
+    start_clearance = max(p.safety_clearance_m, min(p.planning_clearance_m, float(world.clearance_m(start)) - 0.5))
+    roadmap = connect_points(roadmap, start[None, :], world, uav, p.prm_neighbors, start_clearance)
     start_node = roadmap.n_nodes - 1
     if roadmap.degree()[start_node] == 0:
         raise StartInvalidError("the aircraft's position connects to no roadmap node")
@@ -565,7 +603,7 @@ def replan_route(
     clear = world.clearance_m(plan.all_milestones_m[ids]) if ids else np.zeros(0)
     unsafe = tuple(m for m, c in zip(ids, clear) if c < node_clearance_m(scenario))
     safe = [m for m in ids if m not in unsafe]
-    if safe:
+    if safe and reorder:
         order = order_tour(start, plan.all_milestones_m[safe], return_to_start=False).order
         safe = [safe[int(i)] for i in order]
     resolution = plan.grid.resolution_m
@@ -601,7 +639,9 @@ def replan_route(
     keep_ms = [m for m in ms_ids if m is not None]
     ms_iter = iter(keep_ms)
     ms_ids2 = [next(ms_iter) if r == "milestone" else None for r in roles2]
-    require_valid(pts2, world, uav, p.safety_clearance_m, what="amended path")
+    keep_roles = list(roles2)
+    pts2, roles2, ms_ids2 = mission_from_corners(pts2, keep_roles, ms_ids2, uav.min_turn_radius_m)
+    require_valid(pts2, world, uav, start_clearance, what="amended path")
     # The start turn: the aircraft flies ``heading_rad`` into the start point (the virtual point
     # behind it only gives the heading; it is not flown, so it enters no clearance check).
     t = fillet_tangent_lengths_m(np.vstack([behind[None, :], pts2]), uav.min_turn_radius_m)

@@ -116,6 +116,12 @@ class PlannerParams:
     strategy: str = "prm"  # "prm" (the paper) or "lawnmower" (baseline)
     grid_resolution_m: float | None = None  # None: 2 * R_min (Algorithm 1, line 1)
     samples: int = 600  # safe samples drawn for clustering and the roadmap
+    tracking_margin_m: float = 5.0  # planned paths keep safety_clearance + this: room for tracking error
+
+    @property
+    def planning_clearance_m(self) -> float:
+        """Clearance every planned segment and turn keeps [m]: d_buff plus the tracking margin."""
+        return self.safety_clearance_m + self.tracking_margin_m
 
 
 @dataclass(frozen=True)
@@ -350,6 +356,7 @@ _TABLE_KEYS: dict[str, dict[str, tuple[str, bool]]] = {
         "strategy": ("strategy", False),
         "grid_resolution_m": ("pos", False),
         "samples": ("pos_int", False),
+        "tracking_margin_m": ("nonneg", False),
     },
     "wind": {"speed_mps": ("nonneg", True), "from_deg": ("float", True)},
 }
@@ -694,6 +701,7 @@ def _build(data: dict, r: _Reader, trust_turn_radius: bool) -> Scenario:
         strategy=pl.get("strategy", "prm"),
         grid_resolution_m=pl.get("grid_resolution_m"),
         samples=pl.get("samples", 600),
+        tracking_margin_m=pl.get("tracking_margin_m", 5.0),
     )
     if planner.milestones is not None and planner.milestones > 500:
         raise r.fail("planner.milestones", f"at most 500, got {planner.milestones}")

@@ -47,9 +47,13 @@ def _load(args) -> "object":
 
 
 def _plan_outputs(scenario, plan, plan_time_s: float):
+    import numpy as np
+
     from autonomy import mission
 
-    wps = mission.waypoints_geodetic(scenario, plan.waypoints_m, plan.roles)
+    # The exports carry the mission as flown: sharp corners as turn polygons (role "path").
+    roles = tuple("path" if r == "turn" else r for r in plan.mission_roles)
+    wps = mission.waypoints_geodetic(scenario, plan.mission_waypoints_m, roles)
     ms = [scenario.frame.enu_to_point(m) for m in plan.milestones_m]
     items = mission.mission_items(scenario, wps)
     extra = {
@@ -59,8 +63,9 @@ def _plan_outputs(scenario, plan, plan_time_s: float):
         "dropped_milestones": list(plan.dropped_milestones),
         "warnings": list(plan.warnings),
     }
+    length_m = float(np.linalg.norm(np.diff(plan.mission_waypoints_m, axis=0), axis=1).sum())
     return {
-        "json": mission.dumps(mission.plan_json(wps, ms, plan.length_m, plan_time_s, extra)),
+        "json": mission.dumps(mission.plan_json(wps, ms, length_m, plan_time_s, extra)),
         "plan": mission.dumps(mission.qgc_plan(scenario, items)),
         "waypoints": mission.waypoints_file(items),
         "geojson": mission.dumps(mission.geojson(scenario, wps, ms)),

@@ -99,3 +99,37 @@ def plot_plan(path, scenario: Scenario, plan) -> None:
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def plot_flight(path, scenario: Scenario, result) -> None:
+    """Planned vs flown path, obstacles (the pop-up ones hatched), aircraft tracks, dodge points, coverage."""
+    fig, ax = plt.subplots(figsize=(8, 9), dpi=110)
+    seen = result.coverage_seen
+    r = result.coverage_resolution_m
+    o = result.coverage_origin_m
+    extent = [o[0] - r / 2, o[0] + (seen.shape[0] - 0.5) * r, o[1] - r / 2, o[1] + (seen.shape[1] - 0.5) * r]
+    ax.imshow(np.where(seen, 1.0, np.nan).T, origin="lower", extent=extent, cmap="Greens", vmin=0, vmax=2.5, alpha=0.6)
+    draw_scenario(ax, scenario)
+    w = result.plan.waypoints_m
+    ax.plot(w[:, 0], w[:, 1], "--", color="gold", lw=1.8, label=f"planned ({result.plan.length_m:.0f} m)")
+    t = result.track_m
+    ax.plot(t[:, 0], t[:, 1], "-", color="tab:blue", lw=1.4, label=f"flown ({result.report['path_length_m']:.0f} m)")
+    for k, (ident, tr) in enumerate(result.sphere_tracks.items()):
+        ax.plot(tr[:, 1], tr[:, 2], "-", color="tab:red", lw=1.0, alpha=0.8, label="aircraft" if k == 0 else None)
+        ax.plot(tr[-1, 1], tr[-1, 2], "o", color="tab:red", ms=4)
+    if len(result.dodge_points_m):
+        d = result.dodge_points_m
+        ax.scatter(d[:, 0], d[:, 1], marker="x", c="magenta", s=35, zorder=6, label=f"dodge points ({len(d)})")
+    m = result.plan.milestones_m
+    ax.scatter(m[:, 0], m[:, 1], s=60, marker="*", c="tab:green", ec="k", zorder=5, label="milestones")
+    imin = int(np.argmin(result.separation_m))
+    ax.scatter([t[imin, 0]], [t[imin, 1]], s=90, facecolors="none", edgecolors="k", lw=1.5, zorder=7,
+               label=f"min separation {result.separation_m[imin]:.1f} m")
+    _frame_axes(ax, scenario)
+    rep = result.report
+    ax.set_title(f"{scenario.name}: coverage {rep['coverage_fraction'] * 100:.1f}%, min sep {rep['min_separation_m']:.1f} m, "
+                 f"replans {rep['replans']}", fontsize=9)
+    ax.legend(loc="upper left", fontsize=7, framealpha=0.85)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -29,7 +29,7 @@ def brute_force_min_clearance_m(waypoints_m: np.ndarray, world: World, step_m: f
 
 def assert_path_valid(waypoints_m, scenario, world: World | None = None, *, milestones_m=None, clearance_m=None):
     world = world or World.known_from(scenario)
-    clearance_m = scenario.planner.safety_clearance_m if clearance_m is None else clearance_m
+    clearance_m = scenario.planner.planning_clearance_m if clearance_m is None else clearance_m
     v = check_path(waypoints_m, world, scenario.uav, clearance_m, milestones_m=milestones_m)
     assert not v, "plan invariants broken: " + "; ".join(map(str, v[:5]))
     # Independent checks: dense sampling of segments and fillet arcs, and containment of every sample.

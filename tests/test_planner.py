@@ -131,10 +131,12 @@ def test_json_contract_and_exports(dtu, tmp_path):
     assert {w["role"] for w in data["waypoints"]} <= {"entry", "path", "milestone", "return"}
     assert data["waypoints"][0]["role"] == "entry" and data["waypoints"][-1]["role"] == "return"
     assert len(data["milestones"]) == 10
+    assert [w["role"] for w in data["waypoints"]].count("milestone") == 10
     # Round trip: the JSON waypoints back into ENU reproduce the plan.
     e, n, u = s.frame.to_enu([w["lat"] for w in data["waypoints"]], [w["lon"] for w in data["waypoints"]],
                              [w["alt_m"] for w in data["waypoints"]])
-    assert np.allclose(np.column_stack([e, n, u]), plan.waypoints_m, atol=1e-3)
+    # The exports carry the mission as flown: the plan's corners with sharp turns as turn polygons.
+    assert np.allclose(np.column_stack([e, n, u]), plan.mission_waypoints_m, atol=1e-3)
     assert_path_valid(np.column_stack([e, n, u]), s)
 
     items = mission.parse_waypoints_file((tmp_path / "dtu-paper.waypoints").read_text())

@@ -1,0 +1,417 @@
+"""Autonomy: one ``step(now, vehicle_state, tracks) -> commands`` for the simulator and the daemon.
+
+The object holds the global plan, the mission flown on the autopilot, the
+world (the map plus every building the sensor found, never forgotten), the
+progress through the milestones and the decision log.  Each step it
+
+1. folds the vehicle's mission index into milestone progress;
+2. adds confirmed tracks of unknown buildings to the world;
+3. predicts conflicts along the remaining path (buildings, and aircraft
+   propagated with their velocity and covariance) with the local planner;
+4. condenses that into a :class:`~autonomy.arbiter.Situation`, asks the
+   arbiter for an action and carries it out: a local dodge spliced into the
+   mission, a global amendment from the aircraft's position, a speed change,
+   or nothing.  A dodge that cannot be built, or whose mission would break an
+   invariant, falls back to the global amendment; a failed amendment keeps
+   the mission flying and is logged.
+
+Mission layout on the autopilot (ArduPilot): seq 0 home, seq 1 NAV_TAKEOFF,
+seq 2.. the waypoints of :attr:`Autonomy.mission`, then NAV_RETURN_TO_LAUNCH.
+A :class:`SetMission` carries the whole waypoint list and the seq to make
+current (ArduPlane keeps flying to the old active waypoint until the current
+item is set again); the items before ``replace_from_seq`` are unchanged.
+
+Pure: time is passed in, nothing is read from a clock, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Protocol, Sequence
+
+import numpy as np
+
+from .arbiter import Action, Arbiter, RuleArbiter, Situation
+from .errors import InfeasibleDodgeError, PlanningError
+from .local import MovingObstacle, detect_conflicts, plan_dynamic_dodge, plan_static_dodge
+from .planner import GlobalPlan, mission_from_corners, node_clearance_m, replan_route
+from .scenario import Cylinder, Scenario
+from .validate import check_path
+from .world import ObstacleSet, World
+
+FIRST_WAYPOINT_SEQ = 2  # 0 = home, 1 = NAV_TAKEOFF
+
+
+@dataclass(frozen=True)
+class MissionWaypoint:
+    pos_enu_m: np.ndarray  # (3,)
+    role: str  # "entry" | "path" | "milestone" | "return" | "dodge"
+    milestone: int | None = None  # milestone id (index into plan.all_milestones_m)
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    t_s: float
+    pos_enu_m: np.ndarray  # (3,)
+    vel_enu_mps: np.ndarray  # (3,) ground velocity
+    airspeed_mps: float
+    mission_seq: int  # the autopilot's current mission item
+    mode: str = "AUTO"
+
+    @property
+    def course_rad(self) -> float:
+        v = self.vel_enu_mps
+        return math.atan2(float(v[1]), float(v[0]))
+
+
+class TrackLike(Protocol):
+    """What the autonomy reads of a tracked obstacle (sensors.tracker.Track has these)."""
+
+    id: str
+    kind: str  # "cylinder" | "sphere"
+    pos_enu_m: np.ndarray
+    vel_enu_mps: np.ndarray
+    pos_cov: np.ndarray
+    radius_m: float
+    height_m: float | None
+    confirmed: bool
+    static: bool
+
+
+@dataclass(frozen=True)
+class SetMission:
+    waypoints: tuple[MissionWaypoint, ...]
+    current_seq: int
+    replace_from_seq: int
+    reason: str
+
+
+@dataclass(frozen=True)
+class SetSpeed:
+    airspeed_mps: float
+    reason: str
+
+
+@dataclass(frozen=True)
+class Decision:
+    t_s: float
+    action: str
+    reason: str
+    kind: str | None  # "speed" | "local" | "global" | None (flight-report counter)
+    detail: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class StepResult:
+    commands: tuple = ()
+    decisions: tuple[Decision, ...] = ()
+
+
+@dataclass(frozen=True)
+class AutonomyParams:
+    horizon_s: float = 25.0  # conflict look-ahead for buildings
+    dynamic_horizon_s: float = 12.0  # and for aircraft: beyond this their prediction is too uncertain to act on
+    cooldown_s: float = 1.0  # no two mission changes closer than this
+    known_match_m: float = 10.0  # a tracked building this close to a mapped one is the mapped one
+    track_radius_margin_sigmas: float = 2.0  # tracked building radius grown by this many position sigmas
+    dodge_buffer_extra_m: float = 2.0  # dodges keep d_buff + this (room for tracking error)
+    slow_factor: float = 0.75  # SLOW_DOWN flies this share of cruise speed
+    fast_factor: float = 1.15
+
+
+class Autonomy:
+    """See the module docstring."""
+
+    def __init__(self, scenario: Scenario, plan: GlobalPlan, arbiter: Arbiter | None = None,
+                 params: AutonomyParams = AutonomyParams()):
+        self.scenario = scenario
+        self.plan = plan
+        self.arbiter: Arbiter = arbiter or RuleArbiter()
+        self.params = params
+        self.map_world = World.known_from(scenario)
+        self._found: dict[str, Cylinder] = {}  # tracked buildings not on the map, by track id
+        self.mission: tuple[MissionWaypoint, ...] = tuple(
+            MissionWaypoint(np.asarray(p, float), r, m)
+            for p, r, m in zip(plan.mission_waypoints_m, plan.mission_roles, plan.mission_milestones)
+        )
+        self._previous_mission = self.mission
+        self.visited: set[int] = set()
+        self.unsafe: set[int] = set(plan.dropped_milestones)
+        self.returning = False
+        self.finished = False
+        self.replans = {"speed": 0, "local": 0, "global": 0}
+        self.decisions: list[Decision] = []
+        self._last_change_s = -math.inf
+        self._dodge_side: int | None = None
+        self._last_action: Action | None = None
+        self.speed_target_mps = scenario.uav.cruise_speed_mps
+
+    # -- mission bookkeeping -------------------------------------------------
+
+    @property
+    def milestone_ids(self) -> tuple[int, ...]:
+        return tuple(range(len(self.plan.all_milestones_m)))
+
+    @property
+    def all_done(self) -> bool:
+        return all(m in self.visited or m in self.unsafe for m in self.milestone_ids)
+
+    @property
+    def last_waypoint_seq(self) -> int:
+        return FIRST_WAYPOINT_SEQ + len(self.mission) - 1
+
+    def initial_mission(self) -> SetMission:
+        return SetMission(self.mission, FIRST_WAYPOINT_SEQ, FIRST_WAYPOINT_SEQ, "initial global plan")
+
+    def mission_rejected(self) -> None:
+        """The vehicle refused the last SetMission: the previous mission keeps flying."""
+        self.mission = self._previous_mission
+
+    def world(self) -> World:
+        """The map plus every building found in flight."""
+        return self.map_world.with_obstacles(list(self._found.values())) if self._found else self.map_world
+
+    def found_obstacles(self) -> ObstacleSet:
+        return ObstacleSet.from_obstacles(list(self._found.values()))
+
+    # -- the step -------------------------------------------------------------
+
+    def step(self, now_s: float, vehicle: VehicleState, tracks: Sequence[TrackLike] = ()) -> StepResult:
+        i = self._progress(vehicle)
+        new_building = self._ingest(tracks)
+        moving = [
+            MovingObstacle(np.asarray(t.pos_enu_m, float), np.asarray(t.vel_enu_mps, float), float(t.radius_m),
+                           np.asarray(t.pos_cov, float), t.id)
+            for t in tracks if t.kind == "sphere" and t.confirmed
+        ]
+        if i >= len(self.mission):  # past the last waypoint: the autopilot's RTL is flying
+            if self.all_done and not self.finished:
+                self.finished = True
+                return self._log(now_s, Action.CONTINUE, "tour complete: the autopilot returns home (RTL)", None)
+            return StepResult()
+        world = self.world()
+        d_buff = self.scenario.planner.safety_clearance_m
+        remaining = np.array([w.pos_enu_m for w in self.mission[i:]])
+        speed = max(float(np.linalg.norm(vehicle.vel_enu_mps)), 1.0)
+        conflicts = detect_conflicts(vehicle.pos_enu_m, vehicle.vel_enu_mps, remaining, speed, world.obstacles, (),
+                                     buffer_m=d_buff, horizon_s=self.params.horizon_s, static_ids=self._static_ids(world))
+        if moving:
+            conflicts += detect_conflicts(vehicle.pos_enu_m, vehicle.vel_enu_mps, remaining, speed, ObstacleSet(), moving,
+                                          buffer_m=d_buff, horizon_s=self.params.dynamic_horizon_s)
+            conflicts = tuple(sorted(conflicts, key=lambda c: c.t_s))
+        situation, dodge = self._situation(vehicle, i, world, moving, conflicts)
+        dodge_error = dodge if isinstance(dodge, str) else None
+        dodge = dodge if isinstance(dodge, tuple) else None
+        if now_s - self._last_change_s < self.params.cooldown_s and not situation.milestone_unsafe:
+            return StepResult()
+        action, reason = self.arbiter.decide(situation)
+        if action is Action.CONTINUE:
+            cruise = self.scenario.uav.cruise_speed_mps
+            if not situation.conflict and abs(self.speed_target_mps - cruise) > 1e-6:
+                self.speed_target_mps = cruise
+                return self._command(now_s, Action.CONTINUE, "conflict cleared: back to cruise speed",
+                                     SetSpeed(cruise, "conflict cleared"))
+            return StepResult()
+        if action is Action.RETURN:
+            self.returning = True
+            return self._log(now_s, action, reason, None)
+        if action in (Action.DODGE_YAW, Action.DODGE_PITCH, Action.DODGE_SPEED):
+            if dodge is not None:
+                cmd = self._apply_dodge(i, dodge, reason)
+                if cmd is not None:
+                    return self._command(now_s, action, reason, cmd, detail={"kind": dodge[2].kind})
+            reason += "; the dodge broke an invariant: amending the global path instead"
+            action = Action.GLOBAL_REPLAN
+        if dodge_error and action is Action.GLOBAL_REPLAN:
+            reason += f" ({dodge_error})"
+        if action in (Action.GLOBAL_REPLAN, Action.SKIP_MILESTONE):
+            return self._global(now_s, vehicle, i, world, action, reason)
+        if action in (Action.SLOW_DOWN, Action.SPEED_UP):
+            factor = self.params.slow_factor if action is Action.SLOW_DOWN else self.params.fast_factor
+            target = self.scenario.uav.cruise_speed_mps * factor
+            if abs(target - self.speed_target_mps) < 1e-6:
+                return StepResult()  # already flying that speed
+            self.speed_target_mps = target
+            return self._command(now_s, action, reason, SetSpeed(target, reason))
+        return self._log(now_s, action, reason + " (not carried out by this autonomy)", None)
+
+    # -- internals ---------------------------------------------------------------
+
+    def _progress(self, vehicle: VehicleState) -> int:
+        i = max(0, vehicle.mission_seq - FIRST_WAYPOINT_SEQ)
+        for w in self.mission[: min(i, len(self.mission))]:
+            if w.milestone is not None:
+                self.visited.add(w.milestone)
+        return i
+
+    def _ingest(self, tracks) -> bool:
+        """Add confirmed tracks of buildings that are not on the map; never remove one."""
+        added = False
+        known = self.map_world.obstacles
+        for t in tracks:
+            if t.kind != "cylinder" or not t.confirmed:
+                continue
+            xy = np.asarray(t.pos_enu_m, float)[:2]
+            if len(known.cyl_radius_m):
+                d = np.linalg.norm(known.cyl_xy_m - xy, axis=1) - known.cyl_radius_m
+                if np.any(d < self.params.known_match_m):
+                    continue
+            sigma = math.sqrt(max(float(np.trace(np.asarray(t.pos_cov)[:2, :2])) / 2.0, 0.0))
+            radius = float(t.radius_m) + self.params.track_radius_margin_sigmas * sigma
+            height = float(t.height_m) if t.height_m else self.scenario.fence.max_alt_m + 100.0
+            old = self._found.get(t.id)
+            if old is None or radius > old.radius_m + 0.5 or height > old.height_m + 0.5:
+                r = max(radius, old.radius_m) if old else radius
+                h = max(height, old.height_m) if old else height
+                self._found[t.id] = Cylinder(xy.copy(), r, h, known=False, name=f"track-{t.id}")
+                added = True
+        return added
+
+    def _static_ids(self, world: World) -> list:
+        n_map = len(self.map_world.obstacles.cyl_radius_m)
+        return [f"map-{k}" for k in range(n_map)] + [f"track-{k}" for k in self._found]
+
+    def _situation(self, vehicle, i, world, moving, conflicts):
+        ms_left = [m for m in self.milestone_ids if m not in self.visited and m not in self.unsafe]
+        survey_left = len(ms_left) / max(1, len(self.milestone_ids))
+        next_ms = next((w.milestone for w in self.mission[i:] if w.milestone is not None and w.milestone in ms_left), None)
+        ms_unsafe = False
+        ms_risk = 0.0
+        if next_ms is not None:
+            p = self.plan.all_milestones_m[next_ms]
+            ms_unsafe = bool(world.clearance_m(p) < node_clearance_m(self.scenario))
+            ms_risk = float(self.plan.grid.risk_at(p))
+        fence_d = float(self.scenario.fence.distance_to_edge_m(vehicle.pos_enu_m[:2]))
+        base = dict(survey_left=survey_left, milestone_unsafe=ms_unsafe, milestone_risk=ms_risk,
+                    fence_distance_m=fence_d, all_done=self.all_done, returning=self.returning,
+                    buffer_m=self.scenario.planner.safety_clearance_m)
+        if not conflicts:
+            return Situation(**base), None
+        c = conflicts[0]
+        dodge = self._try_dodge(vehicle, i, world, moving, c)
+        kind = dodge[2].kind if isinstance(dodge, tuple) else None
+        return Situation(
+            conflict=True, time_to_conflict_s=c.t_s, time_to_closest_s=c.t_closest_s, miss_distance_m=c.miss_distance_m,
+            obstacle_kind=c.kind, obstacle_tracked=(c.kind == "dynamic" or str(c.obstacle_id).startswith("track-")),
+            yaw_dodge_feasible=kind == "yaw", pitch_dodge_feasible=kind == "pitch", **base,
+        ), dodge
+
+    def _try_dodge(self, vehicle, i, world, moving, c):
+        """(insert_at, remove_to, DodgeResult) for the first conflict, or a one-line reason why no valid dodge exists."""
+        uav = self.scenario.uav
+        d_buff = self.scenario.planner.safety_clearance_m + self.params.dodge_buffer_extra_m
+        j = int(c.path_index)
+        k = min(i + j, len(self.mission) - 1)  # the waypoint ending the conflicting segment
+        if c.kind == "dynamic":
+            # Never skip a milestone: dodge toward the first milestone before the conflict, if any.
+            for q in range(i, k):
+                if self.mission[q].milestone is not None:
+                    k = q
+                    break
+            start, heading, insert_at = vehicle.pos_enu_m, vehicle.course_rad, i
+            mv = next(m for m in moving if m.id == c.obstacle_id)
+            try:
+                res = plan_dynamic_dodge(start, heading, max(float(np.linalg.norm(vehicle.vel_enu_mps)), 1.0),
+                                         self.mission[k].pos_enu_m, mv, d_buff_m=d_buff, uav=uav, world=world,
+                                         horizon_s=self.params.dynamic_horizon_s, prefer_side=self._dodge_side)
+            except InfeasibleDodgeError as exc:
+                return str(exc)
+            remove_to = k
+        else:
+            cyl = self._cylinder_of(c.obstacle_id)
+            if cyl is None:
+                return f"unknown obstacle id {c.obstacle_id!r}"
+            if j == 0:
+                start, heading, insert_at = vehicle.pos_enu_m, vehicle.course_rad, i
+            else:
+                a = vehicle.pos_enu_m if j == 1 else self.mission[k - 2].pos_enu_m
+                start = self.mission[k - 1].pos_enu_m
+                heading = math.atan2(start[1] - a[1], start[0] - a[0])
+                insert_at = k
+            # Waypoints inside the obstacle's buffer (a building popped up on them) are dropped:
+            # the dodge aims at the first one beyond.  A milestone there is unsafe anyway.
+            clear_of = World(world.fence, ObstacleSet.from_obstacles([cyl]))
+            while k < len(self.mission) - 1 and float(clear_of.clearance_m(self.mission[k].pos_enu_m)) < d_buff + 1.0:
+                k += 1
+            try:
+                res = plan_static_dodge(start, heading, self.mission[k].pos_enu_m, cyl, d_buff_m=d_buff, uav=uav, world=world)
+            except InfeasibleDodgeError as exc:
+                return str(exc)
+            remove_to = k
+        if res.kind == "none" or len(res.points_m) == 0:
+            return "the local planner finds the direct course clear"
+        # The mission that would fly: valid against the world (static obstacles, fence, turns)?
+        new = self._spliced(insert_at, remove_to, res.points_m)
+        path = np.vstack([vehicle.pos_enu_m[None, :], [w.pos_enu_m for w in new[i:]]])
+        bad = check_path(path, world, uav, self.scenario.planner.safety_clearance_m)
+        if bad:
+            return f"the dodged mission breaks an invariant: {bad[0]}"
+        return insert_at, remove_to, res
+
+    def _cylinder_of(self, obstacle_id) -> Cylinder | None:
+        sid = str(obstacle_id)
+        if sid.startswith("map-"):
+            return self.map_world_cylinder(int(sid[4:]))
+        if sid.startswith("track-"):
+            return self._found.get(sid[6:])
+        return None
+
+    def map_world_cylinder(self, k: int) -> Cylinder:
+        o = self.map_world.obstacles
+        return Cylinder(o.cyl_xy_m[k], float(o.cyl_radius_m[k]), float(o.cyl_height_m[k]))
+
+    def _spliced(self, insert_at: int, remove_to: int, points_m) -> tuple[MissionWaypoint, ...]:
+        dodge = tuple(MissionWaypoint(np.asarray(p, float), "dodge") for p in points_m)
+        return self._densified(self.mission[:insert_at] + dodge + self.mission[remove_to:], insert_at)
+
+    def _densified(self, waypoints: tuple[MissionWaypoint, ...], first: int) -> tuple[MissionWaypoint, ...]:
+        """Sharp corners from index ``first`` on as turn polygons (the part before is flown already)."""
+        if len(waypoints) < 3:
+            return waypoints
+        pts, roles, ms = mission_from_corners(np.array([w.pos_enu_m for w in waypoints]), [w.role for w in waypoints],
+                                              [w.milestone for w in waypoints], self.scenario.uav.min_turn_radius_m,
+                                              first=max(1, first))
+        return tuple(MissionWaypoint(p, r, m) for p, r, m in zip(pts, roles, ms))
+
+    def _apply_dodge(self, i, dodge, reason) -> SetMission | None:
+        insert_at, remove_to, res = dodge
+        new = self._spliced(insert_at, remove_to, res.points_m)
+        self._dodge_side = res.side or self._dodge_side
+        return self._set_mission(new, FIRST_WAYPOINT_SEQ + i, FIRST_WAYPOINT_SEQ + min(insert_at, i), reason)
+
+    def _global(self, now_s, vehicle, i, world, action, reason) -> StepResult:
+        ms = [w.milestone for w in self.mission[i:] if w.milestone is not None
+              and w.milestone not in self.visited and w.milestone not in self.unsafe]
+        # Milestones the current mission no longer flies to (skipped by an earlier amendment) stay out.
+        try:
+            route = replan_route(self.plan, self.scenario, world, self.found_obstacles(), vehicle.pos_enu_m,
+                                 vehicle.course_rad, ms, reorder=action is Action.SKIP_MILESTONE)
+        except PlanningError as exc:
+            self._last_change_s = now_s  # a failed attempt waits out the cooldown too
+            return self._log(now_s, action, f"{reason}; amendment failed ({exc}): keeping the current mission", None)
+        self.unsafe.update(route.unsafe)
+        self.unsafe.update(route.dropped)
+        new_wps = tuple(MissionWaypoint(p, r, m) for p, r, m in zip(route.waypoints_m, route.roles, route.milestone_ids))
+        cmd = self._set_mission(self.mission[:i] + new_wps, FIRST_WAYPOINT_SEQ + i, FIRST_WAYPOINT_SEQ + i, reason)
+        detail = {"unsafe": sorted(route.unsafe), "dropped": sorted(route.dropped)}
+        return self._command(now_s, action, reason, cmd, detail)
+
+    def _set_mission(self, waypoints, current_seq, replace_from_seq, reason) -> SetMission:
+        self._previous_mission = self.mission
+        self.mission = tuple(waypoints)
+        return SetMission(self.mission, current_seq, replace_from_seq, reason)
+
+    def _command(self, now_s, action: Action, reason, cmd, detail=None) -> StepResult:
+        self._last_change_s = now_s
+        res = self._log(now_s, action, reason, cmd, detail)
+        return res
+
+    def _log(self, now_s, action: Action, reason, cmd, detail=None) -> StepResult:
+        kind = action.replan_kind if cmd is not None else None
+        if kind:
+            self.replans[kind] += 1
+        d = Decision(now_s, action.value, reason, kind, detail or {})
+        self.decisions.append(d)
+        self._last_action = action
+        return StepResult((cmd,) if cmd is not None else (), (d,))

@@ -1,0 +1,1391 @@
+"""ArduPlane's guidance and a point-mass fixed-wing model: the simulator's aircraft and the autonomy's predictor.
+
+Three layers, each usable on its own:
+
+* :class:`PlaneModel` -- a pure point-mass fixed-wing model.  ``step(state,
+  command, dt_s)`` returns the next frozen :class:`PlaneState`; simulated time
+  is passed in, nothing reads a clock.
+* :class:`L1Controller` and :class:`TecsController` -- lateral and vertical
+  guidance.  The L1 law follows ArduPilot's ``AP_L1_Control``
+  (``update_waypoint`` / ``update_loiter`` / ``update_heading_hold``,
+  ``turn_distance``): L1 = damping * period * V_g / pi, K_L1 = 4 damping^2,
+  a_lat = K_L1 V_g^2 / L1 sin(Nu).  With damping = 1/sqrt(2) this is the
+  paper's Eq. 36, a = 2 V^2 sin(eta) / L1.
+* :class:`AutoNavigator` -- mission execution the way ArduPlane 4.x does it
+  (AP_Mission + commands_logic): NAV_TAKEOFF / WAYPOINT / LOITER_* /
+  RETURN_TO_LAUNCH, DO_JUMP, DO_CHANGE_SPEED, the RTL / LOITER / GUIDED /
+  MANUAL / FBWA modes, MISSION_CURRENT / MISSION_ITEM_REACHED style events.
+
+Frames and signs
+----------------
+Positions and velocities are local ENU metres (x = east, y = north, z = up
+above home), as everywhere in :mod:`autonomy`.  ``heading_rad`` and
+``course_rad`` are ENU yaw angles (counter-clockwise from east).  Roll follows
+the aviation convention: positive = right wing down = turning clockwise seen
+from above, so the ENU yaw rate is ``-g tan(roll) / V``.  Lateral
+acceleration demands are positive to the right, as in ArduPilot.  Bearings
+reported for MAVLink (``target_bearing_deg`` ...) are compass degrees
+(clockwise from north).  Internally the L1 code works in north-east
+coordinates so that it reads like ArduPilot's source line for line.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from .scenario import GRAVITY_MPS2, UavLimits, Wind
+
+__all__ = ["AutoNavigator", "ControlCommand", "FlightMode", "L1Controller", "MAV_CMD_DO_CHANGE_SPEED", "MAV_CMD_DO_JUMP", "MAV_CMD_NAV_LAND", "MAV_CMD_NAV_LAST", "MAV_CMD_NAV_LOITER_TIME", "MAV_CMD_NAV_LOITER_TURNS", "MAV_CMD_NAV_LOITER_UNLIM", "MAV_CMD_NAV_RETURN_TO_LAUNCH", "MAV_CMD_NAV_TAKEOFF", "MAV_CMD_NAV_WAYPOINT", "MissionState", "NavControllerOutput", "NavEvent", "NavItem", "PlaneModel", "PlaneState", "TecsController", "simulate_mission"]
+
+_TWO_PI = 2.0 * math.pi
+_HALF_PI = 0.5 * math.pi
+
+# MAV_CMD ids understood by the navigator.
+MAV_CMD_NAV_WAYPOINT = 16
+MAV_CMD_NAV_LOITER_UNLIM = 17
+MAV_CMD_NAV_LOITER_TURNS = 18
+MAV_CMD_NAV_LOITER_TIME = 19
+MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
+MAV_CMD_NAV_LAND = 21
+MAV_CMD_NAV_TAKEOFF = 22
+MAV_CMD_NAV_LAST = 95  # AP_Mission::is_nav_cmd: every id <= 95 is a navigation command
+MAV_CMD_DO_JUMP = 177
+MAV_CMD_DO_CHANGE_SPEED = 178
+
+_SUPPORTED_NAV = frozenset(
+    {
+        MAV_CMD_NAV_WAYPOINT,
+        MAV_CMD_NAV_LOITER_UNLIM,
+        MAV_CMD_NAV_LOITER_TURNS,
+        MAV_CMD_NAV_LOITER_TIME,
+        MAV_CMD_NAV_RETURN_TO_LAUNCH,
+        MAV_CMD_NAV_TAKEOFF,
+    }
+)
+
+
+def _wrap_pi(a: float) -> float:
+    """Angle wrapped to [-pi, pi) [rad]."""
+    return (a + math.pi) % _TWO_PI - math.pi
+
+
+def _clamp(x: float, lo: float, hi: float) -> float:
+    return lo if x < lo else hi if x > hi else x
+
+
+# ---------------------------------------------------------------------------
+# Point-mass model
+# ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class PlaneState:
+    """State of the point-mass aircraft at simulated time ``t_s``.
+
+    ``vel_enu_mps`` is the ground velocity (air velocity + wind in flight).
+    ``heading_rad`` is the ENU yaw of the air-relative velocity, ``course_rad``
+    the ENU yaw of the ground track, ``flight_path_angle_rad`` the air-relative
+    climb angle.  ``roll_rad`` is positive right-wing-down.
+    """
+
+    t_s: float
+    pos_enu_m: np.ndarray  # (3,)
+    vel_enu_mps: np.ndarray  # (3,) ground velocity
+    airspeed_mps: float
+    heading_rad: float
+    course_rad: float
+    roll_rad: float
+    flight_path_angle_rad: float
+    armed: bool = True
+    on_ground: bool = False
+
+    @property
+    def groundspeed_mps(self) -> float:
+        """Horizontal ground speed [m/s]."""
+        return math.hypot(float(self.vel_enu_mps[0]), float(self.vel_enu_mps[1]))
+
+    @property
+    def climb_rate_mps(self) -> float:
+        """Vertical speed, up positive [m/s]."""
+        return float(self.vel_enu_mps[2])
+
+
+@dataclass(frozen=True, slots=True)
+class ControlCommand:
+    """Autopilot-level demands to the model.
+
+    ``roll_cmd_rad``: commanded bank, positive right.  ``airspeed_cmd_mps``:
+    commanded airspeed.  The vertical channel is either
+    ``flight_path_angle_cmd_rad`` (when not None) or ``climb_rate_cmd_mps``
+    (converted with the current airspeed, gamma = asin(h_dot / V)).
+    """
+
+    roll_cmd_rad: float
+    airspeed_cmd_mps: float
+    climb_rate_cmd_mps: float = 0.0
+    flight_path_angle_cmd_rad: float | None = None
+
+
+class PlaneModel:
+    """Point-mass fixed-wing aircraft in a steady wind (configuration only; pure).
+
+    Dynamics (integrated with a fixed internal step of at most ``max_substep_s``):
+
+    * airspeed: first order toward the command (time constant
+      ``airspeed_tau_s``), command clamped to [min_airspeed_mps, max_airspeed_mps];
+    * bank: first order toward the command (``roll_tau_s``) with a roll-rate
+      limit, the bank limited to the limits' ``max_roll_deg``;
+    * heading: coordinated turn, yaw rate = g tan(roll) / V (clockwise for
+      positive roll);
+    * flight-path angle: first order (``fpa_tau_s``), limited by
+      ``max_climb_angle_deg``, ``max_pitch_deg`` / ``min_pitch_deg`` (pitch is
+      taken equal to the flight-path angle: a point mass has no angle of attack)
+      and by ``max_climb_rate_mps`` at the current airspeed;
+    * wind: ground velocity = air velocity + ``Wind.velocity_enu_mps``;
+    * ground: on the ground the aircraft rolls along its heading (the wheels
+      cancel the drift), wings level, and lifts off once its speed reaches
+      ``rotation_speed_mps`` with a climb commanded.  Disarmed on the ground it
+      does not move.  Touching z = 0 while descending puts it on the ground.
+    """
+
+    def __init__(
+        self,
+        limits: UavLimits,
+        wind: Wind | None = None,
+        *,
+        airspeed_tau_s: float = 2.0,
+        roll_tau_s: float = 0.5,
+        max_roll_rate_dps: float = 60.0,
+        fpa_tau_s: float = 1.0,
+        min_airspeed_mps: float | None = None,
+        max_airspeed_mps: float | None = None,
+        rotation_speed_mps: float | None = None,
+        max_substep_s: float = 0.02,
+    ):
+        if airspeed_tau_s <= 0 or roll_tau_s <= 0 or fpa_tau_s <= 0 or max_roll_rate_dps <= 0:
+            raise ValueError("time constants and the roll-rate limit must be > 0")
+        self.limits = limits
+        self.wind = wind if wind is not None else Wind()
+        w = self.wind.velocity_enu_mps
+        self._wind_e, self._wind_n = float(w[0]), float(w[1])
+        self.airspeed_tau_s = float(airspeed_tau_s)
+        self.roll_tau_s = float(roll_tau_s)
+        self.max_roll_rate_rps = math.radians(max_roll_rate_dps)
+        self.fpa_tau_s = float(fpa_tau_s)
+        v = limits.cruise_speed_mps
+        self.min_airspeed_mps = float(min_airspeed_mps if min_airspeed_mps is not None else 0.6 * v)
+        self.max_airspeed_mps = float(max_airspeed_mps if max_airspeed_mps is not None else 1.4 * v)
+        if not 0.0 < self.min_airspeed_mps < self.max_airspeed_mps:
+            raise ValueError("need 0 < min_airspeed_mps < max_airspeed_mps")
+        self.rotation_speed_mps = float(rotation_speed_mps if rotation_speed_mps is not None else self.min_airspeed_mps)
+        self.max_substep_s = float(max_substep_s)
+        self.max_roll_rad = limits.max_roll_rad
+        # Flight-path limits that do not depend on airspeed [rad].
+        self._gamma_up_rad = min(limits.max_climb_angle_rad, math.radians(limits.max_pitch_deg))
+        self._gamma_down_rad = min(limits.max_climb_angle_rad, math.radians(-limits.min_pitch_deg))
+        self.max_climb_rate_mps = limits.max_climb_rate_mps
+
+    # -- construction helpers -------------------------------------------------
+
+    def state_in_flight(self, pos_enu_m, heading_rad: float, airspeed_mps: float | None = None, t_s: float = 0.0):
+        """A level, wings-level, armed state flying at ``airspeed_mps`` (default cruise)."""
+        v = self.limits.cruise_speed_mps if airspeed_mps is None else float(airspeed_mps)
+        ve = v * math.cos(heading_rad) + self._wind_e
+        vn = v * math.sin(heading_rad) + self._wind_n
+        return PlaneState(
+            t_s=float(t_s),
+            pos_enu_m=np.array(pos_enu_m, dtype=float).reshape(3),
+            vel_enu_mps=np.array((ve, vn, 0.0)),
+            airspeed_mps=v,
+            heading_rad=_wrap_pi(heading_rad),
+            course_rad=math.atan2(vn, ve),
+            roll_rad=0.0,
+            flight_path_angle_rad=0.0,
+            armed=True,
+            on_ground=False,
+        )
+
+    def state_on_ground(self, pos_enu_m=(0.0, 0.0, 0.0), heading_rad: float = 0.0, armed: bool = True, t_s: float = 0.0):
+        """At rest on the ground (z forced to >= 0)."""
+        p = np.array(pos_enu_m, dtype=float).reshape(3)
+        p[2] = max(p[2], 0.0)
+        return PlaneState(
+            t_s=float(t_s),
+            pos_enu_m=p,
+            vel_enu_mps=np.zeros(3),
+            airspeed_mps=0.0,
+            heading_rad=_wrap_pi(heading_rad),
+            course_rad=_wrap_pi(heading_rad),
+            roll_rad=0.0,
+            flight_path_angle_rad=0.0,
+            armed=armed,
+            on_ground=True,
+        )
+
+    # -- dynamics -------------------------------------------------------------
+
+    def flight_path_limits_rad(self, airspeed_mps: float) -> tuple[float, float]:
+        """(steepest descent as a negative angle, steepest climb) at this airspeed [rad]."""
+        v = max(airspeed_mps, 1e-3)
+        by_rate = math.asin(min(1.0, self.max_climb_rate_mps / v))
+        return -min(self._gamma_down_rad, by_rate), min(self._gamma_up_rad, by_rate)
+
+    def step(self, state: PlaneState, command: ControlCommand, dt_s: float) -> PlaneState:
+        """Advance ``state`` by ``dt_s`` seconds under ``command``; returns a new state."""
+        if not dt_s > 0.0:
+            raise ValueError(f"dt_s must be > 0, got {dt_s}")
+        n = max(1, math.ceil(dt_s / self.max_substep_s - 1e-9))
+        h = dt_s / n
+        x, y, z = float(state.pos_enu_m[0]), float(state.pos_enu_m[1]), float(state.pos_enu_m[2])
+        v = state.airspeed_mps
+        psi = state.heading_rad
+        phi = state.roll_rad
+        gam = state.flight_path_angle_rad
+        on_ground = state.on_ground
+        if on_ground and not state.armed:
+            # Disarmed on the ground: nothing moves, time passes.
+            return PlaneState(
+                state.t_s + dt_s, state.pos_enu_m, np.zeros(3), 0.0, psi, state.course_rad, 0.0, 0.0, False, True
+            )
+        g = GRAVITY_MPS2
+        we, wn = self._wind_e, self._wind_n
+        a_v = 1.0 - math.exp(-h / self.airspeed_tau_s)
+        a_g = 1.0 - math.exp(-h / self.fpa_tau_s)
+        phi_max = self.max_roll_rad
+        rate_max = self.max_roll_rate_rps
+        v_lo = 0.0 if on_ground else self.min_airspeed_mps
+        v_cmd = _clamp(command.airspeed_cmd_mps, v_lo, self.max_airspeed_mps)
+        phi_cmd = _clamp(command.roll_cmd_rad, -phi_max, phi_max)
+        ve = vn = vu = 0.0
+        for _ in range(n):
+            if on_ground:
+                v_cmd_eff = _clamp(command.airspeed_cmd_mps, 0.0, self.max_airspeed_mps)
+            else:
+                v_cmd_eff = max(v_cmd, self.min_airspeed_mps)
+            v += (v_cmd_eff - v) * a_v
+            gdown, gup = self.flight_path_limits_rad(v)
+            if command.flight_path_angle_cmd_rad is not None:
+                gam_cmd = command.flight_path_angle_cmd_rad
+            else:
+                gam_cmd = math.asin(_clamp(command.climb_rate_cmd_mps / max(v, 1.0), -1.0, 1.0))
+            gam_cmd = _clamp(gam_cmd, gdown, gup)
+            if on_ground:
+                if v >= self.rotation_speed_mps and gam_cmd > 0.0:
+                    on_ground = False  # rotate and lift off
+                else:
+                    phi = 0.0
+                    gam = 0.0
+                    cpsi, spsi = math.cos(psi), math.sin(psi)
+                    ve, vn, vu = v * cpsi, v * spsi, 0.0
+                    x += ve * h
+                    y += vn * h
+                    continue
+            # Bank: first-order response with a rate limit.
+            rate = _clamp((phi_cmd - phi) / self.roll_tau_s, -rate_max, rate_max)
+            phi = _clamp(phi + rate * h, -phi_max, phi_max)
+            # Flight-path angle: first order, then the (airspeed-dependent) limits.
+            gam = _clamp(gam + (gam_cmd - gam) * a_g, gdown, gup)
+            # Coordinated turn: positive roll turns clockwise (ENU yaw decreases).
+            psi = _wrap_pi(psi - g * math.tan(phi) / max(v, 1.0) * h)
+            vh = v * math.cos(gam)
+            ve = vh * math.cos(psi) + we
+            vn = vh * math.sin(psi) + wn
+            vu = v * math.sin(gam)
+            x += ve * h
+            y += vn * h
+            z += vu * h
+            if z <= 0.0 and vu < 0.0:
+                # Touchdown: stop the descent on the ground plane.
+                z = 0.0
+                gam = 0.0
+                phi = 0.0
+                vu = 0.0
+                on_ground = True
+        if on_ground:
+            course = psi if v > 0.0 else state.course_rad
+        else:
+            course = math.atan2(vn, ve)
+        return PlaneState(
+            state.t_s + dt_s,
+            np.array((x, y, z)),
+            np.array((ve, vn, vu)),
+            v,
+            psi,
+            course,
+            phi,
+            gam,
+            state.armed,
+            on_ground,
+        )
+
+
+# ---------------------------------------------------------------------------
+# L1 lateral guidance (ArduPilot AP_L1_Control)
+# ---------------------------------------------------------------------------
+
+
+def _cross(ax: float, ay: float, bx: float, by: float) -> float:
+    """ArduPilot's Vector2f operator% (a.x b.y - a.y b.x)."""
+    return ax * by - ay * bx
+
+
+class L1Controller:
+    """Nonlinear L1 guidance (Park, Deyst & How 2004) as ArduPilot's AP_L1_Control implements it.
+
+    Inputs are ENU positions / velocities; internally the law is evaluated in
+    north-east coordinates exactly like the C++ (cross product a % b, bearings
+    atan2(east, north)).  Each ``update_*`` returns the lateral acceleration
+    demand [m/s^2], positive to the right; :meth:`nav_roll_rad` turns it into a
+    bank command.  The paper's Eq. 36 is the straight-line case with
+    damping = 1/sqrt(2).
+    """
+
+    def __init__(self, period_s: float, damping: float, xtrack_i_gain: float = 0.02):
+        if period_s <= 0 or damping <= 0:
+            raise ValueError("L1 period and damping must be > 0")
+        self.period_s = float(period_s)
+        self.damping = float(damping)
+        self.xtrack_i_gain = float(xtrack_i_gain)
+        self.reset()
+
+    def reset(self) -> None:
+        self.lat_acc_mps2 = 0.0
+        self.l1_dist_m = 0.0
+        self.crosstrack_error_m = 0.0
+        self.nav_bearing_rad = 0.0  # compass bearing to the L1 point
+        self.target_bearing_rad = 0.0  # compass bearing to the target waypoint
+        self.bearing_error_rad = 0.0
+        self.wp_circle = False  # AP_L1_Control::_WPcircle (reached_loiter_target)
+        self._last_nu = 0.0
+        self._xtrack_i = 0.0
+
+    # -- helpers -------------------------------------------------------------
+
+    def nav_roll_rad(self, max_roll_rad: float) -> float:
+        """Bank for the last demand, atan(a / g), limited to +-max_roll_rad [rad]."""
+        return _clamp(math.atan(self.lat_acc_mps2 / GRAVITY_MPS2), -max_roll_rad, max_roll_rad)
+
+    def turn_distance(self, wp_radius_m: float, turn_angle_deg: float | None = None) -> float:
+        """Waypoint acceptance distance [m]: min(WP_RADIUS, L1), reduced linearly below a 90 deg turn."""
+        d90 = min(wp_radius_m, self.l1_dist_m)
+        if turn_angle_deg is None:
+            return d90
+        a = abs(turn_angle_deg)
+        return d90 if a >= 90.0 else d90 * a / 90.0
+
+    def _prevent_indecision(self, nu: float, yaw_compass_rad: float) -> float:
+        limit = 0.9 * math.pi
+        if (
+            abs(nu) > limit
+            and abs(self._last_nu) > limit
+            and abs(_wrap_pi(self.target_bearing_rad - yaw_compass_rad)) > math.radians(120.0)
+            and nu * self._last_nu < 0.0
+        ):
+            nu = self._last_nu
+        return nu
+
+    # -- laws ----------------------------------------------------------------
+
+    def update_waypoint(self, pos_enu, vel_enu, heading_rad: float, prev_enu, next_enu, dt_s: float, dist_min_m: float = 0.0):
+        """Track the line prev -> next (AP_L1_Control::update_waypoint); returns a_lat [m/s^2]."""
+        dt = min(dt_s, 0.1)
+        k_l1 = 4.0 * self.damping * self.damping
+        # NE coordinates.
+        pn, pe = pos_enu[1], pos_enu[0]
+        gn, ge = vel_enu[1], vel_enu[0]
+        yaw = _HALF_PI - heading_rad  # compass yaw
+        self.target_bearing_rad = math.atan2(next_enu[0] - pe, next_enu[1] - pn)
+        gs = math.hypot(gn, ge)
+        moving_forwards = abs(_wrap_pi(math.atan2(ge, gn) - yaw)) < _HALF_PI
+        if gs < 0.1 or not moving_forwards:
+            gs = 0.1
+            gn, ge = math.cos(yaw) * gs, math.sin(yaw) * gs
+        self.l1_dist_m = max(0.3183099 * self.damping * self.period_s * gs, dist_min_m)
+        abn, abe = next_enu[1] - prev_enu[1], next_enu[0] - prev_enu[0]
+        ab_len = math.hypot(abn, abe)
+        if ab_len < 1.0e-6:
+            abn, abe = next_enu[1] - pn, next_enu[0] - pe
+            if math.hypot(abn, abe) < 1.0e-6:
+                abn, abe = math.cos(yaw), math.sin(yaw)
+        nrm = math.hypot(abn, abe)
+        abn, abe = abn / nrm, abe / nrm
+        an, ae = pn - prev_enu[1], pe - prev_enu[0]  # A_air: aircraft relative to WP A
+        self.crosstrack_error_m = _cross(an, ae, abn, abe)
+        wp_a_dist = math.hypot(an, ae)
+        along = an * abn + ae * abe
+        if wp_a_dist > self.l1_dist_m and along / max(wp_a_dist, 1.0) < -0.7071:
+            # Behind WP A by more than L1 and outside a +-135 deg arc: fly to A.
+            un, ue = an / wp_a_dist, ae / wp_a_dist
+            xv = _cross(gn, ge, -un, -ue)
+            lv = gn * -un + ge * -ue
+            nu = math.atan2(xv, lv)
+            self.nav_bearing_rad = math.atan2(-ue, -un)
+        elif along > ab_len + gs * 3.0:
+            # Passed B by 3 s: head back to B.
+            bn, be = pn - next_enu[1], pe - next_enu[0]
+            bl = max(math.hypot(bn, be), 1e-9)
+            un, ue = bn / bl, be / bl
+            xv = _cross(gn, ge, -un, -ue)
+            lv = gn * -un + ge * -ue
+            nu = math.atan2(xv, lv)
+            self.nav_bearing_rad = math.atan2(-ue, -un)
+        else:
+            xv = _cross(gn, ge, abn, abe)
+            lv = gn * abn + ge * abe
+            nu2 = math.atan2(xv, lv)
+            sine_nu1 = _clamp(self.crosstrack_error_m / max(self.l1_dist_m, 0.1), -0.7071, 0.7071)
+            nu1 = math.asin(sine_nu1)
+            if self.xtrack_i_gain <= 0.0:
+                self._xtrack_i = 0.0
+            elif abs(nu1) < math.radians(5.0):
+                self._xtrack_i = _clamp(self._xtrack_i + nu1 * self.xtrack_i_gain * dt, -0.1, 0.1)
+            nu1 += self._xtrack_i
+            nu = nu1 + nu2
+            self.nav_bearing_rad = _wrap_pi(math.atan2(abe, abn) + nu1)
+        nu = self._prevent_indecision(nu, yaw)
+        self._last_nu = nu
+        nu = _clamp(nu, -1.5708, 1.5708)
+        self.lat_acc_mps2 = k_l1 * gs * gs / self.l1_dist_m * math.sin(nu)
+        self.wp_circle = False
+        self.bearing_error_rad = nu
+        return self.lat_acc_mps2
+
+    def update_loiter(self, pos_enu, vel_enu, heading_rad: float, center_enu, radius_m: float, direction: int):
+        """Capture and hold a circle (AP_L1_Control::update_loiter); direction +1 clockwise, -1 counter-clockwise."""
+        radius = abs(radius_m)
+        omega = 6.2832 / self.period_s
+        kx = omega * omega
+        kv = 2.0 * self.damping * omega
+        k_l1 = 4.0 * self.damping * self.damping
+        pn, pe = pos_enu[1], pos_enu[0]
+        gn, ge = vel_enu[1], vel_enu[0]
+        yaw = _HALF_PI - heading_rad
+        gs = max(math.hypot(gn, ge), 1.0)
+        self.target_bearing_rad = math.atan2(center_enu[0] - pe, center_enu[1] - pn)
+        self.l1_dist_m = 0.3183099 * self.damping * self.period_s * gs
+        an, ae = pn - center_enu[1], pe - center_enu[0]
+        a_len = math.hypot(an, ae)
+        if a_len > 0.1:
+            un, ue = an / a_len, ae / a_len
+        elif math.hypot(gn, ge) < 0.1:
+            un, ue = math.cos(yaw), math.sin(yaw)
+        else:
+            vl = math.hypot(gn, ge)
+            un, ue = gn / vl, ge / vl
+        xtrack_vel_cap = _cross(un, ue, gn, ge)
+        ltrack_vel_cap = -(gn * un + ge * ue)
+        nu = math.atan2(xtrack_vel_cap, ltrack_vel_cap)
+        nu = self._prevent_indecision(nu, yaw)
+        self._last_nu = nu
+        nu = _clamp(nu, -_HALF_PI, _HALF_PI)
+        lat_acc_cap = k_l1 * gs * gs / self.l1_dist_m * math.sin(nu)
+        xtrack_vel_circ = -ltrack_vel_cap
+        xtrack_err_circ = a_len - radius
+        self.crosstrack_error_m = xtrack_err_circ
+        lat_acc_circ_pd = xtrack_err_circ * kx + xtrack_vel_circ * kv
+        vel_tangent = xtrack_vel_cap * direction
+        if ltrack_vel_cap < 0.0 and vel_tangent < 0.0:
+            lat_acc_circ_pd = max(lat_acc_circ_pd, 0.0)
+        lat_acc_circ_ctr = vel_tangent * vel_tangent / max(0.5 * radius, radius + xtrack_err_circ)
+        lat_acc_circ = direction * (lat_acc_circ_pd + lat_acc_circ_ctr)
+        self.nav_bearing_rad = math.atan2(-ue, -un)
+        if xtrack_err_circ > 0.0 and direction * lat_acc_cap < direction * lat_acc_circ:
+            # Capture phase: L1 law toward the centre.  A momentary drop out of
+            # the circle law keeps wp_circle (ArduPilot's 200 ms hysteresis),
+            # here for as long as the same circle is flown.
+            self.lat_acc_mps2 = lat_acc_cap
+            self.bearing_error_rad = nu
+        else:
+            self.lat_acc_mps2 = lat_acc_circ
+            self.wp_circle = True
+            self.bearing_error_rad = 0.0
+        return self.lat_acc_mps2
+
+    def update_heading_hold(self, heading_compass_rad: float, vel_enu, yaw_heading_rad: float):
+        """Hold a compass heading (AP_L1_Control::update_heading_hold); returns a_lat [m/s^2]."""
+        omega_a = 4.4428 / self.period_s
+        self.target_bearing_rad = _wrap_pi(heading_compass_rad)
+        self.nav_bearing_rad = self.target_bearing_rad
+        nu = _wrap_pi(self.target_bearing_rad - (_HALF_PI - yaw_heading_rad))
+        gs = math.hypot(vel_enu[0], vel_enu[1])
+        self.l1_dist_m = gs / omega_a
+        self.wp_circle = False
+        self.crosstrack_error_m = 0.0
+        self.bearing_error_rad = nu
+        nu = _clamp(nu, -_HALF_PI, _HALF_PI)
+        self.lat_acc_mps2 = 2.0 * math.sin(nu) * gs * omega_a
+        return self.lat_acc_mps2
+
+    def update_level_flight(self, yaw_heading_rad: float) -> float:
+        """Wings level (AP_L1_Control::update_level_flight)."""
+        self.target_bearing_rad = _wrap_pi(_HALF_PI - yaw_heading_rad)
+        self.nav_bearing_rad = self.target_bearing_rad
+        self.bearing_error_rad = 0.0
+        self.crosstrack_error_m = 0.0
+        self.wp_circle = False
+        self.lat_acc_mps2 = 0.0
+        return 0.0
+
+
+# ---------------------------------------------------------------------------
+# Vertical guidance (TECS-like)
+# ---------------------------------------------------------------------------
+
+
+class TecsController:
+    """A small total-energy-style height / speed controller.
+
+    Like ArduPilot's TECS it first rate-limits the height demand to the climb
+    and sink limits (so the aircraft is asked for a feasible trajectory), then
+    demands a climb rate = demanded height rate + height error / ``time_const_s``.
+    Airspeed is the throttle channel's job (the model's first-order airspeed
+    loop); when the aircraft is underspeed the climb demand is scaled down so
+    that kinetic energy is restored first (TECS's speed priority).
+    """
+
+    def __init__(self, time_const_s: float = 5.0, underspeed_margin_mps: float = 3.0):
+        self.time_const_s = float(time_const_s)
+        self.underspeed_margin_mps = float(underspeed_margin_mps)
+        self.hgt_dem_m: float | None = None
+        self.hgt_rate_dem_mps = 0.0
+
+    def reset(self, height_m: float) -> None:
+        self.hgt_dem_m = float(height_m)
+        self.hgt_rate_dem_mps = 0.0
+
+    def update(
+        self,
+        height_m: float,
+        height_target_m: float,
+        airspeed_mps: float,
+        airspeed_target_mps: float,
+        dt_s: float,
+        max_climb_mps: float,
+        max_sink_mps: float,
+    ) -> tuple[float, float]:
+        """Return (airspeed_cmd_mps, climb_rate_cmd_mps) for one step."""
+        if self.hgt_dem_m is None:
+            self.reset(height_m)
+        prev = self.hgt_dem_m
+        step = _clamp(height_target_m - prev, -max_sink_mps * dt_s, max_climb_mps * dt_s)
+        self.hgt_dem_m = prev + step
+        self.hgt_rate_dem_mps = step / dt_s if dt_s > 0 else 0.0
+        climb = self.hgt_rate_dem_mps + (self.hgt_dem_m - height_m) / self.time_const_s
+        climb = _clamp(climb, -max_sink_mps, max_climb_mps)
+        deficit = airspeed_target_mps - airspeed_mps
+        if climb > 0.0 and deficit > self.underspeed_margin_mps:
+            climb *= _clamp(1.0 - (deficit - self.underspeed_margin_mps) / max(self.underspeed_margin_mps, 1e-3), 0.0, 1.0)
+        return airspeed_target_mps, climb
+
+
+# ---------------------------------------------------------------------------
+# Mission and navigator
+# ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class NavItem:
+    """One mission item (MAVLink MISSION_ITEM_INT semantics, ENU position).
+
+    ``pos_enu_m`` is (3,) metres (z above home) or None for items without a
+    location (DO_*, or "here").  Parameters follow the MAV_CMD definitions:
+    NAV_WAYPOINT param2 acceptance radius, param3 pass-by distance;
+    LOITER_UNLIM param3 radius (negative = counter-clockwise); LOITER_TURNS
+    param1 turns, param3 radius; LOITER_TIME param1 seconds, param3 radius;
+    TAKEOFF param1 minimum pitch [deg]; DO_JUMP param1 target index, param2
+    repeat count (-1 forever); DO_CHANGE_SPEED param1 speed type (0 airspeed),
+    param2 speed [m/s] (-1 no change, -2 default).
+    """
+
+    command: int
+    pos_enu_m: np.ndarray | None = None
+    param1: float = 0.0
+    param2: float = 0.0
+    param3: float = 0.0
+    param4: float = 0.0
+
+    def __post_init__(self):
+        if self.pos_enu_m is not None:
+            p = np.array(self.pos_enu_m, dtype=float).reshape(3)
+            p.flags.writeable = False  # the navigator keeps references as copies
+            object.__setattr__(self, "pos_enu_m", p)
+
+    @property
+    def is_nav(self) -> bool:
+        return self.command <= MAV_CMD_NAV_LAST
+
+
+class FlightMode(enum.IntEnum):
+    """ArduPlane flight modes (values are ArduPlane's custom_mode numbers)."""
+
+    MANUAL = 0
+    FBWA = 5
+    AUTO = 10
+    RTL = 11
+    LOITER = 12
+    GUIDED = 15
+
+
+class MissionState(enum.Enum):
+    STOPPED = "stopped"
+    RUNNING = "running"
+    COMPLETE = "complete"
+
+
+class NavEvent(NamedTuple):
+    """Something a MAVLink layer reports.
+
+    kind: ``"started"`` (nav item ``index`` started: MISSION_CURRENT),
+    ``"do_started"`` (a DO item ran), ``"reached"`` (MISSION_ITEM_REACHED
+    ``index``; ArduPlane also reports completed DO items), ``"mode"`` (mode changed,
+    ``index`` = custom_mode), ``"text"`` (STATUSTEXT, ``index`` = related item or -1).
+    """
+
+    t_s: float
+    kind: str
+    index: int
+    text: str
+
+
+@dataclass(frozen=True)
+class NavControllerOutput:
+    """The fields of MAVLink NAV_CONTROLLER_OUTPUT, in SI units / compass degrees."""
+
+    nav_roll_deg: float
+    nav_pitch_deg: float
+    nav_bearing_deg: float
+    target_bearing_deg: float
+    wp_dist_m: float
+    alt_error_m: float
+    aspd_error_mps: float
+    xtrack_error_m: float
+
+
+@dataclass
+class _Loiter:
+    direction: int = 1
+    radius_m: float = 60.0
+    sum_deg: float = 0.0
+    total_deg: float = 0.0
+    start_time_s: float | None = None
+    old_target_bearing_deg: float = 0.0
+    time_max_s: float = 0.0
+
+
+@dataclass
+class _Target:
+    """Navigation target, like ArduPlane's prev_WP_loc / next_WP_loc (ENU, z above home)."""
+
+    prev: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    next: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    crosstrack: bool = False
+    next_wp_crosstrack: bool = False
+    offset_alt_m: float = 0.0
+    turn_angle_deg: float = 90.0
+
+
+def _line_path_proportion(p1, p2, cur) -> float:
+    """Location::line_path_proportion: along-track fraction of cur on p1 -> p2 (1 when p1 == p2)."""
+    dx, dy = p2[0] - p1[0], p2[1] - p1[1]
+    d2 = dx * dx + dy * dy
+    if d2 < 0.001:
+        return 1.0
+    return ((cur[0] - p1[0]) * dx + (cur[1] - p1[1]) * dy) / d2
+
+
+def _compass_bearing_deg(a, b) -> float:
+    """Compass bearing a -> b [deg, 0..360)."""
+    return math.degrees(math.atan2(b[0] - a[0], b[1] - a[1])) % 360.0
+
+
+def _wrap_180(a_deg: float) -> float:
+    return (a_deg + 180.0) % 360.0 - 180.0
+
+
+class AutoNavigator:
+    """ArduPlane-like mission execution and flight modes over :class:`NavItem` missions.
+
+    Stateful (like the autopilot it imitates) but clock-free: every decision
+    uses the ``PlaneState.t_s`` it is given.  ``update(state, dt_s)`` returns
+    the :class:`ControlCommand` for :meth:`PlaneModel.step`.
+
+    Commands arriving from outside (``set_mode``, ``set_current``,
+    ``reposition``) take effect at the next ``update`` (as a MAVLink command
+    is handled in the autopilot's next loop); ``current_index`` changes at once.
+
+    ArduPlane behaviours kept on purpose:
+
+    * index 0 is home; a mission starts at item 1;
+    * ``set_mission`` replaces the stored items but keeps the current index and
+      keeps flying the *active* nav item (its own copy) until it completes or
+      ``set_current`` restarts the item at an index;
+    * WAYPOINT accepted within ``turn_distance(wp_radius, next_turn_angle)``
+      (param2 overrides) or once past the finish line through the waypoint
+      perpendicular to the leg;
+    * mission end without RTL: mode RTL, loiter over home at ``rtl_altitude_m``;
+    * leaving AUTO stops the mission; entering AUTO again resumes (restarts)
+      the current item, or starts over from item 1 when it had completed.
+    """
+
+    def __init__(
+        self,
+        limits: UavLimits,
+        mission: Sequence[NavItem] = (),
+        *,
+        home_enu_m=(0.0, 0.0, 0.0),
+        wp_radius_m: float = 90.0,
+        loiter_radius_m: float = 60.0,
+        rtl_radius_m: float = 0.0,
+        rtl_altitude_m: float = 100.0,
+        cruise_airspeed_mps: float | None = None,
+        min_airspeed_mps: float | None = None,
+        max_airspeed_mps: float | None = None,
+        glide_slope_min_m: float = 15.0,
+        xtrack_i_gain: float = 0.02,
+        tecs_time_const_s: float = 5.0,
+        mode: FlightMode = FlightMode.MANUAL,
+    ):
+        self.limits = limits
+        self.wp_radius_m = float(wp_radius_m)
+        self.loiter_radius_m = float(loiter_radius_m)
+        self.rtl_radius_m = float(rtl_radius_m)
+        self.rtl_altitude_m = float(rtl_altitude_m)
+        self.cruise_airspeed_mps = float(cruise_airspeed_mps or limits.cruise_speed_mps)
+        self.min_airspeed_mps = float(min_airspeed_mps or 0.6 * limits.cruise_speed_mps)
+        self.max_airspeed_mps = float(max_airspeed_mps or 1.4 * limits.cruise_speed_mps)
+        self.glide_slope_min_m = float(glide_slope_min_m)
+        self._sin_up = math.sin(min(limits.max_climb_angle_rad, math.radians(limits.max_pitch_deg)))
+        self._sin_down = math.sin(min(limits.max_climb_angle_rad, math.radians(-limits.min_pitch_deg)))
+        self.l1 = L1Controller(limits.l1_period_s, limits.l1_damping, xtrack_i_gain)
+        self.tecs = TecsController(tecs_time_const_s)
+        self._home = tuple(float(v) for v in np.asarray(home_enu_m, float).reshape(3))
+        self.mission: tuple[NavItem, ...] = ()
+        self.set_mission(mission)
+        self.mode = mode
+        self.mission_state = MissionState.STOPPED
+        self.current_index = 0
+        self.active_item: NavItem | None = None  # own copy of the running nav item
+        self.new_airspeed_mps: float | None = None  # DO_CHANGE_SPEED target
+        self.events: list[NavEvent] = []
+        self.wp_dist_m = 0.0
+        self.target_alt_m = 0.0
+        self.guided_target_enu_m: tuple[float, float, float] | None = None
+        self._jumps: dict[int, int] = {}
+        self._tgt = _Target()
+        self._loiter = _Loiter()
+        self._condition = 0
+        self._takeoff_alt_m = 0.0
+        self._takeoff_pitch_rad = math.radians(4.0)
+        self._hold_course_rad: float | None = None
+        self._hold_alt_m = 0.0
+        self._pending_enter = True
+        self._pending_current: int | None = None
+        self._resume_index: int | None = None
+        self._pending_reposition: tuple | None = None
+        self._t = 0.0
+        self._last_cmd = ControlCommand(0.0, self.cruise_airspeed_mps)
+        self._nav_raw = (0.0, 0.0, None, 0.0, 0.0, 0.0)
+
+    # -- public API -----------------------------------------------------------
+
+    @property
+    def home_enu_m(self) -> np.ndarray:
+        """Home (mission item 0 when it has a position, else the constructor's) [m]."""
+        return np.array(self._home)
+
+    @property
+    def target_bearing_deg(self) -> float:
+        """Compass bearing from the aircraft to the active target [deg]."""
+        return math.degrees(self.l1.target_bearing_rad) % 360.0
+
+    @property
+    def nav_output(self) -> NavControllerOutput:
+        """NAV_CONTROLLER_OUTPUT values of the last update."""
+        roll_cmd, climb, fpa_cmd, v, v_target, z = self._nav_raw
+        pitch = fpa_cmd if fpa_cmd is not None else math.asin(_clamp(climb / max(v, 1.0), -1.0, 1.0))
+        return NavControllerOutput(
+            nav_roll_deg=math.degrees(roll_cmd),
+            nav_pitch_deg=math.degrees(pitch),
+            nav_bearing_deg=math.degrees(self.l1.nav_bearing_rad) % 360.0,
+            target_bearing_deg=self.target_bearing_deg,
+            wp_dist_m=self.wp_dist_m,
+            alt_error_m=self.target_alt_m - z,
+            aspd_error_mps=v_target - v,
+            xtrack_error_m=self.l1.crosstrack_error_m,
+        )
+
+    @property
+    def target_enu_m(self) -> np.ndarray:
+        """The position being flown to (ArduPlane's next_WP_loc) [m]."""
+        return np.array(self._tgt.next)
+
+    def set_mission(self, items: Sequence[NavItem]) -> None:
+        """Replace the stored mission (index 0 = home).
+
+        The current index and the active navigation target are kept: the
+        aircraft goes on flying the old active item until it completes or
+        :meth:`set_current` is called (ArduPlane's behaviour on upload).
+        DO_JUMP counters are reset.
+        """
+        items = tuple(items)
+        for it in items:
+            if not isinstance(it, NavItem):
+                raise TypeError(f"mission items must be NavItem, got {type(it).__name__}")
+        self.mission = items
+        if items and items[0].pos_enu_m is not None:
+            self._home = tuple(float(v) for v in items[0].pos_enu_m)
+        self._jumps = {}
+
+    def set_mode(self, mode: FlightMode) -> None:
+        """Change flight mode; the mode is entered at the next update."""
+        mode = FlightMode(mode)
+        if mode == self.mode and not self._pending_enter:
+            return  # ArduPlane ignores a change to the mode it is in
+        if mode != FlightMode.AUTO and self.mode == FlightMode.AUTO and self.mission_state == MissionState.RUNNING:
+            self.mission_state = MissionState.STOPPED
+        self.mode = mode
+        self._pending_enter = True
+        self._emit("mode", int(mode), mode.name)
+
+    def set_current(self, index: int) -> None:
+        """MAV_CMD_DO_SET_MISSION_CURRENT / MISSION_SET_CURRENT: (re)start the item at ``index``.
+
+        In AUTO the item starts at the next update; otherwise the index is
+        stored and used when AUTO is entered.
+        """
+        index = int(index)
+        if not 0 <= index < len(self.mission):
+            raise ValueError(f"mission index {index} outside 0..{len(self.mission) - 1}")
+        self.current_index = index
+        if self.mode == FlightMode.AUTO:
+            self._pending_current = index
+        else:
+            if self.mission_state == MissionState.COMPLETE:
+                self.mission_state = MissionState.STOPPED
+            self._resume_index = index
+
+    def reposition(self, pos_enu_m) -> None:
+        """GUIDED reposition (MAV_CMD_DO_REPOSITION): switch to GUIDED, loiter around the point.
+
+        ``pos_enu_m[2]`` NaN keeps the current altitude.
+        """
+        p = np.asarray(pos_enu_m, float).reshape(3)
+        self._pending_reposition = (float(p[0]), float(p[1]), float(p[2]))
+        if self.mode != FlightMode.GUIDED:
+            self.set_mode(FlightMode.GUIDED)
+
+    def drain_events(self) -> list[NavEvent]:
+        """Return and clear the events reported since the last call."""
+        ev, self.events = self.events, []
+        return ev
+
+    def update(self, state: PlaneState, dt_s: float) -> ControlCommand:
+        """One navigation / guidance step at ``state.t_s``; returns the command for the next ``dt_s``."""
+        self._t = state.t_s
+        cur = (float(state.pos_enu_m[0]), float(state.pos_enu_m[1]), float(state.pos_enu_m[2]))
+        if self._pending_enter:
+            self._pending_enter = False
+            self._enter_mode(state, cur)
+        if self._pending_reposition is not None and self.mode == FlightMode.GUIDED:
+            self._set_guided_wp(self._pending_reposition, cur)
+            self._pending_reposition = None
+        if self._pending_current is not None and self.mode == FlightMode.AUTO:
+            idx, self._pending_current = self._pending_current, None
+            self.mission_state = MissionState.RUNNING
+            self._advance(state, cur, idx)
+        tg = self._tgt
+        self.wp_dist_m = math.hypot(tg.next[0] - cur[0], tg.next[1] - cur[1])
+        self._loiter_angle_update(cur)
+
+        lat_acc = None  # None: wings level
+        climb_override = None
+        alt_target = None
+        if self.mode == FlightMode.AUTO:
+            lat_acc, alt_target, climb_override = self._auto_navigate(state, cur, dt_s)
+        elif self.mode == FlightMode.RTL:
+            lat_acc = self._update_loiter(state, cur, self.rtl_radius_m, dt_s)
+            alt_target = self._sloped_alt(cur)
+        elif self.mode == FlightMode.LOITER:
+            lat_acc = self._update_loiter(state, cur, 0.0, dt_s)
+            alt_target = self._hold_alt_m
+        elif self.mode == FlightMode.GUIDED:
+            lat_acc = self._update_loiter(state, cur, 0.0, dt_s)
+            alt_target = self._sloped_alt(cur)
+        else:  # MANUAL / FBWA: wings level, hold the altitude of mode entry
+            self.l1.update_level_flight(state.heading_rad)
+            alt_target = self._hold_alt_m
+
+        if lat_acc is None:
+            roll_cmd = 0.0
+        else:
+            roll_cmd = self.l1.nav_roll_rad(self.limits.max_roll_rad)
+        self.target_alt_m = alt_target if alt_target is not None else cur[2]
+        v_target = self._target_airspeed()
+        v = state.airspeed_mps
+        vv = max(v, self.min_airspeed_mps)
+        up, down = self._climb_limits(vv)
+        v_cmd, climb = self.tecs.update(cur[2], self.target_alt_m, v, v_target, dt_s, up, down)
+        if climb_override is not None:
+            climb = max(climb, climb_override)
+        fpa_cmd = None
+        if state.on_ground:
+            # Takeoff roll: pitch up at the takeoff pitch once rolling (lift-off at rotation speed);
+            # on the ground for any other reason: stay put.
+            roll_cmd = 0.0
+            if self._wants_takeoff():
+                fpa_cmd = self._takeoff_pitch_rad
+            else:
+                fpa_cmd, v_cmd, climb = 0.0, 0.0, 0.0
+        cmd = ControlCommand(roll_cmd, v_cmd, climb, fpa_cmd)
+        self._last_cmd = cmd
+        # Kept raw; NavControllerOutput is built only when asked for (hot loop).
+        self._nav_raw = (roll_cmd, climb, fpa_cmd, v, v_target, cur[2])
+        return cmd
+
+    # -- internals: helpers --------------------------------------------------
+
+    def _emit(self, kind: str, index: int, text: str) -> None:
+        self.events.append(NavEvent(self._t, kind, index, text))
+
+    def _climb_limits(self, v: float) -> tuple[float, float]:
+        """(max climb rate, max sink rate) at airspeed v: rate limit and the angle limits [m/s]."""
+        r = self.limits.max_climb_rate_mps
+        return min(r, v * self._sin_up), min(r, v * self._sin_down)
+
+    def _target_airspeed(self) -> float:
+        v = self.cruise_airspeed_mps
+        if self.mode in (FlightMode.AUTO, FlightMode.GUIDED) and self.new_airspeed_mps is not None:
+            v = self.new_airspeed_mps
+        return _clamp(v, self.min_airspeed_mps, self.max_airspeed_mps)
+
+    def _wants_takeoff(self) -> bool:
+        return (
+            self.mode == FlightMode.AUTO
+            and self.active_item is not None
+            and self.active_item.command == MAV_CMD_NAV_TAKEOFF
+            and self.mission_state == MissionState.RUNNING
+        )
+
+    def _sloped_alt(self, cur) -> float:
+        """Altitude target sloped by along-track progress (ArduPlane set_target_altitude_proportion)."""
+        tg = self._tgt
+        if tg.offset_alt_m == 0.0:
+            return tg.next[2]
+        p = _clamp(_line_path_proportion(tg.prev, tg.next, cur), 0.0, 1.0)
+        return tg.next[2] - tg.offset_alt_m * (1.0 - p)
+
+    def _setup_alt_slope(self, cur) -> None:
+        """ArduPlane setup_alt_slope: AUTO slopes both ways; RTL / GUIDED slope only down."""
+        tg = self._tgt
+        if self.mode == FlightMode.AUTO or (self.mode in (FlightMode.RTL, FlightMode.GUIDED) and cur[2] > tg.next[2]):
+            off = tg.next[2] - tg.prev[2]
+            tg.offset_alt_m = 0.0 if abs(off) < self.glide_slope_min_m or self.glide_slope_min_m <= 0 else off
+        else:
+            tg.offset_alt_m = 0.0
+
+    def _setup_turn_angle(self) -> None:
+        """Turn at the end of the current leg, from the next nav item's position (AP_Mission::get_next_ground_course_cd)."""
+        tg = self._tgt
+        nxt = self._peek_next_nav_pos(self.current_index + 1)
+        if nxt is None or self.active_item is None or self.active_item.pos_enu_m is None:
+            tg.turn_angle_deg = 90.0
+            return
+        here = tuple(self.active_item.pos_enu_m)
+        if math.hypot(nxt[0] - here[0], nxt[1] - here[1]) < 1e-3:
+            tg.turn_angle_deg = 90.0
+            return
+        leg = _compass_bearing_deg(tg.prev, tg.next)
+        nxt_course = _compass_bearing_deg(here, nxt)
+        tg.turn_angle_deg = _wrap_180(nxt_course - leg)
+
+    def _peek_next_nav_pos(self, index: int):
+        """Position of the next nav item from ``index`` without consuming DO_JUMP counters."""
+        r = self._next_cmd(index, increment=False)
+        if r is None:
+            return None
+        idx, item = r
+        guard = 0
+        while not item.is_nav and guard < 64:
+            r = self._next_cmd(idx + 1, increment=False)
+            if r is None:
+                return None
+            idx, item = r
+            guard += 1
+        if item.pos_enu_m is None or item.command not in _SUPPORTED_NAV or item.command == MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            return None
+        return tuple(item.pos_enu_m)
+
+    def _set_next_wp(self, loc, cur) -> None:
+        """ArduPlane set_next_WP: crosstrack from the previous target unless told otherwise."""
+        tg = self._tgt
+        if tg.next_wp_crosstrack:
+            tg.prev = tg.next
+            tg.crosstrack = True
+        else:
+            tg.prev = cur
+            tg.next_wp_crosstrack = True
+            tg.crosstrack = False
+        tg.next = loc
+        # Already past the new waypoint (e.g. after a jump): restart the leg from here.
+        if _line_path_proportion(tg.prev, tg.next, cur) >= 1.0 and tg.prev != cur:
+            tg.prev = cur
+            self._emit("text", self.current_index, "Resetting previous waypoint")
+        self._loiter_angle_reset()
+        self._setup_alt_slope(cur)
+        self._setup_turn_angle()
+
+    def _loiter_angle_reset(self) -> None:
+        lo = self._loiter
+        lo.sum_deg = 0.0
+        lo.total_deg = 0.0
+
+    def _loiter_angle_update(self, cur) -> None:
+        """ArduPlane loiter_angle_update: sum the bearing-to-centre change once on the circle."""
+        lo = self._loiter
+        bearing = _compass_bearing_deg(cur, self._tgt.next)
+        reached = self.l1.wp_circle
+        if lo.sum_deg == 0.0 and not reached:
+            delta = 0.0
+        elif lo.sum_deg == 0.0:
+            delta = 0.01
+        else:
+            delta = _wrap_180(bearing - lo.old_target_bearing_deg)
+        lo.old_target_bearing_deg = bearing
+        lo.sum_deg += delta * lo.direction
+
+    def _loc_or_here(self, item: NavItem, cur):
+        """Item position; a missing position (or 0, 0) means "here", zero altitude means current altitude."""
+        if item.pos_enu_m is None:
+            return cur
+        p = item.pos_enu_m
+        return (float(p[0]), float(p[1]), float(p[2]))
+
+    def _loiter_direction_from(self, radius_param: float) -> int:
+        if radius_param < 0:
+            return -1
+        if radius_param > 0:
+            return 1
+        return -1 if self.loiter_radius_m < 0 else 1
+
+    # -- internals: modes ----------------------------------------------------
+
+    def _enter_mode(self, state: PlaneState, cur) -> None:
+        tg = self._tgt
+        tg.next_wp_crosstrack = False  # a mode change flies straight to the first target
+        self._loiter.start_time_s = None
+        self.l1.wp_circle = False
+        if self.mode == FlightMode.AUTO:
+            resume, self._resume_index = self._resume_index, None
+            fresh = self.mission_state == MissionState.COMPLETE or self.active_item is None
+            self.mission_state = MissionState.RUNNING
+            if resume is not None:
+                self._advance(state, cur, max(resume, 1))
+            elif fresh:
+                self._jumps = {}
+                self._advance(state, cur, 1)
+            else:
+                # Resume: restart the active item (ArduPlane MIS_RESTART = 0).
+                self._start_nav(self.current_index, self.active_item, state, cur)
+        elif self.mode == FlightMode.RTL:
+            self._do_rtl(cur)
+        elif self.mode == FlightMode.LOITER:
+            self._loiter.direction = -1 if self.loiter_radius_m < 0 else 1
+            tg.prev = cur
+            tg.next = cur
+            tg.crosstrack = False
+            tg.offset_alt_m = 0.0
+            self._hold_alt_m = cur[2]
+            self._loiter_angle_reset()
+        elif self.mode == FlightMode.GUIDED:
+            if self._pending_reposition is None:
+                self._set_guided_wp((cur[0], cur[1], cur[2]), cur)
+        else:
+            self._hold_alt_m = cur[2]
+        self.tecs.reset(cur[2])
+
+    def _do_rtl(self, cur) -> None:
+        tg = self._tgt
+        tg.next_wp_crosstrack = False
+        tg.crosstrack = False
+        tg.prev = cur
+        alt = self.rtl_altitude_m if self.rtl_altitude_m >= 0 else cur[2]
+        tg.next = (self._home[0], self._home[1], self._home[2] + alt)
+        self._loiter.direction = -1 if self.loiter_radius_m < 0 else 1
+        self._loiter.start_time_s = None
+        self._loiter_angle_reset()
+        self._setup_alt_slope(cur)
+        self._tgt.turn_angle_deg = 90.0
+
+    def _set_guided_wp(self, loc, cur) -> None:
+        z = loc[2] if math.isfinite(loc[2]) else cur[2]
+        self.guided_target_enu_m = (loc[0], loc[1], z)
+        self._loiter.direction = -1 if self.loiter_radius_m < 0 else 1
+        tg = self._tgt
+        tg.prev = cur
+        tg.next = self.guided_target_enu_m
+        tg.crosstrack = False
+        self._setup_alt_slope(cur)
+        self._loiter.start_time_s = None
+        self._loiter_angle_reset()
+        self.l1.wp_circle = False
+
+    def _update_loiter(self, state: PlaneState, cur, radius_param: float, dt_s: float) -> float:
+        """ArduPlane update_loiter: fly to the circle (crosstrack when far in AUTO), then circle it."""
+        lo = self._loiter
+        radius = abs(radius_param)
+        if radius <= 1.0:
+            radius = abs(self.loiter_radius_m) if abs(self.loiter_radius_m) > 1.0 else 60.0
+        lo.radius_m = radius
+        tg = self._tgt
+        pos, vel = cur, state.vel_enu_mps
+        if (
+            lo.start_time_s is None
+            and self.mode in (FlightMode.AUTO, FlightMode.GUIDED)
+            and tg.crosstrack
+            and self.wp_dist_m > radius * 3.0
+        ):
+            acc = self.l1.update_waypoint(pos, vel, state.heading_rad, tg.prev, tg.next, dt_s)
+        else:
+            acc = self.l1.update_loiter(pos, vel, state.heading_rad, tg.next, radius, lo.direction)
+        if lo.start_time_s is None:
+            if self.l1.wp_circle or _line_path_proportion(tg.prev, tg.next, cur) > 1.0:
+                lo.start_time_s = state.t_s
+                # On the circle the along-track slope means nothing any more (the
+                # projection swings +-radius around the centre): hold the item's altitude.
+                tg.offset_alt_m = 0.0
+                if self.mode == FlightMode.GUIDED:
+                    self._emit("reached", 0, "Reached guided point")
+        return acc
+
+    def _is_heading_lined_up(self, cur, state: PlaneState, target) -> bool:
+        """ModeLoiter::isHeadingLinedUp: ground course within 10 deg (+10 per lap) of the bearing to target."""
+        centre = self._tgt.next
+        r = abs(self.loiter_radius_m)
+        if math.hypot(target[0] - centre[0], target[1] - centre[1]) < r * 1.05:
+            return True
+        bearing = _compass_bearing_deg(cur, target)
+        course = math.degrees(math.atan2(state.vel_enu_mps[0], state.vel_enu_mps[1])) % 360.0
+        err = abs(_wrap_180(bearing - course))
+        expanded = 10.0 * int(abs(self._loiter.sum_deg) // 360.0)
+        return err < 10.0 + expanded
+
+    def _verify_loiter_heading(self, cur, state: PlaneState, init: bool) -> bool:
+        nxt = self._peek_next_nav_pos(self.current_index + 1)
+        if nxt is None:
+            return True
+        if init:
+            self._loiter.sum_deg = 0.0
+        return self._is_heading_lined_up(cur, state, nxt)
+
+    # -- internals: mission sequencing ---------------------------------------
+
+    def _next_cmd(self, index: int, increment: bool = True):
+        """AP_Mission::get_next_cmd: the first item from ``index``, following DO_JUMPs."""
+        guard = 0
+        n = len(self.mission)
+        while 0 <= index < n and guard < 64:
+            guard += 1
+            item = self.mission[index]
+            if item.command == MAV_CMD_DO_JUMP:
+                target = int(item.param1)
+                repeat = int(item.param2)
+                if target <= 0 or target >= n or target == index:
+                    index += 1
+                    continue
+                done = self._jumps.get(index, 0)
+                if repeat < 0 or done < repeat:
+                    if increment:
+                        self._jumps[index] = done + 1
+                        left = "forever" if repeat < 0 else str(repeat - done - 1)
+                        self._emit("text", index, f"Jump to #{target}, {left} left")
+                    index = target
+                    continue
+                index += 1
+                continue
+            return index, item
+        return None
+
+    def _advance(self, state: PlaneState, cur, start_index: int) -> None:
+        """AP_Mission::advance_current_nav_cmd: start DO items on the way, then the next nav item."""
+        idx = start_index
+        guard = 0
+        while guard < 256:
+            guard += 1
+            r = self._next_cmd(idx)
+            if r is None:
+                self._mission_complete(cur)
+                return
+            idx, item = r
+            if item.is_nav:
+                if item.command in _SUPPORTED_NAV:
+                    self._start_nav(idx, item, state, cur)
+                    return
+                self._emit("text", idx, f"Skipping invalid cmd #{item.command}")
+            else:
+                self._start_do(idx, item)
+            idx += 1
+        self._mission_complete(cur)
+
+    def _mission_complete(self, cur) -> None:
+        self.mission_state = MissionState.COMPLETE
+        self._emit("text", self.current_index, "Mission complete, changing mode to RTL")
+        self.mode = FlightMode.RTL
+        self._emit("mode", int(FlightMode.RTL), FlightMode.RTL.name)
+        self._do_rtl(cur)
+
+    def _start_do(self, idx: int, item: NavItem) -> None:
+        self._emit("do_started", idx, f"DO cmd {item.command}")
+        if item.command == MAV_CMD_DO_CHANGE_SPEED:
+            if int(item.param1) == 0:  # airspeed
+                if item.param2 == -2.0:
+                    self.new_airspeed_mps = None
+                elif self.min_airspeed_mps <= item.param2 <= self.max_airspeed_mps:
+                    self.new_airspeed_mps = float(item.param2)
+                    self._emit("text", idx, f"Set airspeed {item.param2:.0f} m/s")
+            self._emit("reached", idx, "")
+        else:
+            self._emit("text", idx, f"Skipping invalid cmd #{item.command}")
+
+    def _start_nav(self, idx: int, item: NavItem, state: PlaneState, cur) -> None:
+        """ArduPlane start_command for nav items; keeps ``item`` as the active copy."""
+        self.current_index = idx
+        self.active_item = item
+        self._condition = 0
+        self._loiter.start_time_s = None
+        self.l1.wp_circle = False
+        self._emit("started", idx, f"Mission: {idx} cmd {item.command}")
+        c = item.command
+        tg = self._tgt
+        if c == MAV_CMD_NAV_TAKEOFF:
+            tg.prev = cur
+            # Takeoff altitude: the item's z (above home); no position means 30 m.
+            self._takeoff_alt_m = float(item.pos_enu_m[2]) if item.pos_enu_m is not None else self._home[2] + 30.0
+            self._takeoff_pitch_rad = math.radians(item.param1 if item.param1 > 0 else 4.0)
+            self._takeoff_pitch_rad = min(self._takeoff_pitch_rad, math.radians(self.limits.max_pitch_deg))
+            tg.next = (cur[0], cur[1], self._takeoff_alt_m)
+            tg.offset_alt_m = 0.0
+            self._hold_course_rad = None
+        elif c == MAV_CMD_NAV_WAYPOINT:
+            self._set_next_wp(self._loc_or_here(item, cur), cur)
+        elif c in (MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_LOITER_TURNS, MAV_CMD_NAV_LOITER_TIME):
+            self._set_next_wp(self._loc_or_here(item, cur), cur)
+            self._loiter.direction = self._loiter_direction_from(item.param3)
+            if c == MAV_CMD_NAV_LOITER_TURNS:
+                self._loiter.total_deg = max(item.param1, 0.0) * 360.0
+                self._condition = 1
+            elif c == MAV_CMD_NAV_LOITER_TIME:
+                self._loiter.time_max_s = max(item.param1, 0.0)
+                self._condition = 1
+        elif c == MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            self.mission_state = MissionState.STOPPED
+            self.mode = FlightMode.RTL
+            self._emit("mode", int(FlightMode.RTL), FlightMode.RTL.name)
+            self._do_rtl(cur)
+
+    def _complete_nav(self, cur, state: PlaneState) -> None:
+        idx = self.current_index
+        self._emit("reached", idx, f"Reached item #{idx}")
+        self._advance(state, cur, idx + 1)
+
+    def _auto_navigate(self, state: PlaneState, cur, dt_s: float):
+        """Run (verify) the active item; returns (lat_acc or None, altitude target, climb floor or None)."""
+        item = self.active_item
+        if self.mission_state != MissionState.RUNNING or item is None:
+            self.l1.update_level_flight(state.heading_rad)
+            return None, cur[2], None
+        c = item.command
+        tg = self._tgt
+        if c == MAV_CMD_NAV_TAKEOFF:
+            if self._hold_course_rad is None and (state.groundspeed_mps > 3.0 or not state.on_ground):
+                self._hold_course_rad = _HALF_PI - state.course_rad  # compass course locked at speed
+            if self._hold_course_rad is not None:
+                acc = self.l1.update_heading_hold(self._hold_course_rad, state.vel_enu_mps, state.heading_rad)
+            else:
+                acc = self.l1.update_level_flight(state.heading_rad)
+            climb_floor = None
+            if not state.on_ground:
+                climb_floor = state.airspeed_mps * math.sin(self._takeoff_pitch_rad)
+            if cur[2] > self._takeoff_alt_m:
+                self._emit("text", self.current_index, f"Takeoff complete at {cur[2]:.2f}m")
+                tg.next = tg.prev = cur
+                tg.next_wp_crosstrack = False
+                self._hold_course_rad = None
+                self._complete_nav(cur, state)
+                return acc, cur[2], None
+            return acc, self._takeoff_alt_m, climb_floor
+        if c == MAV_CMD_NAV_WAYPOINT:
+            acc = self._verify_nav_wp(item, state, cur, dt_s)
+            return acc, self._sloped_alt(cur), None
+        if c in (MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_LOITER_TURNS, MAV_CMD_NAV_LOITER_TIME):
+            acc = self._update_loiter(state, cur, item.param3, dt_s)
+            alt = self._sloped_alt(cur)
+            lo = self._loiter
+            done = False
+            if c == MAV_CMD_NAV_LOITER_TURNS:
+                if self.l1.wp_circle:
+                    if self._condition != 0:
+                        if lo.sum_deg > lo.total_deg and lo.sum_deg > 0.01:
+                            self._condition = 0
+                            done = self._verify_loiter_heading(cur, state, True)
+                    else:
+                        done = self._verify_loiter_heading(cur, state, False)
+                if done:
+                    self._emit("text", self.current_index, "Loiter orbits complete")
+            elif c == MAV_CMD_NAV_LOITER_TIME:
+                # The timer runs from reaching the circle (update_loiter's start time).
+                if lo.start_time_s is None:
+                    pass
+                elif self._condition != 0:
+                    if state.t_s - lo.start_time_s > lo.time_max_s:
+                        self._condition = 0
+                        done = self._verify_loiter_heading(cur, state, True)
+                else:
+                    done = self._verify_loiter_heading(cur, state, False)
+                if done:
+                    self._emit("text", self.current_index, "Loiter time complete")
+            if done:
+                self._complete_nav(cur, state)
+            return acc, alt, None
+        self.l1.update_level_flight(state.heading_rad)
+        return None, cur[2], None
+
+    def _verify_nav_wp(self, item: NavItem, state: PlaneState, cur, dt_s: float) -> float:
+        """ArduPlane verify_nav_wp: L1 along the leg, accept within turn distance or past the finish line."""
+        tg = self._tgt
+        passby = max(0.0, item.param3)
+        acceptance = max(0.0, item.param2)
+        flex_next = tg.next
+        if passby > 0:
+            dx, dy = tg.next[0] - tg.prev[0], tg.next[1] - tg.prev[1]
+            d = math.hypot(dx, dy)
+            if d > 0:
+                flex_next = (tg.next[0] + dx / d * passby, tg.next[1] + dy / d * passby, tg.next[2])
+        start = tg.prev if tg.crosstrack else cur
+        acc = self.l1.update_waypoint(cur, state.vel_enu_mps, state.heading_rad, start, flex_next, dt_s)
+        if acceptance <= 0 and passby == 0:
+            acceptance = self.l1.turn_distance(self.wp_radius_m, tg.turn_angle_deg)
+        wp_dist = math.hypot(flex_next[0] - cur[0], flex_next[1] - cur[1])
+        if wp_dist <= acceptance:
+            self._emit("text", self.current_index, f"Reached waypoint #{self.current_index} dist {wp_dist:.0f}m")
+            self._complete_nav(cur, state)
+        elif _line_path_proportion(tg.prev, flex_next, cur) >= 1.0:
+            self._emit("text", self.current_index, f"Passed waypoint #{self.current_index} dist {wp_dist:.0f}m")
+            self._complete_nav(cur, state)
+        return acc
+
+
+def simulate_mission(
+    model: PlaneModel, navigator: AutoNavigator, state: PlaneState, duration_s: float, dt_s: float = 0.02
+) -> Iterator[tuple[PlaneState, list[NavEvent]]]:
+    """Closed loop navigator -> model for ``duration_s``; yields (state, events of that step) after every step."""
+    steps = int(round(duration_s / dt_s))
+    for _ in range(steps):
+        cmd = navigator.update(state, dt_s)
+        state = model.step(state, cmd, dt_s)
+        yield state, navigator.drain_events()

@@ -1,0 +1,193 @@
+"""The in-process closed loop: plane + truth + sensor + tracker + Autonomy on a simulated clock.
+
+What flies here is what flies on the aircraft: the same ``Autonomy.step``
+the daemon calls, fed by the same tracker from the same detection messages,
+commanding the mission of an ArduPlane-like navigator (item 0 home, 1
+takeoff, 2.. waypoints, then RTL; an amended mission keeps flying to the old
+active waypoint until the current item is set, as on ArduPlane).
+
+Rates (simulated time): physics and guidance 50 Hz, sensor at
+``sensor.rate_hz``, autonomy 10 Hz.  Mission time 0 is the take-off: the
+aircraft stands armed at home in AUTO, NAV_TAKEOFF climbs it out on a heading
+pointing out of the fence (buildings are inside it) to the entry altitude,
+and it turns back to the entry.  Scenario times (``appears_at_s``,
+``encounter.at_s``, ``start_s``) count from the take-off, as the sensor feed's
+do on the real stack.  The flight report covers entry -> end; the flight ends
+when every milestone is visited or declared unsafe and the aircraft has
+reached the entry again (or at ``max_time_s``).
+
+The autopilot's waypoint radius (ArduPlane WP_RADIUS) is set to R_min: the
+planner's fillet model turns a 90 deg corner R_min before the waypoint,
+while ArduPlane's default of 90 m would cut every corner by far more than
+the safety clearance.  The daemon sets the same parameter on the real
+autopilot.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from autonomy.arbiter import RuleArbiter
+from autonomy.core import FIRST_WAYPOINT_SEQ, Autonomy, MissionWaypoint, SetMission, SetSpeed, VehicleState
+from autonomy.coverage import flight_metrics
+from autonomy.planner import GlobalPlan, plan_global
+from autonomy.scenario import Scenario
+from sensors.tracker import Tracker
+from sitl.plane import (
+    MAV_CMD_DO_CHANGE_SPEED,
+    MAV_CMD_NAV_RETURN_TO_LAUNCH,
+    MAV_CMD_NAV_TAKEOFF,
+    MAV_CMD_NAV_WAYPOINT,
+    AutoNavigator,
+    FlightMode,
+    NavItem,
+    PlaneModel,
+)
+from sitl.truth import TruthWorld
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    dt_s: float = 0.02  # physics and guidance, 50 Hz
+    autonomy_hz: float = 10.0
+    max_time_s: float = 3600.0
+    seed: int = 0  # sensor noise
+    record_every: int = 5  # keep every Nth physics sample in the recorded track (10 Hz)
+
+
+@dataclass
+class SimResult:
+    report: dict
+    times_s: np.ndarray
+    track_m: np.ndarray
+    separation_m: np.ndarray
+    plan: GlobalPlan
+    autonomy: Autonomy
+    coverage_seen: np.ndarray
+    coverage_origin_m: np.ndarray
+    coverage_resolution_m: float
+    sphere_tracks: dict = field(default_factory=dict)  # id -> (t, xyz)
+    dodge_points_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    wall_time_s: float = 0.0
+
+
+def nav_items(scenario: Scenario, waypoints: tuple[MissionWaypoint, ...]) -> list[NavItem]:
+    """Mission of the navigator in the autopilot's layout (see the module docstring)."""
+    entry_alt = float(scenario.entry_enu_m[2])
+    items = [NavItem(MAV_CMD_NAV_WAYPOINT, (0.0, 0.0, 0.0)), NavItem(MAV_CMD_NAV_TAKEOFF, (0.0, 0.0, entry_alt), param1=15.0)]
+    items += [NavItem(MAV_CMD_NAV_WAYPOINT, w.pos_enu_m) for w in waypoints]
+    items.append(NavItem(MAV_CMD_NAV_RETURN_TO_LAUNCH))
+    return items
+
+
+def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbiter=None, config: SimConfig = SimConfig(),
+                   progress=None) -> SimResult:
+    """Fly the scenario; ``progress(t_s)`` is called now and then (for a progress bar)."""
+    wall0 = time.perf_counter()
+    plan_time_s = 0.0
+    if plan is None:
+        t0 = time.perf_counter()
+        plan = plan_global(scenario)
+        plan_time_s = time.perf_counter() - t0
+    autonomy = Autonomy(scenario, plan, arbiter or RuleArbiter())
+    uav = scenario.uav
+    nav = AutoNavigator(uav, nav_items(scenario, autonomy.mission), home_enu_m=(0.0, 0.0, 0.0),
+                        wp_radius_m=uav.min_turn_radius_m, rtl_altitude_m=float(scenario.entry_enu_m[2]),
+                        mode=FlightMode.AUTO)
+    model = PlaneModel(uav, scenario.wind)
+    # Take off pointing away from the fence's centroid: the climb-out stays clear of the buildings.
+    centroid = scenario.fence.polygon_enu_m.mean(axis=0)
+    out = -centroid if np.linalg.norm(centroid) > 1e-6 else np.array([1.0, 0.0])
+    state = model.state_on_ground((0.0, 0.0, 0.0), math.atan2(out[1], out[0]), armed=True)
+    nav.set_current(1)
+    truth = TruthWorld(scenario, seed=config.seed)
+    tracker = Tracker(scenario.frame)
+    dt = config.dt_s
+    sensor_every = max(1, int(round(1.0 / (scenario.sensor.rate_hz * dt))))
+    autonomy_every = max(1, int(round(1.0 / (config.autonomy_hz * dt))))
+    times, track, seps = [], [], []
+    sphere_tracks: dict[str, list] = {}
+    dodge_pts: list[np.ndarray] = []
+    tracks = ()
+    last_seq = autonomy.last_waypoint_seq
+    n = 0
+    t = 0.0
+    returned = False
+    entered = False
+    while t <= config.max_time_s:
+        if not entered and nav.current_index > FIRST_WAYPOINT_SEQ:
+            entered = True  # the entry waypoint was reached: the survey (and the report) starts
+            entry_t = t
+        truth.advance(t, state.pos_enu_m, state.vel_enu_mps)
+        if n % sensor_every == 0:
+            msg = truth.sense(t, state.pos_enu_m)
+            tracks = tracker.update(msg.stamp_s, msg.detections)
+        if n % autonomy_every == 0:
+            vs = VehicleState(t, state.pos_enu_m, state.vel_enu_mps, state.airspeed_mps, nav.current_index)
+            confirmed = tuple(tr for tr in tracks if tr.confirmed)
+            res = autonomy.step(t, vs, confirmed)
+            for cmd in res.commands:
+                if isinstance(cmd, SetMission):
+                    nav.set_mission(nav_items(scenario, cmd.waypoints))
+                    nav.set_current(cmd.current_seq)
+                    last_seq = FIRST_WAYPOINT_SEQ + len(cmd.waypoints) - 1
+                    dodge_pts.extend(w.pos_enu_m for w in cmd.waypoints if w.role == "dodge")
+                elif isinstance(cmd, SetSpeed):
+                    nav.new_airspeed_mps = cmd.airspeed_mps  # what MAV_CMD_DO_CHANGE_SPEED sets
+            if progress is not None and n % (autonomy_every * 50) == 0:
+                progress(t)
+        if entered and n % config.record_every == 0:
+            sep, _ = truth.separation_m(t, state.pos_enu_m)
+            times.append(t)
+            track.append(state.pos_enu_m.copy())
+            seps.append(sep)
+            sph = truth.sphere_states(t)
+            for k, ident in enumerate(sph.ids):
+                sphere_tracks.setdefault(ident, []).append((t, *np.asarray(sph.pos_enu_m[k], float)))
+        cmd = nav.update(state, dt)
+        state = model.step(state, cmd, dt)
+        n += 1
+        t = n * dt
+        if autonomy.all_done and nav.current_index > last_seq:
+            returned = True
+            break
+    if entered:
+        sep, _ = truth.separation_m(t, state.pos_enu_m)
+        times.append(t)
+        track.append(state.pos_enu_m.copy())
+        seps.append(sep)
+    else:
+        times, track, seps = [t], [state.pos_enu_m.copy()], [truth.separation_m(t, state.pos_enu_m)[0]]
+    times_a, track_a, seps_a = np.array(times), np.array(track), np.array(seps)
+    metrics, raster = flight_metrics(times_a, track_a, seps_a, scenario.fence, scenario.camera,
+                                     scenario.planner.safety_clearance_m)
+    report = {
+        "scenario": scenario.name,
+        "completed": bool(returned and autonomy.all_done),
+        "coverage_fraction": metrics.coverage_fraction,
+        "path_length_m": metrics.path_length_m,
+        "flight_time_s": metrics.flight_time_s,
+        "min_separation_m": metrics.min_separation_m,
+        "collisions": metrics.collisions,
+        "clearance_violations": metrics.clearance_violations,
+        "fence_breaches": metrics.fence_breaches,
+        "replans": dict(autonomy.replans),
+        "plan_time_s": plan_time_s,
+        # Extensions (DESIGN: extend compatibly).
+        "milestones_visited": len(autonomy.visited),
+        "milestones_unsafe": len(autonomy.unsafe),
+        "milestones_total": len(plan.all_milestones_m),
+        "planned_length_m": plan.length_m,
+        "decisions": [{"t_s": d.t_s, "action": d.action, "reason": d.reason} for d in autonomy.decisions],
+    }
+    return SimResult(
+        report=report, times_s=times_a, track_m=track_a, separation_m=seps_a, plan=plan, autonomy=autonomy,
+        coverage_seen=raster.seen & raster.inside, coverage_origin_m=raster.origin_xy_m,
+        coverage_resolution_m=raster.resolution_m,
+        sphere_tracks={k: np.array(v) for k, v in sphere_tracks.items()},
+        dodge_points_m=np.array(dodge_pts).reshape(-1, 3), wall_time_s=time.perf_counter() - wall0,
+    )
