@@ -34,7 +34,8 @@ import numpy as np
 
 from .arbiter import Action, Arbiter, RuleArbiter, Situation
 from .errors import InfeasibleDodgeError, PlanningError
-from .local import MovingObstacle, detect_conflicts, plan_dynamic_dodge, plan_static_dodge
+from .local import MovingObstacle, conflicts_on_track, plan_dynamic_dodge, plan_static_dodge
+from .predict import PredictedTrack, predict_track
 from .planner import GlobalPlan, mission_from_corners, node_clearance_m, replan_route
 from .scenario import Cylinder, Scenario
 from .validate import check_path
@@ -58,6 +59,7 @@ class VehicleState:
     airspeed_mps: float
     mission_seq: int  # the autopilot's current mission item
     mode: str = "AUTO"
+    wind_enu_mps: np.ndarray = field(default_factory=lambda: np.zeros(3))  # estimate (ArduPilot WIND)
 
     @property
     def course_rad(self) -> float:
@@ -110,12 +112,16 @@ class StepResult:
 
 @dataclass(frozen=True)
 class AutonomyParams:
-    horizon_s: float = 25.0  # conflict look-ahead for buildings
+    horizon_s: float = 25.0  # conflict look-ahead for buildings (predicted flight)
+    predict_dt_s: float = 0.1  # step of the flight prediction
+    repredict_s: float = 0.5  # the current mission's prediction is refreshed this often
     dynamic_horizon_s: float = 12.0  # and for aircraft: beyond this their prediction is too uncertain to act on
     cooldown_s: float = 1.0  # no two mission changes closer than this
     known_match_m: float = 10.0  # a tracked building this close to a mapped one is the mapped one
     track_radius_margin_sigmas: float = 2.0  # tracked building radius grown by this many position sigmas
     dodge_buffer_extra_m: float = 2.0  # dodges keep d_buff + this (room for tracking error)
+    dodge_buffer_steps_m: tuple[float, ...] = (0.0, 10.0, 25.0)  # static dodges retried with these extra buffers
+    amend_attempts: int = 3
     slow_factor: float = 0.75  # SLOW_DOWN flies this share of cruise speed
     fast_factor: float = 1.15
 
@@ -146,6 +152,9 @@ class Autonomy:
         self._dodge_side: int | None = None
         self._last_action: Action | None = None
         self.speed_target_mps = scenario.uav.cruise_speed_mps
+        self._origin: tuple[int, np.ndarray] | None = None  # (seq made current, position then)
+        self._track_cache = None
+        self._vehicle: VehicleState | None = None
 
     # -- mission bookkeeping -------------------------------------------------
 
@@ -178,6 +187,7 @@ class Autonomy:
     # -- the step -------------------------------------------------------------
 
     def step(self, now_s: float, vehicle: VehicleState, tracks: Sequence[TrackLike] = ()) -> StepResult:
+        self._vehicle = vehicle
         i = self._progress(vehicle)
         new_building = self._ingest(tracks)
         moving = [
@@ -190,21 +200,14 @@ class Autonomy:
                 self.finished = True
                 return self._log(now_s, Action.CONTINUE, "tour complete: the autopilot returns home (RTL)", None)
             return StepResult()
+        if now_s - self._last_change_s < self.params.cooldown_s:
+            return StepResult()
         world = self.world()
-        d_buff = self.scenario.planner.safety_clearance_m
-        remaining = np.array([w.pos_enu_m for w in self.mission[i:]])
-        speed = max(float(np.linalg.norm(vehicle.vel_enu_mps)), 1.0)
-        conflicts = detect_conflicts(vehicle.pos_enu_m, vehicle.vel_enu_mps, remaining, speed, world.obstacles, (),
-                                     buffer_m=d_buff, horizon_s=self.params.horizon_s, static_ids=self._static_ids(world))
-        if moving:
-            conflicts += detect_conflicts(vehicle.pos_enu_m, vehicle.vel_enu_mps, remaining, speed, ObstacleSet(), moving,
-                                          buffer_m=d_buff, horizon_s=self.params.dynamic_horizon_s)
-            conflicts = tuple(sorted(conflicts, key=lambda c: c.t_s))
+        track = self._predicted(now_s, vehicle, i)
+        conflicts = self._conflicts(track, world, moving)
         situation, dodge = self._situation(vehicle, i, world, moving, conflicts)
         dodge_error = dodge if isinstance(dodge, str) else None
         dodge = dodge if isinstance(dodge, tuple) else None
-        if now_s - self._last_change_s < self.params.cooldown_s and not situation.milestone_unsafe:
-            return StepResult()
         action, reason = self.arbiter.decide(situation)
         if action is Action.CONTINUE:
             cruise = self.scenario.uav.cruise_speed_mps
@@ -235,6 +238,55 @@ class Autonomy:
             self.speed_target_mps = target
             return self._command(now_s, action, reason, SetSpeed(target, reason))
         return self._log(now_s, action, reason + " (not carried out by this autonomy)", None)
+
+    # -- prediction ------------------------------------------------------------------
+
+    def _leg_origin(self, vehicle: VehicleState, i: int):
+        """Where the autopilot's current L1 leg starts: the position at the last set-current of
+        this item, else the previous mission waypoint."""
+        if self._origin is not None and self._origin[0] == vehicle.mission_seq:
+            return self._origin[1]
+        return self.mission[i - 1].pos_enu_m if i >= 1 else None
+
+    def _predict(self, vehicle: VehicleState, waypoints, origin) -> PredictedTrack:
+        return predict_track(
+            self.scenario.uav, vehicle.wind_enu_mps, vehicle.pos_enu_m, vehicle.vel_enu_mps, vehicle.airspeed_mps,
+            np.array([w.pos_enu_m for w in waypoints]).reshape(-1, 3), leg_origin_m=origin,
+            horizon_s=self.params.horizon_s, dt_s=self.params.predict_dt_s,
+            airspeed_target_mps=self.speed_target_mps,
+        )
+
+    def _predicted(self, now_s: float, vehicle: VehicleState, i: int):
+        """The predicted flight of the current mission from the vehicle (re-predicted at most every
+        ``repredict_s`` unless the mission or the item changed); times shifted to now."""
+        key = (id(self.mission), vehicle.mission_seq)
+        c = self._track_cache
+        if c is None or c[0] != key or now_s - c[1] > self.params.repredict_s:
+            c = (key, now_s, self._predict(vehicle, self.mission[i:], self._leg_origin(vehicle, i)))
+            self._track_cache = c
+        age = now_s - c[1]
+        tr = c[2]
+        keep = tr.t_s >= age
+        return tr.t_s[keep] - age, tr.pos_m[keep], tr.index[keep]
+
+    def _conflicts(self, track, world: World, moving, buffer_m: float | None = None):
+        t, pos, idx = track
+        d_buff = self.scenario.planner.safety_clearance_m if buffer_m is None else buffer_m
+        out = conflicts_on_track(t, pos, idx, world.obstacles, (), d_buff, static_ids=self._static_ids(world))
+        if moving:
+            near = t <= self.params.dynamic_horizon_s
+            out += conflicts_on_track(t[near], pos[near], idx[near], ObstacleSet(), moving, d_buff)
+        return tuple(sorted(out, key=lambda c: c.t_s))
+
+    def _flies_clear(self, vehicle: VehicleState, i: int, new_mission, world: World, moving) -> str | None:
+        """None when the predicted flight of ``new_mission`` (set current at index i) keeps the
+        safety clearance from every obstacle; else what it would hit."""
+        tr = self._predict(vehicle, new_mission[i:], None)
+        bad = self._conflicts((tr.t_s, tr.pos_m, tr.index), world, moving)
+        if bad:
+            c = bad[0]
+            return f"its predicted flight passes {c.miss_distance_m:.1f} m from {c.kind} obstacle {c.obstacle_id} in {c.t_s:.1f} s"
+        return None
 
     # -- internals ---------------------------------------------------------------
 
@@ -311,13 +363,25 @@ class Autonomy:
                     break
             start, heading, insert_at = vehicle.pos_enu_m, vehicle.course_rad, i
             mv = next(m for m in moving if m.id == c.obstacle_id)
-            try:
-                res = plan_dynamic_dodge(start, heading, max(float(np.linalg.norm(vehicle.vel_enu_mps)), 1.0),
-                                         self.mission[k].pos_enu_m, mv, d_buff_m=d_buff, uav=uav, world=world,
-                                         horizon_s=self.params.dynamic_horizon_s, prefer_side=self._dodge_side)
-            except InfeasibleDodgeError as exc:
-                return str(exc)
-            remove_to = k
+            sides = [self._dodge_side] + [sd for sd in (-1, 1) if sd != self._dodge_side]
+            why = "no dodge sequence"
+            for side in sides:
+                try:
+                    res = plan_dynamic_dodge(start, heading, max(float(np.linalg.norm(vehicle.vel_enu_mps)), 1.0),
+                                             self.mission[k].pos_enu_m, mv, d_buff_m=d_buff, uav=uav, world=world,
+                                             horizon_s=self.params.dynamic_horizon_s, prefer_side=side)
+                except InfeasibleDodgeError as exc:
+                    why = str(exc)
+                    continue
+                if res.kind == "none" or len(res.points_m) == 0:
+                    why = "the local planner finds the direct course clear"
+                    continue
+                new = self._spliced(insert_at, k, res.points_m)
+                bad = self._flies_clear(vehicle, i, new, world, moving)
+                if bad is None:
+                    return insert_at, k, res
+                why = f"the {res.kind} dodge to the {'left' if res.side > 0 else 'right'}: {bad}"
+            return why
         else:
             cyl = self._cylinder_of(c.obstacle_id)
             if cyl is None:
@@ -334,20 +398,26 @@ class Autonomy:
             clear_of = World(world.fence, ObstacleSet.from_obstacles([cyl]))
             while k < len(self.mission) - 1 and float(clear_of.clearance_m(self.mission[k].pos_enu_m)) < d_buff + 1.0:
                 k += 1
-            try:
-                res = plan_static_dodge(start, heading, self.mission[k].pos_enu_m, cyl, d_buff_m=d_buff, uav=uav, world=world)
-            except InfeasibleDodgeError as exc:
-                return str(exc)
-            remove_to = k
-        if res.kind == "none" or len(res.points_m) == 0:
-            return "the local planner finds the direct course clear"
-        # The mission that would fly: valid against the world (static obstacles, fence, turns)?
-        new = self._spliced(insert_at, remove_to, res.points_m)
-        path = np.vstack([vehicle.pos_enu_m[None, :], [w.pos_enu_m for w in new[i:]]])
-        bad = check_path(path, world, uav, self.scenario.planner.safety_clearance_m)
-        if bad:
-            return f"the dodged mission breaks an invariant: {bad[0]}"
-        return insert_at, remove_to, res
+            why = "no dodge"
+            # The autopilot flies wider than the dodge polygon: grow the buffer until the
+            # predicted flight keeps the safety clearance.
+            for extra in self.params.dodge_buffer_steps_m:
+                try:
+                    res = plan_static_dodge(start, heading, self.mission[k].pos_enu_m, cyl, d_buff_m=d_buff + extra,
+                                            uav=uav, world=world)
+                except InfeasibleDodgeError as exc:
+                    why = str(exc)
+                    continue
+                if res.kind == "none" or len(res.points_m) == 0:
+                    why = "the local planner finds the direct course clear"
+                    continue
+                new = self._spliced(insert_at, k, res.points_m)
+                bad = self._flies_clear(vehicle, i, new, world, moving)
+                if bad is None:
+                    return insert_at, k, res
+                why = f"the {res.kind} dodge with a {d_buff + extra:g} m buffer: {bad}"
+            return why
+        return "unreachable"
 
     def _cylinder_of(self, obstacle_id) -> Cylinder | None:
         sid = str(obstacle_id)
@@ -384,12 +454,29 @@ class Autonomy:
         ms = [w.milestone for w in self.mission[i:] if w.milestone is not None
               and w.milestone not in self.visited and w.milestone not in self.unsafe]
         # Milestones the current mission no longer flies to (skipped by an earlier amendment) stay out.
-        try:
-            route = replan_route(self.plan, self.scenario, world, self.found_obstacles(), vehicle.pos_enu_m,
-                                 vehicle.course_rad, ms, reorder=action is Action.SKIP_MILESTONE)
-        except PlanningError as exc:
+        grown_world, extra = world, self.found_obstacles()
+        route = None
+        why = ""
+        for _ in range(self.params.amend_attempts):
+            try:
+                cand = replan_route(self.plan, self.scenario, grown_world, extra, vehicle.pos_enu_m,
+                                    vehicle.course_rad, ms, reorder=action is Action.SKIP_MILESTONE)
+            except PlanningError as exc:
+                why = str(exc)
+                break
+            new = self.mission[:i] + tuple(MissionWaypoint(p, r, m) for p, r, m in
+                                           zip(cand.waypoints_m, cand.roles, cand.milestone_ids))
+            tr = self._predict(vehicle, new[i:], None)
+            bad = self._conflicts((tr.t_s, tr.pos_m, tr.index), world, [])
+            if not bad:
+                route = cand
+                break
+            # The amendment flown by the autopilot comes too close to a building: grow it and retry.
+            why = f"its predicted flight passes {bad[0].miss_distance_m:.1f} m from {bad[0].obstacle_id}"
+            grown_world, extra = self._grown(grown_world, extra, bad)
+        if route is None:
             self._last_change_s = now_s  # a failed attempt waits out the cooldown too
-            return self._log(now_s, action, f"{reason}; amendment failed ({exc}): keeping the current mission", None)
+            return self._log(now_s, action, f"{reason}; amendment failed ({why}): keeping the current mission", None)
         self.unsafe.update(route.unsafe)
         self.unsafe.update(route.dropped)
         new_wps = tuple(MissionWaypoint(p, r, m) for p, r, m in zip(route.waypoints_m, route.roles, route.milestone_ids))
@@ -397,9 +484,31 @@ class Autonomy:
         detail = {"unsafe": sorted(route.unsafe), "dropped": sorted(route.dropped)}
         return self._command(now_s, action, reason, cmd, detail)
 
+    def _grown(self, world: World, extra: ObstacleSet, conflicts) -> tuple[World, ObstacleSet]:
+        """World and new-obstacle set with the buildings of ``conflicts`` grown by their shortfall + 10 m."""
+        ids = self._static_ids(world)
+        o = world.obstacles
+        r = o.cyl_radius_m.copy()
+        h = o.cyl_height_m.copy()
+        for c in conflicts:
+            if c.kind != "static" or c.obstacle_id not in ids:
+                continue
+            j = ids.index(c.obstacle_id)
+            if j < len(r):
+                g = max(0.0, self.scenario.planner.safety_clearance_m - c.miss_distance_m) + 10.0
+                r[j] += g
+                h[j] += g
+        grown = World(world.fence, ObstacleSet(o.cyl_xy_m, r, h, o.sph_xyz_m, o.sph_radius_m))
+        n_map = len(self.map_world.obstacles.cyl_radius_m)
+        # The roadmap's edges were built against the map: every grown obstacle counts as new.
+        return grown, ObstacleSet(o.cyl_xy_m, r, h)
+
     def _set_mission(self, waypoints, current_seq, replace_from_seq, reason) -> SetMission:
         self._previous_mission = self.mission
         self.mission = tuple(waypoints)
+        if self._vehicle is not None:
+            self._origin = (current_seq, np.asarray(self._vehicle.pos_enu_m, float).copy())
+        self._track_cache = None
         return SetMission(self.mission, current_seq, replace_from_seq, reason)
 
     def _command(self, now_s, action: Action, reason, cmd, detail=None) -> StepResult:

@@ -786,6 +786,7 @@ class AutoNavigator:
         self._hold_alt_m = 0.0
         self._pending_enter = True
         self._pending_current: int | None = None
+        self._resume_origin: tuple | None = None
         self._resume_index: int | None = None
         self._pending_reposition: tuple | None = None
         self._t = 0.0
@@ -870,6 +871,13 @@ class AutoNavigator:
                 self.mission_state = MissionState.STOPPED
             self._resume_index = index
 
+    def resume_leg(self, index: int, origin_enu_m) -> None:
+        """Start item ``index`` as a leg already under way from ``origin_enu_m`` (the waypoint reached
+        before it): what the autopilot is doing when a predictor picks it up mid-leg."""
+        self.set_current(index)
+        o = np.asarray(origin_enu_m, float).reshape(3)
+        self._resume_origin = (float(o[0]), float(o[1]), float(o[2]))
+
     def reposition(self, pos_enu_m) -> None:
         """GUIDED reposition (MAV_CMD_DO_REPOSITION): switch to GUIDED, loiter around the point.
 
@@ -899,6 +907,12 @@ class AutoNavigator:
             idx, self._pending_current = self._pending_current, None
             self.mission_state = MissionState.RUNNING
             self._advance(state, cur, idx)
+            if self._resume_origin is not None:
+                # Continue a leg already under way: crosstrack from its origin, not from here.
+                self._tgt.prev = self._resume_origin
+                self._tgt.crosstrack = True
+                self._resume_origin = None
+                self._setup_alt_slope(cur)
         tg = self._tgt
         self.wp_dist_m = math.hypot(tg.next[0] - cur[0], tg.next[1] - cur[1])
         self._loiter_angle_update(cur)

@@ -271,6 +271,41 @@ def detect_conflicts(
     return tuple(sorted(out, key=lambda c: c.t_s))
 
 
+def conflicts_on_track(
+    t_s,
+    pos_m,
+    index,
+    static: ObstacleSet,
+    moving: Sequence[MovingObstacle] = (),
+    buffer_m: float = 3.0,
+    *,
+    static_ids: Sequence | None = None,
+) -> tuple[Conflict, ...]:
+    """Buffer violations along a sampled track (e.g. a predicted flight), sorted by time.
+
+    ``t_s`` (T,) seconds from now, ``pos_m`` (T, 3), ``index`` (T,) the path waypoint flown
+    toward at each sample (becomes Conflict.path_index).  Same semantics as detect_conflicts,
+    which samples the ideal polyline instead.
+    """
+    t = np.asarray(t_s, float)
+    pts = np.asarray(pos_m, float)
+    idx = np.asarray(index, int)
+    out: list[Conflict] = []
+    ids = list(static_ids) if static_ids is not None else list(range(static.count))
+    if static.count and len(t):
+        d = static.signed_distance_each_m(pts)
+        _collect(out, d, d, buffer_m, t, pts, idx, ids, "static")
+    if moving and len(t):
+        pos = np.array([m.pos_m for m in moving], float)
+        vel = np.array([m.vel_mps for m in moving], float)
+        rad = np.array([m.radius_m for m in moving], float)
+        sig = np.stack([m.sigma_h_m(t) for m in moving], axis=1)
+        centres = pos[None] + t[:, None, None] * vel[None]
+        d = np.linalg.norm(pts[:, None, :] - centres, axis=-1) - rad
+        _collect(out, d - K_SIGMA * sig, d, buffer_m, t, pts, idx, [m.id for m in moving], "dynamic")
+    return tuple(sorted(out, key=lambda c: c.t_s))
+
+
 def _collect(out, d_check, d_mean, buffer_m, t, pts, idx, ids, kind):
     bad = d_check < buffer_m
     for j in np.nonzero(bad.any(axis=0))[0]:

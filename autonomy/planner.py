@@ -45,6 +45,7 @@ from .prm import Roadmap, build_roadmap, connect_points, max_edge_angle_rad, roa
 from .risk import RiskGrid, build_risk_grid
 from .scenario import Scenario
 from .search import astar_roadmap
+from .predict import predict_track
 from .turns import densify_corners
 from .validate import fillet_arcs_m, fillet_tangent_lengths_m, require_valid
 from .world import ObstacleSet, World
@@ -118,7 +119,7 @@ def plan_global(scenario: Scenario, world: World | None = None, observer=_no_obs
             f"the entry point is {float(world.clearance_m(entry)):.1f} m from an obstacle "
             f"(< planning clearance {p.planning_clearance_m:g} m)"
         )
-    resolution = p.grid_resolution_m or 2.0 * uav.min_turn_radius_m
+    resolution = p.grid_resolution_m or 2.0 * uav.grid_turn_radius_m
     grid = build_risk_grid(world, resolution)
     observer("risk_grid")
     samples = draw_safe_samples(
@@ -156,29 +157,37 @@ def plan_global(scenario: Scenario, world: World | None = None, observer=_no_obs
     if roadmap.degree()[entry_node] == 0:
         raise StartInvalidError("the entry point connects to no roadmap node (boxed in, or at the fence edge)")
 
-    warnings: list[str] = list(scenario.warnings)
-    search = _LegSearch(roadmap, node_risk, p.revisit_penalty, resolution, uav.min_turn_radius_m, world, scenario)
     plan_order = [int(i) for i in tour.order]
-    legs, dropped = _chain_legs(search, np.array([entry_node]), [int(milestone_nodes[m]) for m in plan_order], entry_node, visits)
-    dropped = [plan_order[i] for i in dropped]
-    for m in dropped:
-        warnings.append(f"milestone {m} dropped: no flyable path to it and on from it")
-    kept = [m for m in plan_order if m not in dropped]
-    if not kept:
+    goals = [int(milestone_nodes[m]) for m in plan_order]
+    # Route, then fly the mission through ArduPlane's guidance model; buildings the predicted
+    # flight comes closer to than the planning clearance are grown by the shortfall and the
+    # legs planned again (the samples stay; only the edges near the grown buildings go).
+    grown = np.zeros(len(world.obstacles.cyl_radius_m))
+    plan_world, plan_roadmap = world, roadmap
+    for attempt in range(_FLY_CHECK_ATTEMPTS):
+        route = _route(scenario, plan_world, plan_roadmap, node_risk, resolution, entry_node, goals, plan_order)
+        observer("astar" if attempt == 0 else f"astar_{attempt}")
+        short = _predicted_shortfall_m(scenario, world, route.mission_m)
+        observer("fly_check" if attempt == 0 else f"fly_check_{attempt}")
+        if not np.any(short > 0):
+            break
+        grown += np.where(short > 0, short + _GROW_EXTRA_M, 0.0)
+        o = world.obstacles
+        plan_world = World(world.fence, ObstacleSet(o.cyl_xy_m, o.cyl_radius_m + grown, o.cyl_height_m + grown,
+                                                    o.sph_xyz_m, o.sph_radius_m))
+        plan_roadmap = _edges_clear_of(roadmap, plan_world.obstacles, p.planning_clearance_m)
+    else:
         raise NoPathError(
-            f"no milestone is reachable on a flyable path from the entry (first: milestone {plan_order[0]})",
-            milestone_index=plan_order[0],
+            f"the planned tour, flown by the autopilot's guidance, still passes {float(short.max()):.1f} m closer to a "
+            f"building than the planning clearance after {_FLY_CHECK_ATTEMPTS} attempts"
         )
-
-    observer("astar")
-    waypoints, roles, ms_index = _assemble(search.points(), legs, milestone_nodes[kept], entry_node)
-    waypoints, roles, ms_index = _shortcut(waypoints, roles, world, scenario)
-    observer("shortcut")
+    warnings = list(scenario.warnings) + [f"milestone {m} dropped: no flyable path to it and on from it" for m in route.dropped]
+    if np.any(grown > 0):
+        warnings.append("buildings grown by " + ", ".join(f"{g:.0f} m" for g in grown if g > 0)
+                        + " so that the tour as the autopilot flies it keeps the planning clearance")
+    waypoints, roles, ms_index, dropped, kept = route.waypoints_m, route.roles, route.ms_index, route.dropped, route.kept
+    m_pts, m_roles, m_ms = route.mission_m, route.mission_roles, route.mission_milestones
     ms_pts = waypoints[list(ms_index)]
-    require_valid(waypoints, world, uav, p.planning_clearance_m, milestones_m=ms_pts, what="global plan")
-    ms_of_wp = {idx: m for idx, m in zip(ms_index, kept)}
-    m_pts, m_roles, m_ms = mission_from_corners(waypoints, roles, [ms_of_wp.get(i) for i in range(len(roles))], uav.min_turn_radius_m)
-    require_valid(m_pts, world, uav, p.planning_clearance_m, what="global plan's mission")
     observer("validate")
     return GlobalPlan(
         waypoints_m=waypoints,
@@ -201,6 +210,69 @@ def plan_global(scenario: Scenario, world: World | None = None, observer=_no_obs
         mission_roles=tuple(m_roles),
         mission_milestones=tuple(m_ms),
     )
+
+
+_FLY_CHECK_ATTEMPTS = 5
+_GROW_EXTRA_M = 2.0
+
+
+@dataclass(frozen=True)
+class _Route:
+    waypoints_m: np.ndarray
+    roles: tuple
+    ms_index: tuple
+    dropped: tuple
+    kept: tuple
+    mission_m: np.ndarray
+    mission_roles: tuple
+    mission_milestones: tuple
+
+
+def _route(scenario, world, roadmap, node_risk, resolution, entry_node, goals, plan_order) -> _Route:
+    """Legs entry -> milestones -> entry over ``roadmap`` in ``world``, shortcut, densified, validated."""
+    p = scenario.planner
+    uav = scenario.uav
+    visits = np.zeros(roadmap.n_nodes, dtype=np.int64)
+    search = _LegSearch(roadmap, node_risk, p.revisit_penalty, resolution, uav.min_turn_radius_m, world, scenario)
+    legs, dropped_idx = _chain_legs(search, np.array([entry_node]), goals, entry_node, visits)
+    dropped = [plan_order[i] for i in dropped_idx]
+    kept = [m for m in plan_order if m not in dropped]
+    if not kept:
+        raise NoPathError(
+            f"no milestone is reachable on a flyable path from the entry (first: milestone {plan_order[0]})",
+            milestone_index=plan_order[0],
+        )
+    kept_nodes = [goals[plan_order.index(m)] for m in kept]
+    waypoints, roles, ms_index = _assemble(search.points(), legs, kept_nodes, entry_node)
+    waypoints, roles, ms_index = _shortcut(waypoints, roles, world, scenario)
+    ms_pts = waypoints[list(ms_index)]
+    require_valid(waypoints, world, uav, p.planning_clearance_m, milestones_m=ms_pts, what="global plan")
+    ms_of_wp = {idx: m for idx, m in zip(ms_index, kept)}
+    m_pts, m_roles, m_ms = mission_from_corners(waypoints, roles, [ms_of_wp.get(i) for i in range(len(roles))],
+                                                uav.min_turn_radius_m)
+    require_valid(m_pts, world, uav, p.planning_clearance_m, what="global plan's mission")
+    return _Route(waypoints, tuple(roles), tuple(ms_index), tuple(dropped), tuple(kept), m_pts, tuple(m_roles), tuple(m_ms))
+
+
+def _predicted_shortfall_m(scenario: Scenario, world: World, mission_m: np.ndarray, start_heading_rad=None) -> np.ndarray:
+    """Per building: how much closer than the planning clearance the predicted flight of the mission
+    comes (<= 0: it keeps the clearance). The flight starts at mission_m[0] heading for mission_m[1]."""
+    o = world.obstacles
+    if not len(o.cyl_radius_m) or len(mission_m) < 2:
+        return np.zeros(len(o.cyl_radius_m))
+    start = mission_m[0]
+    h = start_heading_rad if start_heading_rad is not None else heading_rad(start, mission_m[1])
+    v = scenario.uav.cruise_speed_mps
+    vel = np.array([math.cos(h), math.sin(h), 0.0]) * v + scenario.wind.velocity_enu_mps
+    track = predict_track(scenario.uav, scenario.wind.velocity_enu_mps, start, vel, v, mission_m[1:],
+                          horizon_s=_mission_horizon_s(scenario, mission_m))
+    d = o.signed_distance_each_m(track.pos_m)[:, : len(o.cyl_radius_m)].min(axis=0)
+    return scenario.planner.planning_clearance_m - d
+
+
+def _mission_horizon_s(scenario: Scenario, mission_m: np.ndarray) -> float:
+    """Long enough to fly the whole mission (1.5 x its length at cruise speed, plus a minute)."""
+    return 1.5 * polyline_length_m(mission_m) / scenario.uav.cruise_speed_mps + 60.0
 
 
 def mission_from_corners(points_m, roles, milestones, radius_m: float, first: int = 1):

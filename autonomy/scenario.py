@@ -58,6 +58,12 @@ class UavLimits:
     l1_damping: float
     l1_period_s: float
     declared_turn_radius_m: float
+    airframe_turn_radius_m: float = 0.0  # bank-limited (or declared, if trusted); sets the risk grid
+
+    @property
+    def grid_turn_radius_m(self) -> float:
+        """The turning radius Algorithm 1's grid resolution (2 R) is based on: the airframe's."""
+        return self.airframe_turn_radius_m or self.min_turn_radius_m
 
     @property
     def max_climb_angle_rad(self) -> float:
@@ -83,6 +89,15 @@ class UavLimits:
 def physical_turn_radius_m(speed_mps: float, max_roll_deg: float) -> float:
     """Tightest coordinated-turn radius V^2 / (g tan(phi_max)) [m]."""
     return speed_mps**2 / (GRAVITY_MPS2 * math.tan(math.radians(max_roll_deg)))
+
+
+def l1_turn_radius_m(speed_mps: float, l1_period_s: float, l1_damping: float) -> float:
+    """Tightest circle L1 guidance can track [m]: L1 / 2 with L1 = damping * period * V / pi.
+
+    On a circle of radius R the L1 reference point lies on the path only while L1 <= 2 R;
+    tighter, the aircraft flies a wider circle than planned (Park, Deyst & How 2004).
+    """
+    return l1_damping * l1_period_s * speed_mps / (2.0 * math.pi)
 
 
 @dataclass(frozen=True)
@@ -667,6 +682,15 @@ def _build(data: dict, r: _Reader, trust_turn_radius: bool) -> Scenario:
                 "(pass --trust-turn-radius to keep the declared value)"
             )
             radius = physical
+    airframe_radius = radius
+    guidance = l1_turn_radius_m(u["cruise_speed_mps"], u["l1_period_s"], u["l1_damping"])
+    if not trust_turn_radius and guidance > radius + 1e-6:
+        warnings.append(
+            f"planning with a turn radius of {guidance:.1f} m: the tightest circle L1 guidance with "
+            f"l1_period_s = {u['l1_period_s']:g} and l1_damping = {u['l1_damping']:g} can follow at "
+            f"{u['cruise_speed_mps']:g} m/s (its reference point must reach the path: L1 <= 2 R)"
+        )
+        radius = guidance
     uav = UavLimits(
         cruise_speed_mps=u["cruise_speed_mps"],
         min_turn_radius_m=radius,
@@ -678,6 +702,7 @@ def _build(data: dict, r: _Reader, trust_turn_radius: bool) -> Scenario:
         l1_damping=u["l1_damping"],
         l1_period_s=u["l1_period_s"],
         declared_turn_radius_m=u["min_turn_radius_m"],
+        airframe_turn_radius_m=airframe_radius,
     )
     if u["max_climb_rate_mps"] >= u["cruise_speed_mps"]:
         raise r.fail("uav.max_climb_rate_mps", "must be below cruise_speed_mps")

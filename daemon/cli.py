@@ -111,6 +111,38 @@ def _plot_plan(path, scenario, plan):
     plot_plan(path, scenario, plan)
 
 
+# -- simulate -----------------------------------------------------------------
+
+
+def cmd_simulate(args) -> int:
+    from sitl.simulate import SimConfig, format_report, run_simulation
+
+    scenario = _load(args)
+    result = run_simulation(scenario, config=SimConfig(seed=args.seed))
+    rep = result.report
+    if args.json:
+        print(json.dumps({k: v for k, v in rep.items() if k != "decisions"} | {"decisions": rep["decisions"]}, indent=2))
+    else:
+        print(format_report(rep, result.wall_time_s))
+    if args.plot:
+        from sitl.plots import plot_flight
+
+        plot_flight(args.plot, scenario, result)
+    return EXIT_OK
+
+
+def cmd_sweep(args) -> int:
+    from sitl.sweep import run_sweep
+
+    return run_sweep(args, _load(args))
+
+
+def cmd_feed(args) -> int:
+    from sitl.feed_cli import run_feed
+
+    return run_feed(args, _load(args))
+
+
 # -- bench --------------------------------------------------------------------
 
 
@@ -156,6 +188,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="PNG", help="write a figure of the plan")
     p.add_argument("--out-dir", metavar="DIR", help="write every export and the plot into DIR")
     p.set_defaults(func=cmd_plan)
+
+    p = sub.add_parser("simulate", help="closed-loop flight in-process on a simulated clock; prints the report")
+    scenario_args(p, optional=True)
+    p.add_argument("--json", action="store_true", help="print the flight report as JSON")
+    p.add_argument("--plot", metavar="PNG", help="write a figure of the flight")
+    p.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("sweep", help="parameter sweep with a progress bar; CSV and plots")
+    scenario_args(p, optional=True)
+    from sitl.sweep import add_sweep_arguments
+
+    add_sweep_arguments(p)
+    p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("feed", help="simulated obstacle sensor: pose over MAVLink, detections over Zenoh")
+    p.add_argument("scenario", help="scenario TOML, or a built-in name")
+    p.add_argument("--trust-turn-radius", action="store_true")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE")
+    from sitl.feed_cli import add_feed_arguments
+
+    add_feed_arguments(p)
+    p.set_defaults(func=cmd_feed)
 
     p = sub.add_parser("emulate", help="the ArduPlane-like MAVLink vehicle")
     p.add_argument("scenario", help="scenario TOML, or a built-in name")

@@ -46,7 +46,55 @@ def bench_table2() -> dict:
     return run_table2()
 
 
-BENCHMARKS = {"table2": bench_table2, "plan": bench_plan}
+def bench_dodge() -> dict:
+    from sitl.bench_local import bench_dodge as run
+
+    return run()
+
+
+def bench_feed() -> dict:
+    from sitl.bench_feed import bench_feed_latency
+
+    return bench_feed_latency()
+
+
+def bench_emulator() -> dict:
+    from sitl.bench_emulator import bench_emulator_cpu, bench_mission_upload
+
+    return {"mission_upload": bench_mission_upload(), "cpu_10x": bench_emulator_cpu()}
+
+
+def bench_tracker(repetitions: int = 300) -> dict:
+    """Tracker update with 20 tracks and 20 detections (median / p99 of repetitions)."""
+    import numpy as np
+
+    from autonomy.geo import LocalFrame
+    from sensors.messages import Detection
+    from sensors.tracker import Tracker
+
+    frame = LocalFrame(28.75, 77.11, 200.0)
+    rng = np.random.default_rng(0)
+    pos = rng.uniform(-400, 400, (20, 3))
+    pos[:, 2] = rng.uniform(100, 250, 20)
+    vel = rng.normal(0, 10, (20, 3))
+    tr = Tracker(frame)
+    times = []
+    for k in range(repetitions + 10):
+        t = k * 0.1
+        p = pos + vel * t + rng.normal(0, 1, pos.shape)
+        lat, lon, alt = frame.to_geodetic(p[:, 0], p[:, 1], p[:, 2])
+        dets = [Detection("sphere", float(a), float(b), float(c), 15.0, None, None, 1.0, None) for a, b, c in zip(lat, lon, alt)]
+        t0 = time.perf_counter()
+        tr.update(1e9 + t, dets)
+        if k >= 10:
+            times.append(time.perf_counter() - t0)
+    times.sort()
+    return {"tracks": len(tr.tracks()), "median_ms": 1000 * statistics.median(times),
+            "p99_ms": 1000 * times[int(0.99 * (len(times) - 1))]}
+
+
+BENCHMARKS = {"table2": bench_table2, "plan": bench_plan, "dodge": bench_dodge, "tracker": bench_tracker,
+              "feed": bench_feed, "emulator": bench_emulator}
 
 
 def format_result(name: str, result: dict) -> str:

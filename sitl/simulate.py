@@ -127,7 +127,8 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
             msg = truth.sense(t, state.pos_enu_m)
             tracks = tracker.update(msg.stamp_s, msg.detections)
         if n % autonomy_every == 0:
-            vs = VehicleState(t, state.pos_enu_m, state.vel_enu_mps, state.airspeed_mps, nav.current_index)
+            vs = VehicleState(t, state.pos_enu_m, state.vel_enu_mps, state.airspeed_mps, nav.current_index,
+                              wind_enu_mps=scenario.wind.velocity_enu_mps)
             confirmed = tuple(tr for tr in tracks if tr.confirmed)
             res = autonomy.step(t, vs, confirmed)
             for cmd in res.commands:
@@ -191,3 +192,24 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
         sphere_tracks={k: np.array(v) for k, v in sphere_tracks.items()},
         dodge_points_m=np.array(dodge_pts).reshape(-1, 3), wall_time_s=time.perf_counter() - wall0,
     )
+
+
+def format_report(report: dict, wall_time_s: float | None = None) -> str:
+    """The flight report for a terminal."""
+    r = report
+    lines = [
+        f"{r['scenario']}: {'completed' if r['completed'] else 'NOT completed'}",
+        f"  coverage          {r['coverage_fraction'] * 100:.1f}% of the fence",
+        f"  path length       {r['path_length_m']:.0f} m (planned {r.get('planned_length_m', float('nan')):.0f} m)",
+        f"  flight time       {r['flight_time_s']:.1f} s",
+        f"  min separation    {r['min_separation_m']:.2f} m",
+        f"  collisions        {r['collisions']}",
+        f"  clearance viol.   {r['clearance_violations']}",
+        f"  fence breaches    {r['fence_breaches']}",
+        f"  replans           speed {r['replans']['speed']}, local {r['replans']['local']}, global {r['replans']['global']}",
+        f"  milestones        {r.get('milestones_visited', 0)} visited, {r.get('milestones_unsafe', 0)} unsafe of {r.get('milestones_total', 0)}",
+        f"  plan time         {r['plan_time_s']:.3f} s",
+    ]
+    if wall_time_s:
+        lines.append(f"  simulated {r['flight_time_s']:.0f} s of survey in {wall_time_s:.1f} s of wall time")
+    return "\n".join(lines)

@@ -1,0 +1,98 @@
+"""The track the autopilot will actually fly: ArduPlane's guidance run forward in time.
+
+A planned polyline is not what a fixed-wing aircraft on L1 guidance flies: it
+turns late and converges on each new leg over about one L1 period (with the
+paper's NAVL1_PERIOD of 15 s at 30 m/s, 20-50 m off a sharp corner).  Every
+clearance decision in flight is therefore made on a prediction: the same
+guidance model the simulator flies (:mod:`autonomy.flight`: ArduPlane's L1
+and waypoint logic, a TECS-like vertical loop, a point-mass airframe in the
+estimated wind), started from the vehicle's state and mission, at a coarse
+step.  On the real aircraft this is a model of the autopilot's own
+algorithm, not of an unknown controller; the buffers cover the rest.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .flight import FlightMode, NavItem, PlaneModel, AutoNavigator, MAV_CMD_NAV_WAYPOINT
+from .scenario import UavLimits, Wind
+
+
+@dataclass(frozen=True)
+class PredictedTrack:
+    t_s: np.ndarray  # (N,) seconds from now
+    pos_m: np.ndarray  # (N, 3)
+    index: np.ndarray  # (N,) index into the given waypoints of the one being flown to
+    done: bool  # the last waypoint was reached within the horizon
+
+
+def wind_from_vector(wind_enu_mps) -> Wind:
+    """A Wind (speed, direction it blows from) from the air mass velocity over ground (ENU)."""
+    w = np.asarray(wind_enu_mps, float)
+    speed = float(np.hypot(w[0], w[1]))
+    if speed < 1e-9:
+        return Wind(0.0, 0.0)
+    to_deg = math.degrees(math.atan2(w[0], w[1]))
+    return Wind(speed, (to_deg + 180.0) % 360.0)
+
+
+def predict_track(
+    uav: UavLimits,
+    wind_enu_mps,
+    pos_m,
+    vel_ground_mps,
+    airspeed_mps: float,
+    waypoints_m,
+    *,
+    leg_origin_m=None,
+    horizon_s: float = 20.0,
+    dt_s: float = 0.1,
+    wp_radius_m: float | None = None,
+    airspeed_target_mps: float | None = None,
+) -> PredictedTrack:
+    """Fly ``waypoints_m`` (M, 3) from the given state for ``horizon_s`` and return the track.
+
+    ``leg_origin_m``: the waypoint reached before waypoints_m[0] (the L1 leg runs from it);
+    None starts the leg from the current position, as a freshly set current item does.
+    """
+    wps = np.asarray(waypoints_m, float).reshape(-1, 3)
+    pos = np.asarray(pos_m, float)
+    if len(wps) == 0:
+        return PredictedTrack(np.zeros(1), pos[None, :].copy(), np.zeros(1, int), True)
+    wind = np.asarray(wind_enu_mps, float)
+    model = PlaneModel(uav, wind_from_vector(wind), max_substep_s=dt_s)
+    air = np.asarray(vel_ground_mps, float)[:2] - wind[:2]
+    heading = math.atan2(air[1], air[0]) if np.hypot(*air) > 1.0 else 0.0
+    state = model.state_in_flight(pos, heading, airspeed_mps=max(airspeed_mps, 0.6 * uav.cruise_speed_mps))
+    origin = pos if leg_origin_m is None else np.asarray(leg_origin_m, float)
+    items = [NavItem(MAV_CMD_NAV_WAYPOINT, (0.0, 0.0, 0.0)), NavItem(MAV_CMD_NAV_WAYPOINT, origin)]
+    items += [NavItem(MAV_CMD_NAV_WAYPOINT, w) for w in wps]
+    nav = AutoNavigator(uav, items, wp_radius_m=wp_radius_m or uav.min_turn_radius_m, mode=FlightMode.AUTO)
+    if airspeed_target_mps is not None:
+        nav.new_airspeed_mps = float(airspeed_target_mps)
+    if leg_origin_m is None:
+        nav.set_current(2)
+    else:
+        nav.resume_leg(2, origin)
+    n = max(1, int(math.ceil(horizon_s / dt_s)))
+    ts = np.empty(n + 1)
+    ps = np.empty((n + 1, 3))
+    idx = np.empty(n + 1, int)
+    ts[0], ps[0], idx[0] = 0.0, pos, 0
+    last = len(items) - 1
+    done = False
+    k = 0
+    for k in range(1, n + 1):
+        cmd = nav.update(state, dt_s)
+        state = model.step(state, cmd, dt_s)
+        ts[k] = k * dt_s
+        ps[k] = state.pos_enu_m
+        idx[k] = min(nav.current_index - 2, len(wps) - 1)
+        if nav.current_index > last or nav.mode != FlightMode.AUTO:
+            done = True
+            break
+    return PredictedTrack(ts[: k + 1].copy(), ps[: k + 1].copy(), idx[: k + 1].copy(), done)
