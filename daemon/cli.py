@@ -221,6 +221,31 @@ def build_parser() -> argparse.ArgumentParser:
     add_emulate_arguments(p)
     p.set_defaults(func=lambda a: run_emulate(a, _load(a)))
 
+    p = sub.add_parser("run", help="the daemon (what systemd starts)")
+    from daemon.entry import add_run_arguments, run_daemon
+
+    add_run_arguments(p)
+    p.set_defaults(func=run_daemon)
+
+    p = sub.add_parser("sitl", help="the whole stack: vehicle + feed + daemon; prints the flight report")
+    scenario_args(p, optional=True)
+    from sitl.run import add_sitl_arguments, run_sitl
+
+    add_sitl_arguments(p)
+    p.set_defaults(func=lambda a: run_sitl(a, _load(a)))
+
+    p = sub.add_parser("status", help="follow a vehicle's status over Zenoh")
+    from daemon.entry import add_status_arguments, run_status
+
+    add_status_arguments(p)
+    p.set_defaults(func=run_status)
+
+    p = sub.add_parser("policy", help="the arbiter's policy: explained (show) or learned anew (train)")
+    from sitl.policy_cli import add_policy_arguments, run_policy
+
+    add_policy_arguments(p)
+    p.set_defaults(func=run_policy)
+
     p = sub.add_parser("bench", help="performance benchmarks")
     p.add_argument("name", nargs="?", help="one benchmark (default: all)")
     p.add_argument("--json", action="store_true")
