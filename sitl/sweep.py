@@ -1,16 +1,306 @@
-"""`uav-survey sweep`: parameter sweeps over the closed-loop simulator (filled in by issue 3's sweep work)."""
+"""`uav-survey sweep`: parameter sweeps over the closed-loop simulator.
+
+``uav-survey sweep SCENARIO --set KEY=A:B:STEP [--set KEY=VALUE ...] [--runs N] [-o DIR]``
+
+Exactly one ``--set`` value of the form ``A:B:STEP`` (three numbers) is the
+swept key; every other ``--set`` is a plain override applied to every run.
+Run ``r`` of a point uses ``planner.seed = base + r`` and sensor seed ``r``,
+so a point's runs differ in their samples, clustering and sensor noise.
+
+The scenario is loaded again here from ``args.scenario`` for every point (the
+swept value is an override like any other), so the ``scenario`` argument of
+:func:`run_sweep` is not used; the parser's ``--set`` is renamed to
+``sweep_set`` by :func:`add_sweep_arguments` so that the CLI's generic loader
+does not try to apply ``A:B:STEP`` as a plain value.
+
+Runs go to worker processes (``--jobs``, 2 by default) with a progress bar;
+the output directory gets ``sweep.csv`` (one row per run: swept key and value,
+run, seed, every scalar field of the flight report, error if the run failed)
+and the paper's figures as PNG, those that the swept key calls for:
+
+* ``planner.collision_risk_threshold``: ``area-vs-threshold.png`` (area
+  surveyed vs threshold) and ``separation-vs-time.png`` (separation from the
+  obstacles over time, one line per threshold, first run);
+* ``planner.milestones``: ``milestones.png`` (area surveyed and path length vs
+  milestone count) and ``tradeoff.png`` (area vs path length);
+* any other key: ``area-vs-<key>.png``.
+"""
 
 from __future__ import annotations
 
+import csv
+import math
+import re
+import sys
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+_RANGE = re.compile(r"^\s*([^=]+?)\s*=\s*([-+0-9.eE]+)\s*:\s*([-+0-9.eE]+)\s*:\s*([-+0-9.eE]+)\s*$")
+
+# Scalar report fields written to the CSV, in this order (the report's dicts are flattened).
+REPORT_FIELDS = (
+    "completed", "coverage_fraction", "path_length_m", "flight_time_s", "min_separation_m", "collisions",
+    "clearance_violations", "fence_breaches", "replans_speed", "replans_local", "replans_global", "plan_time_s",
+    "milestones_visited", "milestones_unsafe", "milestones_total", "planned_length_m", "wall_time_s",
+)
+
 
 def add_sweep_arguments(parser) -> None:
-    parser.add_argument("--set-range", dest="ranges", action="append", default=[], metavar="KEY=A:B:STEP",
-                        help="the swept key (the contract spells it --set KEY=A:B:STEP)")
-    parser.add_argument("--runs", type=int, default=1)
-    parser.add_argument("-o", "--out", default="sweep-out")
+    # The generic scenario loader of daemon.cli applies every --set; the swept one (A:B:STEP) is no
+    # plain value, so this command keeps its --set values to itself (see the module docstring).
+    for action in parser._actions:  # argparse has no public way to re-point an added option
+        if "--set" in action.option_strings:
+            action.dest = "sweep_set"
+    parser.add_argument("--runs", type=int, default=1, help="runs per swept value (seeds base .. base+N-1)")
+    parser.add_argument("-o", "--out", default="sweep-out", help="output directory (CSV and PNG figures)")
+    parser.add_argument("--jobs", type=int, default=2, help="worker processes")
 
 
-def run_sweep(args, scenario) -> int:
-    from daemon.cli import CliError
+@dataclass(frozen=True)
+class SweepSpec:
+    key: str
+    values: tuple[float, ...]
+    overrides: tuple[tuple[str, object], ...]  # plain --set values, applied to every run
 
-    raise CliError("sweep: not built yet", status=1)
+
+def parse_sweep_sets(sets) -> SweepSpec:
+    """Split ``--set`` strings into the swept key (A:B:STEP, inclusive of B) and plain overrides."""
+    from autonomy.scenario import ScenarioError, parse_override
+
+    key, values, plain = None, None, []
+    for s in sets or []:
+        m = _RANGE.match(s)
+        if m is None:
+            plain.append(parse_override(s))
+            continue
+        if key is not None:
+            raise ScenarioError("--set", s, f"only one swept key per sweep (already sweeping {key})")
+        a, b, step = (float(g) for g in m.groups()[1:])
+        if step <= 0 or b < a:
+            raise ScenarioError("--set", s, "expected A:B:STEP with A <= B and STEP > 0")
+        n = int(math.floor((b - a) / step + 1e-9)) + 1
+        vals = [round(a + i * step, 10) for i in range(n)]
+        if all(float(v).is_integer() for v in (a, b, step)):
+            vals = [int(v) for v in vals]
+        key, values = m.group(1).strip(), tuple(vals)
+    if key is None:
+        raise ScenarioError("--set", "-", "sweep needs one --set KEY=A:B:STEP")
+    return SweepSpec(key, values, tuple(plain))
+
+
+def fly_one(job: dict) -> dict:
+    """Worker: load (or generate) a scenario, simulate it, return a flat row (never raises).
+
+    ``job``: either ``scenario`` (path or built-in name) with ``overrides`` (dict), or
+    ``random_seed`` (sitl.scenario_gen); ``sensor_seed``; ``keep_series`` to return
+    times_s / separation_m too.
+    """
+    import time
+
+    from autonomy.errors import PlanningError
+    from sitl.simulate import SimConfig, run_simulation
+
+    row = {k: job.get(k) for k in ("key", "value", "run", "seed", "random_seed") if k in job}
+    t0 = time.perf_counter()
+    try:
+        if "random_seed" in job:
+            from sitl.scenario_gen import random_scenario
+
+            scenario = random_scenario(int(job["random_seed"]))
+        else:
+            from autonomy.scenario import load_scenario, resolve_scenario_path
+
+            scenario = load_scenario(resolve_scenario_path(job["scenario"]), overrides=job.get("overrides") or {})
+        res = run_simulation(scenario, config=SimConfig(seed=int(job.get("sensor_seed", 0))))
+    except PlanningError as exc:
+        row.update(error=f"{type(exc).__name__}: {exc}", wall_time_s=time.perf_counter() - t0)
+        return row
+    rep = res.report
+    for k in REPORT_FIELDS:
+        if k.startswith("replans_"):
+            row[k] = rep["replans"][k.split("_", 1)[1]]
+        elif k == "wall_time_s":
+            row[k] = res.wall_time_s
+        else:
+            row[k] = rep.get(k)
+    row["error"] = ""
+    if job.get("keep_series"):
+        row["times_s"] = res.times_s
+        row["separation_m"] = res.separation_m
+    return row
+
+
+def run_jobs(jobs: list[dict], workers: int = 2, progress_label: str = "simulating") -> list[dict]:
+    """Run ``fly_one`` over jobs in worker processes with a rich progress bar; rows in job order."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    rows: list[dict | None] = [None] * len(jobs)
+    ctx = get_context("spawn")  # no fork of a process that may hold threads (zenoh, rich)
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  transient=False) as bar:
+        task = bar.add_task(progress_label, total=len(jobs))
+        if workers <= 1:
+            for i, j in enumerate(jobs):
+                rows[i] = fly_one(j)
+                bar.advance(task)
+        else:
+            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+                futs = {pool.submit(fly_one, j): i for i, j in enumerate(jobs)}
+                for f in as_completed(futs):
+                    rows[futs[f]] = f.result()
+                    bar.advance(task)
+    return rows  # type: ignore[return-value]
+
+
+def sweep_jobs(scenario: str, spec: SweepSpec, runs: int, base_seed: int) -> list[dict]:
+    jobs = []
+    plain = dict(spec.overrides)
+    for v in spec.values:
+        for r in range(runs):
+            seed = base_seed + r
+            ov = dict(plain)
+            ov[spec.key] = v
+            ov.setdefault("planner.seed", seed)
+            jobs.append({"scenario": scenario, "overrides": ov, "key": spec.key, "value": v, "run": r,
+                         "seed": ov["planner.seed"], "sensor_seed": r, "keep_series": r == 0})
+    return jobs
+
+
+def write_csv(path: Path, rows: list[dict]) -> None:
+    cols = ["key", "value", "run", "seed", *REPORT_FIELDS, "error"]
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=cols, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({c: r.get(c, "") for c in cols})
+
+
+def _by_value(rows, field):
+    """Per swept value (sorted): mean, min, max of ``field`` over the runs that flew."""
+    vals = sorted({r["value"] for r in rows})
+    out = []
+    for v in vals:
+        xs = [float(r[field]) for r in rows if r["value"] == v and not r.get("error") and r.get(field) is not None]
+        out.append((v, float(np.mean(xs)) if xs else math.nan, min(xs, default=math.nan), max(xs, default=math.nan)))
+    return np.array(out, float).reshape(-1, 4)
+
+
+def write_figures(out: Path, key: str, rows: list[dict]) -> list[Path]:
+    """The paper's figures for the swept key (see the module docstring); returns the files written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    short = key.split(".")[-1]
+
+    def errbar(ax, stats, label, color):
+        ax.plot(stats[:, 0], stats[:, 1], "o-", color=color, label=label)
+        ax.fill_between(stats[:, 0], stats[:, 2], stats[:, 3], color=color, alpha=0.2)
+
+    area = _by_value(rows, "coverage_fraction")
+    area[:, 1:] *= 100.0
+    if key == "planner.collision_risk_threshold":
+        fig, ax = plt.subplots(figsize=(6, 4))
+        errbar(ax, area, "coverage (mean, min-max over runs)", "tab:blue")
+        sep = _by_value(rows, "min_separation_m")
+        ax2 = ax.twinx()
+        ax2.plot(sep[:, 0], sep[:, 1], "s--", color="tab:red", label="min separation")
+        ax2.set_ylabel("min separation from obstacles [m]", color="tab:red")
+        ax.set_xlabel("collision-risk threshold")
+        ax.set_ylabel("area surveyed [% of fence]")
+        ax.set_title("Area surveyed vs collision-risk threshold")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower right")
+        p = out / "area-vs-threshold.png"
+        fig.tight_layout()
+        fig.savefig(p, dpi=120)
+        plt.close(fig)
+        written.append(p)
+        fig, ax = plt.subplots(figsize=(7, 4))
+        cmap = plt.get_cmap("viridis")
+        firsts = sorted((r for r in rows if r.get("run") == 0 and "times_s" in r), key=lambda r: r["value"])
+        for k, r in enumerate(firsts):
+            t = np.asarray(r["times_s"]) - r["times_s"][0]
+            ax.plot(t, np.minimum(np.asarray(r["separation_m"]), 400.0), color=cmap(k / max(1, len(firsts) - 1)),
+                    lw=1.0, label=f"threshold {r['value']:g}")
+        ax.axhline(3.0, color="k", ls=":", lw=0.8)
+        ax.set_xlabel("time since entry [s]")
+        ax.set_ylabel("separation from nearest obstacle [m]")
+        ax.set_title("Separation over time (first run of each threshold)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, ncol=2)
+        p = out / "separation-vs-time.png"
+        fig.tight_layout()
+        fig.savefig(p, dpi=120)
+        plt.close(fig)
+        written.append(p)
+    elif key == "planner.milestones":
+        length = _by_value(rows, "path_length_m")
+        fig, ax = plt.subplots(figsize=(6, 4))
+        errbar(ax, area, "area surveyed", "tab:blue")
+        ax.set_xlabel("milestones K")
+        ax.set_ylabel("area surveyed [% of fence]", color="tab:blue")
+        ax2 = ax.twinx()
+        ax2.plot(length[:, 0], length[:, 1], "s--", color="tab:orange", label="path length")
+        ax2.set_ylabel("path flown [m]", color="tab:orange")
+        ax.set_title("Area surveyed and path length vs milestone count")
+        ax.grid(alpha=0.3)
+        p = out / "milestones.png"
+        fig.tight_layout()
+        fig.savefig(p, dpi=120)
+        plt.close(fig)
+        written.append(p)
+        fig, ax = plt.subplots(figsize=(6, 4))
+        ax.plot(length[:, 1], area[:, 1], "o-")
+        for v, x, y in zip(area[:, 0], length[:, 1], area[:, 1]):
+            ax.annotate(f"K={v:g}", (x, y), textcoords="offset points", xytext=(4, 4), fontsize=8)
+        ax.set_xlabel("path flown [m]")
+        ax.set_ylabel("area surveyed [% of fence]")
+        ax.set_title("Coverage vs path length trade-off")
+        ax.grid(alpha=0.3)
+        p = out / "tradeoff.png"
+        fig.tight_layout()
+        fig.savefig(p, dpi=120)
+        plt.close(fig)
+        written.append(p)
+    else:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        errbar(ax, area, "area surveyed", "tab:blue")
+        ax.set_xlabel(key)
+        ax.set_ylabel("area surveyed [% of fence]")
+        ax.grid(alpha=0.3)
+        p = out / f"area-vs-{short}.png"
+        fig.tight_layout()
+        fig.savefig(p, dpi=120)
+        plt.close(fig)
+        written.append(p)
+    return written
+
+
+def run_sweep(args, scenario=None) -> int:
+    """The ``sweep`` command (``scenario`` unused: each point is loaded with its own overrides)."""
+    from autonomy.scenario import load_scenario, resolve_scenario_path
+
+    sets = getattr(args, "sweep_set", None) or getattr(args, "set", None) or []
+    spec = parse_sweep_sets(sets)
+    name = args.scenario or "dtu-paper"
+    base = load_scenario(resolve_scenario_path(name), overrides=dict(spec.overrides))  # fail fast on bad input
+    jobs = sweep_jobs(name, spec, max(1, args.runs), base.planner.seed)
+    rows = run_jobs(jobs, max(1, getattr(args, "jobs", 2)), f"sweep {spec.key}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_csv(out / "sweep.csv", rows)
+    figs = write_figures(out, spec.key, rows)
+    failed = [r for r in rows if r.get("error")]
+    for r in failed:
+        print(f"warning: {spec.key}={r['value']} run {r['run']}: {r['error']}", file=sys.stderr)
+    for s in _by_value(rows, "coverage_fraction"):
+        print(f"{spec.key}={s[0]:g}: coverage {100 * s[1]:.1f}% (min {100 * s[2]:.1f}%, max {100 * s[3]:.1f}%)")
+    print(f"wrote {out / 'sweep.csv'} ({len(rows)} runs, {len(failed)} failed), " + ", ".join(p.name for p in figs))
+    return 0

@@ -1,0 +1,33 @@
+"""Seeded Monte Carlo of the closed loop: random scenarios in the paper's shape (3-6 buildings,
+1-3 aircraft; sitl.scenario_gen), each flown by the in-process simulator, no collision anywhere.
+
+Runs on worker processes (2 by default, ``UAV_MC_JOBS`` to change) so it stays within a few
+minutes on the project's 2-core machine.  Every scenario must also plan and fly: a planning
+failure on a scenario a user could have written is a defect too, reported with its seed.
+"""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from sitl.sweep import run_jobs
+
+SEEDS = tuple(range(1000, 1030))  # 30 scenarios
+
+
+@pytest.mark.slow
+def test_random_scenarios_have_no_collisions():
+    rows = run_jobs([{"random_seed": s, "run": 0, "sensor_seed": s} for s in SEEDS],
+                    workers=int(os.environ.get("UAV_MC_JOBS", "2")), progress_label="monte carlo")
+    failed = {r["random_seed"]: r["error"] for r in rows if r.get("error")}
+    flown = [r for r in rows if not r.get("error")]
+    collided = {r["random_seed"]: (r["collisions"], round(r["min_separation_m"], 2)) for r in flown if r["collisions"]}
+    summary = (f"{len(flown)}/{len(rows)} flown; collisions {sum(r['collisions'] for r in flown)} "
+               f"in seeds {collided}; min separation {min((r['min_separation_m'] for r in flown), default=float('nan')):.2f} m; "
+               f"planning failures {failed}")
+    print(summary)
+    assert len(rows) >= 30
+    assert not collided, summary
+    assert not failed, summary
