@@ -1,24 +1,58 @@
-"""Entry points of `uav-survey run` and `uav-survey status` (the daemon engineer fills these in)."""
+"""Entry points of `uav-survey run` and `uav-survey status`."""
 
 from __future__ import annotations
 
 
 def add_run_arguments(parser) -> None:
-    parser.add_argument("--config", required=True, help="daemon config TOML")
+    parser.add_argument("--config", required=True, help="daemon config TOML (see config/default.toml)")
 
 
 def run_daemon(args) -> int:
-    from daemon.cli import CliError
+    import asyncio
 
-    raise CliError("run: the daemon is not built yet (issue 6)", status=1)
+    from daemon.cli import CliError
+    from daemon.config import ConfigError, load_config
+    from daemon.service import run_until_signalled
+    from sensors.feed import FeedError
+
+    try:
+        cfg = load_config(args.config)
+    except ConfigError as e:
+        raise CliError(str(e)) from None
+    try:
+        return asyncio.run(run_until_signalled(cfg))
+    except FeedError as e:
+        raise CliError(str(e), status=1) from None
 
 
 def add_status_arguments(parser) -> None:
-    parser.add_argument("--vehicle", default="uav1")
-    parser.add_argument("--zenoh", default="tcp/127.0.0.1:7447")
+    parser.add_argument("--vehicle", default="uav1", help="vehicle id (default uav1)")
+    parser.add_argument("--zenoh", default="tcp/127.0.0.1:7447", help="Zenoh endpoint to connect to")
+    parser.add_argument("--once", action="store_true", help="query the status once, print it as JSON and exit")
+    parser.add_argument("--command", choices=("start", "pause", "resume", "return", "replan"),
+                        help="send one command to the vehicle and print the reply")
+    parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop the live view after S seconds")
 
 
 def run_status(args) -> int:
-    from daemon.cli import CliError
+    import json
 
-    raise CliError("status: not built yet (issue 6)", status=1)
+    from daemon.cli import CliError
+    from daemon.status import run_status_view, send_command
+    from sensors.zenoh_config import ZenohSettings, ZenohSettingsError, to_zenoh_config
+
+    try:
+        settings = ZenohSettings.connecting_to(args.zenoh)
+    except ZenohSettingsError as e:
+        raise CliError(f"--zenoh: {e}") from None
+    if args.command:
+        import zenoh
+
+        session = zenoh.open(to_zenoh_config(settings))
+        try:
+            reply = send_command(session, args.vehicle, args.command)
+        finally:
+            session.close()
+        print(json.dumps(reply))
+        return 0 if reply.get("ok") else 1
+    return run_status_view(args.vehicle, args.zenoh, once=args.once, duration_s=args.duration)

@@ -1,0 +1,215 @@
+"""The daemon's TOML config, parsed once into frozen dataclasses.
+
+Same discipline as scenarios: unknown keys, wrong types and bad values are
+refused with :class:`ConfigError`, one line ``file: key: problem``.  See
+``config/default.toml`` for every key with its meaning.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from sensors.zenoh_config import ZenohSettings, ZenohSettingsError
+
+FAILSAFES = ("continue", "loiter", "return")
+URL_SCHEMES = ("udpin://", "udpout://", "udp://", "tcp://", "tcpin://", "tcpout://", "serial://")
+
+
+class ConfigError(ValueError):
+    """A daemon config that breaks the format: ``file: key: problem`` on one line."""
+
+    def __init__(self, source: str, key: str, problem: str):
+        self.source, self.key, self.problem = source, key, problem
+        super().__init__(f"{source}: {key}: {problem}")
+
+
+@dataclass(frozen=True)
+class AutopilotConfig:
+    url: str = "udpin://0.0.0.0:14550"  # MAVSDK connection URL
+    timeout_s: float = 5.0  # bound on any single MAVSDK call
+    heartbeat_timeout_s: float = 3.0  # no heartbeat for this long: the link is lost
+    reconnect_after_s: float = 10.0  # lost this long: tear the MAVSDK instance down and connect anew
+    upload_attempts: int = 4  # a mission change is tried this often (backoff doubling from 0.2 s)
+    set_wp_radius: bool = True  # set WP_RADIUS to the scenario's uav.min_turn_radius_m at start
+
+
+@dataclass(frozen=True)
+class FailsafeConfig:
+    feed_loss: str = "continue"  # no detections for feed_timeout_s while flying
+    feed_timeout_s: float = 5.0
+    daemon_loss: str = "continue"  # what the daemon leaves the aircraft in when it stops
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    source: str
+    vehicle_id: str
+    scenario: Path
+    state_dir: Path
+    auto_start: bool = False
+    autopilot: AutopilotConfig = AutopilotConfig()
+    zenoh: ZenohSettings = ZenohSettings()
+    failsafe: FailsafeConfig = FailsafeConfig()
+    planner_overrides: dict = field(default_factory=dict)  # "planner.key" -> value, applied to the scenario
+    loop_hz: float = 10.0  # autonomy loop rate (real time)
+    status_hz: float = 1.0  # status publishing rate (also on every change)
+    clock_scale: float = 1.0  # mission seconds per real second (SITL with a sped-up vehicle only)
+    trust_turn_radius: bool = False
+
+    def load_scenario(self):
+        """The mission area with the planner overrides applied (raises ScenarioError)."""
+        from autonomy.scenario import load_scenario
+
+        return load_scenario(self.scenario, overrides=dict(self.planner_overrides),
+                             trust_turn_radius=self.trust_turn_radius)
+
+
+_TOP = {"vehicle_id", "scenario", "state_dir", "auto_start", "autopilot", "zenoh", "failsafe", "planner", "loop_hz",
+        "status_hz", "clock_scale", "trust_turn_radius"}
+
+
+def _table(src, raw: dict, key: str) -> dict:
+    v = raw.get(key, {})
+    if not isinstance(v, dict):
+        raise ConfigError(src, key, "expected a table")
+    return v
+
+
+def _num(src, key: str, v: Any, lo: float = 0.0, strict: bool = True) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ConfigError(src, key, f"expected a finite number, got {v!r}")
+    if (v <= lo) if strict else (v < lo):
+        raise ConfigError(src, key, f"must be {'>' if strict else '>='} {lo:g}, got {v!r}")
+    return float(v)
+
+
+def _str(src, key: str, v: Any) -> str:
+    if not isinstance(v, str) or not v:
+        raise ConfigError(src, key, f"expected a non-empty string, got {v!r}")
+    return v
+
+
+def _bool(src, key: str, v: Any) -> bool:
+    if not isinstance(v, bool):
+        raise ConfigError(src, key, f"expected true or false, got {v!r}")
+    return v
+
+
+def _unknown(src, prefix: str, data: dict, known) -> None:
+    bad = sorted(set(data) - set(known))
+    if bad:
+        raise ConfigError(src, f"{prefix}{bad[0]}", "unknown key")
+
+
+def parse_config(raw: dict, source: str = "<config>", base_dir: Path | None = None) -> DaemonConfig:
+    """A parsed TOML mapping -> DaemonConfig (relative paths resolve against ``base_dir``)."""
+    from autonomy.scenario import resolve_scenario_path
+
+    src = source
+    _unknown(src, "", raw, _TOP)
+    base = base_dir or Path.cwd()
+    if "vehicle_id" not in raw:
+        raise ConfigError(src, "vehicle_id", "missing")
+    vid = _str(src, "vehicle_id", raw["vehicle_id"])
+    if any(c in vid for c in "/*$?# ") or not vid.isprintable():
+        raise ConfigError(src, "vehicle_id", f"{vid!r} is not a valid Zenoh key chunk (no / * $ ? # or spaces)")
+    if "scenario" not in raw:
+        raise ConfigError(src, "scenario", "missing (a scenario TOML path or a built-in name)")
+    sc = _str(src, "scenario", raw["scenario"])
+    p = Path(sc)
+    if not p.is_absolute() and (base / p).exists():
+        p = base / p
+    scenario = resolve_scenario_path(str(p)) if p.exists() else resolve_scenario_path(sc)
+    if not Path(scenario).exists():
+        raise ConfigError(src, "scenario", f"no such file or built-in scenario: {sc!r}")
+    if "state_dir" not in raw:
+        raise ConfigError(src, "state_dir", "missing")
+    sd = Path(_str(src, "state_dir", raw["state_dir"]))
+    state_dir = sd if sd.is_absolute() else base / sd
+
+    ap_raw = _table(src, raw, "autopilot")
+    _unknown(src, "autopilot.", ap_raw, AutopilotConfig.__dataclass_fields__)
+    ap = AutopilotConfig()
+    kw: dict[str, Any] = {}
+    if "url" in ap_raw:
+        url = _str(src, "autopilot.url", ap_raw["url"])
+        if not url.startswith(URL_SCHEMES):
+            raise ConfigError(src, "autopilot.url", f"expected a MAVSDK URL ({', '.join(URL_SCHEMES)}), got {url!r}")
+        kw["url"] = url
+    for k in ("timeout_s", "heartbeat_timeout_s", "reconnect_after_s"):
+        if k in ap_raw:
+            kw[k] = _num(src, f"autopilot.{k}", ap_raw[k])
+    if "upload_attempts" in ap_raw:
+        v = ap_raw["upload_attempts"]
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ConfigError(src, "autopilot.upload_attempts", f"expected an integer >= 1, got {v!r}")
+        kw["upload_attempts"] = v
+    if "set_wp_radius" in ap_raw:
+        kw["set_wp_radius"] = _bool(src, "autopilot.set_wp_radius", ap_raw["set_wp_radius"])
+    ap = AutopilotConfig(**kw)
+
+    fs_raw = _table(src, raw, "failsafe")
+    _unknown(src, "failsafe.", fs_raw, FailsafeConfig.__dataclass_fields__)
+    fkw: dict[str, Any] = {}
+    for k in ("feed_loss", "daemon_loss"):
+        if k in fs_raw:
+            v = fs_raw[k]
+            if v not in FAILSAFES:
+                raise ConfigError(src, f"failsafe.{k}", f"must be one of {', '.join(FAILSAFES)}, got {v!r}")
+            fkw[k] = v
+    if "feed_timeout_s" in fs_raw:
+        fkw["feed_timeout_s"] = _num(src, "failsafe.feed_timeout_s", fs_raw["feed_timeout_s"])
+    fs = FailsafeConfig(**fkw)
+
+    z_raw = dict(_table(src, raw, "zenoh"))
+    for k in ("tls_root_ca", "tls_cert", "tls_key"):
+        if isinstance(z_raw.get(k), str) and not Path(z_raw[k]).is_absolute():
+            z_raw[k] = str(base / z_raw[k])
+    try:
+        zenoh = ZenohSettings.from_mapping(z_raw)
+    except (ZenohSettingsError, TypeError) as e:
+        msg = str(e)
+        key, _, problem = msg.partition(": ")
+        raise ConfigError(src, key if problem else "zenoh", problem or msg) from None
+    if zenoh.multicast_scouting:
+        pass  # allowed, but the shipped configs keep it off
+
+    planner = _table(src, raw, "planner")
+    overrides = {f"planner.{k}": v for k, v in planner.items()}
+
+    return DaemonConfig(
+        source=src, vehicle_id=vid, scenario=Path(scenario), state_dir=state_dir,
+        auto_start=_bool(src, "auto_start", raw.get("auto_start", False)), autopilot=ap, zenoh=zenoh, failsafe=fs,
+        planner_overrides=overrides,
+        loop_hz=_num(src, "loop_hz", raw.get("loop_hz", 10.0)),
+        status_hz=_num(src, "status_hz", raw.get("status_hz", 1.0)),
+        clock_scale=_num(src, "clock_scale", raw.get("clock_scale", 1.0)),
+        trust_turn_radius=_bool(src, "trust_turn_radius", raw.get("trust_turn_radius", False)),
+    )
+
+
+def load_config(path: str | Path) -> DaemonConfig:
+    """Read and validate a daemon config file; ConfigError (one line) on any problem."""
+    p = Path(path)
+    try:
+        raw = tomllib.loads(p.read_text(encoding="utf-8"))
+    except OSError as e:
+        raise ConfigError(str(path), "(file)", f"cannot read: {e.strerror or e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(str(path), "(toml)", str(e)) from None
+    except UnicodeDecodeError:
+        raise ConfigError(str(path), "(file)", "not UTF-8 text") from None
+    cfg = parse_config(raw, str(path), p.resolve().parent)
+    # Planner overrides are checked against the scenario now, not at take-off.
+    from autonomy.scenario import ScenarioError
+
+    try:
+        cfg.load_scenario()
+    except ScenarioError as e:
+        key = e.key if e.key.startswith("planner") else "scenario"
+        raise ConfigError(str(path), key, str(e)) from None
+    return cfg

@@ -1,0 +1,628 @@
+"""The daemon: vehicle link, sensor feed -> tracker, Autonomy.step at 10 Hz, status and commands, watchdog.
+
+:class:`Daemon.run` is one ``asyncio.TaskGroup`` of long-lived tasks:
+
+* ``lifecycle``: wait for the vehicle (heartbeat and a position fix), set
+  WP_RADIUS = uav.min_turn_radius_m (the planner's turn model assumes it),
+  plan, then either upload the mission and arm + AUTO (``auto_start``) or wait
+  for the ``start`` command, or - the vehicle already flying and armed -
+  re-attach: download its mission, restore the progress persisted in the
+  state directory, resume; it never takes off again;
+* ``feed``: detections -> tracker (message stamps mapped to the mission clock);
+* ``autonomy``: 10 Hz ``Autonomy.step``; a SetMission becomes a verified
+  mission change (:meth:`daemon.vehicle.VehicleLink.set_mission`), a refused
+  one ``Autonomy.mission_rejected()`` (the old mission keeps flying); a
+  SetSpeed becomes DO_CHANGE_SPEED; every decision is an event;
+* ``status``: ``uav/<id>/status`` at ``status_hz`` and on change, tracks;
+* ``watchdog``: sd_notify WATCHDOG=1 only while the autonomy loop ticks;
+  feed-loss failsafe.
+
+Stop (SIGTERM/SIGINT: ``stop`` set): the tasks are cancelled, the configured
+``daemon_loss`` failsafe is applied to a flying aircraft (continue = leave it
+on its last good mission), progress is saved, Zenoh and MAVSDK are closed;
+all bounded so the whole stop takes < 5 s.
+
+The mission clock (Autonomy's ``now_s``) is real seconds since the daemon
+started times ``clock_scale`` (1 on an aircraft; the SITL speedup with a
+sped-up emulator).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import json
+import logging
+import math
+import os
+import socket
+import time
+from pathlib import Path
+
+import numpy as np
+
+from autonomy.core import FIRST_WAYPOINT_SEQ, Autonomy, MissionWaypoint, SetMission, SetSpeed, VehicleState
+from autonomy.coverage import CoverageRaster
+from daemon.config import DaemonConfig
+from daemon.status import StatusBus, event_message, status_message
+from daemon.vehicle import (
+    MODE_AUTO,
+    MODE_LOITER,
+    MODE_RTL,
+    MissionUploadError,
+    VehicleError,
+    VehicleLink,
+    raw_items,
+    waypoints_from_items,
+)
+
+log = logging.getLogger(__name__)
+
+PROGRESS_FILE = "progress.json"
+COVERAGE_FILE = "coverage.npy"
+STOP_BUDGET_S = 4.5
+
+
+class SdNotify:
+    """sd_notify(3) over $NOTIFY_SOCKET (no dependency); a no-op outside systemd."""
+
+    def __init__(self, path: str | None = None):
+        self.path = path if path is not None else os.environ.get("NOTIFY_SOCKET")
+        self.sent: list[str] = []
+        self._sock = None
+        if self.path:
+            addr = "\0" + self.path[1:] if self.path.startswith("@") else self.path
+            self._addr = addr
+            self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+
+    @property
+    def enabled(self) -> bool:
+        return self._sock is not None
+
+    def watchdog_interval_s(self) -> float | None:
+        us = os.environ.get("WATCHDOG_USEC")
+        return int(us) / 1e6 if us and us.isdigit() else None
+
+    def notify(self, text: str) -> None:
+        self.sent.append(text)
+        if self._sock is not None:
+            try:
+                self._sock.sendto(text.encode(), self._addr)
+            except OSError as e:
+                log.debug("sd_notify: %s", e)
+
+
+class Daemon:
+    """See the module docstring."""
+
+    def __init__(self, config: DaemonConfig, scenario=None, *, notifier: SdNotify | None = None, plan=None):
+        self.cfg = config
+        self.scenario = scenario if scenario is not None else config.load_scenario()
+        self.notify = notifier or SdNotify()
+        self._plan = plan
+        self.state = "connecting"
+        self.autonomy: Autonomy | None = None
+        self.vehicle: VehicleLink | None = None
+        self.tracker = None
+        self.feed = None
+        self.bus: StatusBus | None = None
+        self.plan_time_s = 0.0
+        self._t0_mono = time.monotonic()
+        self._t0_unix = time.time()
+        self._last_tick_mono = time.monotonic()
+        self._last_decision: dict | None = None
+        self._start_evt = asyncio.Event()
+        self._status_dirty = asyncio.Event()
+        self._failsafe_paused = False
+        self._feed_seen = False
+        self._entered = False
+        self._reattached = False
+        self._last_pos: np.ndarray | None = None
+        self._last_saved = None
+        self.raster = CoverageRaster.for_fence(self.scenario.fence, 5.0)
+        self.state_dir = Path(config.state_dir)
+        self.mission_changes = 0
+        self.mission_failures = 0
+        self.events: list[dict] = []  # the last few (tests, status view)
+        self.loop_ticks = 0
+
+    # -- clocks ---------------------------------------------------------------------
+
+    def now_s(self) -> float:
+        return (time.monotonic() - self._t0_mono) * self.cfg.clock_scale
+
+    def stamp_to_mission_s(self, unix_s: float) -> float:
+        return (unix_s - self._t0_unix) * self.cfg.clock_scale
+
+    # -- events and state ----------------------------------------------------------------
+
+    def event(self, kind: str, message: str, **fields) -> None:
+        ev = event_message(self.cfg.vehicle_id, kind, message, **fields)
+        self.events = (self.events + [ev])[-100:]
+        (log.warning if kind in ("warning", "error") else log.info)("%s: %s", kind, message)
+        if self.bus is not None:
+            self.bus.publish_event(ev)
+
+    def set_state(self, state: str, why: str = "") -> None:
+        if state != self.state:
+            old, self.state = self.state, state
+            self.event("state", f"{old} -> {state}" + (f": {why}" if why else ""), state=state, previous=old)
+            self.notify.notify(f"STATUS={state}{': ' + why if why else ''}")
+            self._status_dirty.set()
+
+    # -- run ---------------------------------------------------------------------------------
+
+    async def run(self, stop: asyncio.Event) -> int:
+        from sensors.feed import DetectionFeed, close_quietly, open_session
+        from sensors.tracker import Tracker
+
+        loop = asyncio.get_running_loop()
+        # MAVSDK's blocking calls and Zenoh's open/close share the default executor: make room.
+        loop.set_default_executor(concurrent.futures.ThreadPoolExecutor(max_workers=32, thread_name_prefix="daemon"))
+        self.state_dir.mkdir(parents=True, exist_ok=True)
+        self.tracker = Tracker(self.scenario.frame)
+        session = await open_session(self.cfg.zenoh)
+        self.bus = StatusBus(session, self.cfg.vehicle_id, self._command)
+        ap = self.cfg.autopilot
+        try:
+            with self.bus:
+                async with VehicleLink(ap.url, timeout_s=ap.timeout_s, heartbeat_timeout_s=ap.heartbeat_timeout_s,
+                                       reconnect_after_s=ap.reconnect_after_s,
+                                       upload_attempts=ap.upload_attempts) as vehicle, \
+                        DetectionFeed(self.cfg.zenoh, self.cfg.vehicle_id, session=session, close_timeout_s=1.0) as feed:
+                    self.vehicle, self.feed = vehicle, feed
+                    vehicle.on_change = lambda s: self._status_dirty.set()
+                    self.notify.notify("READY=1")
+                    self.notify.notify("STATUS=connecting to the autopilot")
+                    try:
+                        async with asyncio.TaskGroup() as tg:
+                            tasks = [tg.create_task(c, name=n) for n, c in (
+                                ("lifecycle", self._lifecycle()), ("feed", self._feed_loop()),
+                                ("autonomy", self._autonomy_loop()), ("status", self._status_loop()),
+                                ("watchdog", self._watchdog()))]
+                            await stop.wait()
+                            for t in tasks:
+                                t.cancel()
+                    except* asyncio.CancelledError:
+                        pass
+                    self.notify.notify("STOPPING=1")
+                    await self._on_stop()
+        finally:
+            await close_quietly(session=session, timeout_s=1.0)
+        return 0
+
+    async def _on_stop(self) -> None:
+        """The daemon_loss failsafe on a flying aircraft, then the progress saved (bounded)."""
+        v = self.vehicle
+        fs = self.cfg.failsafe.daemon_loss
+        snap = v.snapshot if v else None
+        if snap is not None and snap.connected and snap.flying and fs != "continue" \
+                and self.state in ("flying", "paused"):
+            try:
+                await asyncio.wait_for(v.set_mode(MODE_LOITER if fs == "loiter" else MODE_RTL), 2.0)
+                self.event("warning", f"daemon stopping: failsafe {fs}")
+            except (VehicleError, asyncio.TimeoutError) as e:
+                self.event("error", f"daemon stopping: failsafe {fs} failed: {e}")
+        else:
+            self.event("info", "daemon stopping: the aircraft stays on its last good mission")
+        self.save_progress(force=True)
+        self.set_state("stopped")
+        if self.bus is not None:
+            self.bus.publish_status(self.status())
+
+    # -- lifecycle -----------------------------------------------------------------------
+
+    async def _lifecycle(self) -> None:
+        from autonomy.planner import plan_global
+
+        v = self.vehicle
+        self.set_state("connecting")
+        await v.wait_connected()
+        await v.wait_position(timeout_s=3600.0)
+        if self.cfg.autopilot.set_wp_radius:
+            r = self.scenario.uav.min_turn_radius_m
+            try:
+                await v.set_param("WP_RADIUS", r)
+                self.event("info", f"WP_RADIUS set to {r:.0f} m (the planner's turn model)")
+            except VehicleError as e:
+                self.event("warning", f"could not set WP_RADIUS: {e}")
+        self.set_state("planning")
+        t0 = time.perf_counter()
+        plan = self._plan if self._plan is not None else await asyncio.to_thread(plan_global, self.scenario)
+        self.plan_time_s = time.perf_counter() - t0 if self._plan is None else 0.0
+        self.autonomy = Autonomy(self.scenario, plan)
+        self.event("info", f"global plan: {len(plan.mission_waypoints_m)} waypoints, {plan.length_m:.0f} m, "
+                   f"{self.plan_time_s:.2f} s", plan_time_s=self.plan_time_s)
+        snap = v.snapshot
+        if snap.flying:
+            await self._reattach()
+            return
+        self._clear_progress()
+        init = self.autonomy.initial_mission()
+        while True:
+            try:
+                await v.set_mission(self._items(init.waypoints), None)
+                break
+            except MissionUploadError as e:
+                self.event("error", f"initial mission upload failed: {e}; retrying")
+                await asyncio.sleep(2.0)
+        self.mission_changes += 1
+        self.set_state("ready", "mission uploaded")
+        self.save_progress(force=True)
+        if not self.cfg.auto_start:
+            self.event("info", "waiting for the start command")
+            await self._start_evt.wait()
+        while True:
+            ok, err = await self._start()
+            if ok:
+                return
+            self.event("error", f"start failed: {err}; retrying in 2 s")
+            await asyncio.sleep(2.0)
+
+    async def _start(self) -> tuple[bool, str]:
+        v = self.vehicle
+        try:
+            if not v.snapshot.armed:
+                await v.arm()
+            await v.set_current(1)
+            await v.set_mode(MODE_AUTO)
+        except VehicleError as e:
+            return False, str(e)
+        self.set_state("flying", "armed, AUTO")
+        return True, ""
+
+    async def _reattach(self) -> None:
+        """The vehicle is flying: take over its mission and the saved progress; never take off again."""
+        v = self.vehicle
+        a = self.autonomy
+        items = None
+        for _ in range(5):
+            try:
+                items = await v.download()
+                break
+            except VehicleError as e:
+                self.event("warning", f"re-attach: mission download failed: {e}")
+                await asyncio.sleep(1.0)
+        saved = self._load_progress()
+        if items is not None:
+            v.last_good = items
+            pts = waypoints_from_items(self.scenario, items)
+            mission = None
+            if saved and len(saved.get("mission", [])) == len(pts):
+                sm = saved["mission"]
+                if all(np.linalg.norm(np.array(w[:3]) - p) < 2.0 for w, p in zip(sm, pts)):
+                    mission = tuple(MissionWaypoint(np.array(w[:3], float), w[3], w[4]) for w in sm)
+            if mission is None and len(pts):
+                mission = tuple(MissionWaypoint(p, "path", None) for p in pts)
+            if mission:
+                a.mission = mission
+                a._previous_mission = mission  # so a refused first change falls back to what flies
+        if saved:
+            a.visited |= set(saved.get("visited", []))
+            a.unsafe |= set(saved.get("unsafe", []))
+            for k, n in saved.get("replans", {}).items():
+                a.replans[k] = max(a.replans.get(k, 0), int(n))
+            self._entered = bool(saved.get("entered", False))
+            cov = self.state_dir / COVERAGE_FILE
+            try:
+                seen = np.load(cov)
+                if seen.shape == self.raster.seen.shape:
+                    self.raster.seen |= seen.astype(bool)
+            except (OSError, ValueError):
+                pass
+        self._reattached = True
+        mode = v.snapshot.custom_mode
+        self.event("info", f"re-attached to a flying vehicle (mode {v.snapshot.mode}, item {v.snapshot.mission_current}, "
+                   f"{len(a.visited)} milestones visited before)")
+        self.set_state("flying" if mode == MODE_AUTO else ("returning" if mode == MODE_RTL else "paused"), "re-attached")
+
+    def _items(self, waypoints) -> list:
+        pts = np.array([w.pos_enu_m for w in waypoints], float).reshape(-1, 3)
+        return raw_items(self.scenario, pts, takeoff=not self._reattached)
+
+    # -- feed ----------------------------------------------------------------------------
+
+    async def _feed_loop(self) -> None:
+        from sensors.messages import encode_tracks
+
+        last_pub = 0.0
+        while True:
+            msg = await self.feed.get()
+            self._feed_seen = True
+            t = self.stamp_to_mission_s(msg.stamp_s)
+            tracks = self.tracker.update(t, msg.detections)
+            if time.monotonic() - last_pub > 0.2:
+                last_pub = time.monotonic()
+                self.bus.publish_tracks(encode_tracks(time.time(), tracks, self.scenario.frame))
+
+    def feed_alive(self) -> bool:
+        s = self.feed.seconds_since_last_message() if self.feed else None
+        return s is not None and s < self.cfg.failsafe.feed_timeout_s
+
+    # -- autonomy ----------------------------------------------------------------------------
+
+    def vehicle_state(self, now_s: float) -> VehicleState | None:
+        s = self.vehicle.snapshot
+        if not (s.connected and s.position_valid):
+            return None
+        pos = self.scenario.frame.point_to_enu(s.lat_deg, s.lon_deg, s.rel_alt_m)
+        n, e, d = s.vel_ned_mps
+        wn, we, wd = s.wind_ned_mps
+        air = s.airspeed_mps if math.isfinite(s.airspeed_mps) else float(np.hypot(n, e))
+        return VehicleState(now_s, np.asarray(pos, float), np.array([e, n, -d]), air, int(s.mission_current),
+                            s.mode, np.array([we, wn, -wd]))
+
+    async def _autonomy_loop(self) -> None:
+        period = 1.0 / self.cfg.loop_hz
+        next_t = time.monotonic()
+        while True:
+            next_t += period
+            await asyncio.sleep(max(0.0, next_t - time.monotonic()))
+            if time.monotonic() - next_t > 5 * period:
+                next_t = time.monotonic()  # fell behind (a long upload): do not burst
+            self._last_tick_mono = time.monotonic()
+            self.loop_ticks += 1
+            await self.tick()
+
+    async def tick(self) -> None:
+        """One autonomy step (public for tests and benchmarks)."""
+        a = self.autonomy
+        v = self.vehicle
+        if a is None or v is None:
+            return
+        if not v.connected:
+            if self.state in ("flying", "paused", "returning", "complete"):
+                self._prev_state = self.state
+                self.set_state("link_lost", "no autopilot heartbeat")
+            return
+        if self.state == "link_lost":
+            self.set_state(getattr(self, "_prev_state", "flying"), "autopilot link back")
+        now = self.now_s()
+        vs = self.vehicle_state(now)
+        if vs is None:
+            return
+        self._sweep(vs)
+        if self.state != "flying":
+            return
+        if v.snapshot.custom_mode == MODE_RTL:
+            self.set_state("returning", "the autopilot is in RTL")
+            return
+        res = a.step(now, vs, self.tracker.confirmed_tracks())
+        for d in res.decisions:
+            self._last_decision = {"action": d.action, "reason": d.reason, "stamp": time.time()}
+            self.event("replan" if d.kind else "decision", f"{d.action}: {d.reason}", action=d.action,
+                       reason=d.reason, t_s=d.t_s, replan_kind=d.kind)
+            self._status_dirty.set()
+        for cmd in res.commands:
+            await self.apply(cmd)
+        if a.all_done and vs.mission_seq > a.last_waypoint_seq:
+            self.set_state("complete", "every milestone visited or unsafe; the autopilot returns home")
+        self.save_progress()
+
+    async def apply(self, cmd) -> bool:
+        v, a = self.vehicle, self.autonomy
+        if isinstance(cmd, SetMission):
+            try:
+                await v.set_mission(self._items(cmd.waypoints), cmd.current_seq)
+                self.mission_changes += 1
+                self.event("info", f"mission changed: {len(cmd.waypoints)} waypoints, current {cmd.current_seq} "
+                           f"({cmd.reason})", current_seq=cmd.current_seq)
+                self.save_progress(force=True)
+                return True
+            except (MissionUploadError, VehicleError) as e:
+                a.mission_rejected()
+                self.mission_failures += 1
+                self.event("error", f"mission change refused, the previous mission keeps flying: {e}")
+                return False
+        if isinstance(cmd, SetSpeed):
+            try:
+                await v.set_speed(cmd.airspeed_mps)
+                return True
+            except VehicleError as e:
+                self.event("warning", f"speed change to {cmd.airspeed_mps:.1f} m/s failed: {e}")
+        return False
+
+    def _sweep(self, vs: VehicleState) -> None:
+        if not self._entered and vs.mission_seq > FIRST_WAYPOINT_SEQ:
+            self._entered = True
+        p = np.asarray(vs.pos_enu_m, float)
+        if self._entered and self._last_pos is not None:
+            cam = self.scenario.camera
+            r0, r1 = (float(cam.footprint_radius_m(np.array([max(0.0, z)]))[0]) for z in (self._last_pos[2], p[2]))
+            self.raster.sweep(self._last_pos, p, r0, r1)
+        self._last_pos = p
+
+    # -- commands -----------------------------------------------------------------------------
+
+    async def _command(self, name: str) -> tuple[bool, str]:
+        v = self.vehicle
+        self.event("command", f"operator command {name}", command=name)
+        try:
+            if name == "start":
+                if self.state != "ready":
+                    return False, f"start: only when ready (state is {self.state})"
+                if not self.cfg.auto_start and not self._start_evt.is_set():
+                    self._start_evt.set()
+                    for _ in range(100):
+                        await asyncio.sleep(0.05)
+                        if self.state == "flying":
+                            return True, ""
+                    return False, "start: the vehicle did not arm / switch to AUTO in time"
+                return await self._start()
+            if name == "pause":
+                if self.state not in ("flying", "returning", "complete"):
+                    return False, f"pause: nothing to pause (state is {self.state})"
+                await v.set_mode(MODE_LOITER)
+                self.set_state("paused", "operator pause (LOITER)")
+                return True, ""
+            if name == "resume":
+                if self.state != "paused":
+                    return False, f"resume: not paused (state is {self.state})"
+                await v.set_mode(MODE_AUTO)
+                self._failsafe_paused = False
+                self.set_state("flying", "operator resume (AUTO)")
+                return True, ""
+            if name == "return":
+                if self.state not in ("flying", "paused", "complete", "returning"):
+                    return False, f"return: not flying (state is {self.state})"
+                await v.set_mode(MODE_RTL)
+                self.set_state("returning", "operator return (RTL)")
+                return True, ""
+            if name == "replan":
+                return await self._replan()
+        except VehicleError as e:
+            return False, f"{name}: {e}"
+        return False, f"unknown command {name!r}"
+
+    async def _replan(self) -> tuple[bool, str]:
+        from autonomy.arbiter import Action
+
+        a = self.autonomy
+        if a is None or self.state not in ("flying", "paused"):
+            return False, f"replan: not flying (state is {self.state})"
+        vs = self.vehicle_state(self.now_s())
+        if vs is None:
+            return False, "replan: no vehicle position"
+        i = max(0, vs.mission_seq - FIRST_WAYPOINT_SEQ)
+        if i >= len(a.mission):
+            return False, "replan: the mission is already complete"
+        # Autonomy has no public forced-replan entry yet: its global amendment from the vehicle's position.
+        res = a._global(vs.t_s, vs, i, a.world(), Action.GLOBAL_REPLAN, "operator replan")
+        for d in res.decisions:
+            self._last_decision = {"action": d.action, "reason": d.reason, "stamp": time.time()}
+            self.event("replan", f"{d.action}: {d.reason}", action=d.action, reason=d.reason, t_s=d.t_s,
+                       replan_kind=d.kind)
+        missions = [c for c in res.commands if isinstance(c, SetMission)]
+        if not missions:
+            return False, "replan: no safe amendment found; the mission is unchanged"
+        for c in res.commands:
+            if not await self.apply(c):
+                return False, "replan: the vehicle refused the new mission; the previous one keeps flying"
+        return True, ""
+
+    # -- status, watchdog, failsafe ---------------------------------------------------------
+
+    def status(self) -> dict:
+        a = self.autonomy
+        s = self.vehicle.snapshot if self.vehicle else None
+        total = a.last_waypoint_seq + 2 if a else 0  # home .. RTL
+        return status_message(
+            vehicle_id=self.cfg.vehicle_id, state=self.state,
+            lat=s.lat_deg if s else math.nan, lon=s.lon_deg if s else math.nan, alt_m=s.rel_alt_m if s else math.nan,
+            current=s.mission_current if s else 0, total=total,
+            milestones_done=len(a.visited | a.unsafe) if a else 0,
+            milestones_total=len(a.plan.all_milestones_m) if a else 0,
+            coverage_fraction=self.raster.fraction, tracks=len(self.tracker.confirmed_tracks()) if self.tracker else 0,
+            last_decision=self._last_decision, autopilot=bool(s and s.connected), sensors=self.feed_alive(),
+            extra={
+                "mode": s.mode if s else "UNKNOWN", "armed": bool(s and s.armed),
+                "milestones_visited": len(a.visited) if a else 0, "milestones_unsafe": len(a.unsafe) if a else 0,
+                "replans": dict(a.replans) if a else {"speed": 0, "local": 0, "global": 0},
+                "plan_time_s": self.plan_time_s, "mission_changes": self.mission_changes,
+                "mission_failures": self.mission_failures,
+                "feed": self.feed.stats() if self.feed else {},
+                "mission_time_s": self.now_s(),
+            })
+
+    async def _status_loop(self) -> None:
+        period = 1.0 / self.cfg.status_hz
+        while True:
+            try:
+                await asyncio.wait_for(self._status_dirty.wait(), period)
+            except asyncio.TimeoutError:
+                pass
+            self._status_dirty.clear()
+            self.bus.publish_status(self.status())
+            await asyncio.sleep(0.05)  # at most 20 Hz on a burst of changes
+
+    async def _watchdog(self) -> None:
+        interval = self.notify.watchdog_interval_s() or 2.0
+        while True:
+            await asyncio.sleep(min(1.0, interval / 3))
+            healthy = time.monotonic() - self._last_tick_mono < max(2.0, 5.0 / self.cfg.loop_hz)
+            if healthy:
+                self.notify.notify("WATCHDOG=1")
+            await self._feed_failsafe()
+
+    async def _feed_failsafe(self) -> None:
+        fs = self.cfg.failsafe.feed_loss
+        if not self._feed_seen or self.state not in ("flying", "paused"):
+            return
+        alive = self.feed_alive()
+        if not alive and self.state == "flying":
+            self.event("warning", f"sensor feed silent for {self.cfg.failsafe.feed_timeout_s:g} s: failsafe {fs}")
+            if fs == "continue":
+                self._feed_seen = False  # warn once per outage
+                return
+            try:
+                if fs == "loiter":
+                    await self.vehicle.set_mode(MODE_LOITER)
+                    self._failsafe_paused = True
+                    self.set_state("paused", "sensor feed lost (LOITER)")
+                else:
+                    await self.vehicle.set_mode(MODE_RTL)
+                    self.set_state("returning", "sensor feed lost (RTL)")
+            except VehicleError as e:
+                self.event("error", f"feed-loss failsafe {fs} failed: {e}")
+        elif alive and self.state == "paused" and self._failsafe_paused:
+            try:
+                await self.vehicle.set_mode(MODE_AUTO)
+                self._failsafe_paused = False
+                self.set_state("flying", "sensor feed back")
+            except VehicleError as e:
+                self.event("error", f"resuming after the feed came back failed: {e}")
+
+    # -- persistence -----------------------------------------------------------------------
+
+    def save_progress(self, force: bool = False) -> None:
+        a = self.autonomy
+        if a is None:
+            return
+        key = (len(a.visited), len(a.unsafe), id(a.mission), self._entered, int(time.monotonic() / 5.0))
+        if not force and key == self._last_saved:
+            return
+        self._last_saved = key
+        data = {
+            "schema": 1, "scenario": self.scenario.name, "vehicle_id": self.cfg.vehicle_id, "saved_unix": time.time(),
+            "visited": sorted(int(m) for m in a.visited), "unsafe": sorted(int(m) for m in a.unsafe),
+            "replans": dict(a.replans), "entered": self._entered,
+            "mission": [[*map(float, w.pos_enu_m), w.role, None if w.milestone is None else int(w.milestone)]
+                        for w in a.mission],
+            "coverage_fraction": self.raster.fraction,
+        }
+        try:
+            tmp = self.state_dir / (PROGRESS_FILE + ".tmp")
+            tmp.write_text(json.dumps(data))
+            os.replace(tmp, self.state_dir / PROGRESS_FILE)
+            ctmp = self.state_dir / "coverage.tmp.npy"
+            np.save(ctmp, self.raster.seen)
+            os.replace(ctmp, self.state_dir / COVERAGE_FILE)
+        except OSError as e:
+            log.warning("cannot save progress in %s: %s", self.state_dir, e)
+
+    def _load_progress(self) -> dict | None:
+        try:
+            d = json.loads((self.state_dir / PROGRESS_FILE).read_text())
+        except (OSError, ValueError):
+            return None
+        if d.get("scenario") != self.scenario.name or d.get("vehicle_id") != self.cfg.vehicle_id:
+            return None
+        return d
+
+    def _clear_progress(self) -> None:
+        for f in (PROGRESS_FILE, COVERAGE_FILE):
+            try:
+                (self.state_dir / f).unlink()
+            except OSError:
+                pass
+
+
+async def run_until_signalled(config: DaemonConfig, scenario=None) -> int:
+    """The daemon until SIGTERM / SIGINT (what `uav-survey run` calls)."""
+    import signal
+
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, stop.set)
+    return await Daemon(config, scenario).run(stop)

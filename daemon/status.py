@@ -1,0 +1,314 @@
+"""Status, tracks and events over Zenoh; the status and command queryables; the `uav-survey status` view.
+
+Keys (DESIGN.md "Zenoh"): ``uav/<id>/status`` (>= 1 Hz and on change, also a
+queryable answering the latest status), ``uav/<id>/tracks``,
+``uav/<id>/events`` (one JSON object per decision, replan, warning, error or
+state change), ``uav/<id>/command`` (queryable: ``{"command": ...}`` ->
+``{"ok": bool, "error": str}``).
+
+Zenoh calls the queryables on its own threads.  The status queryable answers
+from the last encoded status (no loop round trip); the command queryable
+hands the command to the event loop with ``run_coroutine_threadsafe`` and
+waits (bounded) for its answer on the Zenoh thread.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import math
+import time
+from typing import Any, Awaitable, Callable
+
+log = logging.getLogger(__name__)
+
+SCHEMA = 1
+COMMANDS = ("start", "pause", "resume", "return", "replan")
+STATES = ("connecting", "planning", "ready", "flying", "paused", "returning", "complete", "link_lost", "stopped")
+EVENT_KINDS = ("decision", "replan", "warning", "error", "state", "info", "command")
+COMMAND_TIMEOUT_S = 10.0
+
+STATUS_KEYS = ("schema", "stamp", "vehicle_id", "state", "position", "mission", "coverage_fraction", "tracks",
+               "last_decision", "link")
+
+
+def keys(vehicle_id: str) -> dict[str, str]:
+    return {k: f"uav/{vehicle_id}/{k}" for k in ("status", "tracks", "events", "command", "detections")}
+
+
+def _finite(v: Any) -> float | None:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return None
+    return f if math.isfinite(f) else None
+
+
+def status_message(*, vehicle_id: str, state: str, lat: float, lon: float, alt_m: float, current: int, total: int,
+                   milestones_done: int, milestones_total: int, coverage_fraction: float, tracks: int,
+                   last_decision: dict | None, autopilot: bool, sensors: bool, extra: dict | None = None,
+                   stamp: float | None = None) -> dict:
+    """The ``uav/<id>/status`` payload (contract fields; ``extra`` adds new keys only)."""
+    msg = {
+        "schema": SCHEMA,
+        "stamp": time.time() if stamp is None else stamp,
+        "vehicle_id": vehicle_id,
+        "state": state,
+        "position": {"lat": _finite(lat), "lon": _finite(lon), "alt_m": _finite(alt_m)},
+        "mission": {"current": int(current), "total": int(total), "milestones_done": int(milestones_done),
+                    "milestones_total": int(milestones_total)},
+        "coverage_fraction": float(coverage_fraction),
+        "tracks": int(tracks),
+        "last_decision": last_decision or {"action": None, "reason": None, "stamp": None},
+        "link": {"autopilot": bool(autopilot), "sensors": bool(sensors)},
+    }
+    for k, v in (extra or {}).items():
+        msg.setdefault(k, v)
+    return msg
+
+
+def event_message(vehicle_id: str, kind: str, message: str, **fields) -> dict:
+    """One ``uav/<id>/events`` payload: ``{"schema", "stamp", "vehicle_id", "kind", "message", ...}``."""
+    if kind not in EVENT_KINDS:
+        raise ValueError(f"unknown event kind {kind!r}")
+    out = {"schema": SCHEMA, "stamp": time.time(), "vehicle_id": vehicle_id, "kind": kind, "message": message}
+    out.update(fields)
+    return out
+
+
+def validate_status(msg: dict) -> list[str]:
+    """Problems of a status payload against the contract (empty list: it conforms). For tests and tools."""
+    bad = [f"missing {k}" for k in STATUS_KEYS if k not in msg]
+    if bad:
+        return bad
+    if msg["schema"] != SCHEMA:
+        bad.append("schema")
+    if msg["state"] not in STATES:
+        bad.append(f"state {msg['state']!r}")
+    if set(msg["position"]) != {"lat", "lon", "alt_m"}:
+        bad.append("position keys")
+    if not {"current", "total", "milestones_done", "milestones_total"} <= set(msg["mission"]):
+        bad.append("mission keys")
+    if not 0.0 <= msg["coverage_fraction"] <= 1.0:
+        bad.append("coverage_fraction range")
+    if not {"action", "reason", "stamp"} <= set(msg["last_decision"]):
+        bad.append("last_decision keys")
+    if set(msg["link"]) != {"autopilot", "sensors"}:
+        bad.append("link keys")
+    if not isinstance(msg["tracks"], int):
+        bad.append("tracks not an int")
+    return bad
+
+
+def validate_event(msg: dict) -> list[str]:
+    bad = [f"missing {k}" for k in ("schema", "stamp", "vehicle_id", "kind", "message") if k not in msg]
+    if not bad and msg["kind"] not in EVENT_KINDS:
+        bad.append(f"kind {msg['kind']!r}")
+    return bad
+
+
+def _dumps(obj: Any) -> bytes:
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+
+
+class StatusBus:
+    """The daemon's Zenoh side on one shared session: publishers and the two queryables.
+
+    ``on_command(name) -> awaitable (ok, error)`` runs on the event loop.
+    """
+
+    def __init__(self, session, vehicle_id: str, on_command: Callable[[str], Awaitable[tuple[bool, str]]]):
+        self.session = session
+        self.vehicle_id = vehicle_id
+        self.keys = keys(vehicle_id)
+        self.on_command = on_command
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._entities: list = []
+        self._last_status = _dumps({})
+        self.published = {"status": 0, "tracks": 0, "events": 0}
+        self.commands_answered = 0
+
+    def __enter__(self) -> "StatusBus":
+        import zenoh
+
+        self._loop = asyncio.get_running_loop()
+        enc = zenoh.Encoding.APPLICATION_JSON
+        cc = zenoh.CongestionControl.DROP
+        self._pub = {k: self.session.declare_publisher(self.keys[k], encoding=enc, congestion_control=cc)
+                     for k in ("status", "tracks")}
+        # Events are rare and matter: blocked rather than dropped under congestion.
+        self._pub["events"] = self.session.declare_publisher(self.keys["events"], encoding=enc,
+                                                             congestion_control=zenoh.CongestionControl.BLOCK)
+        self._entities = list(self._pub.values())
+        self._entities.append(self.session.declare_queryable(self.keys["status"], self._on_status_query))
+        self._entities.append(self.session.declare_queryable(self.keys["command"], self._on_command_query))
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        for e in self._entities:
+            try:
+                e.undeclare()
+            except Exception as err:  # noqa: BLE001
+                log.debug("undeclare: %s", err)
+        self._entities = []
+
+    def _put(self, which: str, payload: bytes) -> None:
+        try:
+            self._pub[which].put(payload)
+            self.published[which] += 1
+        except Exception as e:  # noqa: BLE001 - a lost status is replaced by the next one
+            log.debug("zenoh put %s: %s", which, e)
+
+    def publish_status(self, msg: dict) -> None:
+        self._last_status = _dumps(msg)
+        self._put("status", self._last_status)
+
+    def publish_tracks(self, payload: bytes) -> None:
+        self._put("tracks", payload)
+
+    def publish_event(self, msg: dict) -> None:
+        self._put("events", _dumps(msg))
+
+    # -- Zenoh threads ----------------------------------------------------------
+
+    def _on_status_query(self, query) -> None:
+        try:
+            query.reply(self.keys["status"], self._last_status)
+        except Exception as e:  # noqa: BLE001
+            log.debug("status query: %s", e)
+
+    def _on_command_query(self, query) -> None:
+        try:
+            ok, err = False, ""
+            raw = query.payload.to_bytes() if query.payload is not None else b""
+            try:
+                req = json.loads(raw or b"null")
+            except (ValueError, UnicodeDecodeError):
+                req = None
+            cmd = req.get("command") if isinstance(req, dict) else None
+            if cmd not in COMMANDS:
+                err = f"unknown command {cmd!r}; expected one of {', '.join(COMMANDS)}" if isinstance(req, dict) \
+                    else 'expected a JSON object {"command": ...}'
+            elif self._loop is None or self._loop.is_closed():
+                err = "daemon is shutting down"
+            else:
+                fut = asyncio.run_coroutine_threadsafe(self.on_command(cmd), self._loop)
+                try:
+                    ok, err = fut.result(timeout=COMMAND_TIMEOUT_S)
+                except TimeoutError:
+                    fut.cancel()
+                    ok, err = False, f"{cmd}: no result within {COMMAND_TIMEOUT_S:g} s"
+                except Exception as e:  # noqa: BLE001
+                    ok, err = False, f"{cmd}: {type(e).__name__}: {e}"
+            query.reply(self.keys["command"], _dumps({"ok": bool(ok), "error": err or ""}))
+            self.commands_answered += 1
+        except Exception as e:  # noqa: BLE001 - never raise into Zenoh
+            log.warning("command query: %s", e)
+
+
+def send_command(session, vehicle_id: str, command: str, timeout_s: float = 10.0) -> dict:
+    """Client side (blocking): ask ``uav/<id>/command`` and return its reply ``{"ok", "error"}``."""
+    replies = session.get(keys(vehicle_id)["command"], payload=_dumps({"command": command}), timeout=timeout_s)
+    for r in replies:
+        if r.ok is not None:
+            return json.loads(r.ok.payload.to_bytes())
+    return {"ok": False, "error": "no reply"}
+
+
+def query_status(session, vehicle_id: str, timeout_s: float = 5.0) -> dict | None:
+    for r in session.get(keys(vehicle_id)["status"], timeout=timeout_s):
+        if r.ok is not None:
+            return json.loads(r.ok.payload.to_bytes())
+    return None
+
+
+# -- `uav-survey status` ----------------------------------------------------------
+
+
+def _render(status: dict | None, events: list[dict], tracks: dict | None):
+    from rich.console import Group
+    from rich.panel import Panel
+    from rich.table import Table
+
+    if status is None:
+        return Panel("waiting for uav/<id>/status ...", title="uav-survey status")
+    t = Table.grid(padding=(0, 2))
+    t.add_column(style="bold")
+    t.add_column()
+    p = status.get("position", {})
+    m = status.get("mission", {})
+    link = status.get("link", {})
+    fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
+    t.add_row("vehicle", f"{status.get('vehicle_id')}   state [bold]{status.get('state')}[/]   mode {status.get('mode', '-')}")
+    t.add_row("position", f"{fmt(p.get('lat'), '.6f')}, {fmt(p.get('lon'), '.6f')}, {fmt(p.get('alt_m'), '.1f')} m")
+    t.add_row("mission", f"item {m.get('current')}/{m.get('total')}   milestones {m.get('milestones_done')}/{m.get('milestones_total')}")
+    t.add_row("coverage", f"{100 * status.get('coverage_fraction', 0):.1f} %")
+    t.add_row("links", f"autopilot {'up' if link.get('autopilot') else 'DOWN'}   sensors {'up' if link.get('sensors') else 'DOWN'}")
+    ld = status.get("last_decision") or {}
+    t.add_row("last decision", f"{ld.get('action')}: {ld.get('reason')}")
+    tr = Table(title=f"tracks ({status.get('tracks', 0)})", expand=True)
+    for c in ("id", "kind", "lat", "lon", "alt_m", "radius_m"):
+        tr.add_column(c)
+    for x in (tracks or {}).get("tracks", [])[:10]:
+        tr.add_row(str(x.get("id")), str(x.get("kind")), fmt(x.get("lat"), ".6f"), fmt(x.get("lon"), ".6f"),
+                   fmt(x.get("alt_m"), ".1f"), fmt(x.get("radius_m"), ".1f"))
+    ev = Table(title="last events", expand=True)
+    ev.add_column("kind")
+    ev.add_column("message")
+    for e in events[-8:]:
+        ev.add_row(str(e.get("kind")), str(e.get("message"))[:120])
+    return Group(Panel(t, title="uav-survey status"), tr, ev)
+
+
+def run_status_view(vehicle_id: str, endpoint: str, once: bool = False, duration_s: float | None = None) -> int:
+    """Follow a vehicle live (rich); ``once`` prints the queried status as JSON and returns."""
+    import threading
+
+    import zenoh
+    from rich.live import Live
+
+    from sensors.zenoh_config import ZenohSettings, to_zenoh_config
+
+    session = zenoh.open(to_zenoh_config(ZenohSettings.connecting_to(endpoint)))
+    try:
+        if once:
+            st = query_status(session, vehicle_id)
+            print(json.dumps(st, indent=2) if st is not None else "no status")
+            return 0 if st is not None else 1
+        lock = threading.Lock()
+        state: dict[str, Any] = {"status": None, "tracks": None, "events": []}
+        k = keys(vehicle_id)
+
+        def on(which):
+            def cb(sample):
+                try:
+                    v = json.loads(sample.payload.to_bytes())
+                except ValueError:
+                    return
+                with lock:
+                    if which == "events":
+                        state["events"] = (state["events"] + [v])[-50:]
+                    else:
+                        state[which] = v
+            return cb
+
+        subs = [session.declare_subscriber(k[w], on(w)) for w in ("status", "tracks", "events")]
+        state["status"] = query_status(session, vehicle_id, timeout_s=2.0)
+        t_end = None if duration_s is None else time.monotonic() + duration_s
+        with Live(_render(None, [], None), refresh_per_second=4) as live:
+            try:
+                while t_end is None or time.monotonic() < t_end:
+                    time.sleep(0.25)
+                    with lock:
+                        live.update(_render(state["status"], list(state["events"]), state["tracks"]))
+            except KeyboardInterrupt:
+                pass
+        for s in subs:
+            s.undeclare()
+        return 0
+    finally:
+        session.close()

@@ -1,0 +1,546 @@
+"""The autopilot through MAVSDK 4.x (``mavsdk.asyncio``): telemetry, safe mission changes, modes, speed.
+
+:class:`VehicleLink` is an async context manager owning one ``Mavsdk``
+instance.  What it guarantees:
+
+* every MAVSDK await is bounded (``asyncio.wait_for``); MAVSDK's blocking
+  calls run in the loop's executor, so a timed-out call may finish in the
+  background, which is harmless here;
+* MAVSDK errors become :class:`VehicleError` subclasses;
+* telemetry streams (position, velocity, airspeed, wind, armed, in-air,
+  mission progress, and the raw HEARTBEAT for ArduPlane's custom mode) fold
+  into one :class:`VehicleSnapshot`;
+* the link is judged from HEARTBEATs: none for ``heartbeat_timeout_s`` =
+  lost; lost for ``reconnect_after_s`` = the MAVSDK instance is rebuilt and
+  the autopilot searched for again (a UDP link usually comes back by itself
+  before that);
+* :meth:`set_mission` changes the mission safely: upload, download, compare
+  after normalising ArduPilot's rewrites (item 0 becomes home; INT frames
+  read back as their non-INT twins; MISSION frame (2) reads back as 0), then
+  MAV_CMD_DO_SET_MISSION_CURRENT (ArduPlane keeps flying to the old active
+  waypoint until the current item is set again).  Any failure is retried
+  with a doubling backoff; when every attempt fails the last good mission is
+  uploaded again so the vehicle never flies a half-checked list, and
+  :class:`MissionUploadError` is raised.
+
+ArduPlane custom modes used: 10 AUTO, 11 RTL, 12 LOITER.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any, Sequence
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+mavsdk_log = logging.getLogger("mavsdk")
+
+MODE_AUTO, MODE_RTL, MODE_LOITER = 10, 11, 12
+MODE_NAMES = {0: "MANUAL", 1: "CIRCLE", 2: "STABILIZE", 5: "FBWA", 6: "FBWB", 7: "CRUISE", 10: "AUTO", 11: "RTL",
+              12: "LOITER", 13: "TAKEOFF", 15: "GUIDED", 16: "INITIALISING"}
+MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_DO_CHANGE_SPEED = 178
+MAV_CMD_DO_SET_MISSION_CURRENT = 224
+MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+# Frames ArduPilot reads back differently from how they were written.
+_FRAME_TWIN = {5: 0, 6: 3, 11: 10, 2: 0}
+
+
+class VehicleError(RuntimeError):
+    """Anything that went wrong talking to the autopilot."""
+
+
+class VehicleTimeout(VehicleError):
+    """A MAVSDK call did not finish in time."""
+
+
+class LinkLost(VehicleError):
+    """No autopilot heartbeat: the call was not attempted."""
+
+
+class CommandDenied(VehicleError):
+    """The autopilot refused a command (COMMAND_ACK result != ACCEPTED) or a mode change."""
+
+
+class MissionUploadError(VehicleError):
+    """A mission change failed every attempt; the last good mission is (again) on the vehicle."""
+
+
+@dataclass(frozen=True)
+class RawItem:
+    """One mission item as MISSION_ITEM_INT: x/y in degE7, z in metres (frame-dependent)."""
+
+    seq: int
+    frame: int
+    command: int
+    current: int
+    autocontinue: int
+    param1: float
+    param2: float
+    param3: float
+    param4: float
+    x: int
+    y: int
+    z: float
+    mission_type: int = 0
+
+
+def normalised(items: Sequence[RawItem]) -> list[tuple]:
+    """What must survive an upload -> download round trip (ArduPilot's rewrites folded away).
+
+    Item 0 (home) is ArduPilot's own: only its presence counts.  INT frames
+    compare as their non-INT twins, MISSION (2) as GLOBAL (0).  Floats are
+    compared at float32 precision (the wire type); NaN params compare equal.
+    """
+    out = []
+    for it in items:
+        if it.seq == 0:
+            out.append((0,))
+            continue
+
+        def f(v: float) -> float:
+            v = float(np.float32(v))
+            return 0.0 if math.isnan(v) else round(v, 3)
+
+        out.append((it.seq, _FRAME_TWIN.get(it.frame, it.frame), it.command, it.autocontinue, f(it.param1),
+                    f(it.param2), f(it.param3), f(it.param4), int(it.x), int(it.y), f(it.z)))
+    return out
+
+
+@dataclass(frozen=True)
+class VehicleSnapshot:
+    """Everything the daemon knows of the vehicle, at ``stamp_mono_s`` (time.monotonic)."""
+
+    stamp_mono_s: float = 0.0
+    connected: bool = False
+    last_heartbeat_mono_s: float | None = None
+    custom_mode: int | None = None
+    armed: bool = False
+    in_air: bool = False
+    lat_deg: float = math.nan
+    lon_deg: float = math.nan
+    rel_alt_m: float = math.nan
+    vel_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    airspeed_mps: float = math.nan
+    wind_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    mission_current: int = 0
+    mission_total: int = 0
+    position_valid: bool = False
+
+    @property
+    def flying(self) -> bool:
+        """Armed and airborne (EXTENDED_SYS_STATE, or above 5 m when the autopilot does not send it)."""
+        return self.armed and (self.in_air or (math.isfinite(self.rel_alt_m) and self.rel_alt_m > 5.0))
+
+    @property
+    def mode(self) -> str:
+        return MODE_NAMES.get(self.custom_mode, str(self.custom_mode)) if self.custom_mode is not None else "UNKNOWN"
+
+
+def _reason(e: Exception) -> str:
+    r = getattr(e, "result", None)
+    return getattr(r, "name", None) or str(e)
+
+
+def route_mavsdk_log() -> None:
+    """MAVSDK's C log -> Python ``logging`` (logger "mavsdk"); idempotent."""
+    try:
+        from mavsdk.logging import LogLevel, log_subscribe
+    except ImportError:  # pragma: no cover - older bindings
+        return
+    levels = {LogLevel.DEBUG: logging.DEBUG, LogLevel.INFO: logging.INFO, LogLevel.WARN: logging.WARNING,
+              LogLevel.ERROR: logging.ERROR}
+
+    def handler(level, message, file, line):
+        mavsdk_log.log(levels.get(level, logging.INFO), "%s", message)
+        return True  # suppress MAVSDK's own stdout printing
+
+    log_subscribe(handler)
+
+
+class VehicleLink:
+    """The MAVSDK adapter (see the module docstring).
+
+    ``async with VehicleLink(url) as v: await v.wait_connected(); ...``
+    """
+
+    def __init__(self, url: str, *, timeout_s: float = 5.0, heartbeat_timeout_s: float = 3.0,
+                 reconnect_after_s: float = 10.0, upload_attempts: int = 4, backoff_s: float = 0.2):
+        self.url = url
+        self.timeout_s = float(timeout_s)
+        self.heartbeat_timeout_s = float(heartbeat_timeout_s)
+        self.reconnect_after_s = float(reconnect_after_s)
+        self.upload_attempts = int(upload_attempts)
+        self.backoff_s = float(backoff_s)
+        self._snap = VehicleSnapshot()
+        self._mavsdk = None
+        self._system = None
+        self._tasks: list[asyncio.Task] = []
+        self._supervisor: asyncio.Task | None = None
+        self._connected_evt: asyncio.Event | None = None
+        self.last_good: list[RawItem] | None = None  # the mission last verified on the vehicle
+        self.reconnects = 0
+        self.upload_failures = 0
+        self.on_change = None  # callable(snapshot) on armed/mode/connected/mission-current changes
+
+    # -- lifecycle ------------------------------------------------------------
+
+    async def __aenter__(self) -> "VehicleLink":
+        route_mavsdk_log()
+        self._connected_evt = asyncio.Event()
+        self._supervisor = asyncio.create_task(self._supervise(), name="vehicle-link")
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()
+
+    async def close(self) -> None:
+        if self._supervisor is not None:
+            self._supervisor.cancel()
+            await asyncio.gather(self._supervisor, return_exceptions=True)
+            self._supervisor = None
+        await self._teardown()
+
+    async def _open(self) -> None:
+        from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+        from mavsdk.asyncio.plugins.action import ActionAsync
+        from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
+        from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
+        from mavsdk.asyncio.plugins.param import ParamAsync
+        from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+        cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
+        self._mavsdk = Mavsdk(cfg)
+        try:
+            await asyncio.wait_for(self._mavsdk.add_any_connection(self.url), self.timeout_s)
+        except Exception as e:
+            raise VehicleError(f"cannot open {self.url}: {e}") from e
+        system = None
+        while system is None:
+            system = await self._mavsdk.first_autopilot(timeout_s=2.0)
+        self._system = system
+        self.telemetry = TelemetryAsync(system)
+        self.mission_raw = MissionRawAsync(system)
+        self.action = ActionAsync(system)
+        self.param = ParamAsync(system)
+        self.direct = MavlinkDirectAsync(system)
+        self._tasks = [asyncio.create_task(c, name=f"telemetry-{c.__name__}") for c in (
+            self._t_heartbeat(), self._t_position(), self._t_velocity(), self._t_fw(), self._t_armed(),
+            self._t_in_air(), self._t_progress(), self._t_wind())]
+        log.info("autopilot found on %s", self.url)
+
+    async def _teardown(self) -> None:
+        for t in self._tasks:
+            t.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        self._tasks = []
+        if self._mavsdk is not None:
+            m, self._mavsdk = self._mavsdk, None
+            try:
+                await asyncio.wait_for(asyncio.to_thread(m.destroy), 1.5)
+            except Exception as e:  # noqa: BLE001 - shutdown goes on
+                log.warning("MAVSDK destroy: %s", e)
+        self._system = None
+
+    async def _supervise(self) -> None:
+        """Open the link; watch the heartbeats; rebuild MAVSDK after a long silence."""
+        while True:
+            try:
+                await self._open()
+            except VehicleError as e:
+                log.warning("%s; retrying", e)
+                await self._teardown()
+                await asyncio.sleep(1.0)
+                continue
+            lost_since = None
+            while True:
+                await asyncio.sleep(0.2)
+                now = time.monotonic()
+                hb = self._snap.last_heartbeat_mono_s
+                ok = hb is not None and now - hb < self.heartbeat_timeout_s
+                if ok != self._snap.connected:
+                    self._update(connected=ok)
+                    log.warning("autopilot link %s", "up" if ok else "LOST")
+                if ok:
+                    self._connected_evt.set()
+                    lost_since = None
+                    continue
+                self._connected_evt.clear()
+                lost_since = lost_since or now
+                if now - lost_since > self.reconnect_after_s:
+                    log.warning("autopilot silent for %.0f s: reconnecting", now - lost_since)
+                    self.reconnects += 1
+                    await self._teardown()
+                    break
+
+    @property
+    def connected(self) -> bool:
+        return self._snap.connected
+
+    @property
+    def snapshot(self) -> VehicleSnapshot:
+        return self._snap
+
+    async def wait_connected(self, timeout_s: float | None = None) -> None:
+        try:
+            await asyncio.wait_for(self._connected_evt.wait(), timeout_s)
+        except asyncio.TimeoutError:
+            raise VehicleTimeout(f"no autopilot heartbeat on {self.url} within {timeout_s:g} s") from None
+
+    async def wait_position(self, timeout_s: float) -> VehicleSnapshot:
+        """Until a valid position (GPS fix, home set)."""
+        t_end = time.monotonic() + timeout_s
+        while not (self._snap.connected and self._snap.position_valid and self._snap.custom_mode not in (None, 16)):
+            if time.monotonic() > t_end:
+                raise VehicleTimeout("no valid vehicle position in time")
+            await asyncio.sleep(0.05)
+        return self._snap
+
+    # -- telemetry ----------------------------------------------------------------
+
+    def _update(self, **kw) -> None:
+        old = self._snap
+        new = replace(old, stamp_mono_s=time.monotonic(), **kw)
+        self._snap = new
+        if self.on_change is not None and (old.armed, old.custom_mode, old.connected, old.mission_current) != (
+                new.armed, new.custom_mode, new.connected, new.mission_current):
+            try:
+                self.on_change(new)
+            except Exception:  # noqa: BLE001
+                log.exception("on_change callback")
+
+    async def _stream(self, gen, fold) -> None:
+        try:
+            async for v in gen:
+                fold(v)
+        except asyncio.CancelledError:
+            raise
+        except Exception as e:  # noqa: BLE001 - a broken stream is logged, the link supervisor reopens
+            log.warning("telemetry stream ended: %s", e)
+
+    async def _t_heartbeat(self):
+        def fold(m):
+            try:
+                if m.system_id != (self._sysid or m.system_id) or m.component_id not in (1, 0):
+                    return
+                f = json.loads(m.fields_json)
+                if f.get("type") == 6:  # a GCS heartbeat echoed: not the autopilot
+                    return
+                self._update(last_heartbeat_mono_s=time.monotonic(), custom_mode=int(f.get("custom_mode", 0)),
+                             armed=bool(int(f.get("base_mode", 0)) & MAV_MODE_FLAG_SAFETY_ARMED))
+            except (ValueError, TypeError):
+                pass
+
+        self._sysid = None
+        await self._stream(self.direct.subscribe_message("HEARTBEAT"), fold)
+
+    async def _t_position(self):
+        def fold(p):
+            valid = not (p.latitude_deg == 0.0 and p.longitude_deg == 0.0) and math.isfinite(p.latitude_deg)
+            self._update(lat_deg=p.latitude_deg, lon_deg=p.longitude_deg, rel_alt_m=p.relative_altitude_m,
+                         position_valid=valid)
+
+        await self._stream(self.telemetry.subscribe_position(), fold)
+
+    async def _t_velocity(self):
+        await self._stream(self.telemetry.subscribe_velocity_ned(),
+                           lambda v: self._update(vel_ned_mps=(v.north_m_s, v.east_m_s, v.down_m_s)))
+
+    async def _t_fw(self):
+        await self._stream(self.telemetry.subscribe_fixedwing_metrics(),
+                           lambda m: self._update(airspeed_mps=m.airspeed_m_s))
+
+    async def _t_wind(self):
+        def fold(w):
+            v = (w.wind_x_ned_m_s, w.wind_y_ned_m_s, w.wind_z_ned_m_s)
+            if all(math.isfinite(x) for x in v):
+                self._update(wind_ned_mps=v)
+
+        await self._stream(self.telemetry.subscribe_wind(), fold)
+
+    async def _t_armed(self):
+        await self._stream(self.telemetry.subscribe_armed(), lambda a: self._update(armed=bool(a)))
+
+    async def _t_in_air(self):
+        await self._stream(self.telemetry.subscribe_in_air(), lambda a: self._update(in_air=bool(a)))
+
+    async def _t_progress(self):
+        await self._stream(self.mission_raw.subscribe_mission_progress(),
+                           lambda p: self._update(mission_current=int(p.current), mission_total=int(p.total)))
+
+    # -- calls ------------------------------------------------------------------------
+
+    async def _call(self, what: str, coro_fn, timeout_s: float | None = None):
+        """One bounded MAVSDK call with its errors translated."""
+        from mavsdk.asyncio import MavsdkError
+
+        if self._system is None or not self._snap.connected:
+            raise LinkLost(f"{what}: no autopilot link")
+        try:
+            return await asyncio.wait_for(coro_fn(), timeout_s or self.timeout_s)
+        except asyncio.TimeoutError:
+            raise VehicleTimeout(f"{what}: no answer within {timeout_s or self.timeout_s:g} s") from None
+        except MavsdkError as e:
+            raise VehicleError(f"{what}: {_reason(e)}") from e
+        except Exception as e:
+            from mavsdk.exceptions import MavsdkError as CoreError
+
+            if isinstance(e, CoreError):
+                raise VehicleError(f"{what}: {_reason(e)}") from e
+            raise
+
+    async def command_long(self, command: int, *params: float, what: str | None = None) -> None:
+        """COMMAND_LONG through MAVSDK's MavlinkDirect; CommandDenied unless ACCEPTED."""
+        from mavsdk.plugins.mavlink_direct import MavlinkMessage
+
+        p = list(params) + [0.0] * (7 - len(params))
+        fields = {"target_system": 1, "target_component": 1, "command": command, "confirmation": 0}
+        fields.update({f"param{k + 1}": float(v) for k, v in enumerate(p)})
+        msg = MavlinkMessage(message_name="COMMAND_LONG", system_id=0, component_id=0, target_system_id=1,
+                             target_component_id=1, fields_json=json.dumps(fields))
+        name = what or f"command {command}"
+        ack = await self._call(name, lambda: self.direct.send_command(msg))
+        try:
+            result = int(json.loads(ack.fields_json).get("result", -1))
+        except (ValueError, TypeError, AttributeError):
+            raise VehicleError(f"{name}: unreadable COMMAND_ACK") from None
+        if result != 0:
+            raise CommandDenied(f"{name}: refused (MAV_RESULT {result})")
+
+    async def set_mode(self, custom_mode: int) -> None:
+        await self.command_long(MAV_CMD_DO_SET_MODE, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, custom_mode,
+                                what=f"mode {MODE_NAMES.get(custom_mode, custom_mode)}")
+
+    async def arm(self) -> None:
+        await self.command_long(MAV_CMD_COMPONENT_ARM_DISARM, 1.0, what="arm")
+
+    async def set_current(self, seq: int) -> None:
+        await self.command_long(MAV_CMD_DO_SET_MISSION_CURRENT, float(seq), what=f"set current item {seq}")
+
+    async def set_speed(self, airspeed_mps: float) -> None:
+        # param1 0 = airspeed; param3 -1 = throttle unchanged.
+        await self.command_long(MAV_CMD_DO_CHANGE_SPEED, 0.0, float(airspeed_mps), -1.0, what="change speed")
+
+    async def set_param(self, name: str, value: float) -> None:
+        """Set an integer parameter, falling back to a float one (ArduPilot types vary by firmware)."""
+        try:
+            await self._call(f"param {name}", lambda: self.param.set_param_int(name, int(round(value))))
+        except VehicleError:
+            await self._call(f"param {name}", lambda: self.param.set_param_float(name, float(value)))
+
+    async def download(self) -> list[RawItem]:
+        got = await self._call("mission download", self.mission_raw.download_mission, 3 * self.timeout_s)
+        return [RawItem(g.seq, g.frame, g.command, g.current, g.autocontinue, g.param1, g.param2, g.param3,
+                        g.param4, g.x, g.y, g.z, g.mission_type) for g in got]
+
+    async def _upload(self, items: Sequence[RawItem]) -> None:
+        from mavsdk.plugins.mission_raw import MissionItem
+
+        mi = [MissionItem(i.seq, i.frame, i.command, i.current, i.autocontinue, i.param1, i.param2, i.param3,
+                          i.param4, i.x, i.y, i.z, i.mission_type) for i in items]
+        await self._call("mission upload", lambda: self.mission_raw.upload_mission(mi), 3 * self.timeout_s)
+
+    async def set_mission(self, items: Sequence[RawItem], current_seq: int | None) -> None:
+        """Upload, verify by download, then set the current item (see the module docstring)."""
+        check_layout(items)
+        delay = self.backoff_s
+        last: Exception | None = None
+        for attempt in range(self.upload_attempts):
+            try:
+                await self._upload(items)
+                got = await self.download()
+                if not same_mission(got, items):
+                    raise VehicleError(f"mission read back differs from the upload ({len(got)} vs {len(items)} items)")
+                self.last_good = list(items)
+                if current_seq is not None:
+                    await self.set_current(current_seq)
+                return
+            except VehicleError as e:
+                last = e
+                self.upload_failures += 1
+                log.warning("mission change attempt %d/%d failed: %s", attempt + 1, self.upload_attempts, e)
+                if attempt + 1 < self.upload_attempts:
+                    await asyncio.sleep(delay)
+                    delay *= 2.0
+        # Every attempt failed: make sure what flies is a checked mission.
+        if self.last_good is not None and self.last_good is not items:
+            try:
+                got = await self.download()
+                if not same_mission(got, self.last_good):
+                    await self._upload(self.last_good)
+            except VehicleError as e:
+                log.error("restoring the last good mission failed: %s", e)
+        raise MissionUploadError(f"mission change failed after {self.upload_attempts} attempts: {last}")
+
+
+def same_mission(a: Sequence[RawItem], b: Sequence[RawItem], z_tol_m: float = 0.02, p_tol: float = 1e-3) -> bool:
+    """Equal after :func:`normalised`, with altitudes within ``z_tol_m`` (ArduPilot stores centimetres)
+    and params within ``p_tol`` (relative, float32 on the wire)."""
+    na, nb = normalised(a), normalised(b)
+    if len(na) != len(nb):
+        return False
+    for x, y in zip(na, nb):
+        if len(x) != len(y) or x[:4] != y[:4] or x[8:10] != y[8:10]:
+            return False
+        if len(x) == 1:  # home
+            continue
+        if any(abs(u - v) > p_tol * max(1.0, abs(u)) for u, v in zip(x[4:8], y[4:8])) or abs(x[10] - y[10]) > z_tol_m:
+            return False
+    return True
+
+
+def check_layout(items: Sequence[RawItem]) -> None:
+    """ArduPilot's mission conventions: seq 0.., item 0 home, exactly one current item."""
+    if not items:
+        raise ValueError("empty mission")
+    if [i.seq for i in items] != list(range(len(items))):
+        raise ValueError("mission seq must run 0, 1, 2, ...")
+    if sum(1 for i in items if i.current) != 1:
+        raise ValueError("exactly one mission item must be current")
+
+
+def raw_items(scenario, waypoints_enu_m: np.ndarray, *, takeoff: bool = True) -> list[RawItem]:
+    """Home, NAV_TAKEOFF to the entry altitude, one NAV_WAYPOINT per waypoint (frame 6, degE7), RTL.
+
+    The layout of :mod:`autonomy.core` (seq 0 home, 1 takeoff, 2.. waypoints,
+    last RTL); ``takeoff=False`` puts a plain waypoint at the entry in seq 1
+    instead (a re-attached, flying vehicle never takes off again).
+    """
+    from autonomy import mission
+
+    w = np.asarray(waypoints_enu_m, float).reshape(-1, 3)
+    geo = mission.waypoints_geodetic(scenario, w, ["path"] * len(w))
+    items = mission.mission_items(scenario, geo)
+    out = []
+    for it in items:
+        frame = it.frame
+        cmd = it.command
+        if it.seq > 0 and frame == mission.MAV_FRAME_GLOBAL_RELATIVE_ALT:
+            frame = mission.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+        if cmd == mission.MAV_CMD_NAV_TAKEOFF and not takeoff:
+            e = scenario.frame.enu_to_point(scenario.entry_enu_m)
+            out.append(RawItem(it.seq, frame, mission.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0, 0,
+                               int(round(e[0] * 1e7)), int(round(e[1] * 1e7)), round(float(e[2]), 2)))
+            continue
+        out.append(RawItem(it.seq, frame, cmd, it.current, it.autocontinue, it.param1, it.param2, it.param3,
+                           it.param4, int(round(it.lat_deg * 1e7)), int(round(it.lon_deg * 1e7)), round(float(it.z_m), 2)))
+    return out
+
+
+def waypoints_from_items(scenario, items: Sequence[RawItem]) -> np.ndarray:
+    """The NAV_WAYPOINTs from seq 2 up to the final RTL, in ENU [m] (for re-attaching)."""
+    pts = []
+    for it in items[2:]:
+        if it.command == 20:
+            break
+        if it.command == 16:
+            pts.append(scenario.frame.point_to_enu(it.x / 1e7, it.y / 1e7, it.z))
+    return np.array(pts, float).reshape(-1, 3)
