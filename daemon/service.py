@@ -382,6 +382,9 @@ class Daemon:
         if vs is None:
             return
         self._sweep(vs)
+        if self.state in ("flying", "returning") and a.all_done and vs.mission_seq > a.last_waypoint_seq:
+            self.set_state("complete", "every milestone visited or unsafe; the autopilot returns home")
+            self.save_progress(force=True)
         if self.state != "flying":
             return
         if v.snapshot.custom_mode == MODE_RTL:
@@ -395,8 +398,6 @@ class Daemon:
             self._status_dirty.set()
         for cmd in res.commands:
             await self.apply(cmd)
-        if a.all_done and vs.mission_seq > a.last_waypoint_seq:
-            self.set_state("complete", "every milestone visited or unsafe; the autopilot returns home")
         self.save_progress()
 
     async def apply(self, cmd) -> bool:

@@ -1,6 +1,48 @@
-"""`uav-survey sitl`: the whole stack as separate processes (the daemon engineer fills this in)."""
+"""`uav-survey sitl`: the whole stack as separate processes, then the flight report.
+
+Processes (all started and stopped here):
+
+* the vehicle: the ArduPlane emulator (``--vehicle emulator``) serving three
+  loopback UDP links - the daemon's MAVSDK, the sensor feed, and this
+  runner's recorder;
+* the simulated sensor feed (``uav-survey feed``), mission time zero at the
+  first armed heartbeat (the take-off, as in ``simulate``);
+* the daemon (``uav-survey run`` with a generated config: auto-start, the
+  SITL speedup as its clock scale, its state directory in a temporary dir).
+
+This process is the one Zenoh peer listening on ENDPOINT (default a free
+loopback port); the feed, the daemon and outside tools (``uav-survey status
+--zenoh ENDPOINT --vehicle sitl``) connect to it.  It records the flown track
+from MAVLink (GLOBAL_POSITION_INT on the vehicle's clock), follows the
+daemon's status, and when the daemon reports the tour complete (or the
+vehicle is back in RTL past the mission) prints the flight report: the
+fields of ``simulate --json``, computed with
+:func:`autonomy.coverage.flight_metrics` and :class:`sitl.truth.TruthWorld`
+(replayed along the recorded track) for the separations.
+
+``--vehicle arduplane`` is not wired yet (sitl.arduplane launches ArduPlane
+SITL; its ports differ): the emulator is used.
+"""
 
 from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+VEHICLE_ID = "sitl"
+FIRST_WAYPOINT_SEQ = 2
 
 
 def add_sitl_arguments(parser) -> None:
@@ -8,9 +50,252 @@ def add_sitl_arguments(parser) -> None:
     parser.add_argument("--speedup", type=float, default=1.0)
     parser.add_argument("--zenoh", default=None, help="Zenoh endpoint the stack's peer listens on (default: a free loopback port)")
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--timeout", type=float, default=None, metavar="S",
+                        help="give up after S wall-clock seconds (default: 1200 s of simulated flight)")
+    parser.add_argument("--keep-logs", metavar="DIR", help="write the processes' logs into DIR")
+
+
+def _free_udp_port() -> int:
+    from sitl.emulator import free_port
+
+    return free_port()
+
+
+def _free_tcp_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Recorder:
+    """GLOBAL_POSITION_INT, MISSION_CURRENT and HEARTBEAT from the vehicle, on a thread."""
+
+    def __init__(self, url: str, frame):
+        self.url, self.frame = url, frame
+        self.samples: list[tuple[float, float, float, float, float, float, float, int]] = []  # t_boot, xyz, v_enu, seq
+        self.armed_boot_s: float | None = None
+        self.seq = 0
+        self.mode = None
+        self._boot_s = 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True, name="recorder")
+
+    def start(self):
+        self._thread.start()
+        return self
+
+    def stop(self):
+        self._stop.set()
+        self._thread.join(3.0)
+
+    def _run(self):
+        from pymavlink import mavutil
+
+        conn = mavutil.mavlink_connection(self.url, source_system=252)
+        try:
+            while not self._stop.is_set():
+                m = conn.recv_match(blocking=True, timeout=0.2)
+                if m is None:
+                    continue
+                t = m.get_type()
+                if t == "HEARTBEAT" and m.get_srcComponent() == 1 and m.type != 6:
+                    self.mode = m.custom_mode
+                    if m.base_mode & 128 and self.armed_boot_s is None:
+                        self.armed_boot_s = self._boot_s
+                elif t == "MISSION_CURRENT":
+                    self.seq = int(m.seq)
+                elif t == "GLOBAL_POSITION_INT":
+                    self._boot_s = m.time_boot_ms / 1000.0
+                    if m.lat == 0 and m.lon == 0:
+                        continue
+                    p = self.frame.point_to_enu(m.lat / 1e7, m.lon / 1e7, m.relative_alt / 1000.0)
+                    self.samples.append((self._boot_s, float(p[0]), float(p[1]), float(p[2]),
+                                         m.vy / 100.0, m.vx / 100.0, -m.vz / 100.0, self.seq))
+        finally:
+            conn.close()
+
+
+def _emulator_main() -> None:
+    """The emulator process: ``python -c 'from sitl.run import _emulator_main; _emulator_main()' SCEN SPEEDUP URL...``.
+
+    Applies WP_RADIUS set over MAVLink to the navigator (the emulator reads it only at boot)."""
+    from autonomy.scenario import load_scenario
+    from sitl.emulator import ArduPlaneEmulator, EmulatorOptions
+
+    path, speedup, trust, *urls = sys.argv[1:]
+    sc = load_scenario(path, trust_turn_radius=trust == "1")
+    em = ArduPlaneEmulator(sc, urls, speedup=float(speedup), options=EmulatorOptions(boot_s=1.0, gps_fix_s=2.0)).start()
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    signal.signal(signal.SIGINT, lambda *a: stop.set())
+    while not stop.wait(0.05):
+        with em._lock:
+            r = float(em.params["WP_RADIUS"][0])
+            if em.nav.wp_radius_m != r:
+                em.nav.wp_radius_m = r
+    em.stop()
 
 
 def run_sitl(args, scenario) -> int:
+    from autonomy.coverage import flight_metrics
+    from autonomy.scenario import resolve_scenario_path
     from daemon.cli import CliError
+    from sensors.feed import open_session  # noqa: F401 - import check
+    from sensors.zenoh_config import ZenohSettings, to_zenoh_config
+    from sitl.truth import TruthWorld
 
-    raise CliError("sitl: the whole-stack runner is not built yet (issue 6)", status=1)
+    import zenoh
+
+    if args.vehicle == "arduplane":
+        print("warning: --vehicle arduplane is not wired into sitl yet; using the emulator", file=sys.stderr)
+    if not args.speedup > 0:
+        raise CliError("--speedup: must be > 0")
+    scen_path = str(Path(resolve_scenario_path(args.scenario)).resolve())
+    overrides = [s for s in (args.set or [])]
+    endpoint = args.zenoh or f"tcp/127.0.0.1:{_free_tcp_port()}"
+    ports = [_free_udp_port() for _ in range(3)]
+    tmp = Path(tempfile.mkdtemp(prefix="uav-survey-sitl-"))
+    logdir = Path(args.keep_logs) if args.keep_logs else tmp
+    logdir.mkdir(parents=True, exist_ok=True)
+    planner = {}
+    for s in overrides:
+        k, _, v = s.partition("=")
+        if not k.startswith("planner."):
+            print(f"warning: --set {k}: only planner.* overrides reach the daemon", file=sys.stderr)
+            continue
+        planner[k.split(".", 1)[1]] = v
+    cfg = [f'vehicle_id = "{VEHICLE_ID}"', f"scenario = {json.dumps(scen_path)}", f"state_dir = {json.dumps(str(tmp / 'state'))}",
+           "auto_start = true", f"clock_scale = {float(args.speedup)}",
+           f"trust_turn_radius = {'true' if args.trust_turn_radius else 'false'}",
+           f"loop_hz = {min(50.0, 10.0 * float(args.speedup))}", "status_hz = 4.0",
+           "[autopilot]", f'url = "udpin://127.0.0.1:{ports[0]}"',
+           "[failsafe]", 'feed_loss = "continue"', 'daemon_loss = "continue"',
+           "[zenoh]", 'mode = "peer"', f'connect = ["{endpoint}"]', "multicast_scouting = false", "[planner]"]
+    cfg += [f"{k} = {v}" for k, v in planner.items()]
+    (tmp / "daemon.toml").write_text("\n".join(cfg) + "\n")
+
+    session = zenoh.open(to_zenoh_config(ZenohSettings.listening_on(endpoint)))
+    status: dict = {}
+    lock = threading.Lock()
+
+    def on_status(sample):
+        try:
+            v = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            return
+        with lock:
+            status.update(v)
+
+    sub = session.declare_subscriber(f"uav/{VEHICLE_ID}/status", on_status)
+    rec = Recorder(f"udpin:127.0.0.1:{ports[2]}", scenario.frame).start()
+    py = sys.executable
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    trust = ["--trust-turn-radius"] if args.trust_turn_radius else []
+    sets = sum((["--set", s] for s in overrides), [])
+    cmds = {
+        "emulator": [py, "-c", "from sitl.run import _emulator_main; _emulator_main()", scen_path, str(args.speedup),
+                     "1" if args.trust_turn_radius else "0"] + [f"udpout:127.0.0.1:{p}" for p in ports],
+        "feed": [py, "-m", "daemon.cli", "feed", scen_path, *trust, *sets, "--mavlink", f"udpin:127.0.0.1:{ports[1]}",
+                 "--zenoh", endpoint, "--vehicle-id", VEHICLE_ID, "--time-base", "armed"],
+        "daemon": [py, "-m", "daemon.cli", "run", "--config", str(tmp / "daemon.toml")],
+    }
+    procs: dict[str, subprocess.Popen] = {}
+    logs = {}
+    cwd = str(Path(__file__).resolve().parents[1])
+    timeout_s = args.timeout or 1200.0 / args.speedup + 60.0
+    result = "timeout"
+    try:
+        for name in ("emulator", "feed", "daemon"):
+            logs[name] = open(logdir / f"{name}.log", "wb")
+            procs[name] = subprocess.Popen(cmds[name], stdout=logs[name], stderr=subprocess.STDOUT, env=env, cwd=cwd,
+                                           start_new_session=True)
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            time.sleep(0.1)
+            dead = [n for n, p in procs.items() if p.poll() is not None]
+            if dead:
+                result = f"{dead[0]} exited with status {procs[dead[0]].returncode}"
+                break
+            with lock:
+                st = status.get("state")
+            if st == "complete":
+                result = "complete"
+                break
+            if rec.mode == 11 and rec.seq > FIRST_WAYPOINT_SEQ and st in ("returning",):
+                result = "returning"
+                break
+    except KeyboardInterrupt:
+        result = "interrupted"
+    finally:
+        for name in ("daemon", "feed", "emulator"):
+            p = procs.get(name)
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for name, p in procs.items():
+            try:
+                p.wait(8.0)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait(2.0)
+        rec.stop()
+        with lock:
+            final = dict(status)
+        try:
+            sub.undeclare()
+            session.close()
+        except Exception:  # noqa: BLE001
+            pass
+        for f in logs.values():
+            f.close()
+    if result not in ("complete", "returning"):
+        tail = ""
+        for name in ("daemon", "feed", "emulator"):
+            try:
+                lines = (logdir / f"{name}.log").read_text(errors="replace").strip().splitlines()
+                tail += f"\n--- {name} ---\n" + "\n".join(lines[-8:])
+            except OSError:
+                pass
+        raise CliError(f"sitl: the flight did not finish ({result}); logs in {logdir}{tail}", status=1)
+
+    s = np.array(rec.samples, float).reshape(-1, 8)
+    t0 = rec.armed_boot_s or (s[0, 0] if len(s) else 0.0)
+    s = s[s[:, 0] >= t0]
+    entered = np.nonzero(s[:, 7] > FIRST_WAYPOINT_SEQ)[0]
+    truth = TruthWorld(scenario, seed=0)
+    seps = np.empty(len(s))
+    for k in range(len(s)):
+        t = s[k, 0] - t0
+        truth.advance(t, s[k, 1:4], s[k, 4:7])
+        seps[k] = truth.separation_m(t, s[k, 1:4])[0]
+    if len(entered):
+        s, seps = s[entered[0]:], seps[entered[0]:]
+    metrics, _ = flight_metrics(s[:, 0] - t0, s[:, 1:4], seps, scenario.fence, scenario.camera,
+                                scenario.planner.safety_clearance_m)
+    report = {
+        "scenario": scenario.name,
+        "completed": result == "complete",
+        "coverage_fraction": metrics.coverage_fraction,
+        "path_length_m": metrics.path_length_m,
+        "flight_time_s": metrics.flight_time_s,
+        "min_separation_m": metrics.min_separation_m,
+        "collisions": metrics.collisions,
+        "clearance_violations": metrics.clearance_violations,
+        "fence_breaches": metrics.fence_breaches,
+        "replans": final.get("replans", {"speed": 0, "local": 0, "global": 0}),
+        "plan_time_s": final.get("plan_time_s", 0.0),
+        "milestones_visited": final.get("milestones_visited", 0),
+        "milestones_unsafe": final.get("milestones_unsafe", 0),
+        "milestones_total": final.get("mission", {}).get("milestones_total", 0),
+        "speedup": args.speedup,
+        "samples": int(len(s)),
+        "feed_drops": final.get("feed", {}).get("dropped", None),
+    }
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        from sitl.simulate import format_report
+
+        print(format_report(report))
+    return 0
