@@ -1,0 +1,65 @@
+"""daemon.config: the shipped configs parse; bad configs give one-line errors naming the key."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from daemon.config import ConfigError, load_config, parse_config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_shipped_configs_parse():
+    raw = tomllib.loads((ROOT / "config" / "default.toml").read_text())
+    raw["scenario"] = "dtu-paper"  # the shipped file points at /etc/uav-survey/area.toml
+    cfg = parse_config(raw, "default.toml", ROOT / "config")
+    assert cfg.vehicle_id == "uav1" and not cfg.auto_start
+    assert cfg.failsafe.feed_loss == "loiter" and cfg.autopilot.url.startswith("serial://")
+    assert not cfg.zenoh.multicast_scouting
+    sitl = load_config(ROOT / "config" / "sitl.toml")
+    assert sitl.auto_start and sitl.autopilot.url == "udpin://127.0.0.1:14550"
+    assert sitl.load_scenario().name == "dtu-paper"
+
+
+def _write(tmp_path, text):
+    p = tmp_path / "d.toml"
+    p.write_text('vehicle_id = "uav1"\nscenario = "dtu-paper"\nstate_dir = "st"\n' + text)
+    return p
+
+
+@pytest.mark.parametrize("text, key", [
+    ("bogus = 1\n", "bogus"),
+    ("auto_start = 1\n", "auto_start"),
+    ("[autopilot]\nurl = 'http://x'\n", "autopilot.url"),
+    ("[autopilot]\ntimeout_s = -1\n", "autopilot.timeout_s"),
+    ("[autopilot]\nupload_attempts = 0\n", "autopilot.upload_attempts"),
+    ("[failsafe]\nfeed_loss = 'panic'\n", "failsafe.feed_loss"),
+    ("[failsafe]\nwhat = 1\n", "failsafe.what"),
+    ("[zenoh]\nmode = 'router'\n", "zenoh.mode"),
+    ("[zenoh]\nconnect = 'tcp/127.0.0.1:1'\n", "zenoh.connect"),
+    ("[planner]\nno_such_key = 3\n", "planner"),
+    ("loop_hz = nan\n", "loop_hz"),
+])
+def test_bad_configs_name_the_key(tmp_path, text, key):
+    with pytest.raises(ConfigError) as e:
+        load_config(_write(tmp_path, text))
+    msg = str(e.value)
+    assert "\n" not in msg and str(tmp_path / "d.toml") in msg and key in msg
+
+
+def test_missing_and_relative(tmp_path):
+    p = tmp_path / "m.toml"
+    p.write_text('scenario = "dtu-paper"\nstate_dir = "x"\n')
+    with pytest.raises(ConfigError, match="vehicle_id: missing"):
+        load_config(p)
+    p.write_text('vehicle_id = "a/b"\nscenario = "dtu-paper"\nstate_dir = "x"\n')
+    with pytest.raises(ConfigError, match="vehicle_id"):
+        load_config(p)
+    cfg = load_config(_write(tmp_path, "[planner]\nsafety_clearance_m = 12.0\n"))
+    assert cfg.state_dir == tmp_path / "st"
+    assert cfg.load_scenario().planner.safety_clearance_m == 12.0
+    with pytest.raises(ConfigError, match="toml"):
+        load_config(_write(tmp_path, "x = = 1\n"))
