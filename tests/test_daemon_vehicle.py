@@ -1,0 +1,110 @@
+"""daemon.vehicle against the ArduPlane emulator on loopback: verified mission changes, faults, link loss."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import pytest
+
+from daemon.vehicle import (
+    LinkLost,
+    MissionUploadError,
+    RawItem,
+    VehicleError,
+    VehicleLink,
+    check_layout,
+    normalised,
+    raw_items,
+    same_mission,
+    waypoints_from_items,
+)
+from tests.conftest_emulator import async_wait_until, emu_scenario, make_emulator  # noqa: F401
+
+T = 20.0
+
+
+def _pts(*xy, alt=60.0):
+    return np.array([(x, y, alt) for x, y in xy], float)
+
+
+@pytest.fixture
+async def link(make_emulator):
+    em, port = make_emulator(speedup=10.0, boot_s=1.0, gps_fix_s=2.0, mission_retry_s=0.3, mission_timeout_s=1.5)
+    em.start()
+    async with VehicleLink(f"udpin://127.0.0.1:{port}", timeout_s=3.0, heartbeat_timeout_s=2.0,
+                           reconnect_after_s=30.0, upload_attempts=3, backoff_s=0.05) as v:
+        await v.wait_connected(T)
+        await v.wait_position(T)
+        yield em, v
+
+
+def test_normalisation_folds_ardupilot_rewrites():
+    a = [RawItem(0, 6, 16, 1, 1, 0, 0, 0, 0, 1, 2, 3.0), RawItem(1, 6, 16, 0, 1, 0, 0, 0, 0, 10, 20, 50.004),
+         RawItem(2, 2, 178, 0, 1, 0, 20.0, -1, 0, 0, 0, 0.0)]
+    b = [RawItem(0, 0, 16, 1, 1, 0, 0, 0, 0, 99, 98, 120.0), RawItem(1, 3, 16, 0, 1, 0, 0, 0, 0, 10, 20, 50.0),
+         RawItem(2, 0, 178, 0, 1, 0, 20.0, -1, 0, 0, 0, 0.0)]
+    assert same_mission(a, b)
+    assert not same_mission(a, b[:2])
+    assert not same_mission(a, [b[0], RawItem(1, 3, 16, 0, 1, 0, 0, 0, 0, 11, 20, 50.0), b[2]])
+    assert normalised(a)[0] == (0,)
+    with pytest.raises(ValueError):
+        check_layout([RawItem(0, 0, 16, 0, 1, 0, 0, 0, 0, 0, 0, 0.0)])  # no current item
+
+
+async def test_round_trip_and_layout(link, emu_scenario):
+    em, v = link
+    items = raw_items(emu_scenario, _pts((0, 300), (300, 300), (300, 0)))
+    assert [i.command for i in items] == [16, 22, 16, 16, 16, 20] and items[0].current == 1
+    await v.set_mission(items, None)
+    got = await v.download()
+    assert same_mission(got, items) and v.last_good == items
+    np.testing.assert_allclose(waypoints_from_items(emu_scenario, got), _pts((0, 300), (300, 300), (300, 0)), atol=0.05)
+    assert len(em.mission_items()) == len(items)
+
+
+async def test_nack_drop_and_silence_leave_no_partial_mission(link, emu_scenario):
+    em, v = link
+    good = raw_items(emu_scenario, _pts((0, 300), (300, 300)))
+    await v.set_mission(good, None)
+    before = em.mission_items()
+    # One lost item: re-requested or retried, the change goes through.
+    em.drop_mission_item(3, times=1)
+    new = raw_items(emu_scenario, _pts((0, 200), (200, 200), (200, 0)))
+    await v.set_mission(new, None)
+    assert same_mission(await v.download(), new)
+    before = em.mission_items()
+    # Refused on every attempt: typed error, the last good mission stays.
+    em.nack_mission_item(2)
+    with pytest.raises(MissionUploadError):
+        await v.set_mission(raw_items(emu_scenario, _pts((10, 10))), None)
+    assert em.mission_items() == before
+    em.clear_faults()
+    # An item lost for good: the vehicle times the upload out, nothing half-written.
+    em.drop_mission_item(2, times=-1)
+    with pytest.raises(MissionUploadError):
+        await v.set_mission(raw_items(emu_scenario, _pts((20, 20), (40, 40))), None)
+    assert em.mission_items() == before
+    em.clear_faults()
+    # Silence: the call is refused (or times out), the mission is untouched.
+    em.go_silent(3.0)
+    await async_wait_until(lambda: not v.connected, 5.0, "link lost")
+    with pytest.raises(VehicleError):
+        await v.set_mission(raw_items(emu_scenario, _pts((30, 30))), None)
+    assert em.mission_items() == before
+    with pytest.raises(LinkLost):
+        await v.set_current(2)
+
+
+async def test_ten_seconds_of_silence_then_reconnection(link, emu_scenario):
+    em, v = link
+    await v.set_mission(raw_items(emu_scenario, _pts((0, 300), (300, 300))), None)
+    em.go_silent(10.0)
+    await async_wait_until(lambda: not v.connected, 5.0, "link lost")
+    await async_wait_until(lambda: v.connected, 20.0, "link back")
+    # Resumption: commands and mission changes work again.
+    await v.set_param("WP_RADIUS", 45)
+    assert em.params["WP_RADIUS"][0] == 45
+    new = raw_items(emu_scenario, _pts((0, 100), (100, 100)))
+    await v.set_mission(new, None)
+    assert same_mission(await v.download(), new)
