@@ -1,0 +1,75 @@
+"""Coverage raster and interval metrics on hand-computable flights (autonomy.coverage)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from autonomy.coverage import CoverageRaster, count_intervals, flight_metrics
+from autonomy.scenario import Camera, Fence
+
+
+def _rect(w, h):
+    poly = np.array([[0, 0], [w, 0], [w, h], [0, h]], float)
+    return Fence(poly, tuple((0.0, 0.0) for _ in poly), 60.0, 300.0)
+
+
+@pytest.mark.parametrize("alt_m, y_m", [(120.0, 250.0), (180.0, 250.0), (180.0, 60.0)])
+def test_straight_line_covers_a_clipped_strip(alt_m, y_m):
+    """A line across a 1000 x 500 m rectangle at height h: the swept strip is 2 r L, clipped at the edges
+    (r = h tan(fov/2)); end caps lie outside the fence.  Tolerance: one 5 m cell along each strip edge."""
+    fence = _rect(1000.0, 500.0)
+    cam = Camera(60.0, alt_m)
+    r = alt_m * math.tan(math.radians(30.0))
+    n = 101
+    track = np.column_stack([np.linspace(-200, 1200, n), np.full(n, y_m), np.full(n, alt_m)])
+    t = np.linspace(0.0, 50.0, n)
+    sep = np.full(n, 100.0)
+    m, raster = flight_metrics(t, track, sep, fence, cam, 3.0)
+    band = min(500.0, y_m + r) - max(0.0, y_m - r)
+    expected = band * 1000.0 / 500000.0
+    tol = 2 * 5.0 * 1000.0 / 500000.0
+    assert m.coverage_fraction == pytest.approx(expected, abs=tol)
+    assert m.path_length_m == pytest.approx(1400.0)
+    assert m.flight_time_s == pytest.approx(50.0)
+    assert m.collisions == 0 and m.clearance_violations == 0
+    # Half of the track is outside the fence polygon on the x axis: two breaches (before and after).
+    assert m.fence_breaches == 2
+
+
+def test_coverage_does_not_depend_on_sampling():
+    fence = _rect(600.0, 400.0)
+    cam = Camera(60.0, 150.0)
+    fr = []
+    for n in (3, 30, 300):
+        x = np.linspace(50, 550, n)
+        tr = np.column_stack([x, 200 + 100 * np.sin(x / 100), np.full(n, 150.0)])
+        ras = CoverageRaster.for_fence(fence)
+        ras.sweep_track(tr, cam)
+        fr.append(ras.fraction)
+    # A straight capsule between samples only approximates the sine; more samples never lose the
+    # straight part, and the fractions agree to a few percent.
+    assert fr[2] == pytest.approx(fr[1], abs=0.03)
+
+
+def test_count_intervals():
+    assert count_intervals([]) == 0
+    assert count_intervals([False, False]) == 0
+    assert count_intervals([True]) == 1
+    assert count_intervals([True, True, False, True, False, False, True, True]) == 3
+    assert count_intervals(np.array([0, 1, 1, 0, 1], bool)) == 2
+
+
+def test_separation_intervals_are_counted_not_samples():
+    fence = _rect(1000.0, 1000.0)
+    cam = Camera(60.0, 180.0)
+    n = 10
+    tr = np.column_stack([np.linspace(100, 900, n), np.full(n, 500.0), np.full(n, 180.0)])
+    sep = np.array([10, 2, 1, -1, -2, 5, 2.5, -0.1, 8, 9], float)
+    m, _ = flight_metrics(np.arange(n, dtype=float), tr, sep, fence, cam, 3.0)
+    assert m.collisions == 2  # samples 3-4 and 7
+    assert m.clearance_violations == 2  # samples 1-4 and 6-7
+    assert m.min_separation_m == pytest.approx(-2.0)
+    assert m.fence_breaches == 0
