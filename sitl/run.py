@@ -290,7 +290,7 @@ def run_sitl(args, scenario) -> int:
         "milestones_total": final.get("mission", {}).get("milestones_total", 0),
         "speedup": args.speedup,
         "samples": int(len(s)),
-        "feed_drops": final.get("feed", {}).get("dropped", None),
+        "feed_drops": final.get("feed", {}).get("messages_dropped", None),
     }
     if args.json:
         print(json.dumps(report, indent=2))

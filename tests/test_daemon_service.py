@@ -1,0 +1,213 @@
+"""The daemon against the emulator and a loopback Zenoh peer: status/events schema, every command,
+malformed detections, SIGTERM mid-mission, a killed daemon re-attaching to the flying vehicle."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from daemon.config import parse_config
+from daemon.service import Daemon, SdNotify
+from daemon.status import send_command, validate_event, validate_status
+from tests.conftest_emulator import SCENARIO_PATH, async_wait_until, emu_scenario, make_emulator, wait_until  # noqa: F401
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _tcp_port():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def plan():
+    from autonomy.planner import plan_global
+    from autonomy.scenario import load_scenario
+
+    return plan_global(load_scenario(SCENARIO_PATH))
+
+
+def _raw_cfg(port, zport, state_dir, **kw):
+    raw = {"vehicle_id": "t1", "scenario": str(SCENARIO_PATH), "state_dir": str(state_dir), "auto_start": False,
+           "clock_scale": 5.0, "status_hz": 5.0,
+           "autopilot": {"url": f"udpin://127.0.0.1:{port}", "heartbeat_timeout_s": 2.0, "upload_attempts": 3},
+           "zenoh": {"mode": "peer", "listen": [f"tcp/127.0.0.1:{zport}"], "multicast_scouting": False}}
+    raw.update(kw)
+    return raw
+
+
+def _client(zport):
+    import zenoh
+
+    from sensors.zenoh_config import ZenohSettings, to_zenoh_config
+
+    return zenoh.open(to_zenoh_config(ZenohSettings.connecting_to(f"tcp/127.0.0.1:{zport}")))
+
+
+class Collector:
+    def __init__(self, session, vid):
+        self.lock = threading.Lock()
+        self.status, self.events = [], []
+        self.subs = [session.declare_subscriber(f"uav/{vid}/status", self._cb(self.status)),
+                     session.declare_subscriber(f"uav/{vid}/events", self._cb(self.events))]
+
+    def _cb(self, into):
+        def cb(sample):
+            with self.lock:
+                into.append(json.loads(sample.payload.to_bytes()))
+        return cb
+
+
+@pytest.fixture
+async def running(make_emulator, emu_scenario, plan, tmp_path):
+    em, port = make_emulator(speedup=5.0, boot_s=1.0, gps_fix_s=2.0, mission_retry_s=0.3, mission_timeout_s=1.5)
+    em.start()
+    zport = _tcp_port()
+    cfg = parse_config(_raw_cfg(port, zport, tmp_path / "state"), "test")
+    d = Daemon(cfg, emu_scenario, notifier=SdNotify(path=""), plan=plan)
+    stop = asyncio.Event()
+    task = asyncio.create_task(d.run(stop))
+    await async_wait_until(lambda: d.bus is not None, 10.0, "daemon up")
+    client = await asyncio.to_thread(_client, zport)
+    col = Collector(client, "t1")
+    await async_wait_until(lambda: d.state == "ready", 30.0, "mission uploaded")
+    yield em, d, client, col
+    stop.set()
+    t0 = time.monotonic()
+    assert await asyncio.wait_for(task, 10.0) == 0
+    assert time.monotonic() - t0 < 5.0
+    client.close()
+
+
+async def _cmd(client, name):
+    return await asyncio.to_thread(send_command, client, "t1", name, 10.0)
+
+
+async def test_commands_status_and_events(running):
+    em, d, client, col = running
+    assert (await _cmd(client, "resume"))["ok"] is False  # not paused yet
+    r = await _cmd(client, "start")
+    assert r == {"ok": True, "error": ""}
+    assert em.armed and em.custom_mode == 10
+    assert (await _cmd(client, "start"))["ok"] is False
+    await async_wait_until(lambda: em.current_index >= 3, 60.0, "past the entry")
+    assert (await _cmd(client, "pause"))["ok"] and d.state == "paused"
+    await async_wait_until(lambda: em.custom_mode == 12, 5.0, "LOITER")
+    assert (await _cmd(client, "resume"))["ok"] and em.custom_mode == 10
+    r = await _cmd(client, "replan")
+    assert set(r) == {"ok", "error"} and (r["ok"] or r["error"].startswith("replan"))
+    assert (await _cmd(client, "return"))["ok"] and em.custom_mode == 11
+    assert d.state == "returning"
+    from daemon.status import query_status
+
+    st = await asyncio.to_thread(query_status, client, "t1")
+    assert validate_status(st) == [] and st["vehicle_id"] == "t1"
+    bad = await asyncio.to_thread(lambda: list(client.get("uav/t1/command", payload=b"{]", timeout=5)))
+    assert json.loads(bad[0].ok.payload.to_bytes())["ok"] is False
+    await asyncio.sleep(0.5)
+    with col.lock:
+        statuses, events = list(col.status), list(col.events)
+    assert len(statuses) >= 3 and all(validate_status(s) == [] for s in statuses)
+    assert events and all(validate_event(e) == [] for e in events)
+    kinds = {e["kind"] for e in events}
+    assert {"state", "command"} <= kinds
+    assert {e["state"] for e in events if e["kind"] == "state"} >= {"ready", "flying", "paused", "returning"}
+    assert "flying" in {s["state"] for s in statuses}
+
+
+async def test_malformed_detections_change_only_drop_counters(running):
+    em, d, client, col = running
+    assert (await _cmd(client, "start"))["ok"]
+    await async_wait_until(lambda: em.current_index >= 2, 60.0, "flying")
+    mission, tracks_before = d.autonomy.mission, len(d.tracker)
+    before = d.feed.stats()
+    junk = [b"", b"{", b"null", b"[]", json.dumps({"schema": 1}).encode(), b"\xff\xfe",
+            json.dumps({"schema": 1, "stamp": time.time(), "sensor": "x", "detections": [{"kind": "cube"}]}).encode(),
+            json.dumps({"schema": 99, "stamp": 0, "detections": []}).encode(), b"9" * 5000]
+
+    def flood():
+        import zenoh
+
+        pub = client.declare_publisher("uav/t1/detections", congestion_control=zenoh.CongestionControl.BLOCK)
+        time.sleep(0.5)  # the subscriber's declaration reaches this session first
+        for k in range(5000):
+            pub.put(junk[k % len(junk)])
+            if k % 500 == 0:
+                time.sleep(0.01)
+        pub.undeclare()
+
+    await asyncio.to_thread(flood)
+    await async_wait_until(lambda: d.feed.stats()["received"] - before["received"] >= 5000, 20.0, "all received")
+    after = d.feed.stats()
+    assert after["callback_errors"] == 0
+    # The message whose only detection is bad is kept, empty (its detection dropped and counted).
+    n_kept = sum(1 for k in range(5000) if k % len(junk) == 6)
+    assert after["messages_ok"] - before["messages_ok"] == n_kept
+    assert after["messages_dropped"] - before["messages_dropped"] >= 5000 - n_kept  # + queue overflow of the empty ones
+    assert after["detections_kept"] == before["detections_kept"]
+    assert d.autonomy.mission is mission and len(d.tracker) == tracks_before
+    assert d.state == "flying" and em.custom_mode == 10
+
+
+def _spawn_daemon(cfg_path, log):
+    return subprocess.Popen([sys.executable, "-m", "daemon.cli", "-v", "run", "--config", str(cfg_path)], cwd=str(ROOT),
+                            stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+
+def _write_cfg(path, raw):
+    from tests.tomlw import dumps
+
+    path.write_text(dumps(raw))
+
+
+@pytest.mark.slow
+def test_sigterm_mid_mission_then_kill_and_reattach(make_emulator, tmp_path):
+    em, port = make_emulator(speedup=5.0, boot_s=1.0, gps_fix_s=2.0)
+    em.start()
+    zport = _tcp_port()
+    cfgp = tmp_path / "d.toml"
+    raw = _raw_cfg(port, zport, tmp_path / "state", auto_start=True)
+    _write_cfg(cfgp, raw)
+    log = open(tmp_path / "daemon.log", "wb")
+    p = _spawn_daemon(cfgp, log)
+    try:
+        wait_until(lambda: em.armed and em.current_index >= 3, 90.0, "flying the survey")
+        # SIGTERM mid-mission: a clean stop within 5 s, the aircraft left on its mission (continue).
+        seq = em.current_index
+        t0 = time.monotonic()
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(10.0) == 0
+        assert time.monotonic() - t0 < 5.0
+        assert em.armed and em.custom_mode == 10 and em.current_index >= seq
+        progress = json.loads((tmp_path / "state" / "progress.json").read_text())
+        assert progress["entered"] and progress["mission"]
+        # Restart: it re-attaches, then is killed hard and restarted again: never a new take-off.
+        for k in range(2):
+            p = _spawn_daemon(cfgp, log)
+            wait_until(lambda: (tmp_path / "daemon.log").read_bytes().count(b"re-attached") >= k + 1, 60.0,
+                       "re-attached")
+            seq = em.current_index
+            assert seq >= 2 and em.armed and em.custom_mode == 10
+            time.sleep(2.0)
+            assert em.current_index >= seq  # resumed, not restarted at the take-off
+            if k == 0:
+                p.kill()
+                p.wait(5.0)
+        assert em.reached.count(1) == 1  # the take-off was flown once
+    finally:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+            p.wait(10.0)
+        log.close()
