@@ -192,7 +192,7 @@ def test_sigterm_mid_mission_then_kill_and_reattach(make_emulator, tmp_path):
         assert time.monotonic() - t0 < 5.0
         assert em.armed and em.custom_mode == 10 and em.current_index >= seq
         progress = json.loads((tmp_path / "state" / "progress.json").read_text())
-        assert progress["entered"] and progress["mission"]
+        assert progress["mission"] and progress["vehicle_id"] == "t1"
         # Restart: it re-attaches, then is killed hard and restarted again: never a new take-off.
         for k in range(2):
             p = _spawn_daemon(cfgp, log)
