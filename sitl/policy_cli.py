@@ -1,13 +1,165 @@
-"""`uav-survey policy show|train` (the arbiter engineer fills this in)."""
+"""`uav-survey policy show|train|compare`: the arbiter's policy explained, learned anew, or compared with the rules.
+
+* ``show [--policy FILE] [--states N] [--all]``: the policy in words: per
+  state (most visited first) the best action, its value and the rules'
+  action there, and the continuous parameters found by policy search.
+* ``train [--iterations N] [--population N] [--train N] [--validation N]
+  [--workers N] [--seed S] [--max-time S] [--out FILE] [--plot PNG]``:
+  rollouts, value iteration and cross-entropy search (see
+  :mod:`sitl.policy_train`), with a progress bar; writes the policy file
+  (default: the shipped ``autonomy/data/policy-v1.json``) and the learning
+  curve.  Reproducible for a seed.
+* ``compare [--scenarios N] [--workers N] [--policy FILE] [--json]``: MDP
+  vs rules on validation scenarios never used in training.
+"""
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 
 def add_policy_arguments(parser) -> None:
-    parser.add_argument("action", choices=("show", "train"))
+    from sitl.policy_train import TrainConfig
+
+    d = TrainConfig()
+    parser.add_argument("action", choices=("show", "train", "compare"))
+    parser.add_argument("--policy", type=Path, help="policy file to show/compare (default: the shipped one)")
+    parser.add_argument("--states", type=int, default=25, help="show: how many states (most visited first)")
+    parser.add_argument("--all", action="store_true", help="show: every state")
+    parser.add_argument("--iterations", type=int, default=d.iterations, help="train: cross-entropy iterations")
+    parser.add_argument("--population", type=int, default=d.population, help="train: candidates per iteration")
+    parser.add_argument("--train", dest="n_train", type=int, default=d.n_train, help="train: training scenarios")
+    parser.add_argument("--validation", dest="n_validation", type=int, default=d.n_validation,
+                        help="train: validation scenarios")
+    parser.add_argument("--repeats", type=int, default=d.model_repeats, help="train: exploration rollouts per scenario")
+    parser.add_argument("--workers", type=int, default=d.workers, help="parallel simulator processes")
+    parser.add_argument("--seed", type=int, default=d.seed)
+    parser.add_argument("--max-time", dest="max_time_s", type=float, default=d.max_time_s,
+                        help="simulated seconds per rollout")
+    parser.add_argument("--out", type=Path, help="train: policy file to write (default: the shipped one)")
+    parser.add_argument("--plot", type=Path, default=Path("policy-learning-curve.png"), help="train: learning curve PNG")
+    parser.add_argument("--scenarios", type=int, default=100, help="compare: validation scenarios")
+    parser.add_argument("--json", action="store_true", help="compare/train: print the comparison as JSON")
+
+
+def _load(args):
+    from autonomy.mdp import PolicyFileError, load_policy
+    from daemon.cli import CliError
+
+    try:
+        return load_policy(args.policy)
+    except PolicyFileError as exc:
+        raise CliError(str(exc), status=2) from None
+
+
+def _show(args) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from autonomy.mdp import RuleArbiter, action_words, decode_state, explain_policy
+
+    pol = _load(args)
+    con = Console()
+    meta = pol.meta
+    con.print(f"[bold]Arbiter policy[/bold] ({len(pol.q)} states learned from {meta.get('transitions', '?')} decisions, "
+              f"seed {meta.get('seed', '?')}, discount {pol.gamma})")
+    con.print("Where the policy knows a state too little (fewer visits than min_visits) or its best action beats the "
+              "rules' by less than q_margin, the rules decide.")
+    rows = explain_policy(pol)
+    limit = None if args.all else args.states
+    t = Table(show_lines=False)
+    for c in ("state", "situation", "best action", "value", "visits", "rules here"):
+        t.add_column(c)
+    rules = RuleArbiter()
+    for r in rows[:limit]:
+        rule_a = _rules_action(rules, decode_state(r["state"]))
+        best = r["best"]
+        t.add_row(str(r["state"]), r["words"], action_words(best) if best else "(too few visits: the rules)",
+                  f"{r['value']:.1f}", str(r["visits"]), rule_a.value if rule_a else "-")
+    con.print(t)
+    con.print("Continuous parameters (policy search): " +
+              ", ".join(f"{k} = {v:.3g}" for k, v in sorted(pol.params.items())))
+    return 0
+
+
+def _rules_action(rules, bins):
+    """The rules' action for a representative Situation of a state's bins."""
+    from autonomy.arbiter import Situation
+
+    conflict, closest, miss, kind, dodge, ms_unsafe, risk, survey, fence, done = bins
+    s = Situation(conflict=bool(conflict), time_to_closest_s=(2.0, 6.0, 11.0, 20.0)[closest],
+                  miss_distance_m=(-1.0, 1.0, 2.0)[miss], buffer_m=3.0,
+                  obstacle_kind=("none", "static", "static", "dynamic")[kind], obstacle_tracked=kind >= 2,
+                  yaw_dodge_feasible=bool(dodge & 1), pitch_dodge_feasible=bool(dodge & 2),
+                  milestone_unsafe=bool(ms_unsafe), all_done=bool(done))
+    return rules.decide(s)[0]
+
+
+def _progress_bar():
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+
+
+def _train(args) -> int:
+    from rich.console import Console
+
+    from autonomy.mdp import default_policy_path, policy_to_json
+    from sitl.policy_train import TrainConfig, plot_curve, table, train
+
+    cfg = TrainConfig(seed=args.seed, iterations=args.iterations, population=args.population, n_train=args.n_train,
+                      n_validation=args.n_validation, model_repeats=args.repeats, max_time_s=args.max_time_s,
+                      workers=args.workers)
+    con = Console()
+    tasks: dict[str, int] = {}
+    with _progress_bar() as bar:
+        def progress(stage, done, total):
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(stage, total=total)
+            bar.update(tasks[stage], completed=done)
+
+        res = train(cfg, progress=progress, log=bar.console.print)
+    out = args.out or Path(str(default_policy_path()))
+    out.write_text(policy_to_json(res.policy), encoding="utf-8")
+    if res.curve:
+        plot_curve(res.curve, args.plot)
+        con.print(f"learning curve: {args.plot}")
+    con.print(f"policy: {out} ({len(res.policy.q)} states)")
+    _print_table(con, table(res.validation), "validation")
+    return 0
+
+
+def _print_table(con, rows, title):
+    from rich.table import Table
+
+    t = Table(title=title)
+    for c in ("arbiter", "scenarios", "collisions", "runs with collision", "clearance viol.", "coverage %",
+              "mean path m", "completed", "score"):
+        t.add_column(c)
+    for r in rows:
+        t.add_row(r["arbiter"], str(r["scenarios"]), str(r["collisions"]), str(r["runs_with_collision"]),
+                  str(r["clearance_violations"]), f"{r['coverage_pct']:.1f}", f"{r['path_length_m']:.0f}",
+                  str(r["completed"]), f"{r['score']:.1f}")
+    con.print(t)
+
+
+def _compare(args) -> int:
+    from rich.console import Console
+
+    from sitl.policy_train import compare, table
+
+    pol = _load(args)
+    con = Console()
+    with _progress_bar() as bar:
+        task = bar.add_task(f"{args.scenarios} scenarios x 2 arbiters", total=2 * args.scenarios)
+        cmp = compare(pol, args.scenarios, args.workers, args.max_time_s, progress=lambda: bar.advance(task))
+    if args.json:
+        print(json.dumps({"table": table(cmp), "runs": cmp}, default=str))
+    else:
+        _print_table(con, table(cmp), f"MDP vs rules on validation scenarios {5000}..{5000 + args.scenarios - 1}")
+    return 0
 
 
 def run_policy(args) -> int:
-    from daemon.cli import CliError
-
-    raise CliError("policy: the MDP arbiter is not built yet (issue 7)", status=1)
+    return {"show": _show, "train": _train, "compare": _compare}[args.action](args)
