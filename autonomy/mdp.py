@@ -464,3 +464,31 @@ def explain_policy(policy: Policy, min_visits: float | None = None, limit: int |
                      "actions": {a: (v, policy.visits.get(s, {}).get(a, 0)) for a, v in q.items()}})
     rows.sort(key=lambda r: (-r["visits"], r["state"]))
     return rows[:limit] if limit else rows
+
+
+# -- wiring into the Autonomy ------------------------------------------------------------------
+
+
+def policy_autonomy_params(policy: Policy, base=None):
+    """The Autonomy's parameters with the policy's searched values (``horizon_s`` ... ``fast_factor``)."""
+    from dataclasses import replace
+
+    from .core import AutonomyParams
+
+    base = AutonomyParams() if base is None else base
+    return replace(base, **{k: policy.param(k) for k in AUTONOMY_PARAM_NAMES})
+
+
+def configure(scenario, policy: Policy | None = None, tune_planner: bool = True):
+    """(scenario, arbiter, AutonomyParams) for ``scenario.arbiter``: the rules with the defaults, or the MDP with
+    the policy's parameters (and, with ``tune_planner``, its collision-risk threshold in the scenario the global
+    plan is made from)."""
+    from .core import AutonomyParams
+    from .scenario import with_planner
+
+    if scenario.arbiter == "rules":
+        return scenario, RuleArbiter(), AutonomyParams()
+    pol = load_policy() if policy is None else policy
+    if tune_planner:
+        scenario = with_planner(scenario, collision_risk_threshold=pol.param("collision_risk_threshold"))
+    return scenario, MdpArbiter(pol), policy_autonomy_params(pol)
