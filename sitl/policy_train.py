@@ -59,10 +59,11 @@ VALID_BASE = 5000
 @dataclass(frozen=True)
 class TrainConfig:
     seed: int = 0
-    iterations: int = 4
-    population: int = 8
-    elite_fraction: float = 0.25
-    n_train: int = 6
+    # Default budget: about 12-15 min on 2 cores (a rollout is ~7 s of wall time per core).
+    iterations: int = 3
+    population: int = 6
+    elite_fraction: float = 0.34
+    n_train: int = 5
     n_validation: int = 6
     model_repeats: int = 2  # exploration rollouts per training scenario
     epsilon: float = 0.2  # exploration rate in states with a conflict or an unsafe milestone
