@@ -173,6 +173,22 @@ class Autonomy:
     def initial_mission(self) -> SetMission:
         return SetMission(self.mission, FIRST_WAYPOINT_SEQ, FIRST_WAYPOINT_SEQ, "initial global plan")
 
+    def replan(self, now_s: float, vehicle: VehicleState, reason: str) -> StepResult:
+        """An operator's request for a global amendment from where the aircraft is now."""
+        self._vehicle = vehicle
+        i = self._progress(vehicle)
+        return self._global(now_s, vehicle, i, self.world(), Action.GLOBAL_REPLAN, reason)
+
+    def restore(self, mission, visited=(), unsafe=(), replans=None) -> None:
+        """Resume from persisted progress (a restarted daemon re-attaching to a flying vehicle)."""
+        self.mission = tuple(mission)
+        self._previous_mission = self.mission
+        self.visited = set(visited)
+        self.unsafe = set(unsafe) | set(self.plan.dropped_milestones)
+        if replans:
+            self.replans.update({k: int(v) for k, v in replans.items() if k in self.replans})
+        self._track_cache = None
+
     def mission_rejected(self) -> None:
         """The vehicle refused the last SetMission: the previous mission keeps flying."""
         self.mission = self._previous_mission

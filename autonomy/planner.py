@@ -43,7 +43,7 @@ from .milestones import (
 )
 from .prm import Roadmap, build_roadmap, connect_points, max_edge_angle_rad, roadmap_from_edges
 from .risk import RiskGrid, build_risk_grid
-from .scenario import Scenario
+from .scenario import Fence, Scenario, inset_polygon, points_in_polygon, with_planner
 from .search import astar_roadmap
 from .predict import predict_track
 from .turns import densify_corners
@@ -159,32 +159,39 @@ def plan_global(scenario: Scenario, world: World | None = None, observer=_no_obs
 
     plan_order = [int(i) for i in tour.order]
     goals = [int(milestone_nodes[m]) for m in plan_order]
-    # Route, then fly the mission through ArduPlane's guidance model; buildings the predicted
-    # flight comes closer to than the planning clearance are grown by the shortfall and the
-    # legs planned again (the samples stay; only the edges near the grown buildings go).
-    grown = np.zeros(len(world.obstacles.cyl_radius_m))
-    plan_world, plan_roadmap = world, roadmap
-    for attempt in range(_FLY_CHECK_ATTEMPTS):
-        route = _route(scenario, plan_world, plan_roadmap, node_risk, resolution, entry_node, goals, plan_order)
-        observer("astar" if attempt == 0 else f"astar_{attempt}")
-        short = _predicted_shortfall_m(scenario, world, route.mission_m)
-        observer("fly_check" if attempt == 0 else f"fly_check_{attempt}")
-        if not np.any(short > 0):
+    # Route, then fly the mission through ArduPlane's guidance model (autonomy.predict): the
+    # aircraft swings wide of corners, so a tracking margin is tried from small to large, and
+    # within one, buildings the predicted flight comes too close to are grown and fence edges
+    # it crosses are inset.  The first margin whose tour keeps every milestone wins; failing
+    # that, the one that keeps the most.
+    best = None
+    failures = []
+    for margin in sorted({p.tracking_margin_m, *(m for m in _TRACKING_MARGINS_M if m > p.tracking_margin_m)}):
+        sc = with_planner(scenario, tracking_margin_m=margin)
+        rm = roadmap if margin == p.tracking_margin_m else _edges_valid_in(roadmap, world, sc.planner.planning_clearance_m)
+        try:
+            found = _fly_checked_route(sc, world, rm, node_risk, resolution, entry_node, goals, plan_order, observer)
+        except NoPathError as exc:
+            failures.append(f"margin {margin:g} m: {exc}")
+            continue
+        if best is None or len(found[0].dropped) < len(best[0].dropped):
+            best = (*found, sc)
+        if not found[0].dropped:
             break
-        grown += np.where(short > 0, short + _GROW_EXTRA_M, 0.0)
-        o = world.obstacles
-        plan_world = World(world.fence, ObstacleSet(o.cyl_xy_m, o.cyl_radius_m + grown, o.cyl_height_m + grown,
-                                                    o.sph_xyz_m, o.sph_radius_m))
-        plan_roadmap = _edges_clear_of(roadmap, plan_world.obstacles, p.planning_clearance_m)
-    else:
-        raise NoPathError(
-            f"the planned tour, flown by the autopilot's guidance, still passes {float(short.max()):.1f} m closer to a "
-            f"building than the planning clearance after {_FLY_CHECK_ATTEMPTS} attempts"
-        )
+    if best is None:
+        raise NoPathError("no tour that the autopilot flies clear of every building and inside the fence ("
+                          + "; ".join(failures[-1:]) + ")")
+    route, grown, inset, fly_warning, scenario_used = best
+    p = scenario_used.planner
     warnings = list(scenario.warnings) + [f"milestone {m} dropped: no flyable path to it and on from it" for m in route.dropped]
     if np.any(grown > 0):
         warnings.append("buildings grown by " + ", ".join(f"{g:.0f} m" for g in grown if g > 0)
                         + " so that the tour as the autopilot flies it keeps the planning clearance")
+    if fly_warning:
+        warnings.append(fly_warning)
+    if np.any(inset > p.fence_margin_m):
+        warnings.append("planned inside the fence by " + ", ".join(f"{x:.0f} m" for x in inset if x > 0)
+                        + " on the edges the tour as the autopilot flies it would cross")
     waypoints, roles, ms_index, dropped, kept = route.waypoints_m, route.roles, route.ms_index, route.dropped, route.kept
     m_pts, m_roles, m_ms = route.mission_m, route.mission_roles, route.mission_milestones
     ms_pts = waypoints[list(ms_index)]
@@ -212,8 +219,9 @@ def plan_global(scenario: Scenario, world: World | None = None, observer=_no_obs
     )
 
 
-_FLY_CHECK_ATTEMPTS = 5
+_FLY_CHECK_ATTEMPTS = 4
 _GROW_EXTRA_M = 2.0
+_TURN_WEIGHT_R = 2.0  # A* corner cost 2 R (1 - cos dpsi): a 90 deg corner costs two turn radii
 
 
 @dataclass(frozen=True)
@@ -233,7 +241,8 @@ def _route(scenario, world, roadmap, node_risk, resolution, entry_node, goals, p
     p = scenario.planner
     uav = scenario.uav
     visits = np.zeros(roadmap.n_nodes, dtype=np.int64)
-    search = _LegSearch(roadmap, node_risk, p.revisit_penalty, resolution, uav.min_turn_radius_m, world, scenario)
+    search = _LegSearch(roadmap, node_risk, p.revisit_penalty, resolution, uav.min_turn_radius_m, world, scenario,
+                        turn_weight_m=_TURN_WEIGHT_R * uav.min_turn_radius_m)
     legs, dropped_idx = _chain_legs(search, np.array([entry_node]), goals, entry_node, visits)
     dropped = [plan_order[i] for i in dropped_idx]
     kept = [m for m in plan_order if m not in dropped]
@@ -254,20 +263,116 @@ def _route(scenario, world, roadmap, node_risk, resolution, entry_node, goals, p
     return _Route(waypoints, tuple(roles), tuple(ms_index), tuple(dropped), tuple(kept), m_pts, tuple(m_roles), tuple(m_ms))
 
 
-def _predicted_shortfall_m(scenario: Scenario, world: World, mission_m: np.ndarray, start_heading_rad=None) -> np.ndarray:
-    """Per building: how much closer than the planning clearance the predicted flight of the mission
-    comes (<= 0: it keeps the clearance). The flight starts at mission_m[0] heading for mission_m[1]."""
+_TRACKING_MARGINS_M: tuple[float, ...] = ()  # further margins to try (none: see the docstring of plan_global)
+
+
+def _fly_checked_route(scenario, world, roadmap, node_risk, resolution, entry_node, goals, plan_order, observer):
+    """Route, predict its flight, grow buildings / inset fence edges it comes too close to, re-route.
+    Returns (route, grown per building, inset per fence edge); NoPathError when it does not converge."""
+    p = scenario.planner
+    grown = np.zeros(len(world.obstacles.cyl_radius_m))
+    inset = np.full(len(world.fence.polygon_enu_m), p.fence_margin_m)  # per fence edge
+    last_short = None
+    best = None  # (worst shortfall, route, grown, inset): returned, with a warning, if nothing converges
+    plan_world = _planning_world(world, grown, inset) if p.fence_margin_m > 0 else world
+    if plan_world is None:
+        raise NoPathError(f"the fence is too small for a {p.fence_margin_m:g} m planning margin")
+    plan_roadmap = _edges_valid_in(roadmap, plan_world, p.planning_clearance_m) if p.fence_margin_m > 0 else roadmap
+    for attempt in range(_FLY_CHECK_ATTEMPTS):
+        try:
+            route = _route(scenario, plan_world, plan_roadmap, node_risk, resolution, entry_node, goals, plan_order)
+        except NoPathError:
+            if best is None:
+                raise  # not even the first attempt routes: the scenario has no tour
+            break  # growing cut every route: keep the best tour so far
+        observer("astar" if attempt == 0 else f"astar_{attempt}")
+        short, breach = _predicted_shortfall_m(scenario, world, route.mission_m)
+        observer("fly_check" if attempt == 0 else f"fly_check_{attempt}")
+        if not np.any(short > 0) and not np.any(breach > 0):
+            return route, grown, inset, None
+        worst = max(float(short.max()) if len(short) else 0.0, float(breach.max()))
+        if best is None or (len(route.dropped), worst) < (len(best[1].dropped), best[0]):
+            best = (worst, route, grown.copy(), inset.copy())
+        # A small shortfall can leave the route where it is: grow by more when nothing improved.
+        stuck = last_short is not None and float(short.max()) >= last_short - 0.5 and not np.any(breach > 0)
+        step = _GROW_EXTRA_M * (3.0 if stuck else 1.0)
+        last_short = float(short.max())
+        grown += np.where(short > 0, short + step, 0.0)
+        inset = inset + np.where(breach > 0, breach + step, 0.0)
+        plan_world = _planning_world(world, grown, inset)
+        if plan_world is None:
+            break
+        plan_roadmap = _edges_valid_in(roadmap, plan_world, p.planning_clearance_m)
+    worst, route, grown, inset = best
+    return route, grown, inset, (
+        f"the tour as the autopilot's guidance is predicted to fly it comes {worst:.1f} m inside the planning "
+        "clearance of a building or beyond the fence; the in-flight checks must correct it")
+
+
+def _planning_world(world: World, grown_m: np.ndarray, inset_m: float) -> World | None:
+    """The world the routes are planned in: buildings grown, fence inset (None: cannot inset that far)."""
     o = world.obstacles
-    if not len(o.cyl_radius_m) or len(mission_m) < 2:
-        return np.zeros(len(o.cyl_radius_m))
+    fence = world.fence
+    if np.any(np.asarray(inset_m) > 0):
+        poly = inset_polygon(fence.polygon_enu_m, inset_m)
+        if poly is None:
+            return None
+        fence = Fence(poly, fence.polygon_latlon_deg, fence.min_alt_m, fence.max_alt_m)
+    return World(fence, ObstacleSet(o.cyl_xy_m, o.cyl_radius_m + grown_m, o.cyl_height_m + grown_m, o.sph_xyz_m, o.sph_radius_m))
+
+
+def _edges_valid_in(roadmap: Roadmap, world: World, clearance_m: float) -> Roadmap:
+    """The roadmap without the edges that leave ``world``'s fence or come closer than ``clearance_m`` to its obstacles."""
+    e = roadmap.edges()
+    if not len(e):
+        return roadmap
+    pts = roadmap.points_m
+    a, b = pts[e[:, 0]], pts[e[:, 1]]
+    ok = world.segment_inside(a, b)
+    idx = np.nonzero(ok)[0]
+    if len(idx):
+        ok[idx] = world.obstacles.segment_clearance_m(a[idx], b[idx]) >= clearance_m
+    return roadmap_from_edges(pts, e[ok], roadmap.stats)
+
+
+def _predicted_shortfall_m(scenario: Scenario, world: World, mission_m: np.ndarray, start_heading_rad=None):
+    """(per building: how much closer than the planning clearance the predicted flight of the mission
+    comes (<= 0: it keeps the clearance); how far outside the fence polygon it goes (<= 0: never)).
+    The flight starts at mission_m[0] heading for mission_m[1]."""
+    o = world.obstacles
+    if len(mission_m) < 2:
+        return np.zeros(len(o.cyl_radius_m)), np.zeros(len(world.fence.polygon_enu_m))
     start = mission_m[0]
     h = start_heading_rad if start_heading_rad is not None else heading_rad(start, mission_m[1])
     v = scenario.uav.cruise_speed_mps
     vel = np.array([math.cos(h), math.sin(h), 0.0]) * v + scenario.wind.velocity_enu_mps
     track = predict_track(scenario.uav, scenario.wind.velocity_enu_mps, start, vel, v, mission_m[1:],
                           horizon_s=_mission_horizon_s(scenario, mission_m))
-    d = o.signed_distance_each_m(track.pos_m)[:, : len(o.cyl_radius_m)].min(axis=0)
-    return scenario.planner.planning_clearance_m - d
+    if len(o.cyl_radius_m):
+        d = o.signed_distance_each_m(track.pos_m)[:, : len(o.cyl_radius_m)].min(axis=0)
+    else:
+        d = np.zeros(0)
+    return scenario.planner.planning_clearance_m - d, edge_breaches_m(world.fence.polygon_enu_m, track.pos_m)
+
+
+def edge_breaches_m(poly: np.ndarray, points_m: np.ndarray) -> np.ndarray:
+    """Per polygon edge: how far the points outside the polygon lie beyond it (0 where none) (N,) [m]."""
+    n = len(poly)
+    out = np.zeros(n)
+    pts = np.asarray(points_m, float)[:, :2]
+    outside = ~points_in_polygon(pts, poly)
+    if not outside.any():
+        return out
+    q = pts[outside]
+    a = poly
+    b = np.roll(poly, -1, axis=0)
+    ab = b - a
+    t = np.clip(np.einsum("pnk,nk->pn", q[:, None, :] - a[None], ab) / np.einsum("nk,nk->n", ab, ab), 0.0, 1.0)
+    closest = a[None] + t[..., None] * ab[None]
+    dist = np.linalg.norm(q[:, None, :] - closest, axis=-1)  # (P, N)
+    nearest = np.argmin(dist, axis=1)
+    np.maximum.at(out, nearest, dist[np.arange(len(q)), nearest])
+    return out
 
 
 def _mission_horizon_s(scenario: Scenario, mission_m: np.ndarray) -> float:
@@ -317,6 +422,7 @@ class _LegSearch:
     scenario: Scenario
     extra_points: list = field(default_factory=list)
     arrivals: int = 8
+    turn_weight_m: float = 0.0
 
     def points(self) -> np.ndarray:
         if not self.extra_points:
@@ -351,6 +457,7 @@ class _LegSearch:
             node_risk=self.node_risk, visit_counts=visits, revisit_penalty=self.revisit_penalty,
             risk_weight_m=self.risk_weight_m, turn_radius_m=self.turn_radius_m,
             start_heading_rad=heading, start_straight_m=straight, goal_arrivals=self.arrivals,
+            turn_weight_m=self.turn_weight_m,
         )
         if res.status != "found":
             return ()

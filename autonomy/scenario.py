@@ -132,6 +132,8 @@ class PlannerParams:
     grid_resolution_m: float | None = None  # None: 2 * R_min (Algorithm 1, line 1)
     samples: int = 600  # safe samples drawn for clustering and the roadmap
     tracking_margin_m: float = 5.0  # planned paths keep safety_clearance + this: room for tracking error
+    fence_margin_m: float = 0.0  # planned paths keep this far inside the fence (the autopilot swings wide)
+    l1_turn_radius: bool = False  # plan with the tightest circle L1 guidance follows, when larger
 
     @property
     def planning_clearance_m(self) -> float:
@@ -319,6 +321,45 @@ def _segments_intersect(p1, p2, p3, p4) -> bool:
     )
 
 
+def inset_polygon(poly: np.ndarray, distance_m) -> np.ndarray | None:
+    """The polygon (N, 2), counter-clockwise, with edge i (vertex i -> i+1) moved ``distance_m``
+    (a number, or one per edge) inward, corners mitred.
+
+    None when the result is degenerate (the inset swallows the polygon or turns it inside out,
+    as it can for deep concave notches): the caller must then refuse, not fly a wrong fence.
+    """
+    p = np.asarray(poly, float)
+    n = len(p)
+    dist = np.broadcast_to(np.asarray(distance_m, float), (n,)).copy()
+    if np.all(dist <= 0):
+        return p.copy()
+    dist = np.maximum(dist, 0.0)
+    q = np.roll(p, -1, axis=0)
+    d = q - p
+    length = np.linalg.norm(d, axis=1)
+    inward = np.column_stack([-d[:, 1], d[:, 0]]) / length[:, None]  # left normal: inside for CCW
+    a = p + dist[:, None] * inward  # offset edge i: a[i] + t d[i]
+    out = np.empty_like(p)
+    for i in range(n):
+        j = (i - 1) % n  # edges j (ending at vertex i) and i (starting there)
+        den = d[j, 0] * d[i, 1] - d[j, 1] * d[i, 0]
+        if abs(den) < 1e-9 * length[i] * length[j]:
+            out[i] = p[i] + max(dist[i], dist[j]) * inward[i]  # collinear edges
+            continue
+        w = a[i] - a[j]
+        t = (w[0] * d[i, 1] - w[1] * d[i, 0]) / den
+        out[i] = a[j] + t * d[j]
+    if polygon_problem(out) is not None or polygon_signed_area_m2(out) <= 1.0:
+        return None
+    # An offset edge pointing against its original has been turned inside out.
+    if np.any(np.einsum("ij,ij->i", np.roll(out, -1, axis=0) - out, d) <= 0):
+        return None
+    # Every vertex must have moved inward: an edge flipped by the offset would put it outside.
+    if not np.all(points_in_polygon(out, p)):
+        return None
+    return out
+
+
 def polygon_problem(poly: np.ndarray) -> str | None:
     """Why a polygon (N, 2) is not a simple polygon, or None."""
     n = len(poly)
@@ -372,6 +413,8 @@ _TABLE_KEYS: dict[str, dict[str, tuple[str, bool]]] = {
         "grid_resolution_m": ("pos", False),
         "samples": ("pos_int", False),
         "tracking_margin_m": ("nonneg", False),
+        "fence_margin_m": ("nonneg", False),
+        "l1_turn_radius": ("bool", False),
     },
     "wind": {"speed_mps": ("nonneg", True), "from_deg": ("float", True)},
 }
@@ -479,6 +522,8 @@ class _Reader:
             if v <= 0:
                 raise self.fail(key, f"must be a positive integer or \"auto\", got {v}")
             return v
+        if kind == "bool":
+            return self.boolean(key, value)
         if kind == "strategy":
             if value not in STRATEGIES:
                 raise self.fail(key, f"must be one of {', '.join(STRATEGIES)}, got {value!r}")
@@ -684,7 +729,14 @@ def _build(data: dict, r: _Reader, trust_turn_radius: bool) -> Scenario:
             radius = physical
     airframe_radius = radius
     guidance = l1_turn_radius_m(u["cruise_speed_mps"], u["l1_period_s"], u["l1_damping"])
-    if not trust_turn_radius and guidance > radius + 1e-6:
+    use_l1 = bool((data.get("planner") or {}).get("l1_turn_radius", False))
+    if not trust_turn_radius and guidance > radius + 1e-6 and not use_l1:
+        warnings.append(
+            f"L1 guidance with l1_period_s = {u['l1_period_s']:g} follows no circle tighter than {guidance:.1f} m at "
+            f"{u['cruise_speed_mps']:g} m/s: the autopilot flies the planned {radius:.1f} m turns wider (set "
+            "planner.l1_turn_radius = true to plan with it)"
+        )
+    if not trust_turn_radius and guidance > radius + 1e-6 and use_l1:
         warnings.append(
             f"planning with a turn radius of {guidance:.1f} m: the tightest circle L1 guidance with "
             f"l1_period_s = {u['l1_period_s']:g} and l1_damping = {u['l1_damping']:g} can follow at "
@@ -727,6 +779,8 @@ def _build(data: dict, r: _Reader, trust_turn_radius: bool) -> Scenario:
         grid_resolution_m=pl.get("grid_resolution_m"),
         samples=pl.get("samples", 600),
         tracking_margin_m=pl.get("tracking_margin_m", 5.0),
+        fence_margin_m=pl.get("fence_margin_m", 0.0),
+        l1_turn_radius=pl.get("l1_turn_radius", False),
     )
     if planner.milestones is not None and planner.milestones > 500:
         raise r.fail("planner.milestones", f"at most 500, got {planner.milestones}")

@@ -119,6 +119,7 @@ def astar_roadmap(
     start_straight_m: float = math.inf,
     max_expansions: int = 2_000_000,
     goal_arrivals: int = 1,
+    turn_weight_m: float = 0.0,
 ) -> SearchResult:
     """A* from node ``start`` to node ``goal`` (see the module docstring for cost and successors).
 
@@ -128,6 +129,10 @@ def astar_roadmap(
     arrives with decides whether the next leg is flyable, so a tour planner
     chains legs by trying them in turn.  The extra search is bounded by
     ``4 x`` the expansions of the first arrival (plus 200).
+
+    ``turn_weight_m`` > 0 adds ``turn_weight_m * (1 - cos dpsi)`` at every corner: an
+    aircraft on L1 guidance swings wide of sharp corners (tens of metres at the paper's
+    NAVL1_PERIOD), so among paths of similar length the gentler one is the one flown as planned.
 
     ``node_risk`` (N,) is C_risk (Eq. 12) at each node, ``visit_counts`` (N,)
     V_count.  ``start_heading_rad`` (ENU, from +x counter-clockwise) is the
@@ -163,7 +168,7 @@ def astar_roadmap(
         start_dir = (math.cos(start_heading_rad), math.sin(start_heading_rad), start_c)
     return _astar_states(
         start, goal, indptr, indices, length, node_cost, h, ux, uy, cmin.tolist(),
-        start_dir, pts, max_expansions, max(1, int(goal_arrivals)),
+        start_dir, pts, max_expansions, max(1, int(goal_arrivals)), float(turn_weight_m),
     )
 
 
@@ -203,7 +208,7 @@ def _astar_nodes(start, goal, indptr, indices, length, node_cost, h, pts, max_ex
 
 
 def _astar_states(start, goal, indptr, indices, length, node_cost, h, ux, uy, cmin, start_dir, pts, max_expansions,
-                  goal_arrivals=1):
+                  goal_arrivals=1, turn_w=0.0):
     """A* over (node, predecessor) states; state e < 2E is the directed edge arrived by, 2E the start."""
     n_states = len(indices) + 1
     s0 = n_states - 1
@@ -266,7 +271,7 @@ def _astar_states(start, goal, indptr, indices, length, node_cost, h, ux, uy, cm
             if dot < cl or dot < cmin[e]:
                 continue
             v = indices[e]
-            ng = gs + length[e] + node_cost[v]
+            ng = gs + length[e] + node_cost[v] + turn_w * (1.0 - dot)
             if ng < g[e]:
                 g[e] = ng
                 parent[e] = s

@@ -73,11 +73,11 @@ def _plan_outputs(scenario, plan, plan_time_s: float):
 
 
 def cmd_plan(args) -> int:
-    from autonomy.planner import plan_global
+    from sitl.simulate import plan_for
 
     scenario = _load(args)
     t0 = time.perf_counter()
-    plan = plan_global(scenario)
+    plan = plan_for(scenario)
     plan_time_s = time.perf_counter() - t0
     outputs = _plan_outputs(scenario, plan, plan_time_s)
     for w in plan.warnings[len(scenario.warnings):]:
@@ -134,7 +134,7 @@ def cmd_simulate(args) -> int:
 def cmd_sweep(args) -> int:
     from sitl.sweep import run_sweep
 
-    return run_sweep(args, _load(args))
+    return run_sweep(args, None)  # it loads the scenario per sweep point itself
 
 
 def cmd_feed(args) -> int:

@@ -295,13 +295,10 @@ class Daemon:
             if mission is None and len(pts):
                 mission = tuple(MissionWaypoint(p, "path", None) for p in pts)
             if mission:
-                a.mission = mission
-                a._previous_mission = mission  # so a refused first change falls back to what flies
+                a.restore(mission, a.visited, a.unsafe)  # a refused first change falls back to what flies
         if saved:
-            a.visited |= set(saved.get("visited", []))
-            a.unsafe |= set(saved.get("unsafe", []))
-            for k, n in saved.get("replans", {}).items():
-                a.replans[k] = max(a.replans.get(k, 0), int(n))
+            replans = {k: max(a.replans.get(k, 0), int(n)) for k, n in saved.get("replans", {}).items()}
+            a.restore(a.mission, a.visited | set(saved.get("visited", [])), a.unsafe | set(saved.get("unsafe", [])), replans)
             self._entered = bool(saved.get("entered", False))
             cov = self.state_dir / COVERAGE_FILE
             try:
@@ -487,8 +484,7 @@ class Daemon:
         i = max(0, vs.mission_seq - FIRST_WAYPOINT_SEQ)
         if i >= len(a.mission):
             return False, "replan: the mission is already complete"
-        # Autonomy has no public forced-replan entry yet: its global amendment from the vehicle's position.
-        res = a._global(vs.t_s, vs, i, a.world(), Action.GLOBAL_REPLAN, "operator replan")
+        res = a.replan(vs.t_s, vs, "operator replan")
         for d in res.decisions:
             self._last_decision = {"action": d.action, "reason": d.reason, "stamp": time.time()}
             self.event("replan", f"{d.action}: {d.reason}", action=d.action, reason=d.reason, t_s=d.t_s,

@@ -93,7 +93,19 @@ def bench_tracker(repetitions: int = 300) -> dict:
             "p99_ms": 1000 * times[int(0.99 * (len(times) - 1))]}
 
 
-BENCHMARKS = {"table2": bench_table2, "plan": bench_plan, "dodge": bench_dodge, "tracker": bench_tracker,
+def bench_simulate() -> dict:
+    from sitl.bench_sim import bench_simulate as run
+
+    return run()
+
+
+def bench_coverage() -> dict:
+    from sitl.bench_sim import bench_coverage as run
+
+    return run()
+
+
+BENCHMARKS = {"simulate": bench_simulate, "coverage": bench_coverage, "table2": bench_table2, "plan": bench_plan, "dodge": bench_dodge, "tracker": bench_tracker,
               "feed": bench_feed, "emulator": bench_emulator}
 
 

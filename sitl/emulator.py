@@ -1255,6 +1255,8 @@ class ArduPlaneEmulator:
         if name not in self.params:
             return
         self.params[name][0] = float(msg.param_value)
+        if name == "WP_RADIUS":
+            self.nav.wp_radius_m = float(msg.param_value)  # ArduPlane reads it live
         self._reply(link, peer, self._param_msg(name, list(self.params).index(name)))
 
     def _on_timesync(self, link, peer, msg) -> None:

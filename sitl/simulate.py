@@ -75,6 +75,15 @@ class SimResult:
     wall_time_s: float = 0.0
 
 
+def plan_for(scenario: Scenario) -> GlobalPlan:
+    """The global plan of the scenario's strategy: the paper's tour, or the lawnmower baseline."""
+    if scenario.planner.strategy == "lawnmower":
+        from autonomy.lawnmower import plan_lawnmower
+
+        return plan_lawnmower(scenario)
+    return plan_global(scenario)
+
+
 def nav_items(scenario: Scenario, waypoints: tuple[MissionWaypoint, ...]) -> list[NavItem]:
     """Mission of the navigator in the autopilot's layout (see the module docstring)."""
     entry_alt = float(scenario.entry_enu_m[2])
@@ -91,7 +100,7 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
     plan_time_s = 0.0
     if plan is None:
         t0 = time.perf_counter()
-        plan = plan_global(scenario)
+        plan = plan_for(scenario)
         plan_time_s = time.perf_counter() - t0
     autonomy = Autonomy(scenario, plan, arbiter or RuleArbiter())
     uav = scenario.uav

@@ -52,11 +52,15 @@ def test_turn_radius_inconsistency_warns_and_uses_physical_radius():
     phys = physical_turn_radius_m(30.0, 65.0)
     assert abs(phys - 42.8) < 0.05
     assert s.uav.airframe_turn_radius_m == pytest.approx(phys)
+    assert s.uav.min_turn_radius_m == pytest.approx(phys)
     assert s.uav.declared_turn_radius_m == 22.0
     assert any("42.8" in w for w in s.warnings)
-    # L1 guidance at a 15 s period cannot follow circles below L1 / 2 = 53.7 m: that is what is planned.
-    assert s.uav.min_turn_radius_m == pytest.approx(0.75 * 15.0 * 30.0 / (2 * 3.141592653589793))
-    assert any("L1" in w for w in s.warnings)
+    # L1 guidance at a 15 s period cannot follow circles below L1 / 2 = 53.7 m: warned, and planned
+    # with when asked to.
+    l1 = 0.75 * 15.0 * 30.0 / (2 * 3.141592653589793)
+    assert any("L1" in w and "53.7" in w for w in s.warnings)
+    d["planner"]["l1_turn_radius"] = True
+    assert parse(d).uav.min_turn_radius_m == pytest.approx(l1)
     trusted = parse(d, trust_turn_radius=True)
     assert trusted.uav.min_turn_radius_m == 22.0
     d["uav"]["min_turn_radius_m"] = 60.0
