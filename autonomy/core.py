@@ -415,23 +415,26 @@ class Autonomy:
             while k < len(self.mission) - 1 and float(clear_of.clearance_m(self.mission[k].pos_enu_m)) < d_buff + 1.0:
                 k += 1
             why = "no dodge"
-            # The autopilot flies wider than the dodge polygon: grow the buffer until the
-            # predicted flight keeps the safety clearance.
+            # The autopilot flies wider than the dodge polygon: grow the buffer, and aim further
+            # along the mission (more room to turn), until the predicted flight keeps the clearance.
             for extra in self.params.dodge_buffer_steps_m:
-                try:
-                    res = plan_static_dodge(start, heading, self.mission[k].pos_enu_m, cyl, d_buff_m=d_buff + extra,
-                                            uav=uav, world=world)
-                except InfeasibleDodgeError as exc:
-                    why = str(exc)
-                    continue
-                if res.kind == "none" or len(res.points_m) == 0:
-                    why = "the local planner finds the direct course clear"
-                    continue
-                new = self._spliced(insert_at, k, res.points_m)
-                bad = self._flies_clear(vehicle, i, new, world, moving)
-                if bad is None:
-                    return insert_at, k, res
-                why = f"the {res.kind} dodge with a {d_buff + extra:g} m buffer: {bad}"
+                for k_t in range(k, min(k + 3, len(self.mission))):
+                    if self.mission[k_t].milestone is not None and k_t > k:
+                        break  # never dodge past a milestone
+                    try:
+                        res = plan_static_dodge(start, heading, self.mission[k_t].pos_enu_m, cyl,
+                                                d_buff_m=d_buff + extra, uav=uav, world=world)
+                    except InfeasibleDodgeError as exc:
+                        why = str(exc)
+                        continue
+                    if res.kind == "none" or len(res.points_m) == 0:
+                        why = "the local planner finds the direct course clear"
+                        continue
+                    new = self._spliced(insert_at, k_t, res.points_m)
+                    bad = self._flies_clear(vehicle, i, new, world, moving)
+                    if bad is None:
+                        return insert_at, k_t, res
+                    why = f"the {res.kind} dodge with a {d_buff + extra:g} m buffer: {bad}"
             return why
         return "unreachable"
 
