@@ -53,6 +53,11 @@ def add_sitl_arguments(parser) -> None:
     parser.add_argument("--timeout", type=float, default=None, metavar="S",
                         help="give up after S wall-clock seconds (default: 1200 s of simulated flight)")
     parser.add_argument("--keep-logs", metavar="DIR", help="write the processes' logs into DIR")
+    parser.add_argument("--ardupilot", metavar="PATH", help="--vehicle arduplane: ArduPilot checkout or arduplane binary "
+                        "(default: $ARDUPILOT_HOME/build/sitl/bin/arduplane)")
+    parser.add_argument("--model", choices=("plane", "jsbsim"), default="plane",
+                        help="--vehicle arduplane: SITL's built-in plane physics or JSBSim (Rascal)")
+    parser.add_argument("-I", "--instance", type=int, default=0, help="--vehicle arduplane: SITL instance (ports 5760 + 10 N)")
 
 
 def _free_udp_port() -> int:
@@ -148,8 +153,13 @@ def run_sitl(args, scenario) -> int:
 
     import zenoh
 
+    sitl_vehicle = None
     if args.vehicle == "arduplane":
-        print("warning: --vehicle arduplane is not wired into sitl yet; using the emulator", file=sys.stderr)
+        from sitl.arduplane import ArduPlaneSitl, SitlPorts, find_arduplane_binary
+
+        if find_arduplane_binary(args.ardupilot) is None:
+            raise CliError("sitl --vehicle arduplane: no ArduPlane SITL binary (pass --ardupilot PATH or set ARDUPILOT_HOME "
+                           "to an ArduPilot checkout built with ./waf configure --board sitl && ./waf plane)")
     if not args.speedup > 0:
         raise CliError("--speedup: must be > 0")
     scen_path = str(Path(resolve_scenario_path(args.scenario)).resolve())
@@ -166,11 +176,21 @@ def run_sitl(args, scenario) -> int:
             print(f"warning: --set {k}: only planner.* overrides reach the daemon", file=sys.stderr)
             continue
         planner[k.split(".", 1)[1]] = v
+    autopilot_url = f"udpin://127.0.0.1:{ports[0]}"
+    feed_url = f"udpin:127.0.0.1:{ports[1]}"
+    recorder_url = f"udpin:127.0.0.1:{ports[2]}"
+    if args.vehicle == "arduplane":
+        # Real SITL: SERIAL0 (it waits for its first client there) for the daemon, SERIAL1 for the
+        # sensor feed, SERIAL2 for the track recorder.
+        sp = SitlPorts.for_instance(args.instance)
+        autopilot_url = f"tcp://127.0.0.1:{sp.serial0}"
+        feed_url = f"tcp:127.0.0.1:{sp.serial1}"
+        recorder_url = f"tcp:127.0.0.1:{sp.serial2}"
     cfg = [f'vehicle_id = "{VEHICLE_ID}"', f"scenario = {json.dumps(scen_path)}", f"state_dir = {json.dumps(str(tmp / 'state'))}",
            "auto_start = true", f"clock_scale = {float(args.speedup)}",
            f"trust_turn_radius = {'true' if args.trust_turn_radius else 'false'}",
            f"loop_hz = {min(50.0, 10.0 * float(args.speedup))}", "status_hz = 4.0",
-           "[autopilot]", f'url = "udpin://127.0.0.1:{ports[0]}"',
+           "[autopilot]", f'url = "{autopilot_url}"',
            "[failsafe]", 'feed_loss = "continue"', 'daemon_loss = "continue"',
            "[zenoh]", 'mode = "peer"', f'connect = ["{endpoint}"]', "multicast_scouting = false", "[planner]"]
     cfg += [f"{k} = {v}" for k, v in planner.items()]
@@ -189,7 +209,11 @@ def run_sitl(args, scenario) -> int:
             status.update(v)
 
     sub = session.declare_subscriber(f"uav/{VEHICLE_ID}/status", on_status)
-    rec = Recorder(f"udpin:127.0.0.1:{ports[2]}", scenario.frame).start()
+    if args.vehicle == "arduplane":
+        sitl_vehicle = ArduPlaneSitl(scenario, ardupilot=args.ardupilot, model=args.model, instance=args.instance,
+                                     speedup=args.speedup, workdir=logdir / "arduplane")
+        sitl_vehicle.start()
+    rec = Recorder(recorder_url, scenario.frame).start()
     py = sys.executable
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     trust = ["--trust-turn-radius"] if args.trust_turn_radius else []
@@ -197,7 +221,7 @@ def run_sitl(args, scenario) -> int:
     cmds = {
         "emulator": [py, "-c", "from sitl.run import _emulator_main; _emulator_main()", scen_path, str(args.speedup),
                      "1" if args.trust_turn_radius else "0"] + [f"udpout:127.0.0.1:{p}" for p in ports],
-        "feed": [py, "-m", "daemon.cli", "feed", scen_path, *trust, *sets, "--mavlink", f"udpin:127.0.0.1:{ports[1]}",
+        "feed": [py, "-m", "daemon.cli", "feed", scen_path, *trust, *sets, "--mavlink", feed_url,
                  "--zenoh", endpoint, "--vehicle-id", VEHICLE_ID, "--time-base", "armed"],
         "daemon": [py, "-m", "daemon.cli", "run", "--config", str(tmp / "daemon.toml")],
     }
@@ -208,6 +232,8 @@ def run_sitl(args, scenario) -> int:
     result = "timeout"
     try:
         for name in ("emulator", "feed", "daemon"):
+            if name == "emulator" and sitl_vehicle is not None:
+                continue  # real ArduPilot SITL stands in for the emulator
             logs[name] = open(logdir / f"{name}.log", "wb")
             procs[name] = subprocess.Popen(cmds[name], stdout=logs[name], stderr=subprocess.STDOUT, env=env, cwd=cwd,
                                            start_new_session=True)
@@ -240,6 +266,8 @@ def run_sitl(args, scenario) -> int:
                 os.killpg(p.pid, signal.SIGKILL)
                 p.wait(2.0)
         rec.stop()
+        if sitl_vehicle is not None:
+            sitl_vehicle.stop()
         with lock:
             final = dict(status)
         try:
