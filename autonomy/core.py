@@ -38,7 +38,6 @@ from .local import MovingObstacle, conflicts_on_track, plan_dynamic_dodge, plan_
 from .predict import PredictedTrack, predict_track
 from .planner import GlobalPlan, mission_from_corners, node_clearance_m, replan_route
 from .scenario import Cylinder, Scenario
-from .validate import check_path
 from .world import ObstacleSet, World
 
 FIRST_WAYPOINT_SEQ = 2  # 0 = home, 1 = NAV_TAKEOFF
@@ -205,7 +204,7 @@ class Autonomy:
     def step(self, now_s: float, vehicle: VehicleState, tracks: Sequence[TrackLike] = ()) -> StepResult:
         self._vehicle = vehicle
         i = self._progress(vehicle)
-        new_building = self._ingest(tracks)
+        self._ingest(tracks)
         moving = [
             MovingObstacle(np.asarray(t.pos_enu_m, float), np.asarray(t.vel_enu_mps, float), float(t.radius_m),
                            np.asarray(t.pos_cov, float), t.id)
@@ -518,7 +517,6 @@ class Autonomy:
                 r[j] += g
                 h[j] += g
         grown = World(world.fence, ObstacleSet(o.cyl_xy_m, r, h, o.sph_xyz_m, o.sph_radius_m))
-        n_map = len(self.map_world.obstacles.cyl_radius_m)
         # The roadmap's edges were built against the map: every grown obstacle counts as new.
         return grown, ObstacleSet(o.cyl_xy_m, r, h)
 

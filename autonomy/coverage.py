@@ -126,6 +126,25 @@ class FlightMetrics:
     fence_breaches: int
 
 
+def flight_report(scenario_name: str, completed: bool, metrics: FlightMetrics, replans: dict, plan_time_s: float,
+                  **extra) -> dict:
+    """The flight report of DESIGN.md (``simulate --json`` / ``sitl --json``), plus extension fields."""
+    return {
+        "scenario": scenario_name,
+        "completed": bool(completed),
+        "coverage_fraction": metrics.coverage_fraction,
+        "path_length_m": metrics.path_length_m,
+        "flight_time_s": metrics.flight_time_s,
+        "min_separation_m": metrics.min_separation_m,
+        "collisions": metrics.collisions,
+        "clearance_violations": metrics.clearance_violations,
+        "fence_breaches": metrics.fence_breaches,
+        "replans": {k: int(replans.get(k, 0)) for k in ("speed", "local", "global")},
+        "plan_time_s": float(plan_time_s),
+        **extra,
+    }
+
+
 def flight_metrics(
     times_s: np.ndarray,
     track_m: np.ndarray,

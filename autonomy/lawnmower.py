@@ -35,9 +35,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import NoPathError, PlanningError, StartInvalidError
+from .errors import NoPathError, PlanningError
 from .milestones import Clustering, TourOrder, draw_safe_samples
 from .planner import (
+    planning_start,
     _FLY_CHECK_ATTEMPTS,
     _GROW_EXTRA_M,
     GlobalPlan,
@@ -53,7 +54,6 @@ from .planner import (
     polyline_length_m,
 )
 from .prm import build_roadmap, connect_points
-from .risk import build_risk_grid
 from .scenario import Scenario
 from .validate import check_path, require_valid
 from .world import World
@@ -251,7 +251,6 @@ def _build_path(scenario: Scenario, world: World, pieces: np.ndarray, builder: _
     dropped: list[int] = []
     warnings: list[str] = []
     prev_heading = None
-    before = None  # the point before the current end (for the corner check)
     cur = entry
     for k, pc in enumerate(pcs):
         a, b = pc[0].copy(), pc[1].copy()
@@ -294,7 +293,7 @@ def _build_path(scenario: Scenario, world: World, pieces: np.ndarray, builder: _
         pts += [a, b]
         roles += ["milestone", "milestone"]
         ms += [2 * k, 2 * k + 1]
-        before, cur, prev_heading = a, b, hb
+        cur, prev_heading = b, hb
     if prev_heading is None:
         raise NoPathError("no lane piece of the survey pattern is reachable from the entry", milestone_index=0)
     back = builder.join(np.array(pts[-3:-1]), cur, prev_heading, entry, None, None)
@@ -317,17 +316,9 @@ def plan_lawnmower(scenario: Scenario, world: World | None = None) -> GlobalPlan
     no joint reaches are in ``dropped_milestones``.  Raises StartInvalidError / NoPathError
     like :func:`autonomy.planner.plan_global`.
     """
-    world = world or World.known_from(scenario)
+    world, entry, resolution, grid = planning_start(scenario, world)
     p = scenario.planner
     uav = scenario.uav
-    entry = np.asarray(scenario.entry_enu_m, float)
-    if world.clearance_m(entry) < p.planning_clearance_m:
-        raise StartInvalidError(
-            f"the entry point is {float(world.clearance_m(entry)):.1f} m from an obstacle "
-            f"(< planning clearance {p.planning_clearance_m:g} m)"
-        )
-    resolution = p.grid_resolution_m or 2.0 * uav.grid_turn_radius_m
-    grid = build_risk_grid(world, resolution)
     samples = draw_safe_samples(grid, world, threshold=p.collision_risk_threshold, n_samples=p.samples,
                                 survey_alt_m=scenario.camera.survey_alt_m, min_clearance_m=node_clearance_m(scenario),
                                 seed=p.seed)

@@ -99,6 +99,21 @@ def node_clearance_m(scenario: Scenario) -> float:
     return scenario.planner.planning_clearance_m + 0.25 * scenario.uav.min_turn_radius_m
 
 
+def planning_start(scenario: Scenario, world: World | None = None):
+    """(world, entry (3,), grid resolution [m], risk grid): the first stage every global planner
+    shares. Raises StartInvalidError when the entry is too close to a building."""
+    world = world or World.known_from(scenario)
+    p = scenario.planner
+    entry = np.asarray(scenario.entry_enu_m, float)
+    if world.clearance_m(entry) < p.planning_clearance_m:
+        raise StartInvalidError(
+            f"the entry point is {float(world.clearance_m(entry)):.1f} m from an obstacle "
+            f"(< planning clearance {p.planning_clearance_m:g} m)"
+        )
+    resolution = p.grid_resolution_m or 2.0 * scenario.uav.grid_turn_radius_m
+    return world, entry, resolution, build_risk_grid(world, resolution)
+
+
 def _no_observer(stage: str) -> None:
     return None
 
@@ -110,17 +125,9 @@ def plan_global(scenario: Scenario, world: World | None = None, observer=_no_obs
     "milestones", "tour", "roadmap", "astar", "shortcut", "validate"), so a
     benchmark can time the stages without the planner reading a clock.
     """
-    world = world or World.known_from(scenario)
+    world, entry, resolution, grid = planning_start(scenario, world)
     p = scenario.planner
     uav = scenario.uav
-    entry = np.asarray(scenario.entry_enu_m, float)
-    if world.clearance_m(entry) < p.planning_clearance_m:
-        raise StartInvalidError(
-            f"the entry point is {float(world.clearance_m(entry)):.1f} m from an obstacle "
-            f"(< planning clearance {p.planning_clearance_m:g} m)"
-        )
-    resolution = p.grid_resolution_m or 2.0 * uav.grid_turn_radius_m
-    grid = build_risk_grid(world, resolution)
     observer("risk_grid")
     samples = draw_safe_samples(
         grid,
@@ -152,7 +159,6 @@ def plan_global(scenario: Scenario, world: World | None = None, observer=_no_obs
     survey_idx = np.nonzero(samples.is_survey)[0]
     milestone_nodes = survey_idx[clustering.medoid_indices]
     node_risk = grid.risk_at(roadmap.points_m)
-    visits = np.zeros(roadmap.n_nodes, dtype=np.int64)
     observer("roadmap")
     if roadmap.degree()[entry_node] == 0:
         raise StartInvalidError("the entry point connects to no roadmap node (boxed in, or at the fence edge)")

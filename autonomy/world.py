@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .scenario import Cylinder, Fence, Scenario, Sphere
+from .scenario import Fence, Scenario
 
 _GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
 

@@ -473,7 +473,6 @@ class Daemon:
         return False, f"unknown command {name!r}"
 
     async def _replan(self) -> tuple[bool, str]:
-        from autonomy.arbiter import Action
 
         a = self.autonomy
         if a is None or self.state not in ("flying", "paused"):

@@ -144,10 +144,9 @@ def _emulator_main() -> None:
 
 
 def run_sitl(args, scenario) -> int:
-    from autonomy.coverage import flight_metrics
+    from autonomy.coverage import flight_metrics, flight_report
     from autonomy.scenario import resolve_scenario_path
     from daemon.cli import CliError
-    from sensors.feed import open_session  # noqa: F401 - import check
     from sensors.zenoh_config import ZenohSettings, to_zenoh_config
     from sitl.truth import TruthWorld
 
@@ -301,25 +300,15 @@ def run_sitl(args, scenario) -> int:
         s, seps = s[entered[0]:], seps[entered[0]:]
     metrics, _ = flight_metrics(s[:, 0] - t0, s[:, 1:4], seps, scenario.fence, scenario.camera,
                                 scenario.planner.safety_clearance_m)
-    report = {
-        "scenario": scenario.name,
-        "completed": result == "complete",
-        "coverage_fraction": metrics.coverage_fraction,
-        "path_length_m": metrics.path_length_m,
-        "flight_time_s": metrics.flight_time_s,
-        "min_separation_m": metrics.min_separation_m,
-        "collisions": metrics.collisions,
-        "clearance_violations": metrics.clearance_violations,
-        "fence_breaches": metrics.fence_breaches,
-        "replans": final.get("replans", {"speed": 0, "local": 0, "global": 0}),
-        "plan_time_s": final.get("plan_time_s", 0.0),
-        "milestones_visited": final.get("milestones_visited", 0),
-        "milestones_unsafe": final.get("milestones_unsafe", 0),
-        "milestones_total": final.get("mission", {}).get("milestones_total", 0),
-        "speedup": args.speedup,
-        "samples": int(len(s)),
-        "feed_drops": final.get("feed", {}).get("messages_dropped", None),
-    }
+    report = flight_report(
+        scenario.name, result == "complete", metrics, final.get("replans", {}), final.get("plan_time_s", 0.0),
+        milestones_visited=final.get("milestones_visited", 0),
+        milestones_unsafe=final.get("milestones_unsafe", 0),
+        milestones_total=final.get("mission", {}).get("milestones_total", 0),
+        speedup=args.speedup,
+        samples=int(len(s)),
+        feed_drops=final.get("feed", {}).get("messages_dropped", None),
+    )
     if args.json:
         print(json.dumps(report, indent=2))
     else:

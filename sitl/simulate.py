@@ -33,12 +33,11 @@ import numpy as np
 
 from autonomy.arbiter import RuleArbiter
 from autonomy.core import FIRST_WAYPOINT_SEQ, Autonomy, MissionWaypoint, SetMission, SetSpeed, VehicleState
-from autonomy.coverage import flight_metrics
+from autonomy.coverage import flight_metrics, flight_report
 from autonomy.planner import GlobalPlan, plan_global
 from autonomy.scenario import Scenario
 from sensors.tracker import Tracker
 from sitl.plane import (
-    MAV_CMD_DO_CHANGE_SPEED,
     MAV_CMD_NAV_RETURN_TO_LAUNCH,
     MAV_CMD_NAV_TAKEOFF,
     MAV_CMD_NAV_WAYPOINT,
@@ -130,7 +129,6 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
     while t <= config.max_time_s:
         if not entered and nav.current_index > FIRST_WAYPOINT_SEQ:
             entered = True  # the entry waypoint was reached: the survey (and the report) starts
-            entry_t = t
         truth.advance(t, state.pos_enu_m, state.vel_enu_mps)
         if n % sensor_every == 0:
             msg = truth.sense(t, state.pos_enu_m)
@@ -175,25 +173,15 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
     times_a, track_a, seps_a = np.array(times), np.array(track), np.array(seps)
     metrics, raster = flight_metrics(times_a, track_a, seps_a, scenario.fence, scenario.camera,
                                      scenario.planner.safety_clearance_m)
-    report = {
-        "scenario": scenario.name,
-        "completed": bool(returned and autonomy.all_done),
-        "coverage_fraction": metrics.coverage_fraction,
-        "path_length_m": metrics.path_length_m,
-        "flight_time_s": metrics.flight_time_s,
-        "min_separation_m": metrics.min_separation_m,
-        "collisions": metrics.collisions,
-        "clearance_violations": metrics.clearance_violations,
-        "fence_breaches": metrics.fence_breaches,
-        "replans": dict(autonomy.replans),
-        "plan_time_s": plan_time_s,
+    report = flight_report(
+        scenario.name, returned and autonomy.all_done, metrics, autonomy.replans, plan_time_s,
         # Extensions (DESIGN: extend compatibly).
-        "milestones_visited": len(autonomy.visited),
-        "milestones_unsafe": len(autonomy.unsafe),
-        "milestones_total": len(plan.all_milestones_m),
-        "planned_length_m": plan.length_m,
-        "decisions": [{"t_s": d.t_s, "action": d.action, "reason": d.reason} for d in autonomy.decisions],
-    }
+        milestones_visited=len(autonomy.visited),
+        milestones_unsafe=len(autonomy.unsafe),
+        milestones_total=len(plan.all_milestones_m),
+        planned_length_m=plan.length_m,
+        decisions=[{"t_s": d.t_s, "action": d.action, "reason": d.reason} for d in autonomy.decisions],
+    )
     return SimResult(
         report=report, times_s=times_a, track_m=track_a, separation_m=seps_a, plan=plan, autonomy=autonomy,
         coverage_seen=raster.seen & raster.inside, coverage_origin_m=raster.origin_xy_m,
