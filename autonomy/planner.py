@@ -300,9 +300,10 @@ def _fly_checked_route(scenario, world, roadmap, node_risk, resolution, entry_no
         if best is None or (len(route.dropped), worst) < (len(best[1].dropped), best[0]):
             best = (worst, route, grown.copy(), inset.copy())
         # A small shortfall can leave the route where it is: grow by more when nothing improved.
-        stuck = last_short is not None and float(short.max()) >= last_short - 0.5 and not np.any(breach > 0)
+        short_max = float(short.max()) if len(short) else 0.0  # no buildings: only the fence can be short
+        stuck = last_short is not None and short_max >= last_short - 0.5 and not np.any(breach > 0)
         step = _GROW_EXTRA_M * (3.0 if stuck else 1.0)
-        last_short = float(short.max())
+        last_short = short_max
         grown += np.where(short > 0, short + step, 0.0)
         inset = inset + np.where(breach > 0, breach + step, 0.0)
         plan_world = _planning_world(world, grown, inset)

@@ -105,7 +105,13 @@ def bench_coverage() -> dict:
     return run()
 
 
-BENCHMARKS = {"simulate": bench_simulate, "coverage": bench_coverage, "table2": bench_table2, "plan": bench_plan, "dodge": bench_dodge, "tracker": bench_tracker,
+def bench_arbiter() -> dict:
+    from sitl.bench_arbiter import bench_arbiter as run
+
+    return run()
+
+
+BENCHMARKS = {"arbiter": bench_arbiter, "simulate": bench_simulate, "coverage": bench_coverage, "table2": bench_table2, "plan": bench_plan, "dodge": bench_dodge, "tracker": bench_tracker,
               "feed": bench_feed, "emulator": bench_emulator}
 
 

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from autonomy.arbiter import RuleArbiter
-from autonomy.core import FIRST_WAYPOINT_SEQ, Autonomy, MissionWaypoint, SetMission, SetSpeed, VehicleState
+from autonomy.core import FIRST_WAYPOINT_SEQ, Autonomy, AutonomyParams, MissionWaypoint, SetMission, SetSpeed, VehicleState
 from autonomy.coverage import flight_metrics, flight_report
 from autonomy.planner import GlobalPlan, plan_global
 from autonomy.scenario import Scenario
@@ -93,7 +93,7 @@ def nav_items(scenario: Scenario, waypoints: tuple[MissionWaypoint, ...]) -> lis
 
 
 def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbiter=None, config: SimConfig = SimConfig(),
-                   progress=None) -> SimResult:
+                   progress=None, params: AutonomyParams | None = None) -> SimResult:
     """Fly the scenario; ``progress(t_s)`` is called now and then (for a progress bar)."""
     wall0 = time.perf_counter()
     plan_time_s = 0.0
@@ -101,7 +101,7 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
         t0 = time.perf_counter()
         plan = plan_for(scenario)
         plan_time_s = time.perf_counter() - t0
-    autonomy = Autonomy(scenario, plan, arbiter or RuleArbiter())
+    autonomy = Autonomy(scenario, plan, arbiter or RuleArbiter(), params=params or AutonomyParams())
     uav = scenario.uav
     nav = AutoNavigator(uav, nav_items(scenario, autonomy.mission), home_enu_m=(0.0, 0.0, 0.0),
                         wp_radius_m=uav.min_turn_radius_m, rtl_altitude_m=float(scenario.entry_enu_m[2]),
