@@ -143,8 +143,9 @@ def _autonomy_class(params):
     class RecordingAutonomy(Autonomy):
         """Tells a recording arbiter the time of each step (the Situation carries none)."""
 
-        def __init__(self, scenario, plan, arbiter=None, params_=None):
-            super().__init__(scenario, plan, arbiter, params=params)
+        def __init__(self, scenario, plan, arbiter=None, params=None, _tuned=params):
+            # The tuned parameters of this rollout win over what run_simulation passes.
+            super().__init__(scenario, plan, arbiter, params=_tuned)
 
         def step(self, now_s, vehicle, tracks=()):
             if isinstance(self.arbiter, RecordingArbiter):

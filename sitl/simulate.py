@@ -53,7 +53,9 @@ from sitl.truth import TruthWorld
 class SimConfig:
     dt_s: float = 0.02  # physics and guidance, 50 Hz
     autonomy_hz: float = 10.0
-    max_time_s: float = 3600.0
+    # A tour that has not finished by then is reported as not completed (the shipped scenarios'
+    # tours take 150 s; a scenario the autonomy loops in must not run for an hour of sim time).
+    max_time_s: float = 900.0
     seed: int = 0  # sensor noise
     record_every: int = 5  # keep every Nth physics sample in the recorded track (10 Hz)
 
