@@ -210,6 +210,10 @@ class Autonomy:
                            np.asarray(t.pos_cov, float), t.id)
             for t in tracks if t.kind == "sphere" and t.confirmed
         ]
+        if vehicle.mission_seq < FIRST_WAYPOINT_SEQ:
+            # Taking off: the autopilot flies NAV_TAKEOFF; a mission change now would skip it
+            # (setting a later item current), and a prediction from the ground means nothing.
+            return StepResult()
         if i >= len(self.mission):  # past the last waypoint: the autopilot's RTL is flying
             if self.all_done and not self.finished:
                 self.finished = True
