@@ -62,17 +62,19 @@ def run_emulate(args, scenario) -> int:
         em.nack_mission_item(seq)
     for m in denied:
         em.deny_mode(m)
-    try:
-        em.start()
-    except OSError as exc:
-        raise CliError(f"emulate: cannot open a MAVLink endpoint: {exc}", status=1) from exc
-
     stop = threading.Event()
 
     def on_signal(signum, frame):
         stop.set()
 
+    # Handlers first: a SIGTERM arriving as soon as the first heartbeat is out must stop cleanly.
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        em.start()
+    except OSError as exc:
+        for s, h in old.items():
+            signal.signal(s, h)
+        raise CliError(f"emulate: cannot open a MAVLink endpoint: {exc}", status=1) from exc
     events = sorted([(at, "silent", dur) for at, dur in silences] + [(at, "reboot", 0.0) for at in args.reboot_at])
     t0 = time.monotonic()
     print(f"emulate: ArduPlane emulator for {scenario.name} on {', '.join(args.mavlink)} "
