@@ -36,6 +36,7 @@ import logging
 import math
 import os
 import socket
+import threading
 import time
 from pathlib import Path
 
@@ -61,6 +62,31 @@ log = logging.getLogger(__name__)
 PROGRESS_FILE = "progress.json"
 COVERAGE_FILE = "coverage.npy"
 STOP_BUDGET_S = 4.5
+
+
+def off_loop(fn, *args):
+    """Run a CPU-bound call (an Autonomy step may amend the mission: up to seconds) on a daemon
+    thread, so that telemetry, the watchdog and SIGTERM are served meanwhile, and a stopping
+    daemon never waits for it (a default-executor thread would hold the interpreter's exit)."""
+    loop = asyncio.get_running_loop()
+    fut = loop.create_future()
+
+    def settle(ok: bool, value) -> None:
+        if not fut.done():
+            fut.set_result(value) if ok else fut.set_exception(value)
+
+    def run() -> None:
+        try:
+            outcome = (True, fn(*args))
+        except BaseException as exc:  # noqa: BLE001 - handed to the awaiting task, not swallowed
+            outcome = (False, exc)
+        try:
+            loop.call_soon_threadsafe(settle, *outcome)
+        except RuntimeError:
+            pass  # the loop has closed: the daemon stopped, nobody waits for this result
+
+    threading.Thread(target=run, name="autonomy", daemon=True).start()
+    return fut
 
 
 class SdNotify:
@@ -96,6 +122,7 @@ class Daemon:
     """See the module docstring."""
 
     def __init__(self, config: DaemonConfig, scenario=None, *, notifier: SdNotify | None = None, plan=None):
+        self._autonomy_lock = asyncio.Lock()  # one Autonomy call at a time (loop tick or operator replan)
         self.cfg = config
         self.scenario = scenario if scenario is not None else config.load_scenario()
         self.notify = notifier or SdNotify()
@@ -387,7 +414,8 @@ class Daemon:
         if v.snapshot.custom_mode == MODE_RTL:
             self.set_state("returning", "the autopilot is in RTL")
             return
-        res = a.step(now, vs, self.tracker.confirmed_tracks())
+        async with self._autonomy_lock:
+            res = await off_loop(a.step, now, vs, self.tracker.confirmed_tracks())
         for d in res.decisions:
             self._last_decision = {"action": d.action, "reason": d.reason, "stamp": time.time()}
             self.event("replan" if d.kind else "decision", f"{d.action}: {d.reason}", action=d.action,
@@ -483,7 +511,8 @@ class Daemon:
         i = max(0, vs.mission_seq - FIRST_WAYPOINT_SEQ)
         if i >= len(a.mission):
             return False, "replan: the mission is already complete"
-        res = a.replan(vs.t_s, vs, "operator replan")
+        async with self._autonomy_lock:
+            res = await off_loop(a.replan, vs.t_s, vs, "operator replan")
         for d in res.decisions:
             self._last_decision = {"action": d.action, "reason": d.reason, "stamp": time.time()}
             self.event("replan", f"{d.action}: {d.reason}", action=d.action, reason=d.reason, t_s=d.t_s,
