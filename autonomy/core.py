@@ -392,14 +392,11 @@ class Autonomy:
                 except InfeasibleDodgeError as exc:
                     why = str(exc)
                     continue
-                if res.kind == "none" or len(res.points_m) == 0:
-                    why = "the local planner finds the direct course clear"
-                    continue
-                new = self._spliced(insert_at, k, res.points_m)
-                bad = self._flies_clear(vehicle, i, new, world, moving)
-                if bad is None:
-                    return insert_at, k, res
-                why = f"the {res.kind} dodge to the {'left' if res.side > 0 else 'right'}: {bad}"
+                found = self._validated(vehicle, i, world, moving, insert_at, k, res,
+                                        f"the {res.kind} dodge to the {'left' if res.side > 0 else 'right'}")
+                if isinstance(found, tuple):
+                    return found
+                why = found
             return why
         else:
             cyl = self._cylinder_of(c.obstacle_id)
@@ -430,16 +427,21 @@ class Autonomy:
                     except InfeasibleDodgeError as exc:
                         why = str(exc)
                         continue
-                    if res.kind == "none" or len(res.points_m) == 0:
-                        why = "the local planner finds the direct course clear"
-                        continue
-                    new = self._spliced(insert_at, k_t, res.points_m)
-                    bad = self._flies_clear(vehicle, i, new, world, moving)
-                    if bad is None:
-                        return insert_at, k_t, res
-                    why = f"the {res.kind} dodge with a {d_buff + extra:g} m buffer: {bad}"
+                    found = self._validated(vehicle, i, world, moving, insert_at, k_t, res,
+                                            f"the {res.kind} dodge with a {d_buff + extra:g} m buffer")
+                    if isinstance(found, tuple):
+                        return found
+                    why = found
             return why
         return "unreachable"
+
+    def _validated(self, vehicle, i, world, moving, insert_at: int, remove_to: int, res, label: str):
+        """(insert_at, remove_to, res) when the mission with this dodge spliced in is predicted to fly
+        clear; else the one-line reason (``label``: which dodge it was)."""
+        if res.kind == "none" or len(res.points_m) == 0:
+            return "the local planner finds the direct course clear"
+        bad = self._flies_clear(vehicle, i, self._spliced(insert_at, remove_to, res.points_m), world, moving)
+        return (insert_at, remove_to, res) if bad is None else f"{label}: {bad}"
 
     def _cylinder_of(self, obstacle_id) -> Cylinder | None:
         sid = str(obstacle_id)

@@ -204,18 +204,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("feed", help="simulated obstacle sensor: pose over MAVLink, detections over Zenoh")
-    p.add_argument("scenario", help="scenario TOML, or a built-in name")
-    p.add_argument("--trust-turn-radius", action="store_true")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE")
+    scenario_args(p)
     from sitl.feed_cli import add_feed_arguments
 
     add_feed_arguments(p)
     p.set_defaults(func=cmd_feed)
 
     p = sub.add_parser("emulate", help="the ArduPlane-like MAVLink vehicle")
-    p.add_argument("scenario", help="scenario TOML, or a built-in name")
-    p.add_argument("--trust-turn-radius", action="store_true")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE")
+    scenario_args(p)
     from sitl.emulator_cli import add_emulate_arguments, run_emulate
 
     add_emulate_arguments(p)
