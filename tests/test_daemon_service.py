@@ -123,7 +123,11 @@ async def test_commands_status_and_events(running):
     assert events and all(validate_event(e) == [] for e in events)
     kinds = {e["kind"] for e in events}
     assert {"state", "command"} <= kinds
-    assert {e["state"] for e in events if e["kind"] == "state"} >= {"ready", "flying", "paused", "returning"}
+    event_states = {e["state"] for e in events if e["kind"] == "state"}
+    assert event_states >= {"flying", "paused", "returning"}  # every commanded transition is an event
+    # "ready" comes before the collector's subscription may have matched (Zenoh drops what is put
+    # before that): it must show up as an event or in a status message.
+    assert "ready" in event_states | {s["state"] for s in statuses}
     assert "flying" in {s["state"] for s in statuses}
 
 
