@@ -126,8 +126,8 @@ async def test_commands_status_and_events(running):
     event_states = {e["state"] for e in events if e["kind"] == "state"}
     assert event_states >= {"flying", "paused", "returning"}  # every commanded transition is an event
     # "ready" comes before the collector's subscription may have matched (Zenoh drops what is put
-    # before that): it must show up as an event or in a status message.
-    assert "ready" in event_states | {s["state"] for s in statuses}
+    # before that), so it is checked where the daemon announced it for certain: its sd_notify STATUS.
+    assert any(m.startswith("STATUS=ready") for m in d.notify.sent)
     assert "flying" in {s["state"] for s in statuses}
 
 
