@@ -1,0 +1,650 @@
+"""Benchmarks of the daemon (issue 6): detection -> changed mission latency, CPU at 10 Hz with 20 tracks.
+
+Both run the real daemon -- ``daemon.service.run_until_signalled`` on a
+config file, the code ``uav-survey run`` runs -- in a child process
+(``python -m sitl.bench_daemon --child CONFIG``), against the ArduPlane
+emulator (:class:`sitl.emulator.ArduPlaneEmulator`, in this process) over
+MAVSDK on a free loopback UDP port, and a Zenoh peer the daemon listens on
+(tcp/127.0.0.1:<free port>, multicast scouting off) to which this process
+connects to publish detections (DESIGN.md schema, ``uav/<id>/detections``).
+
+**Latency** (:func:`bench_latency`).  With the aircraft flying the survey in
+AUTO, a building (a cylinder taller than the ceiling) is placed on the
+mission ahead of it, ``ahead_m`` along the mission path and clear of the
+mission's waypoints, the fence edge and other buildings, and detected at
+10 Hz like the sensor would.  The tracker confirms a track on its third hit
+(``TrackerParams.confirm_hits``), so the clock starts just before ``put`` of
+that third message; it stops when the emulator has
+
+* ``ack``: committed the new mission and sent its MISSION_ACK, and
+* ``current``: accepted the MAV_CMD_DO_SET_MISSION_CURRENT that follows it
+  (the daemon's change is done only then: upload, verify by download, set
+  current).  ``current`` is the figure held against the target.
+
+Both stop marks are taken in the emulator's thread (its ``_commit`` and
+``_set_current`` wrapped on the instance; behaviour unchanged), every clock
+is ``time.monotonic`` (system-wide on Linux, so the child's marks compare).
+The child records, with the same clock, when each of its ``Tracker.update``,
+``Autonomy.step``, mission upload, verify download and set-current calls ran
+(wrapped, behaviour unchanged), which splits a sample into feed (publish ->
+tracker updated), wait (-> the autonomy step starts), step (planning),
+upload, verify and set_current.  Each flight gives ``per_flight`` samples
+(buildings accumulate in the daemon's world: they are never forgotten), then
+the stack is restarted.  The emulator runs at ``speedup`` (the daemon's
+``clock_scale`` matches); its telemetry then streams faster in real time,
+which only loads the daemon more.
+
+**CPU** (:func:`bench_cpu`).  At speedup 1, the aircraft flying the survey
+past the entry, 20 objects (``n_tracks``: half buildings, half aircraft,
+300-500 m outside the fence so that none causes a dodge) are detected at
+10 Hz; over ``window_s`` the daemon process's utime + stime
+(``/proc/<pid>/stat``: every thread of the daemon, Zenoh's and MAVSDK's
+included; the emulator and the publisher live in this process and are not
+counted) over the wall time is the CPU fraction of one core.
+``profile=True`` runs the child under cProfile (every thread) and returns
+the top functions by cumulative time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+VEHICLE_ID = "bench"
+TARGET_LATENCY_MS = 50.0
+TARGET_CPU_FRACTION = 0.05
+
+
+# ---------------------------------------------------------------------------
+# the stack: emulator (here), daemon (child process), detection publisher (here)
+# ---------------------------------------------------------------------------
+
+
+def _free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _config_toml(scenario_path: Path, udp_port: int, zport: int, state_dir: Path, clock_scale: float) -> str:
+    return "\n".join([
+        f'vehicle_id = "{VEHICLE_ID}"',
+        f"scenario = {json.dumps(str(scenario_path))}",
+        f"state_dir = {json.dumps(str(state_dir))}",
+        "auto_start = true",
+        f"clock_scale = {float(clock_scale)!r}",
+        "[autopilot]",
+        f'url = "udpin://127.0.0.1:{udp_port}"',
+        "[zenoh]",
+        'mode = "peer"',
+        f'listen = ["tcp/127.0.0.1:{zport}"]',
+        "multicast_scouting = false",
+        "",
+    ])
+
+
+class _Stack:
+    """Emulator + daemon child + a Zenoh publisher connected to the daemon; ``with``-managed."""
+
+    def __init__(self, workdir: Path, *, speedup: float, timings: bool = False, profile: bool = False,
+                 scenario_name: str = "dtu-paper"):
+        from autonomy.scenario import builtin_scenario_path, load_scenario
+
+        self.workdir = workdir
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        self.scenario_path = builtin_scenario_path(scenario_name)
+        self.scenario = load_scenario(self.scenario_path)
+        self.speedup = float(speedup)
+        self.timings_path = workdir / "timings.json" if timings else None
+        self.profile_path = workdir / "profile.txt" if profile else None
+        self.commits: list[tuple[float, int]] = []  # (monotonic, items) per committed upload (MISSION_ACK)
+        self.currents: list[tuple[float, int]] = []  # (monotonic, seq) per accepted set-current
+        self.em = None
+        self.proc: subprocess.Popen | None = None
+        self.session = None
+        self.pub = None
+
+    def __enter__(self) -> "_Stack":
+        try:
+            self._start()
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
+        return self
+
+    def _start(self) -> None:
+        import zenoh
+
+        from sensors.zenoh_config import ZenohSettings, to_zenoh_config
+        from sitl.emulator import ArduPlaneEmulator, EmulatorOptions, free_port
+
+        port, zport = free_port(), _free_tcp_port()
+        self.em = em = ArduPlaneEmulator(self.scenario, [f"udpout:127.0.0.1:{port}"], speedup=self.speedup,
+                                         options=EmulatorOptions(boot_s=1.0, gps_fix_s=2.0))
+        commit, set_current = em._commit, em._set_current
+
+        def commit_marked(up):  # the MISSION_ACK follows at once, in the same thread
+            commit(up)
+            self.commits.append((time.monotonic(), len(em._mission)))
+
+        def set_current_marked(seq):
+            ok = set_current(seq)
+            if ok:
+                self.currents.append((time.monotonic(), int(seq)))
+            return ok
+
+        em._commit, em._set_current = commit_marked, set_current_marked
+        em.start()
+        cfg = self.workdir / "daemon.toml"
+        cfg.write_text(_config_toml(self.scenario_path, port, zport, self.workdir / "state", self.speedup))
+        cmd = [sys.executable, "-m", "sitl.bench_daemon", "--child", str(cfg)]
+        if self.timings_path:
+            cmd += ["--timings", str(self.timings_path)]
+        if self.profile_path:
+            cmd += ["--profile", str(self.profile_path)]
+        self.log = open(self.workdir / "daemon.log", "wb")
+        self.proc = subprocess.Popen(cmd, cwd=str(ROOT), stdout=self.log, stderr=subprocess.STDOUT,
+                                     env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True)
+        settings = ZenohSettings.connecting_to(f"tcp/127.0.0.1:{zport}")
+        t_end = time.monotonic() + 30.0
+        while self.session is None:  # the daemon's listener comes up after its imports
+            try:
+                self.session = zenoh.open(to_zenoh_config(settings))
+            except zenoh.ZError:
+                if time.monotonic() > t_end or self.proc.poll() is not None:
+                    raise RuntimeError(f"bench daemon: cannot reach the daemon's Zenoh peer; see {self.log.name}")
+                time.sleep(0.3)
+        self.pub = self.session.declare_publisher(f"uav/{VEHICLE_ID}/detections")
+
+    def __exit__(self, *exc) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(15.0)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5.0)
+        if getattr(self, "log", None) is not None:
+            self.log.close()
+        for ent in (self.pub, self.session):
+            if ent is not None:
+                try:
+                    (ent.undeclare if ent is self.pub else ent.close)()
+                except Exception:  # noqa: BLE001 - teardown goes on
+                    pass
+        if self.em is not None:
+            self.em.stop()
+
+    # -- what the emulator shows ------------------------------------------------
+
+    def check(self) -> None:
+        if self.proc is not None and self.proc.poll() is not None:
+            raise RuntimeError(f"bench daemon: the daemon exited ({self.proc.returncode}); see {self.log.name}")
+        if self.em.error is not None:
+            raise RuntimeError(f"bench daemon: the emulator crashed: {self.em.error!r}")
+
+    def wait_flying(self, timeout_s: float, past_seq: int = 3) -> None:
+        """Until the emulator flies the survey in AUTO past mission item ``past_seq`` (entry reached)."""
+        t_end = time.monotonic() + timeout_s
+        while not (self.em.armed and self.em.custom_mode == 10 and self.em.current_index >= past_seq):
+            self.check()
+            if time.monotonic() > t_end:
+                raise RuntimeError(f"bench daemon: the aircraft did not reach item {past_seq} in {timeout_s:g} s")
+            time.sleep(0.05)
+
+    def mission_enu(self) -> tuple[np.ndarray, int]:
+        """The stored mission's NAV_WAYPOINTs (ENU m, ...) and the emulator's current index into them."""
+        items = self.em.mission_items()
+        cur = self.em.current_index
+        pts, k_cur = [], None
+        for seq, it in enumerate(items):
+            if seq >= 2 and it.command == 16:
+                if k_cur is None and seq >= cur:
+                    k_cur = len(pts)
+                pts.append(self.scenario.frame.point_to_enu(it.x / 1e7, it.y / 1e7, it.z))
+        return np.array(pts, float).reshape(-1, 3), (len(pts) if k_cur is None else k_cur)
+
+    def position_enu(self) -> np.ndarray:
+        with self.em._lock:
+            return np.array(self.em.state.pos_enu_m, float)
+
+    def put(self, dets) -> float:
+        """Publish one detection message (DESIGN.md schema); returns the monotonic time just before put."""
+        from sensors.messages import DetectionMessage, encode_detections
+
+        data = encode_detections(DetectionMessage(1, time.time(), "bench", tuple(dets)))
+        t = time.monotonic()
+        self.pub.put(data)
+        return t
+
+
+# ---------------------------------------------------------------------------
+# latency
+# ---------------------------------------------------------------------------
+
+
+def _place_ahead(stack: _Stack, ahead_m: float, radius_m: float, avoid_xy: list) -> np.ndarray | None:
+    """A point on the mission ``ahead_m`` (or up to 300 m further) along the path from the aircraft,
+    >= radius + 20 m from every mission waypoint, 60 m from the fence edge and 70 m from other buildings."""
+    pts, k = stack.mission_enu()
+    if k >= len(pts):
+        return None
+    p0 = stack.position_enu()[:2]
+    path = np.vstack([p0, pts[k:, :2]])
+    seg = np.diff(path, axis=0)
+    seg_len = np.hypot(seg[:, 0], seg[:, 1])
+    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+    fence = stack.scenario.fence
+    others = [np.asarray(o, float) for o in avoid_xy]
+    others += [np.asarray(c.center_enu_m, float)[:2] for c in stack.scenario.cylinders]
+    for d in np.arange(ahead_m, ahead_m + 300.0, 10.0):
+        if d > cum[-1]:
+            return None
+        j = int(np.searchsorted(cum, d, side="right") - 1)
+        j = min(j, len(seg) - 1)
+        u = (d - cum[j]) / max(seg_len[j], 1e-9)
+        xy = path[j] + u * seg[j]
+        if np.min(np.hypot(*(pts[:, :2] - xy).T)) < radius_m + 20.0:
+            continue
+        if not bool(fence.contains_xy(xy)) or float(fence.distance_to_edge_m(xy)) < 60.0:
+            continue
+        if others and min(float(np.hypot(*(xy - o))) for o in others) < 70.0:
+            continue
+        return xy
+    return None
+
+
+def _sample_breakdown(rec: dict, t_pub: float, t_ack: float, t_cur: float) -> dict | None:
+    """Split one sample using the child's call records (see the module docstring)."""
+    def first(name, after, before=math.inf, pred=lambda r: True):
+        return next((r for r in rec.get(name, []) if after <= r[0] <= before and pred(r)), None)
+
+    tu = first("tracker", t_pub - 1e-4, t_cur)
+    st = first("step", t_pub - 1e-4, t_cur, lambda r: r[2] > 0)  # the step that commanded the change
+    if tu is None or st is None:
+        return None
+    up = first("upload", st[1] - 1e-4, t_cur)
+    dl = first("download", up[1] - 1e-4, t_cur) if up else None
+    sc = first("set_current", dl[1] - 1e-4, t_cur + 0.05) if dl else None
+    out = {"feed_ms": (tu[1] - t_pub) * 1e3, "wait_ms": (st[0] - tu[1]) * 1e3, "step_ms": (st[1] - st[0]) * 1e3,
+           "step_cpu_ms": st[4] * 1e3, "action": st[3]}
+    if up:
+        out["to_upload_ms"] = (up[0] - st[1]) * 1e3
+        out["upload_ms"] = (up[1] - up[0]) * 1e3
+    if dl:
+        out["verify_ms"] = (dl[1] - dl[0]) * 1e3
+    if sc:
+        out["set_current_ms"] = (sc[1] - sc[0]) * 1e3
+    return out
+
+
+def _flight_samples(stack: _Stack, n: int, *, ahead_m: float, radius_m: float, rate_hz: float,
+                    timeout_s: float, skips: dict) -> list[dict]:
+    from sensors.messages import Detection
+
+    stack.wait_flying(timeout_s)
+    samples: list[dict] = []
+    placed: list[np.ndarray] = []
+    attempts = 0
+    while len(samples) < n and attempts < 3 * n:
+        stack.check()
+        attempts += 1
+        # Quiet before each sample: no mission change for 1.5 s (cooldown), still surveying.
+        quiet_until = time.monotonic() + 1.5
+        while time.monotonic() < quiet_until:
+            time.sleep(0.05)
+            last = max([c[0] for c in stack.commits] + [0.0])
+            if time.monotonic() - last < 1.5:
+                quiet_until = last + 1.5
+        pts, k = stack.mission_enu()
+        if stack.em.custom_mode != 10 or k >= len(pts) - 2:
+            skips["tour_end"] = skips.get("tour_end", 0) + 1
+            break  # the tour is ending (RTL next): no more samples in this flight
+        xy = _place_ahead(stack, ahead_m, radius_m, placed)
+        if xy is None:
+            skips["no_place"] = skips.get("no_place", 0) + 1
+            time.sleep(0.5)
+            continue
+        placed.append(xy)
+        lat, lon, _ = stack.scenario.frame.enu_to_point(np.array([xy[0], xy[1], 0.0]))
+        det = Detection("cylinder", lat, lon, None, radius_m, 400.0, None, 1.0, f"b{len(placed)}")
+        n_commits = len(stack.commits)
+        pubs = []
+        t_end = time.monotonic() + 3.0
+        next_t = time.monotonic()
+        while len(stack.commits) == n_commits and time.monotonic() < t_end:
+            pubs.append(stack.put([det]))
+            next_t += 1.0 / rate_hz
+            while time.monotonic() < next_t and len(stack.commits) == n_commits:
+                time.sleep(0.0005)
+        if len(stack.commits) == n_commits or len(pubs) < 3:
+            key = "no_change" if len(stack.commits) == n_commits else "change_before_confirmation"
+            skips[key] = skips.get(key, 0) + 1
+            continue  # no change (the building was judged clear, or a change came before confirmation)
+        t_ack = stack.commits[n_commits][0]
+        t_cur_wait = time.monotonic() + 2.0
+        cur = None
+        while cur is None and time.monotonic() < t_cur_wait:
+            cur = next((c for c in stack.currents if c[0] >= t_ack), None)
+            time.sleep(0.001)
+        t_pub = pubs[2]  # the message that confirms the track
+        if t_ack < t_pub:
+            skips["change_before_confirmation"] = skips.get("change_before_confirmation", 0) + 1
+            continue
+        samples.append({"t_pub": t_pub, "t_ack": t_ack, "t_cur": cur[0] if cur else math.nan,
+                        "ack_ms": (t_ack - t_pub) * 1e3,
+                        "current_ms": (cur[0] - t_pub) * 1e3 if cur else math.nan,
+                        "messages": len(pubs)})
+    return samples
+
+
+def _pcts(xs) -> dict:
+    a = np.asarray([x for x in xs if math.isfinite(x)], float)
+    if a.size == 0:
+        return {"p50_ms": math.nan, "p99_ms": math.nan, "max_ms": math.nan}
+    return {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max())}
+
+
+def bench_latency(samples: int = 50, per_flight: int = 10, *, speedup: float = 3.0, ahead_m: float = 250.0,
+                  radius_m: float = 15.0, rate_hz: float = 10.0, timeout_s: float = 120.0,
+                  max_flights: int | None = None) -> dict:
+    """Detection published -> changed mission acknowledged by the emulator (see the module docstring)."""
+    rows: list[dict] = []
+    skips: dict[str, int] = {}
+    flights = 0
+    max_flights = max_flights or (2 * math.ceil(samples / per_flight) + 1)
+    with tempfile.TemporaryDirectory(prefix="bench-daemon-") as tmp:
+        while len(rows) < samples and flights < max_flights:
+            flights += 1
+            work = Path(tmp) / f"flight{flights}"
+            with _Stack(work, speedup=speedup, timings=True) as stack:
+                got = _flight_samples(stack, min(per_flight, samples - len(rows)), ahead_m=ahead_m,
+                                      radius_m=radius_m, rate_hz=rate_hz, timeout_s=timeout_s, skips=skips)
+            rec = json.loads(stack.timings_path.read_text()) if stack.timings_path.exists() else {}
+            for s in got:
+                s.update(_sample_breakdown(rec, s["t_pub"], s["t_ack"], s["t_cur"]) or {})
+                s["flight"] = flights
+            rows.extend(got)
+    cur = _pcts(r["current_ms"] for r in rows)
+    ack = _pcts(r["ack_ms"] for r in rows)
+    phases = {}
+    for key in ("feed_ms", "wait_ms", "step_ms", "step_cpu_ms", "to_upload_ms", "upload_ms", "verify_ms", "set_current_ms"):
+        vals = [r[key] for r in rows if key in r]
+        if vals:
+            phases[key] = {"p50": float(np.percentile(vals, 50)), "p99": float(np.percentile(vals, 99)),
+                           "max": float(np.max(vals))}
+    actions: dict[str, int] = {}
+    for r in rows:
+        actions[r.get("action", "?")] = actions.get(r.get("action", "?"), 0) + 1
+    return {
+        "name": "daemon_latency", "samples": len(rows), "flights": flights, "speedup": speedup,
+        "measured": "put of the confirming (3rd) detection -> emulator accepts DO_SET_MISSION_CURRENT after the "
+                    "new mission's MISSION_ACK",
+        "current_ms": cur, "ack_ms": ack, "phases_ms": phases, "actions": actions, "skipped": skips,
+        "target_p99_ms": TARGET_LATENCY_MS, "ok": bool(len(rows) and cur["p99_ms"] <= TARGET_LATENCY_MS),
+        "rows": [{k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()
+                  if k not in ("t_pub", "t_ack", "t_cur")} for r in rows],
+    }
+
+
+# ---------------------------------------------------------------------------
+# CPU
+# ---------------------------------------------------------------------------
+
+
+def _proc_cpu_s(pid: int) -> float:
+    """utime + stime of the process (every thread) [s]."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _thread_cpu_s(pid: int) -> dict[str, float]:
+    out: dict[str, float] = {}
+    tick = os.sysconf("SC_CLK_TCK")
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            with open(f"/proc/{pid}/task/{tid}/stat") as f:
+                s = f.read()
+        except OSError:
+            continue
+        name = s[s.index("(") + 1: s.rindex(")")]
+        fields = s.rsplit(")", 1)[1].split()
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
+def _far_objects(stack: _Stack, n: int, t: float, rng_phase: np.ndarray):
+    """``n`` detections 300-500 m outside the fence: even ones buildings, odd ones aircraft circling slowly."""
+    from sensors.messages import Detection
+
+    poly = stack.scenario.fence.polygon_enu_m
+    c = poly.mean(axis=0)
+    r0 = float(np.max(np.hypot(*(poly - c).T)))
+    out = []
+    for k in range(n):
+        ang = 2 * math.pi * k / n
+        r = r0 + 300.0 + 200.0 * (k % 3) / 2
+        if k % 2 == 0:
+            xy = c + r * np.array([math.cos(ang), math.sin(ang)])
+            lat, lon, _ = stack.scenario.frame.enu_to_point(np.array([xy[0], xy[1], 0.0]))
+            out.append(Detection("cylinder", lat, lon, None, 20.0, 400.0, None, 1.0, f"far{k}"))
+        else:
+            w = 8.0 / 60.0  # 8 m/s on a 60 m circle
+            ph = rng_phase[k] + w * t
+            xy = c + r * np.array([math.cos(ang), math.sin(ang)]) + 60.0 * np.array([math.cos(ph), math.sin(ph)])
+            v = 8.0 * np.array([-math.sin(ph), math.cos(ph)])
+            lat, lon, alt = stack.scenario.frame.enu_to_point(np.array([xy[0], xy[1], 180.0]))
+            out.append(Detection("sphere", lat, lon, alt, 10.0, None, (float(v[1]), float(v[0]), 0.0), 1.0,
+                                 f"far{k}"))
+    return out
+
+
+def bench_cpu(window_s: float = 60.0, n_tracks: int = 20, *, rate_hz: float = 10.0, timeout_s: float = 180.0,
+              profile: bool = False) -> dict:
+    """CPU of the daemon process at 10 Hz with ``n_tracks`` tracked objects (see the module docstring)."""
+    with tempfile.TemporaryDirectory(prefix="bench-daemon-cpu-") as tmp:
+        stack = _Stack(Path(tmp), speedup=1.0, profile=profile)
+        with stack:
+            m = _cpu_window(stack, window_s, n_tracks, rate_hz, timeout_s)
+        prof_text = stack.profile_path.read_text() if profile and stack.profile_path.exists() else None
+    wall = m["w1"] - m["w0"]
+    frac = (m["c1"] - m["c0"]) / wall
+    threads = {k: round((m["th1"].get(k, 0.0) - m["th0"].get(k, 0.0)) / wall, 4) for k in m["th1"]}
+    threads = dict(sorted(((k, v) for k, v in threads.items() if v > 0), key=lambda kv: -kv[1]))
+    out = {"name": "daemon_cpu", "window_s": round(wall, 1), "tracks_published": n_tracks,
+           "scans_published": m["n1"] - m["n0"], "cpu_fraction": frac, "threads_fraction": threads,
+           "mission_items_flown": f"{m['seq0']} -> {m['seq1']}", "mode_at_end": m["mode"],
+           "daemon_status": m["status"], "target_fraction": TARGET_CPU_FRACTION, "ok": frac <= TARGET_CPU_FRACTION,
+           "profiled": profile}
+    if prof_text:
+        out["profile"] = prof_text.splitlines()[:120]
+    return out
+
+
+def _cpu_window(stack: _Stack, window_s: float, n_tracks: int, rate_hz: float, timeout_s: float) -> dict:
+    stop = threading.Event()
+    published = [0]
+    phase = np.random.default_rng(0).uniform(0, 2 * math.pi, n_tracks)
+
+    def publish():
+        t0 = next_t = time.monotonic()
+        while not stop.is_set():
+            stack.put(_far_objects(stack, n_tracks, time.monotonic() - t0, phase))
+            published[0] += 1
+            next_t += 1.0 / rate_hz
+            stop.wait(max(0.0, next_t - time.monotonic()))
+
+    pub = threading.Thread(target=publish, name="bench-detections", daemon=True)
+    pub.start()
+    m: dict = {}
+    try:
+        stack.wait_flying(timeout_s)
+        time.sleep(2.0)  # the tracks confirmed, the world grown
+        pid = stack.proc.pid
+        m.update(c0=_proc_cpu_s(pid), th0=_thread_cpu_s(pid), w0=time.monotonic(), seq0=stack.em.current_index,
+                 n0=published[0])
+        while time.monotonic() - m["w0"] < window_s:
+            stack.check()
+            time.sleep(0.2)
+        m.update(c1=_proc_cpu_s(pid), th1=_thread_cpu_s(pid), w1=time.monotonic(), seq1=stack.em.current_index,
+                 n1=published[0], mode=stack.em.custom_mode)
+    finally:
+        stop.set()
+        pub.join(5.0)
+    m["status"] = _daemon_status(stack)
+    return m
+
+
+def _daemon_status(stack: _Stack) -> dict:
+    """The daemon's status as it last published it (tracks, state), from its status queryable."""
+    try:
+        from daemon.status import query_status
+
+        st = query_status(stack.session, VEHICLE_ID)
+        return {"state": st.get("state"), "tracks": st.get("tracks"),
+                "replans": st.get("replans"), "mission_changes": st.get("mission_changes")}
+    except Exception as e:  # noqa: BLE001 - informational only
+        return {"error": str(e)}
+
+
+def bench_daemon(samples: int = 50, window_s: float = 60.0) -> dict:
+    """Both daemon benchmarks (``uav-survey bench daemon``)."""
+    return {"latency": bench_latency(samples=samples), "cpu": bench_cpu(window_s=window_s)}
+
+
+# ---------------------------------------------------------------------------
+# the child: the daemon as `uav-survey run` runs it, optionally instrumented / profiled
+# ---------------------------------------------------------------------------
+
+
+def _instrument(rec: dict) -> None:
+    """Wrap (behaviour unchanged) the calls a latency sample is split into; monotonic (start, end, ...)."""
+    import functools
+
+    from autonomy.core import Autonomy
+    from daemon.vehicle import VehicleLink
+    from sensors.tracker import Tracker
+
+    def wrap_sync(cls, attr, name, extra=lambda r: ()):
+        orig = getattr(cls, attr)
+
+        @functools.wraps(orig)
+        def f(*a, **kw):
+            t0, c0 = time.monotonic(), time.thread_time()
+            r = orig(*a, **kw)
+            rec.setdefault(name, []).append((t0, time.monotonic(), *extra(r), time.thread_time() - c0))
+            return r
+        setattr(cls, attr, f)
+
+    def wrap_async(cls, attr, name):
+        orig = getattr(cls, attr)
+
+        @functools.wraps(orig)
+        async def f(*a, **kw):
+            t0 = time.monotonic()
+            r = await orig(*a, **kw)
+            rec.setdefault(name, []).append((t0, time.monotonic()))
+            return r
+        setattr(cls, attr, f)
+
+    wrap_sync(Tracker, "update", "tracker", lambda r: (sum(1 for t in r if t.confirmed),))
+    wrap_sync(Autonomy, "step", "step",
+              lambda r: (len(r.commands), r.decisions[0].action if r.decisions else ""))
+    wrap_async(VehicleLink, "_upload", "upload")
+    wrap_async(VehicleLink, "download", "download")
+    wrap_async(VehicleLink, "set_current", "set_current")
+
+
+def _child(config: str, timings: str | None, profile: str | None) -> int:
+    import logging
+
+    from daemon.config import load_config
+    from daemon.service import run_until_signalled
+
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    cfg = load_config(config)
+    rec: dict = {}
+    if timings:
+        _instrument(rec)
+    profiles: list = []
+    if profile:
+        import cProfile
+
+        # One profiler per Python thread (the event loop, and the thread of every Autonomy call);
+        # Zenoh's and MAVSDK's native threads are not seen.
+        orig_run = threading.Thread.run
+
+        def run_profiled(self):
+            pr = cProfile.Profile()
+            profiles.append(pr)
+            pr.enable()
+            try:
+                return orig_run(self)
+            finally:
+                pr.disable()
+
+        threading.Thread.run = run_profiled
+        profiles.append(cProfile.Profile())
+        profiles[0].enable()
+    try:
+        rc = asyncio.run(run_until_signalled(cfg))
+    finally:
+        if profiles:
+            profiles[0].disable()
+            import io
+            import pstats
+
+            buf = io.StringIO()
+            st = pstats.Stats(profiles[0], stream=buf)
+            for pr in profiles[1:]:
+                try:
+                    st.add(pr)
+                except TypeError:  # a thread still running: no stats yet
+                    pass
+            st.sort_stats("tottime").print_stats(40)
+            st.sort_stats("cumulative").print_stats(40)
+            Path(profile).write_text(buf.getvalue())
+        if timings:
+            Path(timings).write_text(json.dumps(rec))
+    return rc
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--child", metavar="CONFIG", help=argparse.SUPPRESS)
+    p.add_argument("--timings", help=argparse.SUPPRESS)
+    p.add_argument("--profile", help=argparse.SUPPRESS)
+    p.add_argument("what", nargs="?", choices=("latency", "cpu", "both"), default="both")
+    p.add_argument("--samples", type=int, default=50)
+    p.add_argument("--window", type=float, default=60.0)
+    p.add_argument("--speedup", type=float, default=3.0)
+    p.add_argument("--cpu-profile", action="store_true")
+    a = p.parse_args(argv)
+    if a.child:
+        return _child(a.child, a.timings, a.profile)
+    out = {}
+    if a.what in ("latency", "both"):
+        out["latency"] = bench_latency(samples=a.samples, speedup=a.speedup)
+    if a.what in ("cpu", "both"):
+        out["cpu"] = bench_cpu(window_s=a.window, profile=a.cpu_profile)
+    print(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
