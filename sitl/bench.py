@@ -105,6 +105,12 @@ def bench_coverage() -> dict:
     return run()
 
 
+def bench_daemon() -> dict:
+    from sitl.bench_daemon import bench_daemon as run
+
+    return run()
+
+
 def bench_arbiter() -> dict:
     from sitl.bench_arbiter import bench_arbiter as run
 
@@ -112,7 +118,7 @@ def bench_arbiter() -> dict:
 
 
 BENCHMARKS = {"arbiter": bench_arbiter, "simulate": bench_simulate, "coverage": bench_coverage, "table2": bench_table2, "plan": bench_plan, "dodge": bench_dodge, "tracker": bench_tracker,
-              "feed": bench_feed, "emulator": bench_emulator}
+              "feed": bench_feed, "emulator": bench_emulator, "daemon": bench_daemon}
 
 
 def format_result(name: str, result: dict) -> str:
