@@ -140,6 +140,8 @@ class Daemon:
         self._last_decision: dict | None = None
         self._start_evt = asyncio.Event()
         self._status_dirty = asyncio.Event()
+        self._new_track = asyncio.Event()  # a track became confirmed: step now, not at the next tick
+        self._confirmed_ids: frozenset = frozenset()
         self._failsafe_paused = False
         self._feed_seen = False
         self._entered = False
@@ -355,6 +357,10 @@ class Daemon:
             self._feed_seen = True
             t = self.stamp_to_mission_s(msg.stamp_s)
             tracks = self.tracker.update(t, msg.detections)
+            confirmed = frozenset(tr.id for tr in tracks if tr.confirmed)
+            if confirmed - self._confirmed_ids:
+                self._new_track.set()
+            self._confirmed_ids = confirmed
             if time.monotonic() - last_pub > 0.2:
                 last_pub = time.monotonic()
                 self.bus.publish_tracks(encode_tracks(time.time(), tracks, self.scenario.frame))
@@ -377,13 +383,23 @@ class Daemon:
                             s.mode, np.array([we, wn, -wd]))
 
     async def _autonomy_loop(self) -> None:
+        """``tick`` at ``loop_hz``, and at once when the feed confirms a new track: an obstacle the
+        autonomy has not seen yet should not wait up to a period for its step (the detection ->
+        changed mission latency).  Such an extra step does not move the schedule."""
         period = 1.0 / self.cfg.loop_hz
-        next_t = time.monotonic()
+        next_t = time.monotonic() + period
         while True:
-            next_t += period
-            await asyncio.sleep(max(0.0, next_t - time.monotonic()))
+            delay = next_t - time.monotonic()
+            if delay > 0.0:
+                try:
+                    await asyncio.wait_for(self._new_track.wait(), delay)
+                except asyncio.TimeoutError:
+                    pass
+            self._new_track.clear()
+            if time.monotonic() >= next_t:
+                next_t += period  # the scheduled tick (an early one on a new track leaves it in place)
             if time.monotonic() - next_t > 5 * period:
-                next_t = time.monotonic()  # fell behind (a long upload): do not burst
+                next_t = time.monotonic() + period  # fell behind (a long upload): do not burst
             self._last_tick_mono = time.monotonic()
             self.loop_ticks += 1
             await self.tick()
