@@ -68,6 +68,9 @@ class Roadmap:
     indices: np.ndarray  # (2E,) int64, neighbour node of each directed edge
     length_m: np.ndarray  # (2E,) Euclidean edge length [m]
     stats: EdgeStats = EdgeStats()  # accumulated over build_roadmap and connect_points
+    # (2E,) extra cost of each directed edge [m] that A* adds to its length (None: 0), e.g. a
+    # line integral of C_risk along the edge (see :func:`with_edge_costs`).
+    edge_cost_m: np.ndarray | None = None
 
     @property
     def n_nodes(self) -> int:
@@ -108,11 +111,101 @@ class Roadmap:
         uy = np.where(hlen > 0, d[:, 1] / safe, 0.0)
         return (self.indptr.tolist(), self.indices.tolist(), self.length_m.tolist(), ux.tolist(), uy.tolist(), hlen)
 
+    @functools.cached_property
+    def step_m(self) -> list[float]:
+        """The edge-dependent part of the A* step cost of each directed edge [m]: length + edge cost (2E,)."""
+        step = self.length_m if self.edge_cost_m is None else self.length_m + self.edge_cost_m
+        return step.tolist()
+
+    @functools.cached_property
+    def node_adjacency(self) -> list[list[tuple[int, float]]]:
+        """Per node, its out-edges as (neighbour, step [m]) tuples in CSR order (memoised, derived data).
+
+        ``step`` is :attr:`step_m`.  The form the plain A* iterates: ``for v, l in adj[u]`` unpacks
+        a tuple per edge instead of indexing three lists, about twice as fast in CPython.
+        """
+        pairs = list(zip(self.indices.tolist(), self.step_m))
+        ptr = self.indptr.tolist()
+        return [pairs[a:b] for a, b in zip(ptr[:-1], ptr[1:])]
+
+    def state_adjacency(self, turn_radius_m: float) -> "StateAdjacency":
+        """The out-edges of every node arranged for the heading-constrained A* at ``turn_radius_m``
+        (memoised per radius, derived data; see :class:`StateAdjacency`)."""
+        key = float(turn_radius_m)
+        memo = self._state_adjacency_memo
+        if key not in memo:
+            memo[key] = StateAdjacency.build(self, key)
+        return memo[key]
+
+    @functools.cached_property
+    def _state_adjacency_memo(self) -> dict:
+        return {}
+
     def edges(self) -> np.ndarray:
         """Undirected edges (E, 2), i < j."""
         src = self.edge_sources()
         keep = src < self.indices
         return np.stack([src[keep], self.indices[keep]], axis=1)
+
+
+@dataclass(frozen=True, eq=False)
+class StateAdjacency:
+    """A roadmap's out-edges arranged for the heading-constrained A* at one turn radius.
+
+    Rows are (edge, head node, step [m], unit heading x, unit heading y, corner limit) tuples
+    (step: :attr:`Roadmap.step_m`),
+    the corner limit being cos of the largest heading change the edge's horizontal length allows
+    at either end (``autonomy.search.corner_limits``).  Per directed edge e (2E,): ``cmin[e]``,
+    ``theta[e]`` its horizontal heading [rad] in [-pi, pi] and ``half[e]`` = acos(cmin[e]) plus
+    a rounding pad [rad], the half-width of the cone of headings a successor must lie in.
+
+    ``rows[u]``: every out-edge of u in CSR order.  ``cone_rows[u]``: the out-edges of u with a
+    horizontal extent, sorted by heading and listed twice, with ``cone_theta[u]`` their headings
+    (the second copy + 2 pi): the successors of an arrival in heading theta form one contiguous
+    slice ``bisect`` finds, so the search visits only the edges inside its cone instead of all.
+    (Edges without horizontal extent have no heading; at R > 0 no corner into or out of one is
+    flyable, and at R <= 0 every cone is the full circle, where ``rows`` is used.)
+    """
+
+    rows: list
+    cone_rows: list
+    cone_theta: list
+    cmin: list
+    theta: list
+    half: list
+
+    @staticmethod
+    def build(roadmap: "Roadmap", turn_radius_m: float) -> "StateAdjacency":
+        from .search import corner_limits  # search imports this module
+
+        _, indices, _, ux, uy, hlen = roadmap.search_lists
+        length = roadmap.step_m
+        cmin = corner_limits(hlen, turn_radius_m)
+        ux_a, uy_a = np.asarray(ux), np.asarray(uy)
+        theta = np.arctan2(uy_a, ux_a)
+        # acos(cmin) + pad >= the angle between unit vectors whose float dot product is >= cmin.
+        half = np.where(cmin <= -1.0, math.inf, np.arccos(np.clip(cmin, -1.0, 1.0)) + 1e-6)
+        cmin_l = cmin.tolist()
+        table = list(zip(range(len(indices)), indices, length, ux, uy, cmin_l))
+        ptr = roadmap.indptr.tolist()
+        rows = [table[a:b] for a, b in zip(ptr[:-1], ptr[1:])]
+        src = roadmap.edge_sources()
+        has_dir = hlen > 0
+        # Directed edges with a heading, grouped by source node, sorted by heading within a node.
+        order = np.lexsort((theta, src))
+        order = order[has_dir[order]]
+        counts = np.bincount(src[order], minlength=roadmap.n_nodes)
+        cptr = np.zeros(roadmap.n_nodes + 1, np.int64)
+        np.cumsum(counts, out=cptr[1:])
+        th_sorted = theta[order].tolist()
+        cone_rows, cone_theta = [], []
+        tau = 2.0 * math.pi
+        for a, b in zip(cptr[:-1].tolist(), cptr[1:].tolist()):
+            r = [table[e] for e in order[a:b].tolist()]
+            t = th_sorted[a:b]
+            cone_rows.append(r + r)
+            cone_theta.append(t + [x + tau for x in t])
+        return StateAdjacency(rows, cone_rows, cone_theta, cmin_l, theta.tolist(), half.tolist())
 
 
 def max_edge_angle_rad(uav: UavLimits) -> float:
@@ -150,6 +243,17 @@ def connect_points(
     kept, stats = _filter_edges(pts, pairs, world, uav, clearance_m)
     old = roadmap.edges()
     return _csr(pts, np.vstack([old, kept]), roadmap.stats + stats)
+
+
+def with_edge_costs(roadmap: Roadmap, edge_cost_m) -> Roadmap:
+    """The same roadmap with an extra A* cost per directed edge, ``edge_cost_m`` (2E,) [m] >= 0 in CSR
+    order (e.g. a line integral of C_risk along each edge; the two directions of an edge may differ)."""
+    c = np.asarray(edge_cost_m, float).reshape(-1)
+    if len(c) != len(roadmap.indices):
+        raise ValueError(f"edge_cost_m must have one entry per directed edge ({len(roadmap.indices)}), got {len(c)}")
+    if not np.all(np.isfinite(c)) or np.any(c < 0):
+        raise ValueError("edge costs must be finite and >= 0 (A*'s straight-line heuristic needs cost >= length)")
+    return Roadmap(roadmap.points_m, roadmap.indptr, roadmap.indices, roadmap.length_m, roadmap.stats, c)
 
 
 def roadmap_from_edges(points_m, edges, stats: EdgeStats = EdgeStats()) -> Roadmap:

@@ -37,6 +37,7 @@ is a legitimate flyable path.
 from __future__ import annotations
 
 import heapq
+from bisect import bisect_left, bisect_right
 import math
 from dataclasses import dataclass
 
@@ -94,6 +95,11 @@ def corner_cos_limit(horizontal_length_m, turn_radius_m: float) -> np.ndarray:
     return c
 
 
+def corner_limits(horizontal_length_m, turn_radius_m: float) -> np.ndarray:
+    """The search's per-edge corner test bound: :func:`corner_cos_limit` minus the slack ``_COS_EPS`` (...,)."""
+    return corner_cos_limit(horizontal_length_m, turn_radius_m) - _COS_EPS
+
+
 def corner_ok(heading_in_rad: float, len_in_m: float, heading_out_rad: float, len_out_m: float, turn_radius_m: float) -> bool:
     """Reference (scalar) form of the corner rule: R tan(dpsi/2) <= l/2 for both horizontal lengths."""
     dpsi = abs((heading_out_rad - heading_in_rad + math.pi) % (2.0 * math.pi) - math.pi)
@@ -134,6 +140,9 @@ def astar_roadmap(
     aircraft on L1 guidance swings wide of sharp corners (tens of metres at the paper's
     NAVL1_PERIOD), so among paths of similar length the gentler one is the one flown as planned.
 
+    The step along a roadmap edge also carries the roadmap's own ``edge_cost_m`` (0 unless set
+    with :func:`autonomy.prm.with_edge_costs`).
+
     ``node_risk`` (N,) is C_risk (Eq. 12) at each node, ``visit_counts`` (N,)
     V_count.  ``start_heading_rad`` (ENU, from +x counter-clockwise) is the
     heading the aircraft arrives at ``start`` with, on a straight of
@@ -155,25 +164,30 @@ def astar_roadmap(
     pts = roadmap.points_m
     node_cost = (risk_weight_m * risk + revisit_cost(visits, revisit_penalty)).tolist()
     h = np.linalg.norm(pts - pts[goal], axis=1).tolist()
-    indptr, indices, length, ux, uy, hlen = roadmap.search_lists
 
     if turn_radius_m <= 0 and start_heading_rad is None:
-        return _astar_nodes(start, goal, indptr, indices, length, node_cost, h, pts, max_expansions)
+        return _astar_nodes(start, goal, roadmap.node_adjacency, node_cost, h, pts, max_expansions)
 
-    # Per directed edge: the corner limit of the segment (depends on the turn radius).
-    cmin = corner_cos_limit(hlen, turn_radius_m) - _COS_EPS
+    # Per directed edge: the corner limit of the segment (depends on the turn radius; memoised per roadmap).
+    adj = roadmap.state_adjacency(turn_radius_m)
     start_dir = None  # free first heading
     if start_heading_rad is not None:
-        start_c = float(corner_cos_limit(start_straight_m, turn_radius_m)) - _COS_EPS
+        start_c = float(corner_limits(start_straight_m, turn_radius_m))
         start_dir = (math.cos(start_heading_rad), math.sin(start_heading_rad), start_c)
+    _, indices, _, ux, uy, _ = roadmap.search_lists
     return _astar_states(
-        start, goal, indptr, indices, length, node_cost, h, ux, uy, cmin.tolist(),
-        start_dir, pts, max_expansions, max(1, int(goal_arrivals)), float(turn_weight_m),
+        start, goal, adj, indices, ux, uy, node_cost, h, start_dir, pts, max_expansions,
+        max(1, int(goal_arrivals)), float(turn_weight_m),
     )
 
 
-def _astar_nodes(start, goal, indptr, indices, length, node_cost, h, pts, max_expansions) -> SearchResult:
-    """Plain A* over nodes (heading constraint void)."""
+def _astar_nodes(start, goal, adj, node_cost, h, pts, max_expansions) -> SearchResult:
+    """Plain A* over nodes (heading constraint void); ``adj[u]`` = [(v, length), ...].
+
+    No closed test on successors: the heuristic is consistent (every step costs at least its
+    length, h is the straight-line distance), so a closed node's g is final and ``ng < g[v]``
+    already rejects it; stale heap entries are skipped when popped.
+    """
     n = len(h)
     inf = math.inf
     g = [inf] * n
@@ -195,11 +209,8 @@ def _astar_nodes(start, goal, indptr, indices, length, node_cost, h, pts, max_ex
         if expansions > max_expansions:
             return _fail("budget", expansions)
         gu = g[u]
-        for e in range(indptr[u], indptr[u + 1]):
-            v = indices[e]
-            if closed[v]:
-                continue
-            ng = gu + length[e] + node_cost[v]
+        for v, length in adj[u]:
+            ng = gu + length + node_cost[v]
             if ng < g[v]:
                 g[v] = ng
                 parent[v] = u
@@ -207,10 +218,21 @@ def _astar_nodes(start, goal, indptr, indices, length, node_cost, h, pts, max_ex
     return _fail("no_path", expansions)
 
 
-def _astar_states(start, goal, indptr, indices, length, node_cost, h, ux, uy, cmin, start_dir, pts, max_expansions,
+def _astar_states(start, goal, adj, node_of, hx_of, hy_of, node_cost, h, start_dir, pts, max_expansions,
                   goal_arrivals=1, turn_w=0.0):
-    """A* over (node, predecessor) states; state e < 2E is the directed edge arrived by, 2E the start."""
-    n_states = len(indices) + 1
+    """A* over (node, predecessor) states; state e < 2E is the directed edge arrived by, 2E the start.
+
+    ``adj`` is the roadmap's :class:`~autonomy.prm.StateAdjacency` at the turn radius; per edge
+    e, ``node_of[e]`` is its head node and ``hx_of[e], hy_of[e]`` its unit horizontal heading.
+    A state's successors are looked up in the cone of headings its corner limit allows (a
+    superset by a rounding pad; the dot-product test below decides, exactly as over all
+    out-edges).  No closed test on successors: as in :func:`_astar_nodes` the heuristic is
+    consistent (the corner cost is >= 0 too).
+    """
+    rows_of, cone_rows, cone_theta = adj.rows, adj.cone_rows, adj.cone_theta
+    cmin, theta, half = adj.cmin, adj.theta, adj.half
+    pi, tau = math.pi, 2.0 * math.pi
+    n_states = len(cmin) + 1
     s0 = n_states - 1
     inf = math.inf
     g = [inf] * n_states
@@ -222,13 +244,12 @@ def _astar_states(start, goal, indptr, indices, length, node_cost, h, ux, uy, cm
     # Expand the start state here: its incoming heading may be free (start_dir None), which the
     # main loop's dot-product test cannot express.
     heap = []
-    for e in range(indptr[start], indptr[start + 1]):
+    for e, v, length, x, y, c in rows_of[start]:
         if start_dir is not None:
-            dot = start_dir[0] * ux[e] + start_dir[1] * uy[e]
-            if dot < start_dir[2] or dot < cmin[e]:
+            dot = start_dir[0] * x + start_dir[1] * y
+            if dot < start_dir[2] or dot < c:
                 continue
-        v = indices[e]
-        ng = length[e] + node_cost[v]
+        ng = length + node_cost[v]
         g[e] = ng
         parent[e] = s0
         push(heap, (ng + h[v], e))
@@ -245,12 +266,12 @@ def _astar_states(start, goal, indptr, indices, length, node_cost, h, ux, uy, cm
         _, s = pop(heap)
         if closed[s]:
             continue
-        u = indices[s]
+        u = node_of[s]
         if u == goal:
             # Goal states are terminal: never expanded, so each one found is a distinct final edge.
             closed[s] = 1
             states = _unwind(parent, s)
-            found.append(([start] + [indices[t] for t in states[1:]], g[s]))
+            found.append(([start] + [node_of[t] for t in states[1:]], g[s]))
             if len(found) >= goal_arrivals:
                 return result(expansions)
             if len(found) == 1:
@@ -263,15 +284,22 @@ def _astar_states(start, goal, indptr, indices, length, node_cost, h, ux, uy, cm
         if expansions > max_expansions:
             return result(expansions) if found else _fail("budget", expansions)
         gs = g[s]
-        hx, hy, cl = ux[s], uy[s], cmin[s]
-        for e in range(indptr[u], indptr[u + 1]):
-            if closed[e]:
+        hx, hy, cl = hx_of[s], hy_of[s], cmin[s]
+        a = half[s]
+        if a >= pi:
+            rows = rows_of[u]
+        else:
+            lo = theta[s] - a
+            if lo < -pi:
+                lo += tau
+            ths = cone_theta[u]
+            i = bisect_left(ths, lo)
+            rows = cone_rows[u][i:bisect_right(ths, lo + a + a, i)]
+        for e, v, length, x, y, c in rows:
+            dot = hx * x + hy * y
+            if dot < cl or dot < c:
                 continue
-            dot = hx * ux[e] + hy * uy[e]
-            if dot < cl or dot < cmin[e]:
-                continue
-            v = indices[e]
-            ng = gs + length[e] + node_cost[v] + turn_w * (1.0 - dot)
+            ng = gs + length + node_cost[v] + turn_w * (1.0 - dot)
             if ng < g[e]:
                 g[e] = ng
                 parent[e] = s
