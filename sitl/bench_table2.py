@@ -65,7 +65,7 @@ from pathlib import Path
 
 import numpy as np
 
-from autonomy.prm import build_roadmap, connect_points, roadmap_from_edges
+from autonomy.prm import build_roadmap, connect_points, roadmap_from_edges, with_edge_costs
 from autonomy.risk import build_risk_grid
 from autonomy.scenario import Cylinder, Fence, UavLimits, load_scenario
 from autonomy.search import astar_grid, astar_roadmap
@@ -192,33 +192,39 @@ def segments_risk_profile(a_m, b_m, grid) -> tuple[np.ndarray, np.ndarray]:
     crosses are found exactly, not by sampling: the parameters where it
     meets a cell face on each axis, sorted, split it into intervals that each
     lie in one cell, and the cell of an interval is the one containing its
-    midpoint (a (N, K) broadcast, padded with t = 1).
+    midpoint (one (N, 3, k) broadcast over the three axes, padded with t = 1).
     """
     b = np.atleast_2d(np.asarray(b_m, float))
     a = np.broadcast_to(np.asarray(a_m, float), b.shape)
+    n = len(b)
+    if n == 0:
+        return np.zeros(0), np.zeros(0)
     inv = 1.0 / grid.resolution_m
-    f0 = (a - (grid.origin_m - 0.5 * grid.resolution_m)) * inv  # cell units: cell k spans [k, k + 1)
+    f0 = (a - (grid.origin_m - 0.5 * grid.resolution_m)) * inv  # (N, 3) cell units: cell k spans [k, k + 1)
     fd = (b - a) * inv
-    parts = [np.zeros((len(b), 1)), np.ones((len(b), 1))]
-    for ax in range(3):
-        lo = np.minimum(f0[:, ax], f0[:, ax] + fd[:, ax])
-        hi = np.maximum(f0[:, ax], f0[:, ax] + fd[:, ax])
-        first = np.floor(lo) + 1.0
-        k = int(np.max(np.floor(hi) - np.floor(lo))) if len(b) else 0
-        if k == 0:
-            continue
-        planes = first[:, None] + np.arange(k)[None, :]  # (N, k) candidate integer planes
+    f1 = f0 + fd
+    first = np.floor(np.minimum(f0, f1)) + 1.0  # first integer plane past the lower end, per axis
+    hi = np.maximum(f0, f1)
+    k = int((np.floor(hi) + 1.0 - first).max())  # most planes any segment crosses on one axis
+    t = np.ones((n, 2 + 3 * k))
+    t[:, 0] = 0.0
+    if k:
+        planes = first[:, :, None] + np.arange(k)  # (N, 3, k) candidate planes on each axis
         with np.errstate(divide="ignore", invalid="ignore"):
-            t = (planes - f0[:, ax : ax + 1]) / fd[:, ax : ax + 1]
-        parts.append(np.where((planes < hi[:, None]) & np.isfinite(t), np.clip(t, 0.0, 1.0), 1.0))
-    t = np.sort(np.concatenate(parts, axis=1), axis=1)
-    mid = 0.5 * (t[:, 1:] + t[:, :-1])  # (N, K - 1), one per interval
-    nx, ny, nz = grid.shape
-    ix = np.clip((f0[:, 0:1] + mid * fd[:, 0:1]).astype(np.int64), 0, nx - 1)
-    iy = np.clip((f0[:, 1:2] + mid * fd[:, 1:2]).astype(np.int64), 0, ny - 1)
-    iz = np.clip((f0[:, 2:3] + mid * fd[:, 2:3]).astype(np.int64), 0, nz - 1)
-    r = grid.risk.ravel()[(ix * ny + iy) * nz + iz]
-    length = np.linalg.norm(b - a, axis=1)
+            tp = (planes - f0[:, :, None]) / fd[:, :, None]
+        tp = np.where(planes < hi[:, :, None], tp, 1.0)
+        np.clip(tp, 0.0, 1.0, out=tp)
+        t[:, 2:] = tp.reshape(n, 3 * k)
+        t.sort(axis=1)
+    mid = 0.5 * (t[:, 1:] + t[:, :-1])  # (N, M), one per interval
+    flat = None
+    for ax, m in enumerate(grid.shape):  # flat cell index of each interval's midpoint, axis by axis
+        c = f0[:, ax : ax + 1] + mid * fd[:, ax : ax + 1]
+        np.clip(c, 0.0, m - 1.0, out=c)
+        c = c.astype(np.int64)
+        flat = c if flat is None else flat * m + c
+    r = grid.risk.ravel()[flat]
+    length = np.sqrt((fd * fd).sum(axis=1)) * grid.resolution_m
     return r.max(axis=1), (r * np.diff(t, axis=1)).sum(axis=1) * length
 
 
@@ -247,41 +253,80 @@ def segments_free(a_m, b_m, grid, world: World) -> np.ndarray:
 
 
 def shortcut_path(points_m: np.ndarray, grid, world: World, risk_weight_m: float) -> np.ndarray:
-    """Greedy shortcut smoothing of a roadmap path (M, 3) -> (M', 3) [m], M' <= M, same ends.
+    """Optimal shortcut smoothing of a roadmap path (M, 3) -> (M', 3) [m], M' <= M, same ends.
 
     The benchmark's relaxed (no turn radius, no climb limit) form of the
-    real planner's ``autonomy.planner._shortcut``: from each kept waypoint
-    jump to the farthest later waypoint that a free straight segment
-    (:func:`segments_free`) reaches at no more cost than the roadmap
-    sub-path it replaces (cost = length + (w / resolution) * integral of
-    C_risk, exact over the crossed cells: the A* objective, so smoothing
-    never trades a shorter path for a riskier one); the next waypoint is
-    always reachable (a roadmap edge).
+    real planner's ``autonomy.planner._shortcut``: the cheapest sub-sequence
+    of the waypoints (first and last kept) whose jumps are free straight
+    segments (:func:`segments_free`), by dynamic programming over every
+    pair; cost = length + (w / resolution) * integral of C_risk, exact over
+    the crossed cells (the A* objective of :func:`run_row`).  Consecutive
+    waypoints are always joined (a roadmap edge), so the result never costs
+    more than the path, and never more than greedy farthest-jump smoothing.
     """
     n = len(points_m)
     if n < 3:
         return points_m.copy()
-    # Every pair i < j in one vectorised pass (a few numpy calls beat one call per kept waypoint).
-    ii, jj = np.triu_indices(n, 1)
+    # Jumps over at least one waypoint: the closed-form building test first (cheap, rejects
+    # most long jumps), then the exact cell traversal for the survivors and for the n - 1 edges.
+    ii, jj = np.triu_indices(n, 2)
     pa, pb = points_m[ii], points_m[jj]
-    r_max, r_int = segments_risk_profile(pa, pb, grid)
-    cost = np.linalg.norm(pb - pa, axis=1) + risk_weight_m / grid.resolution_m * r_int
-    edge = jj == ii + 1
-    cum = np.concatenate([[0.0], np.cumsum(cost[edge])])  # roadmap path cost up to each waypoint (ii sorted)
-    ok = (r_max < DELTA) & (cost <= cum[jj] - cum[ii] + 1e-9) & ~edge
-    idx = np.nonzero(ok)[0]
-    if len(idx):
-        if len(world.obstacles.sph_radius_m):
-            ok[idx] = world.segment_clearance_m(pa[idx], pb[idx]) >= CLEARANCE_M
-        else:
-            ok[idx] = segments_miss_inflated_cylinders(pa[idx], pb[idx], world.obstacles, CLEARANCE_M)
-    best = np.arange(1, n + 1)  # farthest free jump from each waypoint (default: the next one)
-    best[-1] = n - 1
-    np.maximum.at(best, ii[ok], jj[ok])
-    keep = [0]
-    while keep[-1] < n - 1:
-        keep.append(int(best[keep[-1]]))
-    return points_m[keep]
+    if len(world.obstacles.sph_radius_m):
+        ok = world.segment_clearance_m(pa, pb) >= CLEARANCE_M
+    else:
+        ok = segments_miss_inflated_cylinders(pa, pb, world.obstacles, CLEARANCE_M)
+    cand = np.nonzero(ok)[0]
+    a = np.concatenate([points_m[:-1], pa[cand]])
+    b = np.concatenate([points_m[1:], pb[cand]])
+    r_max, r_int = segments_risk_profile(a, b, grid)
+    cost = np.linalg.norm(b - a, axis=1) + risk_weight_m / grid.resolution_m * r_int
+    free = r_max[n - 1 :] < DELTA
+    # best[j]: cheapest sub-sequence 0 .. j; jumps are relaxed in order of their start (ii is sorted).
+    best = [0.0] + [math.inf] * (n - 1)
+    prev = list(range(-1, n - 1))
+    edge = cost[: n - 1].tolist()
+    jumps = sorted(zip(ii[cand][free].tolist(), jj[cand][free].tolist(), cost[n - 1 :][free].tolist()))
+    q = 0
+    for i in range(n - 1):
+        # best[i] is final here: every jump into i starts before i.
+        while q < len(jumps) and jumps[q][0] == i:
+            _, j, c = jumps[q]
+            if best[i] + c < best[j]:
+                best[j], prev[j] = best[i] + c, i
+            q += 1
+        if best[i] + edge[i] < best[i + 1]:
+            best[i + 1], prev[i + 1] = best[i] + edge[i], i
+    keep = [n - 1]
+    while keep[-1] > 0:
+        keep.append(prev[keep[-1]])
+    return points_m[keep[::-1]]
+
+
+def risk_roadmap(rm, grid, risk_weight_m: float):
+    """The roadmap restricted to the grid's free space, with the A* cost of the common metric.
+
+    Edges are kept only when every cell they cross has C_risk < DELTA (the
+    grid's free space), and each edge costs length + (w / resolution) *
+    integral of C_risk along it (:func:`segments_risk_profile`, exact): the
+    metric of :func:`path_metric`, the per-metre form of the grid's per-cell
+    charge w C_risk.  (A per-node charge w C_risk(v) would bill a 50 m edge
+    like a 10 m grid step and let the search run along risky bands, e.g. the
+    fence border.)  The memoised list forms of the CSR are built here: they
+    belong to the precomputation, not to the query.
+    """
+    e = rm.edges()
+    r_max, r_int = segments_risk_profile(rm.points_m[e[:, 0]], rm.points_m[e[:, 1]], grid)
+    keep = r_max < DELTA
+    e, r_int = e[keep], r_int[keep]
+    rm = roadmap_from_edges(rm.points_m, e, rm.stats)
+    # Per directed CSR edge, the integral of its undirected edge (e is sorted by (i, j), i < j).
+    src = rm.edge_sources()
+    n = rm.n_nodes
+    key = np.minimum(src, rm.indices) * n + np.maximum(src, rm.indices)
+    at = np.searchsorted(e[:, 0] * n + e[:, 1], key)
+    rm = with_edge_costs(rm, risk_weight_m / grid.resolution_m * r_int[at])
+    rm.search_lists, rm.node_adjacency  # noqa: B018 (memoised derived data)
+    return rm
 
 
 def _median_time(fn, reps: int):
@@ -329,17 +374,13 @@ def run_row(
     def build(limits):
         rm = build_roadmap(pts, world, limits, k_neighbors=k, clearance_m=CLEARANCE_M)
         rm = connect_points(rm, ends, world, limits, k, CLEARANCE_M)
-        # The grid's free space for the edges too: every cell an edge crosses has C_risk < delta.
-        e = rm.edges()
-        rm = roadmap_from_edges(rm.points_m, e[segments_risk_free(rm.points_m[e[:, 0]], rm.points_m[e[:, 1]], grid)], rm.stats)
-        rm.search_lists  # the memoised list form of the CSR belongs to the build, not the query
-        return rm
+        return risk_roadmap(rm, grid, w)
 
     t_build, rm = _median_time(lambda: build(_relaxed(uav)), 1)
     s, g = rm.n_nodes - 2, rm.n_nodes - 1
-    node_risk = grid.risk_at(rm.points_m)
+    # The risk term is in the roadmap's edge costs (risk_roadmap); no per-node charge on top.
     visits = np.zeros(rm.n_nodes, np.int64)
-    q = dict(node_risk=node_risk, visit_counts=visits, revisit_penalty=1000.0, risk_weight_m=w)
+    q = dict(node_risk=np.zeros(rm.n_nodes), visit_counts=visits, revisit_penalty=1000.0, risk_weight_m=0.0)
 
     def query():
         # The query the planner flies: A* over the roadmap, then shortcut smoothing.
@@ -355,7 +396,7 @@ def run_row(
     if kinematic:
         # The kinematic PRM (information only): real climb limit, R_min corners, no smoothing.
         t_kbuild, krm = _median_time(lambda: build(uav), 1)
-        kq = dict(q, node_risk=grid.risk_at(krm.points_m))
+        kq = dict(q, node_risk=np.zeros(krm.n_nodes))
         t_kin, kres = _median_time(lambda: astar_roadmap(krm, s, g, turn_radius_m=uav.min_turn_radius_m, **kq), PRM_REPS)
         extra = {
             "kin_prm_astar_s": t_kin,
