@@ -3,6 +3,7 @@
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -85,3 +86,39 @@ def test_table2_bench_row_solves_both_queries():
     # Smoothing never makes the roadmap path costlier; the grid optimum is over the same free space.
     assert row["prm_cost"] <= row["prm_raw_cost"] + 1e-6
     assert 0.8 < row["cost_ratio"] < 1.5
+
+
+def test_shortcut_is_the_cheapest_free_subsequence():
+    import itertools
+
+    rng = np.random.default_rng(4)
+    pts = B.safe_samples(_GRID, _WORLD, 60, rng)
+    path = pts[np.argsort(pts[:, 0] + pts[:, 1])][::8][:7]
+
+    def seg_cost(p, q):
+        return float(np.linalg.norm(q - p) + B.segments_risk_profile(p, q[None], _GRID)[1][0])
+
+    n = len(path)
+    best = math.inf
+    for r in range(n - 1):
+        for mid in itertools.combinations(range(1, n - 1), r):
+            idx = [0, *mid, n - 1]
+            jumps = [(i, j) for i, j in zip(idx, idx[1:]) if j > i + 1]
+            if all(B.segments_free(path[i], path[j][None], _GRID, _WORLD)[0] for i, j in jumps):
+                best = min(best, sum(seg_cost(path[i], path[j]) for i, j in zip(idx, idx[1:])))
+    out = B.shortcut_path(path, _GRID, _WORLD, B.RES_M)
+    got = sum(seg_cost(p, q) for p, q in zip(out[:-1], out[1:]))
+    assert got == pytest.approx(best, rel=1e-9)
+
+
+def test_risk_roadmap_edges_cost_the_integral_both_ways():
+    from autonomy.prm import build_roadmap
+
+    rng = np.random.default_rng(2)
+    pts = B.safe_samples(_GRID, _WORLD, 120, rng)
+    uav = B._relaxed(load_scenario(B._SCENARIO).uav)
+    rm = B.risk_roadmap(build_roadmap(pts, _WORLD, uav, k_neighbors=8, clearance_m=B.CLEARANCE_M), _GRID, B.RES_M)
+    src = rm.edge_sources()
+    r_max, r_int = B.segments_risk_profile(rm.points_m[src], rm.points_m[rm.indices], _GRID)
+    assert np.all(r_max < B.DELTA)
+    np.testing.assert_allclose(rm.edge_cost_m, r_int, rtol=1e-9, atol=1e-9)  # w / resolution = 1

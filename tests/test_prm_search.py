@@ -394,3 +394,50 @@ def test_grid_blocked_goal_and_bad_index():
     assert astar_grid(risk, 10.0, (0, 0, 0), (3, 3, 3), risk_weight_m=1.0).status == "no_path"
     with pytest.raises(ValueError):
         astar_grid(risk, 10.0, (0, 0, 0), (4, 0, 0), risk_weight_m=1.0)
+
+
+def test_edge_costs_enter_the_step_cost_as_dijkstra_says():
+    from autonomy.prm import with_edge_costs
+
+    rng = np.random.default_rng(5)
+    pts = rng.uniform([0, 0, 95], [400, 400, 105], (120, 3))
+    rm = build_roadmap(pts, box_world(), UAV, k_neighbors=6, clearance_m=1.0)
+    rm = with_edge_costs(rm, rng.uniform(0, 80, len(rm.indices)))
+    risk = rng.uniform(0, 1, rm.n_nodes)
+    w = 30.0
+    src = rm.edge_sources()
+    W = csr_matrix((rm.length_m + rm.edge_cost_m + w * risk[rm.indices], rm.indices, rm.indptr), shape=(rm.n_nodes,) * 2)
+    d = dijkstra(W, indices=0)
+    for goal in range(1, rm.n_nodes, 7):
+        res = astar_roadmap(rm, 0, goal, node_risk=risk, visit_counts=np.zeros(rm.n_nodes), revisit_penalty=0.0,
+                            risk_weight_m=w, turn_radius_m=0.0)
+        if math.isinf(d[goal]):
+            assert res.status == "no_path"
+        else:
+            assert res.cost == pytest.approx(d[goal], rel=1e-9)
+    assert len(src) == len(rm.edge_cost_m)
+    with pytest.raises(ValueError):
+        with_edge_costs(rm, -np.ones(len(rm.indices)))
+
+
+def test_heading_cone_holds_every_flyable_successor():
+    # The cone slice of a state must contain every out-edge that passes the corner test.
+    rng = np.random.default_rng(9)
+    pts = rng.uniform([0, 0, 95], [400, 400, 105], (150, 3))
+    rm = build_roadmap(pts, box_world(), UAV, k_neighbors=10, clearance_m=1.0)
+    from bisect import bisect_left, bisect_right
+
+    for R in (5.0, 22.0, 80.0):
+        adj = rm.state_adjacency(R)
+        _, ind, _, ux, uy, _ = rm.search_lists
+        for s in range(len(ind)):
+            u, a = ind[s], adj.half[s]
+            ok = {e for e, v, l, x, y, c in adj.rows[u] if ux[s] * x + uy[s] * y >= max(c, adj.cmin[s])}
+            if a >= math.pi:
+                cone = {r[0] for r in adj.rows[u]}
+            else:
+                lo = adj.theta[s] - a
+                lo += 2 * math.pi if lo < -math.pi else 0.0
+                i = bisect_left(adj.cone_theta[u], lo)
+                cone = {r[0] for r in adj.cone_rows[u][i:bisect_right(adj.cone_theta[u], lo + 2 * a, i)]}
+            assert ok <= cone
