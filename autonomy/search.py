@@ -166,7 +166,9 @@ def astar_roadmap(
     h = np.linalg.norm(pts - pts[goal], axis=1).tolist()
 
     if turn_radius_m <= 0 and start_heading_rad is None:
-        return _astar_nodes(start, goal, roadmap.node_adjacency, node_cost, h, pts, max_expansions)
+        # All node costs zero (e.g. the risk is in the roadmap's edge costs): one lookup less per edge.
+        nc = node_cost if any(node_cost) else None
+        return _astar_nodes(start, goal, roadmap.node_adjacency, nc, h, pts, max_expansions)
 
     # Per directed edge: the corner limit of the segment (depends on the turn radius; memoised per roadmap).
     adj = roadmap.state_adjacency(turn_radius_m)
@@ -182,7 +184,7 @@ def astar_roadmap(
 
 
 def _astar_nodes(start, goal, adj, node_cost, h, pts, max_expansions) -> SearchResult:
-    """Plain A* over nodes (heading constraint void); ``adj[u]`` = [(v, length), ...].
+    """Plain A* over nodes (heading constraint void); ``adj[u]`` = [(v, step), ...]; ``node_cost`` None: all 0.
 
     No closed test on successors: the heuristic is consistent (every step costs at least its
     length, h is the straight-line distance), so a closed node's g is final and ``ng < g[v]``
@@ -209,12 +211,20 @@ def _astar_nodes(start, goal, adj, node_cost, h, pts, max_expansions) -> SearchR
         if expansions > max_expansions:
             return _fail("budget", expansions)
         gu = g[u]
-        for v, length in adj[u]:
-            ng = gu + length + node_cost[v]
-            if ng < g[v]:
-                g[v] = ng
-                parent[v] = u
-                push(heap, (ng + h[v], v))
+        if node_cost is None:
+            for v, length in adj[u]:
+                ng = gu + length
+                if ng < g[v]:
+                    g[v] = ng
+                    parent[v] = u
+                    push(heap, (ng + h[v], v))
+        else:
+            for v, length in adj[u]:
+                ng = gu + length + node_cost[v]
+                if ng < g[v]:
+                    g[v] = ng
+                    parent[v] = u
+                    push(heap, (ng + h[v], v))
     return _fail("no_path", expansions)
 
 
