@@ -34,7 +34,7 @@ the stack is restarted.  The emulator runs at ``speedup`` (the daemon's
 ``clock_scale`` matches); its telemetry then streams faster in real time,
 which only loads the daemon more.
 
-**CPU** (:func:`bench_cpu`).  At speedup 1, the aircraft flying the survey
+**CPU** (:func:`bench_cpu`).  At speedup 1 (the default), the aircraft flying the survey
 past the entry, 20 objects (``n_tracks``: half buildings, half aircraft,
 300-500 m outside the fence so that none causes a dodge) are detected at
 10 Hz; over ``window_s`` the daemon process's utime + stime
@@ -455,10 +455,10 @@ def _far_objects(stack: _Stack, n: int, t: float, rng_phase: np.ndarray):
 
 
 def bench_cpu(window_s: float = 60.0, n_tracks: int = 20, *, rate_hz: float = 10.0, timeout_s: float = 180.0,
-              profile: bool = False) -> dict:
+              profile: bool = False, speedup: float = 1.0) -> dict:
     """CPU of the daemon process at 10 Hz with ``n_tracks`` tracked objects (see the module docstring)."""
     with tempfile.TemporaryDirectory(prefix="bench-daemon-cpu-") as tmp:
-        stack = _Stack(Path(tmp), speedup=1.0, profile=profile)
+        stack = _Stack(Path(tmp), speedup=speedup, profile=profile)
         with stack:
             m = _cpu_window(stack, window_s, n_tracks, rate_hz, timeout_s)
         prof_text = stack.profile_path.read_text() if profile and stack.profile_path.exists() else None
@@ -466,7 +466,7 @@ def bench_cpu(window_s: float = 60.0, n_tracks: int = 20, *, rate_hz: float = 10
     frac = (m["c1"] - m["c0"]) / wall
     threads = {k: round((m["th1"].get(k, 0.0) - m["th0"].get(k, 0.0)) / wall, 4) for k in m["th1"]}
     threads = dict(sorted(((k, v) for k, v in threads.items() if v > 0), key=lambda kv: -kv[1]))
-    out = {"name": "daemon_cpu", "window_s": round(wall, 1), "tracks_published": n_tracks,
+    out = {"name": "daemon_cpu", "speedup": speedup, "window_s": round(wall, 1), "tracks_published": n_tracks,
            "scans_published": m["n1"] - m["n0"], "cpu_fraction": frac, "threads_fraction": threads,
            "mission_items_flown": f"{m['seq0']} -> {m['seq1']}", "mode_at_end": m["mode"],
            "daemon_status": m["status"], "target_fraction": TARGET_CPU_FRACTION, "ok": frac <= TARGET_CPU_FRACTION,

@@ -1,0 +1,39 @@
+"""Smoke test of `uav-survey bench daemon` (sitl/bench_daemon.py): short runs, fields only, no timing asserts."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from sitl.bench import BENCHMARKS
+
+
+def test_registered():
+    assert "daemon" in BENCHMARKS
+
+
+@pytest.mark.slow
+def test_latency_runs_and_reports():
+    from sitl.bench_daemon import bench_latency
+
+    r = bench_latency(samples=2, per_flight=2, max_flights=2, speedup=5.0)
+    assert {"samples", "flights", "measured", "current_ms", "ack_ms", "phases_ms", "actions", "skipped",
+            "target_p99_ms", "ok", "rows"} <= set(r)
+    assert r["samples"] >= 1
+    for key in ("current_ms", "ack_ms"):
+        assert set(r[key]) == {"p50_ms", "p99_ms", "max_ms"} and math.isfinite(r[key]["p99_ms"])
+    row = r["rows"][0]
+    assert row["current_ms"] >= row["ack_ms"] > 0.0  # set-current follows the acknowledged upload
+    assert {"feed_ms", "step_ms", "upload_ms", "verify_ms", "action"} <= set(row)
+
+
+@pytest.mark.slow
+def test_cpu_runs_and_reports():
+    from sitl.bench_daemon import bench_cpu
+
+    r = bench_cpu(window_s=3.0, speedup=5.0)
+    assert {"cpu_fraction", "window_s", "tracks_published", "scans_published", "threads_fraction", "target_fraction",
+            "ok"} <= set(r)
+    assert 0.0 < r["cpu_fraction"] < 2.0 and r["scans_published"] >= 20
+    assert r["daemon_status"].get("state") == "flying"
