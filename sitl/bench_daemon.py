@@ -305,11 +305,15 @@ def _flight_samples(stack: _Stack, n: int, *, ahead_m: float, radius_m: float, r
         attempts += 1
         # Quiet before each sample: no mission change for 1.5 s (cooldown), still surveying.
         quiet_until = time.monotonic() + 1.5
-        while time.monotonic() < quiet_until:
+        give_up = time.monotonic() + 20.0  # the daemon changing the mission all the time: end this flight
+        while time.monotonic() < quiet_until and time.monotonic() < give_up:
             time.sleep(0.05)
             last = max([c[0] for c in stack.commits] + [0.0])
             if time.monotonic() - last < 1.5:
                 quiet_until = last + 1.5
+        if time.monotonic() >= give_up:
+            skips["never_quiet"] = skips.get("never_quiet", 0) + 1
+            break
         pts, k = stack.mission_enu()
         if stack.em.custom_mode != 10 or k >= len(pts) - 2:
             skips["tour_end"] = skips.get("tour_end", 0) + 1
