@@ -1403,3 +1403,296 @@ def simulate_mission(
         cmd = navigator.update(state, dt_s)
         state = model.step(state, cmd, dt_s)
         yield state, navigator.drain_events()
+
+
+# ---------------------------------------------------------------------------
+# Fused loop: the predictor's hot path
+# ---------------------------------------------------------------------------
+
+
+def fly_auto_waypoints(
+    model: PlaneModel, navigator: AutoNavigator, state: PlaneState, dt_s: float, max_steps: int, track: list | None = None
+) -> tuple[PlaneState, int]:
+    """Up to ``max_steps`` steps of ``navigator.update`` + ``model.step`` fused into one loop, while nothing happens.
+
+    "Nothing happens": AUTO is flying a WAYPOINT leg from a fixed start
+    (crosstrack), in flight, one model substep per step, and the step neither
+    reaches / passes the waypoint nor touches down.  The loop stops *before*
+    the first step in which something would happen (and returns at once when
+    the navigator is not in that case), so the caller runs that step the
+    ordinary way.  The arithmetic is the separate calls' own, operation for
+    operation, so the numbers are the same to the last bit; afterwards the
+    navigator, its L1 / TECS controllers and the returned state are what the
+    separate calls would have left.  ``track`` (if given) gets the (x, y, z)
+    position [m] after every step.
+
+    Returns (state after the last step, number of steps flown).  Why: a Python
+    call per controller per step and a fresh PlaneState / ControlCommand /
+    numpy arrays per step cost ten times the arithmetic; the predictor runs
+    hundreds of steps per prediction and many predictions per decision.
+    """
+    nav = navigator
+    item = nav.active_item
+    tg = nav._tgt
+    lo = nav._loiter
+    l1 = nav.l1
+    tecs = nav.tecs
+    if (
+        max_steps <= 0
+        or not dt_s > 0.0
+        or nav.mode != FlightMode.AUTO
+        or nav.mission_state != MissionState.RUNNING
+        or item is None
+        or item.command != MAV_CMD_NAV_WAYPOINT
+        or item.param2 > 0.0  # an acceptance radius or a pass-by distance: not the common case
+        or item.param3 > 0.0
+        or not tg.crosstrack
+        or nav._pending_enter
+        or nav._pending_reposition is not None
+        or nav._pending_current is not None
+        or lo.sum_deg != 0.0
+        or l1.wp_circle
+        or tecs.hgt_dem_m is None
+        or state.on_ground
+        or max(1, math.ceil(dt_s / model.max_substep_s - 1e-9)) != 1
+    ):
+        return state, 0
+    sin, cos, tan, asin, atan, atan2, hypot, exp = (
+        math.sin, math.cos, math.tan, math.asin, math.atan, math.atan2, math.hypot, math.exp
+    )
+    pi = math.pi
+    two_pi = _TWO_PI
+    half_pi = _HALF_PI
+    g = GRAVITY_MPS2
+    # -- the leg (constant while it is flown) --
+    px, py, _pz = tg.prev
+    nx, ny, nz = tg.next
+    # L1 line A -> B in NE coordinates (update_waypoint with prev = tg.prev since crosstrack).
+    abn, abe = ny - py, nx - px
+    ab_len = hypot(abn, abe)
+    # Location::line_path_proportion(prev, next, .): the finish line and the altitude slope.
+    ldx, ldy = nx - px, ny - py
+    ld2 = ldx * ldx + ldy * ldy
+    if ab_len < 1.0e-6 or ld2 < 0.001:
+        return state, 0  # a zero-length leg: accepted in its first step
+    nrm = hypot(abn, abe)
+    abn, abe = abn / nrm, abe / nrm
+    ab_bearing = atan2(abe, abn)
+    offset_alt = tg.offset_alt_m
+    turn_angle = abs(tg.turn_angle_deg)
+    wp_radius = nav.wp_radius_m
+    # -- L1 constants --
+    dt_l1 = min(dt_s, 0.1)
+    k_l1 = 4.0 * l1.damping * l1.damping
+    l1_gain = 0.3183099 * l1.damping * l1.period_s
+    xi_gain = l1.xtrack_i_gain
+    rad5 = math.radians(5.0)
+    indecision = 0.9 * pi
+    rad120 = math.radians(120.0)
+    xi = l1._xtrack_i
+    last_nu = l1._last_nu
+    # -- navigator / TECS constants --
+    max_roll_nav = nav.limits.max_roll_rad
+    v_target = nav._target_airspeed()
+    min_air_nav = nav.min_airspeed_mps
+    r_climb = nav.limits.max_climb_rate_mps
+    sin_up, sin_down = nav._sin_up, nav._sin_down
+    tc = tecs.time_const_s
+    margin = tecs.underspeed_margin_mps
+    margin_div = max(margin, 1e-3)
+    hgt_dem = tecs.hgt_dem_m
+    # -- model constants (PlaneModel.step with n = 1, h = dt_s) --
+    h = dt_s / 1
+    we, wn = model._wind_e, model._wind_n
+    a_v = 1.0 - exp(-h / model.airspeed_tau_s)
+    a_g = 1.0 - exp(-h / model.fpa_tau_s)
+    phi_max = model.max_roll_rad
+    rate_max = model.max_roll_rate_rps
+    roll_tau = model.roll_tau_s
+    min_air = model.min_airspeed_mps
+    max_air = model.max_airspeed_mps
+    mcr = model.max_climb_rate_mps
+    gamma_up, gamma_down = model._gamma_up_rad, model._gamma_down_rad
+    v_cmd = _clamp(v_target, min_air, max_air)
+    v_cmd_eff = max(v_cmd, min_air)
+    # -- the carried state --
+    t = state.t_s
+    x, y, z = float(state.pos_enu_m[0]), float(state.pos_enu_m[1]), float(state.pos_enu_m[2])
+    ve, vn = float(state.vel_enu_mps[0]), float(state.vel_enu_mps[1])
+    vu = float(state.vel_enu_mps[2])
+    v = state.airspeed_mps
+    psi = state.heading_rad
+    phi = state.roll_rad
+    gam = state.flight_path_angle_rad
+    if not v > 0.0:
+        return state, 0
+    n_max_roll_nav, n_phi_max, n_rate_max = -max_roll_nav, -phi_max, -rate_max
+    wind_speed = hypot(we, wn)
+    # After a fused step the ground velocity is the air velocity along psi plus the wind; when the
+    # horizontal airspeed beats the wind by 0.2 m/s, update_waypoint's "ground speed < 0.1 or not
+    # moving forwards" test is false by a wide margin (the course is > 0.1 deg inside +-90 deg of
+    # the heading), so it is skipped.  The caller's state is tested the long way.
+    fwd_sure = False
+    # The airspeed-dependent limits, recomputed only when the airspeed changes (it settles at
+    # the command): same expressions, same values.
+    vk_model = vk_tecs = None
+    gdown = gup = vmax1 = lo_s = hi_s = up = down = 0.0
+    under = False
+    fac = 1.0
+    out = track.append if track is not None else None
+    landed = False
+    steps = 0
+    x0 = y0 = z0 = v0 = t0 = wp_dist_c = l1_c = nu1 = nav_bearing = alt = roll_cmd = climb = hgt_rate = 0.0
+    lat_acc = xte = nu = 0.0
+    while steps < max_steps:
+        # ---- AutoNavigator.update -> _verify_nav_wp -> L1Controller.update_waypoint ----
+        # First what ends the fused run (acceptance within turn_distance, the finish line): nothing
+        # of the last step flown is overwritten before these tests.
+        wp_dist = hypot(nx - x, ny - y)
+        gn, ge = vn, ve
+        yaw = half_pi - psi
+        gs = hypot(gn, ge)
+        if not fwd_sure and (gs < 0.1 or not abs((atan2(ge, gn) - yaw + pi) % two_pi - pi) < half_pi):
+            gs = 0.1
+            gn, ge = cos(yaw) * gs, sin(yaw) * gs
+        l1_dist = l1_gain * gs
+        if 0.0 > l1_dist:
+            l1_dist = 0.0
+        d90 = l1_dist if l1_dist < wp_radius else wp_radius
+        if wp_dist <= (d90 if turn_angle >= 90.0 else d90 * turn_angle / 90.0):
+            break
+        prop = ((x - px) * ldx + (y - py) * ldy) / ld2
+        if prop >= 1.0:
+            break
+        an, ae = y - py, x - px
+        xte = an * abe - ae * abn
+        wp_a_dist = hypot(an, ae)
+        along = an * abn + ae * abe
+        if wp_a_dist > l1_dist and along / (1.0 if 1.0 > wp_a_dist else wp_a_dist) < -0.7071:
+            un, ue = an / wp_a_dist, ae / wp_a_dist
+            nu = atan2(gn * -ue - ge * -un, gn * -un + ge * -ue)
+            nav_bearing = atan2(-ue, -un)
+        elif along > ab_len + gs * 3.0:
+            bn, be = y - ny, x - nx
+            bl = hypot(bn, be)
+            if 1e-9 > bl:
+                bl = 1e-9
+            un, ue = bn / bl, be / bl
+            nu = atan2(gn * -ue - ge * -un, gn * -un + ge * -ue)
+            nav_bearing = atan2(-ue, -un)
+        else:
+            s1 = xte / (0.1 if 0.1 > l1_dist else l1_dist)
+            nu1 = asin(-0.7071 if s1 < -0.7071 else 0.7071 if s1 > 0.7071 else s1)
+            if xi_gain <= 0.0:
+                xi = 0.0
+            elif abs(nu1) < rad5:
+                xi = xi + nu1 * xi_gain * dt_l1
+                xi = -0.1 if xi < -0.1 else 0.1 if xi > 0.1 else xi
+            nu1 += xi
+            nu = nu1 + atan2(gn * abe - ge * abn, gn * abn + ge * abe)
+            nav_bearing = None  # wrap(bearing of A->B + nu1), worked out for the last step only
+        if (
+            abs(nu) > indecision
+            and abs(last_nu) > indecision
+            and abs((atan2(nx - x, ny - y) - yaw + pi) % two_pi - pi) > rad120
+            and nu * last_nu < 0.0
+        ):
+            nu = last_nu
+        last_nu = nu
+        nu = -1.5708 if nu < -1.5708 else 1.5708 if nu > 1.5708 else nu
+        lat_acc = k_l1 * gs * gs / l1_dist * sin(nu)
+        if offset_alt == 0.0:
+            alt = nz
+        else:
+            alt = nz - offset_alt * (1.0 - (0.0 if prop < 0.0 else prop))  # prop < 1 here
+        roll_cmd = atan(lat_acc / g)
+        roll_cmd = n_max_roll_nav if roll_cmd < n_max_roll_nav else max_roll_nav if roll_cmd > max_roll_nav else roll_cmd
+        # ---- TecsController.update (climb limits of AutoNavigator._climb_limits) ----
+        if v != vk_tecs:
+            vk_tecs = v
+            vv = min_air_nav if min_air_nav > v else v
+            up = vv * sin_up
+            up = up if up < r_climb else r_climb
+            down = vv * sin_down
+            down = down if down < r_climb else r_climb
+            lo_s, hi_s = -down * dt_s, up * dt_s
+            deficit = v_target - v
+            under = deficit > margin
+            if under:
+                fac = 1.0 - (deficit - margin) / margin_div
+                fac = 0.0 if fac < 0.0 else 1.0 if fac > 1.0 else fac
+        hstep = alt - hgt_dem
+        hstep = lo_s if hstep < lo_s else hi_s if hstep > hi_s else hstep
+        hgt_dem = hgt_dem + hstep
+        hgt_rate = hstep / dt_s
+        climb = hgt_rate + (hgt_dem - z) / tc
+        climb = -down if climb < -down else up if climb > up else climb
+        if climb > 0.0 and under:
+            climb *= fac
+        # ---- PlaneModel.step (one substep, in flight) ----
+        phi_cmd = n_phi_max if roll_cmd < n_phi_max else phi_max if roll_cmd > phi_max else roll_cmd
+        v1 = v + (v_cmd_eff - v) * a_v
+        if v1 != vk_model:
+            vk_model = v1
+            q = mcr / (1e-3 if 1e-3 > v1 else v1)
+            by_rate = asin(q if q < 1.0 else 1.0)
+            gdown = -(by_rate if by_rate < gamma_down else gamma_down)
+            gup = by_rate if by_rate < gamma_up else gamma_up
+            vmax1 = 1.0 if 1.0 > v1 else v1
+        gc = climb / vmax1
+        gam_cmd = asin(-1.0 if gc < -1.0 else 1.0 if gc > 1.0 else gc)
+        gam_cmd = gdown if gam_cmd < gdown else gup if gam_cmd > gup else gam_cmd
+        rate = (phi_cmd - phi) / roll_tau
+        rate = n_rate_max if rate < n_rate_max else rate_max if rate > rate_max else rate
+        # The step is flown from here on: the pre-step values are kept for the write-back.
+        x0, y0, z0, v0, t0, wp_dist_c, l1_c = x, y, z, v, t, wp_dist, l1_dist
+        phi = phi + rate * h
+        phi = n_phi_max if phi < n_phi_max else phi_max if phi > phi_max else phi
+        gam = gam + (gam_cmd - gam) * a_g
+        gam = gdown if gam < gdown else gup if gam > gup else gam
+        psi = (psi - g * tan(phi) / vmax1 * h + pi) % two_pi - pi
+        v = v1
+        vh = v * cos(gam)
+        ve = vh * cos(psi) + we
+        vn = vh * sin(psi) + wn
+        vu = v * sin(gam)
+        x += ve * h
+        y += vn * h
+        z += vu * h
+        t = t + dt_s
+        steps += 1
+        if z <= 0.0 and vu < 0.0:
+            # Touchdown, as PlaneModel.step does it; on the ground the fused run is over.
+            z = gam = phi = vu = 0.0
+            landed = True
+            if out is not None:
+                out((x, y, z))
+            break
+        fwd_sure = vh - wind_speed > 0.2
+        if out is not None:
+            out((x, y, z))
+    if steps == 0:
+        return state, 0
+    # ---- write back what the separate calls leave behind ----
+    nav._t = t0
+    nav.wp_dist_m = wp_dist_c
+    nav.target_alt_m = alt
+    # _loiter_angle_update off the circle: the bearing is remembered, the sum stays 0.
+    lo.old_target_bearing_deg = _compass_bearing_deg((x0, y0, z0), tg.next)
+    nav._last_cmd = ControlCommand(roll_cmd, v_target, climb, None)
+    nav._nav_raw = (roll_cmd, climb, None, v0, v_target, z0)
+    l1.lat_acc_mps2 = lat_acc
+    l1.l1_dist_m = l1_c
+    l1.crosstrack_error_m = xte
+    l1.nav_bearing_rad = nav_bearing if nav_bearing is not None else (ab_bearing + nu1 + pi) % two_pi - pi
+    l1.target_bearing_rad = atan2(nx - x0, ny - y0)
+    l1.bearing_error_rad = nu
+    l1.wp_circle = False
+    l1._last_nu = last_nu
+    l1._xtrack_i = xi
+    tecs.hgt_dem_m = hgt_dem
+    tecs.hgt_rate_dem_mps = hgt_rate
+    # On the ground the course is the heading (v > 0: the airspeed only ever moves toward a positive command).
+    course = psi if landed else atan2(vn, ve)
+    new_state = PlaneState(t, np.array((x, y, z)), np.array((ve, vn, vu)), v, psi, course, phi, gam, state.armed, landed)
+    return new_state, steps

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .flight import FlightMode, NavItem, PlaneModel, AutoNavigator, MAV_CMD_NAV_WAYPOINT
+from .flight import FlightMode, NavItem, PlaneModel, AutoNavigator, MAV_CMD_NAV_WAYPOINT, fly_auto_waypoints
 from .scenario import UavLimits, Wind
 
 
@@ -79,20 +79,29 @@ def predict_track(
     else:
         nav.resume_leg(2, origin)
     n = max(1, int(math.ceil(horizon_s / dt_s)))
-    ts = np.empty(n + 1)
-    ps = np.empty((n + 1, 3))
-    idx = np.empty(n + 1, int)
-    ts[0], ps[0], idx[0] = 0.0, pos, 0
+    track = [(float(pos[0]), float(pos[1]), float(pos[2]))]
+    idx = [0]
     last = len(items) - 1
+    m_last = len(wps) - 1
     done = False
     k = 0
-    for k in range(1, n + 1):
+    while k < n:
+        # The steady stretches of a leg run fused (same numbers as the calls below, ~10x faster);
+        # the steps in which something happens (the first, a waypoint reached) run the ordinary way.
+        state, m = fly_auto_waypoints(model, nav, state, dt_s, n - k, track)
+        if m:
+            idx.extend([min(nav.current_index - 2, m_last)] * m)
+            k += m
+            if k >= n:
+                break
         cmd = nav.update(state, dt_s)
         state = model.step(state, cmd, dt_s)
-        ts[k] = k * dt_s
-        ps[k] = state.pos_enu_m
-        idx[k] = min(nav.current_index - 2, len(wps) - 1)
+        k += 1
+        p = state.pos_enu_m
+        track.append((float(p[0]), float(p[1]), float(p[2])))
+        idx.append(min(nav.current_index - 2, m_last))
         if nav.current_index > last or nav.mode != FlightMode.AUTO:
             done = True
             break
-    return PredictedTrack(ts[: k + 1].copy(), ps[: k + 1].copy(), idx[: k + 1].copy(), done)
+    # ts[k] = k * dt_s, as before (not a running sum).
+    return PredictedTrack(np.arange(k + 1) * dt_s, np.array(track), np.array(idx, int), done)
