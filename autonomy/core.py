@@ -34,9 +34,9 @@ import numpy as np
 
 from .arbiter import Action, Arbiter, RuleArbiter, Situation
 from .errors import InfeasibleDodgeError, PlanningError
-from .local import MovingObstacle, conflicts_on_track, plan_dynamic_dodge, plan_static_dodge
+from .local import DodgeResult, MovingObstacle, conflicts_on_track, plan_dynamic_dodge, plan_static_dodge, turn_then_straight_m
 from .predict import PredictedTrack, predict_track
-from .planner import GlobalPlan, mission_from_corners, node_clearance_m, replan_route
+from .planner import GlobalPlan, _planning_world, edge_breaches_m, mission_from_corners, node_clearance_m, replan_route
 from .scenario import Cylinder, Scenario
 from .world import ObstacleSet, World
 
@@ -121,6 +121,12 @@ class AutonomyParams:
     dodge_buffer_extra_m: float = 2.0  # dodges keep d_buff + this (room for tracking error)
     dodge_buffer_steps_m: tuple[float, ...] = (0.0, 10.0, 25.0)  # static dodges retried with these extra buffers
     amend_attempts: int = 3
+    # The escape fan (Autonomy._escape): yaw offsets off the course [deg], tried on both sides
+    # smallest first, and how long the aircraft holds the new course before rejoining [s].
+    escape_offsets_deg: tuple[float, ...] = (20.0, 35.0, 50.0, 70.0, 90.0, 120.0)
+    escape_runs_s: tuple[float, ...] = (6.0, 10.0)
+    escape_min_gain_m: float = 5.0  # a best-effort escape must predict at least this much more miss
+    static_escape_within_s: float = 8.0  # buildings: the fan only when the conflict is this close
     slow_factor: float = 0.75  # SLOW_DOWN flies this share of cruise speed
     fast_factor: float = 1.15
 
@@ -164,6 +170,15 @@ class Autonomy:
     @property
     def all_done(self) -> bool:
         return all(m in self.visited or m in self.unsafe for m in self.milestone_ids)
+
+    @property
+    def entry_seq(self) -> int:
+        """Mission seq of the entry waypoint: the survey (and the flight report) starts once the
+        autopilot has passed it (a run-in "approach" waypoint may come first)."""
+        for k, w in enumerate(self.mission):
+            if w.role == "entry":
+                return FIRST_WAYPOINT_SEQ + k
+        return FIRST_WAYPOINT_SEQ
 
     @property
     def last_waypoint_seq(self) -> int:
@@ -215,6 +230,12 @@ class Autonomy:
             # (setting a later item current), and a prediction from the ground means nothing.
             return StepResult()
         if i >= len(self.mission):  # past the last waypoint: the autopilot's RTL is flying
+            left = [m for m in self.milestone_ids if m not in self.visited and m not in self.unsafe]
+            if left:
+                # Defensive: every change of the mission accounts for the milestones it removes;
+                # one that still slipped out is not flown to any more, and is said so.
+                self.unsafe.update(left)
+                return self._log(now_s, Action.CONTINUE, f"the mission ended without milestones {left}: counted unsafe", None)
             if self.all_done and not self.finished:
                 self.finished = True
                 return self._log(now_s, Action.CONTINUE, "tour complete: the autopilot returns home (RTL)", None)
@@ -242,7 +263,7 @@ class Autonomy:
             if dodge is not None:
                 cmd = self._apply_dodge(i, dodge, reason)
                 if cmd is not None:
-                    return self._command(now_s, action, reason, cmd, detail={"kind": dodge[2].kind})
+                    return self._command(now_s, action, f"{reason} ({dodge[3]})", cmd, detail={"kind": dodge[2].kind})
             reason += "; the dodge broke an invariant: amending the global path instead"
             action = Action.GLOBAL_REPLAN
         if dodge_error and action is Action.GLOBAL_REPLAN:
@@ -267,11 +288,12 @@ class Autonomy:
             return self._origin[1]
         return self.mission[i - 1].pos_enu_m if i >= 1 else None
 
-    def _predict(self, vehicle: VehicleState, waypoints, origin) -> PredictedTrack:
+    def _predict(self, vehicle: VehicleState, waypoints, origin, horizon_s: float | None = None) -> PredictedTrack:
         return predict_track(
             self.scenario.uav, vehicle.wind_enu_mps, vehicle.pos_enu_m, vehicle.vel_enu_mps, vehicle.airspeed_mps,
             np.array([w.pos_enu_m for w in waypoints]).reshape(-1, 3), leg_origin_m=origin,
-            horizon_s=self.params.horizon_s, dt_s=self.params.predict_dt_s,
+            horizon_s=self.params.horizon_s if horizon_s is None else horizon_s, dt_s=self.params.predict_dt_s,
+            wp_radius_m=self.scenario.uav.wp_radius_m,
             airspeed_target_mps=self.speed_target_mps,
         )
 
@@ -297,11 +319,19 @@ class Autonomy:
             out += conflicts_on_track(t[near], pos[near], idx[near], ObstacleSet(), moving, d_buff)
         return tuple(sorted(out, key=lambda c: c.t_s))
 
+    def _flight_conflicts(self, vehicle: VehicleState, i: int, new_mission, world: World, moving):
+        """(conflicts, how far [m] beyond the fence) on the predicted flight of ``new_mission`` set
+        current at index i."""
+        tr = self._predict(vehicle, new_mission[i:], None)
+        beyond = float(edge_breaches_m(self.scenario.fence.polygon_enu_m, tr.pos_m).max(initial=0.0))
+        return self._conflicts((tr.t_s, tr.pos_m, tr.index), world, moving), beyond
+
     def _flies_clear(self, vehicle: VehicleState, i: int, new_mission, world: World, moving) -> str | None:
         """None when the predicted flight of ``new_mission`` (set current at index i) keeps the
-        safety clearance from every obstacle; else what it would hit."""
-        tr = self._predict(vehicle, new_mission[i:], None)
-        bad = self._conflicts((tr.t_s, tr.pos_m, tr.index), world, moving)
+        safety clearance from every obstacle and stays inside the fence; else what it would hit."""
+        bad, beyond = self._flight_conflicts(vehicle, i, new_mission, world, moving)
+        if beyond > 0.0 and not bad:
+            return f"its predicted flight leaves the fence by {beyond:.1f} m"
         if bad:
             c = bad[0]
             return f"its predicted flight passes {c.miss_distance_m:.1f} m from {c.kind} obstacle {c.obstacle_id} in {c.t_s:.1f} s"
@@ -397,7 +427,7 @@ class Autonomy:
                 if isinstance(found, tuple):
                     return found
                 why = found
-            return why
+            return self._escape(vehicle, i, world, moving, c, k, why)
         else:
             cyl = self._cylinder_of(c.obstacle_id)
             if cyl is None:
@@ -432,8 +462,64 @@ class Autonomy:
                     if isinstance(found, tuple):
                         return found
                     why = found
-            return why
-        return "unreachable"
+            # The escape fan only for a building close ahead: further out, the global amendment
+            # has room to route around it (and keeps the tour's shape).
+            if c.t_s > self.params.static_escape_within_s:
+                return why
+            return self._escape(vehicle, i, world, moving, c, k, why)
+
+    def _escape(self, vehicle, i, world, moving, c, k: int, why: str):
+        """The fallback when the paper's dodge geometry gives no mission that flies clear: one dodge
+        point off the current course (a fan of yaw offsets, then a climb and a descent), each judged
+        by the predicted flight of the spliced mission, smallest deviation first.
+
+        The geometric dodge reasons about straight legs; ArduPlane's L1 guidance flies wide of
+        them, and a conflict found on the predicted flight can be one the geometry calls clear.
+        When no candidate keeps the clearance, the one with the largest predicted miss is taken
+        if it beats the current mission's by ``escape_min_gain_m``: doing nothing (or only a speed
+        change) while a collision is predicted is the worst choice.
+        Returns (insert_at, remove_to, DodgeResult, note) or the one-line reason none exists."""
+        uav = self.scenario.uav
+        pp = self.params
+        speed = max(float(np.linalg.norm(vehicle.vel_enu_mps[:2])), 1.0)
+        fence = self.scenario.fence
+        sides = [self._dodge_side or -1]
+        sides.append(-sides[0])
+        cands = []  # (deviation rad, kind, side, psi_c, gamma_c)
+        for off in pp.escape_offsets_deg:
+            for sd in sides:
+                cands.append((math.radians(off), "yaw", sd, vehicle.course_rad + sd * math.radians(off), 0.0))
+        gam = uav.max_flight_path_angle_rad
+        cands.insert(min(2, len(cands)), (gam, "pitch", 0, vehicle.course_rad, gam))
+        cands.insert(min(3, len(cands)), (uav.max_descent_angle_rad, "pitch", 0, vehicle.course_rad,
+                                          -uav.max_descent_angle_rad))
+        p0 = np.asarray(vehicle.pos_enu_m, float)
+        remove_to = min(max(k, i), len(self.mission) - 1)
+        current_miss = c.miss_distance_m
+        best = None  # (miss, insert_at, remove_to, DodgeResult)
+        for run_s in pp.escape_runs_s:
+            for dev, kind, sd, psi_c, gamma_c in cands:
+                (x, y, z), _ = turn_then_straight_m(p0, vehicle.course_rad, speed, uav.min_turn_radius_m,
+                                                    np.array([psi_c]), np.array([gamma_c]), np.array([run_s]),
+                                                    (fence.min_alt_m + 5.0, fence.max_alt_m - 5.0))
+                pt = np.array([x[0, 0], y[0, 0], z[0, 0]])
+                if not bool(world.inside(pt)) or float(world.clearance_m(pt)) < self.scenario.planner.planning_clearance_m:
+                    continue
+                res = DodgeResult("ok", kind, pt[None, :], float(dev), float(np.linalg.norm(pt - p0)), int(sd))
+                new = self._spliced(i, remove_to, res.points_m)
+                bad, beyond = self._flight_conflicts(vehicle, i, new, world, moving)
+                if not bad and beyond <= 0.0:
+                    return (i, remove_to, res, f"escape {kind} dodge {math.degrees(dev):.0f} deg off course")
+                # Leaving the fence is a breach, not a collision: it costs less than any shortfall
+                # of the miss, and the candidate still ranks by its miss.
+                miss = min((b.miss_distance_m for b in bad), default=self.scenario.planner.safety_clearance_m) - 0.1 * beyond
+                if best is None or miss > best[0]:
+                    best = (miss, i, remove_to, res)
+        if best is not None and best[0] >= current_miss + pp.escape_min_gain_m:
+            miss, a, b, res = best
+            return (a, b, res, f"best-effort {res.kind} dodge {math.degrees(res.delta_angle_rad):.0f} deg off course: "
+                               f"predicted miss {miss:.1f} m instead of {current_miss:.1f} m")
+        return why + "; no escape off the course flies clear either"
 
     def _validated(self, vehicle, i, world, moving, insert_at: int, remove_to: int, res, label: str):
         """(insert_at, remove_to, res) when the mission with this dodge spliced in is predicted to fly
@@ -441,7 +527,7 @@ class Autonomy:
         if res.kind == "none" or len(res.points_m) == 0:
             return "the local planner finds the direct course clear"
         bad = self._flies_clear(vehicle, i, self._spliced(insert_at, remove_to, res.points_m), world, moving)
-        return (insert_at, remove_to, res) if bad is None else f"{label}: {bad}"
+        return (insert_at, remove_to, res, label) if bad is None else f"{label}: {bad}"
 
     def _cylinder_of(self, obstacle_id) -> Cylinder | None:
         sid = str(obstacle_id)
@@ -464,12 +550,17 @@ class Autonomy:
         if len(waypoints) < 3:
             return waypoints
         pts, roles, ms = mission_from_corners(np.array([w.pos_enu_m for w in waypoints]), [w.role for w in waypoints],
-                                              [w.milestone for w in waypoints], self.scenario.uav.min_turn_radius_m,
+                                              [w.milestone for w in waypoints], self.scenario.uav.corner_radius_m,
+                                              min_radius_m=self.scenario.uav.min_turn_radius_m,
                                               first=max(1, first))
         return tuple(MissionWaypoint(p, r, m) for p, r, m in zip(pts, roles, ms))
 
     def _apply_dodge(self, i, dodge, reason) -> SetMission | None:
-        insert_at, remove_to, res = dodge
+        insert_at, remove_to, res, _ = dodge
+        # A milestone the dodge removes lies inside the obstacle's buffer: it is unsafe now, and
+        # must count so (else the tour could never complete).
+        self.unsafe.update(w.milestone for w in self.mission[insert_at:remove_to]
+                           if w.milestone is not None and w.milestone not in self.visited)
         new = self._spliced(insert_at, remove_to, res.points_m)
         self._dodge_side = res.side or self._dodge_side
         return self._set_mission(new, FIRST_WAYPOINT_SEQ + i, FIRST_WAYPOINT_SEQ + min(insert_at, i), reason)
@@ -479,6 +570,7 @@ class Autonomy:
               and w.milestone not in self.visited and w.milestone not in self.unsafe]
         # Milestones the current mission no longer flies to (skipped by an earlier amendment) stay out.
         grown_world, extra = world, self.found_obstacles()
+        fence_inset = np.zeros(len(self.scenario.fence.polygon_enu_m))
         route = None
         why = ""
         for _ in range(self.params.amend_attempts):
@@ -490,14 +582,33 @@ class Autonomy:
                 break
             new = self.mission[:i] + tuple(MissionWaypoint(p, r, m) for p, r, m in
                                            zip(cand.waypoints_m, cand.roles, cand.milestone_ids))
-            tr = self._predict(vehicle, new[i:], None)
-            bad = self._conflicts((tr.t_s, tr.pos_m, tr.index), world, [])
-            if not bad:
+            # The whole amended mission is predicted (not only the conflict horizon): it replaces
+            # the rest of the tour, and nothing else checks its far end against the fence.
+            remaining_m = np.array([w.pos_enu_m for w in new[i:]])
+            horizon = 1.5 * (float(np.linalg.norm(np.diff(remaining_m, axis=0), axis=1).sum())
+                             + float(np.linalg.norm(remaining_m[0] - vehicle.pos_enu_m))) / self.scenario.uav.cruise_speed_mps + 20.0
+            tr = self._predict(vehicle, new[i:], None, horizon_s=horizon)
+            # Buildings within the conflict horizon (beyond it the step's own checks see them in
+            # time, as they do on every mission), the fence along all of it.
+            near = tr.t_s <= self.params.horizon_s
+            bad = self._conflicts((tr.t_s[near], tr.pos_m[near], tr.index[near]), world, [])
+            beyond = edge_breaches_m(self.scenario.fence.polygon_enu_m, tr.pos_m)
+            if not bad and not np.any(beyond > 0):
                 route = cand
                 break
-            # The amendment flown by the autopilot comes too close to a building: grow it and retry.
-            why = f"its predicted flight passes {bad[0].miss_distance_m:.1f} m from {bad[0].obstacle_id}"
-            grown_world, extra = self._grown(grown_world, extra, bad)
+            if bad:
+                # The amendment flown by the autopilot comes too close to a building: grow it and retry.
+                why = f"its predicted flight passes {bad[0].miss_distance_m:.1f} m from {bad[0].obstacle_id}"
+                grown_world, extra = self._grown(grown_world, extra, bad)
+            if np.any(beyond > 0):
+                # ... or swings out of the fence: plan the retry inside the fence by that much more.
+                why = (why + "; " if bad else "") + f"its predicted flight leaves the fence by {beyond.max():.1f} m"
+                fence_inset = fence_inset + np.where(beyond > 0, beyond + 5.0, 0.0)
+                inset_world = _planning_world(World(self.scenario.fence, grown_world.obstacles),
+                                              np.zeros(len(grown_world.obstacles.cyl_radius_m)), fence_inset)
+                if inset_world is None:
+                    break
+                grown_world = World(inset_world.fence, grown_world.obstacles)
         if route is None:
             self._last_change_s = now_s  # a failed attempt waits out the cooldown too
             return self._log(now_s, action, f"{reason}; amendment failed ({why}): keeping the current mission", None)

@@ -50,6 +50,7 @@ from .planner import (
     dubins_bridge_m,
     dubins_polyline_m,
     mission_from_corners,
+    with_approach,
     node_clearance_m,
     polyline_length_m,
 )
@@ -360,7 +361,8 @@ def plan_lawnmower(scenario: Scenario, world: World | None = None) -> GlobalPlan
                 ms_index = [i for i, r in enumerate(roles) if r == "milestone"]
                 require_valid(waypoints, plan_world, uav, p.planning_clearance_m, milestones_m=waypoints[ms_index],
                               what="lawnmower plan")
-                m_pts, m_roles, m_ms = mission_from_corners(waypoints, roles, ms, uav.min_turn_radius_m)
+                m_pts, m_roles, m_ms = mission_from_corners(waypoints, roles, ms, uav.corner_radius_m,
+                                                                    min_radius_m=uav.min_turn_radius_m)
                 require_valid(m_pts, plan_world, uav, p.planning_clearance_m, what="lawnmower mission")
                 short, breach = _predicted_shortfall_m(scenario, world, m_pts)
                 if not np.any(short > 0) and not np.any(breach > 0):
@@ -400,6 +402,7 @@ def plan_lawnmower(scenario: Scenario, world: World | None = None) -> GlobalPlan
     if np.any(inset > 0):
         warnings.append("planned inside the fence by " + ", ".join(f"{x:.0f} m" for x in inset if x > 0)
                         + " on the edges the survey pattern as the autopilot flies it would cross")
+    m_pts, m_roles, m_ms = with_approach(scenario, world, m_pts, m_roles, m_ms)
     length = polyline_length_m(waypoints)
     k = len(all_ms)
     order = np.array(kept, int)

@@ -46,7 +46,7 @@ from .risk import RiskGrid, build_risk_grid
 from .scenario import Fence, Scenario, inset_polygon, points_in_polygon, with_planner
 from .search import astar_roadmap
 from .predict import predict_track
-from .turns import densify_corners
+from .turns import corner_radii_m, densify_corners
 from .validate import fillet_arcs_m, fillet_tangent_lengths_m, require_valid
 from .world import ObstacleSet, World
 
@@ -57,6 +57,7 @@ class GlobalPlan:
 
     waypoints_m: np.ndarray  # (N, 3), starts at the entry and ends back at it
     roles: tuple[str, ...]  # per waypoint: "entry" | "path" | "milestone" | "return"
+    # (mission_roles also "turn" (turn polygon vertices) and "approach" (run-in before the entry))
     milestones_m: np.ndarray  # (K', 3) in tour order (dropped ones removed)
     milestone_waypoint_index: tuple[int, ...]  # index in waypoints_m of each milestone
     length_m: float  # 3D polyline length
@@ -199,7 +200,7 @@ def plan_global(scenario: Scenario, world: World | None = None, observer=_no_obs
         warnings.append("planned inside the fence by " + ", ".join(f"{x:.0f} m" for x in inset if x > 0)
                         + " on the edges the tour as the autopilot flies it would cross")
     waypoints, roles, ms_index, dropped, kept = route.waypoints_m, route.roles, route.ms_index, route.dropped, route.kept
-    m_pts, m_roles, m_ms = route.mission_m, route.mission_roles, route.mission_milestones
+    m_pts, m_roles, m_ms = with_approach(scenario, world, route.mission_m, route.mission_roles, route.mission_milestones)
     ms_pts = waypoints[list(ms_index)]
     observer("validate")
     return GlobalPlan(
@@ -264,7 +265,7 @@ def _route(scenario, world, roadmap, node_risk, resolution, entry_node, goals, p
     require_valid(waypoints, world, uav, p.planning_clearance_m, milestones_m=ms_pts, what="global plan")
     ms_of_wp = {idx: m for idx, m in zip(ms_index, kept)}
     m_pts, m_roles, m_ms = mission_from_corners(waypoints, roles, [ms_of_wp.get(i) for i in range(len(roles))],
-                                                uav.min_turn_radius_m)
+                                                uav.corner_radius_m, min_radius_m=uav.min_turn_radius_m)
     require_valid(m_pts, world, uav, p.planning_clearance_m, what="global plan's mission")
     return _Route(waypoints, tuple(roles), tuple(ms_index), tuple(dropped), tuple(kept), m_pts, tuple(m_roles), tuple(m_ms))
 
@@ -292,6 +293,8 @@ def _fly_checked_route(scenario, world, roadmap, node_risk, resolution, entry_no
                 raise  # not even the first attempt routes: the scenario has no tour
             break  # growing cut every route: keep the best tour so far
         observer("astar" if attempt == 0 else f"astar_{attempt}")
+        if best is not None and _same_path(route.mission_m, best[1].mission_m) and attempt > 1:
+            break  # growing no longer moves the route: its prediction cannot change either
         short, breach = _predicted_shortfall_m(scenario, world, route.mission_m)
         observer("fly_check" if attempt == 0 else f"fly_check_{attempt}")
         if not np.any(short > 0) and not np.any(breach > 0):
@@ -314,6 +317,42 @@ def _fly_checked_route(scenario, world, roadmap, node_risk, resolution, entry_no
     return route, grown, inset, (
         f"the tour as the autopilot's guidance is predicted to fly it comes {worst:.1f} m inside the planning "
         "clearance of a building or beyond the fence; the in-flight checks must correct it")
+
+
+_APPROACH_RUNS_L1 = (1.5, 1.0, 0.5)  # run-in lengths tried, in L1 distances
+
+
+def with_approach(scenario: Scenario, world: World, mission_m, roles, milestones):
+    """The mission with an "approach" waypoint before the entry, on the line of the first leg.
+
+    After take-off the autopilot flies to the entry from wherever the climb ended, often
+    heading the other way; turning onto the first leg there, L1 guidance swings tens of metres
+    wide, right after the survey (and the fence check) started.  A run-in point 1.5 L1 (or
+    L1, 0.5 L1) before the entry lines the aircraft up first.  It may lie outside the fence (the
+    survey starts at the entry) but keeps the planning clearance, as does its run-in.  None
+    fits: the mission is returned unchanged."""
+    m = np.asarray(mission_m, float)
+    if len(m) < 2 or (roles and roles[0] != "entry"):
+        return m, tuple(roles), tuple(milestones)
+    u = (m[1] - m[0])[:2]
+    norm = float(np.linalg.norm(u))
+    if norm < 1e-6:
+        return m, tuple(roles), tuple(milestones)
+    u = u / norm
+    need = scenario.planner.planning_clearance_m
+    for runs in _APPROACH_RUNS_L1:
+        d = runs * scenario.uav.wp_radius_m
+        p = np.array([m[0, 0] - d * u[0], m[0, 1] - d * u[1], m[0, 2]])
+        if float(world.clearance_m(p)) < need:
+            continue
+        if float(world.segment_clearance_m(p[None, :], m[:1])[0]) < need:
+            continue
+        return np.vstack([p[None, :], m]), ("approach", *roles), (None, *milestones)
+    return m, tuple(roles), tuple(milestones)
+
+
+def _same_path(a: np.ndarray, b: np.ndarray) -> bool:
+    return a.shape == b.shape and bool(np.allclose(a, b, atol=1e-6))
 
 
 def _planning_world(world: World, grown_m: np.ndarray, inset_m: float) -> World | None:
@@ -354,7 +393,7 @@ def _predicted_shortfall_m(scenario: Scenario, world: World, mission_m: np.ndarr
     v = scenario.uav.cruise_speed_mps
     vel = np.array([math.cos(h), math.sin(h), 0.0]) * v + scenario.wind.velocity_enu_mps
     track = predict_track(scenario.uav, scenario.wind.velocity_enu_mps, start, vel, v, mission_m[1:],
-                          horizon_s=_mission_horizon_s(scenario, mission_m))
+                          horizon_s=_mission_horizon_s(scenario, mission_m), wp_radius_m=scenario.uav.wp_radius_m)
     if len(o.cyl_radius_m):
         d = o.signed_distance_each_m(track.pos_m)[:, : len(o.cyl_radius_m)].min(axis=0)
     else:
@@ -387,13 +426,20 @@ def _mission_horizon_s(scenario: Scenario, mission_m: np.ndarray) -> float:
     return 1.5 * polyline_length_m(mission_m) / scenario.uav.cruise_speed_mps + 60.0
 
 
-def mission_from_corners(points_m, roles, milestones, radius_m: float, first: int = 1):
+# Each corner of a turn polygon turns at most this much: with WP_RADIUS = L1 the turn starts
+# L1 * angle / 90 ahead, about the fillet tangent of R_L1 = L1 / 2 at 45 deg (0.41 R vs 0.5 R).
+MISSION_MAX_TURN_RAD = math.radians(45.0)
+
+
+def mission_from_corners(points_m, roles, milestones, radius_m: float, first: int = 1, min_radius_m: float | None = None):
     """Densify sharp corners (autonomy.turns) keeping per-waypoint roles and milestone ids.
 
     A replaced corner's middle polygon vertex keeps its role and milestone; the other
     vertices are "turn" waypoints.
     """
-    pts, origin, middle = densify_corners(points_m, radius_m, first=first)
+    r_min = min_radius_m if min_radius_m is not None else radius_m
+    radii = corner_radii_m(points_m, min(r_min, radius_m), radius_m, MISSION_MAX_TURN_RAD, first=first)
+    pts, origin, middle = densify_corners(points_m, radii, MISSION_MAX_TURN_RAD, first=first)
     mids = {v: k for k, v in middle.items()}
     out_roles, out_ms = [], []
     for j, o in enumerate(origin):
@@ -776,6 +822,13 @@ def replan_route(
     uav = scenario.uav
     start = np.asarray(start_m, float)
     roadmap = _edges_clear_of(plan.roadmap, new_obstacles, p.planning_clearance_m)
+    if world.fence is not scenario.fence:
+        # Planned inside an inset fence (the autopilot was predicted to swing out): drop the
+        # roadmap edges that leave it.
+        e = roadmap.edges()
+        if len(e):
+            keep = world.segment_inside(roadmap.points_m[e[:, 0]], roadmap.points_m[e[:, 1]])
+            roadmap = roadmap_from_edges(roadmap.points_m, e[keep], roadmap.stats)
     # The aircraft's position as a node; a virtual point behind it gives the search its heading.
     # Already closer than the planning clearance to something (it is flying away from it), its
     # own edges may keep what it has now, never less than the safety clearance.
@@ -826,7 +879,8 @@ def replan_route(
     ms_iter = iter(keep_ms)
     ms_ids2 = [next(ms_iter) if r == "milestone" else None for r in roles2]
     keep_roles = list(roles2)
-    pts2, roles2, ms_ids2 = mission_from_corners(pts2, keep_roles, ms_ids2, uav.min_turn_radius_m)
+    pts2, roles2, ms_ids2 = mission_from_corners(pts2, keep_roles, ms_ids2, uav.corner_radius_m,
+                                                   min_radius_m=uav.min_turn_radius_m)
     require_valid(pts2, world, uav, start_clearance, what="amended path")
     # The start turn: the aircraft flies ``heading_rad`` into the start point (the virtual point
     # behind it only gives the heading; it is not flown, so it enters no clearance check).

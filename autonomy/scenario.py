@@ -66,6 +66,28 @@ class UavLimits:
         return self.airframe_turn_radius_m or self.min_turn_radius_m
 
     @property
+    def l1_distance_m(self) -> float:
+        """ArduPlane's L1 distance at cruise speed, damping * period * V / pi [m] (AP_L1_Control)."""
+        return self.l1_damping * self.l1_period_s * self.cruise_speed_mps / math.pi
+
+    @property
+    def corner_radius_m(self) -> float:
+        """Radius of the turn polygons the missions are flown with [m]: R_min, or the tightest
+        circle L1 guidance follows (L1 / 2) when that is larger.  The planners search with R_min
+        (what the airframe can turn); the mission's corners are drawn for what the guidance flies."""
+        return max(self.min_turn_radius_m, 0.5 * self.l1_distance_m)
+
+    @property
+    def wp_radius_m(self) -> float:
+        """WP_RADIUS the autonomy flies with [m]: the L1 distance (at least R_min).
+
+        ArduPlane starts a turn min(WP_RADIUS, L1) * angle / 90 before a waypoint.  With
+        WP_RADIUS below L1 the aircraft turns late and, pursuing a point L1 ahead on the new
+        leg, swings far outside the corner (tens of metres at NAVL1_PERIOD 15); starting the
+        turn at L1 keeps the flown track close to the turn polygon (measured in the README)."""
+        return max(self.min_turn_radius_m, self.l1_distance_m)
+
+    @property
     def max_climb_angle_rad(self) -> float:
         return math.radians(self.max_climb_angle_deg)
 

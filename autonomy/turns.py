@@ -22,10 +22,62 @@ import numpy as np
 DEFAULT_MAX_TURN_RAD = math.radians(30.0)
 
 
-def densify_corners(points_m, radius_m: float, max_turn_rad: float = DEFAULT_MAX_TURN_RAD, *, first: int = 1,
+def turn_angles_rad(points_m) -> np.ndarray:
+    """Horizontal turn angle [rad] at every point of a polyline (N,) (0 at the ends and at
+    repeated points)."""
+    p = np.asarray(points_m, float)[:, :2]
+    out = np.zeros(len(p))
+    if len(p) < 3:
+        return out
+    u = p[1:-1] - p[:-2]
+    v = p[2:] - p[1:-1]
+    nu, nv = np.linalg.norm(u, axis=1), np.linalg.norm(v, axis=1)
+    ok = (nu > 1e-9) & (nv > 1e-9)
+    cos = np.einsum("ij,ij->i", u, v) / np.where(ok, nu * nv, 1.0)
+    out[1:-1] = np.where(ok, np.arccos(np.clip(cos, -1.0, 1.0)), 0.0)
+    return out
+
+
+def corner_radii_m(points_m, min_radius_m: float, max_radius_m: float, max_turn_rad: float = DEFAULT_MAX_TURN_RAD,
+                   first: int = 1) -> np.ndarray:
+    """Per corner, the largest fillet radius in [min_radius_m, max_radius_m] whose tangents fit (N,) [m].
+
+    Corners that stay as they are (turning <= ``max_turn_rad``, or before ``first``) keep their
+    R_min tangent; where the fillets at ``max_radius_m`` would overlap on a segment, the
+    replaced corners share what the plain ones leave in proportion to what each needs, so a
+    polyline that is flyable at ``min_radius_m`` stays so.
+    """
+    p = np.asarray(points_m, float)
+    n = len(p)
+    ang = turn_angles_rad(p)
+    half_tan = np.tan(np.minimum(ang, math.pi - 1e-6) / 2.0)
+    replaced = (ang > max_turn_rad + 1e-9) & (ang < math.pi - 1e-9) & (np.arange(n) >= max(first, 1))
+    want = np.where(replaced, max_radius_m, min_radius_m) * half_tan
+    radii = np.where(replaced, max_radius_m, min_radius_m).astype(float)
+    if n < 3:
+        return radii
+    seg = np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1)
+    # Per segment: the plain corners at its ends keep their whole R_min tangent; the replaced
+    # ones share what is left in proportion to what each would take at max_radius_m.
+    fixed = np.where(replaced, 0.0, want)
+    flex = np.where(replaced, want, 0.0)
+    left = np.maximum(seg - fixed[:-1] - fixed[1:], 0.0)
+    flex_need = flex[:-1] + flex[1:]
+    share = np.where(flex_need > left, left / np.maximum(flex_need, 1e-12), 1.0)
+    share_in = np.concatenate([[1.0], share])  # the segment before each point (none before the first)
+    share_out = np.concatenate([share, [1.0]])
+    allowed = np.minimum(share_in, share_out) * flex
+    with np.errstate(divide="ignore", invalid="ignore"):
+        fit = np.where(half_tan > 1e-12, allowed / half_tan, max_radius_m)
+    radii = np.where(replaced, np.clip(fit, min_radius_m, max_radius_m), min_radius_m)
+    return radii
+
+
+def densify_corners(points_m, radius_m, max_turn_rad: float = DEFAULT_MAX_TURN_RAD, *, first: int = 1,
                     last: int | None = None):
     """Replace the corners ``first`` .. ``last`` (inclusive; default every interior corner) of a
     polyline (N, 3) that turn more than ``max_turn_rad`` with circumscribed fillet polygons.
+    ``radius_m``: one fillet radius [m], or one per point (N,) (see ``corner_radii_m``).
 
     Returns (points (M, 3), origin (M,) int): ``origin[k]`` is the input index each output
     point stands for (the polygon vertices of corner i all carry i; ``middle`` marks, for each
@@ -34,6 +86,7 @@ def densify_corners(points_m, radius_m: float, max_turn_rad: float = DEFAULT_MAX
     p = np.asarray(points_m, float)
     n = len(p)
     last = n - 2 if last is None else min(last, n - 2)
+    radii = np.broadcast_to(np.asarray(radius_m, float), (n,))
     out: list[np.ndarray] = []
     origin: list[int] = []
     middle: dict[int, int] = {}
@@ -57,15 +110,16 @@ def densify_corners(points_m, radius_m: float, max_turn_rad: float = DEFAULT_MAX
             out.append(b)
             origin.append(i)
             continue
+        radius = float(radii[i])
         k = int(math.ceil(ang / max_turn_rad - 1e-9))
         d = ang / k
-        t = radius_m * math.tan(ang / 2.0)
+        t = radius * math.tan(ang / 2.0)
         t1 = b[:2] - t * u
         side = 1.0 if (u[0] * v[1] - u[1] * v[0]) > 0 else -1.0
         normal = np.array([-u[1], u[0]]) * side
-        centre = t1 + radius_m * normal
+        centre = t1 + radius * normal
         a0 = math.atan2(t1[1] - centre[1], t1[0] - centre[0])
-        rv = radius_m / math.cos(d / 2.0)
+        rv = radius / math.cos(d / 2.0)
         # Altitude: along the corner, linear between the tangent points' altitudes.
         z_in = b[2] + (a[2] - b[2]) * min(1.0, t / lu)
         z_out = b[2] + (c[2] - b[2]) * min(1.0, t / lv)

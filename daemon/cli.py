@@ -52,10 +52,15 @@ def _plan_outputs(scenario, plan, plan_time_s: float):
     from autonomy import mission
 
     # The exports carry the mission as flown: sharp corners as turn polygons (role "path").
+    # The autopilot's mission (.plan, .waypoints) starts with the run-in "approach" point; the
+    # contract's JSON and the GeoJSON describe the survey, which starts at the entry.
     roles = tuple("path" if r == "turn" else r for r in plan.mission_roles)
-    wps = mission.waypoints_geodetic(scenario, plan.mission_waypoints_m, roles)
+    flown = mission.waypoints_geodetic(scenario, plan.mission_waypoints_m, tuple("path" if r == "approach" else r for r in roles))
+    survey = [w for w, r in zip(flown, roles) if r != "approach"]
+    survey_m = plan.mission_waypoints_m[[r != "approach" for r in roles]]
+    wps = survey
     ms = [scenario.frame.enu_to_point(m) for m in plan.milestones_m]
-    items = mission.mission_items(scenario, wps)
+    items = mission.mission_items(scenario, flown)
     extra = {
         "scenario": scenario.name,
         "tour_length_greedy_m": plan.tour.greedy_length_m,
@@ -63,7 +68,7 @@ def _plan_outputs(scenario, plan, plan_time_s: float):
         "dropped_milestones": list(plan.dropped_milestones),
         "warnings": list(plan.warnings),
     }
-    length_m = float(np.linalg.norm(np.diff(plan.mission_waypoints_m, axis=0), axis=1).sum())
+    length_m = float(np.linalg.norm(np.diff(survey_m, axis=0), axis=1).sum())
     return {
         "json": mission.dumps(mission.plan_json(wps, ms, length_m, plan_time_s, extra)),
         "plan": mission.dumps(mission.qgc_plan(scenario, items)),

@@ -34,7 +34,7 @@ class AutopilotConfig:
     heartbeat_timeout_s: float = 3.0  # no heartbeat for this long: the link is lost
     reconnect_after_s: float = 10.0  # lost this long: tear the MAVSDK instance down and connect anew
     upload_attempts: int = 4  # a mission change is tried this often (backoff doubling from 0.2 s)
-    set_wp_radius: bool = True  # set WP_RADIUS to the scenario's uav.min_turn_radius_m at start
+    set_wp_radius: bool = True  # set WP_RADIUS at start to what the autonomy predicts with (the L1 distance)
 
 
 @dataclass(frozen=True)

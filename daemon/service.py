@@ -249,10 +249,10 @@ class Daemon:
         await v.wait_connected()
         await v.wait_position(timeout_s=3600.0)
         if self.cfg.autopilot.set_wp_radius:
-            r = self.scenario.uav.min_turn_radius_m
+            r = self.scenario.uav.wp_radius_m  # the L1 distance: what the autonomy predicts the flight with
             try:
                 await v.set_param("WP_RADIUS", r)
-                self.event("info", f"WP_RADIUS set to {r:.0f} m (the planner's turn model)")
+                self.event("info", f"WP_RADIUS set to {r:.0f} m (the autonomy's flight prediction)")
             except VehicleError as e:
                 self.event("warning", f"could not set WP_RADIUS: {e}")
         self.set_state("planning")
@@ -465,7 +465,8 @@ class Daemon:
         return False
 
     def _sweep(self, vs: VehicleState) -> None:
-        if not self._entered and vs.mission_seq > FIRST_WAYPOINT_SEQ:
+        entry = self.autonomy.entry_seq if self.autonomy else FIRST_WAYPOINT_SEQ
+        if not self._entered and vs.mission_seq > entry:
             self._entered = True
         p = np.asarray(vs.pos_enu_m, float)
         if self._entered and self._last_pos is not None:
@@ -563,6 +564,7 @@ class Daemon:
                 "mission_failures": self.mission_failures,
                 "feed": self.feed.stats() if self.feed else {},
                 "mission_time_s": self.now_s(),
+                "entry_seq": a.entry_seq if a else FIRST_WAYPOINT_SEQ,  # the survey starts past this item
             })
 
     async def _status_loop(self) -> None:

@@ -289,7 +289,9 @@ def run_sitl(args, scenario) -> int:
     s = np.array(rec.samples, float).reshape(-1, 8)
     t0 = rec.armed_boot_s or (s[0, 0] if len(s) else 0.0)
     s = s[s[:, 0] >= t0]
-    entered = np.nonzero(s[:, 7] > FIRST_WAYPOINT_SEQ)[0]
+    with lock:
+        entry_seq = int(status.get("entry_seq", FIRST_WAYPOINT_SEQ))  # past a run-in "approach" item
+    entered = np.nonzero(s[:, 7] > entry_seq)[0]
     truth = TruthWorld(scenario, seed=0)
     seps = np.empty(len(s))
     for k in range(len(s)):

@@ -106,7 +106,7 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
     autonomy = Autonomy(scenario, plan, arbiter or RuleArbiter(), params=params or AutonomyParams())
     uav = scenario.uav
     nav = AutoNavigator(uav, nav_items(scenario, autonomy.mission), home_enu_m=(0.0, 0.0, 0.0),
-                        wp_radius_m=uav.min_turn_radius_m, rtl_altitude_m=float(scenario.entry_enu_m[2]),
+                        wp_radius_m=uav.wp_radius_m, rtl_altitude_m=float(scenario.entry_enu_m[2]),
                         mode=FlightMode.AUTO)
     model = PlaneModel(uav, scenario.wind)
     # Take off pointing away from the fence's centroid: the climb-out stays clear of the buildings.
@@ -129,7 +129,7 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
     returned = False
     entered = False
     while t <= config.max_time_s:
-        if not entered and nav.current_index > FIRST_WAYPOINT_SEQ:
+        if not entered and nav.current_index > autonomy.entry_seq:
             entered = True  # the entry waypoint was reached: the survey (and the report) starts
         truth.advance(t, state.pos_enu_m, state.vel_enu_mps)
         if n % sensor_every == 0:

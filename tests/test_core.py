@@ -34,6 +34,6 @@ def test_initial_mission_and_rejection_keep_the_last_good_mission(autonomy_parts
     vs = VehicleState(70.0, plan.mission_waypoints_m[1].copy(), np.array([30.0, 0.0, 0.0]), 30.0, FIRST_WAYPOINT_SEQ + 2)
     res = a.replan(70.0, vs, "operator replan")
     if res.commands:
-        assert a.mission != before
+        assert a.mission is not before
         a.mission_rejected()
-    assert a.mission == before
+    assert a.mission is before

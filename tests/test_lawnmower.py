@@ -24,7 +24,11 @@ def test_plan_and_mission_are_valid(dtu):
     world = World.known_from(s)
     c = s.planner.planning_clearance_m
     assert not check_path(plan.waypoints_m, world, s.uav, c, milestones_m=plan.milestones_m)
-    assert not check_path(plan.mission_waypoints_m, world, s.uav, c)
+    # The run-in point before the entry may lie outside the fence; from the entry on, all is checked.
+    survey = plan.mission_waypoints_m[[r != "approach" for r in plan.mission_roles]]
+    assert not check_path(survey, world, s.uav, c)
+    approach = plan.mission_waypoints_m[[r == "approach" for r in plan.mission_roles]]
+    assert len(approach) <= 1 and (not len(approach) or float(world.clearance_m(approach[0])) >= c)
     assert np.allclose(plan.waypoints_m[0], s.entry_enu_m) and np.allclose(plan.waypoints_m[-1], s.entry_enu_m)
     assert plan.roles[0] == "entry" and plan.roles[-1] == "return"
 

@@ -137,8 +137,13 @@ def test_json_contract_and_exports(dtu, tmp_path):
     # Round trip: the JSON waypoints back into ENU reproduce the plan.
     e, n, u = s.frame.to_enu([w["lat"] for w in data["waypoints"]], [w["lon"] for w in data["waypoints"]],
                              [w["alt_m"] for w in data["waypoints"]])
-    # The exports carry the mission as flown: the plan's corners with sharp turns as turn polygons.
-    assert np.allclose(np.column_stack([e, n, u]), plan.mission_waypoints_m, atol=1e-3)
+    # The exports carry the mission as flown: the plan's corners with sharp turns as turn polygons
+    # (the JSON from the entry on; the autopilot's .plan also has the run-in point before it).
+    survey = plan.mission_waypoints_m[[r != "approach" for r in plan.mission_roles]]
+    assert np.allclose(np.column_stack([e, n, u]), survey, atol=1e-3)
+    assert plan.mission_roles[0] == "approach" and plan.mission_roles[1] == "entry"
+    qgc = json.loads((tmp_path / "dtu-paper.plan").read_text())
+    assert len(qgc["mission"]["items"]) == len(plan.mission_waypoints_m) + 2  # take-off, ..., RTL (home apart)
     assert_path_valid(np.column_stack([e, n, u]), s)
 
     items = mission.parse_waypoints_file((tmp_path / "dtu-paper.waypoints").read_text())
