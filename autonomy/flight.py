@@ -31,6 +31,7 @@ coordinates so that it reads like ArduPilot's source line for line.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 from collections.abc import Iterator, Sequence
@@ -45,6 +46,9 @@ __all__ = ["AutoNavigator", "ControlCommand", "FlightMode", "L1Controller", "MAV
 
 _TWO_PI = 2.0 * math.pi
 _HALF_PI = 0.5 * math.pi
+_RAD_5 = math.radians(5.0)
+_RAD_120 = math.radians(120.0)
+_INDECISION = 0.9 * math.pi  # AP_L1_Control::_prevent_indecision's |Nu| limit
 
 # MAV_CMD ids understood by the navigator.
 MAV_CMD_NAV_WAYPOINT = 16
@@ -130,6 +134,43 @@ class ControlCommand:
     airspeed_cmd_mps: float
     climb_rate_cmd_mps: float = 0.0
     flight_path_angle_cmd_rad: float | None = None
+
+
+def _slots_constructor(cls, fields: tuple[str, ...]):
+    """A positional constructor for a frozen slots dataclass that sets the slots directly.
+
+    Same object as ``cls(*args)`` (these classes have no ``__post_init__``), at half the cost:
+    the generated frozen ``__init__`` goes through ``object.__setattr__`` once per field, and
+    the simulator and the predictor make one state and one command per step.
+    """
+    new = object.__new__
+    setters = tuple(cls.__dict__[f].__set__ for f in fields)
+    assert fields == tuple(f.name for f in dataclasses.fields(cls))
+    if len(fields) == 10:
+        s0, s1, s2, s3, s4, s5, s6, s7, s8, s9 = setters
+
+        def make(a0, a1, a2, a3, a4, a5, a6, a7, a8=True, a9=False):
+            o = new(cls)
+            s0(o, a0), s1(o, a1), s2(o, a2), s3(o, a3), s4(o, a4), s5(o, a5), s6(o, a6), s7(o, a7), s8(o, a8), s9(o, a9)
+            return o
+    else:
+        s0, s1, s2, s3 = setters
+
+        def make(a0, a1, a2=0.0, a3=None):
+            o = new(cls)
+            s0(o, a0), s1(o, a1), s2(o, a2), s3(o, a3)
+            return o
+    return make
+
+
+_new_state = _slots_constructor(
+    PlaneState,
+    ("t_s", "pos_enu_m", "vel_enu_mps", "airspeed_mps", "heading_rad", "course_rad", "roll_rad",
+     "flight_path_angle_rad", "armed", "on_ground"),
+)
+_new_command = _slots_constructor(
+    ControlCommand, ("roll_cmd_rad", "airspeed_cmd_mps", "climb_rate_cmd_mps", "flight_path_angle_cmd_rad")
+)
 
 
 class PlaneModel:
@@ -238,11 +279,16 @@ class PlaneModel:
 
     def step(self, state: PlaneState, command: ControlCommand, dt_s: float) -> PlaneState:
         """Advance ``state`` by ``dt_s`` seconds under ``command``; returns a new state."""
+        # The arithmetic is the plain one (first-order lags, coordinated turn), written with the
+        # clamps and flight_path_limits_rad inlined: this runs once per step of every simulation
+        # and prediction.  Every expression is evaluated as in the plain form, so the numbers are
+        # the same to the bit.
         if not dt_s > 0.0:
             raise ValueError(f"dt_s must be > 0, got {dt_s}")
         n = max(1, math.ceil(dt_s / self.max_substep_s - 1e-9))
         h = dt_s / n
-        x, y, z = float(state.pos_enu_m[0]), float(state.pos_enu_m[1]), float(state.pos_enu_m[2])
+        pos = state.pos_enu_m
+        x, y, z = float(pos[0]), float(pos[1]), float(pos[2])
         v = state.airspeed_mps
         psi = state.heading_rad
         phi = state.roll_rad
@@ -250,53 +296,74 @@ class PlaneModel:
         on_ground = state.on_ground
         if on_ground and not state.armed:
             # Disarmed on the ground: nothing moves, time passes.
-            return PlaneState(
+            return _new_state(
                 state.t_s + dt_s, state.pos_enu_m, np.zeros(3), 0.0, psi, state.course_rad, 0.0, 0.0, False, True
             )
+        sin, cos, asin = math.sin, math.cos, math.asin
+        pi = math.pi
+        two_pi = _TWO_PI
         g = GRAVITY_MPS2
         we, wn = self._wind_e, self._wind_n
         a_v = 1.0 - math.exp(-h / self.airspeed_tau_s)
         a_g = 1.0 - math.exp(-h / self.fpa_tau_s)
         phi_max = self.max_roll_rad
+        n_phi_max = -phi_max
         rate_max = self.max_roll_rate_rps
-        v_lo = 0.0 if on_ground else self.min_airspeed_mps
-        v_cmd = _clamp(command.airspeed_cmd_mps, v_lo, self.max_airspeed_mps)
-        phi_cmd = _clamp(command.roll_cmd_rad, -phi_max, phi_max)
+        n_rate_max = -rate_max
+        roll_tau = self.roll_tau_s
+        min_air = self.min_airspeed_mps
+        max_air = self.max_airspeed_mps
+        rot_speed = self.rotation_speed_mps
+        mcr = self.max_climb_rate_mps
+        gamma_up, gamma_down = self._gamma_up_rad, self._gamma_down_rad
+        v_lo = 0.0 if on_ground else min_air
+        v_in = command.airspeed_cmd_mps
+        v_cmd = _clamp(v_in, v_lo, max_air)
+        phi_cmd = _clamp(command.roll_cmd_rad, n_phi_max, phi_max)
+        fpa_cmd = command.flight_path_angle_cmd_rad
+        climb_cmd = command.climb_rate_cmd_mps
+        v_cmd_air = max(v_cmd, min_air)
+        v_cmd_ground = _clamp(v_in, 0.0, max_air)
         ve = vn = vu = 0.0
         for _ in range(n):
-            if on_ground:
-                v_cmd_eff = _clamp(command.airspeed_cmd_mps, 0.0, self.max_airspeed_mps)
+            v += ((v_cmd_ground if on_ground else v_cmd_air) - v) * a_v
+            # flight_path_limits_rad(v)
+            q = mcr / (1e-3 if 1e-3 > v else v)
+            by_rate = asin(q if q < 1.0 else 1.0)
+            gdown = -(by_rate if by_rate < gamma_down else gamma_down)
+            gup = by_rate if by_rate < gamma_up else gamma_up
+            vmax1 = 1.0 if 1.0 > v else v
+            if fpa_cmd is not None:
+                gam_cmd = fpa_cmd
             else:
-                v_cmd_eff = max(v_cmd, self.min_airspeed_mps)
-            v += (v_cmd_eff - v) * a_v
-            gdown, gup = self.flight_path_limits_rad(v)
-            if command.flight_path_angle_cmd_rad is not None:
-                gam_cmd = command.flight_path_angle_cmd_rad
-            else:
-                gam_cmd = math.asin(_clamp(command.climb_rate_cmd_mps / max(v, 1.0), -1.0, 1.0))
-            gam_cmd = _clamp(gam_cmd, gdown, gup)
+                gc = climb_cmd / vmax1
+                gam_cmd = asin(-1.0 if gc < -1.0 else 1.0 if gc > 1.0 else gc)
+            gam_cmd = gdown if gam_cmd < gdown else gup if gam_cmd > gup else gam_cmd
             if on_ground:
-                if v >= self.rotation_speed_mps and gam_cmd > 0.0:
+                if v >= rot_speed and gam_cmd > 0.0:
                     on_ground = False  # rotate and lift off
                 else:
                     phi = 0.0
                     gam = 0.0
-                    cpsi, spsi = math.cos(psi), math.sin(psi)
+                    cpsi, spsi = cos(psi), sin(psi)
                     ve, vn, vu = v * cpsi, v * spsi, 0.0
                     x += ve * h
                     y += vn * h
                     continue
             # Bank: first-order response with a rate limit.
-            rate = _clamp((phi_cmd - phi) / self.roll_tau_s, -rate_max, rate_max)
-            phi = _clamp(phi + rate * h, -phi_max, phi_max)
+            rate = (phi_cmd - phi) / roll_tau
+            rate = n_rate_max if rate < n_rate_max else rate_max if rate > rate_max else rate
+            phi = phi + rate * h
+            phi = n_phi_max if phi < n_phi_max else phi_max if phi > phi_max else phi
             # Flight-path angle: first order, then the (airspeed-dependent) limits.
-            gam = _clamp(gam + (gam_cmd - gam) * a_g, gdown, gup)
+            gam = gam + (gam_cmd - gam) * a_g
+            gam = gdown if gam < gdown else gup if gam > gup else gam
             # Coordinated turn: positive roll turns clockwise (ENU yaw decreases).
-            psi = _wrap_pi(psi - g * math.tan(phi) / max(v, 1.0) * h)
-            vh = v * math.cos(gam)
-            ve = vh * math.cos(psi) + we
-            vn = vh * math.sin(psi) + wn
-            vu = v * math.sin(gam)
+            psi = (psi - g * math.tan(phi) / vmax1 * h + pi) % two_pi - pi
+            vh = v * cos(gam)
+            ve = vh * cos(psi) + we
+            vn = vh * sin(psi) + wn
+            vu = v * sin(gam)
             x += ve * h
             y += vn * h
             z += vu * h
@@ -311,7 +378,7 @@ class PlaneModel:
             course = psi if v > 0.0 else state.course_rad
         else:
             course = math.atan2(vn, ve)
-        return PlaneState(
+        return _new_state(
             state.t_s + dt_s,
             np.array((x, y, z)),
             np.array((ve, vn, vu)),
@@ -394,67 +461,81 @@ class L1Controller:
 
     def update_waypoint(self, pos_enu, vel_enu, heading_rad: float, prev_enu, next_enu, dt_s: float, dist_min_m: float = 0.0):
         """Track the line prev -> next (AP_L1_Control::update_waypoint); returns a_lat [m/s^2]."""
+        # _wrap_pi, _clamp and _cross are written out (the simulator calls this at 50 Hz); the
+        # expressions are theirs, so are the numbers.
+        atan2, hypot = math.atan2, math.hypot
+        pi = math.pi
         dt = min(dt_s, 0.1)
-        k_l1 = 4.0 * self.damping * self.damping
-        # NE coordinates.
-        pn, pe = pos_enu[1], pos_enu[0]
-        gn, ge = vel_enu[1], vel_enu[0]
+        damping = self.damping
+        k_l1 = 4.0 * damping * damping
+        # NE coordinates (Python floats: numpy scalars would give the same numbers, 5x slower).
+        pn, pe = float(pos_enu[1]), float(pos_enu[0])
+        gn, ge = float(vel_enu[1]), float(vel_enu[0])
         yaw = _HALF_PI - heading_rad  # compass yaw
-        self.target_bearing_rad = math.atan2(next_enu[0] - pe, next_enu[1] - pn)
-        gs = math.hypot(gn, ge)
-        moving_forwards = abs(_wrap_pi(math.atan2(ge, gn) - yaw)) < _HALF_PI
-        if gs < 0.1 or not moving_forwards:
+        nxt_n, nxt_e = next_enu[1], next_enu[0]
+        prv_n, prv_e = prev_enu[1], prev_enu[0]
+        target_bearing = self.target_bearing_rad = atan2(nxt_e - pe, nxt_n - pn)
+        gs = hypot(gn, ge)
+        if gs < 0.1 or not abs((atan2(ge, gn) - yaw + pi) % _TWO_PI - pi) < _HALF_PI:  # not moving forwards
             gs = 0.1
             gn, ge = math.cos(yaw) * gs, math.sin(yaw) * gs
-        self.l1_dist_m = max(0.3183099 * self.damping * self.period_s * gs, dist_min_m)
-        abn, abe = next_enu[1] - prev_enu[1], next_enu[0] - prev_enu[0]
-        ab_len = math.hypot(abn, abe)
+        l1_dist = 0.3183099 * damping * self.period_s * gs
+        if dist_min_m > l1_dist:
+            l1_dist = dist_min_m
+        self.l1_dist_m = l1_dist
+        abn, abe = nxt_n - prv_n, nxt_e - prv_e
+        ab_len = hypot(abn, abe)
         if ab_len < 1.0e-6:
-            abn, abe = next_enu[1] - pn, next_enu[0] - pe
-            if math.hypot(abn, abe) < 1.0e-6:
+            abn, abe = nxt_n - pn, nxt_e - pe
+            if hypot(abn, abe) < 1.0e-6:
                 abn, abe = math.cos(yaw), math.sin(yaw)
-        nrm = math.hypot(abn, abe)
+        nrm = hypot(abn, abe)
         abn, abe = abn / nrm, abe / nrm
-        an, ae = pn - prev_enu[1], pe - prev_enu[0]  # A_air: aircraft relative to WP A
-        self.crosstrack_error_m = _cross(an, ae, abn, abe)
-        wp_a_dist = math.hypot(an, ae)
+        an, ae = pn - prv_n, pe - prv_e  # A_air: aircraft relative to WP A
+        xte = self.crosstrack_error_m = an * abe - ae * abn
+        wp_a_dist = hypot(an, ae)
         along = an * abn + ae * abe
-        if wp_a_dist > self.l1_dist_m and along / max(wp_a_dist, 1.0) < -0.7071:
+        if wp_a_dist > l1_dist and along / (1.0 if 1.0 > wp_a_dist else wp_a_dist) < -0.7071:
             # Behind WP A by more than L1 and outside a +-135 deg arc: fly to A.
             un, ue = an / wp_a_dist, ae / wp_a_dist
-            xv = _cross(gn, ge, -un, -ue)
-            lv = gn * -un + ge * -ue
-            nu = math.atan2(xv, lv)
-            self.nav_bearing_rad = math.atan2(-ue, -un)
+            nu = atan2(gn * -ue - ge * -un, gn * -un + ge * -ue)
+            self.nav_bearing_rad = atan2(-ue, -un)
         elif along > ab_len + gs * 3.0:
             # Passed B by 3 s: head back to B.
-            bn, be = pn - next_enu[1], pe - next_enu[0]
-            bl = max(math.hypot(bn, be), 1e-9)
+            bn, be = pn - nxt_n, pe - nxt_e
+            bl = hypot(bn, be)
+            if 1e-9 > bl:
+                bl = 1e-9
             un, ue = bn / bl, be / bl
-            xv = _cross(gn, ge, -un, -ue)
-            lv = gn * -un + ge * -ue
-            nu = math.atan2(xv, lv)
-            self.nav_bearing_rad = math.atan2(-ue, -un)
+            nu = atan2(gn * -ue - ge * -un, gn * -un + ge * -ue)
+            self.nav_bearing_rad = atan2(-ue, -un)
         else:
-            xv = _cross(gn, ge, abn, abe)
-            lv = gn * abn + ge * abe
-            nu2 = math.atan2(xv, lv)
-            sine_nu1 = _clamp(self.crosstrack_error_m / max(self.l1_dist_m, 0.1), -0.7071, 0.7071)
-            nu1 = math.asin(sine_nu1)
+            nu2 = atan2(gn * abe - ge * abn, gn * abn + ge * abe)
+            sine_nu1 = xte / (0.1 if 0.1 > l1_dist else l1_dist)
+            nu1 = math.asin(-0.7071 if sine_nu1 < -0.7071 else 0.7071 if sine_nu1 > 0.7071 else sine_nu1)
             if self.xtrack_i_gain <= 0.0:
                 self._xtrack_i = 0.0
-            elif abs(nu1) < math.radians(5.0):
-                self._xtrack_i = _clamp(self._xtrack_i + nu1 * self.xtrack_i_gain * dt, -0.1, 0.1)
+            elif abs(nu1) < _RAD_5:
+                xi = self._xtrack_i + nu1 * self.xtrack_i_gain * dt
+                self._xtrack_i = -0.1 if xi < -0.1 else 0.1 if xi > 0.1 else xi
             nu1 += self._xtrack_i
             nu = nu1 + nu2
-            self.nav_bearing_rad = _wrap_pi(math.atan2(abe, abn) + nu1)
-        nu = self._prevent_indecision(nu, yaw)
+            self.nav_bearing_rad = (atan2(abe, abn) + nu1 + pi) % _TWO_PI - pi
+        # _prevent_indecision
+        last_nu = self._last_nu
+        if (
+            abs(nu) > _INDECISION
+            and abs(last_nu) > _INDECISION
+            and abs((target_bearing - yaw + pi) % _TWO_PI - pi) > _RAD_120
+            and nu * last_nu < 0.0
+        ):
+            nu = last_nu
         self._last_nu = nu
-        nu = _clamp(nu, -1.5708, 1.5708)
-        self.lat_acc_mps2 = k_l1 * gs * gs / self.l1_dist_m * math.sin(nu)
+        nu = -1.5708 if nu < -1.5708 else 1.5708 if nu > 1.5708 else nu
+        lat_acc = self.lat_acc_mps2 = k_l1 * gs * gs / l1_dist * math.sin(nu)
         self.wp_circle = False
         self.bearing_error_rad = nu
-        return self.lat_acc_mps2
+        return lat_acc
 
     def update_loiter(self, pos_enu, vel_enu, heading_rad: float, center_enu, radius_m: float, direction: int):
         """Capture and hold a circle (AP_L1_Control::update_loiter); direction +1 clockwise, -1 counter-clockwise."""
@@ -573,14 +654,18 @@ class TecsController:
         if self.hgt_dem_m is None:
             self.reset(height_m)
         prev = self.hgt_dem_m
-        step = _clamp(height_target_m - prev, -max_sink_mps * dt_s, max_climb_mps * dt_s)
-        self.hgt_dem_m = prev + step
-        self.hgt_rate_dem_mps = step / dt_s if dt_s > 0 else 0.0
-        climb = self.hgt_rate_dem_mps + (self.hgt_dem_m - height_m) / self.time_const_s
-        climb = _clamp(climb, -max_sink_mps, max_climb_mps)
+        # _clamp written out (once per step of every simulation and prediction).
+        lo, hi = -max_sink_mps * dt_s, max_climb_mps * dt_s
+        step = height_target_m - prev
+        step = lo if step < lo else hi if step > hi else step
+        hgt_dem = self.hgt_dem_m = prev + step
+        rate = self.hgt_rate_dem_mps = step / dt_s if dt_s > 0 else 0.0
+        climb = rate + (hgt_dem - height_m) / self.time_const_s
+        climb = -max_sink_mps if climb < -max_sink_mps else max_climb_mps if climb > max_climb_mps else climb
         deficit = airspeed_target_mps - airspeed_mps
-        if climb > 0.0 and deficit > self.underspeed_margin_mps:
-            climb *= _clamp(1.0 - (deficit - self.underspeed_margin_mps) / max(self.underspeed_margin_mps, 1e-3), 0.0, 1.0)
+        margin = self.underspeed_margin_mps
+        if climb > 0.0 and deficit > margin:
+            climb *= _clamp(1.0 - (deficit - margin) / max(margin, 1e-3), 0.0, 1.0)
         return airspeed_target_mps, climb
 
 
@@ -636,6 +721,14 @@ class MissionState(enum.Enum):
     STOPPED = "stopped"
     RUNNING = "running"
     COMPLETE = "complete"
+
+
+# Module-level aliases of the enum members: an attribute lookup on an Enum class costs ~0.2 us,
+# and the navigator compares modes several times per step.
+_MANUAL, _FBWA, _AUTO, _RTL, _LOITER, _GUIDED = (
+    FlightMode.MANUAL, FlightMode.FBWA, FlightMode.AUTO, FlightMode.RTL, FlightMode.LOITER, FlightMode.GUIDED
+)
+_STOPPED, _RUNNING, _COMPLETE = MissionState.STOPPED, MissionState.RUNNING, MissionState.COMPLETE
 
 
 class NavEvent(NamedTuple):
@@ -763,12 +856,13 @@ class AutoNavigator:
         self._sin_up = math.sin(min(limits.max_climb_angle_rad, math.radians(limits.max_pitch_deg)))
         self._sin_down = math.sin(min(limits.max_climb_angle_rad, math.radians(-limits.min_pitch_deg)))
         self.l1 = L1Controller(limits.l1_period_s, limits.l1_damping, xtrack_i_gain)
+        self._max_roll_rad = limits.max_roll_rad
         self.tecs = TecsController(tecs_time_const_s)
         self._home = tuple(float(v) for v in np.asarray(home_enu_m, float).reshape(3))
         self.mission: tuple[NavItem, ...] = ()
         self.set_mission(mission)
         self.mode = mode
-        self.mission_state = MissionState.STOPPED
+        self.mission_state = _STOPPED
         self.current_index = 0
         self.active_item: NavItem | None = None  # own copy of the running nav item
         self.new_airspeed_mps: float | None = None  # DO_CHANGE_SPEED target
@@ -848,8 +942,8 @@ class AutoNavigator:
         mode = FlightMode(mode)
         if mode == self.mode and not self._pending_enter:
             return  # ArduPlane ignores a change to the mode it is in
-        if mode != FlightMode.AUTO and self.mode == FlightMode.AUTO and self.mission_state == MissionState.RUNNING:
-            self.mission_state = MissionState.STOPPED
+        if mode != _AUTO and self.mode == _AUTO and self.mission_state == _RUNNING:
+            self.mission_state = _STOPPED
         self.mode = mode
         self._pending_enter = True
         self._emit("mode", int(mode), mode.name)
@@ -864,11 +958,11 @@ class AutoNavigator:
         if not 0 <= index < len(self.mission):
             raise ValueError(f"mission index {index} outside 0..{len(self.mission) - 1}")
         self.current_index = index
-        if self.mode == FlightMode.AUTO:
+        if self.mode == _AUTO:
             self._pending_current = index
         else:
-            if self.mission_state == MissionState.COMPLETE:
-                self.mission_state = MissionState.STOPPED
+            if self.mission_state == _COMPLETE:
+                self.mission_state = _STOPPED
             self._resume_index = index
 
     def resume_leg(self, index: int, origin_enu_m) -> None:
@@ -885,8 +979,8 @@ class AutoNavigator:
         """
         p = np.asarray(pos_enu_m, float).reshape(3)
         self._pending_reposition = (float(p[0]), float(p[1]), float(p[2]))
-        if self.mode != FlightMode.GUIDED:
-            self.set_mode(FlightMode.GUIDED)
+        if self.mode != _GUIDED:
+            self.set_mode(_GUIDED)
 
     def drain_events(self) -> list[NavEvent]:
         """Return and clear the events reported since the last call."""
@@ -896,16 +990,17 @@ class AutoNavigator:
     def update(self, state: PlaneState, dt_s: float) -> ControlCommand:
         """One navigation / guidance step at ``state.t_s``; returns the command for the next ``dt_s``."""
         self._t = state.t_s
-        cur = (float(state.pos_enu_m[0]), float(state.pos_enu_m[1]), float(state.pos_enu_m[2]))
+        pos = state.pos_enu_m
+        cur = (float(pos[0]), float(pos[1]), float(pos[2]))
         if self._pending_enter:
             self._pending_enter = False
             self._enter_mode(state, cur)
-        if self._pending_reposition is not None and self.mode == FlightMode.GUIDED:
+        if self._pending_reposition is not None and self.mode == _GUIDED:
             self._set_guided_wp(self._pending_reposition, cur)
             self._pending_reposition = None
-        if self._pending_current is not None and self.mode == FlightMode.AUTO:
+        if self._pending_current is not None and self.mode == _AUTO:
             idx, self._pending_current = self._pending_current, None
-            self.mission_state = MissionState.RUNNING
+            self.mission_state = _RUNNING
             self._advance(state, cur, idx)
             if self._resume_origin is not None:
                 # Continue a leg already under way: crosstrack from its origin, not from here.
@@ -920,15 +1015,15 @@ class AutoNavigator:
         lat_acc = None  # None: wings level
         climb_override = None
         alt_target = None
-        if self.mode == FlightMode.AUTO:
+        if self.mode == _AUTO:
             lat_acc, alt_target, climb_override = self._auto_navigate(state, cur, dt_s)
-        elif self.mode == FlightMode.RTL:
+        elif self.mode == _RTL:
             lat_acc = self._update_loiter(state, cur, self.rtl_radius_m, dt_s)
             alt_target = self._sloped_alt(cur)
-        elif self.mode == FlightMode.LOITER:
+        elif self.mode == _LOITER:
             lat_acc = self._update_loiter(state, cur, 0.0, dt_s)
             alt_target = self._hold_alt_m
-        elif self.mode == FlightMode.GUIDED:
+        elif self.mode == _GUIDED:
             lat_acc = self._update_loiter(state, cur, 0.0, dt_s)
             alt_target = self._sloped_alt(cur)
         else:  # MANUAL / FBWA: wings level, hold the altitude of mode entry
@@ -938,12 +1033,14 @@ class AutoNavigator:
         if lat_acc is None:
             roll_cmd = 0.0
         else:
-            roll_cmd = self.l1.nav_roll_rad(self.limits.max_roll_rad)
+            roll_cmd = self.l1.nav_roll_rad(self._max_roll_rad)
         self.target_alt_m = alt_target if alt_target is not None else cur[2]
         v_target = self._target_airspeed()
         v = state.airspeed_mps
         vv = max(v, self.min_airspeed_mps)
-        up, down = self._climb_limits(vv)
+        # _climb_limits(vv), written out
+        r = self.limits.max_climb_rate_mps
+        up, down = min(r, vv * self._sin_up), min(r, vv * self._sin_down)
         v_cmd, climb = self.tecs.update(cur[2], self.target_alt_m, v, v_target, dt_s, up, down)
         if climb_override is not None:
             climb = max(climb, climb_override)
@@ -956,8 +1053,7 @@ class AutoNavigator:
                 fpa_cmd = self._takeoff_pitch_rad
             else:
                 fpa_cmd, v_cmd, climb = 0.0, 0.0, 0.0
-        cmd = ControlCommand(roll_cmd, v_cmd, climb, fpa_cmd)
-        self._last_cmd = cmd
+        cmd = self._last_cmd = _new_command(roll_cmd, v_cmd, climb, fpa_cmd)
         # Kept raw; NavControllerOutput is built only when asked for (hot loop).
         self._nav_raw = (roll_cmd, climb, fpa_cmd, v, v_target, cur[2])
         return cmd
@@ -974,16 +1070,16 @@ class AutoNavigator:
 
     def _target_airspeed(self) -> float:
         v = self.cruise_airspeed_mps
-        if self.mode in (FlightMode.AUTO, FlightMode.GUIDED) and self.new_airspeed_mps is not None:
+        if self.new_airspeed_mps is not None and (self.mode == _AUTO or self.mode == _GUIDED):
             v = self.new_airspeed_mps
         return _clamp(v, self.min_airspeed_mps, self.max_airspeed_mps)
 
     def _wants_takeoff(self) -> bool:
         return (
-            self.mode == FlightMode.AUTO
+            self.mode == _AUTO
             and self.active_item is not None
             and self.active_item.command == MAV_CMD_NAV_TAKEOFF
-            and self.mission_state == MissionState.RUNNING
+            and self.mission_state == _RUNNING
         )
 
     def _sloped_alt(self, cur) -> float:
@@ -997,7 +1093,7 @@ class AutoNavigator:
     def _setup_alt_slope(self, cur) -> None:
         """ArduPlane setup_alt_slope: AUTO slopes both ways; RTL / GUIDED slope only down."""
         tg = self._tgt
-        if self.mode == FlightMode.AUTO or (self.mode in (FlightMode.RTL, FlightMode.GUIDED) and cur[2] > tg.next[2]):
+        if self.mode == _AUTO or (self.mode in (_RTL, _GUIDED) and cur[2] > tg.next[2]):
             off = tg.next[2] - tg.prev[2]
             tg.offset_alt_m = 0.0 if abs(off) < self.glide_slope_min_m or self.glide_slope_min_m <= 0 else off
         else:
@@ -1062,7 +1158,8 @@ class AutoNavigator:
     def _loiter_angle_update(self, cur) -> None:
         """ArduPlane loiter_angle_update: sum the bearing-to-centre change once on the circle."""
         lo = self._loiter
-        bearing = _compass_bearing_deg(cur, self._tgt.next)
+        nxt = self._tgt.next
+        bearing = math.degrees(math.atan2(nxt[0] - cur[0], nxt[1] - cur[1])) % 360.0  # _compass_bearing_deg
         reached = self.l1.wp_circle
         if lo.sum_deg == 0.0 and not reached:
             delta = 0.0
@@ -1094,10 +1191,10 @@ class AutoNavigator:
         tg.next_wp_crosstrack = False  # a mode change flies straight to the first target
         self._loiter.start_time_s = None
         self.l1.wp_circle = False
-        if self.mode == FlightMode.AUTO:
+        if self.mode == _AUTO:
             resume, self._resume_index = self._resume_index, None
-            fresh = self.mission_state == MissionState.COMPLETE or self.active_item is None
-            self.mission_state = MissionState.RUNNING
+            fresh = self.mission_state == _COMPLETE or self.active_item is None
+            self.mission_state = _RUNNING
             if resume is not None:
                 self._advance(state, cur, max(resume, 1))
             elif fresh:
@@ -1106,9 +1203,9 @@ class AutoNavigator:
             else:
                 # Resume: restart the active item (ArduPlane MIS_RESTART = 0).
                 self._start_nav(self.current_index, self.active_item, state, cur)
-        elif self.mode == FlightMode.RTL:
+        elif self.mode == _RTL:
             self._do_rtl(cur)
-        elif self.mode == FlightMode.LOITER:
+        elif self.mode == _LOITER:
             self._loiter.direction = -1 if self.loiter_radius_m < 0 else 1
             tg.prev = cur
             tg.next = cur
@@ -1116,7 +1213,7 @@ class AutoNavigator:
             tg.offset_alt_m = 0.0
             self._hold_alt_m = cur[2]
             self._loiter_angle_reset()
-        elif self.mode == FlightMode.GUIDED:
+        elif self.mode == _GUIDED:
             if self._pending_reposition is None:
                 self._set_guided_wp((cur[0], cur[1], cur[2]), cur)
         else:
@@ -1160,7 +1257,7 @@ class AutoNavigator:
         pos, vel = cur, state.vel_enu_mps
         if (
             lo.start_time_s is None
-            and self.mode in (FlightMode.AUTO, FlightMode.GUIDED)
+            and self.mode in (_AUTO, _GUIDED)
             and tg.crosstrack
             and self.wp_dist_m > radius * 3.0
         ):
@@ -1173,7 +1270,7 @@ class AutoNavigator:
                 # On the circle the along-track slope means nothing any more (the
                 # projection swings +-radius around the centre): hold the item's altitude.
                 tg.offset_alt_m = 0.0
-                if self.mode == FlightMode.GUIDED:
+                if self.mode == _GUIDED:
                     self._emit("reached", 0, "Reached guided point")
         return acc
 
@@ -1247,10 +1344,10 @@ class AutoNavigator:
         self._mission_complete(cur)
 
     def _mission_complete(self, cur) -> None:
-        self.mission_state = MissionState.COMPLETE
+        self.mission_state = _COMPLETE
         self._emit("text", self.current_index, "Mission complete, changing mode to RTL")
-        self.mode = FlightMode.RTL
-        self._emit("mode", int(FlightMode.RTL), FlightMode.RTL.name)
+        self.mode = _RTL
+        self._emit("mode", int(_RTL), FlightMode.RTL.name)
         self._do_rtl(cur)
 
     def _start_do(self, idx: int, item: NavItem) -> None:
@@ -1297,9 +1394,9 @@ class AutoNavigator:
                 self._loiter.time_max_s = max(item.param1, 0.0)
                 self._condition = 1
         elif c == MAV_CMD_NAV_RETURN_TO_LAUNCH:
-            self.mission_state = MissionState.STOPPED
-            self.mode = FlightMode.RTL
-            self._emit("mode", int(FlightMode.RTL), FlightMode.RTL.name)
+            self.mission_state = _STOPPED
+            self.mode = _RTL
+            self._emit("mode", int(_RTL), FlightMode.RTL.name)
             self._do_rtl(cur)
 
     def _complete_nav(self, cur, state: PlaneState) -> None:
@@ -1310,7 +1407,7 @@ class AutoNavigator:
     def _auto_navigate(self, state: PlaneState, cur, dt_s: float):
         """Run (verify) the active item; returns (lat_acc or None, altitude target, climb floor or None)."""
         item = self.active_item
-        if self.mission_state != MissionState.RUNNING or item is None:
+        if self.mission_state != _RUNNING or item is None:
             self.l1.update_level_flight(state.heading_rad)
             return None, cur[2], None
         c = item.command
@@ -1374,21 +1471,23 @@ class AutoNavigator:
         tg = self._tgt
         passby = max(0.0, item.param3)
         acceptance = max(0.0, item.param2)
-        flex_next = tg.next
+        nxt = flex_next = tg.next
+        prev = tg.prev
         if passby > 0:
-            dx, dy = tg.next[0] - tg.prev[0], tg.next[1] - tg.prev[1]
+            dx, dy = nxt[0] - prev[0], nxt[1] - prev[1]
             d = math.hypot(dx, dy)
             if d > 0:
-                flex_next = (tg.next[0] + dx / d * passby, tg.next[1] + dy / d * passby, tg.next[2])
-        start = tg.prev if tg.crosstrack else cur
-        acc = self.l1.update_waypoint(cur, state.vel_enu_mps, state.heading_rad, start, flex_next, dt_s)
+                flex_next = (nxt[0] + dx / d * passby, nxt[1] + dy / d * passby, nxt[2])
+        start = prev if tg.crosstrack else cur
+        l1 = self.l1
+        acc = l1.update_waypoint(cur, state.vel_enu_mps, state.heading_rad, start, flex_next, dt_s)
         if acceptance <= 0 and passby == 0:
-            acceptance = self.l1.turn_distance(self.wp_radius_m, tg.turn_angle_deg)
+            acceptance = l1.turn_distance(self.wp_radius_m, tg.turn_angle_deg)
         wp_dist = math.hypot(flex_next[0] - cur[0], flex_next[1] - cur[1])
         if wp_dist <= acceptance:
             self._emit("text", self.current_index, f"Reached waypoint #{self.current_index} dist {wp_dist:.0f}m")
             self._complete_nav(cur, state)
-        elif _line_path_proportion(tg.prev, flex_next, cur) >= 1.0:
+        elif _line_path_proportion(prev, flex_next, cur) >= 1.0:
             self._emit("text", self.current_index, f"Passed waypoint #{self.current_index} dist {wp_dist:.0f}m")
             self._complete_nav(cur, state)
         return acc
@@ -1410,38 +1509,13 @@ def simulate_mission(
 # ---------------------------------------------------------------------------
 
 
-def fly_auto_waypoints(
-    model: PlaneModel, navigator: AutoNavigator, state: PlaneState, dt_s: float, max_steps: int, track: list | None = None
-) -> tuple[PlaneState, int]:
-    """Up to ``max_steps`` steps of ``navigator.update`` + ``model.step`` fused into one loop, while nothing happens.
-
-    "Nothing happens": AUTO is flying a WAYPOINT leg from a fixed start
-    (crosstrack), in flight, one model substep per step, and the step neither
-    reaches / passes the waypoint nor touches down.  The loop stops *before*
-    the first step in which something would happen (and returns at once when
-    the navigator is not in that case), so the caller runs that step the
-    ordinary way.  The arithmetic is the separate calls' own, operation for
-    operation, so the numbers are the same to the last bit; afterwards the
-    navigator, its L1 / TECS controllers and the returned state are what the
-    separate calls would have left.  ``track`` (if given) gets the (x, y, z)
-    position [m] after every step.
-
-    Returns (state after the last step, number of steps flown).  Why: a Python
-    call per controller per step and a fresh PlaneState / ControlCommand /
-    numpy arrays per step cost ten times the arithmetic; the predictor runs
-    hundreds of steps per prediction and many predictions per decision.
-    """
-    nav = navigator
+def _fused_leg_ok(model: PlaneModel, nav: AutoNavigator, v: float, on_ground: bool, dt_s: float) -> bool:
+    """Whether the next step is one fly_auto_waypoints can fly fused (see there)."""
     item = nav.active_item
     tg = nav._tgt
-    lo = nav._loiter
-    l1 = nav.l1
-    tecs = nav.tecs
-    if (
-        max_steps <= 0
-        or not dt_s > 0.0
-        or nav.mode != FlightMode.AUTO
-        or nav.mission_state != MissionState.RUNNING
+    return not (
+        nav.mode != _AUTO
+        or nav.mission_state != _RUNNING
         or item is None
         or item.command != MAV_CMD_NAV_WAYPOINT
         or item.param2 > 0.0  # an acceptance radius or a pass-by distance: not the common case
@@ -1450,13 +1524,66 @@ def fly_auto_waypoints(
         or nav._pending_enter
         or nav._pending_reposition is not None
         or nav._pending_current is not None
-        or lo.sum_deg != 0.0
-        or l1.wp_circle
-        or tecs.hgt_dem_m is None
-        or state.on_ground
+        or nav._loiter.sum_deg != 0.0
+        or nav.l1.wp_circle
+        or nav.tecs.hgt_dem_m is None
+        or on_ground
+        or not v > 0.0
         or max(1, math.ceil(dt_s / model.max_substep_s - 1e-9)) != 1
-    ):
+    )
+
+
+def _l1_write_back(l1: L1Controller, lat_acc, l1_dist, xte, nav_bearing, target_bearing, nu, last_nu, xi) -> None:
+    l1.lat_acc_mps2 = lat_acc
+    l1.l1_dist_m = l1_dist
+    l1.crosstrack_error_m = xte
+    l1.nav_bearing_rad = nav_bearing
+    l1.target_bearing_rad = target_bearing
+    l1.bearing_error_rad = nu
+    l1.wp_circle = False
+    l1._last_nu = last_nu
+    l1._xtrack_i = xi
+
+
+def fly_auto_waypoints(
+    model: PlaneModel,
+    navigator: AutoNavigator,
+    state: PlaneState,
+    dt_s: float,
+    max_steps: int,
+    track: list | None = None,
+    seq: list | None = None,
+) -> tuple[PlaneState, int]:
+    """Up to ``max_steps`` steps of ``navigator.update`` + ``model.step``, fused into one loop.
+
+    The fused case: AUTO flying WAYPOINT legs from a fixed start (crosstrack),
+    without an acceptance radius or pass-by distance, in flight, one model
+    substep per step.  Reaching or passing a waypoint is handled inside (by
+    the navigator's own sequencing code); the run stops *before* a step that
+    is not in the fused case (so it returns at once when the navigator is not
+    in it), after a step that leaves it (another item, a mode change, a
+    touchdown), or after ``max_steps``.  The caller runs the ordinary calls
+    from there.  The arithmetic is the separate calls' own, operation for
+    operation, so the numbers are the same to the last bit; afterwards the
+    navigator (events included), its L1 / TECS controllers and the returned
+    state are what the separate calls would have left.
+
+    ``track`` (if given) gets the (x, y, z) position [m] after every step,
+    ``seq`` the navigator's ``current_index`` after every step.  Returns
+    (state after the last step, number of steps flown).
+
+    Why: a Python call per controller per step and a fresh PlaneState /
+    ControlCommand / numpy arrays per step cost several times the arithmetic;
+    the predictor runs hundreds of steps per prediction and many predictions
+    per decision.
+    """
+    nav = navigator
+    if max_steps <= 0 or not dt_s > 0.0 or not _fused_leg_ok(model, nav, state.airspeed_mps, state.on_ground, dt_s):
         return state, 0
+    tg = nav._tgt
+    lo = nav._loiter
+    l1 = nav.l1
+    tecs = nav.tecs
     sin, cos, tan, asin, atan, atan2, hypot, exp = (
         math.sin, math.cos, math.tan, math.asin, math.atan, math.atan2, math.hypot, math.exp
     )
@@ -1464,23 +1591,6 @@ def fly_auto_waypoints(
     two_pi = _TWO_PI
     half_pi = _HALF_PI
     g = GRAVITY_MPS2
-    # -- the leg (constant while it is flown) --
-    px, py, _pz = tg.prev
-    nx, ny, nz = tg.next
-    # L1 line A -> B in NE coordinates (update_waypoint with prev = tg.prev since crosstrack).
-    abn, abe = ny - py, nx - px
-    ab_len = hypot(abn, abe)
-    # Location::line_path_proportion(prev, next, .): the finish line and the altitude slope.
-    ldx, ldy = nx - px, ny - py
-    ld2 = ldx * ldx + ldy * ldy
-    if ab_len < 1.0e-6 or ld2 < 0.001:
-        return state, 0  # a zero-length leg: accepted in its first step
-    nrm = hypot(abn, abe)
-    abn, abe = abn / nrm, abe / nrm
-    ab_bearing = atan2(abe, abn)
-    offset_alt = tg.offset_alt_m
-    turn_angle = abs(tg.turn_angle_deg)
-    wp_radius = nav.wp_radius_m
     # -- L1 constants --
     dt_l1 = min(dt_s, 0.1)
     k_l1 = 4.0 * l1.damping * l1.damping
@@ -1493,7 +1603,7 @@ def fly_auto_waypoints(
     last_nu = l1._last_nu
     # -- navigator / TECS constants --
     max_roll_nav = nav.limits.max_roll_rad
-    v_target = nav._target_airspeed()
+    n_max_roll_nav = -max_roll_nav
     min_air_nav = nav.min_airspeed_mps
     r_climb = nav.limits.max_climb_rate_mps
     sin_up, sin_down = nav._sin_up, nav._sin_down
@@ -1507,14 +1617,15 @@ def fly_auto_waypoints(
     a_v = 1.0 - exp(-h / model.airspeed_tau_s)
     a_g = 1.0 - exp(-h / model.fpa_tau_s)
     phi_max = model.max_roll_rad
+    n_phi_max = -phi_max
     rate_max = model.max_roll_rate_rps
+    n_rate_max = -rate_max
     roll_tau = model.roll_tau_s
     min_air = model.min_airspeed_mps
     max_air = model.max_airspeed_mps
     mcr = model.max_climb_rate_mps
     gamma_up, gamma_down = model._gamma_up_rad, model._gamma_down_rad
-    v_cmd = _clamp(v_target, min_air, max_air)
-    v_cmd_eff = max(v_cmd, min_air)
+    wind_speed = hypot(we, wn)
     # -- the carried state --
     t = state.t_s
     x, y, z = float(state.pos_enu_m[0]), float(state.pos_enu_m[1]), float(state.pos_enu_m[2])
@@ -1524,172 +1635,216 @@ def fly_auto_waypoints(
     psi = state.heading_rad
     phi = state.roll_rad
     gam = state.flight_path_angle_rad
-    if not v > 0.0:
-        return state, 0
-    n_max_roll_nav, n_phi_max, n_rate_max = -max_roll_nav, -phi_max, -rate_max
-    wind_speed = hypot(we, wn)
+    course = state.course_rad
     # After a fused step the ground velocity is the air velocity along psi plus the wind; when the
     # horizontal airspeed beats the wind by 0.2 m/s, update_waypoint's "ground speed < 0.1 or not
     # moving forwards" test is false by a wide margin (the course is > 0.1 deg inside +-90 deg of
     # the heading), so it is skipped.  The caller's state is tested the long way.
     fwd_sure = False
-    # The airspeed-dependent limits, recomputed only when the airspeed changes (it settles at
+    # The airspeed-dependent limits are recomputed only when the airspeed changes (it settles at
     # the command): same expressions, same values.
-    vk_model = vk_tecs = None
-    gdown = gup = vmax1 = lo_s = hi_s = up = down = 0.0
-    under = False
-    fac = 1.0
+    vk_model = None
+    gdown = gup = vmax1 = 0.0
     out = track.append if track is not None else None
+    out_seq = seq.append if seq is not None else None
     landed = False
     steps = 0
     x0 = y0 = z0 = v0 = t0 = wp_dist_c = l1_c = nu1 = nav_bearing = alt = roll_cmd = climb = hgt_rate = 0.0
     lat_acc = xte = nu = 0.0
-    while steps < max_steps:
-        # ---- AutoNavigator.update -> _verify_nav_wp -> L1Controller.update_waypoint ----
-        # First what ends the fused run (acceptance within turn_distance, the finish line): nothing
-        # of the last step flown is overwritten before these tests.
-        wp_dist = hypot(nx - x, ny - y)
-        gn, ge = vn, ve
-        yaw = half_pi - psi
-        gs = hypot(gn, ge)
-        if not fwd_sure and (gs < 0.1 or not abs((atan2(ge, gn) - yaw + pi) % two_pi - pi) < half_pi):
-            gs = 0.1
-            gn, ge = cos(yaw) * gs, sin(yaw) * gs
-        l1_dist = l1_gain * gs
-        if 0.0 > l1_dist:
-            l1_dist = 0.0
-        d90 = l1_dist if l1_dist < wp_radius else wp_radius
-        if wp_dist <= (d90 if turn_angle >= 90.0 else d90 * turn_angle / 90.0):
-            break
-        prop = ((x - px) * ldx + (y - py) * ldy) / ld2
-        if prop >= 1.0:
-            break
-        an, ae = y - py, x - px
-        xte = an * abe - ae * abn
-        wp_a_dist = hypot(an, ae)
-        along = an * abn + ae * abe
-        if wp_a_dist > l1_dist and along / (1.0 if 1.0 > wp_a_dist else wp_a_dist) < -0.7071:
-            un, ue = an / wp_a_dist, ae / wp_a_dist
-            nu = atan2(gn * -ue - ge * -un, gn * -un + ge * -ue)
-            nav_bearing = atan2(-ue, -un)
-        elif along > ab_len + gs * 3.0:
-            bn, be = y - ny, x - nx
-            bl = hypot(bn, be)
-            if 1e-9 > bl:
-                bl = 1e-9
-            un, ue = bn / bl, be / bl
-            nu = atan2(gn * -ue - ge * -un, gn * -un + ge * -ue)
-            nav_bearing = atan2(-ue, -un)
-        else:
-            s1 = xte / (0.1 if 0.1 > l1_dist else l1_dist)
-            nu1 = asin(-0.7071 if s1 < -0.7071 else 0.7071 if s1 > 0.7071 else s1)
-            if xi_gain <= 0.0:
-                xi = 0.0
-            elif abs(nu1) < rad5:
-                xi = xi + nu1 * xi_gain * dt_l1
-                xi = -0.1 if xi < -0.1 else 0.1 if xi > 0.1 else xi
-            nu1 += xi
-            nu = nu1 + atan2(gn * abe - ge * abn, gn * abn + ge * abe)
-            nav_bearing = None  # wrap(bearing of A->B + nu1), worked out for the last step only
-        if (
-            abs(nu) > indecision
-            and abs(last_nu) > indecision
-            and abs((atan2(nx - x, ny - y) - yaw + pi) % two_pi - pi) > rad120
-            and nu * last_nu < 0.0
-        ):
-            nu = last_nu
-        last_nu = nu
-        nu = -1.5708 if nu < -1.5708 else 1.5708 if nu > 1.5708 else nu
-        lat_acc = k_l1 * gs * gs / l1_dist * sin(nu)
-        if offset_alt == 0.0:
-            alt = nz
-        else:
-            alt = nz - offset_alt * (1.0 - (0.0 if prop < 0.0 else prop))  # prop < 1 here
-        roll_cmd = atan(lat_acc / g)
-        roll_cmd = n_max_roll_nav if roll_cmd < n_max_roll_nav else max_roll_nav if roll_cmd > max_roll_nav else roll_cmd
-        # ---- TecsController.update (climb limits of AutoNavigator._climb_limits) ----
-        if v != vk_tecs:
-            vk_tecs = v
-            vv = min_air_nav if min_air_nav > v else v
-            up = vv * sin_up
-            up = up if up < r_climb else r_climb
-            down = vv * sin_down
-            down = down if down < r_climb else r_climb
-            lo_s, hi_s = -down * dt_s, up * dt_s
-            deficit = v_target - v
-            under = deficit > margin
-            if under:
-                fac = 1.0 - (deficit - margin) / margin_div
-                fac = 0.0 if fac < 0.0 else 1.0 if fac > 1.0 else fac
-        hstep = alt - hgt_dem
-        hstep = lo_s if hstep < lo_s else hi_s if hstep > hi_s else hstep
-        hgt_dem = hgt_dem + hstep
-        hgt_rate = hstep / dt_s
-        climb = hgt_rate + (hgt_dem - z) / tc
-        climb = -down if climb < -down else up if climb > up else climb
-        if climb > 0.0 and under:
-            climb *= fac
-        # ---- PlaneModel.step (one substep, in flight) ----
-        phi_cmd = n_phi_max if roll_cmd < n_phi_max else phi_max if roll_cmd > phi_max else roll_cmd
-        v1 = v + (v_cmd_eff - v) * a_v
-        if v1 != vk_model:
-            vk_model = v1
-            q = mcr / (1e-3 if 1e-3 > v1 else v1)
-            by_rate = asin(q if q < 1.0 else 1.0)
-            gdown = -(by_rate if by_rate < gamma_down else gamma_down)
-            gup = by_rate if by_rate < gamma_up else gamma_up
-            vmax1 = 1.0 if 1.0 > v1 else v1
-        gc = climb / vmax1
-        gam_cmd = asin(-1.0 if gc < -1.0 else 1.0 if gc > 1.0 else gc)
-        gam_cmd = gdown if gam_cmd < gdown else gup if gam_cmd > gup else gam_cmd
-        rate = (phi_cmd - phi) / roll_tau
-        rate = n_rate_max if rate < n_rate_max else rate_max if rate > rate_max else rate
-        # The step is flown from here on: the pre-step values are kept for the write-back.
-        x0, y0, z0, v0, t0, wp_dist_c, l1_c = x, y, z, v, t, wp_dist, l1_dist
-        phi = phi + rate * h
-        phi = n_phi_max if phi < n_phi_max else phi_max if phi > phi_max else phi
-        gam = gam + (gam_cmd - gam) * a_g
-        gam = gdown if gam < gdown else gup if gam > gup else gam
-        psi = (psi - g * tan(phi) / vmax1 * h + pi) % two_pi - pi
-        v = v1
-        vh = v * cos(gam)
-        ve = vh * cos(psi) + we
-        vn = vh * sin(psi) + wn
-        vu = v * sin(gam)
-        x += ve * h
-        y += vn * h
-        z += vu * h
-        t = t + dt_s
-        steps += 1
-        if z <= 0.0 and vu < 0.0:
-            # Touchdown, as PlaneModel.step does it; on the ground the fused run is over.
-            z = gam = phi = vu = 0.0
-            landed = True
+    l1_done = False  # the last step's L1 state and loiter bearing are written back already
+    while True:
+        # ---- a leg: constants while it is flown ----
+        px, py, _pz = tg.prev
+        nx, ny, nz = tg.next
+        # L1 line A -> B in NE coordinates (update_waypoint with prev = tg.prev since crosstrack).
+        abn, abe = ny - py, nx - px
+        ab_len = hypot(abn, abe)
+        # Location::line_path_proportion(prev, next, .): the finish line and the altitude slope.
+        ldx, ldy = nx - px, ny - py
+        ld2 = ldx * ldx + ldy * ldy
+        if ab_len < 1.0e-6 or ld2 < 0.001:
+            break  # a zero-length leg: accepted in its first step, the ordinary way
+        nrm = hypot(abn, abe)
+        abn, abe = abn / nrm, abe / nrm
+        ab_bearing = atan2(abe, abn)
+        offset_alt = tg.offset_alt_m
+        turn_angle = abs(tg.turn_angle_deg)
+        wp_radius = nav.wp_radius_m
+        v_target = nav._target_airspeed()
+        v_cmd_eff = max(_clamp(v_target, min_air, max_air), min_air)
+        vk_tecs = None
+        lo_s = hi_s = up = down = 0.0
+        under = False
+        fac = 1.0
+        switched = False
+        while steps < max_steps:
+            # ---- AutoNavigator.update -> _verify_nav_wp -> L1Controller.update_waypoint ----
+            wp_dist = hypot(nx - x, ny - y)
+            gn, ge = vn, ve
+            yaw = half_pi - psi
+            gs = hypot(gn, ge)
+            if not fwd_sure and (gs < 0.1 or not abs((atan2(ge, gn) - yaw + pi) % two_pi - pi) < half_pi):
+                gs = 0.1
+                gn, ge = cos(yaw) * gs, sin(yaw) * gs
+            l1_dist = l1_gain * gs
+            if 0.0 > l1_dist:
+                l1_dist = 0.0
+            an, ae = y - py, x - px
+            xte = an * abe - ae * abn
+            wp_a_dist = hypot(an, ae)
+            along = an * abn + ae * abe
+            if wp_a_dist > l1_dist and along / (1.0 if 1.0 > wp_a_dist else wp_a_dist) < -0.7071:
+                un, ue = an / wp_a_dist, ae / wp_a_dist
+                nu = atan2(gn * -ue - ge * -un, gn * -un + ge * -ue)
+                nav_bearing = atan2(-ue, -un)
+            elif along > ab_len + gs * 3.0:
+                bn, be = y - ny, x - nx
+                bl = hypot(bn, be)
+                if 1e-9 > bl:
+                    bl = 1e-9
+                un, ue = bn / bl, be / bl
+                nu = atan2(gn * -ue - ge * -un, gn * -un + ge * -ue)
+                nav_bearing = atan2(-ue, -un)
+            else:
+                s1 = xte / (0.1 if 0.1 > l1_dist else l1_dist)
+                nu1 = asin(-0.7071 if s1 < -0.7071 else 0.7071 if s1 > 0.7071 else s1)
+                if xi_gain <= 0.0:
+                    xi = 0.0
+                elif abs(nu1) < rad5:
+                    xi = xi + nu1 * xi_gain * dt_l1
+                    xi = -0.1 if xi < -0.1 else 0.1 if xi > 0.1 else xi
+                nu1 += xi
+                nu = nu1 + atan2(gn * abe - ge * abn, gn * abn + ge * abe)
+                nav_bearing = None  # wrap(bearing of A->B + nu1), worked out when written back
+            if (
+                abs(nu) > indecision
+                and abs(last_nu) > indecision
+                and abs((atan2(nx - x, ny - y) - yaw + pi) % two_pi - pi) > rad120
+                and nu * last_nu < 0.0
+            ):
+                nu = last_nu
+            last_nu = nu
+            nu = -1.5708 if nu < -1.5708 else 1.5708 if nu > 1.5708 else nu
+            lat_acc = k_l1 * gs * gs / l1_dist * sin(nu)
+            # Acceptance within turn_distance, else the finish line through the waypoint.
+            d90 = l1_dist if l1_dist < wp_radius else wp_radius
+            prop = ((x - px) * ldx + (y - py) * ldy) / ld2
+            if wp_dist <= (d90 if turn_angle >= 90.0 else d90 * turn_angle / 90.0):
+                switched = "Reached"
+            elif prop >= 1.0:
+                switched = "Passed"
+            if switched:
+                # The waypoint is done: the navigator's own sequencing, as in _verify_nav_wp.
+                cur = (x, y, z)
+                nav._t = t
+                nav.wp_dist_m = wp_dist
+                lo.old_target_bearing_deg = _compass_bearing_deg(cur, tg.next)
+                _l1_write_back(l1, lat_acc, l1_dist, xte,
+                               nav_bearing if nav_bearing is not None else (ab_bearing + nu1 + pi) % two_pi - pi,
+                               atan2(nx - x, ny - y), nu, last_nu, xi)
+                l1_done = True
+                if course is None:
+                    course = atan2(vn, ve)
+                pre = PlaneState(t, np.array(cur), np.array((ve, vn, vu)), v, psi, course, phi, gam, state.armed, False)
+                idx = nav.current_index
+                nav._emit("text", idx, f"{switched} waypoint #{idx} dist {wp_dist:.0f}m")
+                nav._complete_nav(cur, pre)
+                alt = nav._sloped_alt(cur)
+                v_target = nav._target_airspeed()
+                v_cmd_eff = max(_clamp(v_target, min_air, max_air), min_air)
+                vk_tecs = None
+            elif offset_alt == 0.0:
+                alt = nz
+            else:
+                alt = nz - offset_alt * (1.0 - (0.0 if prop < 0.0 else prop))  # prop < 1 here
+            roll_cmd = atan(lat_acc / g)
+            roll_cmd = n_max_roll_nav if roll_cmd < n_max_roll_nav else max_roll_nav if roll_cmd > max_roll_nav else roll_cmd
+            # ---- TecsController.update (climb limits of AutoNavigator._climb_limits) ----
+            if v != vk_tecs:
+                vk_tecs = v
+                vv = min_air_nav if min_air_nav > v else v
+                up = vv * sin_up
+                up = up if up < r_climb else r_climb
+                down = vv * sin_down
+                down = down if down < r_climb else r_climb
+                lo_s, hi_s = -down * dt_s, up * dt_s
+                deficit = v_target - v
+                under = deficit > margin
+                if under:
+                    fac = 1.0 - (deficit - margin) / margin_div
+                    fac = 0.0 if fac < 0.0 else 1.0 if fac > 1.0 else fac
+            hstep = alt - hgt_dem
+            hstep = lo_s if hstep < lo_s else hi_s if hstep > hi_s else hstep
+            hgt_dem = hgt_dem + hstep
+            hgt_rate = hstep / dt_s
+            climb = hgt_rate + (hgt_dem - z) / tc
+            climb = -down if climb < -down else up if climb > up else climb
+            if climb > 0.0 and under:
+                climb *= fac
+            # ---- PlaneModel.step (one substep, in flight) ----
+            phi_cmd = n_phi_max if roll_cmd < n_phi_max else phi_max if roll_cmd > phi_max else roll_cmd
+            x0, y0, z0, v0, t0, wp_dist_c, l1_c = x, y, z, v, t, wp_dist, l1_dist
+            v = v + (v_cmd_eff - v) * a_v
+            if v != vk_model:
+                vk_model = v
+                q = mcr / (1e-3 if 1e-3 > v else v)
+                by_rate = asin(q if q < 1.0 else 1.0)
+                gdown = -(by_rate if by_rate < gamma_down else gamma_down)
+                gup = by_rate if by_rate < gamma_up else gamma_up
+                vmax1 = 1.0 if 1.0 > v else v
+            gc = climb / vmax1
+            gam_cmd = asin(-1.0 if gc < -1.0 else 1.0 if gc > 1.0 else gc)
+            gam_cmd = gdown if gam_cmd < gdown else gup if gam_cmd > gup else gam_cmd
+            rate = (phi_cmd - phi) / roll_tau
+            rate = n_rate_max if rate < n_rate_max else rate_max if rate > rate_max else rate
+            phi = phi + rate * h
+            phi = n_phi_max if phi < n_phi_max else phi_max if phi > phi_max else phi
+            gam = gam + (gam_cmd - gam) * a_g
+            gam = gdown if gam < gdown else gup if gam > gup else gam
+            psi = (psi - g * tan(phi) / vmax1 * h + pi) % two_pi - pi
+            vh = v * cos(gam)
+            ve = vh * cos(psi) + we
+            vn = vh * sin(psi) + wn
+            vu = v * sin(gam)
+            x += ve * h
+            y += vn * h
+            z += vu * h
+            t = t + dt_s
+            steps += 1
+            if z <= 0.0 and vu < 0.0:
+                # Touchdown, as PlaneModel.step does it; on the ground the fused run is over.
+                z = gam = phi = vu = 0.0
+                landed = True
             if out is not None:
                 out((x, y, z))
+            if out_seq is not None:
+                out_seq(nav.current_index)
+            if landed or switched:
+                break
+            fwd_sure = vh - wind_speed > 0.2
+            l1_done = False
+            course = None  # atan2(vn, ve), worked out when needed
+        if landed or not switched or steps >= max_steps:
             break
+        # After a waypoint switch: go on if the next step is fused too.
+        course = atan2(vn, ve)
         fwd_sure = vh - wind_speed > 0.2
-        if out is not None:
-            out((x, y, z))
+        if not _fused_leg_ok(model, nav, v, False, dt_s):
+            break
     if steps == 0:
         return state, 0
     # ---- write back what the separate calls leave behind ----
     nav._t = t0
     nav.wp_dist_m = wp_dist_c
     nav.target_alt_m = alt
-    # _loiter_angle_update off the circle: the bearing is remembered, the sum stays 0.
-    lo.old_target_bearing_deg = _compass_bearing_deg((x0, y0, z0), tg.next)
     nav._last_cmd = ControlCommand(roll_cmd, v_target, climb, None)
     nav._nav_raw = (roll_cmd, climb, None, v0, v_target, z0)
-    l1.lat_acc_mps2 = lat_acc
-    l1.l1_dist_m = l1_c
-    l1.crosstrack_error_m = xte
-    l1.nav_bearing_rad = nav_bearing if nav_bearing is not None else (ab_bearing + nu1 + pi) % two_pi - pi
-    l1.target_bearing_rad = atan2(nx - x0, ny - y0)
-    l1.bearing_error_rad = nu
-    l1.wp_circle = False
-    l1._last_nu = last_nu
-    l1._xtrack_i = xi
+    if not l1_done:
+        # _loiter_angle_update off the circle: the bearing is remembered, the sum stays 0.
+        lo.old_target_bearing_deg = _compass_bearing_deg((x0, y0, z0), tg.next)
+        _l1_write_back(l1, lat_acc, l1_c, xte,
+                       nav_bearing if nav_bearing is not None else (ab_bearing + nu1 + pi) % two_pi - pi,
+                       atan2(nx - x0, ny - y0), nu, last_nu, xi)
     tecs.hgt_dem_m = hgt_dem
     tecs.hgt_rate_dem_mps = hgt_rate
     # On the ground the course is the heading (v > 0: the airspeed only ever moves toward a positive command).

@@ -80,18 +80,21 @@ def predict_track(
         nav.resume_leg(2, origin)
     n = max(1, int(math.ceil(horizon_s / dt_s)))
     track = [(float(pos[0]), float(pos[1]), float(pos[2]))]
-    idx = [0]
+    seq = [2]  # the navigator's current_index after each step (index 0: the start, reported as 0)
     last = len(items) - 1
     m_last = len(wps) - 1
     done = False
     k = 0
     while k < n:
-        # The steady stretches of a leg run fused (same numbers as the calls below, ~10x faster);
-        # the steps in which something happens (the first, a waypoint reached) run the ordinary way.
-        state, m = fly_auto_waypoints(model, nav, state, dt_s, n - k, track)
+        # Whole legs and the waypoint switches between them run fused (same numbers as the calls
+        # below, several times faster); a step the fused loop does not fly (the first one, a
+        # zero-length leg ...) runs the ordinary way.
+        state, m = fly_auto_waypoints(model, nav, state, dt_s, n - k, track, seq)
         if m:
-            idx.extend([min(nav.current_index - 2, m_last)] * m)
             k += m
+            if nav.current_index > last or nav.mode != FlightMode.AUTO:
+                done = True
+                break
             if k >= n:
                 break
         cmd = nav.update(state, dt_s)
@@ -99,9 +102,11 @@ def predict_track(
         k += 1
         p = state.pos_enu_m
         track.append((float(p[0]), float(p[1]), float(p[2])))
-        idx.append(min(nav.current_index - 2, m_last))
+        seq.append(nav.current_index)
         if nav.current_index > last or nav.mode != FlightMode.AUTO:
             done = True
             break
+    idx = np.minimum(np.array(seq, int) - 2, m_last)
+    idx[0] = 0
     # ts[k] = k * dt_s, as before (not a running sum).
-    return PredictedTrack(np.arange(k + 1) * dt_s, np.array(track), np.array(idx, int), done)
+    return PredictedTrack(np.arange(k + 1) * dt_s, np.array(track), idx, done)
