@@ -706,6 +706,24 @@ class NavItem:
         return self.command <= MAV_CMD_NAV_LAST
 
 
+def _waypoint_items(points_m: np.ndarray) -> list[NavItem]:
+    """NAV_WAYPOINT items (no parameters) at the rows of ``points_m`` (M, 3) [m], made in one go.
+
+    Equal to ``[NavItem(MAV_CMD_NAV_WAYPOINT, p) for p in points_m]``: the positions are rows of
+    one private read-only copy instead of one copy each (the predictor builds a mission per
+    prediction; the per-item constructor is most of its set-up time).
+    """
+    pts = np.array(points_m, dtype=float).reshape(-1, 3)
+    pts.flags.writeable = False
+    new = object.__new__
+    out = []
+    for p in pts:
+        it = new(NavItem)
+        it.__dict__.update(command=MAV_CMD_NAV_WAYPOINT, pos_enu_m=p, param1=0.0, param2=0.0, param3=0.0, param4=0.0)
+        out.append(it)
+    return out
+
+
 class FlightMode(enum.IntEnum):
     """ArduPlane flight modes (values are ArduPlane's custom_mode numbers)."""
 
@@ -1635,7 +1653,6 @@ def fly_auto_waypoints(
     psi = state.heading_rad
     phi = state.roll_rad
     gam = state.flight_path_angle_rad
-    course = state.course_rad
     # After a fused step the ground velocity is the air velocity along psi plus the wind; when the
     # horizontal airspeed beats the wind by 0.2 m/s, update_waypoint's "ground speed < 0.1 or not
     # moving forwards" test is false by a wide margin (the course is > 0.1 deg inside +-90 deg of
@@ -1649,7 +1666,7 @@ def fly_auto_waypoints(
     out_seq = seq.append if seq is not None else None
     landed = False
     steps = 0
-    x0 = y0 = z0 = v0 = t0 = wp_dist_c = l1_c = nu1 = nav_bearing = alt = roll_cmd = climb = hgt_rate = 0.0
+    x0 = y0 = z0 = v0 = t0 = wp_dist = l1_dist = nu1 = nav_bearing = alt = roll_cmd = climb = hgt_rate = 0.0
     lat_acc = xte = nu = 0.0
     l1_done = False  # the last step's L1 state and loiter bearing are written back already
     while True:
@@ -1664,6 +1681,7 @@ def fly_auto_waypoints(
         ld2 = ldx * ldx + ldy * ldy
         if ab_len < 1.0e-6 or ld2 < 0.001:
             break  # a zero-length leg: accepted in its first step, the ordinary way
+        l1_done = False  # the leg's first step is flown (steps < max_steps here)
         nrm = hypot(abn, abe)
         abn, abe = abn / nrm, abe / nrm
         ab_bearing = atan2(abe, abn)
@@ -1677,6 +1695,7 @@ def fly_auto_waypoints(
         under = False
         fac = 1.0
         switched = False
+        cur_index = nav.current_index
         while steps < max_steps:
             # ---- AutoNavigator.update -> _verify_nav_wp -> L1Controller.update_waypoint ----
             wp_dist = hypot(nx - x, ny - y)
@@ -1691,9 +1710,14 @@ def fly_auto_waypoints(
                 l1_dist = 0.0
             an, ae = y - py, x - px
             xte = an * abe - ae * abn
-            wp_a_dist = hypot(an, ae)
             along = an * abn + ae * abe
-            if wp_a_dist > l1_dist and along / (1.0 if 1.0 > wp_a_dist else wp_a_dist) < -0.7071:
+            # update_waypoint's "behind A" test; ahead of A (along >= 0) it is false whatever the
+            # distance to A, so that is only worked out behind A.
+            if (
+                along < 0.0
+                and (wp_a_dist := hypot(an, ae)) > l1_dist
+                and along / (1.0 if 1.0 > wp_a_dist else wp_a_dist) < -0.7071
+            ):
                 un, ue = an / wp_a_dist, ae / wp_a_dist
                 nu = atan2(gn * -ue - ge * -un, gn * -un + ge * -ue)
                 nav_bearing = atan2(-ue, -un)
@@ -1743,12 +1767,13 @@ def fly_auto_waypoints(
                                nav_bearing if nav_bearing is not None else (ab_bearing + nu1 + pi) % two_pi - pi,
                                atan2(nx - x, ny - y), nu, last_nu, xi)
                 l1_done = True
-                if course is None:
-                    course = atan2(vn, ve)
-                pre = PlaneState(t, np.array(cur), np.array((ve, vn, vu)), v, psi, course, phi, gam, state.armed, False)
+                # The state this step starts from (the sequencing code is handed it, as in update).
+                course = state.course_rad if steps == 0 else atan2(vn, ve)
+                pre = _new_state(t, np.array(cur), np.array((ve, vn, vu)), v, psi, course, phi, gam, state.armed, False)
                 idx = nav.current_index
                 nav._emit("text", idx, f"{switched} waypoint #{idx} dist {wp_dist:.0f}m")
                 nav._complete_nav(cur, pre)
+                cur_index = nav.current_index
                 alt = nav._sloped_alt(cur)
                 v_target = nav._target_airspeed()
                 v_cmd_eff = max(_clamp(v_target, min_air, max_air), min_air)
@@ -1783,7 +1808,7 @@ def fly_auto_waypoints(
                 climb *= fac
             # ---- PlaneModel.step (one substep, in flight) ----
             phi_cmd = n_phi_max if roll_cmd < n_phi_max else phi_max if roll_cmd > phi_max else roll_cmd
-            x0, y0, z0, v0, t0, wp_dist_c, l1_c = x, y, z, v, t, wp_dist, l1_dist
+            x0, y0, z0, v0, t0 = x, y, z, v, t
             v = v + (v_cmd_eff - v) * a_v
             if v != vk_model:
                 vk_model = v
@@ -1818,31 +1843,29 @@ def fly_auto_waypoints(
             if out is not None:
                 out((x, y, z))
             if out_seq is not None:
-                out_seq(nav.current_index)
+                out_seq(cur_index)
             if landed or switched:
                 break
             fwd_sure = vh - wind_speed > 0.2
-            l1_done = False
-            course = None  # atan2(vn, ve), worked out when needed
         if landed or not switched or steps >= max_steps:
             break
         # After a waypoint switch: go on if the next step is fused too.
-        course = atan2(vn, ve)
         fwd_sure = vh - wind_speed > 0.2
         if not _fused_leg_ok(model, nav, v, False, dt_s):
             break
     if steps == 0:
         return state, 0
     # ---- write back what the separate calls leave behind ----
+    # wp_dist and l1_dist still hold the last step's values (a run ends before the next step's).
     nav._t = t0
-    nav.wp_dist_m = wp_dist_c
+    nav.wp_dist_m = wp_dist
     nav.target_alt_m = alt
     nav._last_cmd = ControlCommand(roll_cmd, v_target, climb, None)
     nav._nav_raw = (roll_cmd, climb, None, v0, v_target, z0)
     if not l1_done:
         # _loiter_angle_update off the circle: the bearing is remembered, the sum stays 0.
         lo.old_target_bearing_deg = _compass_bearing_deg((x0, y0, z0), tg.next)
-        _l1_write_back(l1, lat_acc, l1_c, xte,
+        _l1_write_back(l1, lat_acc, l1_dist, xte,
                        nav_bearing if nav_bearing is not None else (ab_bearing + nu1 + pi) % two_pi - pi,
                        atan2(nx - x0, ny - y0), nu, last_nu, xi)
     tecs.hgt_dem_m = hgt_dem

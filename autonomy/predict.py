@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .flight import FlightMode, NavItem, PlaneModel, AutoNavigator, MAV_CMD_NAV_WAYPOINT, fly_auto_waypoints
+from .flight import FlightMode, PlaneModel, AutoNavigator, _waypoint_items, fly_auto_waypoints
 from .scenario import UavLimits, Wind
 
 
@@ -69,8 +69,8 @@ def predict_track(
     heading = math.atan2(air[1], air[0]) if np.hypot(*air) > 1.0 else 0.0
     state = model.state_in_flight(pos, heading, airspeed_mps=max(airspeed_mps, 0.6 * uav.cruise_speed_mps))
     origin = pos if leg_origin_m is None else np.asarray(leg_origin_m, float)
-    items = [NavItem(MAV_CMD_NAV_WAYPOINT, (0.0, 0.0, 0.0)), NavItem(MAV_CMD_NAV_WAYPOINT, origin)]
-    items += [NavItem(MAV_CMD_NAV_WAYPOINT, w) for w in wps]
+    # Home, the leg origin, the waypoints: NAV_WAYPOINT items (made in one go, _waypoint_items).
+    items = _waypoint_items(np.vstack(((0.0, 0.0, 0.0), origin, wps)))
     nav = AutoNavigator(uav, items, wp_radius_m=wp_radius_m or uav.min_turn_radius_m, mode=FlightMode.AUTO)
     if airspeed_target_mps is not None:
         nav.new_airspeed_mps = float(airspeed_target_mps)

@@ -40,6 +40,7 @@ from autonomy.flight import (
     FlightMode,
     NavItem,
     PlaneModel,
+    fly_auto_waypoints,
     simulate_mission,
 )
 from autonomy.predict import predict_track
@@ -303,6 +304,73 @@ def test_closed_loop_matches_reference(ref, name):
     np.testing.assert_allclose(rows[:, other], want[:, other], rtol=1e-9, atol=1e-9)
     got = ["|".join((f"{e.t_s!r}", e.kind, str(e.index), e.text)) for e in events]
     assert got == list(ref[f"s_{name}_events"])
+
+
+def _snapshot(nav, state):
+    """Everything the navigator and its controllers hold, and the state, as comparable values."""
+    def plain(d):
+        return {k: (tuple(v.tolist()) if isinstance(v, np.ndarray) else v) for k, v in d.items()
+                if k not in ("l1", "tecs", "_tgt", "_loiter", "mission", "active_item", "limits", "_last_cmd", "events")}
+    return (plain(vars(nav)), plain(vars(nav.l1)), plain(vars(nav.tecs)), plain(vars(nav._tgt)),
+            plain(vars(nav._loiter)), nav._last_cmd, nav.active_item is not None and nav.active_item.command,
+            state.t_s, tuple(state.pos_enu_m.tolist()), tuple(state.vel_enu_mps.tolist()), state.airspeed_mps,
+            state.heading_rad, state.course_rad, state.roll_rad, state.flight_path_angle_rad, state.armed,
+            state.on_ground)
+
+
+def _fused_case(kind: int):
+    uav = _uav(_UAVS[kind % 2])
+    W = MAV_CMD_NAV_WAYPOINT
+    pts = {
+        0: [(300.0, 50.0, 80.0), (350.0, 300.0, 40.0), (0.0, 320.0, 40.0), (20.0, 330.0, 40.0), (-200.0, 0.0, 90.0)],
+        1: [(400.0, 0.0, -60.0), (800.0, 0.0, -60.0)],  # descends into the ground: touchdown
+        2: [(250.0, 0.0, 60.0), (250.0, 0.0, 60.0), (250.0, 250.0, 60.0)],  # a zero-length leg
+        3: [(300.0, 0.0, 60.0), (-100.0, 10.0, 60.0), (300.0, 20.0, 60.0)],  # reversals
+    }[kind]
+    items = [NavItem(W, (0.0, 0.0, 0.0)), NavItem(W, (-100.0, 0.0, 60.0))] + [NavItem(W, p) for p in pts[:2]]
+    items.append(NavItem(MAV_CMD_DO_CHANGE_SPEED, param1=0.0, param2=uav.cruise_speed_mps * 1.2))
+    items += [NavItem(W, p) for p in pts[2:]]
+    items.append(NavItem(MAV_CMD_NAV_LOITER_TURNS, (0.0, 0.0, 70.0), param1=1.0, param3=60.0))
+    wind = Wind(3.0 + kind, 40.0 * kind)
+    return uav, wind, items
+
+
+@pytest.mark.parametrize("kind", range(4))
+@pytest.mark.parametrize("dt", [0.1, 0.02])
+def test_fused_loop_equals_separate_calls(kind, dt):
+    """fly_auto_waypoints leaves exactly what navigator.update + model.step leave, step by step."""
+    runs = []
+    for fused in (False, True):
+        uav, wind, items = _fused_case(kind)
+        model = PlaneModel(uav, wind, max_substep_s=dt)
+        nav = AutoNavigator(uav, items, wp_radius_m=50.0, mode=FlightMode.AUTO)
+        nav.resume_leg(2, (-100.0, 0.0, 60.0))
+        state = model.state_in_flight((-50.0, 20.0, 60.0), 0.2, airspeed_mps=0.9 * uav.cruise_speed_mps)
+        snaps, events, fused_steps = [], [], 0
+        n = int(60.0 / dt)
+        k = 0
+        while k < n:
+            if fused:
+                track, seq = [], []
+                state, m = fly_auto_waypoints(model, nav, state, dt, min(37, n - k), track, seq)
+                assert len(track) == len(seq) == m
+                fused_steps += m
+                k += m
+                if m:
+                    assert track[-1] == tuple(state.pos_enu_m.tolist()) and seq[-1] == nav.current_index
+                    snaps.append((k, _snapshot(nav, state)))
+                    events.extend(nav.drain_events())
+                    continue
+            state = model.step(state, nav.update(state, dt), dt)
+            k += 1
+            snaps.append((k, _snapshot(nav, state)))
+            events.extend(nav.drain_events())
+        runs.append((dict(snaps), events, fused_steps))
+    (plain, ev_plain, _), (fused, ev_fused, n_fused) = runs
+    assert n_fused > 100  # the fused loop did fly a good part of it
+    for k, snap in fused.items():
+        assert snap == plain[k], k
+    assert ev_fused == ev_plain
 
 
 if __name__ == "__main__":
