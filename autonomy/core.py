@@ -269,6 +269,9 @@ class Autonomy:
         if dodge_error and action is Action.GLOBAL_REPLAN:
             reason += f" ({dodge_error})"
         if action in (Action.GLOBAL_REPLAN, Action.SKIP_MILESTONE):
+            if self._before_entry(vehicle):
+                self._last_change_s = now_s  # look again after the cooldown
+                return self._log(now_s, action, f"{reason}; not before the entry: keeping the mission", None)
             return self._global(now_s, vehicle, i, world, action, reason)
         if action in (Action.SLOW_DOWN, Action.SPEED_UP):
             factor = self.params.slow_factor if action is Action.SLOW_DOWN else self.params.fast_factor
@@ -280,6 +283,11 @@ class Autonomy:
         return self._log(now_s, action, reason + " (not carried out by this autonomy)", None)
 
     # -- prediction ------------------------------------------------------------------
+
+    def _before_entry(self, vehicle: VehicleState) -> bool:
+        """Still flying to the entry (from the take-off, perhaps outside the fence, where the
+        roadmap reaches nothing): local dodges only, never an amendment that would drop it."""
+        return vehicle.mission_seq <= self.entry_seq
 
     def _leg_origin(self, vehicle: VehicleState, i: int):
         """Where the autopilot's current L1 leg starts: the position at the last set-current of
@@ -464,7 +472,7 @@ class Autonomy:
                     why = found
             # The escape fan only for a building close ahead: further out, the global amendment
             # has room to route around it (and keeps the tour's shape).
-            if c.t_s > self.params.static_escape_within_s:
+            if c.t_s > self.params.static_escape_within_s and not self._before_entry(vehicle):
                 return why
             return self._escape(vehicle, i, world, moving, c, k, why)
 
@@ -495,6 +503,8 @@ class Autonomy:
                                           -uav.max_descent_angle_rad))
         p0 = np.asarray(vehicle.pos_enu_m, float)
         remove_to = min(max(k, i), len(self.mission) - 1)
+        if self._before_entry(vehicle):
+            remove_to = min(remove_to, self.entry_seq - FIRST_WAYPOINT_SEQ)  # the survey still starts at the entry
         current_miss = c.miss_distance_m
         best = None  # (miss, insert_at, remove_to, DodgeResult)
         for run_s in pp.escape_runs_s:
@@ -526,6 +536,8 @@ class Autonomy:
         clear; else the one-line reason (``label``: which dodge it was)."""
         if res.kind == "none" or len(res.points_m) == 0:
             return "the local planner finds the direct course clear"
+        if any(w.role == "entry" for w in self.mission[insert_at:remove_to]):
+            return f"{label}: it would skip the entry"
         bad = self._flies_clear(vehicle, i, self._spliced(insert_at, remove_to, res.points_m), world, moving)
         return (insert_at, remove_to, res, label) if bad is None else f"{label}: {bad}"
 

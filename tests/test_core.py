@@ -1,5 +1,7 @@
 """Autonomy.step invariants that the closed-loop tests would only show indirectly."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -37,3 +39,53 @@ def test_initial_mission_and_rejection_keep_the_last_good_mission(autonomy_parts
         assert a.mission is not before
         a.mission_rejected()
     assert a.mission is before
+
+
+class _Track:
+    """A confirmed aircraft track (the attributes Autonomy reads of sensors.tracker.Track)."""
+
+    def __init__(self, ident, pos, vel, radius):
+        self.id, self.kind = ident, "sphere"
+        self.pos_enu_m, self.vel_enu_mps = np.asarray(pos, float), np.asarray(vel, float)
+        self.pos_cov = np.eye(3) * 1.0
+        self.radius_m, self.height_m = float(radius), None
+        self.confirmed, self.static = True, False
+
+
+def _min_distance_to(track_pos, t_s, sphere_pos, sphere_vel, radius):
+    centres = sphere_pos[None, :] + t_s[:, None] * sphere_vel[None, :]
+    return float((np.linalg.norm(track_pos - centres, axis=1) - radius).min())
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_an_aircraft_on_collision_course_always_gets_a_mission_that_misses_it_by_more(autonomy_parts, seed):
+    """Seeded head-on and crossing encounters 6-10 s ahead on a survey leg: the autonomy must
+    answer with a mission change whose predicted flight passes the intruder further away than
+    the current mission does (the escape fan backs the paper's dodge up), never with nothing or
+    only a speed change."""
+    s, plan = autonomy_parts
+    rng = np.random.default_rng(seed)
+    a = Autonomy(s, plan)
+    i = int(a.entry_seq - FIRST_WAYPOINT_SEQ) + 2
+    p0, p1 = a.mission[i - 1].pos_enu_m, a.mission[i].pos_enu_m
+    u = (p1 - p0) / np.linalg.norm(p1 - p0)
+    vel = u * 30.0
+    vs = VehicleState(80.0, p0.copy(), vel, 30.0, FIRST_WAYPOINT_SEQ + i, wind_enu_mps=s.wind.velocity_enu_mps)
+    cur = a._predict(vs, a.mission[i:], p0)
+    t_hit = float(rng.uniform(6.0, 10.0))
+    k = int(np.searchsorted(cur.t_s, t_hit))
+    meet = cur.pos_m[min(k, len(cur.pos_m) - 1)]
+    ang = float(rng.uniform(-0.6, 0.6)) + math.pi  # roughly head-on, from ahead
+    c, sn = math.cos(ang), math.sin(ang)
+    v_int = -15.0 * np.array([u[0] * c - u[1] * sn, u[0] * sn + u[1] * c, 0.0])
+    start = meet - v_int * t_hit
+    radius = float(rng.uniform(10.0, 25.0))
+    before = _min_distance_to(cur.pos_m, cur.t_s, start, v_int, radius)
+    assert before < s.planner.safety_clearance_m  # the encounter really is a conflict
+    res = a.step(80.0, vs, [_Track("T1", start, v_int, radius)])
+    missions = [c for c in res.commands if isinstance(c, SetMission)]
+    assert missions, f"no mission change: {[d.reason for d in res.decisions]}"
+    new = missions[0]
+    after_track = a._predict(vs, new.waypoints[new.current_seq - FIRST_WAYPOINT_SEQ:], None)
+    after = _min_distance_to(after_track.pos_m, after_track.t_s, start, v_int, radius)
+    assert after >= min(before + 5.0, s.planner.safety_clearance_m), (before, after, res.decisions[0].reason)
