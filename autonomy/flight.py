@@ -1,6 +1,6 @@
 """ArduPlane's guidance and a point-mass fixed-wing model: the simulator's aircraft and the autonomy's predictor.
 
-Three layers, each usable on its own:
+Three layers, each usable on its own, and a fast path through all three:
 
 * :class:`PlaneModel` -- a pure point-mass fixed-wing model.  ``step(state,
   command, dt_s)`` returns the next frozen :class:`PlaneState`; simulated time
@@ -15,6 +15,9 @@ Three layers, each usable on its own:
   (AP_Mission + commands_logic): NAV_TAKEOFF / WAYPOINT / LOITER_* /
   RETURN_TO_LAUNCH, DO_JUMP, DO_CHANGE_SPEED, the RTL / LOITER / GUIDED /
   MANUAL / FBWA modes, MISSION_CURRENT / MISSION_ITEM_REACHED style events.
+* :func:`fly_auto_waypoints` -- the navigator and the model fused into one
+  loop for the common case (AUTO flying waypoint legs), the predictor's hot
+  path; it gives the same numbers as the separate calls, several times faster.
 
 Frames and signs
 ----------------
@@ -42,7 +45,7 @@ import numpy as np
 
 from .scenario import GRAVITY_MPS2, UavLimits, Wind
 
-__all__ = ["AutoNavigator", "ControlCommand", "FlightMode", "L1Controller", "MAV_CMD_DO_CHANGE_SPEED", "MAV_CMD_DO_JUMP", "MAV_CMD_NAV_LAND", "MAV_CMD_NAV_LAST", "MAV_CMD_NAV_LOITER_TIME", "MAV_CMD_NAV_LOITER_TURNS", "MAV_CMD_NAV_LOITER_UNLIM", "MAV_CMD_NAV_RETURN_TO_LAUNCH", "MAV_CMD_NAV_TAKEOFF", "MAV_CMD_NAV_WAYPOINT", "MissionState", "NavControllerOutput", "NavEvent", "NavItem", "PlaneModel", "PlaneState", "TecsController", "simulate_mission"]
+__all__ = ["AutoNavigator", "ControlCommand", "FlightMode", "L1Controller", "MAV_CMD_DO_CHANGE_SPEED", "MAV_CMD_DO_JUMP", "MAV_CMD_NAV_LAND", "MAV_CMD_NAV_LAST", "MAV_CMD_NAV_LOITER_TIME", "MAV_CMD_NAV_LOITER_TURNS", "MAV_CMD_NAV_LOITER_UNLIM", "MAV_CMD_NAV_RETURN_TO_LAUNCH", "MAV_CMD_NAV_TAKEOFF", "MAV_CMD_NAV_WAYPOINT", "MissionState", "NavControllerOutput", "NavEvent", "NavItem", "PlaneModel", "PlaneState", "TecsController", "fly_auto_waypoints", "simulate_mission"]
 
 _TWO_PI = 2.0 * math.pi
 _HALF_PI = 0.5 * math.pi
@@ -1630,7 +1633,7 @@ def fly_auto_waypoints(
     margin_div = max(margin, 1e-3)
     hgt_dem = tecs.hgt_dem_m
     # -- model constants (PlaneModel.step with n = 1, h = dt_s) --
-    h = dt_s / 1
+    h = dt_s  # PlaneModel.step's dt_s / n, n = 1
     we, wn = model._wind_e, model._wind_n
     a_v = 1.0 - exp(-h / model.airspeed_tau_s)
     a_g = 1.0 - exp(-h / model.fpa_tau_s)
