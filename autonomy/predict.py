@@ -71,7 +71,7 @@ def predict_track(
     origin = pos if leg_origin_m is None else np.asarray(leg_origin_m, float)
     # Home, the leg origin, the waypoints: NAV_WAYPOINT items (made in one go, _waypoint_items).
     items = _waypoint_items(np.vstack(((0.0, 0.0, 0.0), origin, wps)))
-    nav = AutoNavigator(uav, items, wp_radius_m=wp_radius_m or uav.min_turn_radius_m, mode=FlightMode.AUTO)
+    nav = AutoNavigator(uav, items, wp_radius_m=wp_radius_m or uav.wp_radius_m, mode=FlightMode.AUTO)
     if airspeed_target_mps is not None:
         nav.new_airspeed_mps = float(airspeed_target_mps)
     if leg_origin_m is None:
