@@ -28,8 +28,12 @@ space nor the learned values.  This module is our design:
   shipped in ``autonomy/data`` (:func:`policy_to_json`, :func:`policy_from_json`).
   :class:`MdpArbiter` looks the Situation up; where the table knows too
   little (fewer than ``min_visits`` samples, or no advantage of at least
-  ``q_margin`` over the rules' action) it keeps the rules' action.  It never
-  chooses a dodge the Situation marks infeasible.
+  ``q_margin`` over the rules' action) it keeps the rules' action.
+* **Shield.**  Whatever the table says, :class:`MdpArbiter` chooses only
+  among :func:`shielded_actions`: never a dodge the Situation marks
+  infeasible, and when the current path is predicted to touch the obstacle
+  (miss <= 0) never continue, and with a feasible dodge never only a speed
+  change.  Training explores inside the same shield.
 
 Pure apart from :func:`load_policy`, which reads the file it is given (or
 the shipped one).
@@ -97,7 +101,7 @@ def _bins(s: Situation) -> tuple[int, ...]:
     conflict = bool(s.conflict)
     if conflict:
         closest = _bin(s.time_to_closest_s, FEATURE_EDGES["closest_s"])
-        miss = 0 if s.miss_distance_m <= 0.0 else (1 if s.miss_distance_m < 0.5 * s.buffer_m else 2)
+        miss = 0 if not s.miss_distance_m > 0.0 else (1 if s.miss_distance_m < 0.5 * s.buffer_m else 2)
         kind = 3 if s.obstacle_kind == "dynamic" else (2 if s.obstacle_tracked else 1)
         dodge = int(bool(s.yaw_dodge_feasible)) + 2 * int(bool(s.pitch_dodge_feasible))
     else:  # without a conflict these features mean nothing: one bin each keeps the table small
@@ -145,6 +149,60 @@ def feasible_actions(s: Situation) -> tuple[Action, ...]:
             continue
         out.append(a)
     return tuple(out)
+
+
+SPEED_ONLY = (Action.CONTINUE, Action.SLOW_DOWN, Action.SPEED_UP)
+
+
+def touches(s: Situation) -> bool:
+    """A conflict whose predicted miss is not positive: the current path flies into the obstacle
+    (a NaN miss counts as touching)."""
+    return bool(s.conflict) and not (s.miss_distance_m > 0.0)
+
+
+def has_feasible_dodge(s: Situation) -> bool:
+    return bool(s.yaw_dodge_feasible or s.pitch_dodge_feasible)
+
+
+def shield_bans(s: Situation) -> tuple[Action, ...]:
+    """What the shield forbids beyond infeasible dodges: when the current path is predicted to
+    touch the obstacle (miss <= 0), continue, and with a feasible dodge also a speed change alone."""
+    if not touches(s):
+        return ()
+    return SPEED_ONLY if has_feasible_dodge(s) else (Action.CONTINUE,)
+
+
+def shielded_actions(s: Situation) -> tuple[Action, ...]:
+    """The shield over the table: :func:`feasible_actions` without :func:`shield_bans`.  When the
+    current path is predicted to touch the obstacle (miss <= 0):
+
+    * with a feasible dodge, neither keeping the path (continue) nor only changing speed
+      (slow down, speed up) is allowed: a dodge, a dodge with a speed change, an amendment or
+      skipping the milestone;
+    * without one, continue is not allowed (the rules amend, or change speed for an aircraft).
+
+    Never empty: GLOBAL_REPLAN and SKIP_MILESTONE are always feasible."""
+    banned = shield_bans(s)
+    return tuple(a for a in feasible_actions(s) if a not in banned)
+
+
+def shield_fallback(s: Situation) -> Action:
+    """What the shield puts in place of a forbidden action: the feasible dodge (yaw first, as the
+    rules), else the global amendment."""
+    if s.yaw_dodge_feasible:
+        return Action.DODGE_YAW
+    if s.pitch_dodge_feasible:
+        return Action.DODGE_PITCH
+    return Action.GLOBAL_REPLAN
+
+
+def state_bans(index: int) -> tuple[Action, ...]:
+    """:func:`shield_bans` of a state, by its bins (the bans are a function of the state, so a
+    table entry is either always allowed in a state or never)."""
+    conflict, _closest, miss, _kind, dodge, *_rest = decode_state(index)
+    s = Situation(conflict=bool(conflict), miss_distance_m=(-1.0, 1.0, 2.0)[miss], buffer_m=3.0,
+                  yaw_dodge_feasible=bool(dodge & 1), pitch_dodge_feasible=bool(dodge & 2))
+    return shield_bans(s)
 
 
 # -- value iteration ----------------------------------------------------------------
@@ -244,6 +302,15 @@ class MdpModel:
     @property
     def allowed(self) -> np.ndarray:
         return self.counts > 0
+
+    @property
+    def shielded(self) -> np.ndarray:
+        """``allowed`` without what the shield bans (:func:`state_bans`): what value iteration may choose."""
+        mask = self.allowed.copy()
+        for k, s in enumerate(self.states):
+            for a in state_bans(int(s)):
+                mask[k, ACTION_INDEX[a]] = False
+        return mask
 
 
 def estimate_model(transitions: Iterable[Transition]) -> MdpModel:
@@ -437,9 +504,10 @@ class MdpArbiter:
 
     def decide(self, s: Situation) -> tuple[Action, str]:
         rule_a, rule_reason = self.rules.decide(s)
-        allowed = feasible_actions(s)
+        allowed = shielded_actions(s)
         if rule_a not in allowed:  # cannot happen with RuleArbiter; kept so a changed rule set stays safe
-            rule_a, rule_reason = Action.GLOBAL_REPLAN, rule_reason + " (that action is not allowed: amending instead)"
+            rule_a = shield_fallback(s)
+            rule_reason += f" (that action is not allowed by the shield: {action_words(rule_a)} instead)"
         state = encode_state(s)
         best = self.policy.best(state, allowed)
         if best is None or best[0] is rule_a:

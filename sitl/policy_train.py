@@ -5,7 +5,7 @@ reproducible from one seed (results are collected in job order, whatever the
 number of worker processes):
 
 1. **Model.**  Rollouts of the rules with epsilon-greedy exploration (over
-   the actions :func:`autonomy.mdp.feasible_actions` allows) on the training
+   the actions :func:`autonomy.mdp.shielded_actions` allows) on the training
    scenarios.  A recording wrapper around the arbiter sees every Situation it
    is asked about; the flown track and its separations say what happened
    until the next decision (collision, clearance violation, metres flown).
@@ -45,10 +45,10 @@ from autonomy.mdp import (
     action_reward,
     encode_state,
     estimate_model,
-    feasible_actions,
     policy_from_json,
     policy_from_solution,
     policy_to_json,
+    shielded_actions,
     value_iteration,
 )
 
@@ -130,7 +130,7 @@ class RecordingArbiter:
     def decide(self, s: Situation) -> tuple[Action, str]:
         a, why = self.inner.decide(s)
         if self.epsilon > 0 and (s.conflict or s.milestone_unsafe) and self.rng.random() < self.epsilon:
-            allowed = feasible_actions(s)
+            allowed = shielded_actions(s)
             a = allowed[int(self.rng.integers(len(allowed)))]
             why = f"exploring: {a.value}"
         self.records.append((self.now_s, encode_state(s), a))
@@ -308,7 +308,7 @@ def train(cfg: TrainConfig = TrainConfig(), progress=None, log=None) -> TrainRes
     rolls = run("model rollouts", jobs)
     transitions = [t for r in rolls for t in r["transitions"]]
     model = estimate_model(transitions)
-    sol = value_iteration(model.P, model.R, cfg.gamma, model.allowed)
+    sol = value_iteration(model.P, model.R, cfg.gamma, model.shielded)
     base = policy_from_solution(model, sol, gamma=cfg.gamma)
     base_json = policy_to_json(base)
     if log:
