@@ -26,7 +26,9 @@ space nor the learned values.  This module is our design:
 * **Policy.**  The Q table of the visited states with its visit counts and
   the continuous parameters found by policy search, a versioned JSON file
   shipped in ``autonomy/data`` (:func:`policy_to_json`, :func:`policy_from_json`).
-  :class:`MdpArbiter` looks the Situation up; where the table knows too
+  :class:`MdpArbiter` looks the Situation up (every reason it gives ends
+  with ``[mdp state N]``, the state the decision was made in; ``uav-survey
+  policy show --state N`` explains it); where the table knows too
   little (fewer than ``min_visits`` samples, or no advantage of at least
   ``q_margin`` over the rules' action) it keeps the rules' action.
 * **Shield.**  Whatever the table says, :class:`MdpArbiter` chooses only
@@ -509,16 +511,18 @@ class MdpArbiter:
             rule_a = shield_fallback(s)
             rule_reason += f" (that action is not allowed by the shield: {action_words(rule_a)} instead)"
         state = encode_state(s)
+        tag = f" [mdp state {state}]"  # the decision's state, for the flight report and the events
         best = self.policy.best(state, allowed)
         if best is None or best[0] is rule_a:
-            return rule_a, rule_reason
+            return rule_a, rule_reason + tag
         a, v = best
         rule_v = self.policy.q.get(state, {}).get(rule_a)
         rule_known = rule_v is not None and self.policy.visits.get(state, {}).get(rule_a, 0) >= self.policy.param("min_visits")
         if rule_known and v < rule_v + self.policy.param("q_margin"):
-            return rule_a, rule_reason
+            return rule_a, rule_reason + tag
         vs = f"{rule_v:.1f}" if rule_v is not None else "unknown"
-        return a, f"{describe_state(state)}: {action_words(a)} (policy value {v:.1f}, the rules' {rule_a.value} {vs})"
+        return a, (f"{describe_state(state)}: {action_words(a)} (policy value {v:.1f}, the rules' {rule_a.value} {vs})"
+                   + tag)
 
 
 def explain_policy(policy: Policy, min_visits: float | None = None, limit: int | None = None) -> list[dict]:

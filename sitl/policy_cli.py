@@ -1,8 +1,10 @@
 """`uav-survey policy show|train|compare`: the arbiter's policy explained, learned anew, or compared with the rules.
 
-* ``show [--policy FILE] [--states N] [--all]``: the policy in words: per
-  state (most visited first) the best action, its value and the rules'
-  action there, and the continuous parameters found by policy search.
+* ``show [--policy FILE] [--states N] [--all] [--state N]``: the policy in
+  words: per state (most visited first) the best action, its value and the
+  rules' action there, and the continuous parameters found by policy search;
+  ``--state N`` explains the state of a decision whose reason ends with
+  ``[mdp state N]`` (every action's value and visits, what the shield forbids).
 * ``train [--iterations N] [--population N] [--train N] [--validation N]
   [--workers N] [--seed S] [--max-time S] [--out FILE] [--plot PNG]``:
   rollouts, value iteration and cross-entropy search (see
@@ -27,6 +29,8 @@ def add_policy_arguments(parser) -> None:
     parser.add_argument("--policy", type=Path, help="policy file to show/compare (default: the shipped one)")
     parser.add_argument("--states", type=int, default=25, help="show: how many states (most visited first)")
     parser.add_argument("--all", action="store_true", help="show: every state")
+    parser.add_argument("--state", dest="state_index", type=int,
+                        help="show: one state (the N of a decision's '[mdp state N]'): its words and every action")
     parser.add_argument("--iterations", type=int, default=d.iterations, help="train: cross-entropy iterations")
     parser.add_argument("--population", type=int, default=d.population, help="train: candidates per iteration")
     parser.add_argument("--train", dest="n_train", type=int, default=d.n_train, help="train: training scenarios")
@@ -61,6 +65,8 @@ def _show(args) -> int:
 
     pol = _load(args)
     con = Console()
+    if args.state_index is not None:
+        return _show_state(con, pol, args.state_index)
     meta = pol.meta
     con.print(f"[bold]Arbiter policy[/bold] ({len(pol.q)} states learned from {meta.get('transitions', '?')} decisions, "
               f"seed {meta.get('seed', '?')}, discount {pol.gamma})")
@@ -80,6 +86,38 @@ def _show(args) -> int:
     con.print(t)
     con.print("Continuous parameters (policy search): " +
               ", ".join(f"{k} = {v:.3g}" for k, v in sorted(pol.params.items())))
+    return 0
+
+
+def _show_state(con, pol, index: int) -> int:
+    """One state: in words, the rules' action, what the shield bans, each learned action's value and visits."""
+    from rich.table import Table
+
+    from autonomy.mdp import RuleArbiter, action_words, decode_state, describe_state, state_bans
+    from daemon.cli import CliError
+
+    try:
+        bins = decode_state(index)
+    except ValueError as exc:
+        raise CliError(str(exc), status=2) from None
+    con.print(f"[bold]state {index}[/bold]: {describe_state(index)}")
+    con.print(f"the rules: {action_words(_rules_action(RuleArbiter(), bins))}")
+    bans = state_bans(index)
+    con.print("the shield forbids: " + (", ".join(action_words(a) for a in bans) if bans else "nothing"))
+    q = pol.q.get(index)
+    if not q:
+        con.print("the policy never saw this state: the rules decide")
+        return 0
+    best = pol.best(index, [a for a in q if a not in bans])
+    t = Table()
+    for c in ("action", "value", "visits", ""):
+        t.add_column(c)
+    for a, v in sorted(q.items(), key=lambda x: -x[1]):
+        mark = "best" if best and best[0] is a else ("forbidden" if a in bans else "")
+        t.add_row(action_words(a), f"{v:.1f}", str(pol.visits.get(index, {}).get(a, 0)), mark)
+    con.print(t)
+    if best is None:
+        con.print(f"no action has the {pol.param('min_visits'):.0f} visits the table needs here: the rules decide")
     return 0
 
 

@@ -151,3 +151,25 @@ def test_exploration_in_training_stays_inside_the_shield():
     seen = {arb.decide(s)[0] for _ in range(300)}
     assert seen <= set(shielded_actions(s)) and not seen & set(SPEED_ONLY)
     assert len(seen) > 2
+
+
+# -- the decision carries its state ------------------------------------------------------------------------
+
+
+@settings(max_examples=100, deadline=None)
+@given(situations)
+def test_every_reason_names_the_state_of_the_decision(s):
+    for arb in (MdpArbiter(load_policy()), _adversarial(s, Action.SLOW_DOWN)):
+        _, why = arb.decide(s)
+        assert why.endswith(f"[mdp state {encode_state(s)}]")
+
+
+def test_policy_show_explains_one_state(capsys):
+    from daemon.cli import main
+
+    s = Situation(conflict=True, time_to_closest_s=5.0, miss_distance_m=-1.0, buffer_m=3.0, obstacle_kind="static",
+                  yaw_dodge_feasible=True)
+    assert main(["policy", "show", "--state", str(encode_state(s))]) == 0
+    out = " ".join(capsys.readouterr().out.split())  # rich wraps lines
+    assert "predicted to touch the obstacle" in out and "the shield forbids: keep flying the mission" in out
+    assert main(["policy", "show", "--state", "-1"]) == 2
