@@ -80,9 +80,12 @@ class ObstacleSet:
     def segment_clearance_m(self, a, b, tol_m: float = 0.05) -> np.ndarray:
         """Minimum signed distance along segments a -> b (each (N, 3)) to any obstacle (N,) [m].
 
-        Exact to ``tol_m``: the minimum of a convex function on [0, 1] by
-        golden-section search, done only for pairs whose bounding test cannot
-        rule out a distance below the current best.
+        Closed form where the geometry allows (a sphere: point-segment distance; a
+        cylinder whose height range contains the whole segment and which the
+        segment's horizontal projection does not enter: 2D point-segment distance
+        minus the radius), exact; every other segment-cylinder pair by
+        golden-section search, exact to ``tol_m``, done only for pairs whose
+        bounding test cannot rule out a distance below the current best.
         """
         a = np.atleast_2d(np.asarray(a, float))
         b = np.atleast_2d(np.asarray(b, float))
@@ -90,66 +93,70 @@ class ObstacleSet:
         best = np.full(n, np.inf)
         if self.count == 0 or n == 0:
             return best
-        # Pair list: every segment with every obstacle, pruned by a bounding sphere test.
-        mid = 0.5 * (a + b)
-        half = 0.5 * np.linalg.norm(b - a, axis=1)
-        d_mid = self.signed_distance_each_m(mid)  # (N, O)
-        # Lower bound of the distance anywhere on the segment (1-Lipschitz).
-        lower = d_mid - half[:, None]
-        best = np.minimum(best, d_mid.min(axis=1))
-        # Endpoints are cheap and often the minimum.
-        best = np.minimum(best, self.signed_distance_m(a))
-        best = np.minimum(best, self.signed_distance_m(b))
-        seg_idx, obs_idx = np.nonzero(lower < best[:, None] - tol_m)
-        if len(seg_idx) == 0:
+        if len(self.sph_radius_m):
+            d = _point_segment_distance(self.sph_xyz_m, a, b) - self.sph_radius_m  # (N, S)
+            best = np.minimum(best, d.min(axis=1))
+        if not len(self.cyl_radius_m):
             return best
+        # Cylinders: the horizontal distance from each axis to each segment's projection.
+        d2 = _point_segment_distance(self.cyl_xy_m, a[:, :2], b[:, :2]) - self.cyl_radius_m  # (N, C)
+        z_lo = np.minimum(a[:, 2], b[:, 2])[:, None]
+        z_hi = np.maximum(a[:, 2], b[:, 2])[:, None]
+        # Within [0, h] along the whole segment the axial term is <= 0, so outside the side
+        # the signed distance is exactly the radial one.
+        exact = (z_lo >= 0.0) & (z_hi <= self.cyl_height_m) & (d2 >= 0.0)
+        best = np.minimum(best, np.where(exact, d2, np.inf).min(axis=1))
+        if exact.all():
+            return best
+        seg_idx, obs_idx = np.nonzero(~exact)
         pa, pb = a[seg_idx], b[seg_idx]
-        lo = np.zeros(len(seg_idx))
-        hi = np.ones(len(seg_idx))
-        length = np.maximum(np.linalg.norm(pb - pa, axis=1), 1e-9)
-        iters = int(np.ceil(np.log(tol_m / max(float(length.max()), tol_m)) / np.log(_GOLDEN))) + 1
-        iters = max(iters, 1)
+        xy, r, h = self.cyl_xy_m[obs_idx], self.cyl_radius_m[obs_idx], self.cyl_height_m[obs_idx]
 
         def f(t):
-            pts = pa + t[:, None] * (pb - pa)
-            return self._signed_distance_to_obstacle(pts, obs_idx)
+            return _cyl_sd_paired(pa + t[:, None] * (pb - pa), xy, r, h)
 
+        # Values at the ends and the middle are upper bounds; the middle one minus half the
+        # length is a lower bound (1-Lipschitz).
+        one, half_t = np.ones(len(seg_idx)), np.full(len(seg_idx), 0.5)
+        d_mid = f(half_t)
+        np.minimum.at(best, seg_idx, np.minimum(np.minimum(f(0.0 * one), f(one)), d_mid))
+        length = np.linalg.norm(pb - pa, axis=1)
+        need = d_mid - 0.5 * length < best[seg_idx] - tol_m
+        if not need.any():
+            return best
+        seg_idx, pa, pb = seg_idx[need], pa[need], pb[need]
+        xy, r, h, length = xy[need], r[need], h[need], length[need]
+        lo = np.zeros(len(seg_idx))
+        hi = np.ones(len(seg_idx))
+        length = np.maximum(length, 1e-9)
+        iters = int(np.ceil(np.log(tol_m / max(float(length.max()), tol_m)) / np.log(_GOLDEN))) + 1
+        iters = max(iters, 1)
         x1 = hi - _GOLDEN * (hi - lo)
         x2 = lo + _GOLDEN * (hi - lo)
         f1, f2 = f(x1), f(x2)
         for _ in range(iters):
+            # One new evaluation per pair and step: the kept interior point carries over.
             left = f1 < f2
             hi = np.where(left, x2, hi)
             lo = np.where(left, lo, x1)
-            x2n = np.where(left, x1, lo + _GOLDEN * (hi - lo))
-            x1n = np.where(left, hi - _GOLDEN * (hi - lo), x2)
-            f2n = np.where(left, f1, np.nan)
-            f1n = np.where(left, np.nan, f2)
-            need1 = np.isnan(f1n)
-            need2 = np.isnan(f2n)
-            if need1.any():
-                f1n[need1] = f(x1n)[need1]
-            if need2.any():
-                f2n[need2] = f(x2n)[need2]
-            x1, x2, f1, f2 = x1n, x2n, f1n, f2n
-        pair_min = np.minimum(f1, f2)
-        np.minimum.at(best, seg_idx, pair_min)
+            x_new = np.where(left, hi - _GOLDEN * (hi - lo), lo + _GOLDEN * (hi - lo))
+            f_new = f(x_new)
+            x1, x2 = np.where(left, x_new, x2), np.where(left, x1, x_new)
+            f1, f2 = np.where(left, f_new, f2), np.where(left, f1, f_new)
+        np.minimum.at(best, seg_idx, np.minimum(f1, f2))
         return best
 
-    def _signed_distance_to_obstacle(self, pts: np.ndarray, obs_idx: np.ndarray) -> np.ndarray:
-        """Signed distance of pts[i] to obstacle obs_idx[i] (index over cylinders then spheres)."""
-        out = np.empty(len(pts))
-        nc = len(self.cyl_radius_m)
-        is_cyl = obs_idx < nc
-        if is_cyl.any():
-            k = obs_idx[is_cyl]
-            p = pts[is_cyl]
-            out[is_cyl] = _cyl_sd_paired(p, self.cyl_xy_m[k], self.cyl_radius_m[k], self.cyl_height_m[k])
-        if (~is_cyl).any():
-            k = obs_idx[~is_cyl] - nc
-            p = pts[~is_cyl]
-            out[~is_cyl] = np.linalg.norm(p - self.sph_xyz_m[k], axis=1) - self.sph_radius_m[k]
-        return out
+
+def _point_segment_distance(p, a, b) -> np.ndarray:
+    """Distance from each point p (M, D) to each segment a -> b (each (N, D)): (N, M) [m]."""
+    ab = b - a
+    l2 = np.einsum("nk,nk->n", ab, ab)
+    w = p[None, :, :] - a[:, None, :]  # (N, M, D)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.einsum("nmk,nk->nm", w, ab) / l2[:, None]
+    t = np.clip(np.where(l2[:, None] > 0.0, t, 0.0), 0.0, 1.0)
+    diff = w - t[..., None] * ab[:, None, :]
+    return np.sqrt(np.einsum("nmk,nmk->nm", diff, diff))
 
 
 def _cyl_sd_paired(p, xy, r, h):
@@ -224,7 +231,11 @@ class World:
         """
         a = np.atleast_2d(np.asarray(a, float))
         b = np.atleast_2d(np.asarray(b, float))
-        ok = self.inside(a) & self.inside(b)
+        n = len(a)
+        # Ends and midpoints in one containment call (a midpoint's z lies between its ends',
+        # also in floating point, so its band test is implied by theirs).
+        inside = self.inside(np.concatenate([a, b, 0.5 * (a + b)]))
+        ok = inside[:n] & inside[n : 2 * n]
         if not ok.any():
             return ok
         poly = self.fence.polygon_enu_m
@@ -244,7 +255,5 @@ class World:
         proper = (np.abs(denom) > 1e-12) & (t > eps) & (t < 1 - eps) & (u > eps) & (u < 1 - eps)
         crossing = proper.any(axis=1)
         # A segment touching the boundary at a vertex of a concave polygon: check its midpoint too.
-        mids = 0.5 * (a[idx] + b[idx])
-        mids_ok = self.fence.contains_xy(mids[:, :2])
-        ok[idx] = ~crossing & mids_ok
+        ok[idx] = ~crossing & inside[2 * n :][idx]
         return ok
