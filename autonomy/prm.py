@@ -288,7 +288,10 @@ def _knn_pairs(all_pts: np.ndarray, query_pts: np.ndarray, query_offset: int, k:
     src, dst = src[keep], nbr[keep]
     lo = np.minimum(src, dst)
     hi = np.maximum(src, dst)
-    return np.unique(np.stack([lo, hi], axis=1), axis=0)
+    # Distinct pairs in (lo, hi) lexicographic order: unique over one int64 key lo * n + hi
+    # (the same order, and much faster than a row-wise unique).
+    key = np.unique(lo * n + hi)
+    return np.stack([key // n, key % n], axis=1)
 
 
 def _filter_edges(pts, pairs, world: World, uav: UavLimits, clearance_m: float) -> tuple[np.ndarray, EdgeStats]:
