@@ -98,6 +98,27 @@ def fillet_arcs_m(waypoints_m: np.ndarray, radius_m: float, max_step_rad: float 
     return arcs
 
 
+def arcs_clearance_inside(arcs, world: World) -> tuple[list[int], np.ndarray, np.ndarray]:
+    """For fillet arcs as :func:`fillet_arcs_m` gives them: (corner indices, clearance of each arc
+    (its chords' minimum less the sagitta) [m], whether it stays inside the fence and band).
+
+    All chords of all arcs go through one clearance and one containment query instead of one
+    per arc (numpy's per-call overhead dominated); the values are per chord, so the results are
+    those of per-arc queries.
+    """
+    pts = [p for _, p, _ in arcs]
+    a = np.concatenate([p[:-1] for p in pts])
+    b = np.concatenate([p[1:] for p in pts])
+    n_chords = np.array([len(p) - 1 for p in pts])
+    first = np.concatenate([[0], np.cumsum(n_chords)[:-1]])
+    sag = np.array([s for _, _, s in arcs], float)
+    clear = np.minimum.reduceat(world.segment_clearance_m(a, b), first) - sag
+    # Every arc point is a chord end, and segment_inside demands both ends inside: the chords
+    # staying inside is the whole test.
+    inside = np.logical_and.reduceat(world.segment_inside(a, b), first)
+    return [i for i, _, _ in arcs], clear, inside
+
+
 def check_path(
     waypoints_m,
     world: World,
@@ -151,13 +172,14 @@ def check_path(
         )
 
     if check_fillets and len(w) > 2:
-        for i, pts, sag in fillet_arcs_m(w, radius):
-            if not np.isfinite(t[i]) or t[i] > min(lh[i - 1], lh[i]) + 1e-6:
-                continue  # already a turn violation; its arc is not meaningful
-            c = world.segment_clearance_m(pts[:-1], pts[1:]).min() - sag
+        # Already a turn violation: the arc is not meaningful.
+        arcs = [(i, pts, sag) for i, pts, sag in fillet_arcs_m(w, radius)
+                if np.isfinite(t[i]) and t[i] <= min(lh[i - 1], lh[i]) + 1e-6]
+        checked = arcs_clearance_inside(arcs, world) if arcs else ((), (), ())
+        for i, c, arc_in in zip(*checked):
             if c < clearance_m - _EPS_M:
                 out.append(Violation("clearance", int(i), f"turn arc clearance {c:.2f} m < {clearance_m:.2f} m"))
-            if not np.all(world.inside(pts)) or not np.all(world.segment_inside(pts[:-1], pts[1:])):
+            if not arc_in:
                 out.append(Violation("fence", int(i), "turn arc leaves the fence or band"))
 
     if milestones_m is not None and len(milestones_m):
