@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .coverage import CoverageRaster
 from .errors import NoPathError, NoSafeSamplesError, StartInvalidError
 from .milestones import (
     Clustering,
@@ -319,6 +320,15 @@ def _fly_checked_route(scenario, world, roadmap, node_risk, resolution, entry_no
         "clearance of a building or beyond the fence; the in-flight checks must correct it")
 
 
+def predicted_coverage(scenario: Scenario, mission_m: np.ndarray):
+    """(fraction of the fence the camera sweeps on the predicted flight of ``mission_m``, the
+    raster) -- the flight report's coverage (autonomy.coverage), for a plan before it flies."""
+    track = _predicted_track(scenario, mission_m)
+    raster = CoverageRaster.for_fence(scenario.fence, 5.0)
+    raster.sweep_track(track.pos_m, scenario.camera)
+    return raster.fraction, raster
+
+
 _APPROACH_RUNS_L1 = (1.5, 1.0, 0.5)  # run-in lengths tried, in L1 distances
 
 
@@ -388,17 +398,23 @@ def _predicted_shortfall_m(scenario: Scenario, world: World, mission_m: np.ndarr
     o = world.obstacles
     if len(mission_m) < 2:
         return np.zeros(len(o.cyl_radius_m)), np.zeros(len(world.fence.polygon_enu_m))
-    start = mission_m[0]
-    h = start_heading_rad if start_heading_rad is not None else heading_rad(start, mission_m[1])
-    v = scenario.uav.cruise_speed_mps
-    vel = np.array([math.cos(h), math.sin(h), 0.0]) * v + scenario.wind.velocity_enu_mps
-    track = predict_track(scenario.uav, scenario.wind.velocity_enu_mps, start, vel, v, mission_m[1:],
-                          horizon_s=_mission_horizon_s(scenario, mission_m), wp_radius_m=scenario.uav.wp_radius_m)
+    track = _predicted_track(scenario, mission_m, start_heading_rad)
     if len(o.cyl_radius_m):
         d = o.signed_distance_each_m(track.pos_m)[:, : len(o.cyl_radius_m)].min(axis=0)
     else:
         d = np.zeros(0)
     return scenario.planner.planning_clearance_m - d, edge_breaches_m(world.fence.polygon_enu_m, track.pos_m)
+
+
+def _predicted_track(scenario: Scenario, mission_m: np.ndarray, start_heading_rad=None):
+    """The predicted flight of a whole mission from mission_m[0], heading for mission_m[1] (or
+    ``start_heading_rad``), in the scenario's wind (autonomy.predict)."""
+    start = mission_m[0]
+    h = start_heading_rad if start_heading_rad is not None else heading_rad(start, mission_m[1])
+    v = scenario.uav.cruise_speed_mps
+    vel = np.array([math.cos(h), math.sin(h), 0.0]) * v + scenario.wind.velocity_enu_mps
+    return predict_track(scenario.uav, scenario.wind.velocity_enu_mps, start, vel, v, mission_m[1:],
+                         horizon_s=_mission_horizon_s(scenario, mission_m), wp_radius_m=scenario.uav.wp_radius_m)
 
 
 def edge_breaches_m(poly: np.ndarray, points_m: np.ndarray) -> np.ndarray:
@@ -624,15 +640,26 @@ def _assemble(points_m: np.ndarray, legs, milestone_nodes, entry_node: int):
     return pts.copy(), roles, ms_index
 
 
-def _segment_ok(world: World, scenario: Scenario, a: np.ndarray, b: np.ndarray) -> bool:
-    lh = float(np.linalg.norm((b - a)[:2]))
-    if lh < 1e-6:
-        return False
-    if abs(b[2] - a[2]) / lh > math.tan(max_edge_angle_rad(scenario.uav)):
-        return False
-    if not bool(world.segment_inside(a[None], b[None])[0]):
-        return False
-    return float(world.segment_clearance_m(a[None], b[None])[0]) >= scenario.planner.planning_clearance_m
+def _segment_ok(world: World, scenario: Scenario, a: np.ndarray, b: np.ndarray):
+    """Whether straight segments a -> b ((3,) or (N, 3) each [m]) are flyable: a horizontal extent,
+    the climb limit, inside the fence and band, the planning clearance.  A bool, or (N,) bools.
+
+    Vectorised: the fence and clearance queries run once for all segments that pass the cheap tests.
+    """
+    a2, b2 = np.atleast_2d(a), np.atleast_2d(b)
+    d = b2 - a2
+    lh = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
+    ok = lh >= 1e-6
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ok &= ~(np.abs(d[:, 2]) / lh > math.tan(max_edge_angle_rad(scenario.uav)))
+    idx = np.flatnonzero(ok)
+    if len(idx):
+        inside = world.segment_inside(a2[idx], b2[idx])
+        ok[idx[~inside]] = False
+        idx = idx[inside]
+    if len(idx):
+        ok[idx] = world.segment_clearance_m(a2[idx], b2[idx]) >= scenario.planner.planning_clearance_m
+    return bool(ok[0]) if np.ndim(a) == 1 else ok
 
 
 def _local_turns_ok(pts: np.ndarray, a: int, b: int, world: World, scenario: Scenario) -> bool:
@@ -654,15 +681,14 @@ def _local_turns_ok(pts: np.ndarray, a: int, b: int, world: World, scenario: Sce
         k = seg - lo
         if 0 <= k < len(lh) and seg >= 0 and t[k] + t[k + 1] > lh[k] + 1e-6:
             return False
-    c = scenario.planner.planning_clearance_m
-    for i, arc, sag in fillet_arcs_m(win, radius):
-        if i + lo not in (a, b):
-            continue
-        if world.segment_clearance_m(arc[:-1], arc[1:]).min() - sag < c:
-            return False
-        if not np.all(world.inside(arc)) or not np.all(world.segment_inside(arc[:-1], arc[1:])):
-            return False
-    return True
+    from .validate import arcs_clearance_inside  # (the module imports stay as they are)
+
+    arcs = [arc for arc in fillet_arcs_m(win, radius) if arc[0] + lo in (a, b)]
+    if not arcs:
+        return True
+    # Both arcs in one query: the per-call overhead, not the geometry, is what costs here.
+    _, clear, inside = arcs_clearance_inside(arcs, world)
+    return bool(np.all(clear >= scenario.planner.planning_clearance_m) and np.all(inside))
 
 
 def _shortcut(waypoints: np.ndarray, roles: list[str], world: World, scenario: Scenario):
@@ -673,12 +699,18 @@ def _shortcut(waypoints: np.ndarray, roles: list[str], world: World, scenario: S
     """
     fixed = [i for i, r in enumerate(roles) if r in ("entry", "milestone")] + [len(roles) - 1]
     keep = list(range(len(waypoints)))
+    # Every segment the greedy may try (i < j - 1 within a leg), tested in one vectorised call.
+    cand = [(i, j) for lo, hi in zip(fixed[:-1], fixed[1:]) for i in range(lo, hi - 1) for j in range(i + 2, hi + 1)]
+    seg_ok = {}
+    if cand:
+        ci, cj = np.array(cand).T
+        seg_ok = dict(zip(cand, _segment_ok(world, scenario, waypoints[ci], waypoints[cj]).tolist()))
     for s_i in range(len(fixed) - 1):
         i, hi = fixed[s_i], fixed[s_i + 1]
         while i < hi:
             j = hi
             while j > i + 1:
-                if _segment_ok(world, scenario, waypoints[i], waypoints[j]):
+                if seg_ok[(i, j)]:
                     trial = [k for k in keep if not (i < k < j)]
                     a = trial.index(i)
                     if _local_turns_ok(waypoints[trial], a, a + 1, world, scenario):
