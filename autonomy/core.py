@@ -115,7 +115,8 @@ class AutonomyParams:
     predict_dt_s: float = 0.1  # step of the flight prediction
     repredict_s: float = 0.5  # the current mission's prediction is refreshed this often
     dynamic_horizon_s: float = 12.0  # and for aircraft: beyond this their prediction is too uncertain to act on
-    cooldown_s: float = 1.0  # no two mission changes closer than this
+    cooldown_s: float = 1.0  # no two mission changes closer than this ...
+    urgent_s: float = 5.0  # ... unless a collision is predicted within this
     known_match_m: float = 10.0  # a tracked building this close to a mapped one is the mapped one
     track_radius_margin_sigmas: float = 2.0  # tracked building radius grown by this many position sigmas
     dodge_buffer_extra_m: float = 2.0  # dodges keep d_buff + this (room for tracking error)
@@ -126,6 +127,8 @@ class AutonomyParams:
     escape_offsets_deg: tuple[float, ...] = (20.0, 35.0, 50.0, 70.0, 90.0, 120.0)
     escape_runs_s: tuple[float, ...] = (6.0, 10.0)
     escape_min_gain_m: float = 5.0  # a best-effort escape must predict at least this much more miss
+    escape_min_gain_urgent_m: float = 1.0  # ... or this much when a collision is predicted within urgent_s
+    escape_urgent_run_s: float = 3.0  # and the fan also tries this short hold then
     static_escape_within_s: float = 8.0  # buildings: the fan only when the conflict is this close
     slow_factor: float = 0.75  # SLOW_DOWN flies this share of cruise speed
     fast_factor: float = 1.15
@@ -154,6 +157,7 @@ class Autonomy:
         self.replans = {"speed": 0, "local": 0, "global": 0}
         self.decisions: list[Decision] = []
         self._last_change_s = -math.inf
+        self._found_at_s = -math.inf  # when the last building not on the map was added
         self._dodge_side: int | None = None
         self._last_action: Action | None = None
         self.speed_target_mps = scenario.uav.cruise_speed_mps
@@ -219,7 +223,8 @@ class Autonomy:
     def step(self, now_s: float, vehicle: VehicleState, tracks: Sequence[TrackLike] = ()) -> StepResult:
         self._vehicle = vehicle
         i = self._progress(vehicle)
-        self._ingest(tracks)
+        if self._ingest(tracks):
+            self._found_at_s = now_s
         moving = [
             MovingObstacle(np.asarray(t.pos_enu_m, float), np.asarray(t.vel_enu_mps, float), float(t.radius_m),
                            np.asarray(t.pos_cov, float), t.id)
@@ -240,11 +245,18 @@ class Autonomy:
                 self.finished = True
                 return self._log(now_s, Action.CONTINUE, "tour complete: the autopilot returns home (RTL)", None)
             return StepResult()
-        if now_s - self._last_change_s < self.params.cooldown_s:
+        cooling = now_s - self._last_change_s < self.params.cooldown_s
+        if cooling and not self._found_since_change and not moving:
             return StepResult()
         world = self.world()
         track = self._predicted(now_s, vehicle, i)
         conflicts = self._conflicts(track, world, moving)
+        if cooling:
+            # The cooldown keeps the mission from thrashing, but not against a collision that
+            # is about to happen: a building that popped up right ahead, an aircraft closing in.
+            c0 = conflicts[0] if conflicts else None
+            if c0 is None or c0.t_s > self.params.urgent_s or c0.miss_distance_m >= 0.0:
+                return StepResult()
         situation, dodge = self._situation(vehicle, i, world, moving, conflicts)
         dodge_error = dodge if isinstance(dodge, str) else None
         dodge = dodge if isinstance(dodge, tuple) else None
@@ -353,6 +365,10 @@ class Autonomy:
             if w.milestone is not None:
                 self.visited.add(w.milestone)
         return i
+
+    @property
+    def _found_since_change(self) -> bool:
+        return self._found_at_s > self._last_change_s
 
     def _ingest(self, tracks) -> bool:
         """Add confirmed tracks of buildings that are not on the map; never remove one."""
@@ -507,7 +523,8 @@ class Autonomy:
             remove_to = min(remove_to, self.entry_seq - FIRST_WAYPOINT_SEQ)  # the survey still starts at the entry
         current_miss = c.miss_distance_m
         best = None  # (miss, insert_at, remove_to, DodgeResult)
-        for run_s in pp.escape_runs_s:
+        runs = pp.escape_runs_s if c.t_s > pp.urgent_s else (pp.escape_urgent_run_s, *pp.escape_runs_s)
+        for run_s in runs:
             for dev, kind, sd, psi_c, gamma_c in cands:
                 (x, y, z), _ = turn_then_straight_m(p0, vehicle.course_rad, speed, uav.min_turn_radius_m,
                                                     np.array([psi_c]), np.array([gamma_c]), np.array([run_s]),
@@ -525,7 +542,10 @@ class Autonomy:
                 miss = min((b.miss_distance_m for b in bad), default=self.scenario.planner.safety_clearance_m) - 0.1 * beyond
                 if best is None or miss > best[0]:
                     best = (miss, i, remove_to, res)
-        if best is not None and best[0] >= current_miss + pp.escape_min_gain_m:
+        # A collision about to happen takes any real improvement; further out, only a clear one.
+        urgent = c.t_s <= pp.urgent_s and current_miss < 0.0
+        gain = pp.escape_min_gain_m if not urgent else pp.escape_min_gain_urgent_m
+        if best is not None and best[0] >= current_miss + gain:
             miss, a, b, res = best
             return (a, b, res, f"best-effort {res.kind} dodge {math.degrees(res.delta_angle_rad):.0f} deg off course: "
                                f"predicted miss {miss:.1f} m instead of {current_miss:.1f} m")

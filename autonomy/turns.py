@@ -114,6 +114,13 @@ def densify_corners(points_m, radius_m, max_turn_rad: float = DEFAULT_MAX_TURN_R
         k = int(math.ceil(ang / max_turn_rad - 1e-9))
         d = ang / k
         t = radius * math.tan(ang / 2.0)
+        if t > min(lu, lv) + 1e-6:
+            # The fillet does not fit its segments (a near-reversal: R tan(angle / 2) grows
+            # without bound): its polygon would reach far beyond them.  The corner stays as
+            # it is, for the checks (validation, the predicted flight) to judge.
+            out.append(b)
+            origin.append(i)
+            continue
         t1 = b[:2] - t * u
         side = 1.0 if (u[0] * v[1] - u[1] * v[0]) > 0 else -1.0
         normal = np.array([-u[1], u[0]]) * side

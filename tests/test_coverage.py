@@ -73,3 +73,19 @@ def test_separation_intervals_are_counted_not_samples():
     assert m.clearance_violations == 2  # samples 1-4 and 6-7
     assert m.min_separation_m == pytest.approx(-2.0)
     assert m.fence_breaches == 0
+
+
+def test_the_dtu_paper_plan_as_flown_by_the_autopilot_keeps_its_predicted_coverage():
+    """The tour through the 10 medoids, flown through ArduPlane's guidance model from the entry,
+    sweeps the fence with the camera (the flight report's coverage, on the prediction): measured
+    88.9% when written; this floor catches a planner change that loses coverage (the closed-loop
+    issue's 90% is not reached yet)."""
+    from autonomy.planner import plan_global, predicted_coverage
+    from autonomy.scenario import builtin_scenario_path, load_scenario
+
+    s = load_scenario(builtin_scenario_path("dtu-paper"))
+    plan = plan_global(s)
+    survey = plan.mission_waypoints_m[[r != "approach" for r in plan.mission_roles]]
+    fraction, raster = predicted_coverage(s, survey)
+    assert 0.87 <= fraction <= 1.0
+    assert raster.resolution_m <= 5.0

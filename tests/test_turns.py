@@ -96,3 +96,14 @@ def test_plain_corner_keeps_its_r_min_tangent_next_to_a_replaced_one():
     assert r[1] == R_MIN
     assert _fits(pts, r)
     assert math.isclose(r[2], 60.0 - R_MIN * math.tan(c30 / 2), rel_tol=1e-9)  # tan(45 deg) = 1
+
+
+def test_a_near_reversal_whose_fillet_does_not_fit_stays_a_corner():
+    """175 deg at R = 42.8 m needs a 981 m tangent: the polygon would lie kilometres away (the
+    defect a 120 deg escape dodge rejoining its mission once produced)."""
+    back = math.radians(175.0)
+    pts = np.array([[0.0, 0.0, 150.0], [300.0, 0.0, 150.0],
+                    [300.0 + 300.0 * math.cos(back), 300.0 * math.sin(back), 150.0]])
+    out, origin, middle = densify_corners(pts, R_MIN, DEFAULT_MAX_TURN_RAD)
+    assert len(out) == 3 and np.allclose(out, pts) and not middle
+    assert np.abs(out[:, :2]).max() <= 600.0
