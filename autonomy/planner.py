@@ -384,10 +384,16 @@ def _edges_valid_in(roadmap: Roadmap, world: World, clearance_m: float) -> Roadm
         return roadmap
     pts = roadmap.points_m
     a, b = pts[e[:, 0]], pts[e[:, 1]]
-    ok = world.segment_inside(a, b)
+    # Every edge already passed this very fence's test when the roadmap was built: skip it.
+    ok = np.ones(len(e), bool) if roadmap.fence_checked is world.fence else world.segment_inside(a, b)
     idx = np.nonzero(ok)[0]
     if len(idx):
         ok[idx] = world.obstacles.segment_clearance_m(a[idx], b[idx]) >= clearance_m
+    if roadmap.edge_cost_m is None:
+        from .prm import sub_roadmap  # (the module imports stay as they are)
+
+        # The same CSR, linked to the unfiltered roadmap: A* reuses its adjacency and its searches.
+        return sub_roadmap(roadmap, ok)
     return roadmap_from_edges(pts, e[ok], roadmap.stats)
 
 

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -71,6 +71,15 @@ class Roadmap:
     # (2E,) extra cost of each directed edge [m] that A* adds to its length (None: 0), e.g. a
     # line integral of C_risk along the edge (see :func:`with_edge_costs`).
     edge_cost_m: np.ndarray | None = None
+    # Set by :func:`sub_roadmap`: the unfiltered roadmap this one keeps a subset of the edges of,
+    # and which of its directed edges (2E_base,) are kept.  The heading-constrained A* searches
+    # the base's adjacency with the other edges blocked (the same search, see autonomy.search),
+    # so a filtered roadmap needs no adjacency of its own.
+    base: "Roadmap | None" = None
+    base_edge_ok: np.ndarray | None = None
+    # The Fence object every edge was tested inside (by build_roadmap / connect_points; kept by
+    # sub_roadmap), so a filter against the same fence can skip that test; None: not known.
+    fence_checked: object | None = None
 
     @property
     def n_nodes(self) -> int:
@@ -141,6 +150,22 @@ class Roadmap:
     def _state_adjacency_memo(self) -> dict:
         return {}
 
+    @functools.cached_property
+    def _search_limit_memo(self) -> dict:
+        """Per turn radius: the corner limits over the base's edges with this roadmap's others blocked."""
+        return {}
+
+    @functools.cached_property
+    def reverse_edge(self) -> np.ndarray | None:
+        """Index of the reverse of each directed edge (2E,) (memoised, derived data); None when the
+        CSR holds a pair twice (only :func:`roadmap_from_edges` with repeated edges builds that)."""
+        n = max(self.n_nodes, 1)
+        key = self.edge_sources() * n + self.indices
+        if len(key) > 1 and not np.all(np.diff(key) > 0):
+            return None
+        # The CSR is symmetric and sorted by (source, head): each reverse key is present.
+        return np.searchsorted(key, self.indices * n + self.edge_sources())
+
     def edges(self) -> np.ndarray:
         """Undirected edges (E, 2), i < j."""
         src = self.edge_sources()
@@ -173,6 +198,12 @@ class StateAdjacency:
     cmin: list
     theta: list
     half: list
+    # The edge ids of ``cone_rows[u]``'s first copy: cone_order[cone_ptr[u]:cone_ptr[u + 1]].
+    cone_order: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    cone_ptr: np.ndarray = field(default_factory=lambda: np.zeros(1, np.int64))
+    # Searches run on this adjacency during one planning call (autonomy.search memoises a leg
+    # search whose outcome a changed set of blocked edges provably cannot change).
+    searches: dict = field(default_factory=dict)
 
     @staticmethod
     def build(roadmap: "Roadmap", turn_radius_m: float) -> "StateAdjacency":
@@ -205,7 +236,7 @@ class StateAdjacency:
             t = th_sorted[a:b]
             cone_rows.append(r + r)
             cone_theta.append(t + [x + tau for x in t])
-        return StateAdjacency(rows, cone_rows, cone_theta, cmin_l, theta.tolist(), half.tolist())
+        return StateAdjacency(rows, cone_rows, cone_theta, cmin_l, theta.tolist(), half.tolist(), order, cptr)
 
 
 def max_edge_angle_rad(uav: UavLimits) -> float:
@@ -222,7 +253,7 @@ def build_roadmap(points_m, world: World, uav: UavLimits, *, k_neighbors: int, c
     empty = np.zeros((0, 2), np.int64)
     pairs = _knn_pairs(pts, pts, 0, k_neighbors) if n > 1 else empty
     kept, stats = _filter_edges(pts, pairs, world, uav, clearance_m)
-    return _csr(pts, kept, stats)
+    return _csr(pts, kept, stats, fence=world.fence)
 
 
 def connect_points(
@@ -242,7 +273,8 @@ def connect_points(
     pairs = _knn_pairs(pts, extra, n_old, k_neighbors)
     kept, stats = _filter_edges(pts, pairs, world, uav, clearance_m)
     old = roadmap.edges()
-    return _csr(pts, np.vstack([old, kept]), roadmap.stats + stats)
+    fence = world.fence if roadmap.fence_checked is world.fence else None
+    return _csr(pts, np.vstack([old, kept]), roadmap.stats + stats, fence=fence)
 
 
 def with_edge_costs(roadmap: Roadmap, edge_cost_m) -> Roadmap:
@@ -253,7 +285,36 @@ def with_edge_costs(roadmap: Roadmap, edge_cost_m) -> Roadmap:
         raise ValueError(f"edge_cost_m must have one entry per directed edge ({len(roadmap.indices)}), got {len(c)}")
     if not np.all(np.isfinite(c)) or np.any(c < 0):
         raise ValueError("edge costs must be finite and >= 0 (A*'s straight-line heuristic needs cost >= length)")
-    return Roadmap(roadmap.points_m, roadmap.indptr, roadmap.indices, roadmap.length_m, roadmap.stats, c)
+    return Roadmap(roadmap.points_m, roadmap.indptr, roadmap.indices, roadmap.length_m, roadmap.stats, c,
+                   fence_checked=roadmap.fence_checked)
+
+
+def sub_roadmap(roadmap: Roadmap, keep) -> Roadmap:
+    """The roadmap with only the undirected edges ``keep`` (E,) bool over :meth:`Roadmap.edges`.
+
+    The same CSR arrays as ``roadmap_from_edges(points, edges()[keep], stats)`` (edge costs kept),
+    made by masking instead of re-sorting, and linked to the unfiltered roadmap (``base``) so the
+    heading-constrained A* reuses its adjacency.
+    """
+    keep = np.asarray(keep, bool).reshape(-1)
+    rev = roadmap.reverse_edge
+    if rev is None:  # repeated edges: no base link (and, as roadmap_from_edges does, no edge costs)
+        return roadmap_from_edges(roadmap.points_m, roadmap.edges()[keep], roadmap.stats)
+    src = roadmap.edge_sources()
+    directed = np.zeros(len(roadmap.indices), bool)
+    directed[np.flatnonzero(src < roadmap.indices)] = keep
+    directed |= directed[rev]
+    if roadmap.base is None:
+        base, base_ok = roadmap, directed
+    else:
+        base = roadmap.base
+        base_ok = np.zeros(len(base.indices), bool)
+        base_ok[np.flatnonzero(roadmap.base_edge_ok)] = directed
+    indptr = np.zeros(roadmap.n_nodes + 1, np.int64)
+    np.cumsum(np.bincount(src[directed], minlength=roadmap.n_nodes), out=indptr[1:])
+    cost = None if roadmap.edge_cost_m is None else roadmap.edge_cost_m[directed]
+    return Roadmap(roadmap.points_m, indptr, roadmap.indices[directed], roadmap.length_m[directed], roadmap.stats,
+                   cost, base, base_ok, roadmap.fence_checked)
 
 
 def roadmap_from_edges(points_m, edges, stats: EdgeStats = EdgeStats()) -> Roadmap:
@@ -322,7 +383,7 @@ def _filter_edges(pts, pairs, world: World, uav: UavLimits, clearance_m: float) 
     return pairs[idx], stats
 
 
-def _csr(pts: np.ndarray, edges: np.ndarray, stats: EdgeStats) -> Roadmap:
+def _csr(pts: np.ndarray, edges: np.ndarray, stats: EdgeStats, fence=None) -> Roadmap:
     n = len(pts)
     edges = np.asarray(edges, np.int64).reshape(-1, 2)
     rows = np.concatenate([edges[:, 0], edges[:, 1]])
@@ -332,4 +393,4 @@ def _csr(pts: np.ndarray, edges: np.ndarray, stats: EdgeStats) -> Roadmap:
     indptr = np.zeros(n + 1, np.int64)
     np.cumsum(np.bincount(rows, minlength=n), out=indptr[1:])
     length = np.linalg.norm(pts[cols] - pts[rows], axis=1)
-    return Roadmap(pts, indptr, cols, length, stats)
+    return Roadmap(pts, indptr, cols, length, stats, fence_checked=fence)

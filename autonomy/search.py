@@ -170,17 +170,87 @@ def astar_roadmap(
         nc = node_cost if any(node_cost) else None
         return _astar_nodes(start, goal, roadmap.node_adjacency, nc, h, pts, max_expansions)
 
-    # Per directed edge: the corner limit of the segment (depends on the turn radius; memoised per roadmap).
-    adj = roadmap.state_adjacency(turn_radius_m)
+    # Per directed edge: the corner limit of the segment (depends on the turn radius; memoised per
+    # roadmap).  A filtered roadmap (prm.sub_roadmap) is searched on its base's adjacency with the
+    # edges it lacks blocked: the same search (see _astar_states), no adjacency of its own to build.
+    base = roadmap.base if roadmap.base is not None else roadmap
+    adj = base.state_adjacency(turn_radius_m)
+    limits, kept = adj.cmin, None
+    if roadmap.base is not None:
+        kept = roadmap.base_edge_ok
+        memo = roadmap._search_limit_memo
+        key = float(turn_radius_m)
+        if key not in memo:
+            memo[key] = np.where(kept, np.asarray(adj.cmin), _BLOCKED).tolist()
+        limits = memo[key]
     start_dir = None  # free first heading
     if start_heading_rad is not None:
         start_c = float(corner_limits(start_straight_m, turn_radius_m))
         start_dir = (math.cos(start_heading_rad), math.sin(start_heading_rad), start_c)
-    _, indices, _, ux, uy, _ = roadmap.search_lists
-    return _astar_states(
+    arrivals = max(1, int(goal_arrivals))
+    # A search run earlier in this planning call (the memo lives on the base roadmap's adjacency)
+    # with the same inputs and the same kept / blocked state of every edge it examined would
+    # repeat itself step by step: reuse its outcome.
+    key = (start, goal, start_dir, arrivals, float(turn_weight_m), max_expansions,
+           np.asarray(node_cost).tobytes())
+    earlier = adj.searches.setdefault(key, [])
+    for old in earlier:
+        if _same_edges_examined(adj, base, old, kept):
+            return _copy_result(old["result"])
+    _, indices, _, ux, uy, _ = base.search_lists
+    record: list = []
+    res = _astar_states(
         start, goal, adj, indices, ux, uy, node_cost, h, start_dir, pts, max_expansions,
-        max(1, int(goal_arrivals)), float(turn_weight_m),
+        arrivals, float(turn_weight_m), limits, record,
     )
+    earlier.append({"result": res, "record": record, "kept": kept, "examined": None})
+    return _copy_result(res)
+
+
+_BLOCKED = 2.0  # corner limit of an edge a filtered roadmap lacks: no dot product reaches it
+
+
+def _copy_result(r: SearchResult) -> SearchResult:
+    return SearchResult(r.status, r.nodes.copy(), r.cost, r.length_m, r.expansions, tuple(a.copy() for a in r.alternatives))
+
+
+def _same_edges_examined(adj, base: Roadmap, old: dict, kept) -> bool:
+    """Whether every edge the earlier search ``old`` examined is kept (or blocked) now as it was then."""
+    if old["kept"] is None and kept is None:
+        return True
+    if old["examined"] is None:
+        old["examined"] = _examined_edges(adj, base, old["record"])
+    ex = old["examined"]
+    then = np.ones(len(ex), bool) if old["kept"] is None else old["kept"][ex]
+    now = np.ones(len(ex), bool) if kept is None else kept[ex]
+    return bool(np.array_equal(then, now))
+
+
+def _examined_edges(adj, base: Roadmap, record: list) -> np.ndarray:
+    """The directed edge ids in the row slices a search recorded as (node, i, j) (i < 0: all out-edges)."""
+    if not record:
+        return np.zeros(0, np.int64)
+    rec = np.asarray(record, np.int64).reshape(-1, 3)
+    u, i, j = rec[:, 0], rec[:, 1], rec[:, 2]
+    full = i < 0
+    # Every out-edge, CSR order.
+    lo_f, hi_f = base.indptr[u[full]], base.indptr[u[full] + 1]
+    # A cone slice of the doubled, heading-sorted list: position k is cone_order[ptr + k mod count].
+    cnt = (adj.cone_ptr[u + 1] - adj.cone_ptr[u])[~full]
+    ptr = adj.cone_ptr[u][~full]
+    lo_c, hi_c = i[~full], j[~full]
+    parts = []
+    for lo, hi, wrap, off in ((lo_f, hi_f, None, None), (lo_c, hi_c, cnt, ptr)):
+        n = hi - lo
+        if not len(n) or n.sum() == 0:
+            continue
+        start = np.repeat(lo, n)
+        k = start + (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n))
+        if wrap is None:
+            parts.append(k)
+        else:
+            parts.append(adj.cone_order[np.repeat(off, n) + k % np.repeat(wrap, n)])
+    return np.concatenate(parts) if parts else np.zeros(0, np.int64)  # (repeats do no harm)
 
 
 def _astar_nodes(start, goal, adj, node_cost, h, pts, max_expansions) -> SearchResult:
@@ -229,8 +299,15 @@ def _astar_nodes(start, goal, adj, node_cost, h, pts, max_expansions) -> SearchR
 
 
 def _astar_states(start, goal, adj, node_of, hx_of, hy_of, node_cost, h, start_dir, pts, max_expansions,
-                  goal_arrivals=1, turn_w=0.0):
+                  goal_arrivals=1, turn_w=0.0, limits=None, record=None):
     """A* over (node, predecessor) states; state e < 2E is the directed edge arrived by, 2E the start.
+
+    ``limits`` (2E,): each edge's corner limit as a successor (default ``adj.cmin``); an edge with
+    ``_BLOCKED`` is never taken, which searches a filtered roadmap on its base's adjacency.  That
+    is the same search as over the filtered roadmap's own adjacency: its edge ids are the base's
+    kept ones in the same order (the heap's tie-break on state ids and every row's order agree),
+    and a cone slice holds the same kept edges.  ``record`` (a list) receives (node, i, j) per
+    scanned row slice (i < 0: all of the node's out-edges), the edges the search examined.
 
     ``adj`` is the roadmap's :class:`~autonomy.prm.StateAdjacency` at the turn radius; per edge
     e, ``node_of[e]`` is its head node and ``hx_of[e], hy_of[e]`` its unit horizontal heading.
@@ -241,6 +318,8 @@ def _astar_states(start, goal, adj, node_of, hx_of, hy_of, node_cost, h, start_d
     """
     rows_of, cone_rows, cone_theta = adj.rows, adj.cone_rows, adj.cone_theta
     cmin, theta, half = adj.cmin, adj.theta, adj.half
+    limit = cmin if limits is None else limits
+    rec = record.append if record is not None else (lambda _: None)
     pi, tau = math.pi, 2.0 * math.pi
     n_states = len(cmin) + 1
     s0 = n_states - 1
@@ -254,7 +333,11 @@ def _astar_states(start, goal, adj, node_of, hx_of, hy_of, node_cost, h, start_d
     # Expand the start state here: its incoming heading may be free (start_dir None), which the
     # main loop's dot-product test cannot express.
     heap = []
+    rec((start, -1, -1))
     for e, v, length, x, y, c in rows_of[start]:
+        c = limit[e]
+        if c >= _BLOCKED:
+            continue
         if start_dir is not None:
             dot = start_dir[0] * x + start_dir[1] * y
             if dot < start_dir[2] or dot < c:
@@ -298,22 +381,36 @@ def _astar_states(start, goal, adj, node_of, hx_of, hy_of, node_cost, h, start_d
         a = half[s]
         if a >= pi:
             rows = rows_of[u]
+            rec((u, -1, -1))
         else:
             lo = theta[s] - a
             if lo < -pi:
                 lo += tau
             ths = cone_theta[u]
             i = bisect_left(ths, lo)
-            rows = cone_rows[u][i:bisect_right(ths, lo + a + a, i)]
-        for e, v, length, x, y, c in rows:
-            dot = hx * x + hy * y
-            if dot < cl or dot < c:
-                continue
-            ng = gs + length + node_cost[v] + turn_w * (1.0 - dot)
-            if ng < g[e]:
-                g[e] = ng
-                parent[e] = s
-                push(heap, (ng + h[v], e))
+            j = bisect_right(ths, lo + a + a, i)
+            rows = cone_rows[u][i:j]
+            rec((u, i, j))
+        if limits is None:
+            for e, v, length, x, y, c in rows:
+                dot = hx * x + hy * y
+                if dot < cl or dot < c:
+                    continue
+                ng = gs + length + node_cost[v] + turn_w * (1.0 - dot)
+                if ng < g[e]:
+                    g[e] = ng
+                    parent[e] = s
+                    push(heap, (ng + h[v], e))
+        else:  # the same loop with the per-search limits (blocked edges)
+            for e, v, length, x, y, c in rows:
+                dot = hx * x + hy * y
+                if dot < cl or dot < limit[e]:
+                    continue
+                ng = gs + length + node_cost[v] + turn_w * (1.0 - dot)
+                if ng < g[e]:
+                    g[e] = ng
+                    parent[e] = s
+                    push(heap, (ng + h[v], e))
     return result(expansions) if found else _fail("no_path", expansions)
 
 

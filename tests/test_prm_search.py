@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from autonomy.prm import build_roadmap, connect_points, max_edge_angle_rad
+from autonomy.prm import build_roadmap, connect_points, max_edge_angle_rad, roadmap_from_edges, sub_roadmap
 from autonomy.scenario import Cylinder, Fence, UavLimits
 from autonomy.search import astar_grid, astar_roadmap, corner_ok, revisit_cost
 from autonomy.world import ObstacleSet, World
@@ -253,6 +253,51 @@ def test_astar_matches_brute_force_and_corners_are_flyable(seed):
         assert corner_ok(hd[i], hl[i], hd[i + 1], hl[i + 1], R)
     if heading is not None and len(hd):
         assert corner_ok(heading, straight, hd[0], hl[0], R)
+
+
+def _same_result(a, b):
+    assert a.status == b.status and a.expansions == b.expansions
+    assert a.nodes.tolist() == b.nodes.tolist()
+    assert a.cost == b.cost or (math.isinf(a.cost) and math.isinf(b.cost))
+    assert [x.tolist() for x in a.alternatives] == [x.tolist() for x in b.alternatives]
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_filtered_roadmap_searches_exactly_as_a_fresh_one(seed):
+    """sub_roadmap gives the CSR of roadmap_from_edges, and the heading-constrained A* over it (on
+    the base's adjacency with the other edges blocked, reusing earlier searches of the same base
+    where no examined edge changed) returns what a search over a freshly built roadmap returns."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(20, 90))
+    pts = rng.uniform([0, 0, 95], [400, 400, 105], (n, 3))
+    rm = build_roadmap(pts, box_world(), UAV, k_neighbors=int(rng.integers(3, 12)), clearance_m=1.0)
+    if rm.n_edges == 0:
+        return
+    keep1 = rng.random(rm.n_edges) < rng.uniform(0.5, 1.0)
+    sub1 = sub_roadmap(rm, keep1)
+    keep2 = rng.random(sub1.n_edges) < 0.9
+    sub2 = sub_roadmap(sub1, keep2)  # a filter of a filter: still linked to rm
+    fresh1 = roadmap_from_edges(pts, rm.edges()[keep1])
+    fresh2 = roadmap_from_edges(pts, fresh1.edges()[keep2])
+    for sub, fresh in ((sub1, fresh1), (sub2, fresh2)):
+        assert sub.base is rm
+        for f in ("indptr", "indices", "length_m"):
+            assert np.array_equal(getattr(sub, f), getattr(fresh, f))
+    R = float(rng.uniform(5, 60))
+    queries = []
+    for _ in range(4):
+        start, goal = (int(v) for v in rng.integers(0, n, 2))
+        heading = float(rng.uniform(-math.pi, math.pi)) if rng.random() < 0.5 else None
+        queries.append(dict(start=start, goal=goal, node_risk=rng.uniform(0, 1, n), visit_counts=rng.integers(0, 2, n),
+                            start_heading_rad=heading, goal_arrivals=int(rng.choice([1, 4])),
+                            turn_weight_m=float(rng.choice([0.0, 40.0]))))
+    # Interleaved and repeated, so that searches are reused across the filtered roadmaps.
+    for q in queries + queries[::-1]:
+        for rmap, ref in ((sub1, fresh1), (rm, rm), (sub2, fresh2), (sub1, fresh1)):
+            kw = dict(q, revisit_penalty=20.0, risk_weight_m=30.0, turn_radius_m=R)
+            start, goal = kw.pop("start"), kw.pop("goal")
+            _same_result(astar_roadmap(rmap, start, goal, **kw), astar_roadmap(ref, start, goal, **kw))
 
 
 def test_state_search_equals_node_search_without_turn_limit():
