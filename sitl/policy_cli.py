@@ -172,13 +172,13 @@ def _print_table(con, rows, title):
     from rich.table import Table
 
     t = Table(title=title)
-    for c in ("arbiter", "scenarios", "collisions", "runs with collision", "clearance viol.", "coverage %",
-              "mean path m", "completed", "score"):
+    for c in ("arbiter", "scenarios", "collisions", "runs with collision", "clearance viol.", "coverage % mean",
+              "median", "mean path m", "completed", "no plan", "score"):
         t.add_column(c)
     for r in rows:
         t.add_row(r["arbiter"], str(r["scenarios"]), str(r["collisions"]), str(r["runs_with_collision"]),
-                  str(r["clearance_violations"]), f"{r['coverage_pct']:.1f}", f"{r['path_length_m']:.0f}",
-                  str(r["completed"]), f"{r['score']:.1f}")
+                  str(r["clearance_violations"]), f"{r['coverage_pct']:.1f}", f"{r['coverage_median_pct']:.1f}",
+                  f"{r['path_length_m']:.0f}", str(r["completed"]), str(r.get("failed", 0)), f"{r['score']:.1f}")
     con.print(t)
 
 

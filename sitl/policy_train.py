@@ -369,7 +369,7 @@ def compare(policy: Policy, n: int = 100, workers: int = 2, max_time_s: float = 
 
 
 def table(cmp: dict) -> list[dict]:
-    """Totals and means per arbiter."""
+    """Totals and means per arbiter (a run that failed to plan counts with coverage 0 and path 0)."""
     rows = []
     for name in ("rules", "mdp"):
         rs = cmp[name]
@@ -379,7 +379,9 @@ def table(cmp: dict) -> list[dict]:
                      "clearance_violations": int(sum(r["clearance_violations"] for r in rs)),
                      "runs_with_collision": int(sum(r["collisions"] > 0 for r in rs)),
                      "coverage_pct": 100.0 * float(np.mean([r["coverage_fraction"] for r in rs])),
+                     "coverage_median_pct": 100.0 * float(np.median([r["coverage_fraction"] for r in rs])),
                      "path_length_m": float(np.mean([r["path_length_m"] for r in rs])),
+                     "failed": int(sum("error" in r for r in rs)),  # no flight: the planner (or a bug) raised
                      "completed": int(sum(bool(r["completed"]) for r in rs)),
                      "score": float(np.mean([r["score"] for r in rs]))})
     return rows
