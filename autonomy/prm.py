@@ -228,14 +228,14 @@ class StateAdjacency:
         counts = np.bincount(src[order], minlength=roadmap.n_nodes)
         cptr = np.zeros(roadmap.n_nodes + 1, np.int64)
         np.cumsum(counts, out=cptr[1:])
-        th_sorted = theta[order].tolist()
+        th_sorted = theta[order]
+        th_list, th_wrap = th_sorted.tolist(), (th_sorted + 2.0 * math.pi).tolist()
+        ordered = [table[e] for e in order.tolist()]
         cone_rows, cone_theta = [], []
-        tau = 2.0 * math.pi
         for a, b in zip(cptr[:-1].tolist(), cptr[1:].tolist()):
-            r = [table[e] for e in order[a:b].tolist()]
-            t = th_sorted[a:b]
+            r = ordered[a:b]
             cone_rows.append(r + r)
-            cone_theta.append(t + [x + tau for x in t])
+            cone_theta.append(th_list[a:b] + th_wrap[a:b])
         return StateAdjacency(rows, cone_rows, cone_theta, cmin_l, theta.tolist(), half.tolist(), order, cptr)
 
 

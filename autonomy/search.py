@@ -189,21 +189,22 @@ def astar_roadmap(
         start_dir = (math.cos(start_heading_rad), math.sin(start_heading_rad), start_c)
     arrivals = max(1, int(goal_arrivals))
     # A search run earlier in this planning call (the memo lives on the base roadmap's adjacency)
-    # with the same inputs and the same kept / blocked state of every edge it examined would
-    # repeat itself step by step: reuse its outcome.
+    # with the same inputs would repeat itself step by step if no edge it pushed is blocked now
+    # and no edge it examined while blocked is kept now (see _search_repeats): reuse its outcome.
     key = (start, goal, start_dir, arrivals, float(turn_weight_m), max_expansions,
            np.asarray(node_cost).tobytes())
     earlier = adj.searches.setdefault(key, [])
     for old in earlier:
-        if _same_edges_examined(adj, base, old, kept):
+        if _search_repeats(adj, base, old, kept):
             return _copy_result(old["result"])
     _, indices, _, ux, uy, _ = base.search_lists
     record: list = []
+    g_out: list = []
     res = _astar_states(
         start, goal, adj, indices, ux, uy, node_cost, h, start_dir, pts, max_expansions,
-        arrivals, float(turn_weight_m), limits, record,
+        arrivals, float(turn_weight_m), limits, record, g_out,
     )
-    earlier.append({"result": res, "record": record, "kept": kept, "examined": None})
+    earlier.append({"result": res, "record": record, "g": g_out[0], "kept": kept, "examined": None, "pushed": None})
     return _copy_result(res)
 
 
@@ -214,16 +215,29 @@ def _copy_result(r: SearchResult) -> SearchResult:
     return SearchResult(r.status, r.nodes.copy(), r.cost, r.length_m, r.expansions, tuple(a.copy() for a in r.alternatives))
 
 
-def _same_edges_examined(adj, base: Roadmap, old: dict, kept) -> bool:
-    """Whether every edge the earlier search ``old`` examined is kept (or blocked) now as it was then."""
+def _search_repeats(adj, base: Roadmap, old: dict, kept) -> bool:
+    """Whether the earlier search ``old`` would run step by step the same with the edges ``kept`` now.
+
+    A search differs only where an examined edge's test differs.  An edge kept then and blocked
+    now matters only if it ever passed the corner test then, i.e. was pushed (its g finite: the
+    first passing test always improves on inf).  An edge blocked then and kept now matters if it
+    was examined at all.  Neither: the same pops, pushes and result.
+    """
     if old["kept"] is None and kept is None:
         return True
+    n = len(adj.cmin)
+    if old["pushed"] is None:
+        old["pushed"] = np.flatnonzero(np.asarray(old.pop("g")[:n]) < math.inf)
+    if kept is not None and not kept[old["pushed"]].all():
+        return False
+    if old["kept"] is None:
+        return True  # nothing was blocked then
     if old["examined"] is None:
         old["examined"] = _examined_edges(adj, base, old["record"])
+        old["record"] = None
     ex = old["examined"]
-    then = np.ones(len(ex), bool) if old["kept"] is None else old["kept"][ex]
     now = np.ones(len(ex), bool) if kept is None else kept[ex]
-    return bool(np.array_equal(then, now))
+    return not bool(np.any(~old["kept"][ex] & now))
 
 
 def _examined_edges(adj, base: Roadmap, record: list) -> np.ndarray:
@@ -299,7 +313,7 @@ def _astar_nodes(start, goal, adj, node_cost, h, pts, max_expansions) -> SearchR
 
 
 def _astar_states(start, goal, adj, node_of, hx_of, hy_of, node_cost, h, start_dir, pts, max_expansions,
-                  goal_arrivals=1, turn_w=0.0, limits=None, record=None):
+                  goal_arrivals=1, turn_w=0.0, limits=None, record=None, g_out=None):
     """A* over (node, predecessor) states; state e < 2E is the directed edge arrived by, 2E the start.
 
     ``limits`` (2E,): each edge's corner limit as a successor (default ``adj.cmin``); an edge with
@@ -307,7 +321,8 @@ def _astar_states(start, goal, adj, node_of, hx_of, hy_of, node_cost, h, start_d
     is the same search as over the filtered roadmap's own adjacency: its edge ids are the base's
     kept ones in the same order (the heap's tie-break on state ids and every row's order agree),
     and a cone slice holds the same kept edges.  ``record`` (a list) receives (node, i, j) per
-    scanned row slice (i < 0: all of the node's out-edges), the edges the search examined.
+    scanned row slice (i < 0: all of the node's out-edges), the edges the search examined;
+    ``g_out`` (a list) the search's g list (per state, final when it returns).
 
     ``adj`` is the roadmap's :class:`~autonomy.prm.StateAdjacency` at the turn radius; per edge
     e, ``node_of[e]`` is its head node and ``hx_of[e], hy_of[e]`` its unit horizontal heading.
@@ -329,6 +344,8 @@ def _astar_states(start, goal, adj, node_of, hx_of, hy_of, node_cost, h, start_d
     closed = bytearray(n_states)
     g[s0] = 0.0
     closed[s0] = 1
+    if g_out is not None:
+        g_out.append(g)
     pop, push = heapq.heappop, heapq.heappush
     # Expand the start state here: its incoming heading may be free (start_dir None), which the
     # main loop's dot-product test cannot express.

@@ -147,6 +147,17 @@ class ObstacleSet:
         return best
 
 
+def _even_odd(xy: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """The even-odd part of ``scenario.points_in_polygon`` (the same formula) for points (N, 2)."""
+    x, y = xy[:, 0:1], xy[:, 1:2]
+    b = np.roll(poly, -1, axis=0)
+    ax, ay, bx, by = poly[:, 0], poly[:, 1], b[:, 0], b[:, 1]
+    crosses = (ay > y) != (by > y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_int = ax + (y - ay) * (bx - ax) / (by - ay)
+    return np.count_nonzero(crosses & (x < x_int), axis=1) % 2 == 1
+
+
 def _point_segment_distance(p, a, b) -> np.ndarray:
     """Distance from each point p (M, D) to each segment a -> b (each (N, D)): (N, M) [m]."""
     ab = b - a
@@ -218,8 +229,21 @@ class World:
         return self.obstacles.segment_clearance_m(a, b)
 
     def inside(self, points) -> np.ndarray:
-        """Inside the fence polygon and altitude band (..., )."""
-        return self.fence.contains(points)
+        """Inside the fence polygon and altitude band (..., ): ``Fence.contains``.
+
+        The points its even-odd and band tests alone accept are accepted here with the same
+        formulas, without its boundary-distance pass (the costly part, which can only add
+        points); only the rest go through ``Fence.contains`` itself.
+        """
+        p = np.asarray(points, float)
+        flat = p.reshape(-1, 3)
+        fence = self.fence
+        z = flat[:, 2]
+        ok = (z >= fence.min_alt_m - 1e-9) & (z <= fence.max_alt_m + 1e-9) & _even_odd(flat[:, :2], fence.polygon_enu_m)
+        rest = np.flatnonzero(~ok)
+        if len(rest):
+            ok[rest] = fence.contains(flat[rest])
+        return ok.reshape(p.shape[:-1])
 
     def segment_inside(self, a, b, step_m: float = 5.0) -> np.ndarray:
         """Whether each segment a -> b stays inside the fence and band (N,).

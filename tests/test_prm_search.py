@@ -278,6 +278,7 @@ def test_filtered_roadmap_searches_exactly_as_a_fresh_one(seed):
     sub1 = sub_roadmap(rm, keep1)
     keep2 = rng.random(sub1.n_edges) < 0.9
     sub2 = sub_roadmap(sub1, keep2)  # a filter of a filter: still linked to rm
+    fresh0 = roadmap_from_edges(pts, rm.edges())  # rm's own searches are reused too: compare with a copy
     fresh1 = roadmap_from_edges(pts, rm.edges()[keep1])
     fresh2 = roadmap_from_edges(pts, fresh1.edges()[keep2])
     for sub, fresh in ((sub1, fresh1), (sub2, fresh2)):
@@ -294,7 +295,7 @@ def test_filtered_roadmap_searches_exactly_as_a_fresh_one(seed):
                             turn_weight_m=float(rng.choice([0.0, 40.0]))))
     # Interleaved and repeated, so that searches are reused across the filtered roadmaps.
     for q in queries + queries[::-1]:
-        for rmap, ref in ((sub1, fresh1), (rm, rm), (sub2, fresh2), (sub1, fresh1)):
+        for rmap, ref in ((sub1, fresh1), (rm, fresh0), (sub2, fresh2), (sub1, fresh1)):
             kw = dict(q, revisit_penalty=20.0, risk_weight_m=30.0, turn_radius_m=R)
             start, goal = kw.pop("start"), kw.pop("goal")
             _same_result(astar_roadmap(rmap, start, goal, **kw), astar_roadmap(ref, start, goal, **kw))
@@ -486,3 +487,19 @@ def test_heading_cone_holds_every_flyable_successor():
                 i = bisect_left(adj.cone_theta[u], lo)
                 cone = {r[0] for r in adj.cone_rows[u][i:bisect_right(adj.cone_theta[u], lo + 2 * a, i)]}
             assert ok <= cone
+
+
+def test_world_inside_is_fence_contains_on_random_and_boundary_points():
+    """World.inside takes a shortcut past the fence's boundary-distance pass; the answer is the same."""
+    rng = np.random.default_rng(5)
+    for world in (box_world(), l_world()):
+        fence = world.fence
+        poly = fence.polygon_enu_m
+        lo, hi = poly.min(axis=0) - 30.0, poly.max(axis=0) + 30.0
+        p = np.column_stack([rng.uniform(lo, hi, (20000, 2)), rng.uniform(fence.min_alt_m - 20, fence.max_alt_m + 20, 20000)])
+        k = rng.integers(0, len(poly), 2000)
+        on_edge = poly[k] + rng.uniform(0, 1, (2000, 1)) * (np.roll(poly, -1, axis=0)[k] - poly[k])
+        z = rng.choice([fence.min_alt_m, fence.max_alt_m, fence.max_alt_m + 1e-9, fence.min_alt_m - 2e-9, 100.0], 2000 + len(poly))
+        q = np.column_stack([np.vstack([on_edge, poly]), z])
+        for pts in (p, q, p.reshape(100, 200, 3)):
+            assert np.array_equal(world.inside(pts), fence.contains(pts))
