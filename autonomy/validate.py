@@ -71,30 +71,36 @@ def fillet_arcs_m(waypoints_m: np.ndarray, radius_m: float, max_step_rad: float 
     """
     dpsi, u, lh = corner_geometry(waypoints_m)
     arcs = []
-    for k, ang in enumerate(dpsi):
+    # Scalar geometry in Python floats (the same IEEE operations as on numpy pairs, without
+    # numpy's per-call overhead); only the arc samples are arrays.
+    wp = np.asarray(waypoints_m, float).tolist()
+    ul, lhl = u.tolist(), lh.tolist()
+    for k, ang in enumerate(dpsi.tolist()):
         i = k + 1
         if ang < 1e-9 or ang >= math.pi - 1e-9:
             continue
         t = radius_m * math.tan(ang / 2.0)
-        p = waypoints_m[i]
-        u1, u2 = u[k], u[k + 1]
-        t1 = p[:2] - t * u1
-        t2 = p[:2] + t * u2
-        cross = u1[0] * u2[1] - u1[1] * u2[0]
-        normal = np.array([-u1[1], u1[0]]) * (1.0 if cross > 0 else -1.0)
-        centre = t1 + radius_m * normal
-        a0 = math.atan2(t1[1] - centre[1], t1[0] - centre[0])
-        a1 = math.atan2(t2[1] - centre[1], t2[0] - centre[0])
+        px, py, pz = wp[i]
+        (u1x, u1y), (u2x, u2y) = ul[k], ul[k + 1]
+        t1x, t1y = px - t * u1x, py - t * u1y
+        t2x, t2y = px + t * u2x, py + t * u2y
+        cross = u1x * u2y - u1y * u2x
+        sign = 1.0 if cross > 0 else -1.0
+        cx, cy = t1x + radius_m * (-u1y * sign), t1y + radius_m * (u1x * sign)
+        a0 = math.atan2(t1y - cy, t1x - cx)
+        a1 = math.atan2(t2y - cy, t2x - cx)
         sweep = (a1 - a0 + math.pi) % (2 * math.pi) - math.pi
         n = max(2, int(math.ceil(abs(sweep) / max_step_rad)) + 1)
         angles = a0 + np.linspace(0.0, sweep, n)
-        xy = centre + radius_m * np.column_stack([np.cos(angles), np.sin(angles)])
         # Altitude at the tangent points, interpolated on the adjacent segments.
-        z_in = p[2] + (waypoints_m[i - 1][2] - p[2]) * (t / max(lh[k], 1e-12))
-        z_out = p[2] + (waypoints_m[i + 1][2] - p[2]) * (t / max(lh[k + 1], 1e-12))
-        z = np.linspace(z_in, z_out, n)
+        z_in = pz + (wp[i - 1][2] - pz) * (t / max(lhl[k], 1e-12))
+        z_out = pz + (wp[i + 1][2] - pz) * (t / max(lhl[k + 1], 1e-12))
+        pts = np.empty((n, 3))
+        pts[:, 0] = cx + radius_m * np.cos(angles)
+        pts[:, 1] = cy + radius_m * np.sin(angles)
+        pts[:, 2] = np.linspace(z_in, z_out, n)
         sag = radius_m * (1.0 - math.cos(abs(sweep) / (n - 1) / 2.0))
-        arcs.append((i, np.column_stack([xy, z]), sag))
+        arcs.append((i, pts, sag))
     return arcs
 
 
