@@ -175,7 +175,7 @@ class EmulatorOptions:
 
     boot_s: float = 3.0  # sim: custom_mode 16 (INITIALISING) until then
     gps_fix_s: float = 5.0  # sim: GPS fix 6, home set, EKF healthy from then on
-    heading_deg: float | None = None  # initial compass heading; None = towards the scenario's entry point
+    heading_deg: float | None = None  # initial compass heading; None = the simulator's runway (away from the fence centroid)
     physics_hz: float = 50.0  # sim
     max_stream_hz: float = 50.0  # real: cap of any one stream
     mission_retry_s: float = 1.0  # real: re-request a missing item after this
@@ -511,11 +511,14 @@ class ArduPlaneEmulator:
             rtl_altitude_m=self.params["ALT_HOLD_RTL"][0] / 100.0 if self.params["ALT_HOLD_RTL"][0] >= 0 else -1.0,
         )
         if opts.heading_deg is not None:
-            hdg = math.radians(opts.heading_deg)
+            yaw = math.pi / 2 - math.radians(opts.heading_deg)
         else:
-            e = sc.entry_enu_m
-            hdg = math.atan2(float(e[0]), float(e[1])) if math.hypot(e[0], e[1]) > 1.0 else 0.0
-        self.state: PlaneState = self.model.state_on_ground((0.0, 0.0, 0.0), math.pi / 2 - hdg, armed=False)
+            # The simulator's runway (sitl.truth.runway_heading_rad): the in-process flight and the
+            # emulated one take off the same way, clear of the buildings.
+            from sitl.truth import runway_heading_rad
+
+            yaw = runway_heading_rad(sc)
+        self.state: PlaneState = self.model.state_on_ground((0.0, 0.0, 0.0), yaw, armed=False)
         self.nav.set_mission(self._nav_items(self._mission))
         self._sim_t = 0.0
         self._real_anchor = _now_real()

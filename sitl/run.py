@@ -191,7 +191,9 @@ def run_sitl(args, scenario) -> int:
            f"loop_hz = {min(50.0, 10.0 * float(args.speedup))}", "status_hz = 4.0",
            "[autopilot]", f'url = "{autopilot_url}"',
            "[failsafe]", 'feed_loss = "continue"', 'daemon_loss = "continue"',
-           "[zenoh]", 'mode = "peer"', f'connect = ["{endpoint}"]', "multicast_scouting = false", "[planner]"]
+           # A client of this runner's peer: Zenoh peers do not route between two other peers, so
+           # as a peer beside the feed's peer the daemon would never see a detection.
+           "[zenoh]", 'mode = "client"', f'connect = ["{endpoint}"]', "multicast_scouting = false", "[planner]"]
     cfg += [f"{k} = {v}" for k, v in planner.items()]
     (tmp / "daemon.toml").write_text("\n".join(cfg) + "\n")
 

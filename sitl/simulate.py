@@ -46,7 +46,7 @@ from sitl.plane import (
     NavItem,
     PlaneModel,
 )
-from sitl.truth import TruthWorld
+from sitl.truth import TruthWorld, runway_heading_rad
 
 
 @dataclass(frozen=True)
@@ -110,9 +110,7 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
                         mode=FlightMode.AUTO)
     model = PlaneModel(uav, scenario.wind)
     # Take off pointing away from the fence's centroid: the climb-out stays clear of the buildings.
-    centroid = scenario.fence.polygon_enu_m.mean(axis=0)
-    out = -centroid if np.linalg.norm(centroid) > 1e-6 else np.array([1.0, 0.0])
-    state = model.state_on_ground((0.0, 0.0, 0.0), math.atan2(out[1], out[0]), armed=True)
+    state = model.state_on_ground((0.0, 0.0, 0.0), runway_heading_rad(scenario), armed=True)
     nav.set_current(1)
     truth = TruthWorld(scenario, seed=config.seed)
     tracker = Tracker(scenario.frame)

@@ -142,6 +142,15 @@ def encounter_spawn(
     return pos, vel, track
 
 
+def runway_heading_rad(scenario) -> float:
+    """The simulated aircraft's take-off heading (ENU yaw, rad): away from the fence's centroid,
+    so that the climb-out stays clear of the buildings (a real aircraft takes off along its
+    runway; the simulator and the emulator choose this one, the same for both)."""
+    centroid = np.asarray(scenario.fence.polygon_enu_m, float).mean(axis=0)
+    out = -centroid if np.linalg.norm(centroid) > 1e-6 else np.array([1.0, 0.0])
+    return math.atan2(float(out[1]), float(out[0]))
+
+
 class TruthWorld:
     """The scenario's obstacles in time plus the range-limited noisy sensor.
 
