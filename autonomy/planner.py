@@ -689,7 +689,9 @@ def _local_turns_ok(pts: np.ndarray, a: int, b: int, world: World, scenario: Sce
             return False
     from .validate import arcs_clearance_inside  # (the module imports stay as they are)
 
-    arcs = [arc for arc in fillet_arcs_m(win, radius) if arc[0] + lo in (a, b)]
+    # An arc depends only on its corner and the two neighbours: build just the two needed.
+    lo2 = max(0, a - 1)
+    arcs = [arc for arc in fillet_arcs_m(pts[lo2 : min(len(pts), b + 2)], radius) if arc[0] + lo2 in (a, b)]
     if not arcs:
         return True
     # Both arcs in one query: the per-call overhead, not the geometry, is what costs here.

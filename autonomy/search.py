@@ -189,7 +189,7 @@ def astar_roadmap(
         start_dir = (math.cos(start_heading_rad), math.sin(start_heading_rad), start_c)
     arrivals = max(1, int(goal_arrivals))
     # A search run earlier in this planning call (the memo lives on the base roadmap's adjacency)
-    # with the same inputs would repeat itself step by step if no edge it pushed is blocked now
+    # with the same inputs would repeat itself step by step if no edge it popped is blocked now
     # and no edge it examined while blocked is kept now (see _search_repeats): reuse its outcome.
     key = (start, goal, start_dir, arrivals, float(turn_weight_m), max_expansions,
            np.asarray(node_cost).tobytes())
@@ -199,12 +199,13 @@ def astar_roadmap(
             return _copy_result(old["result"])
     _, indices, _, ux, uy, _ = base.search_lists
     record: list = []
-    g_out: list = []
+    closed_out: list = []
     res = _astar_states(
         start, goal, adj, indices, ux, uy, node_cost, h, start_dir, pts, max_expansions,
-        arrivals, float(turn_weight_m), limits, record, g_out,
+        arrivals, float(turn_weight_m), limits, record, closed_out,
     )
-    earlier.append({"result": res, "record": record, "g": g_out[0], "kept": kept, "examined": None, "pushed": None})
+    earlier.append({"result": res, "record": record, "closed": closed_out[0], "kept": kept, "examined": None,
+                    "popped": None})
     return _copy_result(res)
 
 
@@ -218,17 +219,19 @@ def _copy_result(r: SearchResult) -> SearchResult:
 def _search_repeats(adj, base: Roadmap, old: dict, kept) -> bool:
     """Whether the earlier search ``old`` would run step by step the same with the edges ``kept`` now.
 
-    A search differs only where an examined edge's test differs.  An edge kept then and blocked
-    now matters only if it ever passed the corner test then, i.e. was pushed (its g finite: the
-    first passing test always improves on inf).  An edge blocked then and kept now matters if it
-    was examined at all.  Neither: the same pops, pushes and result.
+    An edge blocked then and kept now matters if it was examined at all.  An edge kept then and
+    blocked now matters only if it was popped then: one only pushed and never popped was never
+    the heap's minimum, so without it every pop is the same (a total order on (f, state)), its
+    own g and parent are never read, and the search ends at the same step (it ends only at a
+    pop or an empty heap, and a heap holding only such edges would have popped one).  Neither
+    kind: the same pops, pushes and result.
     """
     if old["kept"] is None and kept is None:
         return True
     n = len(adj.cmin)
-    if old["pushed"] is None:
-        old["pushed"] = np.flatnonzero(np.asarray(old.pop("g")[:n]) < math.inf)
-    if kept is not None and not kept[old["pushed"]].all():
+    if old["popped"] is None:
+        old["popped"] = np.flatnonzero(np.frombuffer(old.pop("closed"), np.uint8)[:n])
+    if kept is not None and not kept[old["popped"]].all():
         return False
     if old["kept"] is None:
         return True  # nothing was blocked then
@@ -313,7 +316,7 @@ def _astar_nodes(start, goal, adj, node_cost, h, pts, max_expansions) -> SearchR
 
 
 def _astar_states(start, goal, adj, node_of, hx_of, hy_of, node_cost, h, start_dir, pts, max_expansions,
-                  goal_arrivals=1, turn_w=0.0, limits=None, record=None, g_out=None):
+                  goal_arrivals=1, turn_w=0.0, limits=None, record=None, closed_out=None):
     """A* over (node, predecessor) states; state e < 2E is the directed edge arrived by, 2E the start.
 
     ``limits`` (2E,): each edge's corner limit as a successor (default ``adj.cmin``); an edge with
@@ -322,7 +325,8 @@ def _astar_states(start, goal, adj, node_of, hx_of, hy_of, node_cost, h, start_d
     kept ones in the same order (the heap's tie-break on state ids and every row's order agree),
     and a cone slice holds the same kept edges.  ``record`` (a list) receives (node, i, j) per
     scanned row slice (i < 0: all of the node's out-edges), the edges the search examined;
-    ``g_out`` (a list) the search's g list (per state, final when it returns).
+    ``closed_out`` (a list) receives the search's closed flags (per state; when it returns, 1 for
+    every state it popped, the one it stopped at included).
 
     ``adj`` is the roadmap's :class:`~autonomy.prm.StateAdjacency` at the turn radius; per edge
     e, ``node_of[e]`` is its head node and ``hx_of[e], hy_of[e]`` its unit horizontal heading.
@@ -344,8 +348,8 @@ def _astar_states(start, goal, adj, node_of, hx_of, hy_of, node_cost, h, start_d
     closed = bytearray(n_states)
     g[s0] = 0.0
     closed[s0] = 1
-    if g_out is not None:
-        g_out.append(g)
+    if closed_out is not None:
+        closed_out.append(closed)
     pop, push = heapq.heappop, heapq.heappush
     # Expand the start state here: its incoming heading may be free (start_dir None), which the
     # main loop's dot-product test cannot express.
@@ -388,6 +392,7 @@ def _astar_states(start, goal, adj, node_of, hx_of, hy_of, node_cost, h, start_d
                 extra_budget = expansions + 4 * expansions + 200
             continue
         if expansions > extra_budget:
+            closed[s] = 1  # (popped: recorded for the search memo; the search ends here)
             return result(expansions)
         closed[s] = 1
         expansions += 1
