@@ -16,6 +16,7 @@ cheap bounding test discards the pairs that cannot come near.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -147,14 +148,14 @@ class ObstacleSet:
         return best
 
 
-def _even_odd(xy: np.ndarray, poly: np.ndarray) -> np.ndarray:
-    """The even-odd part of ``scenario.points_in_polygon`` (the same formula) for points (N, 2)."""
+def _even_odd(xy: np.ndarray, edges: tuple) -> np.ndarray:
+    """The even-odd part of ``scenario.points_in_polygon`` (the same formula) for points (N, 2),
+    with the polygon's edges as ``World._fence_edges`` holds them."""
     x, y = xy[:, 0:1], xy[:, 1:2]
-    b = np.roll(poly, -1, axis=0)
-    ax, ay, bx, by = poly[:, 0], poly[:, 1], b[:, 0], b[:, 1]
+    _, _, _, ax, ay, bx, by, dx = edges
     crosses = (ay > y) != (by > y)
     with np.errstate(divide="ignore", invalid="ignore"):
-        x_int = ax + (y - ay) * (bx - ax) / (by - ay)
+        x_int = ax + (y - ay) * dx / (by - ay)
     return np.count_nonzero(crosses & (x < x_int), axis=1) % 2 == 1
 
 
@@ -228,6 +229,14 @@ class World:
         """Minimum signed obstacle distance along each segment a -> b (N,) [m]."""
         return self.obstacles.segment_clearance_m(a, b)
 
+    @functools.cached_property
+    def _fence_edges(self) -> tuple:
+        """The fence polygon's edges as the containment tests use them (memoised, derived data):
+        starts (E, 2), ends (E, 2), directions (1, E, 2), and start/end x, y and their differences."""
+        q1 = self.fence.polygon_enu_m
+        q2 = np.roll(q1, -1, axis=0)
+        return (q1, q2, (q2 - q1)[None], q1[:, 0], q1[:, 1], q2[:, 0], q2[:, 1], q2[:, 0] - q1[:, 0])
+
     def inside(self, points) -> np.ndarray:
         """Inside the fence polygon and altitude band (..., ): ``Fence.contains``.
 
@@ -239,7 +248,7 @@ class World:
         flat = p.reshape(-1, 3)
         fence = self.fence
         z = flat[:, 2]
-        ok = (z >= fence.min_alt_m - 1e-9) & (z <= fence.max_alt_m + 1e-9) & _even_odd(flat[:, :2], fence.polygon_enu_m)
+        ok = (z >= fence.min_alt_m - 1e-9) & (z <= fence.max_alt_m + 1e-9) & _even_odd(flat[:, :2], self._fence_edges)
         rest = np.flatnonzero(~ok)
         if len(rest):
             ok[rest] = fence.contains(flat[rest])
@@ -262,14 +271,11 @@ class World:
         ok = inside[:n] & inside[n : 2 * n]
         if not ok.any():
             return ok
-        poly = self.fence.polygon_enu_m
-        q1 = poly
-        q2 = np.roll(poly, -1, axis=0)
+        q1, _, d2 = self._fence_edges[:3]
         idx = np.nonzero(ok)[0]
         p1 = a[idx, None, :2]
         p2 = b[idx, None, :2]
         d1 = p2 - p1
-        d2 = (q2 - q1)[None]
         denom = d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]
         w = q1[None] - p1
         with np.errstate(divide="ignore", invalid="ignore"):
