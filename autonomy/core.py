@@ -281,9 +281,6 @@ class Autonomy:
         if dodge_error and action is Action.GLOBAL_REPLAN:
             reason += f" ({dodge_error})"
         if action in (Action.GLOBAL_REPLAN, Action.SKIP_MILESTONE):
-            if self._before_entry(vehicle):
-                self._last_change_s = now_s  # look again after the cooldown
-                return self._log(now_s, action, f"{reason}; not before the entry: keeping the mission", None)
             return self._global(now_s, vehicle, i, world, action, reason)
         if action in (Action.SLOW_DOWN, Action.SPEED_UP):
             factor = self.params.slow_factor if action is Action.SLOW_DOWN else self.params.fast_factor
@@ -298,7 +295,7 @@ class Autonomy:
 
     def _before_entry(self, vehicle: VehicleState) -> bool:
         """Still flying to the entry (from the take-off, perhaps outside the fence, where the
-        roadmap reaches nothing): local dodges only, never an amendment that would drop it."""
+        roadmap reaches nothing): amendments start at the entry, dodges never skip it."""
         return vehicle.mission_seq <= self.entry_seq
 
     def _leg_origin(self, vehicle: VehicleState, i: int):
@@ -488,7 +485,7 @@ class Autonomy:
                     why = found
             # The escape fan only for a building close ahead: further out, the global amendment
             # has room to route around it (and keeps the tour's shape).
-            if c.t_s > self.params.static_escape_within_s and not self._before_entry(vehicle):
+            if c.t_s > self.params.static_escape_within_s:
                 return why
             return self._escape(vehicle, i, world, moving, c, k, why)
 
@@ -600,6 +597,18 @@ class Autonomy:
     def _global(self, now_s, vehicle, i, world, action, reason) -> StepResult:
         ms = [w.milestone for w in self.mission[i:] if w.milestone is not None
               and w.milestone not in self.visited and w.milestone not in self.unsafe]
+        # Before the entry the amendment starts at the entry (the aircraft may be outside the
+        # fence, where the roadmap reaches nothing, and the survey must still start there): the
+        # run-in and the entry are kept, the tour after it is planned anew.
+        e = self.entry_seq - FIRST_WAYPOINT_SEQ
+        pre_entry = self._before_entry(vehicle) and e < len(self.mission) - 1
+        keep = e + 1 if pre_entry else i
+        if pre_entry:
+            start = self.mission[e].pos_enu_m
+            before = self.mission[e - 1].pos_enu_m if e >= 1 else vehicle.pos_enu_m
+            heading = math.atan2(float(start[1] - before[1]), float(start[0] - before[0]))
+        else:
+            start, heading = vehicle.pos_enu_m, vehicle.course_rad
         # Milestones the current mission no longer flies to (skipped by an earlier amendment) stay out.
         grown_world, extra = world, self.found_obstacles()
         fence_inset = np.zeros(len(self.scenario.fence.polygon_enu_m))
@@ -607,13 +616,14 @@ class Autonomy:
         why = ""
         for _ in range(self.params.amend_attempts):
             try:
-                cand = replan_route(self.plan, self.scenario, grown_world, extra, vehicle.pos_enu_m,
-                                    vehicle.course_rad, ms, reorder=action is Action.SKIP_MILESTONE)
+                cand = replan_route(self.plan, self.scenario, grown_world, extra, start,
+                                    heading, ms, reorder=action is Action.SKIP_MILESTONE)
             except PlanningError as exc:
                 why = str(exc)
                 break
-            new = self.mission[:i] + tuple(MissionWaypoint(p, r, m) for p, r, m in
-                                           zip(cand.waypoints_m, cand.roles, cand.milestone_ids))
+            first = 1 if pre_entry else 0  # from the entry: the route's start is the entry itself
+            new = self.mission[:keep] + tuple(MissionWaypoint(p, r, m) for p, r, m in
+                                              list(zip(cand.waypoints_m, cand.roles, cand.milestone_ids))[first:])
             # The whole amended mission is predicted (not only the conflict horizon): it replaces
             # the rest of the tour, and nothing else checks its far end against the fence.
             remaining_m = np.array([w.pos_enu_m for w in new[i:]])
@@ -646,8 +656,12 @@ class Autonomy:
             return self._log(now_s, action, f"{reason}; amendment failed ({why}): keeping the current mission", None)
         self.unsafe.update(route.unsafe)
         self.unsafe.update(route.dropped)
-        new_wps = tuple(MissionWaypoint(p, r, m) for p, r, m in zip(route.waypoints_m, route.roles, route.milestone_ids))
-        cmd = self._set_mission(self.mission[:i] + new_wps, FIRST_WAYPOINT_SEQ + i, FIRST_WAYPOINT_SEQ + i, reason)
+        first = 1 if pre_entry else 0
+        new_wps = tuple(MissionWaypoint(p, r, m) for p, r, m in
+                        list(zip(route.waypoints_m, route.roles, route.milestone_ids))[first:])
+        replace_from = keep if pre_entry else i
+        cmd = self._set_mission(self.mission[:keep] + new_wps, FIRST_WAYPOINT_SEQ + i, FIRST_WAYPOINT_SEQ + min(i, replace_from),
+                                reason)
         detail = {"unsafe": sorted(route.unsafe), "dropped": sorted(route.dropped)}
         return self._command(now_s, action, reason, cmd, detail)
 
