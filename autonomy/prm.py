@@ -349,9 +349,10 @@ def _knn_pairs(all_pts: np.ndarray, query_pts: np.ndarray, query_offset: int, k:
     src, dst = src[keep], nbr[keep]
     lo = np.minimum(src, dst)
     hi = np.maximum(src, dst)
-    # Distinct pairs in (lo, hi) lexicographic order: unique over one int64 key lo * n + hi
-    # (the same order, and much faster than a row-wise unique).
-    key = np.unique(lo * n + hi)
+    # Distinct pairs in (lo, hi) lexicographic order: one int64 key lo * n + hi, sorted, repeats
+    # dropped (what a row-wise unique gives, much faster; np.unique's hash path is slower too).
+    key = np.sort(lo * n + hi)
+    key = key[np.concatenate([[True], key[1:] != key[:-1]])] if len(key) else key
     return np.stack([key // n, key % n], axis=1)
 
 
@@ -388,7 +389,8 @@ def _csr(pts: np.ndarray, edges: np.ndarray, stats: EdgeStats, fence=None) -> Ro
     edges = np.asarray(edges, np.int64).reshape(-1, 2)
     rows = np.concatenate([edges[:, 0], edges[:, 1]])
     cols = np.concatenate([edges[:, 1], edges[:, 0]])
-    order = np.lexsort((cols, rows))
+    # Sorted by (row, col): a stable sort on the key row * n + col is that order (lexsort's).
+    order = np.argsort(rows * max(n, 1) + cols, kind="stable")
     rows, cols = rows[order], cols[order]
     indptr = np.zeros(n + 1, np.int64)
     np.cumsum(np.bincount(rows, minlength=n), out=indptr[1:])
