@@ -86,6 +86,7 @@ Errors found in the paper's geometry
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -94,7 +95,8 @@ import numpy as np
 
 from .errors import InfeasibleDodgeError
 from .scenario import Cylinder, Fence, UavLimits
-from .validate import check_path
+from .validate import _EPS_M as _CHECK_EPS_M
+from .validate import arcs_clearance_inside, check_path, fillet_arcs_m, fillet_tangent_lengths_m
 from .world import ObstacleSet, World
 
 K_SIGMA = 3.0  # inflation of a moving obstacle's radius [standard deviations]
@@ -202,9 +204,187 @@ def _enclose(c1, r1, c2, r2):
 
 
 def _unbounded_world(obstacles: ObstacleSet) -> World:
-    big = 1e7
-    poly = np.array([[-big, -big], [big, -big], [big, big], [-big, big]])
-    return World(Fence(poly, (), -1e9, 1e9), obstacles)
+    return World(_UNBOUNDED_FENCE, obstacles)
+
+
+_UNBOUNDED_BIG_M = 1e7
+_UNBOUNDED_FENCE = Fence(np.array([[-_UNBOUNDED_BIG_M, -_UNBOUNDED_BIG_M], [_UNBOUNDED_BIG_M, -_UNBOUNDED_BIG_M],
+                                   [_UNBOUNDED_BIG_M, _UNBOUNDED_BIG_M], [-_UNBOUNDED_BIG_M, _UNBOUNDED_BIG_M]]), (), -1e9, 1e9)
+_UNBOUNDED_FENCE.polygon_enu_m.flags.writeable = False
+
+
+def _well_inside_unbounded(world: World, points) -> bool:
+    """Whether ``world`` has the unbounded fence and the points (and so every segment and arc between them, which
+    stay within R_min of them) are far inside it: then World.inside and World.segment_inside are all True."""
+    return world.fence is _UNBOUNDED_FENCE and float(np.abs(points).max()) <= 1e6
+
+
+# -- clearance decided from bounds ------------------------------------------------------------
+# ObstacleSet.segment_clearance_m runs a golden-section search for every segment-cylinder pair it
+# has no closed form for.  Most questions a dodge asks are far from their threshold; they are
+# answered here from closed-form bounds on the same quantity, and only the close calls go to
+# segment_clearance_m itself, so the answers are the same.
+#   lower: the signed distance to a cylinder is >= max(radial, axial) at every point, so its minimum
+#          along a segment is >= max(min radial, min axial) >= max(d_2D - r, z_lo - h, -z_hi);
+#   upper: segment_clearance_m returns at most its values at the ends and the middle, and at most
+#          the true minimum + its tolerance (convex function, golden section exact to tol).
+_SEG_TOL_M = 0.05  # ObstacleSet.segment_clearance_m's default tolerance
+_DECIDE_M = 1e-7  # a bound must clear the threshold by this much (rounding: ~1e-13 m)
+
+
+def _cyl_sd(px, py, pz, cx, cy, r, h):
+    radial = np.sqrt((px - cx) ** 2 + (py - cy) ** 2) - r
+    axial = np.maximum(pz - h, -pz)
+    return np.hypot(np.maximum(radial, 0.0), np.maximum(axial, 0.0)) + np.minimum(np.maximum(radial, axial), 0.0)
+
+
+def _cyl_sd_scalar(px, py, pz, cx, cy, r, h):
+    radial = math.hypot(px - cx, py - cy) - r
+    axial = max(pz - h, -pz)
+    return math.hypot(max(radial, 0.0), max(axial, 0.0)) + min(max(radial, axial), 0.0)
+
+
+def _clearance_bounds_scalar(obstacles: ObstacleSet, a, b):
+    """(lower, upper) bounds of segment_clearance_m per segment, in scalar arithmetic (few pairs)."""
+    lows, highs = [], []
+    cyls = list(zip(obstacles.cyl_xy_m[:, 0].tolist(), obstacles.cyl_xy_m[:, 1].tolist(),
+                    obstacles.cyl_radius_m.tolist(), obstacles.cyl_height_m.tolist()))
+    sphs = list(zip(obstacles.sph_xyz_m.tolist(), obstacles.sph_radius_m.tolist()))
+    for (ax, ay, az), (bx, by, bz) in zip(a.tolist(), b.tolist()):
+        ex, ey, ez = bx - ax, by - ay, bz - az
+        lo = hi = math.inf
+        for (sx, sy, sz), sr in sphs:
+            l2 = ex * ex + ey * ey + ez * ez
+            tt = min(max(((sx - ax) * ex + (sy - ay) * ey + (sz - az) * ez) / (l2 if l2 > 0.0 else 1.0), 0.0), 1.0)
+            dd = math.sqrt((ax + tt * ex - sx) ** 2 + (ay + tt * ey - sy) ** 2 + (az + tt * ez - sz) ** 2) - sr
+            lo, hi = min(lo, dd - 1e-9), min(hi, dd + 1e-9)
+        z_lo, z_hi = min(az, bz), max(az, bz)
+        l2 = ex * ex + ey * ey
+        for cx, cy, r, h in cyls:
+            tt = min(max(((cx - ax) * ex + (cy - ay) * ey) / (l2 if l2 > 0.0 else 1.0), 0.0), 1.0)
+            qx, qy, qz = ax + tt * ex, ay + tt * ey, az + tt * ez
+            d2 = math.hypot(qx - cx, qy - cy) - r
+            lo = min(lo, max(d2, z_lo - h, -z_hi) - 1e-9)
+            if z_lo >= 0.0 and z_hi <= h and d2 >= 1e-6:
+                hi = min(hi, d2 + 1e-9)
+            else:
+                hi = min(hi, _cyl_sd_scalar(ax, ay, az, cx, cy, r, h), _cyl_sd_scalar(bx, by, bz, cx, cy, r, h),
+                         _cyl_sd_scalar(ax + 0.5 * ex, ay + 0.5 * ey, az + 0.5 * ez, cx, cy, r, h),
+                         _cyl_sd_scalar(qx, qy, qz, cx, cy, r, h) + (_SEG_TOL_M + 1e-3))
+        lows.append(lo)
+        highs.append(hi)
+    return lows, highs
+
+
+def _clearance_verdict(obstacles: ObstacleSet, a, b, thr):
+    """Whether obstacles.segment_clearance_m(a, b) >= thr for every segment (thr scalar or (N,)):
+    True / False when the bounds decide it, None for a close call (ask segment_clearance_m)."""
+    a = np.asarray(a, float)
+    b = np.asarray(b, float)
+    n = len(a)
+    if n == 0:
+        return True
+    if not (np.isfinite(a).all() and np.isfinite(b).all()):
+        return None
+    n_obst = len(obstacles.cyl_radius_m) + len(obstacles.sph_radius_m)
+    if n_obst == 0:
+        return bool(np.all(np.inf >= np.asarray(thr, float)))
+    if n * n_obst <= 24:
+        lows, highs = _clearance_bounds_scalar(obstacles, a, b)
+        thr_l = np.broadcast_to(np.asarray(thr, float), (n,)).tolist()
+        if all(lo >= t + _DECIDE_M for lo, t in zip(lows, thr_l)):
+            return True
+        if any(hi < t - _DECIDE_M for hi, t in zip(highs, thr_l)):
+            return False
+        return None
+    thr = np.asarray(thr, float)
+    lo = np.full(n, np.inf)
+    hi = np.full(n, np.inf)
+    if len(obstacles.sph_radius_m):
+        ab = b - a
+        l2 = np.einsum("nk,nk->n", ab, ab)[:, None]
+        w = obstacles.sph_xyz_m[None] - a[:, None]
+        tt = np.clip(np.einsum("nmk,nk->nm", w, ab) / np.where(l2 > 0.0, l2, 1.0), 0.0, 1.0)
+        ds = np.linalg.norm(w - tt[..., None] * ab[:, None], axis=-1) - obstacles.sph_radius_m
+        lo = np.minimum(lo, ds.min(axis=1) - 1e-9)
+        hi = np.minimum(hi, ds.min(axis=1) + 1e-9)
+    if len(obstacles.cyl_radius_m):
+        cx, cy = obstacles.cyl_xy_m[:, 0], obstacles.cyl_xy_m[:, 1]
+        r, h = obstacles.cyl_radius_m, obstacles.cyl_height_m
+        ax, ay, az = a[:, :1], a[:, 1:2], a[:, 2:3]
+        ex, ey, ez = b[:, :1] - ax, b[:, 1:2] - ay, b[:, 2:3] - az
+        l2 = ex * ex + ey * ey
+        tt = np.clip(((cx - ax) * ex + (cy - ay) * ey) / np.where(l2 > 0.0, l2, 1.0), 0.0, 1.0)  # (N, C)
+        qx, qy = ax + tt * ex, ay + tt * ey
+        d2 = np.sqrt((qx - cx) ** 2 + (qy - cy) ** 2) - r
+        z_lo = np.minimum(az, az + ez)
+        z_hi = np.maximum(az, az + ez)
+        lo = np.minimum(lo, np.maximum(np.maximum(d2, z_lo - h), -z_hi).min(axis=1) - 1e-9)
+        if (lo >= thr + _DECIDE_M).all():
+            return True
+        beside = (z_lo >= 0.0) & (z_hi <= h) & (d2 >= 1e-6)  # segment_clearance_m's closed form: d2 itself
+        up = np.minimum(np.minimum(_cyl_sd(ax, ay, az, cx, cy, r, h), _cyl_sd(ax + ex, ay + ey, az + ez, cx, cy, r, h)),
+                        _cyl_sd(ax + 0.5 * ex, ay + 0.5 * ey, az + 0.5 * ez, cx, cy, r, h))
+        up = np.minimum(up, _cyl_sd(qx, qy, az + tt * ez, cx, cy, r, h) + (_SEG_TOL_M + 1e-3))
+        hi = np.minimum(hi, np.where(beside, d2 + 1e-9, up).min(axis=1))
+    if (lo >= thr + _DECIDE_M).all():
+        return True
+    if (hi < thr - _DECIDE_M).any():
+        return False
+    return None
+
+
+def _segments_clear(world: World, a, b, thr) -> bool:
+    """= not (world.segment_clearance_m(a, b) < thr).any()."""
+    verdict = _clearance_verdict(world.obstacles, a, b, thr)
+    if verdict is None:
+        verdict = not bool((world.segment_clearance_m(a, b) < thr).any())
+    return verdict
+
+
+def _path_ok(waypoints_m, world: World, uav: UavLimits, clearance_m: float) -> bool:
+    """= not check_path(waypoints_m, world, uav, clearance_m): the same tests, cheapest first, stopping at the
+    first violation, clearance decided from bounds where they are clear-cut (see _clearance_verdict)."""
+    w = np.asarray(waypoints_m, float)
+    if w.ndim != 2 or w.shape[1] != 3 or len(w) < 2 or not np.all(np.isfinite(w)):
+        return False
+    a, b = w[:-1], w[1:]
+    radius = uav.min_turn_radius_m
+    lh = np.linalg.norm(b[:, :2] - a[:, :2], axis=1)
+    dz = b[:, 2] - a[:, 2]
+    climb_max = math.tan(uav.max_flight_path_angle_rad)
+    descent_max = math.tan(uav.max_descent_angle_rad)
+    for lh_i, dz_i in zip(lh.tolist(), dz.tolist()):
+        if lh_i < 1e-9:
+            return False
+        slope = dz_i / lh_i
+        if slope > climb_max + 1e-9 or -slope > descent_max + 1e-9:
+            return False
+    t = fillet_tangent_lengths_m(w, radius)
+    if np.any(t[:-1] + t[1:] > lh + 1e-6):
+        return False
+    far_inside = _well_inside_unbounded(world, w)
+    if not far_inside and not (world.inside(w).all() and world.segment_inside(a, b).all()):
+        return False
+    if not _segments_clear(world, a, b, clearance_m - _CHECK_EPS_M):
+        return False
+    if len(w) > 2:
+        arcs = [(i, pts, sag) for i, pts, sag in fillet_arcs_m(w, radius)
+                if np.isfinite(t[i]) and t[i] <= min(lh[i - 1], lh[i]) + 1e-6]
+        if arcs:
+            ca = np.concatenate([pts[:-1] for _, pts, _ in arcs])
+            cb = np.concatenate([pts[1:] for _, pts, _ in arcs])
+            sag = np.concatenate([np.full(len(pts) - 1, s_) for _, pts, s_ in arcs])
+            # An arc's clearance is its chords' minimum less its sagitta.
+            verdict = _clearance_verdict(world.obstacles, ca, cb, (clearance_m - _CHECK_EPS_M) + sag)
+            if verdict is None:
+                _, clear, inside = arcs_clearance_inside(arcs, world)
+                return not (np.any(clear < clearance_m - _CHECK_EPS_M) or not np.all(inside))
+            if not verdict:
+                return False
+            if not (far_inside and _well_inside_unbounded(world, ca)) and not world.segment_inside(ca, cb).all():
+                return False
+    return True
 
 
 def _polyline_length_m(points) -> float:
@@ -317,45 +497,72 @@ def _collect(out, d_check, d_mean, buffer_m, t, pts, idx, ids, kind):
 # -- static dodge ---------------------------------------------------------------------------
 
 
+def _tangent_pair(px, py, cx, cy, r):
+    """tangent_points_m for one point in scalar arithmetic (the same operations): ((left x, y), (right x, y))."""
+    dx, dy = px - cx, py - cy
+    l = math.sqrt(dx * dx + dy * dy)
+    m = max(l, 1e-12)
+    ux, uy = dx / m, dy / m
+    nx, ny = -uy, ux
+    ca = r / l if l else (math.inf if r else math.nan)
+    q = 1.0 - ca * ca
+    sa = math.sqrt(q) if q >= 0.0 else math.nan
+    rca, rsa = r * ca, r * sa
+    bx, by = cx + rca * ux, cy + rca * uy
+    return (bx - rsa * nx, by - rsa * ny), (bx + rsa * nx, by + rsa * ny)
+
+
 def _yaw_candidate(p, heading_rad, f, centre, radius_m, side, uav):
     """Circumscribed-polygon dodge around (centre, radius) passing with the obstacle on ``side``.
 
     side +1: the aircraft circulates counter-clockwise (obstacle on its left,
     passes right of it); -1 clockwise.  Returns points (K,3) or None.
+    Scalar arithmetic (a handful of points: numpy's per-call cost dominated).
     """
     rmin = uav.min_turn_radius_m
     r = radius_m
-    lp = float(np.linalg.norm(p[:2] - centre))
-    lf = float(np.linalg.norm(f[:2] - centre))
-    pts = None
+    ccx, ccy = float(centre[0]), float(centre[1])
+    px, py, fx, fy = float(p[0]), float(p[1]), float(f[0]), float(f[1])
+    dp = np.array([px - ccx, py - ccy])
+    df = np.array([fx - ccx, fy - ccy])
+    lp = math.sqrt(float(dp.dot(dp)))  # = np.linalg.norm
+    lf = math.sqrt(float(df.dot(df)))
+    xy = None
     for _ in range(4):
         r_use = min(r, lp, lf)
-        tp = tangent_points_m(p[:2], centre, r_use)
-        tf = tangent_points_m(f[:2], centre, r_use)
+        tp = _tangent_pair(px, py, ccx, ccy, r_use)
+        tf = _tangent_pair(fx, fy, ccx, ccy, r_use)
         # Circulating clockwise (side -1): left of the ray p->c at the start, right of ray f->c at the target.
         ts = tp[0] if side < 0 else tp[1]
         te = tf[1] if side < 0 else tf[0]
-        bs = math.atan2(ts[1] - centre[1], ts[0] - centre[0])
-        be = math.atan2(te[1] - centre[1], te[0] - centre[0])
+        bs = math.atan2(ts[1] - ccy, ts[0] - ccx)
+        be = math.atan2(te[1] - ccy, te[0] - ccx)
         phi = ((be - bs) * side) % (2.0 * math.pi)
-        if phi > math.pi + 1e-9 or not np.all(np.isfinite(ts)) or not np.all(np.isfinite(te)):
+        if phi > math.pi + 1e-9 or not all(map(math.isfinite, (*ts, *te))):
             return None
         k = max(1, int(math.ceil(phi / _MAX_ARC_PIECE_RAD - 1e-9)))
-        ang = bs + side * (np.arange(k) + 0.5) * phi / k
         rv = r_use / math.cos(phi / (2 * k))
-        xy = centre + rv * np.column_stack([np.cos(ang), np.sin(ang)])
+        angs = [bs + side * (i + 0.5) * phi / k for i in range(k)]
+        xy = [(ccx + rv * math.cos(a), ccy + rv * math.sin(a)) for a in angs]
         # Initial-turn transient: turning at R_min onto the new bearing ends R_min (1 - cos delta) inside it.
-        b0 = math.atan2(xy[0, 1] - p[1], xy[0, 0] - p[0])
-        delta0 = abs(float(_wrap(b0 - heading_rad)))
+        b0 = math.atan2(xy[0][1] - py, xy[0][0] - px)
+        delta0 = abs((b0 - heading_rad + math.pi) % (2.0 * math.pi) - math.pi)
         grow = rmin * (1.0 - math.cos(min(delta0, math.pi / 2)))
-        pts = xy
         if r >= radius_m + grow - 1e-6 or r_use < r:
             break
         r = radius_m + grow
-    poly_xy = np.vstack([p[:2], pts, f[:2]])
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(poly_xy, axis=0), axis=1))])
-    z = p[2] + (f[2] - p[2]) * s[1:-1] / max(s[-1], 1e-12)
-    return np.column_stack([pts, z])
+    # Altitude interpolated along the horizontal polyline p -> corners -> f.
+    seg, prev = [], (px, py)
+    for q in (*xy, (fx, fy)):
+        ex, ey = q[0] - prev[0], q[1] - prev[1]
+        seg.append(math.sqrt(ex * ex + ey * ey))
+        prev = q
+    cum, acc = [], 0.0
+    for v in seg:
+        acc += v
+        cum.append(acc)
+    pz, dz, total = float(p[2]), float(f[2]) - float(p[2]), max(cum[-1], 1e-12)
+    return np.array([(x_, y_, pz + dz * s_ / total) for (x_, y_), s_ in zip(xy, cum)], float)
 
 
 def _pitch_candidate(p, f, centre, radius_m, top_m, uav, ceiling_m):
@@ -409,8 +616,12 @@ def plan_static_dodge(
     p = np.asarray(start_m, float)
     f = np.asarray(target_m, float)
     c = np.asarray(obstacle.center_enu_m, float)
-    checker = world if world is not None else _unbounded_world(ObstacleSet())
-    checker = checker.with_obstacles([obstacle])
+    if world is not None:
+        checker = world.with_obstacles([obstacle])
+    else:  # = _unbounded_world(ObstacleSet()).with_obstacles([obstacle])
+        checker = World(_UNBOUNDED_FENCE, ObstacleSet(
+            c.reshape(1, 2).copy(), np.array([float(obstacle.radius_m)]), np.array([float(obstacle.height_m)]),
+            np.zeros((0, 3)), np.zeros(0)))
     ceiling = world.fence.max_alt_m if world is not None else math.inf
     r_obst, h_obst = float(obstacle.radius_m), float(obstacle.height_m)
     tall = h_obst + d_buff_m
@@ -418,7 +629,10 @@ def plan_static_dodge(
         if np.linalg.norm(q[:2] - c) < r_obst + d_buff_m - 1e-9 and q[2] < tall - 1e-9:
             raise InfeasibleDodgeError(f"{name} {q.round(1).tolist()} is inside the {d_buff_m:g} m buffer of the obstacle at {c.round(1).tolist()}")
     direct = np.vstack([p, f])
-    if checker.segment_clearance_m(p[None], f[None])[0] >= d_buff_m:
+    verdict = _clearance_verdict(checker.obstacles, p[None], f[None], d_buff_m)
+    if verdict is None:
+        verdict = bool(checker.segment_clearance_m(p[None], f[None])[0] >= d_buff_m)
+    if verdict:
         return DodgeResult("ok", "none", np.zeros((0, 3)), 0.0, _polyline_length_m(direct))
 
     bearing_direct = math.atan2(f[1] - p[1], f[0] - p[0])
@@ -443,7 +657,7 @@ def plan_static_dodge(
         hit_others = []
         for opt in options:
             poly = np.vstack([p, opt[4], f])
-            if not check_path(poly, checker, uav, d_buff_m):
+            if _path_ok(poly, checker, uav, d_buff_m):  # = not check_path(poly, checker, uav, d_buff_m)
                 candidates.append(opt)
                 break
             if opt[3] == "yaw":
@@ -529,83 +743,342 @@ def turn_then_straight_m(p0, psi0, speed_mps, radius_m, psi_c, gamma_c, t_s, z_b
     return (x, y, z), t_turn[:, 0]
 
 
-def _dynamic_sequence(p, psi, speed, target, moving, d_buff_m, uav, z_band, horizon_s, mode, prefer_side):
-    """Dodge points for one plane ("yaw" | "pitch"); returns (points, delta, side) or None if it does not converge."""
+_GRID_CACHE: dict = {}
+# Candidate offsets from the target bearing (yaw plane), candidate 0 the bearing itself: on the first
+# dodge point the whole fan, after it only the courses within 90 deg of the target.
+_YAW_OFFS = np.arange(-math.pi + _DYN_YAW_STEP_RAD, math.pi, _DYN_YAW_STEP_RAD)
+_YAW_DEV = (np.concatenate([[0.0], _YAW_OFFS]), np.concatenate([[0.0], _YAW_OFFS[np.abs(_YAW_OFFS) <= math.pi / 2]]))
+_YAW_ABS_DEV = tuple(np.abs(d) for d in _YAW_DEV)
+for _a in (_YAW_OFFS, *_YAW_DEV, *_YAW_ABS_DEV):
+    _a.flags.writeable = False
+_CERTIFY_M = 1e-6  # a clearance bound must exceed the inflated radius by this much (rounding: ~1e-10 m)
+_YAW_LOSES = "loses"  # _dynamic_sequence's answer when the yaw sequence cannot beat a given delta
+
+
+_PITCH_FANS: dict = {}
+
+
+def _pitch_fan(fpa_dn, fpa_up) -> list:
+    """np.linspace(-fpa_dn, fpa_up, _DYN_PITCH_STEPS) as a list (cached)."""
+    key = (fpa_dn, fpa_up)
+    fan = _PITCH_FANS.get(key)
+    if fan is None:
+        fan = np.linspace(-fpa_dn, fpa_up, _DYN_PITCH_STEPS).tolist()
+        if len(_PITCH_FANS) < 64:
+            _PITCH_FANS[key] = fan
+    return fan
+
+
+def _initial_variance(moving: MovingObstacle) -> float:
+    """float(moving.sigma_h_m(0.0)) ** 2 without the eigen-solver when the horizontal covariance is
+    diagonal (then LAPACK's eigenvalues are the diagonal itself, unscaled in this range)."""
+    p = moving.pos_cov
+    if isinstance(p, np.ndarray) and p.shape == (3, 3) and p.dtype == np.float64:
+        a, bb, c, d = p[0, 0], p[0, 1], p[1, 0], p[1, 1]
+        if bb == 0.0 and c == 0.0 and np.isfinite(a) and np.isfinite(d):
+            var0 = float(max(a, d))
+            if a == 0.0 and d == 0.0 or 1e-100 < abs(var0) < 1e100:
+                return math.sqrt(max(var0, 0.0) + PROCESS_NOISE_M2PS * 0.0) ** 2
+    return float(moving.sigma_h_m(0.0)) ** 2
+
+
+def _time_grid(horizon_s):
+    """The dynamic dodge's time samples for a horizon, each sample's step, and the samples as a list (cached)."""
+    key = float(horizon_s)
+    grid = _GRID_CACHE.get(key)
+    if grid is None:
+        # Fine while the encounter is near, coarser later; each sample's step sets its margin.
+        t_rel = np.concatenate([np.arange(0.0, 8.0, _DYN_DT_S), np.arange(8.0, horizon_s + 1e-9, 2 * _DYN_DT_S)])
+        gaps = np.diff(t_rel)
+        dt_rel = np.maximum(np.concatenate([gaps[:1], gaps]), np.concatenate([gaps, gaps[-1:]]))
+        t_rel.flags.writeable = False
+        dt_rel.flags.writeable = False
+        grid = (t_rel, dt_rel, t_rel.tolist())
+        if len(_GRID_CACHE) < 64:
+            _GRID_CACHE[key] = grid
+    return grid
+
+
+def _dynamic_sequence(p, psi, speed, target, moving, d_buff_m, uav, z_band, horizon_s, mode, prefer_side,
+                      var0=None, fpa_limits=None, beat_delta=None):
+    """Dodge points for one plane ("yaw" | "pitch"); returns (points, delta, side) or None if it does not converge.
+
+    Each step predicts the candidate courses (turn at R_min onto the course, then straight:
+    turn_then_straight_m) against the obstacle on the time grid and takes the cheapest whose
+    predicted margin stays >= 0 at every sample.  The answer is that of predicting the whole fan
+    at every sample, found with much less work:
+
+    * the cost does not depend on the prediction, so the candidates are visited cheapest first
+      (stable sort: np.argmin's first-index tie-break) and the first clear one is taken;
+    * a candidate is first probed at the sample nearest its straight-line closest approach: one
+      violated sample proves it blocked;
+    * the direct course (is the target clear?) is first bounded in closed form: the samples of
+      the turn exactly, then the straight part's horizontal distance to the obstacle's track
+      against the largest inflated radius;
+    * only the candidate taken (and a direct course the bound cannot clear) is predicted at every
+      sample, in numpy.
+    Every sample is computed with turn_then_straight_m's floating-point operations (scalar or
+    vectorised), so the points are the same.
+
+    ``beat_delta`` (yaw only): the sequence is only wanted if its first dodge point's deviation
+    is <= beat_delta; returns _YAW_LOSES as soon as that is impossible.
+    """
     R = uav.min_turn_radius_m
-    fpa_up, fpa_dn = uav.max_flight_path_angle_rad, uav.max_descent_angle_rad
-    o0 = np.asarray(moving.pos_m, float)
+    if fpa_limits is None:
+        fpa_limits = (uav.max_flight_path_angle_rad, uav.max_descent_angle_rad)
+    fpa_up, fpa_dn = fpa_limits
     w = np.asarray(moving.vel_mps, float)
-    # Time samples: fine while the encounter is near, coarser later; each sample's step sets its margin.
-    t_rel = np.concatenate([np.arange(0.0, 8.0, _DYN_DT_S), np.arange(8.0, horizon_s + 1e-9, 2 * _DYN_DT_S)])
-    gaps = np.diff(t_rel)
-    dt_rel = np.maximum(np.concatenate([gaps[:1], gaps]), np.concatenate([gaps, gaps[-1:]]))
-    var0 = float(moving.sigma_h_m(0.0)) ** 2
-    v_rel = speed + float(np.linalg.norm(w))
+    o0 = np.asarray(moving.pos_m, float)
+    ox, oy, oz = float(o0[0]), float(o0[1]), float(o0[2])
+    wx, wy, wz = float(w[0]), float(w[1]), float(w[2])
+    t_rel, dt_rel, t_list = _time_grid(horizon_s)
+    if var0 is None:
+        var0 = float(moving.sigma_h_m(0.0)) ** 2
+    v_rel = speed + math.sqrt(float(w.dot(w)))  # = np.linalg.norm
     sample_margin_all = (v_rel * dt_rel / 2.0) ** 2 / (2.0 * (moving.radius_m + d_buff_m))
-    p = p.copy()
+    sm_list = sample_margin_all.tolist()
+    r_base = moving.radius_m + d_buff_m
+    z_lo, z_hi = z_band
+    px, py, pz = float(p[0]), float(p[1]), float(p[2])
+    tx, ty, tz = float(target[0]), float(target[1]), float(target[2])
+    sqrt, sin, cos = math.sqrt, math.sin, math.cos
     t_abs = 0.0
     points = []
     first_delta = None
     first_side = 0
-    if mode == "yaw":
-        offs = np.arange(-math.pi + _DYN_YAW_STEP_RAD, math.pi, _DYN_YAW_STEP_RAD)
+    yaw = mode == "yaw"
+    if yaw:
+        bias = RIGHT_BIAS_RAD if prefer_side is None else math.pi / 2
+        want = -1 if prefer_side is None else prefer_side
     else:
-        gam = np.linspace(-fpa_dn, fpa_up, _DYN_PITCH_STEPS)
-    for k in range(_DYN_MAX_POINTS + 1):
-        b = math.atan2(target[1] - p[1], target[0] - p[0])
-        dist_h = float(np.linalg.norm(target[:2] - p[:2]))
-        g_t = float(np.clip(math.atan2(target[2] - p[2], max(dist_h, 1e-9)), -fpa_dn, fpa_up))
-        if mode == "yaw":
-            # After the first dodge point, courses more than 90 deg off the target are not worth evaluating.
-            fan = offs if k == 0 else offs[np.abs(offs) <= math.pi / 2]
-            psi_c = np.concatenate([[b], b + fan])
-            gamma_c = np.full(len(psi_c), g_t)
-            dev = np.concatenate([[0.0], fan])
+        gam = _pitch_fan(fpa_dn, fpa_up)
+
+    def margin_at(i, cd):
+        """The predicted margin at sample i of candidate cd (turn_then_straight_m's operations)."""
+        t_turn, omega, s_end, c_end, sR, vh, cp, sp, vz = cd
+        t = t_list[i]
+        if t < t_turn:
+            a = omega * t
+            sa, ca, run = sin(a), cos(a), (t - t) * vh
         else:
-            psi_c = np.full(len(gam) + 1, b)
-            gamma_c = np.concatenate([[g_t], gam])
-            dev = gamma_c - g_t
-        keep = t_rel <= horizon_s - t_abs + 1e-9
-        t = t_rel[keep]
-        sample_margin = sample_margin_all[keep]
-        if len(t) < 2:
-            return None
-        reach = int(np.searchsorted(t, dist_h / speed + 1e-9)) + 1
-        t = t[: max(reach, 2)]  # do not look beyond reaching the target on the direct course
-        sample_margin = sample_margin[: len(t)]
-        (x, y, z), t_turn = turn_then_straight_m(p, psi, speed, R, psi_c, gamma_c, t, z_band)
+            sa, ca, run = s_end, c_end, (t - t_turn) * vh
+        along = R * sa
+        across = sR * (1.0 - ca)
         ta = t_abs + t
-        r_eff = moving.radius_m + d_buff_m + K_SIGMA * np.sqrt(var0 + PROCESS_NOISE_M2PS * ta)
-        # Sampling in time can miss the true minimum by at most (v_rel dt / 2)^2 / (2 r): add it.
-        r_eff = r_eff + sample_margin
-        margin = np.sqrt((x - (o0[0] + ta * w[0])) ** 2 + (y - (o0[1] + ta * w[1])) ** 2 + (z - (o0[2] + ta * w[2])) ** 2) - r_eff
-        clear = margin.min(axis=1) >= 0.0
-        if clear[0]:
+        dx = px + along * c0 - across * s0 + run * cp - (ox + ta * wx)
+        dy = py + along * s0 + across * c0 + run * sp - (oy + ta * wy)
+        z = pz + vz * t
+        z = z_lo if z < z_lo else z
+        z = z_hi if z > z_hi else z
+        dz = z - (oz + ta * wz)
+        return sqrt(dx * dx + dy * dy + dz * dz) - (r_base + K_SIGMA * sqrt(var0 + PROCESS_NOISE_M2PS * ta) + sm_list[i])
+
+    def closest(cd):
+        """Straight part of cd relative to the obstacle: D(t) = A + (t - t_turn) U (A, U 3D, z unclipped)."""
+        t_turn, omega, s_end, c_end, sR, vh, cp, sp, vz = cd
+        along, across = R * s_end, sR * (1.0 - c_end)
+        ta = t_abs + t_turn
+        return (px + along * c0 - across * s0 - (ox + ta * wx), py + along * s0 + across * c0 - (oy + ta * wy),
+                pz + vz * t_turn - (oz + ta * wz), vh * cp - wx, vh * sp - wy, vz - wz)
+
+    hint = [0]  # the sample that last proved a candidate blocked: the next one is probed there first
+
+    def probe_blocked(cd, n_t):
+        """True if a sample near cd's closest approach (or the last violated one) is violated: then cd is
+        blocked, exactly."""
+        h0 = hint[0]
+        if h0 < n_t and margin_at(h0, cd) < 0.0:
+            return True
+        ax, ay, az, ux, uy, uz = closest(cd)
+        uu = ux * ux + uy * uy
+        t_star = cd[0] + (-(ax * ux + ay * uy) / uu if uu > 0.0 else 0.0)
+        i0 = min(bisect.bisect_left(t_list, t_star, 0, n_t), n_t - 1)
+        for i in (i0, i0 - 1, i0 + 1):
+            if 0 <= i < n_t and i != h0 and margin_at(i, cd) < 0.0:
+                hint[0] = i
+                return True
+        return False
+
+    def certified_clear(cd, n_t, budget=24):
+        """True if every sample of cd is clear, False if one is not (both exact), None when undecided within
+        the budget.  The samples of the turn are evaluated; on the straight part the relative motion is
+        linear, so an interval of samples is clear when the closest approach over it exceeds the inflated
+        radius at its end (the largest: it only grows along the samples) -- horizontal distance, or 3D
+        while the altitude stays inside the band; intervals that do not pass are halved, down to samples."""
+        t_turn = cd[0]
+        i_turn = bisect.bisect_left(t_list, t_turn, 0, n_t)  # samples [0, i_turn) are in the turn
+        for i in range(i_turn):
+            if margin_at(i, cd) < 0.0:
+                return False
+        if i_turn >= n_t:
+            return True
+        ax, ay, az, ux, uy, uz = closest(cd)
+        vz = cd[8]
+        stack = [(i_turn, n_t - 1)]
+        while stack:
+            i_a, i_b = stack.pop()
+            if i_b - i_a <= 1:
+                for i in range(i_a, i_b + 1):
+                    if margin_at(i, cd) < 0.0:
+                        return False
+                continue
+            s_a, s_b = t_list[i_a] - t_turn, t_list[i_b] - t_turn
+            za, zb = pz + vz * t_list[i_a], pz + vz * t_list[i_b]
+            in_band = min(za, zb) >= z_lo + 1e-6 and max(za, zb) <= z_hi - 1e-6
+            uz_, az_ = (uz, az) if in_band else (0.0, 0.0)
+            uu = ux * ux + uy * uy + uz_ * uz_
+            s = -(ax * ux + ay * uy + az_ * uz_) / uu if uu > 0.0 else 0.0
+            s = min(max(s, s_a), s_b)
+            ex, ey, ez = ax + s * ux, ay + s * uy, az_ + s * uz_
+            r_max = r_base + K_SIGMA * sqrt(var0 + PROCESS_NOISE_M2PS * (t_abs + t_list[i_b])) + sm_list[i_b]
+            if sqrt(ex * ex + ey * ey + ez * ez) - r_max >= _CERTIFY_M:
+                continue
+            budget -= 1
+            if budget < 0:
+                return None
+            mid = (i_a + i_b) // 2
+            stack.append((mid + 1, i_b))
+            stack.append((i_a, mid))
+        return True
+
+    def full_margins(cd, n_t):
+        """The margins at every sample of cd (numpy; the same operations)."""
+        t_turn, omega, s_end, c_end, sR, vh, cp, sp, vz = cd
+        t = t_rel[:n_t]
+        ta = t_abs + t
+        r_eff = r_base + K_SIGMA * np.sqrt(var0 + PROCESS_NOISE_M2PS * ta)
+        r_eff = r_eff + sample_margin_all[:n_t]
+        in_turn = t < t_turn
+        ang = omega * t
+        sa = np.where(in_turn, np.sin(ang), s_end)
+        ca = np.where(in_turn, np.cos(ang), c_end)
+        along = R * sa
+        across = sR * (1.0 - ca)
+        run = (t - np.minimum(t, t_turn)) * vh
+        x = px + along * c0 - across * s0 + run * cp
+        y = py + along * s0 + across * c0 + run * sp
+        z = np.minimum(np.maximum(pz + vz * t, z_lo), z_hi)
+        return np.sqrt((x - (ox + ta * wx)) ** 2 + (y - (oy + ta * wy)) ** 2 + (z - (oz + ta * wz)) ** 2) - r_eff
+
+    def point_at(i, cd):
+        t_turn, omega, s_end, c_end, sR, vh, cp, sp, vz = cd
+        t = t_list[i]
+        if t < t_turn:
+            a = omega * t
+            sa, ca, run = sin(a), cos(a), (t - t) * vh
+        else:
+            sa, ca, run = s_end, c_end, (t - t_turn) * vh
+        along, across = R * sa, sR * (1.0 - ca)
+        z = pz + vz * t
+        z = z_lo if z < z_lo else z
+        z = z_hi if z > z_hi else z
+        return px + along * c0 - across * s0 + run * cp, py + along * s0 + across * c0 + run * sp, z
+
+    for k in range(_DYN_MAX_POINTS + 1):
+        b = math.atan2(ty - py, tx - px)
+        dxy = np.array([tx - px, ty - py])
+        dist_h = math.sqrt(float(dxy.dot(dxy)))  # = np.linalg.norm
+        g_t = min(max(math.atan2(tz - pz, max(dist_h, 1e-9)), -fpa_dn), fpa_up)
+        n_keep = bisect.bisect_right(t_list, horizon_s - t_abs + 1e-9)
+        if n_keep < 2:
+            return None
+        # Do not look beyond reaching the target on the direct course.
+        n_t = min(max(bisect.bisect_left(t_list, dist_h / speed + 1e-9, 0, n_keep) + 1, 2), n_keep)
+        c0, s0 = cos(psi), sin(psi)
+        if yaw:
+            dev = _YAW_DEV[0 if k == 0 else 1]
+            vh_y = speed * cos(g_t)
+            omega_y, r_over_vh, vz_y = vh_y / R, R / vh_y, speed * sin(g_t)
+
+            def cand(j, d_j, psi_j):
+                t_turn = abs(d_j) * r_over_vh
+                a = omega_y * t_turn
+                sgn = (d_j > 0.0) - (d_j < 0.0)
+                return (t_turn, omega_y, sin(a), cos(a), sgn * R, vh_y, cos(psi_j), sin(psi_j), vz_y)
+
+            d0 = (b + 0.0 - psi + math.pi) % (2.0 * math.pi) - math.pi
+            cd0 = cand(0, d0, b + 0.0)
+        else:
+            gamma_c = [g_t, *gam]
+            d0 = (b - psi + math.pi) % (2.0 * math.pi) - math.pi
+            sgn0 = (d0 > 0.0) - (d0 < 0.0)
+            cb, sb = cos(b), sin(b)
+
+            def cand(j, d_j=d0, psi_j=b):
+                g = gamma_c[j]
+                vh = speed * cos(g)
+                t_turn = abs(d_j) * (R / vh)
+                omega = vh / R
+                a = t_turn * omega
+                return (t_turn, omega, sin(a), cos(a), sgn0 * R, vh, cb, sb, speed * sin(g))
+
+            cd0 = cand(0)
+        # The direct course (candidate 0): clear -> the target is reachable from here.
+        if k == 0 and probe_blocked(cd0, n_t):
+            clear0 = False
+        else:
+            clear0 = certified_clear(cd0, n_t)
+            if clear0 is None:
+                clear0 = bool(full_margins(cd0, n_t).min() >= 0.0)
+        if clear0:
             break  # the course from here to the target is clear of the predicted obstacle
         if k == _DYN_MAX_POINTS:
             return None
-        cost = np.abs(dev)
-        if mode == "yaw":
-            turn_dir = np.sign(_wrap(psi_c - psi))
-            bias = RIGHT_BIAS_RAD if prefer_side is None else math.pi / 2
-            want = -1 if prefer_side is None else prefer_side
-            cost = cost + np.where(turn_dir == want, 0.0, bias)
-        cost = np.where(clear, cost, np.inf)
-        j = int(np.argmin(cost))
-        if not np.isfinite(cost[j]):
-            return None
-        # Next dodge point: where the candidate passes the obstacle, on its straight part.
-        i_ca = int(np.argmin(margin[j]))
-        i_min = int(np.searchsorted(t, t_turn[j] + 0.5))
-        i = min(max(i_ca, i_min, 1), len(t) - 1)
+        if margin_at(0, cd0) < 0.0:
+            # At t = 0 every candidate is here: all are blocked.
+            return _YAW_LOSES if (yaw and k == 0 and beat_delta is not None) else None
+        if yaw:
+            psi_c = b + dev
+            d = (psi_c - psi + math.pi) % (2.0 * math.pi) - math.pi
+            cost = _YAW_ABS_DEV[0 if k == 0 else 1] + np.where(np.sign(d) == want, 0.0, bias)
+            order = np.argsort(cost, kind="stable").tolist()
+            d_l, psi_l, cost_l, dev_l = d.tolist(), psi_c.tolist(), cost.tolist(), dev.tolist()
+            # Only a first deviation <= beat_delta is wanted: its cost is <= beat_delta + bias.
+            cost_cap = beat_delta + bias if (beat_delta is not None and k == 0) else math.inf
+        else:
+            dev_l = [g - g_t for g in gamma_c]
+            order = np.argsort(np.abs(np.array(dev_l)), kind="stable").tolist()
+        j = cdj = margins = None
+        for jj in order:
+            if jj == 0:
+                continue  # not clear
+            if yaw:
+                if cost_l[jj] > cost_cap:
+                    return _YAW_LOSES
+                cd = cand(jj, d_l[jj], psi_l[jj])
+            else:
+                cd = cand(jj)
+            if probe_blocked(cd, n_t):
+                continue
+            m = full_margins(cd, n_t)
+            i_worst = int(np.argmin(m))
+            if m[i_worst] >= 0.0:
+                j, cdj, margins = jj, cd, m
+                break
+            hint[0] = i_worst
+        if j is None:
+            return _YAW_LOSES if (yaw and k == 0 and beat_delta is not None) else None
         if first_delta is None:
-            first_delta = float(abs(dev[j]))
-            first_side = int(np.sign(_wrap(psi_c[j] - psi))) if mode == "yaw" else 0
-        p = np.array([x[j, i], y[j, i], z[min(j, len(z) - 1), i]])
-        points.append(p)
-        psi = float(psi_c[j]) if t[i] >= t_turn[j] else float(psi + np.sign(_wrap(psi_c[j] - psi)) * speed * math.cos(gamma_c[j]) * t[i] / R)
-        t_abs += float(t[i])
-    pts = np.array(points).reshape(-1, 3)
+            first_delta = float(abs(dev_l[j]))
+            if beat_delta is not None and first_delta > beat_delta:
+                return _YAW_LOSES
+            first_side = ((d_l[j] > 0.0) - (d_l[j] < 0.0)) if yaw else 0
+        # Next dodge point: where the candidate passes the obstacle, on its straight part.
+        t_turn_j = cdj[0]
+        i_ca = int(np.argmin(margins))
+        i_min = bisect.bisect_left(t_list, t_turn_j + 0.5, 0, n_t)
+        i = min(max(i_ca, i_min, 1), n_t - 1)
+        t_i = t_list[i]
+        if yaw:
+            psi_j, sgn_j, g_j = psi_l[j], (d_l[j] > 0.0) - (d_l[j] < 0.0), g_t
+        else:
+            psi_j, sgn_j, g_j = b, sgn0, gamma_c[j]
+        x_i, y_i, z_i = point_at(i, cdj)
+        psi = float(psi_j) if t_i >= t_turn_j else float(psi + float(sgn_j) * speed * cos(g_j) * t_i / R)
+        px, py, pz = x_i, y_i, z_i
+        points.append((px, py, pz))
+        t_abs += t_i
+    pts = np.array(points, float).reshape(-1, 3)
     return pts, (first_delta or 0.0), first_side
 
 
@@ -629,34 +1102,52 @@ def plan_dynamic_dodge(
     means the course to the target is already clear.  Static obstacles and
     the fence of ``world`` are checked on the resulting polyline.  Raises
     InfeasibleDodgeError when neither plane gives a clear sequence.
+
+    Of the valid sequences the one with the smaller first deviation wins, yaw on a tie.  The
+    pitch sequence is computed first: when it is valid, the yaw sequence is followed only while
+    its first deviation can still be <= the pitch one (the same choice, less work).
     """
     p = np.asarray(start_m, float)
     f = np.asarray(target_m, float)
     z_band = (world.fence.min_alt_m, world.fence.max_alt_m) if world is not None else (-math.inf, math.inf)
+    var0 = _initial_variance(moving)
+    fpa = (uav.max_flight_path_angle_rad, uav.max_descent_angle_rad)
     static_world = None
-    if world is not None:
-        o = world.obstacles
-        static_world = World(world.fence, ObstacleSet(o.cyl_xy_m, o.cyl_radius_m, o.cyl_height_m))
-    results = []
-    for rank, mode in enumerate(("yaw", "pitch")):
-        r = _dynamic_sequence(p, heading_rad, speed_mps, f, moving, d_buff_m, uav, z_band, horizon_s, mode, prefer_side)
-        if r is None:
-            continue
-        pts, delta, side = r
+
+    def valid(poly):
+        nonlocal static_world
+        if world is None:
+            return True
+        if static_world is None:
+            o = world.obstacles
+            static_world = World(world.fence, ObstacleSet(o.cyl_xy_m, o.cyl_radius_m, o.cyl_height_m))
+        a, b = poly[:-1], poly[1:]
+        return _segments_clear(static_world, a, b, d_buff_m) and bool(static_world.segment_inside(a, b).all())
+
+    args = (p, heading_rad, speed_mps, f, moving, d_buff_m, uav, z_band, horizon_s)
+    pitch = _dynamic_sequence(*args, "pitch", prefer_side, var0, fpa)
+    # Both planes start with the same direct course: clear for one, clear for the other.
+    if pitch is not None and len(pitch[0]) == 0:
+        return DodgeResult("ok", "none", pitch[0], 0.0, _polyline_length_m(np.vstack([p, f])))
+    pitch_ok = None
+    if pitch is not None:
+        poly = np.vstack([p, pitch[0], f])
+        if valid(poly):
+            pitch_ok = ("pitch", pitch[0], pitch[1], _polyline_length_m(poly), pitch[2])
+    yaw = _dynamic_sequence(*args, "yaw", prefer_side, var0, fpa, pitch_ok[2] if pitch_ok else None)
+    if yaw is not None and yaw is not _YAW_LOSES:
+        pts, delta, side = yaw
         poly = np.vstack([p, pts, f])
         if len(pts) == 0:
             return DodgeResult("ok", "none", pts, 0.0, _polyline_length_m(poly))
-        if static_world is not None:
-            a, b = poly[:-1], poly[1:]
-            if (static_world.segment_clearance_m(a, b) < d_buff_m).any() or not static_world.segment_inside(a, b).all():
-                continue
-        results.append((delta, rank, _polyline_length_m(poly), mode, pts, side))
-    if not results:
-        raise InfeasibleDodgeError(
-            f"no yaw or pitch dodge sequence clears the moving obstacle {moving.id!r} within {horizon_s:g} s"
-        )
-    delta, _, length, kind, pts, side = min(results, key=lambda x: (x[0], x[1], x[2]))
-    return DodgeResult("ok", kind, pts, float(delta), float(length), int(side))
+        if (pitch_ok is None or delta <= pitch_ok[2]) and valid(poly):
+            return DodgeResult("ok", "yaw", pts, float(delta), _polyline_length_m(poly), int(side))
+    if pitch_ok is not None:
+        kind, pts, delta, length, side = pitch_ok
+        return DodgeResult("ok", kind, pts, float(delta), float(length), int(side))
+    raise InfeasibleDodgeError(
+        f"no yaw or pitch dodge sequence clears the moving obstacle {moving.id!r} within {horizon_s:g} s"
+    )
 
 
 def dodge(
