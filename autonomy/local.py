@@ -96,7 +96,7 @@ import numpy as np
 from .errors import InfeasibleDodgeError
 from .scenario import Cylinder, Fence, UavLimits
 from .validate import _EPS_M as _CHECK_EPS_M
-from .validate import arcs_clearance_inside, check_path, fillet_arcs_m, fillet_tangent_lengths_m
+from .validate import arcs_clearance_inside, check_path, fillet_arcs_m
 from .world import ObstacleSet, World
 
 K_SIGMA = 3.0  # inflation of a moving obstacle's radius [standard deviations]
@@ -213,12 +213,6 @@ _UNBOUNDED_FENCE = Fence(np.array([[-_UNBOUNDED_BIG_M, -_UNBOUNDED_BIG_M], [_UNB
 _UNBOUNDED_FENCE.polygon_enu_m.flags.writeable = False
 
 
-def _well_inside_unbounded(world: World, points) -> bool:
-    """Whether ``world`` has the unbounded fence and the points (and so every segment and arc between them, which
-    stay within R_min of them) are far inside it: then World.inside and World.segment_inside are all True."""
-    return world.fence is _UNBOUNDED_FENCE and float(np.abs(points).max()) <= 1e6
-
-
 # -- clearance decided from bounds ------------------------------------------------------------
 # ObstacleSet.segment_clearance_m runs a golden-section search for every segment-cylinder pair it
 # has no closed form for.  Most questions a dodge asks are far from their threshold; they are
@@ -250,7 +244,7 @@ def _clearance_bounds_scalar(obstacles: ObstacleSet, a, b):
     cyls = list(zip(obstacles.cyl_xy_m[:, 0].tolist(), obstacles.cyl_xy_m[:, 1].tolist(),
                     obstacles.cyl_radius_m.tolist(), obstacles.cyl_height_m.tolist()))
     sphs = list(zip(obstacles.sph_xyz_m.tolist(), obstacles.sph_radius_m.tolist()))
-    for (ax, ay, az), (bx, by, bz) in zip(a.tolist(), b.tolist()):
+    for (ax, ay, az), (bx, by, bz) in zip(a, b):
         ex, ey, ez = bx - ax, by - ay, bz - az
         lo = hi = math.inf
         for (sx, sy, sz), sr in sphs:
@@ -279,25 +273,31 @@ def _clearance_bounds_scalar(obstacles: ObstacleSet, a, b):
 def _clearance_verdict(obstacles: ObstacleSet, a, b, thr):
     """Whether obstacles.segment_clearance_m(a, b) >= thr for every segment (thr scalar or (N,)):
     True / False when the bounds decide it, None for a close call (ask segment_clearance_m)."""
-    a = np.asarray(a, float)
-    b = np.asarray(b, float)
     n = len(a)
     if n == 0:
         return True
-    if not (np.isfinite(a).all() and np.isfinite(b).all()):
-        return None
     n_obst = len(obstacles.cyl_radius_m) + len(obstacles.sph_radius_m)
-    if n_obst == 0:
-        return bool(np.all(np.inf >= np.asarray(thr, float)))
     if n * n_obst <= 24:
+        a = a.tolist() if isinstance(a, np.ndarray) else a
+        b = b.tolist() if isinstance(b, np.ndarray) else b
+        if not all(map(math.isfinite, (v for q in (*a, *b) for v in q))):
+            return None
+        thr_l = thr.tolist() if isinstance(thr, np.ndarray) else (list(thr) if isinstance(thr, (list, tuple)) else [float(thr)] * n)
+        if n_obst == 0:
+            return all(math.inf >= t_ for t_ in thr_l)
         lows, highs = _clearance_bounds_scalar(obstacles, a, b)
-        thr_l = np.broadcast_to(np.asarray(thr, float), (n,)).tolist()
         if all(lo >= t + _DECIDE_M for lo, t in zip(lows, thr_l)):
             return True
         if any(hi < t - _DECIDE_M for hi, t in zip(highs, thr_l)):
             return False
         return None
+    a = np.asarray(a, float)
+    b = np.asarray(b, float)
+    if not (np.isfinite(a).all() and np.isfinite(b).all()):
+        return None
     thr = np.asarray(thr, float)
+    if n_obst == 0:
+        return bool(np.all(np.inf >= thr))
     lo = np.full(n, np.inf)
     hi = np.full(n, np.inf)
     if len(obstacles.sph_radius_m):
@@ -343,47 +343,96 @@ def _segments_clear(world: World, a, b, thr) -> bool:
 
 
 def _path_ok(waypoints_m, world: World, uav: UavLimits, clearance_m: float) -> bool:
-    """= not check_path(waypoints_m, world, uav, clearance_m): the same tests, cheapest first, stopping at the
-    first violation, clearance decided from bounds where they are clear-cut (see _clearance_verdict)."""
+    """= not check_path(waypoints_m, world, uav, clearance_m).
+
+    The same tests in scalar arithmetic, cheapest first, stopping at the first violation; the
+    clearance of segments and fillet chords from closed-form bounds (_clearance_verdict).  Any
+    test that comes within rounding distance of its threshold is a close call: then check_path
+    itself answers.
+    """
     w = np.asarray(waypoints_m, float)
-    if w.ndim != 2 or w.shape[1] != 3 or len(w) < 2 or not np.all(np.isfinite(w)):
+    if w.ndim != 2 or w.shape[1] != 3 or len(w) < 2:
         return False
-    a, b = w[:-1], w[1:]
+    pts = w.tolist()
+    if not all(map(math.isfinite, (v for q in pts for v in q))):
+        return False
+    exact = lambda: not check_path(w, world, uav, clearance_m)  # noqa: E731
     radius = uav.min_turn_radius_m
-    lh = np.linalg.norm(b[:, :2] - a[:, :2], axis=1)
-    dz = b[:, 2] - a[:, 2]
     climb_max = math.tan(uav.max_flight_path_angle_rad)
     descent_max = math.tan(uav.max_descent_angle_rad)
-    for lh_i, dz_i in zip(lh.tolist(), dz.tolist()):
-        if lh_i < 1e-9:
-            return False
-        slope = dz_i / lh_i
+    lh, units = [], []
+    for (ax, ay, az), (bx, by, bz) in zip(pts[:-1], pts[1:]):
+        dx, dy = bx - ax, by - ay
+        l = math.sqrt(dx * dx + dy * dy)
+        if l < 1e-9:
+            return False  # no horizontal extent
+        slope = (bz - az) / l
         if slope > climb_max + 1e-9 or -slope > descent_max + 1e-9:
             return False
-    t = fillet_tangent_lengths_m(w, radius)
-    if np.any(t[:-1] + t[1:] > lh + 1e-6):
-        return False
-    far_inside = _well_inside_unbounded(world, w)
+        lh.append(l)
+        m = max(l, 1e-12)
+        units.append((dx / m, dy / m))
+    # Fillet tangent lengths R tan(dpsi / 2) and the turn rule t_i + t_i+1 <= L_h.
+    tan_len = [0.0]
+    dpsi = []
+    for (ux1, uy1), (ux2, uy2) in zip(units[:-1], units[1:]):
+        ang = math.acos(min(max(ux1 * ux2 + uy1 * uy2, -1.0), 1.0))
+        dpsi.append(ang)
+        tan_len.append(radius * math.tan(ang / 2.0) if ang < math.pi - 1e-9 else math.inf)
+    tan_len.append(0.0)
+    for i, l in enumerate(lh):
+        over = tan_len[i] + tan_len[i + 1] - (l + 1e-6)
+        if abs(over) < 1e-7:
+            return exact()
+        if over > 0.0:
+            return False
+    far_inside = world.fence is _UNBOUNDED_FENCE and max(abs(v) for q in pts for v in q) <= 1e6
+    a, b = w[:-1], w[1:]
     if not far_inside and not (world.inside(w).all() and world.segment_inside(a, b).all()):
         return False
-    if not _segments_clear(world, a, b, clearance_m - _CHECK_EPS_M):
+    verdict = _clearance_verdict(world.obstacles, a, b, clearance_m - _CHECK_EPS_M)
+    if verdict is None:
+        return exact()
+    if not verdict:
         return False
-    if len(w) > 2:
-        arcs = [(i, pts, sag) for i, pts, sag in fillet_arcs_m(w, radius)
-                if np.isfinite(t[i]) and t[i] <= min(lh[i - 1], lh[i]) + 1e-6]
-        if arcs:
-            ca = np.concatenate([pts[:-1] for _, pts, _ in arcs])
-            cb = np.concatenate([pts[1:] for _, pts, _ in arcs])
-            sag = np.concatenate([np.full(len(pts) - 1, s_) for _, pts, s_ in arcs])
+    if len(pts) > 2:
+        # Fillet arcs as validate.fillet_arcs_m builds them (chords every <= 10 deg).
+        ca, cb, thr = [], [], []
+        step = math.radians(10.0)
+        for k, ang in enumerate(dpsi):
+            i = k + 1
+            if ang < 1e-9 or ang >= math.pi - 1e-9:
+                continue
+            t = radius * math.tan(ang / 2.0)
+            (ux1, uy1), (ux2, uy2) = units[k], units[k + 1]
+            px_, py_, pz_ = pts[i]
+            t1x, t1y = px_ - t * ux1, py_ - t * uy1
+            t2x, t2y = px_ + t * ux2, py_ + t * uy2
+            sgn = 1.0 if ux1 * uy2 - uy1 * ux2 > 0 else -1.0
+            cx, cy = t1x + radius * (-uy1 * sgn), t1y + radius * (ux1 * sgn)
+            a0 = math.atan2(t1y - cy, t1x - cx)
+            a1 = math.atan2(t2y - cy, t2x - cx)
+            sweep = (a1 - a0 + math.pi) % (2 * math.pi) - math.pi
+            n = max(2, int(math.ceil(abs(sweep) / step)) + 1)
+            z_in = pz_ + (pts[i - 1][2] - pz_) * (t / max(lh[k], 1e-12))
+            z_out = pz_ + (pts[i + 1][2] - pz_) * (t / max(lh[k + 1], 1e-12))
+            sag = radius * (1.0 - math.cos(abs(sweep) / (n - 1) / 2.0))
+            arc = [(cx + radius * math.cos(a0 + sweep * q / (n - 1)), cy + radius * math.sin(a0 + sweep * q / (n - 1)),
+                    z_in + (z_out - z_in) * q / (n - 1)) for q in range(n)]
+            ca.extend(arc[:-1])
+            cb.extend(arc[1:])
+            thr.extend([(clearance_m - _CHECK_EPS_M) + sag] * (n - 1))
+        if ca:
             # An arc's clearance is its chords' minimum less its sagitta.
-            verdict = _clearance_verdict(world.obstacles, ca, cb, (clearance_m - _CHECK_EPS_M) + sag)
+            verdict = _clearance_verdict(world.obstacles, ca, cb, thr)
             if verdict is None:
-                _, clear, inside = arcs_clearance_inside(arcs, world)
-                return not (np.any(clear < clearance_m - _CHECK_EPS_M) or not np.all(inside))
+                return exact()
             if not verdict:
                 return False
-            if not (far_inside and _well_inside_unbounded(world, ca)) and not world.segment_inside(ca, cb).all():
-                return False
+            if not (far_inside and max(abs(v) for q in ca for v in q[:2]) <= 1e6):
+                arcs = fillet_arcs_m(w, radius)
+                if not arcs_clearance_inside(arcs, world)[2].all():
+                    return False
     return True
 
 

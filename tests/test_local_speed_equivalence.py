@@ -196,3 +196,56 @@ if __name__ == "__main__" and "--record" in sys.argv:
     for name, o in (("dynamic", d), ("static", s)):
         k, n = np.unique(o["kinds"], return_counts=True)
         print(name, dict(zip(k.tolist(), n.tolist())))
+
+
+# -- the shortcuts against what they stand for ---------------------------------------------------
+
+def _random_polylines(rng, n):
+    for _ in range(n):
+        k = int(rng.integers(2, 6))
+        pts = np.column_stack([rng.uniform(-300, 300, k), rng.uniform(-300, 300, k), rng.uniform(60, 260, k)])
+        yield pts
+
+
+def _random_world(rng, bounded):
+    cyls = [Cylinder(rng.uniform(-250, 250, 2), rng.uniform(5, 60), rng.uniform(50, 300)) for _ in range(int(rng.integers(1, 5)))]
+    sph = [(tuple(rng.uniform(-250, 250, 2).tolist() + [rng.uniform(60, 260)]), rng.uniform(5, 30))
+           for _ in range(int(rng.integers(0, 3)))]
+    from autonomy import local as L
+    fence = _fence(60.0, 250.0) if bounded else L._UNBOUNDED_FENCE
+    return World(fence, ObstacleSet.from_obstacles(cyls, sph))
+
+
+def test_path_ok_is_check_path():
+    from autonomy import local as L
+    from autonomy.validate import check_path
+
+    rng = np.random.default_rng(11)
+    n_ok = 0
+    for i, poly in enumerate(_random_polylines(rng, 400)):
+        world = _random_world(rng, bounded=i % 2 == 0)
+        clearance = float(rng.choice([0.0, 3.0, 15.0]))
+        ok = L._path_ok(poly, world, UAV, clearance)
+        assert ok == (not check_path(poly, world, UAV, clearance)), (i, poly)
+        n_ok += ok
+    assert 20 < n_ok < 380  # both answers exercised
+
+
+def test_clearance_verdict_agrees_with_segment_clearance():
+    from autonomy import local as L
+
+    rng = np.random.default_rng(12)
+    decided = 0
+    for i in range(600):
+        world = _random_world(rng, bounded=False)
+        n = int(rng.integers(1, 30)) if i % 2 else int(rng.integers(1, 4))
+        a = np.column_stack([rng.uniform(-300, 300, n), rng.uniform(-300, 300, n), rng.uniform(0, 350, n)])
+        b = a + rng.normal(0, 120, (n, 3))
+        exact = world.segment_clearance_m(a, b)
+        # Thresholds far from, near and exactly at the true values.
+        for thr in (float(exact.min()), float(exact.min()) + 1e-3, float(exact.min()) - 0.2, 3.0, float(rng.uniform(-20, 40))):
+            v = L._clearance_verdict(world.obstacles, a, b, thr)
+            if v is not None:
+                decided += 1
+                assert v == bool((exact >= thr).all()), (i, thr)
+    assert decided > 1000
