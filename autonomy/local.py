@@ -54,7 +54,14 @@ preferred by ``RIGHT_BIAS_RAD``, as pilots do, so head-on encounters resolve
 consistently; ``prefer_side`` keeps the side of a previous solution).  The
 next dodge point is where that candidate passes closest to the obstacle;
 dodge points are added until the direct course from the last one to the
-target is clear (the paper's termination rule).
+target is clear (the paper's termination rule).  The answer is that of
+predicting every candidate at every time sample, but the work is lazy (see
+_dynamic_sequence): candidates visited cheapest first, one violated sample
+proves a candidate blocked, closed-form bounds of the straight part's
+closest approach clear or prune runs of samples.  Of the two planes the
+pitch one is computed first; the yaw one is followed only while it can
+still win.  The static dodge likewise decides segment clearance from
+closed-form bounds and leaves only close calls to the exact checks.
 
 Errors found in the paper's geometry
 ------------------------------------
@@ -770,7 +777,8 @@ def turn_then_straight_m(p0, psi0, speed_mps, radius_m, psi_c, gamma_c, t_s, z_b
     tt = np.minimum(t, t_turn)
     # Arc about the centre p0 + s R n(psi0): displacement along / across (left +) the initial heading.
     # (A straight start has t_turn = 0, so tt = 0 and the arc terms vanish.)
-    if np.ptp(gamma) == 0.0:
+    uniform = np.ptp(gamma) == 0.0
+    if uniform:
         # One turn rate for all: trig of the time grid and of the turn ends only (T + N evaluations, not N T).
         omega = float(vh[0, 0]) / radius_m
         in_turn = t < t_turn
@@ -785,7 +793,7 @@ def turn_then_straight_m(p0, psi0, speed_mps, radius_m, psi_c, gamma_c, t_s, z_b
     c0, s0 = math.cos(psi0), math.sin(psi0)
     x = p0[0] + along * c0 - across * s0 + run * np.cos(psi_c)
     y = p0[1] + along * s0 + across * c0 + run * np.sin(psi_c)
-    if np.ptp(gamma) == 0.0:
+    if uniform:
         z = np.minimum(np.maximum(p0[2] + (speed_mps * math.sin(float(gamma[0, 0]))) * t, z_band[0]), z_band[1])
     else:
         z = np.minimum(np.maximum(p0[2] + (speed_mps * np.sin(gamma)) * t, z_band[0]), z_band[1])
@@ -990,6 +998,61 @@ def _dynamic_sequence(p, psi, speed, target, moving, d_buff_m, uav, z_band, hori
             stack.append((i_a, mid))
         return True
 
+    def search(cd, n_t, budget=24):
+        """(True, first index of the smallest margin) if every sample of cd is clear, (False, a violated
+        sample) if not -- both exact -- or (None, None) when undecided within the budget.  Branch and
+        bound: the turn's samples and those around the straight part's closest approach are evaluated;
+        an interval of the straight part whose lower bound (as in certified_clear) exceeds the smallest
+        margin found can hold neither the minimum nor a violation; the others are halved."""
+        t_turn = cd[0]
+        i_turn = bisect.bisect_left(t_list, t_turn, 0, n_t)
+        best_v, best_i = math.inf, -1
+        seeds = list(range(i_turn))
+        if i_turn < n_t:
+            ax, ay, az, ux, uy, uz = closest(cd)
+            vz = cd[8]
+            uu = ux * ux + uy * uy
+            s_free_h = -(ax * ux + ay * uy) / uu if uu > 0.0 else 0.0
+            i0 = min(max(bisect.bisect_left(t_list, t_turn + s_free_h, 0, n_t), i_turn), n_t - 1)
+            seeds += [i for i in (i0 - 1, i0, i0 + 1) if i_turn <= i < n_t]
+        for i in seeds:
+            v = margin_at(i, cd)
+            if v < 0.0:
+                return False, i
+            if v < best_v or (v == best_v and i < best_i):
+                best_v, best_i = v, i
+        if i_turn >= n_t:
+            return True, best_i
+        stack = [(i_turn, n_t - 1)]
+        while stack:
+            i_a, i_b = stack.pop()
+            if i_b - i_a <= 1:
+                for i in range(i_a, i_b + 1):
+                    v = margin_at(i, cd)
+                    if v < 0.0:
+                        return False, i
+                    if v < best_v or (v == best_v and i < best_i):
+                        best_v, best_i = v, i
+                continue
+            s_a, s_b = t_list[i_a] - t_turn, t_list[i_b] - t_turn
+            za, zb = pz + vz * t_list[i_a], pz + vz * t_list[i_b]
+            in_band = min(za, zb) >= z_lo + 1e-6 and max(za, zb) <= z_hi - 1e-6
+            uz_, az_ = (uz, az) if in_band else (0.0, 0.0)
+            uu = ux * ux + uy * uy + uz_ * uz_
+            s = -(ax * ux + ay * uy + az_ * uz_) / uu if uu > 0.0 else 0.0
+            s = min(max(s, s_a), s_b)
+            ex, ey, ez = ax + s * ux, ay + s * uy, az_ + s * uz_
+            r_max = r_base + K_SIGMA * sqrt(var0 + PROCESS_NOISE_M2PS * (t_abs + t_list[i_b])) + sm_list[i_b]
+            if sqrt(ex * ex + ey * ey + ez * ez) - r_max > best_v + _CERTIFY_M:
+                continue
+            budget -= 1
+            if budget < 0:
+                return None, None
+            mid = (i_a + i_b) // 2
+            stack.append((mid + 1, i_b))
+            stack.append((i_a, mid))
+        return True, best_i
+
     def full_margins(cd, n_t):
         """The margins at every sample of cd (numpy; the same operations)."""
         t_turn, omega, s_end, c_end, sR, vh, cp, sp, vz = cd
@@ -1087,7 +1150,7 @@ def _dynamic_sequence(p, psi, speed, target, moving, d_buff_m, uav, z_band, hori
         else:
             dev_l = [g - g_t for g in gamma_c]
             order = np.argsort(np.abs(np.array(dev_l)), kind="stable").tolist()
-        j = cdj = margins = None
+        j = cdj = None
         for jj in order:
             if jj == 0:
                 continue  # not clear
@@ -1099,12 +1162,15 @@ def _dynamic_sequence(p, psi, speed, target, moving, d_buff_m, uav, z_band, hori
                 cd = cand(jj)
             if probe_blocked(cd, n_t):
                 continue
-            m = full_margins(cd, n_t)
-            i_worst = int(np.argmin(m))
-            if m[i_worst] >= 0.0:
-                j, cdj, margins = jj, cd, m
+            clear, i_ca = search(cd, n_t)
+            if clear is None:
+                m = full_margins(cd, n_t)
+                i_ca = int(np.argmin(m))
+                clear = bool(m[i_ca] >= 0.0)
+            if clear:
+                j, cdj = jj, cd
                 break
-            hint[0] = i_worst
+            hint[0] = i_ca
         if j is None:
             return _YAW_LOSES if (yaw and k == 0 and beat_delta is not None) else None
         if first_delta is None:
@@ -1114,7 +1180,6 @@ def _dynamic_sequence(p, psi, speed, target, moving, d_buff_m, uav, z_band, hori
             first_side = ((d_l[j] > 0.0) - (d_l[j] < 0.0)) if yaw else 0
         # Next dodge point: where the candidate passes the obstacle, on its straight part.
         t_turn_j = cdj[0]
-        i_ca = int(np.argmin(margins))
         i_min = bisect.bisect_left(t_list, t_turn_j + 0.5, 0, n_t)
         i = min(max(i_ca, i_min, 1), n_t - 1)
         t_i = t_list[i]
