@@ -191,6 +191,24 @@ class Autonomy:
     def initial_mission(self) -> SetMission:
         return SetMission(self.mission, FIRST_WAYPOINT_SEQ, FIRST_WAYPOINT_SEQ, "initial global plan")
 
+    def observe(self, now_s: float, vehicle: VehicleState) -> StepResult:
+        """Bookkeeping only (no decision): fold the vehicle's mission item into milestone progress,
+        and account for the end of the mission.  The daemon calls it on every telemetry update,
+        also while the autopilot flies RTL (when ``step`` is not called)."""
+        i = self._progress(vehicle)
+        if vehicle.mission_seq >= FIRST_WAYPOINT_SEQ and i >= len(self.mission):
+            return self._account_mission_end(now_s) or StepResult()
+        return StepResult()
+
+    def _account_mission_end(self, now_s: float) -> StepResult | None:
+        left = [m for m in self.milestone_ids if m not in self.visited and m not in self.unsafe]
+        if not left:
+            return None
+        # Defensive: every change of the mission accounts for the milestones it removes; one
+        # that still slipped out is not flown to any more, and is said so.
+        self.unsafe.update(left)
+        return self._log(now_s, Action.CONTINUE, f"the mission ended without milestones {left}: counted unsafe", None)
+
     def replan(self, now_s: float, vehicle: VehicleState, reason: str) -> StepResult:
         """An operator's request for a global amendment from where the aircraft is now."""
         self._vehicle = vehicle
@@ -235,12 +253,9 @@ class Autonomy:
             # (setting a later item current), and a prediction from the ground means nothing.
             return StepResult()
         if i >= len(self.mission):  # past the last waypoint: the autopilot's RTL is flying
-            left = [m for m in self.milestone_ids if m not in self.visited and m not in self.unsafe]
-            if left:
-                # Defensive: every change of the mission accounts for the milestones it removes;
-                # one that still slipped out is not flown to any more, and is said so.
-                self.unsafe.update(left)
-                return self._log(now_s, Action.CONTINUE, f"the mission ended without milestones {left}: counted unsafe", None)
+            ended = self._account_mission_end(now_s)
+            if ended is not None:
+                return ended
             if self.all_done and not self.finished:
                 self.finished = True
                 return self._log(now_s, Action.CONTINUE, "tour complete: the autopilot returns home (RTL)", None)

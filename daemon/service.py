@@ -422,6 +422,12 @@ class Daemon:
         if vs is None:
             return
         self._sweep(vs)
+        # Progress first: the last milestone passed since the previous step counts before the
+        # completion check (the autopilot may already be in RTL, where no step runs).
+        async with self._autonomy_lock:
+            seen = await off_loop(a.observe, now, vs)
+        for d in seen.decisions:
+            self.event("decision", f"{d.action}: {d.reason}", action=d.action, reason=d.reason, t_s=d.t_s)
         if self.state in ("flying", "returning") and a.all_done and vs.mission_seq > a.last_waypoint_seq:
             self.set_state("complete", "every milestone visited or unsafe; the autopilot returns home")
             self.save_progress(force=True)

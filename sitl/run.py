@@ -312,6 +312,7 @@ def run_sitl(args, scenario) -> int:
         speedup=args.speedup,
         samples=int(len(s)),
         feed_drops=final.get("feed", {}).get("messages_dropped", None),
+        feed_messages_ok=final.get("feed", {}).get("messages_ok", 0),  # detections the daemon received
     )
     if args.json:
         print(json.dumps(report, indent=2))

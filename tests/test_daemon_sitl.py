@@ -13,10 +13,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="measured: `uav-survey sitl dtu-paper --speedup 5` completes with 91.5% coverage but one "
-                          "collision (min separation -14.0 m) that the in-process flight does not have; issue 6 open",
-                   strict=False)
 def test_sitl_dtu_paper_matches_simulate():
+    """The whole stack flies what the in-process simulator flies: completed, no collision, the
+    coverage within 3 points, and the detections really reach the daemon (the pop-up building
+    at 60 s must be a track: a feed that never arrives flew this test into it once)."""
     run = lambda *a: subprocess.run([sys.executable, "-m", "daemon.cli", *a], cwd=str(ROOT), capture_output=True,  # noqa: E731
                                     text=True, timeout=240)
     r = run("sitl", "dtu-paper", "--speedup", "5", "--json")
@@ -25,5 +25,6 @@ def test_sitl_dtu_paper_matches_simulate():
     sim = json.loads(run("simulate", "dtu-paper", "--json").stdout)
     assert rep["collisions"] == 0
     assert rep["completed"]
+    assert rep["feed_messages_ok"] > 100  # 10 Hz of detection messages for the whole flight
     assert abs(rep["coverage_fraction"] - sim["coverage_fraction"]) <= 0.03
     assert set(sim) - {"decisions"} <= set(rep) | {"planned_length_m"}
