@@ -42,8 +42,8 @@ def test_flight_is_safe_and_completes(flights, name):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="measured: dtu-paper 1 fence breach (the aircraft swings wide of a corner near the fence), "
-                          "wide-834x577 83% coverage; issue 3 open", strict=False)
+@pytest.mark.xfail(reason="measured: no fence breach on either, but coverage 88.4% on dtu-paper (the plan's predicted "
+                          "coverage is 88.9%) and 77.5% on wide-834x577; issue 3 open", strict=False)
 @pytest.mark.parametrize("name", ["dtu-paper", "wide-834x577"])
 def test_flight_meets_the_coverage_and_fence_criteria(flights, name):
     _, r = flights[name]
@@ -52,8 +52,9 @@ def test_flight_meets_the_coverage_and_fence_criteria(flights, name):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="measured: the pop-up building is handled by a global amendment (its dodges' predicted flights "
-                          "do not keep the clearance), and the tour ends before the head-on aircraft appears at 150 s; "
+@pytest.mark.xfail(reason="measured: the pop-up building appears within 60 m of the aircraft and is handled by a global "
+                          "amendment (no dodge's predicted flight keeps the clearance), and the tour ends at about 131 s, "
+                          "before the head-on aircraft appears at 150 s (the autonomy does not command during RTL); "
                           "issue 3 open", strict=False)
 def test_dtu_paper_pop_up_and_head_on_each_cause_a_local_replan(flights):
     _, r = flights["dtu-paper"]
