@@ -259,7 +259,7 @@ class Scenario:
     planner: PlannerParams
     wind: Wind
     obstacles: tuple[Obstacle, ...]
-    arbiter: str = "rules"
+    arbiter: str = "mdp"
     warnings: tuple[str, ...] = ()
 
     @property
@@ -695,7 +695,7 @@ def _build(data: dict, r: _Reader, trust_turn_radius: bool) -> Scenario:
         raise r.fail("name", "missing key")
     if not isinstance(data["name"], str) or not data["name"].strip():
         raise r.fail("name", "expected a non-empty string")
-    arbiter = data.get("arbiter", "rules")
+    arbiter = data.get("arbiter", "mdp")
     if arbiter not in ARBITERS:
         raise r.fail("arbiter", f"must be one of {', '.join(ARBITERS)}, got {arbiter!r}")
 

@@ -173,3 +173,21 @@ def test_policy_show_explains_one_state(capsys):
     out = " ".join(capsys.readouterr().out.split())  # rich wraps lines
     assert "predicted to touch the obstacle" in out and "the shield forbids: keep flying the mission" in out
     assert main(["policy", "show", "--state", "-1"]) == 2
+
+
+# -- the default --------------------------------------------------------------------------------------------
+
+
+def test_the_mdp_is_the_default_arbiter_and_the_rules_stay_available():
+    from autonomy.mdp import configure
+    from autonomy.scenario import builtin_scenario_path, load_scenario
+
+    sc = load_scenario(builtin_scenario_path())
+    assert sc.arbiter == "mdp"
+    tuned, arb, params = configure(sc)
+    pol = load_policy()
+    assert isinstance(arb, MdpArbiter) and params.horizon_s == pol.param("horizon_s")
+    assert tuned.planner.collision_risk_threshold == pytest.approx(pol.param("collision_risk_threshold"))
+    rules = load_scenario(builtin_scenario_path(), overrides={"arbiter": "rules"})
+    _, arb, _ = configure(rules)
+    assert isinstance(arb, RuleArbiter)
