@@ -138,11 +138,18 @@ class Autonomy:
     """See the module docstring."""
 
     def __init__(self, scenario: Scenario, plan: GlobalPlan, arbiter: Arbiter | None = None,
-                 params: AutonomyParams = AutonomyParams()):
+                 params: AutonomyParams | None = None):
         self.scenario = scenario
         self.plan = plan
-        self.arbiter: Arbiter = arbiter or RuleArbiter()
-        self.params = params
+        if arbiter is None:
+            # The scenario's arbiter (default: the MDP policy with its searched parameters;
+            # ``arbiter = "rules"`` the paper's rules with the defaults).
+            from .mdp import configure
+
+            _, arbiter, tuned = configure(scenario, tune_planner=False)
+            params = params or tuned
+        self.arbiter: Arbiter = arbiter
+        self.params = params or AutonomyParams()
         self.map_world = World.known_from(scenario)
         self._found: dict[str, Cylinder] = {}  # tracked buildings not on the map, by track id
         self.mission: tuple[MissionWaypoint, ...] = tuple(

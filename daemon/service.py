@@ -256,10 +256,14 @@ class Daemon:
             except VehicleError as e:
                 self.event("warning", f"could not set WP_RADIUS: {e}")
         self.set_state("planning")
+        from autonomy.mdp import configure
+
+        # The scenario's arbiter as it was validated (the MDP policy's threshold and parameters, or the rules).
+        scenario, arbiter, tuned = configure(self.scenario, tune_planner=self._plan is None)
         t0 = time.perf_counter()
-        plan = self._plan if self._plan is not None else await asyncio.to_thread(plan_global, self.scenario)
+        plan = self._plan if self._plan is not None else await asyncio.to_thread(plan_global, scenario)
         self.plan_time_s = time.perf_counter() - t0 if self._plan is None else 0.0
-        self.autonomy = Autonomy(self.scenario, plan)
+        self.autonomy = Autonomy(scenario, plan, arbiter, params=tuned)
         self.event("info", f"global plan: {len(plan.mission_waypoints_m)} waypoints, {plan.length_m:.0f} m, "
                    f"{self.plan_time_s:.2f} s", plan_time_s=self.plan_time_s)
         snap = v.snapshot

@@ -99,11 +99,18 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
     """Fly the scenario; ``progress(t_s)`` is called now and then (for a progress bar)."""
     wall0 = time.perf_counter()
     plan_time_s = 0.0
+    if arbiter is None:
+        # The scenario's arbiter as it was validated: the MDP policy brings its searched Autonomy
+        # parameters and collision-risk threshold (autonomy.mdp.configure); the rules, the defaults.
+        from autonomy.mdp import configure
+
+        scenario, arbiter, tuned = configure(scenario, tune_planner=plan is None)
+        params = params or tuned
     if plan is None:
         t0 = time.perf_counter()
         plan = plan_for(scenario)
         plan_time_s = time.perf_counter() - t0
-    autonomy = Autonomy(scenario, plan, arbiter or RuleArbiter(), params=params or AutonomyParams())
+    autonomy = Autonomy(scenario, plan, arbiter, params=params or AutonomyParams())
     uav = scenario.uav
     nav = AutoNavigator(uav, nav_items(scenario, autonomy.mission), home_enu_m=(0.0, 0.0, 0.0),
                         wp_radius_m=uav.wp_radius_m, rtl_altitude_m=float(scenario.entry_enu_m[2]),

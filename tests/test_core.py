@@ -57,22 +57,27 @@ def _min_distance_to(track_pos, t_s, sphere_pos, sphere_vel, radius):
     return float((np.linalg.norm(track_pos - centres, axis=1) - radius).min())
 
 
+@pytest.mark.parametrize("arbiter", ["rules", "mdp"])
 @pytest.mark.parametrize("seed", range(8))
-def test_an_aircraft_on_collision_course_always_gets_a_mission_that_misses_it_by_more(autonomy_parts, seed):
-    """Seeded head-on and crossing encounters 6-10 s ahead on a survey leg: the autonomy must
-    answer with a mission change whose predicted flight passes the intruder further away than
-    the current mission does (the escape fan backs the paper's dodge up), never with nothing or
-    only a speed change."""
+def test_an_aircraft_on_collision_course_always_gets_a_mission_that_misses_it_by_more(autonomy_parts, seed, arbiter):
+    """Seeded head-on and crossing encounters 50-85% of the aircraft horizon ahead on a survey leg
+    (6-10 s with the rules' defaults): the autonomy must answer with a mission change whose
+    predicted flight passes the intruder further away than the current mission does, within
+    the horizon it judges aircraft over (the escape fan backs the paper's dodge up), never with
+    nothing or only a speed change -- with either arbiter."""
+    from dataclasses import replace
+
     s, plan = autonomy_parts
     rng = np.random.default_rng(seed)
-    a = Autonomy(s, plan)
+    a = Autonomy(replace(s, arbiter=arbiter), plan)
+    horizon = a.params.dynamic_horizon_s
     i = int(a.entry_seq - FIRST_WAYPOINT_SEQ) + 2
     p0, p1 = a.mission[i - 1].pos_enu_m, a.mission[i].pos_enu_m
     u = (p1 - p0) / np.linalg.norm(p1 - p0)
     vel = u * 30.0
     vs = VehicleState(80.0, p0.copy(), vel, 30.0, FIRST_WAYPOINT_SEQ + i, wind_enu_mps=s.wind.velocity_enu_mps)
     cur = a._predict(vs, a.mission[i:], p0)
-    t_hit = float(rng.uniform(6.0, 10.0))
+    t_hit = float(rng.uniform(0.5, 0.85)) * horizon
     k = int(np.searchsorted(cur.t_s, t_hit))
     meet = cur.pos_m[min(k, len(cur.pos_m) - 1)]
     ang = float(rng.uniform(-0.6, 0.6)) + math.pi  # roughly head-on, from ahead
@@ -80,12 +85,14 @@ def test_an_aircraft_on_collision_course_always_gets_a_mission_that_misses_it_by
     v_int = -15.0 * np.array([u[0] * c - u[1] * sn, u[0] * sn + u[1] * c, 0.0])
     start = meet - v_int * t_hit
     radius = float(rng.uniform(10.0, 25.0))
-    before = _min_distance_to(cur.pos_m, cur.t_s, start, v_int, radius)
+    seen = cur.t_s <= horizon
+    before = _min_distance_to(cur.pos_m[seen], cur.t_s[seen], start, v_int, radius)
     assert before < s.planner.safety_clearance_m  # the encounter really is a conflict
     res = a.step(80.0, vs, [_Track("T1", start, v_int, radius)])
     missions = [c for c in res.commands if isinstance(c, SetMission)]
     assert missions, f"no mission change: {[d.reason for d in res.decisions]}"
     new = missions[0]
     after_track = a._predict(vs, new.waypoints[new.current_seq - FIRST_WAYPOINT_SEQ:], None)
-    after = _min_distance_to(after_track.pos_m, after_track.t_s, start, v_int, radius)
+    seen = after_track.t_s <= horizon
+    after = _min_distance_to(after_track.pos_m[seen], after_track.t_s[seen], start, v_int, radius)
     assert after >= min(before + 5.0, s.planner.safety_clearance_m), (before, after, res.decisions[0].reason)
