@@ -18,9 +18,10 @@ SEEDS = tuple(range(1000, 1030))  # 30 scenarios
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="measured on 30 seeds (1000-1029): all plan, fly and complete, median coverage 80.5%, "
-                          "1 collision (seed 1025: a building that appears 3 s ahead of the aircraft, min separation "
-                          "-0.05 m; was 16 intervals in 5 scenarios); the closed-loop issue is open", strict=False)
+@pytest.mark.xfail(reason="measured on 30 seeds (1000-1029), default MDP arbiter: all plan, fly and complete, median "
+                          "coverage 83.8%, 1 collision (seed 1011, min separation -2.6 m; the rules: seed 1025, a building "
+                          "appearing 3 s ahead; was 16 intervals in 5 scenarios); the closed-loop issue is open",
+                   strict=False)
 def test_random_scenarios_have_no_collisions():
     rows = run_jobs([{"random_seed": s, "run": 0, "sensor_seed": s} for s in SEEDS],
                     workers=int(os.environ.get("UAV_MC_JOBS", "2")), progress_label="monte carlo")

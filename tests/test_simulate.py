@@ -42,8 +42,8 @@ def test_flight_is_safe_and_completes(flights, name):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="measured: no fence breach on either, but coverage 88.4% on dtu-paper (the plan's predicted "
-                          "coverage is 88.9%) and 77.5% on wide-834x577; issue 3 open", strict=False)
+@pytest.mark.xfail(reason="measured with the default MDP arbiter: dtu-paper meets both (94.4%, no breach); "
+                          "wide-834x577 86.2% coverage and 2 fence breaches; issue 3 open", strict=False)
 @pytest.mark.parametrize("name", ["dtu-paper", "wide-834x577"])
 def test_flight_meets_the_coverage_and_fence_criteria(flights, name):
     _, r = flights[name]
@@ -52,10 +52,9 @@ def test_flight_meets_the_coverage_and_fence_criteria(flights, name):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="measured: the pop-up building appears within 60 m of the aircraft and is handled by a global "
-                          "amendment (no dodge's predicted flight keeps the clearance), and the tour ends at about 131 s, "
-                          "before the head-on aircraft appears at 150 s (the autonomy does not command during RTL); "
-                          "issue 3 open", strict=False)
+@pytest.mark.xfail(reason="measured with the default MDP arbiter: the tour passes the pop-up building's place before "
+                          "it appears (60 s) and ends (about 110 s) before the head-on aircraft appears at 150 s (the "
+                          "autonomy does not command during RTL), so neither causes a replan; issue 3 open", strict=False)
 def test_dtu_paper_pop_up_and_head_on_each_cause_a_local_replan(flights):
     _, r = flights["dtu-paper"]
     local = [d for d in r.report["decisions"] if d["action"].startswith("dodge")]
