@@ -26,6 +26,7 @@ Pure: time is passed in, nothing is read from a clock, no I/O.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Protocol, Sequence
@@ -103,6 +104,20 @@ class Decision:
     detail: dict = field(default_factory=dict)
 
 
+def situation_record(s: Situation) -> dict:
+    """A Situation as a JSON-able dict (non-finite numbers as None)."""
+    out = {}
+    for f in dataclasses.fields(s):
+        v = getattr(s, f.name)
+        if isinstance(v, (bool, np.bool_)):
+            out[f.name] = bool(v)
+        elif isinstance(v, (int, float, np.floating, np.integer)):
+            out[f.name] = round(float(v), 3) if math.isfinite(float(v)) else None
+        else:
+            out[f.name] = v
+    return out
+
+
 @dataclass(frozen=True)
 class StepResult:
     commands: tuple = ()
@@ -165,6 +180,7 @@ class Autonomy:
         self.decisions: list[Decision] = []
         self._last_change_s = -math.inf
         self._found_at_s = -math.inf  # when the last building not on the map was added
+        self._decided_on: Situation | None = None  # the Situation of the decision being logged
         self._dodge_side: int | None = None
         self._last_action: Action | None = None
         self.speed_target_mps = scenario.uav.cruise_speed_mps
@@ -202,6 +218,7 @@ class Autonomy:
         """Bookkeeping only (no decision): fold the vehicle's mission item into milestone progress,
         and account for the end of the mission.  The daemon calls it on every telemetry update,
         also while the autopilot flies RTL (when ``step`` is not called)."""
+        self._decided_on = None
         i = self._progress(vehicle)
         if vehicle.mission_seq >= FIRST_WAYPOINT_SEQ and i >= len(self.mission):
             return self._account_mission_end(now_s) or StepResult()
@@ -218,6 +235,7 @@ class Autonomy:
 
     def replan(self, now_s: float, vehicle: VehicleState, reason: str) -> StepResult:
         """An operator's request for a global amendment from where the aircraft is now."""
+        self._decided_on = None
         self._vehicle = vehicle
         i = self._progress(vehicle)
         return self._global(now_s, vehicle, i, self.world(), Action.GLOBAL_REPLAN, reason)
@@ -246,6 +264,7 @@ class Autonomy:
     # -- the step -------------------------------------------------------------
 
     def step(self, now_s: float, vehicle: VehicleState, tracks: Sequence[TrackLike] = ()) -> StepResult:
+        self._decided_on = None
         self._vehicle = vehicle
         i = self._progress(vehicle)
         if self._ingest(tracks):
@@ -280,6 +299,7 @@ class Autonomy:
             if c0 is None or c0.t_s > self.params.urgent_s or c0.miss_distance_m >= 0.0:
                 return StepResult()
         situation, dodge = self._situation(vehicle, i, world, moving, conflicts)
+        self._decided_on = situation
         dodge_error = dodge if isinstance(dodge, str) else None
         dodge = dodge if isinstance(dodge, tuple) else None
         action, reason = self.arbiter.decide(situation)
@@ -722,7 +742,12 @@ class Autonomy:
         kind = action.replan_kind if cmd is not None else None
         if kind:
             self.replans[kind] += 1
-        d = Decision(now_s, action.value, reason, kind, detail or {})
+        detail = dict(detail or {})
+        if self._decided_on is not None:
+            # The state the arbiter decided on, with the action and the reason: one record.
+            detail.setdefault("situation", situation_record(self._decided_on))
+            self._decided_on = None
+        d = Decision(now_s, action.value, reason, kind, detail)
         self.decisions.append(d)
         self._last_action = action
         return StepResult((cmd,) if cmd is not None else (), (d,))

@@ -445,7 +445,7 @@ class Daemon:
         for d in res.decisions:
             self._last_decision = {"action": d.action, "reason": d.reason, "stamp": time.time()}
             self.event("replan" if d.kind else "decision", f"{d.action}: {d.reason}", action=d.action,
-                       reason=d.reason, t_s=d.t_s, replan_kind=d.kind)
+                       reason=d.reason, t_s=d.t_s, replan_kind=d.kind, situation=d.detail.get("situation"))
             self._status_dirty.set()
         for cmd in res.commands:
             await self.apply(cmd)

@@ -187,7 +187,8 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
         milestones_unsafe=len(autonomy.unsafe),
         milestones_total=len(plan.all_milestones_m),
         planned_length_m=plan.length_m,
-        decisions=[{"t_s": d.t_s, "action": d.action, "reason": d.reason} for d in autonomy.decisions],
+        decisions=[{"t_s": d.t_s, "action": d.action, "reason": d.reason, "kind": d.kind,
+                    "situation": d.detail.get("situation")} for d in autonomy.decisions],
     )
     return SimResult(
         report=report, times_s=times_a, track_m=track_a, separation_m=seps_a, plan=plan, autonomy=autonomy,

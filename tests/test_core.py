@@ -1,5 +1,6 @@
 """Autonomy.step invariants that the closed-loop tests would only show indirectly."""
 
+import json
 import math
 
 import numpy as np
@@ -91,6 +92,10 @@ def test_an_aircraft_on_collision_course_always_gets_a_mission_that_misses_it_by
     res = a.step(80.0, vs, [_Track("T1", start, v_int, radius)])
     missions = [c for c in res.commands if isinstance(c, SetMission)]
     assert missions, f"no mission change: {[d.reason for d in res.decisions]}"
+    # The decision record carries the state it was made on (for the report and the events).
+    sit = res.decisions[0].detail["situation"]
+    assert sit["conflict"] is True and sit["obstacle_kind"] == "dynamic" and sit["miss_distance_m"] < 3.0
+    json.dumps(res.decisions[0].detail)  # JSON-able as published
     new = missions[0]
     after_track = a._predict(vs, new.waypoints[new.current_seq - FIRST_WAYPOINT_SEQ:], None)
     seen = after_track.t_s <= horizon
