@@ -23,9 +23,12 @@ def test_latency_runs_and_reports():
     assert r["samples"] >= 1
     for key in ("current_ms", "ack_ms"):
         assert set(r[key]) == {"p50_ms", "p99_ms", "max_ms"} and math.isfinite(r[key]["p99_ms"])
-    row = r["rows"][0]
-    assert row["current_ms"] >= row["ack_ms"] > 0.0  # set-current follows the acknowledged upload
-    assert {"feed_ms", "step_ms", "upload_ms", "verify_ms", "action"} <= set(row)
+    for row in r["rows"]:
+        assert row["current_ms"] >= row["ack_ms"] > 0.0  # set-current follows the acknowledged upload
+        # A change the bench can tie to the step that commanded it carries the whole breakdown; one
+        # commanded by a step that began before the publish (another conflict) is reported unsplit.
+        if "step_ms" in row:
+            assert {"feed_ms", "step_ms", "upload_ms", "verify_ms", "action"} <= set(row)
 
 
 @pytest.mark.slow
