@@ -37,7 +37,8 @@ from .arbiter import Action, Arbiter, RuleArbiter, Situation
 from .errors import InfeasibleDodgeError, PlanningError
 from .local import DodgeResult, MovingObstacle, conflicts_on_track, plan_dynamic_dodge, plan_static_dodge, turn_then_straight_m
 from .predict import PredictedTrack, predict_track
-from .planner import GlobalPlan, _planning_world, edge_breaches_m, mission_from_corners, node_clearance_m, replan_route
+from .planner import (GlobalPlan, _planning_world, edge_breaches_m, mission_from_corners, mission_horizon_s,
+                      node_clearance_m, replan_route)
 from .scenario import Cylinder, Scenario
 from .world import ObstacleSet, World
 
@@ -668,10 +669,8 @@ class Autonomy:
                                               list(zip(cand.waypoints_m, cand.roles, cand.milestone_ids))[first:])
             # The whole amended mission is predicted (not only the conflict horizon): it replaces
             # the rest of the tour, and nothing else checks its far end against the fence.
-            remaining_m = np.array([w.pos_enu_m for w in new[i:]])
-            horizon = 1.5 * (float(np.linalg.norm(np.diff(remaining_m, axis=0), axis=1).sum())
-                             + float(np.linalg.norm(remaining_m[0] - vehicle.pos_enu_m))) / self.scenario.uav.cruise_speed_mps + 20.0
-            tr = self._predict(vehicle, new[i:], None, horizon_s=horizon)
+            remaining_m = np.vstack([vehicle.pos_enu_m[None, :], [w.pos_enu_m for w in new[i:]]])
+            tr = self._predict(vehicle, new[i:], None, horizon_s=mission_horizon_s(self.scenario, remaining_m))
             # Buildings within the conflict horizon (beyond it the step's own checks see them in
             # time, as they do on every mission), the fence along all of it.
             near = tr.t_s <= self.params.horizon_s

@@ -420,7 +420,7 @@ def _predicted_track(scenario: Scenario, mission_m: np.ndarray, start_heading_ra
     v = scenario.uav.cruise_speed_mps
     vel = np.array([math.cos(h), math.sin(h), 0.0]) * v + scenario.wind.velocity_enu_mps
     return predict_track(scenario.uav, scenario.wind.velocity_enu_mps, start, vel, v, mission_m[1:],
-                         horizon_s=_mission_horizon_s(scenario, mission_m), wp_radius_m=scenario.uav.wp_radius_m)
+                         horizon_s=mission_horizon_s(scenario, mission_m), wp_radius_m=scenario.uav.wp_radius_m)
 
 
 def edge_breaches_m(poly: np.ndarray, points_m: np.ndarray) -> np.ndarray:
@@ -443,7 +443,7 @@ def edge_breaches_m(poly: np.ndarray, points_m: np.ndarray) -> np.ndarray:
     return out
 
 
-def _mission_horizon_s(scenario: Scenario, mission_m: np.ndarray) -> float:
+def mission_horizon_s(scenario: Scenario, mission_m: np.ndarray) -> float:
     """Long enough to fly the whole mission (1.5 x its length at cruise speed, plus a minute)."""
     return 1.5 * polyline_length_m(mission_m) / scenario.uav.cruise_speed_mps + 60.0
 

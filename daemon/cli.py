@@ -256,6 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from autonomy.errors import PlanningError
+    from autonomy.mdp import PolicyFileError
     from autonomy.scenario import ScenarioError
 
     ap = build_parser()
@@ -263,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2), format="%(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args) or 0)
-    except ScenarioError as exc:
+    except (ScenarioError, PolicyFileError) as exc:
         print(f"uav-survey: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except PlanningError as exc:

@@ -125,6 +125,12 @@ class Daemon:
         self._autonomy_lock = asyncio.Lock()  # one Autonomy call at a time (loop tick or operator replan)
         self.cfg = config
         self.scenario = scenario if scenario is not None else config.load_scenario()
+        # The arbiter (and, for the MDP, its policy file) at start: a policy that does not load is
+        # refused before the vehicle is touched, not after it has been connected to.
+        from autonomy.mdp import configure
+
+        self._planning_scenario, self._arbiter, self._arbiter_params = configure(self.scenario,
+                                                                                 tune_planner=plan is None)
         self.notify = notifier or SdNotify()
         self._plan = plan
         self.state = "connecting"
@@ -256,14 +262,12 @@ class Daemon:
             except VehicleError as e:
                 self.event("warning", f"could not set WP_RADIUS: {e}")
         self.set_state("planning")
-        from autonomy.mdp import configure
-
         # The scenario's arbiter as it was validated (the MDP policy's threshold and parameters, or the rules).
-        scenario, arbiter, tuned = configure(self.scenario, tune_planner=self._plan is None)
+        scenario = self._planning_scenario
         t0 = time.perf_counter()
         plan = self._plan if self._plan is not None else await asyncio.to_thread(plan_global, scenario)
         self.plan_time_s = time.perf_counter() - t0 if self._plan is None else 0.0
-        self.autonomy = Autonomy(scenario, plan, arbiter, params=tuned)
+        self.autonomy = Autonomy(scenario, plan, self._arbiter, params=self._arbiter_params)
         self.event("info", f"global plan: {len(plan.mission_waypoints_m)} waypoints, {plan.length_m:.0f} m, "
                    f"{self.plan_time_s:.2f} s", plan_time_s=self.plan_time_s)
         snap = v.snapshot

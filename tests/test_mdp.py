@@ -285,3 +285,28 @@ def test_training_is_deterministic_for_a_seed():
     b = train(TrainConfig(**{**cfg.__dict__, "workers": 2}))
     assert policy_to_json(a.policy) == policy_to_json(b.policy)
     assert a.curve == b.curve and a.n_transitions > 0
+
+
+def test_a_policy_file_that_does_not_load_is_one_line_and_exit_2(tmp_path, monkeypatch, capsys):
+    """The default arbiter reads the shipped policy: a corrupt one is bad input (one line, status 2),
+    never a traceback, and the daemon refuses it at start, before it connects to a vehicle."""
+    import autonomy.mdp as mdp
+    from daemon.cli import main
+
+    bad = tmp_path / "policy.json"
+    bad.write_text("{not json", encoding="utf-8")
+    monkeypatch.setattr(mdp, "default_policy_path", lambda: bad)
+    assert main(["simulate"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    errors = [line for line in err if line.startswith("uav-survey:")]
+    assert len(errors) == 1 and "policy" in errors[0]
+    assert not any("Traceback" in line for line in err) and all(l.startswith(("warning:", "uav-survey:")) for l in err)
+    from dataclasses import replace
+
+    from autonomy.scenario import builtin_scenario_path, load_scenario
+
+    s = load_scenario(builtin_scenario_path("dtu-paper"))
+    with pytest.raises(mdp.PolicyFileError):
+        mdp.configure(s)
+    # The rules need no policy file.
+    assert isinstance(mdp.configure(replace(s, arbiter="rules"))[1], RuleArbiter)
