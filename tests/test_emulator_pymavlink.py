@@ -64,6 +64,15 @@ class Client:
                     return m
         return None
 
+    def text(self, pred, timeout_s: float = 3.0):
+        """A STATUSTEXT matching ``pred``: already received (while waiting for something else) or
+        arriving within the timeout."""
+        seen = next((t for t in self.texts if pred(t)), None)
+        if seen is not None:
+            return seen
+        m = self.recv({"STATUSTEXT"}, timeout_s, cond=lambda m: pred(m.text))
+        return m.text if m is not None else None
+
     def command(self, cmd, *params, timeout_s=3.0):
         p = list(params) + [0.0] * (7 - len(params))
         self.send(M.MAVLink_command_long_message(1, 1, cmd, 0, *p))
@@ -199,7 +208,7 @@ def test_commands_and_params(vehicle):
     assert cli.upload(_mission(em.scenario))[0] == M.MAV_MISSION_ACCEPTED
     assert cli.command(M.MAV_CMD_DO_SET_MODE, 1, 10) == M.MAV_RESULT_ACCEPTED
     assert cli.recv({"HEARTBEAT"}, 3.0, cond=lambda m: m.custom_mode == 10) is not None
-    assert cli.recv({"STATUSTEXT"}, 3.0, cond=lambda m: m.text.startswith("Mission: 1 Takeoff")) is not None
+    assert cli.text(lambda t: t.startswith("Mission: 1 Takeoff"), 3.0) is not None
     assert not em.armed
     # Reboot refused while armed, accepted while disarmed.
     assert cli.command(M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1) == M.MAV_RESULT_ACCEPTED
