@@ -74,6 +74,26 @@ from autonomy.geo import LocalFrame
 
 from .messages import Detection
 
+try:
+    # The gufuncs np.linalg.solve / eigh / eigvalsh call, without the wrappers' argument checks and
+    # errstate context (10-12 us of a 4 us call on these 2x2 - 6x6 stacks): the same LAPACK
+    # routines on the same arrays, so the same numbers.  The inputs are always real symmetric
+    # positive definite float64 stacks here.
+    from numpy.linalg import _umath_linalg as _ul
+
+    def _solve(a, b):
+        return _ul.solve(a, b, signature="dd->d")
+
+    def _eigh(a):
+        return _ul.eigh_lo(a, signature="d->dd")
+
+    def _eigvalsh(a):
+        return _ul.eigvalsh_lo(a, signature="d->d")
+except (ImportError, AttributeError):  # a numpy without the private module: the public wrappers
+    _solve = np.linalg.solve
+    _eigh = np.linalg.eigh
+    _eigvalsh = np.linalg.eigvalsh
+
 _DIMS = {"sphere": 3, "cylinder": 2}  # position dimensions tracked per kind
 _BIG_COST = 1.0e9  # excluded pairs: finite so that linear_sum_assignment never sees an infeasible matrix
 
@@ -238,7 +258,7 @@ def kalman_update_batch(
     """
     pht = p @ h.T  # (T, n, k)
     s = h @ pht + r  # (T, k, k)
-    k_gain = np.linalg.solve(s, pht.transpose(0, 2, 1)).transpose(0, 2, 1)  # P H^T S^-1 (S symmetric)
+    k_gain = _solve(s, pht.transpose(0, 2, 1)).transpose(0, 2, 1)  # P H^T S^-1 (S symmetric)
     y = z - x @ h.T
     x_new = x + np.einsum("tnk,tk->tn", k_gain, y)
     i_kh = np.eye(p.shape[-1]) - k_gain @ h
@@ -270,6 +290,7 @@ class Tracker:
         self._h_pos = {k: np.hstack([np.eye(m), np.zeros((m, m))]) for k, m in _DIMS.items()}
         self._h_full = {k: np.eye(2 * m) for k, m in _DIMS.items()}
         self._blocks = {k: _cv_blocks(m) for k, m in _DIMS.items()}
+        self._fq_cache: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self.counters: dict[str, int] = {
             "scans": 0,
             "stale_scans": 0,
@@ -299,12 +320,16 @@ class Tracker:
 
         if detections:
             z_all, vel_all, r2_all = self._detections_enu(detections)
-            kinds = np.array([d.kind for d in detections])
+            kinds = [d.kind for d in detections]
         updated: set[str] = set()
         born: list[tuple[str, int]] = []
         for kind, m in _DIMS.items():
             trs = [tr for tr in self._tracks.values() if tr.kind == kind]
-            det_idx = np.flatnonzero(kinds == kind) if detections else np.zeros(0, dtype=int)
+            det_list = [j for j, k in enumerate(kinds) if k == kind] if detections else []
+            if not trs:
+                born.extend((kind, j) for j in det_list)
+                continue
+            det_idx = np.array(det_list, dtype=np.intp)
             assigned = np.zeros(det_idx.size, dtype=bool)
             if trs:
                 x, p = self._predict_batch(trs, stamp_s, m)
@@ -398,10 +423,21 @@ class Tracker:
             tr.t_s = t_s
         if not dt.any():
             return x, p
-        q_psd = self._q[trs[0].kind] * np.fromiter((tr.q_scale for tr in trs), float, len(trs))
-        f, q = _cv_batch(self._blocks[trs[0].kind], dt, q_psd)
+        kind = trs[0].kind
+        q_psd = self._q[kind] * np.fromiter((tr.q_scale for tr in trs), float, len(trs))
+        # F, F^T and Q depend on (dt, q) alone: the scans come at the sensor's rate and q moves in
+        # steps, so the same few stacks recur (same inputs, same arrays).
+        key = (kind, dt.tobytes(), q_psd.tobytes())
+        fq = self._fq_cache.get(key)
+        if fq is None:
+            f, q = _cv_batch(self._blocks[kind], dt, q_psd)
+            fq = (f, f.transpose(0, 2, 1), q)
+            if len(self._fq_cache) >= 256:
+                self._fq_cache.clear()
+            self._fq_cache[key] = fq
+        f, ft, q = fq
         x = np.einsum("tij,tj->ti", f, x)
-        p = f @ p @ f.transpose(0, 2, 1) + q
+        p = f @ p @ ft + q
         return x, p
 
     @staticmethod
@@ -410,18 +446,25 @@ class Tracker:
         # S_td = P_t + r2_d I shares P_t's eigenvectors: with P_t = U diag(lam) U^T,
         # d^2 = sum_k (U^T y)_k^2 / (lam_k + r2_d) and ln|S| = sum_k ln(lam_k + r2_d),
         # so one eigh per track replaces T * D solves and determinants.
-        lam, u = np.linalg.eigh(p[:, :m, :m])  # (T, m), (T, m, m)
+        lam, u = _eigh(p[:, :m, :m])  # (T, m), (T, m, m)
         y = z[None, :, :] - x[:, None, :m]  # (T, D, m)
         w = np.einsum("tki,tdk->tdi", u, y)  # U^T y
         denom = np.maximum(lam, 0.0)[:, None, :] + r2[None, :, None]  # (T, D, m)
         d2 = np.sum(w * w / denom, axis=-1)
         ok = d2 <= gate
-        if not ok.any():
-            return np.zeros(0, dtype=int), np.zeros(0, dtype=int), np.zeros(0)
-        cost = np.where(ok, d2 + np.sum(np.log(denom), axis=-1), _BIG_COST)
-        rows, cols = linear_sum_assignment(cost)
-        keep = ok[rows, cols]
-        rows, cols = rows[keep], cols[keep]
+        rows, cols = np.nonzero(ok)
+        if not rows.size:
+            return rows, cols, np.zeros(0)
+        if np.bincount(rows).max() > 1 or np.bincount(cols).max() > 1:
+            # Some track gates several detections or a detection several tracks: the assignment
+            # decides.  (Otherwise the gated pairs are a matching, and the assignment, which
+            # pays _BIG_COST for each excluded pair it takes, takes exactly them: every other
+            # assignment of as many pairs has fewer gated ones.  Its rows come sorted, as
+            # np.nonzero's do.)
+            cost = np.where(ok, d2 + np.sum(np.log(denom), axis=-1), _BIG_COST)
+            rows, cols = linear_sum_assignment(cost)
+            keep = ok[rows, cols]
+            rows, cols = rows[keep], cols[keep]
         return rows, cols, d2[rows, cols]
 
     def _correct_batch(self, x, p, rows, dets, z_all, vel_all, r2_all, m):
@@ -535,7 +578,7 @@ class Tracker:
             x = np.array([tr.kf.x[:, 0] for tr in trs])
             cov = np.array([tr.kf.P for tr in trs])
             speed = np.linalg.norm(x[:, m:], axis=1)
-            sigma_v = np.sqrt(np.maximum(np.linalg.eigvalsh(cov[:, m:, m:])[:, -1], 0.0))
+            sigma_v = np.sqrt(np.maximum(_eigvalsh(cov[:, m:, m:])[:, -1], 0.0))
             to_static = (speed + k * sigma_v < p.static_speed_mps).tolist()
             to_dynamic = (speed - k * sigma_v > p.dynamic_speed_mps).tolist()
             pos = np.zeros((n, 3))
