@@ -67,30 +67,38 @@ class CoverageRaster:
         r_max = max(radius0_m, radius1_m)
         if r_max <= 0:
             return
-        lo = np.minimum(p0, p1) - r_max
-        hi = np.maximum(p0, p1) + r_max
-        i0 = np.clip(np.floor((lo - self.origin_xy_m) / self.resolution_m).astype(int), 0, np.array(self.inside.shape) - 1)
-        i1 = np.clip(np.ceil((hi - self.origin_xy_m) / self.resolution_m).astype(int) + 1, 0, np.array(self.inside.shape))
-        if np.any(i1 <= i0):
+        # The window's bounds in scalar arithmetic and the cell grid as a broadcast column x row
+        # (the same operations, element for element, as arrays of two and a meshgrid; this runs
+        # once per recorded sample).
+        x0, y0 = float(p0[0]), float(p0[1])
+        x1, y1 = float(p1[0]), float(p1[1])
+        ox, oy = float(self.origin_xy_m[0]), float(self.origin_xy_m[1])
+        res = self.resolution_m
+        nx, ny = self.inside.shape
+        i0x = min(max(math.floor(((x0 if x0 < x1 else x1) - r_max - ox) / res), 0), nx - 1)
+        i0y = min(max(math.floor(((y0 if y0 < y1 else y1) - r_max - oy) / res), 0), ny - 1)
+        i1x = min(max(math.ceil(((x0 if x0 > x1 else x1) + r_max - ox) / res) + 1, 0), nx)
+        i1y = min(max(math.ceil(((y0 if y0 > y1 else y1) + r_max - oy) / res) + 1, 0), ny)
+        if i1x <= i0x or i1y <= i0y:
             return
-        xs = self.origin_xy_m[0] + self.resolution_m * np.arange(i0[0], i1[0])
-        ys = self.origin_xy_m[1] + self.resolution_m * np.arange(i0[1], i1[1])
-        gx, gy = np.meshgrid(xs, ys, indexing="ij")
+        gx = (ox + res * np.arange(i0x, i1x))[:, None]
+        gy = (oy + res * np.arange(i0y, i1y))[None, :]
         d = p1 - p0
         L2 = float(d @ d)
+        dx, dy = float(d[0]), float(d[1])
         if L2 < 1e-12:
-            t = np.zeros_like(gx)
+            t = np.zeros((i1x - i0x, i1y - i0y))
         else:
-            t = np.clip(((gx - p0[0]) * d[0] + (gy - p0[1]) * d[1]) / L2, 0.0, 1.0)
-        cx = p0[0] + t * d[0]
-        cy = p0[1] + t * d[1]
+            t = np.clip(((gx - x0) * dx + (gy - y0) * dy) / L2, 0.0, 1.0)
+        cx = x0 + t * dx
+        cy = y0 + t * dy
         dist2 = (gx - cx) ** 2 + (gy - cy) ** 2
         r_min = min(radius0_m, radius1_m)
         hit = dist2 <= r_min * r_min
         # The end discs at their own radii.
-        hit |= (gx - p0[0]) ** 2 + (gy - p0[1]) ** 2 <= radius0_m * radius0_m
-        hit |= (gx - p1[0]) ** 2 + (gy - p1[1]) ** 2 <= radius1_m * radius1_m
-        self.seen[i0[0]:i1[0], i0[1]:i1[1]] |= hit
+        hit |= (gx - x0) ** 2 + (gy - y0) ** 2 <= radius0_m * radius0_m
+        hit |= (gx - x1) ** 2 + (gy - y1) ** 2 <= radius1_m * radius1_m
+        self.seen[i0x:i1x, i0y:i1y] |= hit
 
     def sweep_track(self, track_m: np.ndarray, camera: Camera) -> None:
         """Sweep a whole track (N, 3) [m above home]."""

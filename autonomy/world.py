@@ -65,11 +65,11 @@ class ObstacleSet:
         if len(self.cyl_radius_m):
             parts.append(cylinder_signed_distance_m(p, self.cyl_xy_m, self.cyl_radius_m, self.cyl_height_m))
         if len(self.sph_radius_m):
-            d = np.linalg.norm(p[..., None, :] - self.sph_xyz_m, axis=-1) - self.sph_radius_m
-            parts.append(d)
+            w = p[..., None, :] - self.sph_xyz_m
+            parts.append(np.sqrt(np.add.reduce(w * w, axis=-1)) - self.sph_radius_m)  # = np.linalg.norm
         if not parts:
             return np.full(p.shape[:-1] + (0,), np.inf)
-        return np.concatenate(parts, axis=-1)
+        return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=-1)
 
     def signed_distance_m(self, points) -> np.ndarray:
         """Signed distance to the nearest obstacle surface (..., ) [m]; +inf with no obstacles."""
@@ -186,7 +186,10 @@ def _cyl_sd_paired(p, xy, r, h):
 def cylinder_signed_distance_m(points, xy_m, radius_m, height_m) -> np.ndarray:
     """Signed distance from points (..., 3) to each of C cylinders on the ground: (..., C) [m]."""
     p = np.asarray(points, float)[..., None, :]
-    radial = np.linalg.norm(p[..., :2] - xy_m, axis=-1) - radius_m
+    w = p[..., :2] - xy_m
+    # np.linalg.norm(w, axis=-1) is exactly sqrt(add.reduce(w * w, axis=-1)); called directly, without
+    # its argument handling (this runs for every sensor scan and every predicted track).
+    radial = np.sqrt(np.add.reduce(w * w, axis=-1)) - radius_m
     z = p[..., 2]
     axial = np.maximum(z - height_m, -z)
     outside = np.hypot(np.maximum(radial, 0.0), np.maximum(axial, 0.0))

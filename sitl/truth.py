@@ -45,7 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from autonomy.scenario import Cylinder, Scenario, Sphere
-from autonomy.world import ObstacleSet
+from autonomy.world import ObstacleSet, cylinder_signed_distance_m
 from sensors.messages import Detection, DetectionMessage, SCHEMA_VERSION
 
 MIN_TRACK_SPEED_MPS = 0.5
@@ -202,6 +202,11 @@ class TruthWorld:
         self._cyl_h = np.array(h, float)
         self._cyl_appear = np.array(appear, float)
         self._spawns: dict[str, Spawn] = {}
+        # Derived data, memoised (the simulator asks at every step, the answers change rarely):
+        # the cylinders existing for a given appearance mask, and the spheres at the last time
+        # asked (valid while no encounter spawns).
+        self._cyl_cache: dict[bytes, tuple] = {}
+        self._sph_cache: tuple | None = None
 
     # -- state ---------------------------------------------------------------
     def advance(self, t_s: float, uav_pos_enu_m, uav_vel_enu_mps) -> tuple[str, ...]:
@@ -233,7 +238,20 @@ class TruthWorld:
         return self._cyl_appear <= t_s
 
     def sphere_states(self, t_s: float) -> SphereStates:
-        """Spheres that exist at ``t_s`` (path spheres first, then spawned encounters)."""
+        """Spheres that exist at ``t_s`` (path spheres first, then spawned encounters).
+
+        The arrays are read-only: the value at the last time asked is memoised (the simulator
+        asks the sensor, the separation and its recorder at the same time)."""
+        c = self._sph_cache
+        if c is not None and c[0] == t_s and c[1] == len(self._spawns):
+            return c[2]
+        sph = self._sphere_states(t_s)
+        for a in (sph.pos_enu_m, sph.vel_enu_mps, sph.radius_m):
+            a.setflags(write=False)
+        self._sph_cache = (t_s, len(self._spawns), sph)
+        return sph
+
+    def _sphere_states(self, t_s: float) -> SphereStates:
         ids, pos, vel, rad = [], [], [], []
         for p in self._paths:
             st = p.state(t_s)
@@ -254,18 +272,45 @@ class TruthWorld:
             tuple(ids), np.array(pos, float).reshape(-1, 3), np.array(vel, float).reshape(-1, 3), np.array(rad, float)
         )
 
-    def _snapshot(self, t_s: float) -> tuple[ObstacleSet, tuple[str, ...], SphereStates]:
+    def _cylinders_at(self, t_s: float) -> tuple:
+        """The cylinders existing at ``t_s``: (ids, xy (C, 2), radius (C,), height (C,), centres at
+        z = 0 (C, 3), zero velocities (C, 3)), read-only arrays memoised per appearance mask."""
         m = self._cylinders_mask(t_s)
+        key = m.tobytes()
+        c = self._cyl_cache.get(key)
+        if c is None:
+            xy, r, h = self._cyl_xy[m], self._cyl_r[m], self._cyl_h[m]
+            nc = len(r)
+            c = (tuple(i for i, keep in zip(self._cyl_ids, m) if keep), xy, r, h,
+                 np.column_stack([xy, np.zeros(nc)]), np.zeros((nc, 3)))
+            for a in c[1:]:
+                a.setflags(write=False)
+            self._cyl_cache[key] = c
+        return c
+
+    def _snapshot(self, t_s: float) -> tuple[ObstacleSet, tuple[str, ...], SphereStates]:
+        cyl_ids, xy, r, h = self._cylinders_at(t_s)[:4]
         sph = self.sphere_states(t_s)
-        obs = ObstacleSet(
-            cyl_xy_m=self._cyl_xy[m],
-            cyl_radius_m=self._cyl_r[m],
-            cyl_height_m=self._cyl_h[m],
-            sph_xyz_m=sph.pos_enu_m,
-            sph_radius_m=sph.radius_m,
-        )
-        ids = tuple(i for i, keep in zip(self._cyl_ids, m) if keep) + sph.ids
-        return obs, ids, sph
+        obs = ObstacleSet(cyl_xy_m=xy, cyl_radius_m=r, cyl_height_m=h, sph_xyz_m=sph.pos_enu_m,
+                          sph_radius_m=sph.radius_m)
+        return obs, cyl_ids + sph.ids, sph
+
+    def _distances(self, cyl: tuple, sph: SphereStates, p: np.ndarray) -> np.ndarray:
+        """Signed distance [m] from the point p (3,) to each cylinder of ``cyl`` and each sphere of ``sph``
+        (ObstacleSet.signed_distance_each_m's formulas; the sphere norms in scalar arithmetic, which
+        is what np.linalg.norm sums for 3 components)."""
+        parts = []
+        if len(cyl[2]):
+            parts.append(cylinder_signed_distance_m(p, cyl[1], cyl[2], cyl[3]))
+        if len(sph.ids):
+            px, py, pz = float(p[0]), float(p[1]), float(p[2])
+            sqrt = math.sqrt
+            d = []
+            for (x, y, z), r in zip(sph.pos_enu_m.tolist(), sph.radius_m.tolist()):
+                dx, dy, dz = px - x, py - y, pz - z
+                d.append(sqrt(dx * dx + dy * dy + dz * dz) - r)
+            parts.append(np.array(d))
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
     def obstacles_at(self, t_s: float) -> ObstacleSet:
         """Every obstacle that exists at ``t_s`` (cylinders, then spheres)."""
@@ -280,12 +325,13 @@ class TruthWorld:
 
         Negative inside an obstacle; (+inf, None) when nothing exists.
         """
-        obs, ids, _ = self._snapshot(t_s)
-        if not ids:
+        cyl = self._cylinders_at(t_s)
+        sph = self.sphere_states(t_s)
+        if not (cyl[0] or sph.ids):
             return math.inf, None
-        d = obs.signed_distance_each_m(np.asarray(pos_enu_m, float)[:3])
+        d = self._distances(cyl, sph, np.asarray(pos_enu_m, float)[:3])
         k = int(np.argmin(d))
-        return float(d[k]), ids[k]
+        return float(d[k]), (cyl[0] + sph.ids)[k]
 
     # -- sensor --------------------------------------------------------------
     def sense(self, t_s: float, uav_pos_enu_m, *, stamp_s: float | None = None) -> DetectionMessage:
@@ -294,45 +340,46 @@ class TruthWorld:
         ``stamp_s`` is the message's unix time (the feed passes the wall
         clock); by default ``epoch_unix_s + t_s``.  Draws from the seeded rng.
         """
-        obs, ids, sph = self._snapshot(t_s)
+        cyl = self._cylinders_at(t_s)
+        sph = self.sphere_states(t_s)
         stamp = self.epoch_unix_s + float(t_s) if stamp_s is None else float(stamp_s)
+        cyl_ids, cyl_xy, cyl_r, cyl_h, cyl_centres, cyl_vel = cyl
+        ids = cyl_ids + sph.ids
         if not ids:
             return DetectionMessage(SCHEMA_VERSION, stamp, SENSOR_NAME, ())
-        d = obs.signed_distance_each_m(np.asarray(uav_pos_enu_m, float)[:3])
+        d = self._distances(cyl, sph, np.asarray(uav_pos_enu_m, float)[:3])
         seen = d <= self.range_m
-        nc = len(obs.cyl_radius_m)
+        nc = len(cyl_r)
         sigma = self.position_sigma_m
+        vsig = self.velocity_sigma_mps
+        if not seen.any():
+            # Nothing in range: no detection.  The draws below would be of size 0, which leave
+            # the generator as it is, so skipping them keeps every later draw.
+            return DetectionMessage(SCHEMA_VERSION, stamp, SENSOR_NAME, ())
         # Centres: cylinders at mid-height only for the lat/lon conversion (alt is not reported).
-        centres = np.vstack([np.column_stack([obs.cyl_xy_m, np.zeros(nc)]), obs.sph_xyz_m])[seen]
+        centres = (np.concatenate([cyl_centres, sph.pos_enu_m]) if len(sph.ids) else cyl_centres)[seen]
         kinds_cyl = np.arange(len(ids))[seen] < nc
         noise = self._rng.normal(0.0, sigma, size=centres.shape) if sigma > 0 else np.zeros_like(centres)
         noise[kinds_cyl, 2] = 0.0  # a building's base is the ground: no vertical noise to report
         noisy = centres + noise
         lat, lon, alt = self.frame.to_geodetic(noisy[:, 0], noisy[:, 1], noisy[:, 2])
-        vel_all = np.vstack([np.zeros((nc, 3)), sph.vel_enu_mps])[seen]
-        vsig = self.velocity_sigma_mps
+        vel_all = (np.concatenate([cyl_vel, sph.vel_enu_mps]) if len(sph.ids) else cyl_vel)[seen]
         vnoise = self._rng.normal(0.0, vsig, size=vel_all.shape) if vsig > 0 else np.zeros_like(vel_all)
         vel_noisy = vel_all + vnoise
-        radius = np.concatenate([obs.cyl_radius_m, obs.sph_radius_m])[seen]
-        heights = np.concatenate([obs.cyl_height_m, np.zeros(len(obs.sph_radius_m))])[seen]
-        seen_ids = [i for i, s in zip(ids, seen) if s]
+        radius = np.concatenate([cyl_r, sph.radius_m])[seen]
+        heights = np.concatenate([cyl_h, np.zeros(len(sph.radius_m))])[seen]
+        seen_ids = [i for i, s in zip(ids, seen.tolist()) if s]
         out = []
-        for j, ident in enumerate(seen_ids):
-            if kinds_cyl[j]:
-                out.append(
-                    Detection(
-                        "cylinder", float(lat[j]), float(lon[j]), None, float(radius[j]), float(heights[j]),
-                        None, sigma if sigma > 0 else None, ident,
-                    )
-                )
+        sig = sigma if sigma > 0 else None
+        # Python floats in one conversion per array (the same values float() gives element-wise).
+        lat, lon, alt = lat.tolist(), lon.tolist(), alt.tolist()
+        radius, heights, vel_noisy = radius.tolist(), heights.tolist(), vel_noisy.tolist()
+        for j, (ident, is_cyl) in enumerate(zip(seen_ids, kinds_cyl.tolist())):
+            if is_cyl:
+                out.append(Detection("cylinder", lat[j], lon[j], None, radius[j], heights[j], None, sig, ident))
             else:
                 ve, vn, vu = vel_noisy[j]
-                out.append(
-                    Detection(
-                        "sphere", float(lat[j]), float(lon[j]), float(alt[j]), float(radius[j]), None,
-                        (float(vn), float(ve), -float(vu)), sigma if sigma > 0 else None, ident,
-                    )
-                )
+                out.append(Detection("sphere", lat[j], lon[j], alt[j], radius[j], None, (vn, ve, -vu), sig, ident))
         return DetectionMessage(SCHEMA_VERSION, stamp, SENSOR_NAME, tuple(out))
 
 
