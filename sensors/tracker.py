@@ -61,6 +61,7 @@ as validated by :func:`sensors.messages.parse_detections`.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -247,6 +248,14 @@ def _cv_batch(blocks: tuple[np.ndarray, ...], dt: np.ndarray, q: np.ndarray) -> 
     return f, qq
 
 
+@functools.cache
+def _eye(n: int) -> np.ndarray:
+    """np.eye(n), made once (read-only: shared)."""
+    e = np.eye(n)
+    e.setflags(write=False)
+    return e
+
+
 def kalman_update_batch(
     x: np.ndarray, p: np.ndarray, z: np.ndarray, r: np.ndarray, h: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -261,7 +270,7 @@ def kalman_update_batch(
     k_gain = _solve(s, pht.transpose(0, 2, 1)).transpose(0, 2, 1)  # P H^T S^-1 (S symmetric)
     y = z - x @ h.T
     x_new = x + np.einsum("tnk,tk->tn", k_gain, y)
-    i_kh = np.eye(p.shape[-1]) - k_gain @ h
+    i_kh = _eye(p.shape[-1]) - k_gain @ h
     p_new = i_kh @ p @ i_kh.transpose(0, 2, 1) + k_gain @ r @ k_gain.transpose(0, 2, 1)
     return x_new, p_new
 
@@ -399,20 +408,24 @@ class Tracker:
     def _detections_enu(self, detections: Sequence[Detection]):
         """Positions (n, 3) ENU [m], velocities (n, 3) ENU [m/s] (NaN rows when absent), sigma^2 (n,) [m^2]."""
         n = len(detections)
-        lat = np.fromiter((d.lat_deg for d in detections), float, n)
-        lon = np.fromiter((d.lon_deg for d in detections), float, n)
-        # A cylinder's centre is taken at ground level; its height is a separate attribute.
-        alt = np.fromiter((d.alt_m if d.kind == "sphere" else 0.0 for d in detections), float, n)
-        e, nn, u = self.frame.to_enu(lat, lon, alt)
-        vel = np.full((n, 3), np.nan)
-        if self.params.use_detection_velocity:
-            for j, d in enumerate(detections):
-                if d.vel_ned_mps is not None:
-                    vn, ve, vd = d.vel_ned_mps
-                    vel[j] = (ve, vn, -vd)  # NED -> ENU
         default = self.params.default_sigma_m
-        sig = np.fromiter((default if d.sigma_m is None else d.sigma_m for d in detections), float, n)
-        return np.column_stack([e, nn, u]), vel, sig * sig
+        use_vel = self.params.use_detection_velocity
+        nan = math.nan
+        lat, lon, alt, sig, vel = [], [], [], [], []
+        for d in detections:  # one pass over the detections, one array per column
+            lat.append(d.lat_deg)
+            lon.append(d.lon_deg)
+            # A cylinder's centre is taken at ground level; its height is a separate attribute.
+            alt.append(d.alt_m if d.kind == "sphere" else 0.0)
+            sig.append(default if d.sigma_m is None else d.sigma_m)
+            if use_vel and d.vel_ned_mps is not None:
+                vn, ve, vd = d.vel_ned_mps
+                vel.append((ve, vn, -vd))  # NED -> ENU
+            else:
+                vel.append((nan, nan, nan))
+        e, nn, u = self.frame.to_enu(np.array(lat, float), np.array(lon, float), np.array(alt, float))
+        sig = np.array(sig, float)
+        return np.column_stack([e, nn, u]), np.array(vel, float).reshape(n, 3), sig * sig
 
     def _predict_batch(self, trs: list[_TrackState], t_s: float, m: int) -> tuple[np.ndarray, np.ndarray]:
         """x = F x, P = F P F^T + Q for every track of one kind, to the scan time."""
@@ -488,7 +501,7 @@ class Tracker:
                 z = z_all[dj, :m]
                 diag = np.repeat(r2[:, None], m, axis=1)
                 h = self._h_pos[kind]
-            r = diag[:, :, None] * np.eye(diag.shape[1])
+            r = diag[:, :, None] * _eye(diag.shape[1])
             x[ri], p[ri] = kalman_update_batch(x[ri], p[ri], z, r, h)
         return x, p
 
@@ -577,7 +590,8 @@ class Tracker:
             n = len(trs)
             x = np.array([tr.kf.x[:, 0] for tr in trs])
             cov = np.array([tr.kf.P for tr in trs])
-            speed = np.linalg.norm(x[:, m:], axis=1)
+            v = x[:, m:]
+            speed = np.sqrt(np.add.reduce(v * v, axis=1))  # np.linalg.norm(v, axis=1), without its wrapper
             sigma_v = np.sqrt(np.maximum(_eigvalsh(cov[:, m:, m:])[:, -1], 0.0))
             to_static = (speed + k * sigma_v < p.static_speed_mps).tolist()
             to_dynamic = (speed - k * sigma_v > p.dynamic_speed_mps).tolist()
