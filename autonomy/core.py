@@ -16,7 +16,11 @@ progress through the milestones and the decision log.  Each step it
    the mission flying and is logged.
 
 Mission layout on the autopilot (ArduPilot): seq 0 home, seq 1 NAV_TAKEOFF,
-seq 2.. the waypoints of :attr:`Autonomy.mission`, then NAV_RETURN_TO_LAUNCH.
+seq 2.. the waypoints of :attr:`Autonomy.mission`.  Its last waypoint is the
+*hold* (role "hold", :mod:`autonomy.hold`): a NAV_LOITER_UNLIM near the entry
+where the aircraft circles, still in AUTO and still protected, once the tour is
+done; only when no hold circle fits in the fence does the mission end with
+NAV_RETURN_TO_LAUNCH instead.
 A :class:`SetMission` carries the whole waypoint list and the seq to make
 current (ArduPlane keeps flying to the old active waypoint until the current
 item is set again); the items before ``replace_from_seq`` are unchanged.
@@ -35,6 +39,7 @@ import numpy as np
 
 from .arbiter import Action, Arbiter, RuleArbiter, Situation
 from .errors import InfeasibleDodgeError, PlanningError
+from .hold import Hold, hold_is_clear, plan_hold
 from .local import DodgeResult, MovingObstacle, conflicts_on_track, plan_dynamic_dodge, plan_static_dodge, turn_then_straight_m
 from .predict import PredictedTrack, predict_track
 from .planner import (GlobalPlan, _planning_world, edge_breaches_m, mission_from_corners, mission_horizon_s,
@@ -48,7 +53,7 @@ FIRST_WAYPOINT_SEQ = 2  # 0 = home, 1 = NAV_TAKEOFF
 @dataclass(frozen=True)
 class MissionWaypoint:
     pos_enu_m: np.ndarray  # (3,)
-    role: str  # "entry" | "path" | "milestone" | "return" | "dodge"
+    role: str  # "approach" | "entry" | "path" | "milestone" | "turn" | "return" | "dodge" | "hold"
     milestone: int | None = None  # milestone id (index into plan.all_milestones_m)
 
 
@@ -172,6 +177,18 @@ class Autonomy:
             MissionWaypoint(np.asarray(p, float), r, m)
             for p, r, m in zip(plan.mission_waypoints_m, plan.mission_roles, plan.mission_milestones)
         )
+        # Where the aircraft circles when the tour is done (None: no circle fits; the autopilot's
+        # RTL ends the mission instead, out of the autonomy's reach).
+        try:
+            end = self.mission[-1].pos_enu_m if self.mission else None
+            arrival = None
+            if len(self.mission) >= 2:
+                d = self.mission[-1].pos_enu_m - self.mission[-2].pos_enu_m
+                arrival = math.atan2(float(d[1]), float(d[0]))
+            self.hold: Hold | None = plan_hold(scenario, self.map_world, end, arrival_heading_rad=arrival)
+        except PlanningError:
+            self.hold = None
+        self.mission = self._with_hold(self.mission)
         self._previous_mission = self.mission
         self.visited: set[int] = set()
         self.unsafe: set[int] = set(plan.dropped_milestones)
@@ -210,7 +227,35 @@ class Autonomy:
 
     @property
     def last_waypoint_seq(self) -> int:
-        return FIRST_WAYPOINT_SEQ + len(self.mission) - 1
+        """Seq of the tour's last waypoint: the aircraft is back (circling the hold, or in the
+        autopilot's RTL when the mission has none) once the current item is past it."""
+        hold = 1 if self.mission and self.mission[-1].role == "hold" else 0
+        return FIRST_WAYPOINT_SEQ + len(self.mission) - 1 - hold
+
+    @property
+    def hold_seq(self) -> int | None:
+        """Seq of the hold's NAV_LOITER_UNLIM (None: the mission ends with RTL)."""
+        return FIRST_WAYPOINT_SEQ + len(self.mission) - 1 if self.mission and self.mission[-1].role == "hold" else None
+
+    @property
+    def hold_loiter_param_m(self) -> float | None:
+        """NAV_LOITER_UNLIM param3 of the hold (radius [m], negative counter-clockwise); None: no hold."""
+        return None if self.hold is None else self.hold.loiter_param_m
+
+    def returned(self, mission_seq: int) -> bool:
+        """The tour is done and the aircraft is back: past the tour's last waypoint."""
+        return self.all_done and mission_seq > self.last_waypoint_seq
+
+    def _holding(self, i: int) -> bool:
+        """The autopilot flies (to) the hold circle: the last item of the mission."""
+        return i == len(self.mission) - 1 and self.mission[i].role == "hold"
+
+    def _with_hold(self, waypoints) -> tuple[MissionWaypoint, ...]:
+        """``waypoints`` ending with the hold (appended when missing)."""
+        waypoints = tuple(waypoints)
+        if self.hold is None or (waypoints and waypoints[-1].role == "hold"):
+            return waypoints
+        return waypoints + (MissionWaypoint(np.asarray(self.hold.center_enu_m, float).copy(), "hold"),)
 
     def initial_mission(self) -> SetMission:
         return SetMission(self.mission, FIRST_WAYPOINT_SEQ, FIRST_WAYPOINT_SEQ, "initial global plan")
@@ -243,7 +288,7 @@ class Autonomy:
 
     def restore(self, mission, visited=(), unsafe=(), replans=None) -> None:
         """Resume from persisted progress (a restarted daemon re-attaching to a flying vehicle)."""
-        self.mission = tuple(mission)
+        self.mission = self._with_hold(mission)
         self._previous_mission = self.mission
         self.visited = set(visited)
         self.unsafe = set(unsafe) | set(self.plan.dropped_milestones)
@@ -287,6 +332,20 @@ class Autonomy:
                 self.finished = True
                 return self._log(now_s, Action.CONTINUE, "tour complete: the autopilot returns home (RTL)", None)
             return StepResult()
+        if self._holding(i):
+            logged = StepResult()
+            if self.all_done and not self.finished:
+                self.finished = True
+                c = self.hold.center_enu_m
+                logged = self._log(now_s, Action.CONTINUE, f"tour complete: holding on a {self.hold.radius_m:.0f} m "
+                                   f"circle at ({c[0]:.0f}, {c[1]:.0f}) m, still watching for obstacles", None)
+            if not moving and not self._found_since_change:
+                # The circle was chosen clear of every known building; only news can threaten it.
+                return logged
+            if self._found_since_change and not hold_is_clear(self.scenario, self.world(), self.hold):
+                moved = self._moved_hold(now_s)
+                if moved is not None:
+                    return moved
         cooling = now_s - self._last_change_s < self.params.cooldown_s
         if cooling and not self._found_since_change and not moving:
             return StepResult()
@@ -304,6 +363,23 @@ class Autonomy:
         dodge_error = dodge if isinstance(dodge, str) else None
         dodge = dodge if isinstance(dodge, tuple) else None
         action, reason = self.arbiter.decide(situation)
+        returned_log = ()
+        if action is Action.RETURN:
+            # Returning is bookkeeping (the tour already ends at the entry): log it and decide
+            # again on the same situation now returning, so a conflict found in this very step
+            # is answered in it, not a step later.
+            self.returning = True
+            returned_log = self._log(now_s, action, reason, None).decisions
+            situation = dataclasses.replace(situation, returning=True)
+            self._decided_on = situation
+            action, reason = self.arbiter.decide(situation)
+            if action is Action.RETURN:
+                return StepResult((), returned_log)
+        res = self._act(now_s, vehicle, i, world, situation, dodge, dodge_error, action, reason)
+        return StepResult(res.commands, returned_log + res.decisions) if returned_log else res
+
+    def _act(self, now_s, vehicle, i, world, situation, dodge, dodge_error, action, reason) -> StepResult:
+        """Carry out the arbiter's action."""
         if action is Action.CONTINUE:
             cruise = self.scenario.uav.cruise_speed_mps
             if not situation.conflict and abs(self.speed_target_mps - cruise) > 1e-6:
@@ -348,13 +424,28 @@ class Autonomy:
             return self._origin[1]
         return self.mission[i - 1].pos_enu_m if i >= 1 else None
 
+    def _moved_hold(self, now_s: float) -> StepResult | None:
+        """A building found in flight touches the hold circle: hold elsewhere (nearest clear circle)."""
+        try:
+            new = plan_hold(self.scenario, self.world(), self.mission[-2].pos_enu_m if len(self.mission) > 1 else None,
+                            self.hold.radius_m)
+        except PlanningError as exc:
+            return self._log(now_s, Action.CONTINUE, f"the hold circle is no longer clear and no other fits ({exc})", None)
+        self.hold = new
+        wps = self.mission[:-1] + (MissionWaypoint(np.asarray(new.center_enu_m, float).copy(), "hold"),)
+        i = len(self.mission) - 1
+        cmd = self._set_mission(wps, FIRST_WAYPOINT_SEQ + i, FIRST_WAYPOINT_SEQ + i, "hold circle moved clear of a found building")
+        return self._command(now_s, Action.CONTINUE, cmd.reason, cmd)
+
     def _predict(self, vehicle: VehicleState, waypoints, origin, horizon_s: float | None = None) -> PredictedTrack:
+        loiter_r = self.hold.loiter_param_m if (self.hold is not None and len(waypoints) and waypoints[-1].role == "hold") else None
         return predict_track(
             self.scenario.uav, vehicle.wind_enu_mps, vehicle.pos_enu_m, vehicle.vel_enu_mps, vehicle.airspeed_mps,
             np.array([w.pos_enu_m for w in waypoints]).reshape(-1, 3), leg_origin_m=origin,
             horizon_s=self.params.horizon_s if horizon_s is None else horizon_s, dt_s=self.params.predict_dt_s,
             wp_radius_m=self.scenario.uav.wp_radius_m,
             airspeed_target_mps=self.speed_target_mps,
+            loiter_last_radius_m=loiter_r,
         )
 
     def _predicted(self, now_s: float, vehicle: VehicleState, i: int):
@@ -665,8 +756,8 @@ class Autonomy:
                 why = str(exc)
                 break
             first = 1 if pre_entry else 0  # from the entry: the route's start is the entry itself
-            new = self.mission[:keep] + tuple(MissionWaypoint(p, r, m) for p, r, m in
-                                              list(zip(cand.waypoints_m, cand.roles, cand.milestone_ids))[first:])
+            new = self._with_hold(self.mission[:keep] + tuple(MissionWaypoint(p, r, m) for p, r, m in
+                                              list(zip(cand.waypoints_m, cand.roles, cand.milestone_ids))[first:]))
             # The whole amended mission is predicted (not only the conflict horizon): it replaces
             # the rest of the tour, and nothing else checks its far end against the fence.
             remaining_m = np.vstack([vehicle.pos_enu_m[None, :], [w.pos_enu_m for w in new[i:]]])
@@ -726,7 +817,7 @@ class Autonomy:
 
     def _set_mission(self, waypoints, current_seq, replace_from_seq, reason) -> SetMission:
         self._previous_mission = self.mission
-        self.mission = tuple(waypoints)
+        self.mission = self._with_hold(waypoints)
         if self._vehicle is not None:
             self._origin = (current_seq, np.asarray(self._vehicle.pos_enu_m, float).copy())
         self._track_cache = None

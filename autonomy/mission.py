@@ -6,7 +6,11 @@ Mission layout, ArduPilot conventions (MissionRaw):
   replaces whatever is uploaded there with its home;
 * item 1 is NAV_TAKEOFF to the entry altitude (when the aircraft starts on
   the ground), then one NAV_WAYPOINT per planned waypoint in frame 3
-  (GLOBAL_RELATIVE_ALT, metres above home), then NAV_RETURN_TO_LAUNCH.
+  (GLOBAL_RELATIVE_ALT, metres above home), then NAV_RETURN_TO_LAUNCH;
+* the autonomy's flown mission ends instead with its hold (role "hold",
+  :mod:`autonomy.hold`): NAV_LOITER_UNLIM (param3 = radius, positive =
+  clockwise), after which nothing follows (the aircraft circles in AUTO until
+  the operator takes it).
 
 These functions are pure: they return strings / dicts; the caller writes files.
 """
@@ -67,8 +71,12 @@ def waypoints_geodetic(scenario: Scenario, waypoints_m: np.ndarray, roles) -> li
     return [Waypoint(float(a), float(b), float(c), r) for a, b, c, r in zip(lat, lon, alt, roles)]
 
 
-def mission_items(scenario: Scenario, waypoints: list[Waypoint], *, takeoff: bool = True, rtl: bool = True) -> list[MissionItem]:
-    """ArduPilot mission: home, [takeoff], waypoints (relative alt), [RTL]."""
+def mission_items(scenario: Scenario, waypoints: list[Waypoint], *, takeoff: bool = True, rtl: bool = True,
+                  loiter_radius_m: float | None = None) -> list[MissionItem]:
+    """ArduPilot mission: home, [takeoff], waypoints (relative alt), [RTL].  A last waypoint of role
+    "hold" becomes NAV_LOITER_UNLIM of ``loiter_radius_m`` (negative: counter-clockwise; default: the
+    hold module's 60 m clockwise) and
+    no RTL follows it."""
     items = [
         MissionItem(0, MAV_FRAME_GLOBAL, MAV_CMD_NAV_WAYPOINT, 1, 1, 0, 0, 0, 0,
                     scenario.home_lat_deg, scenario.home_lon_deg, scenario.home_alt_amsl_m)
@@ -77,10 +85,18 @@ def mission_items(scenario: Scenario, waypoints: list[Waypoint], *, takeoff: boo
         # Climb-out pitch (param1) as ArduPlane reads it, to the entry altitude.
         items.append(MissionItem(len(items), MAV_FRAME_GLOBAL_RELATIVE_ALT, MAV_CMD_NAV_TAKEOFF, 0, 1,
                                  15.0, 0, 0, 0, scenario.home_lat_deg, scenario.home_lon_deg, float(scenario.entry_enu_m[2])))
-    for wp in waypoints:
+    hold = bool(waypoints) and waypoints[-1].role == "hold"
+    for k, wp in enumerate(waypoints):
+        if hold and k == len(waypoints) - 1:
+            from .hold import DEFAULT_LOITER_RADIUS_M
+
+            r = float(loiter_radius_m) if loiter_radius_m else DEFAULT_LOITER_RADIUS_M
+            items.append(MissionItem(len(items), MAV_FRAME_GLOBAL_RELATIVE_ALT, MAV_CMD_NAV_LOITER_UNLIM, 0, 1,
+                                     0, 0, r, 0, wp.lat_deg, wp.lon_deg, wp.alt_m))
+            continue
         items.append(MissionItem(len(items), MAV_FRAME_GLOBAL_RELATIVE_ALT, MAV_CMD_NAV_WAYPOINT, 0, 1,
                                  0, 0, 0, 0, wp.lat_deg, wp.lon_deg, wp.alt_m))
-    if rtl:
+    if rtl and not hold:
         items.append(MissionItem(len(items), MAV_FRAME_GLOBAL_RELATIVE_ALT, MAV_CMD_NAV_RETURN_TO_LAUNCH, 0, 1,
                                  0, 0, 0, 0, 0.0, 0.0, 0.0))
     return items

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .flight import FlightMode, PlaneModel, AutoNavigator, _waypoint_items, fly_auto_waypoints
+from .flight import MAV_CMD_NAV_LOITER_UNLIM, FlightMode, NavItem, PlaneModel, AutoNavigator, _waypoint_items, fly_auto_waypoints
 from .scenario import UavLimits, Wind
 
 
@@ -53,11 +53,15 @@ def predict_track(
     dt_s: float = 0.1,
     wp_radius_m: float | None = None,
     airspeed_target_mps: float | None = None,
+    loiter_last_radius_m: float | None = None,
 ) -> PredictedTrack:
     """Fly ``waypoints_m`` (M, 3) from the given state for ``horizon_s`` and return the track.
 
     ``leg_origin_m``: the waypoint reached before waypoints_m[0] (the L1 leg runs from it);
     None starts the leg from the current position, as a freshly set current item does.
+    ``loiter_last_radius_m``: the last waypoint is a NAV_LOITER_UNLIM of that radius [m] (negative:
+    counter-clockwise; the
+    hold at the end of the tour, :mod:`autonomy.hold`), circled until the horizon.
     """
     wps = np.asarray(waypoints_m, float).reshape(-1, 3)
     pos = np.asarray(pos_m, float)
@@ -71,6 +75,8 @@ def predict_track(
     origin = pos if leg_origin_m is None else np.asarray(leg_origin_m, float)
     # Home, the leg origin, the waypoints: NAV_WAYPOINT items (made in one go, _waypoint_items).
     items = _waypoint_items(np.vstack(((0.0, 0.0, 0.0), origin, wps)))
+    if loiter_last_radius_m is not None:
+        items[-1] = NavItem(MAV_CMD_NAV_LOITER_UNLIM, items[-1].pos_enu_m, param3=float(loiter_last_radius_m))
     nav = AutoNavigator(uav, items, wp_radius_m=wp_radius_m or uav.wp_radius_m, mode=FlightMode.AUTO)
     if airspeed_target_mps is not None:
         nav.new_airspeed_mps = float(airspeed_target_mps)

@@ -3,7 +3,8 @@
 What flies here is what flies on the aircraft: the same ``Autonomy.step``
 the daemon calls, fed by the same tracker from the same detection messages,
 commanding the mission of an ArduPlane-like navigator (item 0 home, 1
-takeoff, 2.. waypoints, then RTL; an amended mission keeps flying to the old
+takeoff, 2.. waypoints, the last of them the hold: NAV_LOITER_UNLIM near the
+entry, :mod:`autonomy.hold`; an amended mission keeps flying to the old
 active waypoint until the current item is set, as on ArduPlane).
 
 Rates (simulated time): physics and guidance 50 Hz, sensor at
@@ -13,14 +14,15 @@ pointing out of the fence (buildings are inside it) to the entry altitude,
 and it turns back to the entry.  Scenario times (``appears_at_s``,
 ``encounter.at_s``, ``start_s``) count from the take-off, as the sensor feed's
 do on the real stack.  The flight report covers entry -> end; the flight ends
-when every milestone is visited or declared unsafe and the aircraft has
-reached the entry again (or at ``max_time_s``).
+when every milestone is visited or declared unsafe, the aircraft has come
+back to its hold circle, and every event the scenario schedules (a building
+appearing, an aircraft starting or spawning, :func:`events_end_s`) has
+happened at least ``hold_after_events_s`` before, so that what the
+scenario throws at the aircraft meets it also when the tour was quicker (or at
+``max_time_s``).
 
-The autopilot's waypoint radius (ArduPlane WP_RADIUS) is set to R_min: the
-planner's fillet model turns a 90 deg corner R_min before the waypoint,
-while ArduPlane's default of 90 m would cut every corner by far more than
-the safety clearance.  The daemon sets the same parameter on the real
-autopilot.
+The autopilot's waypoint radius (ArduPlane WP_RADIUS) is the L1 distance
+(``UavLimits.wp_radius_m``), as the daemon sets it on the real autopilot.
 """
 
 from __future__ import annotations
@@ -35,9 +37,11 @@ from autonomy.arbiter import RuleArbiter
 from autonomy.core import FIRST_WAYPOINT_SEQ, Autonomy, AutonomyParams, MissionWaypoint, SetMission, SetSpeed, VehicleState
 from autonomy.coverage import flight_metrics, flight_report
 from autonomy.planner import GlobalPlan, plan_global
-from autonomy.scenario import Scenario
+from autonomy.hold import DEFAULT_LOITER_RADIUS_M
+from autonomy.scenario import Cylinder, Scenario, Sphere
 from sensors.tracker import Tracker
 from sitl.plane import (
+    MAV_CMD_NAV_LOITER_UNLIM,
     MAV_CMD_NAV_RETURN_TO_LAUNCH,
     MAV_CMD_NAV_TAKEOFF,
     MAV_CMD_NAV_WAYPOINT,
@@ -56,6 +60,7 @@ class SimConfig:
     # A tour that has not finished by then is reported as not completed (the shipped scenarios'
     # tours take 150 s; a scenario the autonomy loops in must not run for an hour of sim time).
     max_time_s: float = 900.0
+    hold_after_events_s: float = 30.0  # the flight goes on this long after the scenario's last event
     seed: int = 0  # sensor noise
     record_every: int = 5  # keep every Nth physics sample in the recorded track (10 Hz)
 
@@ -85,12 +90,36 @@ def plan_for(scenario: Scenario) -> GlobalPlan:
     return plan_global(scenario)
 
 
-def nav_items(scenario: Scenario, waypoints: tuple[MissionWaypoint, ...]) -> list[NavItem]:
-    """Mission of the navigator in the autopilot's layout (see the module docstring)."""
+def events_end_s(scenario: Scenario) -> float:
+    """Mission time [s] of the scenario's last scheduled event: a building appearing, an encounter
+    spawning, a path aircraft starting (and, when it does not loop, finishing its path once)."""
+    last = 0.0
+    for o in scenario.obstacles:
+        if isinstance(o, Cylinder):
+            last = max(last, float(o.appears_at_s))
+        elif isinstance(o, Sphere) and o.encounter is not None:
+            last = max(last, float(o.encounter.at_s))
+        elif isinstance(o, Sphere):
+            t = float(o.start_s)
+            if not o.loop and o.path_enu_m is not None and len(o.path_enu_m) > 1 and o.speed_mps > 0:
+                t += float(np.linalg.norm(np.diff(np.asarray(o.path_enu_m, float), axis=0), axis=1).sum()) / o.speed_mps
+            last = max(last, t)
+    return last
+
+
+def nav_items(scenario: Scenario, waypoints: tuple[MissionWaypoint, ...], loiter_radius_m: float | None = None) -> list[NavItem]:
+    """Mission of the navigator in the autopilot's layout (see the module docstring): a last
+    waypoint of role "hold" is NAV_LOITER_UNLIM of ``loiter_radius_m`` (negative: counter-clockwise),
+    else RTL ends it."""
     entry_alt = float(scenario.entry_enu_m[2])
     items = [NavItem(MAV_CMD_NAV_WAYPOINT, (0.0, 0.0, 0.0)), NavItem(MAV_CMD_NAV_TAKEOFF, (0.0, 0.0, entry_alt), param1=15.0)]
-    items += [NavItem(MAV_CMD_NAV_WAYPOINT, w.pos_enu_m) for w in waypoints]
-    items.append(NavItem(MAV_CMD_NAV_RETURN_TO_LAUNCH))
+    hold = bool(waypoints) and waypoints[-1].role == "hold"
+    items += [NavItem(MAV_CMD_NAV_WAYPOINT, w.pos_enu_m) for w in (waypoints[:-1] if hold else waypoints)]
+    if hold:
+        items.append(NavItem(MAV_CMD_NAV_LOITER_UNLIM, waypoints[-1].pos_enu_m,
+                             param3=float(loiter_radius_m or DEFAULT_LOITER_RADIUS_M)))
+    else:
+        items.append(NavItem(MAV_CMD_NAV_RETURN_TO_LAUNCH))
     return items
 
 
@@ -112,7 +141,7 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
         plan_time_s = time.perf_counter() - t0
     autonomy = Autonomy(scenario, plan, arbiter, params=params or AutonomyParams())
     uav = scenario.uav
-    nav = AutoNavigator(uav, nav_items(scenario, autonomy.mission), home_enu_m=(0.0, 0.0, 0.0),
+    nav = AutoNavigator(uav, nav_items(scenario, autonomy.mission, autonomy.hold_loiter_param_m), home_enu_m=(0.0, 0.0, 0.0),
                         wp_radius_m=uav.wp_radius_m, rtl_altitude_m=float(scenario.entry_enu_m[2]),
                         mode=FlightMode.AUTO)
     model = PlaneModel(uav, scenario.wind)
@@ -128,7 +157,7 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
     sphere_tracks: dict[str, list] = {}
     dodge_pts: list[np.ndarray] = []
     tracks = ()
-    last_seq = autonomy.last_waypoint_seq
+    hold_until_s = events_end_s(scenario) + config.hold_after_events_s
     n = 0
     t = 0.0
     returned = False
@@ -147,9 +176,8 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
             res = autonomy.step(t, vs, confirmed)
             for cmd in res.commands:
                 if isinstance(cmd, SetMission):
-                    nav.set_mission(nav_items(scenario, cmd.waypoints))
+                    nav.set_mission(nav_items(scenario, cmd.waypoints, autonomy.hold_loiter_param_m))
                     nav.set_current(cmd.current_seq)
-                    last_seq = FIRST_WAYPOINT_SEQ + len(cmd.waypoints) - 1
                     dodge_pts.extend(w.pos_enu_m for w in cmd.waypoints if w.role == "dodge")
                 elif isinstance(cmd, SetSpeed):
                     nav.new_airspeed_mps = cmd.airspeed_mps  # what MAV_CMD_DO_CHANGE_SPEED sets
@@ -167,7 +195,7 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
         state = model.step(state, cmd, dt)
         n += 1
         t = n * dt
-        if autonomy.all_done and nav.current_index > last_seq:
+        if autonomy.returned(nav.current_index) and (t >= hold_until_s or nav.mode != FlightMode.AUTO):
             returned = True
             break
     if entered:

@@ -32,7 +32,10 @@ def test_initial_mission_and_rejection_keep_the_last_good_mission(autonomy_parts
     a = Autonomy(s, plan)
     first = a.initial_mission()
     assert isinstance(first, SetMission) and first.current_seq == FIRST_WAYPOINT_SEQ
-    assert len(first.waypoints) == len(plan.mission_waypoints_m)
+    # The plan's mission, then the hold circle the aircraft waits on when the tour is done.
+    assert len(first.waypoints) == len(plan.mission_waypoints_m) + 1
+    assert [w.role for w in first.waypoints[:-1]] == list(plan.mission_roles)
+    assert first.waypoints[-1].role == "hold" and a.hold is not None
     before = a.mission
     vs = VehicleState(70.0, plan.mission_waypoints_m[1].copy(), np.array([30.0, 0.0, 0.0]), 30.0, FIRST_WAYPOINT_SEQ + 2)
     res = a.replan(70.0, vs, "operator replan")

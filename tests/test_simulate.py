@@ -42,21 +42,38 @@ def test_flight_is_safe_and_completes(flights, name):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="measured with the default MDP arbiter: dtu-paper meets both (94.4%, no breach); "
-                          "wide-834x577 86.2% coverage and 2 fence breaches; issue 3 open", strict=False)
-@pytest.mark.parametrize("name", ["dtu-paper", "wide-834x577"])
+@pytest.mark.parametrize("name", [
+    "dtu-paper",
+    pytest.param("wide-834x577", marks=pytest.mark.xfail(
+        reason="measured with the default MDP arbiter: 86.2% coverage and 2 fence breaches (escapes from the "
+               "aircraft at 65-110 s); issue 3 open", strict=True)),
+])
 def test_flight_meets_the_coverage_and_fence_criteria(flights, name):
     _, r = flights[name]
     assert r.report["fence_breaches"] == 0
     assert r.report["coverage_fraction"] >= 0.90
 
 
+def _dodges(report, kind: str, tracked: bool):
+    return [d for d in report["decisions"] if d["action"].startswith("dodge") and d["kind"] == "local"
+            and (d.get("situation") or {}).get("obstacle_kind") == kind
+            and (d.get("situation") or {}).get("obstacle_tracked") is tracked]
+
+
 @pytest.mark.slow
-@pytest.mark.xfail(reason="measured with the default MDP arbiter: the tour passes the pop-up building's place before "
-                          "it appears (60 s) and ends (about 110 s) before the head-on aircraft appears at 150 s (the "
-                          "autonomy does not command during RTL), so neither causes a replan; issue 3 open", strict=False)
-def test_dtu_paper_pop_up_and_head_on_each_cause_a_local_replan(flights):
+def test_dtu_paper_head_on_aircraft_causes_a_local_replan(flights):
+    """The head-on sphere spawns at 150 s, when the tour is done and the aircraft circles its hold:
+    it must be dodged there (the hold is a mission item, in AUTO, still protected)."""
     _, r = flights["dtu-paper"]
-    local = [d for d in r.report["decisions"] if d["action"].startswith("dodge")]
-    assert any("static" in d["reason"] for d in local)
-    assert any("dynamic" in d["reason"] for d in local)
+    assert [d for d in _dodges(r.report, "dynamic", True) if d["t_s"] >= 150.0]
+    assert r.report["collisions"] == 0
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(reason="measured with the default MDP arbiter: its tour (threshold 0.60) has passed the pop-up "
+                          "building's place when it appears at 60 s and never comes back near it, so no dodge is "
+                          "needed; with the rules it appears 24 m from the aircraft, inside the dodge buffer, and is "
+                          "answered by a global amendment; issue 3 open", strict=True)
+def test_dtu_paper_pop_up_building_causes_a_local_replan(flights):
+    _, r = flights["dtu-paper"]
+    assert _dodges(r.report, "static", True)
