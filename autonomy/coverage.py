@@ -81,13 +81,21 @@ class CoverageRaster:
         i1y = min(max(math.ceil(((y0 if y0 > y1 else y1) + r_max - oy) / res) + 1, 0), ny)
         if i1x <= i0x or i1y <= i0y:
             return
-        gx = (ox + res * np.arange(i0x, i1x))[:, None]
-        gy = (oy + res * np.arange(i0y, i1y))[None, :]
+        # Only the cells not seen yet can change (the marking is an OR): consecutive samples'
+        # footprints overlap almost entirely, so most of the window is skipped.  Each remaining
+        # cell gets the expressions it would get in the whole window (its centre is
+        # ox + res * index, as np.arange's element).
+        sub = self.seen[i0x:i1x, i0y:i1y]
+        ia, ib = np.nonzero(~sub)
+        if not ia.size:
+            return
+        gx = ox + res * (ia + i0x)
+        gy = oy + res * (ib + i0y)
         d = p1 - p0
         L2 = float(d @ d)
         dx, dy = float(d[0]), float(d[1])
         if L2 < 1e-12:
-            t = np.zeros((i1x - i0x, i1y - i0y))
+            t = np.zeros(ia.size)
         else:
             t = np.clip(((gx - x0) * dx + (gy - y0) * dy) / L2, 0.0, 1.0)
         cx = x0 + t * dx
@@ -98,7 +106,7 @@ class CoverageRaster:
         # The end discs at their own radii.
         hit |= (gx - x0) ** 2 + (gy - y0) ** 2 <= radius0_m * radius0_m
         hit |= (gx - x1) ** 2 + (gy - y1) ** 2 <= radius1_m * radius1_m
-        self.seen[i0x:i1x, i0y:i1y] |= hit
+        sub[ia[hit], ib[hit]] = True
 
     def sweep_track(self, track_m: np.ndarray, camera: Camera) -> None:
         """Sweep a whole track (N, 3) [m above home]."""
