@@ -249,6 +249,14 @@ def _cv_batch(blocks: tuple[np.ndarray, ...], dt: np.ndarray, q: np.ndarray) -> 
 
 
 @functools.cache
+def _arange(n: int) -> np.ndarray:
+    """np.arange(n), made once (read-only: shared)."""
+    a = np.arange(n)
+    a.setflags(write=False)
+    return a
+
+
+@functools.cache
 def _eye(n: int) -> np.ndarray:
     """np.eye(n), made once (read-only: shared)."""
     e = np.eye(n)
@@ -300,6 +308,9 @@ class Tracker:
         self._h_full = {k: np.eye(2 * m) for k, m in _DIMS.items()}
         self._blocks = {k: _cv_blocks(m) for k, m in _DIMS.items()}
         self._fq_cache: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        # Per kind, the tracks of the last write-back and the stacked x (T, n) and P (T, n, n) whose
+        # rows their filters' x and P are views of: the same numbers np.array would stack again.
+        self._stacks: dict[str, tuple[list, np.ndarray, np.ndarray]] = {}
         self.counters: dict[str, int] = {
             "scans": 0,
             "stale_scans": 0,
@@ -365,6 +376,7 @@ class Tracker:
                 for i, tr in enumerate(trs):
                     tr.kf.x = x[i][:, None]
                     tr.kf.P = p[i]
+                self._stacks[kind] = (trs, x, p)
             born.extend((kind, j) for j in det_idx[~assigned].tolist())
         born_ids = set()
         for kind, j in born:
@@ -427,15 +439,27 @@ class Tracker:
         sig = np.array(sig, float)
         return np.column_stack([e, nn, u]), np.array(vel, float).reshape(n, 3), sig * sig
 
+    def _stacked(self, trs: list[_TrackState]) -> tuple[np.ndarray, np.ndarray]:
+        """x (T, n) and P (T, n, n) of these tracks' filters (not to be written into)."""
+        kind = trs[0].kind
+        st = self._stacks.get(kind)
+        if st is not None:
+            old, x, p = st
+            if len(old) == len(trs) and all(a is b for a, b in zip(old, trs)):
+                k = len(trs) - 1
+                if trs[0].kf.x.base is x and trs[k].kf.x.base is x and trs[0].kf.P.base is p and trs[k].kf.P.base is p:
+                    return x, p
+            del self._stacks[kind]
+        return np.array([tr.kf.x[:, 0] for tr in trs]), np.array([tr.kf.P for tr in trs])
+
     def _predict_batch(self, trs: list[_TrackState], t_s: float, m: int) -> tuple[np.ndarray, np.ndarray]:
         """x = F x, P = F P F^T + Q for every track of one kind, to the scan time."""
-        x = np.array([tr.kf.x[:, 0] for tr in trs])
-        p = np.array([tr.kf.P for tr in trs])
+        x, p = self._stacked(trs)
         dt = t_s - np.fromiter((tr.t_s for tr in trs), float, len(trs))
         for tr in trs:
             tr.t_s = t_s
         if not dt.any():
-            return x, p
+            return x.copy(), p.copy()
         kind = trs[0].kind
         q_psd = self._q[kind] * np.fromiter((tr.q_scale for tr in trs), float, len(trs))
         # F, F^T and Q depend on (dt, q) alone: the scans come at the sensor's rate and q moves in
@@ -485,24 +509,32 @@ class Tracker:
         with_vel = ~np.isnan(vel_all[dets, 0])
         sv2 = self.params.velocity_sigma_mps**2
         kind = "sphere" if m == 3 else "cylinder"
+        n_vel = int(np.count_nonzero(with_vel))
         x = x.copy()
         p = p.copy()
         for use_vel in (False, True):
-            sel = with_vel == use_vel
-            if not sel.any():
+            n_sel = n_vel if use_vel else len(dets) - n_vel
+            if not n_sel:
                 continue
-            ri, dj = rows[sel], dets[sel]
+            if n_sel == len(dets):  # all of them: no selection to make
+                ri, dj = rows, dets
+            else:
+                sel = with_vel == use_vel
+                ri, dj = rows[sel], dets[sel]
             r2 = r2_all[dj]
             if use_vel:
                 z = np.hstack([z_all[dj, :m], vel_all[dj, :m]])
                 diag = np.hstack([np.repeat(r2[:, None], m, axis=1), np.full((dj.size, m), sv2)])
                 h = self._h_full[kind]
+                r = diag[:, :, None] * _eye(diag.shape[1])
             else:
                 z = z_all[dj, :m]
-                diag = np.repeat(r2[:, None], m, axis=1)
                 h = self._h_pos[kind]
-            r = diag[:, :, None] * _eye(diag.shape[1])
-            x[ri], p[ri] = kalman_update_batch(x[ri], p[ri], z, r, h)
+                r = r2[:, None, None] * _eye(m)  # = diag(r2, ..., r2) per row, element for element
+            if len(ri) == len(x) and (ri == _arange(len(x))).all():
+                x, p = kalman_update_batch(x, p, z, r, h)  # every track, in order
+            else:
+                x[ri], p[ri] = kalman_update_batch(x[ri], p[ri], z, r, h)
         return x, p
 
     def _on_hit(self, tr: _TrackState, d: Detection, t_s: float, nis: float) -> None:
@@ -588,8 +620,7 @@ class Tracker:
             if not trs:
                 continue
             n = len(trs)
-            x = np.array([tr.kf.x[:, 0] for tr in trs])
-            cov = np.array([tr.kf.P for tr in trs])
+            x, cov = self._stacked(trs)
             v = x[:, m:]
             speed = np.sqrt(np.add.reduce(v * v, axis=1))  # np.linalg.norm(v, axis=1), without its wrapper
             sigma_v = np.sqrt(np.maximum(_eigvalsh(cov[:, m:, m:])[:, -1], 0.0))
