@@ -210,6 +210,24 @@ class World:
         return World(scenario.fence, ObstacleSet.from_obstacles(scenario.known_cylinders))
 
     def with_obstacles(self, cylinders=(), spheres_xyz_radius=()) -> "World":
+        """This world plus the given cylinders and (centre (3,), radius) spheres.
+
+        The last answer for buildings alone is memoised by the identity of the cylinder objects
+        (kept referenced with it, so no identity is reused while it is): the autonomy asks at
+        every step with the same buildings found so far, and a World is an immutable value.
+        """
+        cylinders = list(cylinders)
+        if spheres_xyz_radius:
+            return self._with_obstacles(cylinders, spheres_xyz_radius)
+        last = self.__dict__.get("_with_last")
+        key = tuple(map(id, cylinders))
+        if last is not None and last[0] == key:
+            return last[2]
+        w = self._with_obstacles(cylinders, ())
+        self.__dict__["_with_last"] = (key, cylinders, w)
+        return w
+
+    def _with_obstacles(self, cylinders, spheres_xyz_radius) -> "World":
         extra = ObstacleSet.from_obstacles(cylinders, spheres_xyz_radius)
         o = self.obstacles
         return World(
