@@ -358,12 +358,18 @@ class Tracker:
                 # whose detection fell slightly off its prediction, leaving a confirmed
                 # phantom coasting beside a duplicate.
                 confirmed = np.fromiter((tr.confirmed for tr in trs), bool, len(trs))
-                for stage in (confirmed, ~confirmed):
-                    free = det_idx[~assigned]
-                    if not (free.size and stage.any()):
+                n_conf = int(np.count_nonzero(confirmed))
+                for first, stage in ((True, confirmed), (False, ~confirmed)):
+                    n_stage = n_conf if first else len(trs) - n_conf
+                    free = det_idx if first else det_idx[~assigned]  # nothing is assigned before the first
+                    if not (free.size and n_stage):
                         continue
-                    ti = np.flatnonzero(stage)
-                    rows, cols, d2 = self._associate(x[ti], p[ti], z_all[free, :m], r2_all[free], m, self._gate[kind])
+                    if n_stage == len(trs):  # the whole stack takes part: no copies to select it
+                        ti, xs, ps = _arange(len(trs)), x, p
+                    else:
+                        ti = np.flatnonzero(stage)
+                        xs, ps = x[ti], p[ti]
+                    rows, cols, d2 = self._associate(xs, ps, z_all[free, :m], r2_all[free], m, self._gate[kind])
                     if not rows.size:
                         continue
                     rows = ti[rows]
