@@ -17,6 +17,7 @@ cheap bounding test discards the pairs that cannot come near.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -184,13 +185,41 @@ def _cyl_sd_paired(p, xy, r, h):
 
 
 def cylinder_signed_distance_m(points, xy_m, radius_m, height_m) -> np.ndarray:
-    """Signed distance from points (..., 3) to each of C cylinders on the ground: (..., C) [m]."""
-    p = np.asarray(points, float)[..., None, :]
-    w = p[..., :2] - xy_m
-    # np.linalg.norm(w, axis=-1) is exactly sqrt(add.reduce(w * w, axis=-1)); called directly, without
-    # its argument handling (this runs for every sensor scan and every predicted track).
-    radial = np.sqrt(np.add.reduce(w * w, axis=-1)) - radius_m
-    z = p[..., 2]
+    """Signed distance from points (..., 3) to each of C cylinders on the ground: (..., C) [m].
+
+    One point (3,) in scalar arithmetic (the sensor and the clearance checks ask for one at a
+    time, where numpy's per-call cost is most of the time), else vectorised; both evaluate the
+    same IEEE operations as the plain array form
+    ``r = |p_xy - c| - radius; a = max(z - h, -z); hypot(max(r, 0), max(a, 0)) + min(max(r, a), 0)``
+    and give the same numbers to the bit: |p_xy - c| as sqrt(dx^2 + dy^2) is what
+    np.linalg.norm sums for two components, max / min keep numpy's choice between equal
+    operands (signed zeros included), and hypot(x, 0) = |x| exactly, so only a point both
+    beside and above a cylinder needs np.hypot (math.hypot rounds differently).
+    """
+    p = np.asarray(points, float)
+    if p.ndim == 1:
+        x, y, z = p.tolist()
+        if math.isfinite(x + y + z):  # NaN / inf: the array form below, as numpy propagates them
+            out = []
+            sqrt = math.sqrt
+            hypot = np.hypot
+            for (cx, cy), r, h in zip(np.asarray(xy_m, float).tolist(), np.asarray(radius_m, float).tolist(),
+                                      np.asarray(height_m, float).tolist()):
+                dx, dy = x - cx, y - cy
+                radial = sqrt(dx * dx + dy * dy) - r
+                a1, a2 = z - h, -z
+                axial = a1 if a1 >= a2 else a2
+                ro = radial if radial >= 0.0 else 0.0
+                ao = axial if axial >= 0.0 else 0.0
+                outside = float(hypot(ro, ao)) if ro > 0.0 and ao > 0.0 else ro + ao
+                m = radial if radial >= axial else axial
+                out.append(outside + (m if m <= 0.0 else 0.0))
+            return np.array(out, float)
+    xy_m = np.asarray(xy_m, float)
+    dx = p[..., 0, None] - xy_m[:, 0]
+    dy = p[..., 1, None] - xy_m[:, 1]
+    radial = np.sqrt(dx * dx + dy * dy) - radius_m
+    z = p[..., 2, None]
     axial = np.maximum(z - height_m, -z)
     outside = np.hypot(np.maximum(radial, 0.0), np.maximum(axial, 0.0))
     inside = np.minimum(np.maximum(radial, axial), 0.0)
