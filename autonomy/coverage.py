@@ -108,12 +108,69 @@ class CoverageRaster:
         hit |= (gx - x1) ** 2 + (gy - y1) ** 2 <= radius1_m * radius1_m
         sub[ia[hit], ib[hit]] = True
 
-    def sweep_track(self, track_m: np.ndarray, camera: Camera) -> None:
-        """Sweep a whole track (N, 3) [m above home]."""
+    def sweep_track(self, track_m: np.ndarray, camera: Camera, chunk: int = 16) -> None:
+        """Sweep a whole track (N, 3) [m above home]: ``sweep`` of every consecutive pair of samples.
+
+        ``chunk`` segments at a time, in one vectorised pass: the (segment, cell) pairs of each
+        segment's window whose cell was not seen before the chunk are evaluated with the
+        expressions ``sweep`` gives that cell (the same operands, so the same results; a
+        2-vector's ``d @ d`` is the sum of the two products), and the hits are marked.  The
+        marking is an OR, so the order of the segments does not matter.  (A cell a chunk marks
+        is evaluated again by the chunk's later segments, hence small chunks: on the dtu-paper
+        flight 16 was fastest, 40% under the loop over ``sweep``.)
+        """
         t = np.asarray(track_m, float)
-        r = camera.footprint_radius_m(t[:, 2])
-        for k in range(len(t) - 1):
-            self.sweep(t[k], t[k + 1], float(r[k]), float(r[k + 1]))
+        r = np.asarray(camera.footprint_radius_m(t[:, 2]), float).reshape(-1)
+        for k0 in range(0, len(t) - 1, chunk):
+            k1 = min(k0 + chunk, len(t) - 1)
+            self._sweep_segments(t[k0:k1, :2], t[k0 + 1:k1 + 1, :2], r[k0:k1], r[k0 + 1:k1 + 1])
+
+    def _sweep_segments(self, p0: np.ndarray, p1: np.ndarray, r0: np.ndarray, r1: np.ndarray) -> None:
+        """``sweep`` of the segments p0[k] -> p1[k] (each (K, 2)) with radii r0[k], r1[k] [m]."""
+        ox, oy = float(self.origin_xy_m[0]), float(self.origin_xy_m[1])
+        res = self.resolution_m
+        nx, ny = self.inside.shape
+        x0, y0, x1, y1 = p0[:, 0], p0[:, 1], p1[:, 0], p1[:, 1]
+        r_max = np.maximum(r0, r1)
+        # sweep's window bounds, element for element.
+        i0x = np.clip(np.floor((np.minimum(x0, x1) - r_max - ox) / res).astype(int), 0, nx - 1)
+        i0y = np.clip(np.floor((np.minimum(y0, y1) - r_max - oy) / res).astype(int), 0, ny - 1)
+        i1x = np.clip(np.ceil((np.maximum(x0, x1) + r_max - ox) / res).astype(int) + 1, 0, nx)
+        i1y = np.clip(np.ceil((np.maximum(y0, y1) + r_max - oy) / res).astype(int) + 1, 0, ny)
+        use = (r_max > 0) & (i1x > i0x) & (i1y > i0y)
+        if not use.any():
+            return
+        if not use.all():
+            x0, y0, x1, y1, r0, r1 = x0[use], y0[use], x1[use], y1[use], r0[use], r1[use]
+            i0x, i0y, i1x, i1y = i0x[use], i0y[use], i1x[use], i1y[use]
+        # The windows padded to the largest; padding cells (index >= i1) are not candidates.
+        ax = i0x[:, None] + np.arange(int((i1x - i0x).max()))  # (K, w)
+        ay = i0y[:, None] + np.arange(int((i1y - i0y).max()))  # (K, h)
+        okx = ax < i1x[:, None]
+        oky = ay < i1y[:, None]
+        axc = np.minimum(ax, nx - 1)
+        ayc = np.minimum(ay, ny - 1)
+        cand = ~self.seen[axc[:, :, None], ayc[:, None, :]] & okx[:, :, None] & oky[:, None, :]
+        k, a, b = np.nonzero(cand)
+        if not k.size:
+            return
+        ix, iy = ax[k, a], ay[k, b]
+        gx = ox + res * ix  # sweep's ox + res * np.arange(i0x, i1x) at this cell
+        gy = oy + res * iy
+        x0, y0, x1, y1, r0, r1 = x0[k], y0[k], x1[k], y1[k], r0[k], r1[k]
+        dx, dy = x1 - x0, y1 - y0
+        L2 = dx * dx + dy * dy
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.clip(((gx - x0) * dx + (gy - y0) * dy) / L2, 0.0, 1.0)
+        t = np.where(L2 < 1e-12, 0.0, t)
+        cx = x0 + t * dx
+        cy = y0 + t * dy
+        dist2 = (gx - cx) ** 2 + (gy - cy) ** 2
+        r_min = np.minimum(r0, r1)
+        hit = dist2 <= r_min * r_min
+        hit |= (gx - x0) ** 2 + (gy - y0) ** 2 <= r0 * r0
+        hit |= (gx - x1) ** 2 + (gy - y1) ** 2 <= r1 * r1
+        self.seen[ix[hit], iy[hit]] = True
 
 
 def count_intervals(flags) -> int:
