@@ -24,11 +24,13 @@ def bench_simulate(scenario: str = "dtu-paper", repeats: int = 3, arbiter: str |
       before (kept for older readers).
 
     ``load_1min`` is the 1-minute load average at the start and the end: the
-    machine is shared, and these numbers mean little without it.
+    machine is shared, and these numbers mean little without it; ``cpu_time_s``
+    (this process's CPU time for the run) is what the load disturbs least.
     """
     import dataclasses
     import os
     import statistics
+    import time
 
     from sitl.simulate import run_simulation
 
@@ -38,16 +40,19 @@ def bench_simulate(scenario: str = "dtu-paper", repeats: int = 3, arbiter: str |
     load0 = os.getloadavg()[0]
     runs = []
     for _ in range(max(1, repeats)):
+        cpu0 = time.process_time()
         res = run_simulation(s)
+        cpu = time.process_time() - cpu0
         r = res.report
         sim_s = float(res.times_s[-1]) if len(res.times_s) else 0.0  # mission time at the end (t = 0: take-off)
         wall = max(res.wall_time_s, 1e-9)
         fly_wall = max(res.wall_time_s - r["plan_time_s"], 1e-9)
-        runs.append({"wall_time_s": res.wall_time_s, "plan_time_s": r["plan_time_s"], "simulated_time_s": sim_s,
+        runs.append({"wall_time_s": res.wall_time_s, "cpu_time_s": cpu, "plan_time_s": r["plan_time_s"], "simulated_time_s": sim_s,
                      "flight_time_s": r["flight_time_s"], "realtime_whole_flight": sim_s / wall,
                      "realtime_survey": r["flight_time_s"] / wall,
                      "realtime_whole_flight_excl_planning": sim_s / fly_wall,
-                     "realtime_survey_excl_planning": r["flight_time_s"] / fly_wall, "completed": r["completed"]})
+                     "realtime_survey_excl_planning": r["flight_time_s"] / fly_wall,
+                     "realtime_whole_flight_cpu": sim_s / max(cpu, 1e-9), "completed": r["completed"]})
     med = {k: statistics.median(run[k] for run in runs) for k in runs[0] if k != "completed"}
     whole = med["realtime_whole_flight"]
     return {"scenario": scenario, "arbiter": s.arbiter, "repeats": len(runs), **med,
