@@ -348,38 +348,45 @@ class TruthWorld:
         if not ids:
             return DetectionMessage(SCHEMA_VERSION, stamp, SENSOR_NAME, ())
         d = self._distances(cyl, sph, np.asarray(uav_pos_enu_m, float)[:3])
-        seen = d <= self.range_m
+        range_m = self.range_m
+        seen = [j for j, dj in enumerate(d.tolist()) if dj <= range_m]  # ascending, as a mask selects
         nc = len(cyl_r)
         sigma = self.position_sigma_m
         vsig = self.velocity_sigma_mps
-        if not seen.any():
+        if not seen:
             # Nothing in range: no detection.  The draws below would be of size 0, which leave
             # the generator as it is, so skipping them keeps every later draw.
             return DetectionMessage(SCHEMA_VERSION, stamp, SENSOR_NAME, ())
+        n_sph = len(sph.ids)
+        all_cyl = seen[-1] < nc
+        sel = np.array(seen)
         # Centres: cylinders at mid-height only for the lat/lon conversion (alt is not reported).
-        centres = (np.concatenate([cyl_centres, sph.pos_enu_m]) if len(sph.ids) else cyl_centres)[seen]
-        kinds_cyl = np.arange(len(ids))[seen] < nc
+        centres = (np.concatenate([cyl_centres, sph.pos_enu_m]) if n_sph else cyl_centres)[sel]
+        kinds_cyl = [j < nc for j in seen]
         noise = self._rng.normal(0.0, sigma, size=centres.shape) if sigma > 0 else np.zeros_like(centres)
-        noise[kinds_cyl, 2] = 0.0  # a building's base is the ground: no vertical noise to report
+        # A building's base is the ground: no vertical noise to report.
+        if all_cyl:
+            noise[:, 2] = 0.0
+        else:
+            noise[np.array(kinds_cyl), 2] = 0.0
         noisy = centres + noise
         lat, lon, alt = self.frame.to_geodetic(noisy[:, 0], noisy[:, 1], noisy[:, 2])
-        vel_all = (np.concatenate([cyl_vel, sph.vel_enu_mps]) if len(sph.ids) else cyl_vel)[seen]
+        vel_all = (np.concatenate([cyl_vel, sph.vel_enu_mps]) if n_sph else cyl_vel)[sel]
         vnoise = self._rng.normal(0.0, vsig, size=vel_all.shape) if vsig > 0 else np.zeros_like(vel_all)
         vel_noisy = vel_all + vnoise
-        radius = np.concatenate([cyl_r, sph.radius_m])[seen]
-        heights = np.concatenate([cyl_h, np.zeros(len(sph.radius_m))])[seen]
-        seen_ids = [i for i, s in zip(ids, seen.tolist()) if s]
+        radius_all = cyl_r.tolist() + sph.radius_m.tolist()
+        heights_all = cyl_h.tolist() + [0.0] * n_sph
         out = []
         sig = sigma if sigma > 0 else None
         # Python floats in one conversion per array (the same values float() gives element-wise).
         lat, lon, alt = lat.tolist(), lon.tolist(), alt.tolist()
-        radius, heights, vel_noisy = radius.tolist(), heights.tolist(), vel_noisy.tolist()
-        for j, (ident, is_cyl) in enumerate(zip(seen_ids, kinds_cyl.tolist())):
-            if is_cyl:
-                out.append(Detection("cylinder", lat[j], lon[j], None, radius[j], heights[j], None, sig, ident))
+        vel_noisy = vel_noisy.tolist()
+        for j, i in enumerate(seen):
+            if kinds_cyl[j]:
+                out.append(Detection("cylinder", lat[j], lon[j], None, radius_all[i], heights_all[i], None, sig, ids[i]))
             else:
                 ve, vn, vu = vel_noisy[j]
-                out.append(Detection("sphere", lat[j], lon[j], alt[j], radius[j], None, (vn, ve, -vu), sig, ident))
+                out.append(Detection("sphere", lat[j], lon[j], alt[j], radius_all[i], None, (vn, ve, -vu), sig, ids[i]))
         return DetectionMessage(SCHEMA_VERSION, stamp, SENSOR_NAME, tuple(out))
 
 
