@@ -66,6 +66,7 @@ class VehicleState:
     mission_seq: int  # the autopilot's current mission item
     mode: str = "AUTO"
     wind_enu_mps: np.ndarray = field(default_factory=lambda: np.zeros(3))  # estimate (ArduPilot WIND)
+    roll_rad: float = 0.0  # bank, right wing down positive (ATTITUDE.roll): the turn under way
 
     @property
     def course_rad(self) -> float:
@@ -151,6 +152,10 @@ class AutonomyParams:
     escape_min_gain_urgent_m: float = 1.0  # ... or this much when a collision is predicted within urgent_s
     escape_urgent_run_s: float = 3.0  # and the fan also tries this short hold then
     static_escape_within_s: float = 8.0  # buildings: the fan only when the conflict is this close
+    # A dodge's predicted flight must stay this far inside the fence (or as far as the aircraft
+    # is now, if less): the prediction is 3-6 m off after 3-6 s (measured on the shipped and
+    # random scenarios), and a dodge that grazes the edge on the prediction breaches it in flight.
+    fence_margin_m: float = 8.0
     slow_factor: float = 0.75  # SLOW_DOWN flies this share of cruise speed
     fast_factor: float = 1.15
 
@@ -418,8 +423,8 @@ class Autonomy:
         return vehicle.mission_seq <= self.entry_seq
 
     def _leg_origin(self, vehicle: VehicleState, i: int):
-        """Where the autopilot's current L1 leg starts: the position at the last set-current of
-        this item, else the previous mission waypoint."""
+        """Where the autopilot's current L1 leg starts: as the last set-current of this item left it
+        (:meth:`_set_current_origin`), else the previous mission waypoint."""
         if self._origin is not None and self._origin[0] == vehicle.mission_seq:
             return self._origin[1]
         return self.mission[i - 1].pos_enu_m if i >= 1 else None
@@ -437,6 +442,27 @@ class Autonomy:
         cmd = self._set_mission(wps, FIRST_WAYPOINT_SEQ + i, FIRST_WAYPOINT_SEQ + i, "hold circle moved clear of a found building")
         return self._command(now_s, Action.CONTINUE, cmd.reason, cmd)
 
+    def _set_current_origin(self, vehicle: VehicleState, i: int, new_mission):
+        """Where the L1 leg to ``new_mission[i]`` starts once that mission is set current at index i.
+
+        ArduPlane's set_next_WP on a set-current keeps cross-tracking: the new leg runs from the
+        waypoint the autopilot was flying to (the current mission's item i), not from where the
+        aircraft is, and its altitude slopes from that waypoint's altitude; only when the aircraft
+        is already past the new waypoint along that line does it start from here (None).
+        Predicting the new leg from the aircraft's position instead is tens of metres wrong
+        within seconds when the old target lies off the new course."""
+        if i >= len(self.mission) or i >= len(new_mission):
+            return None
+        old = self.mission[i].pos_enu_m
+        new = new_mission[i].pos_enu_m
+        dx, dy = float(new[0] - old[0]), float(new[1] - old[1])
+        d2 = dx * dx + dy * dy
+        if d2 < 1e-3:
+            return None  # the same target set again: ArduPlane restarts it from here
+        p = vehicle.pos_enu_m
+        along = ((float(p[0]) - float(old[0])) * dx + (float(p[1]) - float(old[1])) * dy) / d2
+        return None if along >= 1.0 else np.asarray(old, float).copy()
+
     def _predict(self, vehicle: VehicleState, waypoints, origin, horizon_s: float | None = None) -> PredictedTrack:
         loiter_r = self.hold.loiter_param_m if (self.hold is not None and len(waypoints) and waypoints[-1].role == "hold") else None
         return predict_track(
@@ -446,6 +472,7 @@ class Autonomy:
             wp_radius_m=self.scenario.uav.wp_radius_m,
             airspeed_target_mps=self.speed_target_mps,
             loiter_last_radius_m=loiter_r,
+            roll_rad=float(vehicle.roll_rad),
         )
 
     def _predicted(self, now_s: float, vehicle: VehicleState, i: int):
@@ -473,8 +500,14 @@ class Autonomy:
     def _flight_conflicts(self, vehicle: VehicleState, i: int, new_mission, world: World, moving):
         """(conflicts, how far [m] beyond the fence) on the predicted flight of ``new_mission`` set
         current at index i."""
-        tr = self._predict(vehicle, new_mission[i:], None)
-        beyond = float(edge_breaches_m(self.scenario.fence.polygon_enu_m, tr.pos_m).max(initial=0.0))
+        tr = self._predict(vehicle, new_mission[i:], self._set_current_origin(vehicle, i, new_mission))
+        fence = self.scenario.fence
+        beyond = float(edge_breaches_m(fence.polygon_enu_m, tr.pos_m).max(initial=0.0))
+        if beyond <= 0.0 and self.params.fence_margin_m > 0.0:
+            here = float(fence.distance_to_edge_m(vehicle.pos_enu_m[:2])) if bool(fence.contains_xy(vehicle.pos_enu_m[:2])) else 0.0
+            margin = min(self.params.fence_margin_m, here)
+            if margin > 0.0:
+                beyond = max(0.0, margin - float(fence.distance_to_edge_m(tr.pos_m[:, :2]).min()))
         return self._conflicts((tr.t_s, tr.pos_m, tr.index), world, moving), beyond
 
     def _flies_clear(self, vehicle: VehicleState, i: int, new_mission, world: World, moving) -> str | None:
@@ -761,7 +794,8 @@ class Autonomy:
             # The whole amended mission is predicted (not only the conflict horizon): it replaces
             # the rest of the tour, and nothing else checks its far end against the fence.
             remaining_m = np.vstack([vehicle.pos_enu_m[None, :], [w.pos_enu_m for w in new[i:]]])
-            tr = self._predict(vehicle, new[i:], None, horizon_s=mission_horizon_s(self.scenario, remaining_m))
+            tr = self._predict(vehicle, new[i:], self._set_current_origin(vehicle, i, new),
+                               horizon_s=mission_horizon_s(self.scenario, remaining_m))
             # Buildings within the conflict horizon (beyond it the step's own checks see them in
             # time, as they do on every mission), the fence along all of it.
             near = tr.t_s <= self.params.horizon_s
@@ -816,10 +850,16 @@ class Autonomy:
         return grown, ObstacleSet(o.cyl_xy_m, r, h)
 
     def _set_mission(self, waypoints, current_seq, replace_from_seq, reason) -> SetMission:
-        self._previous_mission = self.mission
-        self.mission = self._with_hold(waypoints)
+        waypoints = self._with_hold(waypoints)
+        origin = None
         if self._vehicle is not None:
-            self._origin = (current_seq, np.asarray(self._vehicle.pos_enu_m, float).copy())
+            origin = self._set_current_origin(self._vehicle, current_seq - FIRST_WAYPOINT_SEQ, waypoints)
+            if origin is None:
+                origin = np.asarray(self._vehicle.pos_enu_m, float).copy()
+        self._previous_mission = self.mission
+        self.mission = waypoints
+        if origin is not None:
+            self._origin = (current_seq, origin)
         self._track_cache = None
         return SetMission(self.mission, current_seq, replace_from_seq, reason)
 

@@ -13,6 +13,7 @@ algorithm, not of an unknown controller; the buffers cover the rest.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -54,6 +55,7 @@ def predict_track(
     wp_radius_m: float | None = None,
     airspeed_target_mps: float | None = None,
     loiter_last_radius_m: float | None = None,
+    roll_rad: float | None = None,
 ) -> PredictedTrack:
     """Fly ``waypoints_m`` (M, 3) from the given state for ``horizon_s`` and return the track.
 
@@ -62,6 +64,10 @@ def predict_track(
     ``loiter_last_radius_m``: the last waypoint is a NAV_LOITER_UNLIM of that radius [m] (negative:
     counter-clockwise; the
     hold at the end of the tour, :mod:`autonomy.hold`), circled until the horizon.
+    ``roll_rad``: the aircraft's bank now (right wing down positive); given, the prediction starts
+    in the turn and the climb (the vertical speed of ``vel_ground_mps``) the aircraft is in (a
+    wings-level start is ~10 m off within 3 s when a 50 deg turn is under way); None starts it
+    level and wings level (a plan's flight, from a waypoint).
     """
     wps = np.asarray(waypoints_m, float).reshape(-1, 3)
     pos = np.asarray(pos_m, float)
@@ -72,6 +78,12 @@ def predict_track(
     air = np.asarray(vel_ground_mps, float)[:2] - wind[:2]
     heading = math.atan2(air[1], air[0]) if np.hypot(*air) > 1.0 else 0.0
     state = model.state_in_flight(pos, heading, airspeed_mps=max(airspeed_mps, 0.6 * uav.cruise_speed_mps))
+    vz = float(np.asarray(vel_ground_mps, float)[2])
+    if roll_rad is not None:
+        v = np.array(state.vel_enu_mps, float)
+        v[2] = vz
+        gamma = math.asin(max(-1.0, min(1.0, vz / max(state.airspeed_mps, 1.0))))
+        state = dataclasses.replace(state, roll_rad=float(roll_rad), vel_enu_mps=v, flight_path_angle_rad=gamma)
     origin = pos if leg_origin_m is None else np.asarray(leg_origin_m, float)
     # Home, the leg origin, the waypoints: NAV_WAYPOINT items (made in one go, _waypoint_items).
     items = _waypoint_items(np.vstack(((0.0, 0.0, 0.0), origin, wps)))

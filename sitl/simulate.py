@@ -171,7 +171,7 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
             tracks = tracker.update(msg.stamp_s, msg.detections)
         if n % autonomy_every == 0:
             vs = VehicleState(t, state.pos_enu_m, state.vel_enu_mps, state.airspeed_mps, nav.current_index,
-                              wind_enu_mps=scenario.wind.velocity_enu_mps)
+                              wind_enu_mps=scenario.wind.velocity_enu_mps, roll_rad=state.roll_rad)
             confirmed = tuple(tr for tr in tracks if tr.confirmed)
             res = autonomy.step(t, vs, confirmed)
             for cmd in res.commands:

@@ -18,11 +18,11 @@ SEEDS = tuple(range(1000, 1030))  # 30 scenarios
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="measured on 30 seeds (1000-1029), default MDP arbiter: all plan, fly and complete, median "
-                          "coverage 83.8%, 1 collision (seed 1011, min separation -2.6 m; the rules: seed 1025, a building "
-                          "appearing 3 s ahead; was 16 intervals in 5 scenarios); the closed-loop issue is open",
-                   strict=False)
 def test_random_scenarios_have_no_collisions():
+    """Measured on seeds 1000-1029 with the default MDP arbiter: all plan, fly and complete, 0
+    collisions, 0 clearance violations, minimum separation 6.96 m, median coverage 87.3%, 3 fence
+    breaches (seeds 1009, 1016, 1022).  Before the prediction started new legs where ArduPlane
+    starts them (and in the bank the aircraft is in): 1 collision (seed 1011, -2.6 m)."""
     rows = run_jobs([{"random_seed": s, "run": 0, "sensor_seed": s} for s in SEEDS],
                     workers=int(os.environ.get("UAV_MC_JOBS", "2")), progress_label="monte carlo")
     failed = {r["random_seed"]: r["error"] for r in rows if r.get("error")}
