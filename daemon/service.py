@@ -9,7 +9,10 @@
   re-attach: download its mission, restore the progress persisted in the
   state directory, resume; it never takes off again;
 * ``feed``: detections -> tracker (message stamps mapped to the mission clock);
-* ``autonomy``: 10 Hz ``Autonomy.step``; a SetMission becomes a verified
+  ``uav/<id>/tracks`` at 2 Hz while anyone subscribes;
+* ``autonomy``: 10 Hz ``Autonomy.step`` on the :class:`AutonomyWorker` thread
+  (one call at a time; the event loop serves telemetry, heartbeats and the
+  watchdog meanwhile), and at once when the feed confirms a new track; a SetMission becomes a verified
   mission change (:meth:`daemon.vehicle.VehicleLink.set_mission`), a refused
   one ``Autonomy.mission_rejected()`` (the old mission keeps flying); a
   SetSpeed becomes DO_CHANGE_SPEED; every decision is an event;
@@ -35,6 +38,7 @@ import json
 import logging
 import math
 import os
+import queue
 import socket
 import threading
 import time
@@ -62,31 +66,80 @@ log = logging.getLogger(__name__)
 PROGRESS_FILE = "progress.json"
 COVERAGE_FILE = "coverage.npy"
 STOP_BUDGET_S = 4.5
+TRACKS_HZ = 2.0  # uav/<id>/tracks rate (while subscribed)
 
 
-def off_loop(fn, *args):
-    """Run a CPU-bound call (an Autonomy step may amend the mission: up to seconds) on a daemon
-    thread, so that telemetry, the watchdog and SIGTERM are served meanwhile, and a stopping
-    daemon never waits for it (a default-executor thread would hold the interpreter's exit)."""
-    loop = asyncio.get_running_loop()
-    fut = loop.create_future()
+class AutonomyWorker:
+    """The thread every Autonomy call runs on, one call at a time, in submission order.
 
-    def settle(ok: bool, value) -> None:
+    A CPU-bound call (a step may amend the mission: up to seconds) runs off the event loop, so
+    telemetry, the watchdog and SIGTERM are served meanwhile.  One long-lived daemon thread
+    instead of one thread per call: no thread start on the loop at every tick (it waited for the
+    new thread to be scheduled, and cost CPU at 10-20 Hz), a stopping daemon never waits for it,
+    and even a caller cancelled mid-call never gets a second Autonomy call running beside the
+    first (the next waits in the queue).  The queue is bounded (``max_pending``): a call beyond
+    it is refused with :class:`WorkerBusy` (the caller skips that tick); the daemon awaits each
+    call under its autonomy lock, so at most one waits behind a cancelled one.
+    """
+
+    def __init__(self, max_pending: int = 4, name: str = "autonomy"):
+        self._q: queue.Queue = queue.Queue(maxsize=max_pending)
+        self._name = name
+        self._thread: threading.Thread | None = None
+        self._closed = False
+
+    def submit(self, fn, *args) -> asyncio.Future:
+        """``fn(*args)`` on the worker thread; the returned future (of the running loop) gets its result."""
+        if self._closed:
+            raise WorkerBusy("the autonomy worker is stopped")
+        loop = asyncio.get_running_loop()
+        fut = loop.create_future()
+        try:
+            self._q.put_nowait((loop, fut, fn, args))
+        except queue.Full:
+            raise WorkerBusy(f"{self._q.maxsize} Autonomy calls already waiting") from None
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name=self._name, daemon=True)
+            self._thread.start()
+        return fut
+
+    def close(self) -> None:
+        """No more calls; the thread ends after the one it runs (never joined: it is a daemon thread)."""
+        if not self._closed:
+            self._closed = True
+            try:
+                self._q.put_nowait(None)
+            except queue.Full:
+                pass  # the thread is busy with a full queue; it is a daemon thread and dies with the process
+
+    @staticmethod
+    def _settle(fut: asyncio.Future, ok: bool, value) -> None:
         if not fut.done():
             fut.set_result(value) if ok else fut.set_exception(value)
 
-    def run() -> None:
-        try:
-            outcome = (True, fn(*args))
-        except BaseException as exc:  # noqa: BLE001 - handed to the awaiting task, not swallowed
-            outcome = (False, exc)
-        try:
-            loop.call_soon_threadsafe(settle, *outcome)
-        except RuntimeError:
-            pass  # the loop has closed: the daemon stopped, nobody waits for this result
+    def _run(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            loop, fut, fn, args = item
+            try:
+                outcome = (True, fn(*args))
+            except BaseException as exc:  # noqa: BLE001 - handed to the awaiting task, not swallowed
+                outcome = (False, exc)
+            try:
+                loop.call_soon_threadsafe(self._settle, fut, *outcome)
+            except RuntimeError:
+                pass  # the loop has closed: the daemon stopped, nobody waits for this result
 
-    threading.Thread(target=run, name="autonomy", daemon=True).start()
-    return fut
+
+def _wake_up(fut: asyncio.Future) -> None:
+    if not fut.done():
+        fut.set_result(None)
+
+
+class WorkerBusy(RuntimeError):
+    """The autonomy worker refused a call (stopped, or too many waiting)."""
 
 
 class SdNotify:
@@ -123,6 +176,7 @@ class Daemon:
 
     def __init__(self, config: DaemonConfig, scenario=None, *, notifier: SdNotify | None = None, plan=None):
         self._autonomy_lock = asyncio.Lock()  # one Autonomy call at a time (loop tick or operator replan)
+        self._worker = AutonomyWorker()  # ... on one thread off the event loop
         self.cfg = config
         self.scenario = scenario if scenario is not None else config.load_scenario()
         # The arbiter (and, for the MDP, its policy file) at start: a policy that does not load is
@@ -146,7 +200,8 @@ class Daemon:
         self._last_decision: dict | None = None
         self._start_evt = asyncio.Event()
         self._status_dirty = asyncio.Event()
-        self._new_track = asyncio.Event()  # a track became confirmed: step now, not at the next tick
+        self._poked = False  # a track became confirmed: step now, not at the next tick
+        self._wake: asyncio.Future | None = None  # what the autonomy loop waits on between ticks
         self._confirmed_ids: frozenset = frozenset()
         self._failsafe_paused = False
         self._feed_seen = False
@@ -223,6 +278,7 @@ class Daemon:
                     self.notify.notify("STOPPING=1")
                     await self._on_stop()
         finally:
+            self._worker.close()
             await close_quietly(session=session, timeout_s=1.0)
         return 0
 
@@ -367,9 +423,11 @@ class Daemon:
             tracks = self.tracker.update(t, msg.detections)
             confirmed = frozenset(tr.id for tr in tracks if tr.confirmed)
             if confirmed - self._confirmed_ids:
-                self._new_track.set()
+                self._poke_autonomy()  # a new obstacle: step now, not at the next tick
             self._confirmed_ids = confirmed
-            if time.monotonic() - last_pub > 0.2:
+            # uav/<id>/tracks at TRACKS_HZ, and only while someone subscribes (encoding 20 tracks
+            # costs about 0.9 ms: 0.4% of a core at 5 Hz, for nobody when no ground station listens).
+            if time.monotonic() - last_pub >= 1.0 / TRACKS_HZ and self.bus.wanted("tracks"):
                 last_pub = time.monotonic()
                 self.bus.publish_tracks(encode_tracks(time.time(), tracks, self.scenario.frame))
 
@@ -396,14 +454,19 @@ class Daemon:
         changed mission latency).  Such an extra step does not move the schedule."""
         period = 1.0 / self.cfg.loop_hz
         next_t = time.monotonic() + period
+        loop = asyncio.get_running_loop()
         while True:
             delay = next_t - time.monotonic()
-            if delay > 0.0:
+            if delay > 0.0 and not self._poked:
+                # One future woken by the timer or by _poke_autonomy (no task per tick, as wait_for made).
+                self._wake = wake = loop.create_future()
+                timer = loop.call_later(delay, _wake_up, wake)
                 try:
-                    await asyncio.wait_for(self._new_track.wait(), delay)
-                except asyncio.TimeoutError:
-                    pass
-            self._new_track.clear()
+                    await wake
+                finally:
+                    timer.cancel()
+                    self._wake = None
+            self._poked = False
             if time.monotonic() >= next_t:
                 next_t += period  # the scheduled tick (an early one on a new track leaves it in place)
             if time.monotonic() - next_t > 5 * period:
@@ -411,6 +474,12 @@ class Daemon:
             self._last_tick_mono = time.monotonic()
             self.loop_ticks += 1
             await self.tick()
+
+    def _poke_autonomy(self) -> None:
+        """Step at once (event loop thread): the feed confirmed a new track."""
+        self._poked = True
+        if self._wake is not None:
+            _wake_up(self._wake)
 
     async def tick(self) -> None:
         """One autonomy step (public for tests and benchmarks)."""
@@ -433,7 +502,7 @@ class Daemon:
         # Progress first: the last milestone passed since the previous step counts before the
         # completion check (the autopilot may already be in RTL, where no step runs).
         async with self._autonomy_lock:
-            seen = await off_loop(a.observe, now, vs)
+            seen = a.observe(now, vs)  # bookkeeping only (tens of us): on the loop, no thread hop
         for d in seen.decisions:
             self.event("decision", f"{d.action}: {d.reason}", action=d.action, reason=d.reason, t_s=d.t_s)
         if self.state in ("flying", "returning") and a.all_done and vs.mission_seq > a.last_waypoint_seq:
@@ -445,7 +514,11 @@ class Daemon:
             self.set_state("returning", "the autopilot is in RTL")
             return
         async with self._autonomy_lock:
-            res = await off_loop(a.step, now, vs, self.tracker.confirmed_tracks())
+            try:
+                res = await self._worker.submit(a.step, now, vs, self.tracker.confirmed_tracks())
+            except WorkerBusy as e:
+                log.warning("autonomy step skipped: %s", e)
+                return
         for d in res.decisions:
             self._last_decision = {"action": d.action, "reason": d.reason, "stamp": time.time()}
             self.event("replan" if d.kind else "decision", f"{d.action}: {d.reason}", action=d.action,
@@ -543,7 +616,10 @@ class Daemon:
         if i >= len(a.mission):
             return False, "replan: the mission is already complete"
         async with self._autonomy_lock:
-            res = await off_loop(a.replan, vs.t_s, vs, "operator replan")
+            try:
+                res = await self._worker.submit(a.replan, vs.t_s, vs, "operator replan")
+            except WorkerBusy as e:
+                return False, f"replan: {e}"
         for d in res.decisions:
             self._last_decision = {"action": d.action, "reason": d.reason, "stamp": time.time()}
             self.event("replan", f"{d.action}: {d.reason}", action=d.action, reason=d.reason, t_s=d.t_s,

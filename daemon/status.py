@@ -170,6 +170,14 @@ class StatusBus:
     def publish_tracks(self, payload: bytes) -> None:
         self._put("tracks", payload)
 
+    def wanted(self, which: str) -> bool:
+        """Whether any subscriber matches ``uav/<id>/<which>`` now (about 2 us to ask): a payload that
+        costs to encode (the tracks) is skipped while nobody listens.  True when Zenoh cannot say."""
+        try:
+            return bool(self._pub[which].matching_status.matching)
+        except Exception:  # noqa: BLE001 - unknown: publish
+            return True
+
     def publish_event(self, msg: dict) -> None:
         self._put("events", _dumps(msg))
 
