@@ -1579,7 +1579,9 @@ def fly_auto_waypoints(
 
     The fused case: AUTO flying WAYPOINT legs from a fixed start (crosstrack),
     without an acceptance radius or pass-by distance, in flight, one model
-    substep per step.  Reaching or passing a waypoint is handled inside (by
+    substep per step; or AUTO circling a NAV_LOITER_UNLIM (the hold at the end
+    of a tour, which the autonomy's predictions fly to their horizon), see
+    :func:`_fly_loiter_unlim`.  Reaching or passing a waypoint is handled inside (by
     the navigator's own sequencing code); the run stops *before* a step that
     is not in the fused case (so it returns at once when the navigator is not
     in it), after a step that leaves it (another item, a mode change, a
@@ -1599,7 +1601,11 @@ def fly_auto_waypoints(
     per decision.
     """
     nav = navigator
-    if max_steps <= 0 or not dt_s > 0.0 or not _fused_leg_ok(model, nav, state.airspeed_mps, state.on_ground, dt_s):
+    if max_steps <= 0 or not dt_s > 0.0:
+        return state, 0
+    if not _fused_leg_ok(model, nav, state.airspeed_mps, state.on_ground, dt_s):
+        if _fused_loiter_ok(model, nav, state.airspeed_mps, state.on_ground, dt_s):
+            return _fly_loiter_unlim(model, nav, state, dt_s, max_steps, track, seq)
         return state, 0
     tg = nav._tgt
     lo = nav._loiter
@@ -1877,3 +1883,257 @@ def fly_auto_waypoints(
     course = psi if landed else atan2(vn, ve)
     new_state = PlaneState(t, np.array((x, y, z)), np.array((ve, vn, vu)), v, psi, course, phi, gam, state.armed, landed)
     return new_state, steps
+
+
+def _fused_loiter_ok(model: PlaneModel, nav: AutoNavigator, v: float, on_ground: bool, dt_s: float) -> bool:
+    """Whether the next step is one _fly_loiter_unlim can fly (see there)."""
+    item = nav.active_item
+    return not (
+        nav.mode != _AUTO
+        or nav.mission_state != _RUNNING
+        or item is None
+        or item.command != MAV_CMD_NAV_LOITER_UNLIM
+        or nav._pending_enter
+        or nav._pending_reposition is not None
+        or nav._pending_current is not None
+        or nav.tecs.hgt_dem_m is None
+        or on_ground
+        or not v > 0.0
+        or max(1, math.ceil(dt_s / model.max_substep_s - 1e-9)) != 1
+    )
+
+
+def _fly_loiter_unlim(
+    model: PlaneModel, nav: AutoNavigator, state: PlaneState, dt_s: float, max_steps: int, track, seq
+) -> tuple[PlaneState, int]:
+    """fly_auto_waypoints for AUTO on a NAV_LOITER_UNLIM: navigator + model steps in one loop.
+
+    Each step is ``AutoNavigator.update`` (loiter-angle bookkeeping, ``_update_loiter`` with
+    ``L1Controller.update_loiter``, the sloped altitude, the roll limit, the climb limits and
+    ``TecsController.update``) followed by ``PlaneModel.step`` in flight with one substep,
+    written out around the same controller calls, with the same operations in the same
+    order (so the same numbers to the last bit); what is skipped is the per-step state and
+    command objects and the dispatch.  The item never completes, so the run goes on to
+    ``max_steps`` unless the aircraft touches down, or a step would still fly the crosstrack
+    approach to a far circle (``update_waypoint``): the run stops before it (the caller's
+    ordinary step flies it).  Afterwards the navigator, its controllers and the returned state
+    are what the separate calls would have left.
+    """
+    tg = nav._tgt
+    lo = nav._loiter
+    l1 = nav.l1
+    tecs = nav.tecs
+    item = nav.active_item
+    sin, cos, tan, asin, atan2, hypot, exp, degrees = (
+        math.sin, math.cos, math.tan, math.asin, math.atan2, math.hypot, math.exp, math.degrees
+    )
+    pi = math.pi
+    two_pi = _TWO_PI
+    g = GRAVITY_MPS2
+    # -- navigator constants (AutoNavigator.update / _update_loiter for this item) --
+    radius = abs(item.param3)
+    if radius <= 1.0:
+        radius = abs(nav.loiter_radius_m) if abs(nav.loiter_radius_m) > 1.0 else 60.0
+    radius3 = radius * 3.0
+    direction = lo.direction
+    nxt = tg.next
+    nx, ny = nxt[0], nxt[1]
+    crosstrack = tg.crosstrack
+    max_roll_nav = nav._max_roll_rad
+    min_air_nav = nav.min_airspeed_mps
+    r_climb = nav.limits.max_climb_rate_mps
+    sin_up, sin_down = nav._sin_up, nav._sin_down
+    v_target = nav._target_airspeed()  # nothing in the loop changes the mode or the speed setting
+    # -- model constants (PlaneModel.step with n = 1, h = dt_s) --
+    h = dt_s
+    we, wn = model._wind_e, model._wind_n
+    a_v = 1.0 - exp(-h / model.airspeed_tau_s)
+    a_g = 1.0 - exp(-h / model.fpa_tau_s)
+    phi_max = model.max_roll_rad
+    n_phi_max = -phi_max
+    rate_max = model.max_roll_rate_rps
+    n_rate_max = -rate_max
+    roll_tau = model.roll_tau_s
+    min_air = model.min_airspeed_mps
+    max_air = model.max_airspeed_mps
+    mcr = model.max_climb_rate_mps
+    gamma_up, gamma_down = model._gamma_up_rad, model._gamma_down_rad
+    v_cmd_air = max(_clamp(v_target, min_air, max_air), min_air)
+    # -- L1Controller.update_loiter / nav_roll_rad / TecsController.update constants --
+    omega = 6.2832 / l1.period_s
+    kx = omega * omega
+    kv = 2.0 * l1.damping * omega
+    k_l1 = 4.0 * l1.damping * l1.damping
+    l1_gain = 0.3183099 * l1.damping * l1.period_s
+    indecision = 0.9 * math.pi
+    rad120 = math.radians(120.0)
+    half_pi = _HALF_PI
+    atan = math.atan
+    tc = tecs.time_const_s
+    margin = tecs.underspeed_margin_mps
+    margin_div = max(margin, 1e-3)
+    hgt_dem = tecs.hgt_dem_m
+    hgt_rate = tecs.hgt_rate_dem_mps
+    wp_circle = l1.wp_circle
+    last_nu = l1._last_nu
+    tb = l1.target_bearing_rad
+    l1_dist = l1.l1_dist_m
+    xte = l1.crosstrack_error_m
+    nav_bearing = l1.nav_bearing_rad
+    lat_acc = l1.lat_acc_mps2
+    bearing_error = l1.bearing_error_rad
+    # -- the carried state --
+    t = state.t_s
+    x, y, z = float(state.pos_enu_m[0]), float(state.pos_enu_m[1]), float(state.pos_enu_m[2])
+    ve, vn = float(state.vel_enu_mps[0]), float(state.vel_enu_mps[1])
+    vu = float(state.vel_enu_mps[2])
+    v = state.airspeed_mps
+    psi = state.heading_rad
+    phi = state.roll_rad
+    gam = state.flight_path_angle_rad
+    out = track.append if track is not None else None
+    out_seq = seq.append if seq is not None else None
+    cur_index = nav.current_index
+    landed = False
+    steps = 0
+    t0 = v0 = z0 = wp_dist = alt = roll_cmd = climb = 0.0
+    while steps < max_steps:
+        # ---- AutoNavigator.update ----
+        wp_dist = hypot(nx - x, ny - y)
+        if lo.start_time_s is None and crosstrack and wp_dist > radius3:
+            break  # _update_loiter would fly the crosstrack approach: an ordinary step
+        cur = (x, y, z)
+        # _loiter_angle_update
+        bearing = degrees(atan2(nx - x, ny - y)) % 360.0
+        if lo.sum_deg == 0.0 and not wp_circle:
+            delta = 0.0
+        elif lo.sum_deg == 0.0:
+            delta = 0.01
+        else:
+            delta = _wrap_180(bearing - lo.old_target_bearing_deg)
+        lo.old_target_bearing_deg = bearing
+        lo.sum_deg += delta * direction
+        # _auto_navigate -> _update_loiter: L1Controller.update_loiter written out
+        lo.radius_m = radius
+        gn, ge = vn, ve
+        yaw = half_pi - psi
+        gs = hypot(gn, ge)
+        gs = max(gs, 1.0)
+        tb = atan2(nx - x, ny - y)
+        l1_dist = l1_gain * gs
+        an, ae = y - ny, x - nx
+        a_len = hypot(an, ae)
+        if a_len > 0.1:
+            un, ue = an / a_len, ae / a_len
+        elif hypot(gn, ge) < 0.1:
+            un, ue = cos(yaw), sin(yaw)
+        else:
+            vl = hypot(gn, ge)
+            un, ue = gn / vl, ge / vl
+        xtrack_vel_cap = un * ge - ue * gn  # _cross(un, ue, gn, ge)
+        ltrack_vel_cap = -(gn * un + ge * ue)
+        nu = atan2(xtrack_vel_cap, ltrack_vel_cap)
+        if (  # _prevent_indecision
+            abs(nu) > indecision
+            and abs(last_nu) > indecision
+            and abs((tb - yaw + pi) % two_pi - pi) > rad120
+            and nu * last_nu < 0.0
+        ):
+            nu = last_nu
+        last_nu = nu
+        nu = -half_pi if nu < -half_pi else half_pi if nu > half_pi else nu
+        lat_acc_cap = k_l1 * gs * gs / l1_dist * sin(nu)
+        xtrack_vel_circ = -ltrack_vel_cap
+        xte = xtrack_err_circ = a_len - radius
+        lat_acc_circ_pd = xtrack_err_circ * kx + xtrack_vel_circ * kv
+        vel_tangent = xtrack_vel_cap * direction
+        if ltrack_vel_cap < 0.0 and vel_tangent < 0.0:
+            lat_acc_circ_pd = max(lat_acc_circ_pd, 0.0)
+        lat_acc_circ_ctr = vel_tangent * vel_tangent / max(0.5 * radius, radius + xtrack_err_circ)
+        lat_acc_circ = direction * (lat_acc_circ_pd + lat_acc_circ_ctr)
+        nav_bearing = atan2(-ue, -un)
+        if xtrack_err_circ > 0.0 and direction * lat_acc_cap < direction * lat_acc_circ:
+            lat_acc = lat_acc_cap
+            bearing_error = nu
+        else:
+            lat_acc = lat_acc_circ
+            wp_circle = True
+            bearing_error = 0.0
+        if lo.start_time_s is None and (wp_circle or _line_path_proportion(tg.prev, nxt, cur) > 1.0):
+            lo.start_time_s = t
+            tg.offset_alt_m = 0.0
+        alt = nxt[2] if tg.offset_alt_m == 0.0 else nav._sloped_alt(cur)
+        # nav_roll_rad
+        roll_cmd = atan(lat_acc / g)
+        roll_cmd = -max_roll_nav if roll_cmd < -max_roll_nav else max_roll_nav if roll_cmd > max_roll_nav else roll_cmd
+        vv = max(v, min_air_nav)
+        up, down = min(r_climb, vv * sin_up), min(r_climb, vv * sin_down)
+        # TecsController.update (hgt_dem_m is set: checked by _fused_loiter_ok)
+        lo_s, hi_s = -down * dt_s, up * dt_s
+        hstep = alt - hgt_dem
+        hstep = lo_s if hstep < lo_s else hi_s if hstep > hi_s else hstep
+        hgt_dem = hgt_dem + hstep
+        hgt_rate = hstep / dt_s
+        climb = hgt_rate + (hgt_dem - z) / tc
+        climb = -down if climb < -down else up if climb > up else climb
+        deficit = v_target - v
+        if climb > 0.0 and deficit > margin:
+            fac = 1.0 - (deficit - margin) / margin_div
+            climb *= 0.0 if fac < 0.0 else 1.0 if fac > 1.0 else fac
+        # ---- PlaneModel.step (one substep, in flight) ----
+        phi_cmd = n_phi_max if roll_cmd < n_phi_max else phi_max if roll_cmd > phi_max else roll_cmd
+        t0, v0, z0 = t, v, z
+        v = v + (v_cmd_air - v) * a_v
+        q = mcr / (1e-3 if 1e-3 > v else v)
+        by_rate = asin(q if q < 1.0 else 1.0)
+        gdown = -(by_rate if by_rate < gamma_down else gamma_down)
+        gup = by_rate if by_rate < gamma_up else gamma_up
+        vmax1 = 1.0 if 1.0 > v else v
+        gc = climb / vmax1
+        gam_cmd = asin(-1.0 if gc < -1.0 else 1.0 if gc > 1.0 else gc)
+        gam_cmd = gdown if gam_cmd < gdown else gup if gam_cmd > gup else gam_cmd
+        rate = (phi_cmd - phi) / roll_tau
+        rate = n_rate_max if rate < n_rate_max else rate_max if rate > rate_max else rate
+        phi = phi + rate * h
+        phi = n_phi_max if phi < n_phi_max else phi_max if phi > phi_max else phi
+        gam = gam + (gam_cmd - gam) * a_g
+        gam = gdown if gam < gdown else gup if gam > gup else gam
+        psi = (psi - g * tan(phi) / vmax1 * h + pi) % two_pi - pi
+        vh = v * cos(gam)
+        ve = vh * cos(psi) + we
+        vn = vh * sin(psi) + wn
+        vu = v * sin(gam)
+        x += ve * h
+        y += vn * h
+        z += vu * h
+        t = t + dt_s
+        steps += 1
+        if z <= 0.0 and vu < 0.0:
+            z = gam = phi = vu = 0.0
+            landed = True
+        if out is not None:
+            out((x, y, z))
+        if out_seq is not None:
+            out_seq(cur_index)
+        if landed:
+            break
+    if steps == 0:
+        return state, 0
+    # ---- what the last update leaves behind ----
+    l1.lat_acc_mps2 = lat_acc
+    l1.l1_dist_m = l1_dist
+    l1.crosstrack_error_m = xte
+    l1.nav_bearing_rad = nav_bearing
+    l1.target_bearing_rad = tb
+    l1.bearing_error_rad = bearing_error
+    l1.wp_circle = wp_circle
+    l1._last_nu = last_nu
+    tecs.hgt_dem_m = hgt_dem
+    tecs.hgt_rate_dem_mps = hgt_rate
+    nav._t = t0
+    nav.wp_dist_m = wp_dist
+    nav.target_alt_m = alt
+    nav._last_cmd = _new_command(roll_cmd, v_target, climb, None)
+    nav._nav_raw = (roll_cmd, climb, None, v0, v_target, z0)
+    course = psi if landed else atan2(vn, ve)
+    return PlaneState(t, np.array((x, y, z)), np.array((ve, vn, vu)), v, psi, course, phi, gam, state.armed, landed), steps
