@@ -26,13 +26,14 @@ Stages the paper leaves open, and what is done here:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .coverage import CoverageRaster
-from .errors import NoPathError, NoSafeSamplesError, StartInvalidError
+from .errors import NoPathError, NoSafeSamplesError, PlanningError, StartInvalidError
 from .milestones import (
     Clustering,
     SafeSamples,
@@ -120,13 +121,49 @@ def _no_observer(stage: str) -> None:
     return None
 
 
+_AUTO_K_STEP = 2  # "auto" milestone counts tried: Eq. 14's K, K + 2, ... up to 1.5 K
+_AUTO_K_MAX_FACTOR = 1.5
+
+
 def plan_global(scenario: Scenario, world: World | None = None, observer=_no_observer) -> GlobalPlan:
     """The whole global plan for a scenario (known obstacles only, or ``world`` if given).
 
     ``observer(stage)`` is called as each stage ends ("risk_grid", "samples",
     "milestones", "tour", "roadmap", "astar", "shortcut", "validate"), so a
     benchmark can time the stages without the planner reading a clock.
+
+    ``planner.milestones = "auto"``: Eq. 14's K is where the search starts, not the answer.  The
+    tour of K milestones is planned and its coverage predicted on the flight the autopilot's
+    guidance would fly (:func:`predicted_coverage`); below ``planner.coverage_target`` the tour
+    is planned again with K + 2, ... up to 1.5 K, and the first that reaches the target (else
+    the one that covers most) is flown.  On wide-834x577 Eq. 14 gives 14 milestones, whose tour
+    flies 86% of the fence; 20 fly 95% (at 4.0 km instead of 3.0 km).
     """
+    p = scenario.planner
+    if p.milestones is None:
+        k0 = milestone_count_heuristic(scenario.fence.area_m2, scenario.camera.survey_alt_m, scenario.camera.fov_deg)
+        best = None
+        tried = []
+        for k in range(k0, max(k0, int(math.ceil(_AUTO_K_MAX_FACTOR * k0))) + 1, _AUTO_K_STEP):
+            sk = dataclasses.replace(scenario, planner=dataclasses.replace(p, milestones=k))
+            try:
+                plan = plan_global(sk, world, observer)
+            except PlanningError as exc:
+                # (Some counts give a tour the planner cannot make valid: the next may.)
+                tried.append(f"{k}: no valid tour ({type(exc).__name__})")
+                continue
+            cov = predicted_coverage(sk, plan.mission_waypoints_m)[0]
+            tried.append(f"{k}: {cov * 100:.1f}%")
+            if best is None or cov > best[0] + 1e-9:
+                best = (cov, k, plan)
+            if cov >= p.coverage_target:
+                break
+        if best is None:
+            raise NoPathError(f"milestones = \"auto\": no valid tour for {', '.join(tried)}")
+        cov, k, plan = best
+        note = (f"milestones = \"auto\": {k} (Eq. 14 gives {k0}); predicted coverage {', '.join(tried)} "
+                f"for the target {p.coverage_target * 100:.0f}%")
+        return dataclasses.replace(plan, warnings=plan.warnings + (note,))
     world, entry, resolution, grid = planning_start(scenario, world)
     p = scenario.planner
     uav = scenario.uav

@@ -156,6 +156,7 @@ class PlannerParams:
     tracking_margin_m: float = 5.0  # planned paths keep safety_clearance + this: room for tracking error
     fence_margin_m: float = 0.0  # planned paths keep this far inside the fence (the autopilot swings wide)
     l1_turn_radius: bool = False  # plan with the tightest circle L1 guidance follows, when larger
+    coverage_target: float = 0.90  # milestones = "auto": more milestones until the tour's predicted coverage reaches this
 
     @property
     def planning_clearance_m(self) -> float:
@@ -437,6 +438,7 @@ _TABLE_KEYS: dict[str, dict[str, tuple[str, bool]]] = {
         "tracking_margin_m": ("nonneg", False),
         "fence_margin_m": ("nonneg", False),
         "l1_turn_radius": ("bool", False),
+        "coverage_target": ("unit_open", False),
     },
     "wind": {"speed_mps": ("nonneg", True), "from_deg": ("float", True)},
 }
@@ -803,6 +805,7 @@ def _build(data: dict, r: _Reader, trust_turn_radius: bool) -> Scenario:
         tracking_margin_m=pl.get("tracking_margin_m", 5.0),
         fence_margin_m=pl.get("fence_margin_m", 0.0),
         l1_turn_radius=pl.get("l1_turn_radius", False),
+        coverage_target=pl.get("coverage_target", 0.90),
     )
     if planner.milestones is not None and planner.milestones > 500:
         raise r.fail("planner.milestones", f"at most 500, got {planner.milestones}")

@@ -38,11 +38,30 @@ def test_dtu_paper_plan_is_valid_with_ten_milestones(dtu):
     assert plan.tour.improved_length_m <= plan.tour.greedy_length_m + 1e-9
 
 
-def test_wide_plan_is_valid_with_auto_fourteen_milestones(wide):
+def test_wide_plan_is_valid_with_auto_milestones_from_eq14_up_to_the_coverage_target(wide):
+    """"auto": Eq. 14's 14 milestones first, then more (by 2, up to 21) until the predicted
+    coverage of the tour reaches planner.coverage_target (0.90), else the best of them."""
+    from dataclasses import replace
+
+    from autonomy.planner import predicted_coverage
+
     s, plan = wide
     assert s.planner.milestones is None
-    assert len(plan.all_milestones_m) == 14
+    k = len(plan.all_milestones_m)
+    assert k in (14, 16, 18, 20)
     assert_plan_valid(plan, s)
+    note = [w for w in plan.warnings if w.startswith('milestones = "auto"')]
+    assert note and f": {k} (Eq. 14 gives 14)" in note[0]
+    cov = predicted_coverage(s, plan.mission_waypoints_m)[0]
+    # Every count tried before the chosen one fell short of the target (or had no valid tour),
+    # and the chosen one reaches it or covers most.
+    tried = {int(t.split(":")[0]): t.split(": ")[1] for t in note[0].split("; predicted coverage ")[1]
+             .split(" for the target")[0].split(", ")}
+    assert min(tried) == 14 and k in tried
+    covs = {kk: float(v.rstrip("%")) / 100 for kk, v in tried.items() if v.endswith("%")}
+    assert covs[k] == pytest.approx(cov, abs=6e-4)
+    assert all(covs.get(kk, 0.0) < s.planner.coverage_target for kk in tried if kk < k)
+    assert cov >= s.planner.coverage_target or covs[k] == max(covs.values())
 
 
 def test_plan_is_deterministic_for_a_seed(dtu):

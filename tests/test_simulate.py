@@ -42,12 +42,7 @@ def test_flight_is_safe_and_completes(flights, name):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", [
-    "dtu-paper",
-    pytest.param("wide-834x577", marks=pytest.mark.xfail(
-        reason="measured with the default MDP arbiter: 86.2% coverage and 2 fence breaches (escapes from the "
-               "aircraft at 65-110 s); issue 3 open", strict=True)),
-])
+@pytest.mark.parametrize("name", ["dtu-paper", "wide-834x577"])
 def test_flight_meets_the_coverage_and_fence_criteria(flights, name):
     _, r = flights[name]
     assert r.report["fence_breaches"] == 0
