@@ -1913,11 +1913,11 @@ def _fly_loiter_unlim(
     ``TecsController.update``) followed by ``PlaneModel.step`` in flight with one substep,
     written out around the same controller calls, with the same operations in the same
     order (so the same numbers to the last bit); what is skipped is the per-step state and
-    command objects and the dispatch.  The item never completes, so the run goes on to
-    ``max_steps`` unless the aircraft touches down, or a step would still fly the crosstrack
-    approach to a far circle (``update_waypoint``): the run stops before it (the caller's
-    ordinary step flies it).  Afterwards the navigator, its controllers and the returned state
-    are what the separate calls would have left.
+    command objects and the dispatch.  The crosstrack approach to a far circle (more than 3
+    radii away, before the circle is first reached) calls ``L1Controller.update_waypoint`` as
+    ``_update_loiter`` does.  The item never completes, so the run goes on to ``max_steps``
+    unless the aircraft touches down.  Afterwards the navigator, its controllers and the
+    returned state are what the separate calls would have left.
     """
     tg = nav._tgt
     lo = nav._loiter
@@ -2000,8 +2000,6 @@ def _fly_loiter_unlim(
     while steps < max_steps:
         # ---- AutoNavigator.update ----
         wp_dist = hypot(nx - x, ny - y)
-        if lo.start_time_s is None and crosstrack and wp_dist > radius3:
-            break  # _update_loiter would fly the crosstrack approach: an ordinary step
         cur = (x, y, z)
         # _loiter_angle_update
         bearing = degrees(atan2(nx - x, ny - y)) % 360.0
@@ -2013,52 +2011,62 @@ def _fly_loiter_unlim(
             delta = _wrap_180(bearing - lo.old_target_bearing_deg)
         lo.old_target_bearing_deg = bearing
         lo.sum_deg += delta * direction
-        # _auto_navigate -> _update_loiter: L1Controller.update_loiter written out
+        # _auto_navigate -> _update_loiter
         lo.radius_m = radius
-        gn, ge = vn, ve
-        yaw = half_pi - psi
-        gs = hypot(gn, ge)
-        gs = max(gs, 1.0)
-        tb = atan2(nx - x, ny - y)
-        l1_dist = l1_gain * gs
-        an, ae = y - ny, x - nx
-        a_len = hypot(an, ae)
-        if a_len > 0.1:
-            un, ue = an / a_len, ae / a_len
-        elif hypot(gn, ge) < 0.1:
-            un, ue = cos(yaw), sin(yaw)
+        if lo.start_time_s is None and crosstrack and wp_dist > radius3:
+            # The crosstrack approach to a far circle: the waypoint law, called as _update_loiter
+            # calls it, on the controller's state as the last step left it.
+            l1._last_nu = last_nu
+            lat_acc = l1.update_waypoint(cur, (ve, vn, vu), psi, tg.prev, nxt, dt_s)
+            tb, l1_dist, xte = l1.target_bearing_rad, l1.l1_dist_m, l1.crosstrack_error_m
+            nav_bearing, bearing_error = l1.nav_bearing_rad, l1.bearing_error_rad
+            wp_circle, last_nu = l1.wp_circle, l1._last_nu
         else:
-            vl = hypot(gn, ge)
-            un, ue = gn / vl, ge / vl
-        xtrack_vel_cap = un * ge - ue * gn  # _cross(un, ue, gn, ge)
-        ltrack_vel_cap = -(gn * un + ge * ue)
-        nu = atan2(xtrack_vel_cap, ltrack_vel_cap)
-        if (  # _prevent_indecision
-            abs(nu) > indecision
-            and abs(last_nu) > indecision
-            and abs((tb - yaw + pi) % two_pi - pi) > rad120
-            and nu * last_nu < 0.0
-        ):
-            nu = last_nu
-        last_nu = nu
-        nu = -half_pi if nu < -half_pi else half_pi if nu > half_pi else nu
-        lat_acc_cap = k_l1 * gs * gs / l1_dist * sin(nu)
-        xtrack_vel_circ = -ltrack_vel_cap
-        xte = xtrack_err_circ = a_len - radius
-        lat_acc_circ_pd = xtrack_err_circ * kx + xtrack_vel_circ * kv
-        vel_tangent = xtrack_vel_cap * direction
-        if ltrack_vel_cap < 0.0 and vel_tangent < 0.0:
-            lat_acc_circ_pd = max(lat_acc_circ_pd, 0.0)
-        lat_acc_circ_ctr = vel_tangent * vel_tangent / max(0.5 * radius, radius + xtrack_err_circ)
-        lat_acc_circ = direction * (lat_acc_circ_pd + lat_acc_circ_ctr)
-        nav_bearing = atan2(-ue, -un)
-        if xtrack_err_circ > 0.0 and direction * lat_acc_cap < direction * lat_acc_circ:
-            lat_acc = lat_acc_cap
-            bearing_error = nu
-        else:
-            lat_acc = lat_acc_circ
-            wp_circle = True
-            bearing_error = 0.0
+            # L1Controller.update_loiter written out
+            gn, ge = vn, ve
+            yaw = half_pi - psi
+            gs = hypot(gn, ge)
+            gs = max(gs, 1.0)
+            tb = atan2(nx - x, ny - y)
+            l1_dist = l1_gain * gs
+            an, ae = y - ny, x - nx
+            a_len = hypot(an, ae)
+            if a_len > 0.1:
+                un, ue = an / a_len, ae / a_len
+            elif hypot(gn, ge) < 0.1:
+                un, ue = cos(yaw), sin(yaw)
+            else:
+                vl = hypot(gn, ge)
+                un, ue = gn / vl, ge / vl
+            xtrack_vel_cap = un * ge - ue * gn  # _cross(un, ue, gn, ge)
+            ltrack_vel_cap = -(gn * un + ge * ue)
+            nu = atan2(xtrack_vel_cap, ltrack_vel_cap)
+            if (  # _prevent_indecision
+                abs(nu) > indecision
+                and abs(last_nu) > indecision
+                and abs((tb - yaw + pi) % two_pi - pi) > rad120
+                and nu * last_nu < 0.0
+            ):
+                nu = last_nu
+            last_nu = nu
+            nu = -half_pi if nu < -half_pi else half_pi if nu > half_pi else nu
+            lat_acc_cap = k_l1 * gs * gs / l1_dist * sin(nu)
+            xtrack_vel_circ = -ltrack_vel_cap
+            xte = xtrack_err_circ = a_len - radius
+            lat_acc_circ_pd = xtrack_err_circ * kx + xtrack_vel_circ * kv
+            vel_tangent = xtrack_vel_cap * direction
+            if ltrack_vel_cap < 0.0 and vel_tangent < 0.0:
+                lat_acc_circ_pd = max(lat_acc_circ_pd, 0.0)
+            lat_acc_circ_ctr = vel_tangent * vel_tangent / max(0.5 * radius, radius + xtrack_err_circ)
+            lat_acc_circ = direction * (lat_acc_circ_pd + lat_acc_circ_ctr)
+            nav_bearing = atan2(-ue, -un)
+            if xtrack_err_circ > 0.0 and direction * lat_acc_cap < direction * lat_acc_circ:
+                lat_acc = lat_acc_cap
+                bearing_error = nu
+            else:
+                lat_acc = lat_acc_circ
+                wp_circle = True
+                bearing_error = 0.0
         if lo.start_time_s is None and (wp_circle or _line_path_proportion(tg.prev, nxt, cur) > 1.0):
             lo.start_time_s = t
             tg.offset_alt_m = 0.0
