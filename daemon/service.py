@@ -427,9 +427,10 @@ class Daemon:
             self._confirmed_ids = confirmed
             # uav/<id>/tracks at TRACKS_HZ, and only while someone subscribes (encoding 20 tracks
             # costs about 0.9 ms: 0.4% of a core at 5 Hz, for nobody when no ground station listens).
-            if time.monotonic() - last_pub >= 1.0 / TRACKS_HZ and self.bus.wanted("tracks"):
-                last_pub = time.monotonic()
-                self.bus.publish_tracks(encode_tracks(time.time(), tracks, self.scenario.frame))
+            if time.monotonic() - last_pub >= 1.0 / TRACKS_HZ:
+                last_pub = time.monotonic()  # asked at TRACKS_HZ too, not at every message
+                if self.bus.wanted("tracks"):
+                    self.bus.publish_tracks(encode_tracks(time.time(), tracks, self.scenario.frame))
 
     def feed_alive(self) -> bool:
         s = self.feed.seconds_since_last_message() if self.feed else None

@@ -40,9 +40,20 @@ past the entry, 20 objects (``n_tracks``: half buildings, half aircraft,
 10 Hz; over ``window_s`` the daemon process's utime + stime
 (``/proc/<pid>/stat``: every thread of the daemon, Zenoh's and MAVSDK's
 included; the emulator and the publisher live in this process and are not
-counted) over the wall time is the CPU fraction of one core.
+counted) over the wall time is the CPU fraction of one core.  This process
+subscribes to the daemon's status and tracks meanwhile, as a ground station
+would (the daemon encodes its tracks only while someone listens).
 ``profile=True`` runs the child under cProfile (every thread) and returns
-the top functions by cumulative time.
+the top functions by cumulative time; ``timings=True`` splits the window's
+CPU into the daemon's parts (:data:`CPU_PARTS`, thread CPU of each call).
+
+**Where a latency sample's step time goes.**  With ``--timings`` each
+``Autonomy.step`` of the child also records the inclusive wall time of its
+parts (:data:`STEP_PARTS`: the current mission's prediction, conflict
+search, the dodge with its geometry, predicted-flight validation and escape
+fan, the global amendment), what the arbiter decided and the conflict it
+decided on; a sample reports the parts of its commanding step and why the
+steps between the confirmation and that step changed nothing.
 """
 
 from __future__ import annotations
@@ -197,14 +208,39 @@ class _Stack:
         if self.em.error is not None:
             raise RuntimeError(f"bench daemon: the emulator crashed: {self.em.error!r}")
 
-    def wait_flying(self, timeout_s: float, past_seq: int = 3) -> None:
-        """Until the emulator flies the survey in AUTO past mission item ``past_seq`` (entry reached)."""
+    def entry_seq(self) -> int | None:
+        """The mission seq of the survey's entry, from the daemon's status (``entry_seq``): missions
+        start with a run-in ("approach") waypoint before the entry, so the entry is not at a fixed seq."""
+        try:
+            from daemon.status import query_status
+
+            st = query_status(self.session, VEHICLE_ID, timeout_s=2.0)
+        except Exception:  # noqa: BLE001 - not answering yet: asked again
+            return None
+        seq = st.get("entry_seq") if isinstance(st, dict) else None
+        return int(seq) if isinstance(seq, int) and st.get("state") in ("ready", "flying") else None
+
+    def wait_flying(self, timeout_s: float, past_seq: int | None = None) -> int:
+        """Until the emulator flies the survey in AUTO past mission item ``past_seq`` (default: past
+        the entry, as the daemon's status gives it); returns that seq."""
         t_end = time.monotonic() + timeout_s
-        while not (self.em.armed and self.em.custom_mode == 10 and self.em.current_index >= past_seq):
+        while past_seq is None:
+            self.check()
+            past_seq = self.entry_seq()
+            if past_seq is None:
+                if time.monotonic() > t_end:
+                    raise RuntimeError(f"bench daemon: the daemon reported no entry seq in {timeout_s:g} s; "
+                                       f"see {self.log.name}")
+                time.sleep(0.2)
+        while not (self.em.armed and self.em.custom_mode == 10 and self.em.current_index > past_seq):
             self.check()
             if time.monotonic() > t_end:
-                raise RuntimeError(f"bench daemon: the aircraft did not reach item {past_seq} in {timeout_s:g} s")
+                raise RuntimeError(
+                    f"bench daemon: the aircraft did not fly past item {past_seq} (the entry) in {timeout_s:g} s "
+                    f"(emulator: armed {self.em.armed}, mode {self.em.custom_mode}, current item "
+                    f"{self.em.current_index}); see {self.log.name}")
             time.sleep(0.05)
+        return past_seq
 
     def mission_enu(self) -> tuple[np.ndarray, int]:
         """The stored mission's NAV_WAYPOINTs (ENU m, ...) and the emulator's current index into them."""
@@ -289,7 +325,45 @@ def _sample_breakdown(rec: dict, t_pub: float, t_ack: float, t_cur: float) -> di
         out["verify_ms"] = (dl[1] - dl[0]) * 1e3
     if sc:
         out["set_current_ms"] = (sc[1] - sc[0]) * 1e3
+    detail = st[5] if len(st) > 5 and isinstance(st[5], dict) else None
+    if detail is not None:
+        out["step_parts_ms"] = {k: round(v[1] * 1e3, 3) for k, v in detail["parts"].items()}
+        out["step_part_calls"] = {k: v[0] for k, v in detail["parts"].items()}
+        out["conflict"] = detail.get("conflict")
+    # The steps between the confirmation and the commanding step: why they did not change the mission.
+    between = [r for r in rec.get("step", []) if tu[1] - 1e-4 <= r[0] < st[0]]
+    nxt = next((r for r in rec.get("step", []) if r[0] >= tu[1] - 1e-4), None)
+    if nxt is not None:
+        out["react_ms"] = (nxt[0] - tu[1]) * 1e3  # confirmation -> the first step that sees the track
+    out["steps_before"] = len(between)
+    # From the first step that saw a conflict (the building within the conflict horizon): the
+    # latency without the flight toward a building that was confirmed beyond the horizon.
+    seen = next((r for r in between + [st] if len(r) > 5 and isinstance(r[5], dict) and r[5].get("conflict")), st)
+    out["from_conflict_ms"] = (t_cur - seen[0]) * 1e3 if math.isfinite(t_cur) else math.nan
+    if between:
+        why: dict[str, int] = {}
+        for r in between:
+            d = r[5] if len(r) > 5 and isinstance(r[5], dict) else {}
+            key = _step_outcome(d, r)
+            why[key] = why.get(key, 0) + 1
+        out["before_outcomes"] = why
+        d0 = between[0][5] if len(between[0]) > 5 and isinstance(between[0][5], dict) else {}
+        out["first_conflict"] = d0.get("conflict")
+        out["steps_before_ms"] = round(sum(r[1] - r[0] for r in between) * 1e3, 3)
     return out
+
+
+def _step_outcome(detail: dict, row) -> str:
+    """What a step that changed nothing did (from its instrumentation record)."""
+    if row[2] > 0:
+        return f"commanded {row[3]}"
+    decided = detail.get("decided")
+    if decided is not None:
+        c = detail.get("conflict")
+        return f"arbiter {decided}" + (" (conflict)" if c else " (no conflict)")
+    if "predict_current" in detail.get("parts", {}):
+        return "cooldown: conflict not urgent"
+    return "cooldown, nothing new (or not surveying)"
 
 
 def _flight_samples(stack: _Stack, n: int, *, ahead_m: float, radius_m: float, rate_hz: float,
@@ -370,7 +444,8 @@ def bench_latency(samples: int = 50, per_flight: int = 10, *, speedup: float = 3
     rows: list[dict] = []
     skips: dict[str, int] = {}
     flights = 0
-    max_flights = max_flights or (2 * math.ceil(samples / per_flight) + 1)
+    # A flight of dtu-paper gives 3-5 samples before its tour ends (buildings accumulate, the tour is short).
+    max_flights = max_flights or (3 * math.ceil(samples / per_flight) + 5)
     with tempfile.TemporaryDirectory(prefix="bench-daemon-") as tmp:
         while len(rows) < samples and flights < max_flights:
             flights += 1
@@ -384,9 +459,10 @@ def bench_latency(samples: int = 50, per_flight: int = 10, *, speedup: float = 3
                 s["flight"] = flights
             rows.extend(got)
     cur = _pcts(r["current_ms"] for r in rows)
+    from_conflict = _pcts(r["from_conflict_ms"] for r in rows if "from_conflict_ms" in r)
     ack = _pcts(r["ack_ms"] for r in rows)
     phases = {}
-    for key in ("feed_ms", "wait_ms", "step_ms", "step_cpu_ms", "to_upload_ms", "upload_ms", "verify_ms", "set_current_ms"):
+    for key in ("feed_ms", "react_ms", "wait_ms", "step_ms", "step_cpu_ms", "to_upload_ms", "upload_ms", "verify_ms", "set_current_ms"):
         vals = [r[key] for r in rows if key in r]
         if vals:
             phases[key] = {"p50": float(np.percentile(vals, 50)), "p99": float(np.percentile(vals, 99)),
@@ -394,11 +470,28 @@ def bench_latency(samples: int = 50, per_flight: int = 10, *, speedup: float = 3
     actions: dict[str, int] = {}
     for r in rows:
         actions[r.get("action", "?")] = actions.get(r.get("action", "?"), 0) + 1
+    # The commanding step split into its parts, per action (inclusive times; see STEP_PARTS).
+    step_parts: dict[str, dict] = {}
+    for act in sorted({r["action"] for r in rows if "step_parts_ms" in r}):
+        rs = [r for r in rows if r.get("action") == act and "step_parts_ms" in r]
+        parts = {}
+        for name in sorted({k for r in rs for k in r["step_parts_ms"]}):
+            vals = [r["step_parts_ms"].get(name, 0.0) for r in rs]
+            parts[name] = {"p50": float(np.percentile(vals, 50)), "max": float(np.max(vals)),
+                           "calls_max": max(r["step_part_calls"].get(name, 0) for r in rs)}
+        step_parts[act] = {"n": len(rs), "step_ms_p50": float(np.percentile([r["step_ms"] for r in rs], 50)),
+                           "step_ms_max": float(np.max([r["step_ms"] for r in rs])), "parts_ms": parts}
+    outcomes: dict[str, int] = {}
+    for r in rows:
+        for k, n in r.get("before_outcomes", {}).items():
+            outcomes[k] = outcomes.get(k, 0) + n
     return {
         "name": "daemon_latency", "samples": len(rows), "flights": flights, "speedup": speedup,
         "measured": "put of the confirming (3rd) detection -> emulator accepts DO_SET_MISSION_CURRENT after the "
                     "new mission's MISSION_ACK",
-        "current_ms": cur, "ack_ms": ack, "phases_ms": phases, "actions": actions, "skipped": skips,
+        "current_ms": cur, "ack_ms": ack, "from_conflict_ms": from_conflict, "phases_ms": phases,
+        "actions": actions, "skipped": skips,
+        "step_parts_by_action": step_parts, "steps_before_change": outcomes,
         "target_p99_ms": TARGET_LATENCY_MS, "ok": bool(len(rows) and cur["p99_ms"] <= TARGET_LATENCY_MS),
         "rows": [{k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()
                   if k not in ("t_pub", "t_ack", "t_cur")} for r in rows],
@@ -459,24 +552,38 @@ def _far_objects(stack: _Stack, n: int, t: float, rng_phase: np.ndarray):
 
 
 def bench_cpu(window_s: float = 60.0, n_tracks: int = 20, *, rate_hz: float = 10.0, timeout_s: float = 180.0,
-              profile: bool = False, speedup: float = 1.0) -> dict:
-    """CPU of the daemon process at 10 Hz with ``n_tracks`` tracked objects (see the module docstring)."""
+              profile: bool = False, speedup: float = 1.0, timings: bool = False) -> dict:
+    """CPU of the daemon process at 10 Hz with ``n_tracks`` tracked objects (see the module docstring).
+
+    ``timings=True`` instruments the child (small overhead) and splits the window's CPU into
+    :data:`CPU_PARTS` (thread CPU of those calls; the rest is asyncio, MAVSDK and Zenoh)."""
     with tempfile.TemporaryDirectory(prefix="bench-daemon-cpu-") as tmp:
-        stack = _Stack(Path(tmp), speedup=speedup, profile=profile)
+        stack = _Stack(Path(tmp), speedup=speedup, profile=profile, timings=timings)
         with stack:
             m = _cpu_window(stack, window_s, n_tracks, rate_hz, timeout_s)
         prof_text = stack.profile_path.read_text() if profile and stack.profile_path.exists() else None
+        rec = json.loads(stack.timings_path.read_text()) if timings and stack.timings_path.exists() else None
     wall = m["w1"] - m["w0"]
     frac = (m["c1"] - m["c0"]) / wall
     threads = {k: round((m["th1"].get(k, 0.0) - m["th0"].get(k, 0.0)) / wall, 4) for k in m["th1"]}
     threads = dict(sorted(((k, v) for k, v in threads.items() if v > 0), key=lambda kv: -kv[1]))
     out = {"name": "daemon_cpu", "speedup": speedup, "window_s": round(wall, 1), "tracks_published": n_tracks,
            "scans_published": m["n1"] - m["n0"], "cpu_fraction": frac, "threads_fraction": threads,
+           "received_per_s": {k: round((m["heard1"][k] - m["heard0"][k]) / wall, 2) for k in m["heard1"]},
            "mission_items_flown": f"{m['seq0']} -> {m['seq1']}", "mode_at_end": m["mode"],
            "daemon_status": m["status"], "target_fraction": TARGET_CPU_FRACTION, "ok": frac <= TARGET_CPU_FRACTION,
            "profiled": profile}
     if prof_text:
         out["profile"] = prof_text.splitlines()[:120]
+    if rec is not None:
+        parts = {}
+        for name in CPU_PARTS:
+            rows = [r for r in rec.get(name, []) if m["w0"] <= r[0] <= m["w1"]]
+            cpu = sum(float(r[4] if name == "step" else r[-1]) for r in rows)
+            parts[name] = {"calls_per_s": round(len(rows) / wall, 1), "fraction": round(cpu / wall, 5),
+                           "us_per_call": round(1e6 * cpu / max(1, len(rows)), 1)}
+        out["cpu_parts"] = parts
+        out["cpu_rest_fraction"] = round(frac - sum(v["fraction"] for v in parts.values()), 5)
     return out
 
 
@@ -495,21 +602,33 @@ def _cpu_window(stack: _Stack, window_s: float, n_tracks: int, rate_hz: float, t
 
     pub = threading.Thread(target=publish, name="bench-detections", daemon=True)
     pub.start()
+    # A ground station watching: status and tracks subscribed (the daemon publishes its tracks only
+    # while someone listens; the figure is held against the target with them published).
+    heard = {"status": 0, "tracks": 0}
+
+    def hear(which):
+        def cb(_sample):
+            heard[which] += 1
+        return cb
+
+    subs = [stack.session.declare_subscriber(f"uav/{VEHICLE_ID}/{w}", hear(w)) for w in ("status", "tracks")]
     m: dict = {}
     try:
         stack.wait_flying(timeout_s)
         time.sleep(2.0)  # the tracks confirmed, the world grown
         pid = stack.proc.pid
         m.update(c0=_proc_cpu_s(pid), th0=_thread_cpu_s(pid), w0=time.monotonic(), seq0=stack.em.current_index,
-                 n0=published[0])
+                 n0=published[0], heard0=dict(heard))
         while time.monotonic() - m["w0"] < window_s:
             stack.check()
             time.sleep(0.2)
         m.update(c1=_proc_cpu_s(pid), th1=_thread_cpu_s(pid), w1=time.monotonic(), seq1=stack.em.current_index,
-                 n1=published[0], mode=stack.em.custom_mode)
+                 n1=published[0], mode=stack.em.custom_mode, heard1=dict(heard))
     finally:
         stop.set()
         pub.join(5.0)
+        for sub in subs:
+            sub.undeclare()
     m["status"] = _daemon_status(stack)
     return m
 
@@ -536,13 +655,44 @@ def bench_daemon(samples: int = 50, window_s: float = 60.0) -> dict:
 # ---------------------------------------------------------------------------
 
 
+# The parts of Autonomy.step timed inside each step (inclusive wall time, summed over calls; the
+# names nest: "dodge" contains "dodge_geometry", "validate" and "escape"; "validate" and "escape"
+# contain "flight_check"; every part that predicts contains "predict_track").  Wrapped on the
+# class or module at run time in the bench's child only (behaviour unchanged).
+STEP_PARTS = (
+    ("Autonomy", "_predicted", "predict_current"),  # the current mission's predicted flight (cached 0.5 s)
+    ("Autonomy", "_conflicts", "conflicts"),  # conflict search on a predicted flight
+    ("Autonomy", "_situation", "situation"),  # Situation incl. the dodge attempt
+    ("Autonomy", "_try_dodge", "dodge"),  # the paper's dodge + its validation + the escape fan
+    ("Autonomy", "_validated", "validate"),  # predicted-flight validation of one dodge candidate
+    ("Autonomy", "_escape", "escape"),  # the escape fan
+    ("Autonomy", "_flight_conflicts", "flight_check"),  # predict + conflicts + fence of one candidate
+    ("Autonomy", "_global", "global"),  # global amendment (replan_route + its predicted-flight checks)
+    ("Autonomy", "_spliced", "splice"),  # splice + turn polygons of a candidate mission
+    ("core", "plan_static_dodge", "dodge_geometry"),
+    ("core", "plan_dynamic_dodge", "dodge_geometry"),
+    ("core", "predict_track", "predict_track"),
+    ("core", "replan_route", "replan_route"),
+)
+
+
 def _instrument(rec: dict) -> None:
-    """Wrap (behaviour unchanged) the calls a latency sample is split into; monotonic (start, end, ...)."""
+    """Wrap (behaviour unchanged) the calls a latency sample is split into; monotonic (start, end, ...).
+
+    ``rec["step"]`` rows are (start, end, commands, first decision's action, thread CPU s, detail)
+    with detail = {"parts": {name: [calls, s]}, "decided": the arbiter's action or None (not asked),
+    "conflict": [t_s, miss_m, kind] of the first conflict the Situation was built on, or None}.
+    """
     import functools
 
+    import autonomy.core as core
+    from autonomy.arbiter import RuleArbiter
     from autonomy.core import Autonomy
+    from autonomy.mdp import MdpArbiter
     from daemon.vehicle import VehicleLink
     from sensors.tracker import Tracker
+
+    tls = threading.local()
 
     def wrap_sync(cls, attr, name, extra=lambda r: ()):
         orig = getattr(cls, attr)
@@ -566,12 +716,88 @@ def _instrument(rec: dict) -> None:
             return r
         setattr(cls, attr, f)
 
+    def wrap_part(owner, attr, name):
+        orig = getattr(owner, attr)
+
+        @functools.wraps(orig)
+        def f(*a, **kw):
+            st = getattr(tls, "step", None)
+            if st is None:
+                return orig(*a, **kw)
+            t0 = time.perf_counter()
+            try:
+                return orig(*a, **kw)
+            finally:
+                part = st["parts"].setdefault(name, [0, 0.0])
+                part[0] += 1
+                part[1] += time.perf_counter() - t0
+        setattr(owner, attr, f)
+
+    for owner, attr, name in STEP_PARTS:
+        wrap_part(Autonomy if owner == "Autonomy" else core, attr, name)
+
+    situation = Autonomy._situation
+
+    @functools.wraps(situation)
+    def situation_noted(self, vehicle, i, world, moving, conflicts):
+        st = getattr(tls, "step", None)
+        if st is not None and conflicts:
+            c = conflicts[0]
+            st["conflict"] = [round(float(c.t_s), 2), round(float(c.miss_distance_m), 2), str(c.kind)]
+        return situation(self, vehicle, i, world, moving, conflicts)
+    Autonomy._situation = situation_noted
+
+    for cls in (RuleArbiter, MdpArbiter):
+        decide = cls.decide
+
+        def decide_noted(self, s, _decide=decide):
+            out = _decide(self, s)
+            st = getattr(tls, "step", None)
+            if st is not None:
+                st["decided"] = out[0].value if hasattr(out[0], "value") else str(out[0])
+            return out
+        cls.decide = decide_noted
+
+    step = Autonomy.step
+
+    @functools.wraps(step)
+    def step_timed(self, *a, **kw):
+        tls.step = st = {"parts": {}, "decided": None, "conflict": None}
+        t0, c0 = time.monotonic(), time.thread_time()
+        try:
+            r = step(self, *a, **kw)
+        finally:
+            tls.step = None
+        st["parts"] = {k: [n, round(v, 6)] for k, (n, v) in st["parts"].items()}
+        rec.setdefault("step", []).append((t0, time.monotonic(), len(r.commands),
+                                           r.decisions[0].action if r.decisions else "",
+                                           time.thread_time() - c0, st))
+        return r
+    Autonomy.step = step_timed
+
     wrap_sync(Tracker, "update", "tracker", lambda r: (sum(1 for t in r if t.confirmed),))
-    wrap_sync(Autonomy, "step", "step",
-              lambda r: (len(r.commands), r.decisions[0].action if r.decisions else ""))
     wrap_async(VehicleLink, "_upload", "upload")
     wrap_async(VehicleLink, "download", "download")
     wrap_async(VehicleLink, "set_current", "set_current")
+    # For the CPU split (CPU_PARTS): thread CPU of the daemon's other Python work.
+    import sensors.messages as messages
+    from daemon.service import Daemon
+    from daemon.status import StatusBus
+    from sensors.feed import DetectionFeed
+
+    wrap_sync(Autonomy, "observe", "observe")
+    wrap_sync(DetectionFeed, "_on_sample", "feed_parse")  # Zenoh's thread: parse + buffer
+    wrap_sync(messages, "encode_tracks", "tracks_encode")
+    wrap_sync(Daemon, "status", "status_build")
+    wrap_sync(StatusBus, "publish_status", "status_publish")
+    wrap_sync(StatusBus, "publish_event", "event_publish")
+    wrap_sync(Daemon, "save_progress", "save_progress")
+    wrap_sync(VehicleLink, "_update", "telemetry_fold")
+
+
+# The CPU bench's split of the daemon's CPU (names of rec rows whose last field is thread CPU [s]).
+CPU_PARTS = ("step", "observe", "tracker", "feed_parse", "tracks_encode", "status_build", "status_publish",
+             "event_publish", "save_progress", "telemetry_fold")
 
 
 def _child(config: str, timings: str | None, profile: str | None) -> int:
@@ -623,6 +849,7 @@ def _child(config: str, timings: str | None, profile: str | None) -> int:
             st.sort_stats("tottime").print_stats(40)
             st.sort_stats("cumulative").print_stats(40)
             Path(profile).write_text(buf.getvalue())
+            st.dump_stats(str(profile) + ".pstats")  # for pstats.Stats(...).print_callers(...)
         if timings:
             Path(timings).write_text(json.dumps(rec))
     return rc
@@ -637,15 +864,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--samples", type=int, default=50)
     p.add_argument("--window", type=float, default=60.0)
     p.add_argument("--speedup", type=float, default=3.0)
+    p.add_argument("--max-flights", type=int, default=None, help="latency: stop after this many flights")
     p.add_argument("--cpu-profile", action="store_true")
+    p.add_argument("--cpu-timings", action="store_true", help="split the CPU window into the daemon's parts")
     a = p.parse_args(argv)
     if a.child:
         return _child(a.child, a.timings, a.profile)
     out = {}
     if a.what in ("latency", "both"):
-        out["latency"] = bench_latency(samples=a.samples, speedup=a.speedup)
+        out["latency"] = bench_latency(samples=a.samples, speedup=a.speedup, max_flights=a.max_flights)
     if a.what in ("cpu", "both"):
-        out["cpu"] = bench_cpu(window_s=a.window, profile=a.cpu_profile)
+        out["cpu"] = bench_cpu(window_s=a.window, profile=a.cpu_profile, timings=a.cpu_timings)
     print(json.dumps(out, indent=1))
     return 0
 
