@@ -88,16 +88,20 @@ class RuleArbiter:
     def decide(self, s: Situation) -> tuple[Action, str]:
         if s.all_done and not s.returning:
             return Action.RETURN, "every milestone visited or declared unsafe: returning to the entry"
-        if s.milestone_unsafe:
-            return Action.SKIP_MILESTONE, "the next milestone lies inside an obstacle's buffer: going to the nearest safe one"
-        if not s.conflict:
-            return Action.CONTINUE, "no conflict ahead"
         what = f"{s.obstacle_kind} obstacle predicted {s.miss_distance_m:.1f} m from the path in {s.time_to_closest_s:.1f} s"
-        if s.yaw_dodge_feasible or s.pitch_dodge_feasible:
+        if s.conflict and (s.yaw_dodge_feasible or s.pitch_dodge_feasible):
+            # A feasible dodge first, even when the next milestone has become unsafe too (the
+            # building that popped up on the path usually makes both true): the amendment that
+            # skips the milestone is planned from the roadmap and may not exist where the
+            # aircraft is, the dodge is the answer to the obstacle in front of it.
             # The local planner already chose the smaller angle change among the feasible ones.
             if s.yaw_dodge_feasible:
                 return Action.DODGE_YAW, f"{what}: dodging in yaw"
             return Action.DODGE_PITCH, f"{what}: dodging in pitch"
+        if s.milestone_unsafe:
+            return Action.SKIP_MILESTONE, "the next milestone lies inside an obstacle's buffer: going to the nearest safe one"
+        if not s.conflict:
+            return Action.CONTINUE, "no conflict ahead"
         if s.obstacle_kind == "dynamic":
             # The roadmap knows nothing of moving aircraft: an amended path is no answer to one.
             # Change speed so that the encounter geometry changes, and look again next step.

@@ -381,7 +381,25 @@ class Autonomy:
             if action is Action.RETURN:
                 return StepResult((), returned_log)
         res = self._act(now_s, vehicle, i, world, situation, dodge, dodge_error, action, reason)
+        if (not res.commands and conflicts and action in (Action.GLOBAL_REPLAN, Action.SKIP_MILESTONE)
+                and conflicts[0].t_s <= self.params.static_escape_within_s):
+            extra = self._escape_after_failure(now_s, vehicle, i, world, moving, conflicts[0], situation)
+            res = StepResult(res.commands + extra.commands, res.decisions + extra.decisions)
         return StepResult(res.commands, returned_log + res.decisions) if returned_log else res
+
+    def _escape_after_failure(self, now_s, vehicle, i, world, moving, c, situation) -> StepResult:
+        """The amendment failed (often: the aircraft, next to a building that just appeared, reaches
+        no roadmap node) while a collision is predicted close ahead: the escape fan is the last
+        answer before doing nothing."""
+        k = min(i + int(c.path_index), len(self.mission) - 1)
+        esc = self._escape(vehicle, i, world, moving, c, k, "the amendment failed")
+        if not isinstance(esc, tuple):
+            return StepResult()
+        self._decided_on = situation
+        action = Action.DODGE_PITCH if esc[2].kind == "pitch" else Action.DODGE_YAW
+        why = f"{c.kind} obstacle predicted {c.miss_distance_m:.1f} m from the path in {c.t_s:.1f} s, the amendment failed"
+        cmd = self._apply_dodge(i, esc, why)
+        return self._command(now_s, action, f"{why}: escaping ({esc[3]})", cmd, detail={"kind": esc[2].kind})
 
     def _act(self, now_s, vehicle, i, world, situation, dodge, dodge_error, action, reason) -> StepResult:
         """Carry out the arbiter's action."""
