@@ -386,7 +386,9 @@ class Daemon:
                 if all(np.linalg.norm(np.array(w[:3]) - p) < 2.0 for w, p in zip(sm, pts)):
                     mission = tuple(MissionWaypoint(np.array(w[:3], float), w[3], w[4]) for w in sm)
             if mission is None and len(pts):
-                mission = tuple(MissionWaypoint(p, "path", None) for p in pts)
+                hold_last = bool(items[2:]) and items[-1].command == 17  # the tour's hold (NAV_LOITER_UNLIM)
+                mission = tuple(MissionWaypoint(p, "hold" if hold_last and k == len(pts) - 1 else "path", None)
+                                for k, p in enumerate(pts))
             if mission:
                 a.restore(mission, a.visited, a.unsafe)  # a refused first change falls back to what flies
         if saved:
@@ -408,7 +410,9 @@ class Daemon:
 
     def _items(self, waypoints) -> list:
         pts = np.array([w.pos_enu_m for w in waypoints], float).reshape(-1, 3)
-        return raw_items(self.scenario, pts, takeoff=not self._reattached)
+        a = self.autonomy
+        return raw_items(self.scenario, pts, takeoff=not self._reattached, roles=[w.role for w in waypoints],
+                         loiter_radius_m=a.hold_loiter_param_m if a is not None else None)
 
     # -- feed ----------------------------------------------------------------------------
 
@@ -447,7 +451,25 @@ class Daemon:
         wn, we, wd = s.wind_ned_mps
         air = s.airspeed_mps if math.isfinite(s.airspeed_mps) else float(np.hypot(n, e))
         return VehicleState(now_s, np.asarray(pos, float), np.array([e, n, -d]), air, int(s.mission_current),
-                            s.mode, np.array([we, wn, -wd]))
+                            s.mode, np.array([we, wn, -wd]), roll_rad=self._bank_from_turn_rate(n, e))
+
+    def _bank_from_turn_rate(self, vn: float, ve: float) -> float:
+        """The bank of a coordinated turn at the ground track's turn rate: tan(roll) = V omega / g
+        (right turn positive).  The prediction starts in the turn the aircraft is in; the rate comes
+        from the last two velocity samples (no attitude stream needed), 0 when they are too close
+        together or too far apart to tell."""
+        t = time.monotonic()
+        course = math.atan2(ve, vn)  # compass course [rad], clockwise
+        speed = math.hypot(vn, ve)
+        prev, self._course_sample = getattr(self, "_course_sample", None), (t, course)
+        if prev is None or speed < 5.0:
+            return 0.0
+        dt = t - prev[0]
+        if not 0.05 <= dt <= 1.0:
+            return 0.0
+        rate = (course - prev[1] + math.pi) % (2.0 * math.pi) - math.pi
+        limit = math.radians(self.scenario.uav.max_roll_deg)
+        return max(-limit, min(limit, math.atan(speed * (rate / dt) / 9.80665)))
 
     async def _autonomy_loop(self) -> None:
         """``tick`` at ``loop_hz``, and at once when the feed confirms a new track: an obstacle the
@@ -507,9 +529,12 @@ class Daemon:
         for d in seen.decisions:
             self.event("decision", f"{d.action}: {d.reason}", action=d.action, reason=d.reason, t_s=d.t_s)
         if self.state in ("flying", "returning") and a.all_done and vs.mission_seq > a.last_waypoint_seq:
-            self.set_state("complete", "every milestone visited or unsafe; the autopilot returns home")
+            self.set_state("complete", "every milestone visited or unsafe; the aircraft circles its hold in AUTO"
+                           if a.hold_seq is not None else "every milestone visited or unsafe; the autopilot returns home")
             self.save_progress(force=True)
-        if self.state != "flying":
+        # Complete, the aircraft circles the hold in AUTO: the same step keeps protecting it.
+        holding = self.state == "complete" and v.snapshot.custom_mode == MODE_AUTO and a.hold_seq is not None
+        if self.state != "flying" and not holding:
             return
         if v.snapshot.custom_mode == MODE_RTL:
             self.set_state("returning", "the autopilot is in RTL")

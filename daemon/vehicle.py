@@ -507,18 +507,21 @@ def check_layout(items: Sequence[RawItem]) -> None:
         raise ValueError("exactly one mission item must be current")
 
 
-def raw_items(scenario, waypoints_enu_m: np.ndarray, *, takeoff: bool = True) -> list[RawItem]:
+def raw_items(scenario, waypoints_enu_m: np.ndarray, *, takeoff: bool = True, roles=None,
+              loiter_radius_m: float | None = None) -> list[RawItem]:
     """Home, NAV_TAKEOFF to the entry altitude, one NAV_WAYPOINT per waypoint (frame 6, degE7), RTL.
 
     The layout of :mod:`autonomy.core` (seq 0 home, 1 takeoff, 2.. waypoints,
     last RTL); ``takeoff=False`` puts a plain waypoint at the entry in seq 1
-    instead (a re-attached, flying vehicle never takes off again).
+    instead (a re-attached, flying vehicle never takes off again).  With ``roles`` whose last is
+    "hold", the last item is the hold's NAV_LOITER_UNLIM (param3 ``loiter_radius_m``, negative
+    counter-clockwise) and no RTL follows (:mod:`autonomy.mission`).
     """
     from autonomy import mission
 
     w = np.asarray(waypoints_enu_m, float).reshape(-1, 3)
-    geo = mission.waypoints_geodetic(scenario, w, ["path"] * len(w))
-    items = mission.mission_items(scenario, geo)
+    geo = mission.waypoints_geodetic(scenario, w, list(roles) if roles is not None else ["path"] * len(w))
+    items = mission.mission_items(scenario, geo, loiter_radius_m=loiter_radius_m)
     out = []
     for it in items:
         frame = it.frame
@@ -536,11 +539,12 @@ def raw_items(scenario, waypoints_enu_m: np.ndarray, *, takeoff: bool = True) ->
 
 
 def waypoints_from_items(scenario, items: Sequence[RawItem]) -> np.ndarray:
-    """The NAV_WAYPOINTs from seq 2 up to the final RTL, in ENU [m] (for re-attaching)."""
+    """The NAV_WAYPOINTs (and a final hold's NAV_LOITER_UNLIM) from seq 2 up to the final RTL, in
+    ENU [m] (for re-attaching)."""
     pts = []
     for it in items[2:]:
         if it.command == 20:
             break
-        if it.command == 16:
+        if it.command in (16, 17):
             pts.append(scenario.frame.point_to_enu(it.x / 1e7, it.y / 1e7, it.z))
     return np.array(pts, float).reshape(-1, 3)

@@ -157,3 +157,19 @@ def test_plan_hold_returns_a_clear_circle_or_says_none_fits(w, h, ex, ey, headin
         return
     assert hold_is_clear(s2, world, hold)
     assert hold.radius_m >= 1.2 * s.uav.min_turn_radius_m - 1e-9
+
+
+def test_the_daemon_uploads_the_hold_as_an_unlimited_loiter_and_reattaches_to_it(parts):
+    from daemon.vehicle import raw_items, waypoints_from_items
+
+    s, plan = parts
+    a = Autonomy(s, plan)
+    pts = np.array([w.pos_enu_m for w in a.mission])
+    items = raw_items(s, pts, roles=[w.role for w in a.mission], loiter_radius_m=a.hold_loiter_param_m)
+    assert items[-1].command == MAV_CMD_NAV_LOITER_UNLIM and items[-1].param3 == pytest.approx(a.hold_loiter_param_m)
+    assert all(it.command != MAV_CMD_NAV_RETURN_TO_LAUNCH for it in items)
+    assert len(items) == 2 + len(a.mission)
+    back = waypoints_from_items(s, items)
+    assert back.shape == pts.shape and np.allclose(back, pts, atol=0.05)
+    # Without roles (a plain waypoint list), the old layout: waypoints, then RTL.
+    assert raw_items(s, pts)[-1].command == MAV_CMD_NAV_RETURN_TO_LAUNCH
