@@ -156,6 +156,7 @@ class AutonomyParams:
     # is now, if less): the prediction is 3-6 m off after 3-6 s (measured on the shipped and
     # random scenarios), and a dodge that grazes the edge on the prediction breaches it in flight.
     fence_margin_m: float = 8.0
+    intruder_turn_s: float = 4.0  # aircraft are also kept clear of as if they stayed where they are, this long
     slow_factor: float = 0.75  # SLOW_DOWN flies this share of cruise speed
     fast_factor: float = 1.15
 
@@ -271,7 +272,7 @@ class Autonomy:
         also while the autopilot flies RTL (when ``step`` is not called)."""
         self._decided_on = None
         i = self._progress(vehicle)
-        if vehicle.mission_seq >= FIRST_WAYPOINT_SEQ and i >= len(self.mission):
+        if vehicle.mission_seq >= FIRST_WAYPOINT_SEQ and (i >= len(self.mission) or self._holding(i)):
             return self._account_mission_end(now_s) or StepResult()
         return StepResult()
 
@@ -338,12 +339,13 @@ class Autonomy:
                 return self._log(now_s, Action.CONTINUE, "tour complete: the autopilot returns home (RTL)", None)
             return StepResult()
         if self._holding(i):
-            logged = StepResult()
+            logged = self._account_mission_end(now_s) or StepResult()
             if self.all_done and not self.finished:
                 self.finished = True
                 c = self.hold.center_enu_m
-                logged = self._log(now_s, Action.CONTINUE, f"tour complete: holding on a {self.hold.radius_m:.0f} m "
-                                   f"circle at ({c[0]:.0f}, {c[1]:.0f}) m, still watching for obstacles", None)
+                done = self._log(now_s, Action.CONTINUE, f"tour complete: holding on a {self.hold.radius_m:.0f} m "
+                                 f"circle at ({c[0]:.0f}, {c[1]:.0f}) m, still watching for obstacles", None)
+                logged = StepResult((), logged.decisions + done.decisions)
             if not moving and not self._found_since_change:
                 # The circle was chosen clear of every known building; only news can threaten it.
                 return logged
@@ -513,6 +515,15 @@ class Autonomy:
         if moving:
             near = t <= self.params.dynamic_horizon_s
             out += conflicts_on_track(t[near], pos[near], idx[near], ObstacleSet(), moving, d_buff)
+            # An aircraft can turn: for the next few seconds the aircraft keeps clear of where each
+            # intruder is now too, not only of where its velocity takes it (one on a back-and-forth
+            # route reversed 1.9 s before it met an aircraft that had closed in behind it).
+            soon = t <= self.params.intruder_turn_s
+            if soon.any():
+                still = [MovingObstacle(m.pos_m, np.zeros(3), m.radius_m, m.pos_cov, m.id) for m in moving]
+                seen = {c.obstacle_id for c in out if c.kind == "dynamic"}
+                out += tuple(c for c in conflicts_on_track(t[soon], pos[soon], idx[soon], ObstacleSet(), still, d_buff)
+                             if c.obstacle_id not in seen)
         return tuple(sorted(out, key=lambda c: c.t_s))
 
     def _flight_conflicts(self, vehicle: VehicleState, i: int, new_mission, world: World, moving):

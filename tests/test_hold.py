@@ -173,3 +173,19 @@ def test_the_daemon_uploads_the_hold_as_an_unlimited_loiter_and_reattaches_to_it
     assert back.shape == pts.shape and np.allclose(back, pts, atol=0.05)
     # Without roles (a plain waypoint list), the old layout: waypoints, then RTL.
     assert raw_items(s, pts)[-1].command == MAV_CMD_NAV_RETURN_TO_LAUNCH
+
+
+def test_a_milestone_no_longer_in_the_mission_is_accounted_when_the_hold_is_reached(parts):
+    """The hold is the last item, so the mission never "ends": reaching it must still count a
+    milestone that slipped out of the mission as unsafe, or the tour never completes (two sweep
+    runs flew 830 s circling before this)."""
+    s, plan = parts
+    a = Autonomy(s, plan)
+    lost = next(w.milestone for w in a.mission if w.milestone is not None)
+    a.mission = tuple(w for w in a.mission if w.milestone != lost)
+    a.visited.update(m for m in a.milestone_ids if m != lost)
+    h = a.hold
+    vs = VehicleState(300.0, h.center_enu_m + np.array([h.radius_m, 0.0, 0.0]), np.array([0.0, -30.0, 0.0]), 30.0,
+                      a.hold_seq, wind_enu_mps=s.wind.velocity_enu_mps)
+    a.observe(300.0, vs)
+    assert lost in a.unsafe and a.all_done and a.returned(vs.mission_seq)
