@@ -137,7 +137,7 @@ def plan_global(scenario: Scenario, world: World | None = None, observer=_no_obs
     guidance would fly (:func:`predicted_coverage`); below ``planner.coverage_target`` the tour
     is planned again with K + 2, ... up to 1.5 K, and the first that reaches the target (else
     the one that covers most) is flown.  On wide-834x577 Eq. 14 gives 14 milestones, whose tour
-    flies 86% of the fence; 20 fly 95% (at 4.0 km instead of 3.0 km).
+    flies 86% of the fence; 20 fly 94% (at 4.0 km instead of 3.0 km).
     """
     p = scenario.planner
     if p.milestones is None:
