@@ -1,0 +1,46 @@
+"""The bank angle the daemon hands the prediction: a coordinated turn at the ground track's turn
+rate, from two velocity samples (no attitude stream)."""
+
+import math
+import types
+
+import pytest
+
+import daemon.service as service
+from autonomy.scenario import builtin_scenario_path, load_scenario
+
+
+def _bank(samples, monkeypatch):
+    s = load_scenario(builtin_scenario_path("dtu-paper"))
+    d = types.SimpleNamespace(scenario=s)
+    out = []
+    for t, vn, ve in samples:
+        monkeypatch.setattr(service.time, "monotonic", lambda t=t: t)
+        out.append(service.Daemon._bank_from_turn_rate(d, vn, ve))
+    return out, s
+
+
+@pytest.mark.parametrize("rate_dps", [-20.0, -5.0, 5.0, 20.0])
+def test_bank_of_a_steady_turn(monkeypatch, rate_dps):
+    v = 30.0
+    samples = []
+    for k in range(3):
+        c = math.radians(rate_dps) * 0.1 * k  # compass course, clockwise positive (a right turn)
+        samples.append((100.0 + 0.1 * k, v * math.cos(c), v * math.sin(c)))
+    out, _ = _bank(samples, monkeypatch)
+    want = math.atan(v * math.radians(rate_dps) / 9.80665)
+    assert out[0] == 0.0  # nothing to compare with yet
+    assert out[1] == pytest.approx(want, rel=1e-6) and out[2] == pytest.approx(want, rel=1e-6)
+
+
+def test_bank_is_zero_for_stale_or_slow_samples_and_clipped_to_the_roll_limit(monkeypatch):
+    out, s = _bank([(0.0, 30.0, 0.0), (5.0, 0.0, 30.0)], monkeypatch)  # 5 s apart: too old to tell
+    assert out == [0.0, 0.0]
+    out, _ = _bank([(0.0, 3.0, 0.0), (0.1, 0.0, 3.0)], monkeypatch)  # below 5 m/s: no course
+    assert out == [0.0, 0.0]
+    out, _ = _bank([(0.0, 30.0, 0.0), (0.1, 0.0, 30.0)], monkeypatch)  # 900 deg/s: clipped
+    assert out[1] == pytest.approx(math.radians(s.uav.max_roll_deg))
+    # Crossing north (course 359 -> 1 deg) is a 2 deg right turn, not a 358 deg left one.
+    a, b = math.radians(-1.0), math.radians(1.0)
+    out, _ = _bank([(0.0, 30 * math.cos(a), 30 * math.sin(a)), (0.1, 30 * math.cos(b), 30 * math.sin(b))], monkeypatch)
+    assert out[1] == pytest.approx(math.atan(30.0 * math.radians(20.0) / 9.80665), rel=1e-6)
