@@ -211,6 +211,7 @@ class Autonomy:
         self._origin: tuple[int, np.ndarray] | None = None  # (seq made current, position then)
         self._track_cache = None
         self._vehicle: VehicleState | None = None
+        self._milestone_cache = None  # (world, milestone id, unsafe, risk)
 
     # -- mission bookkeeping -------------------------------------------------
 
@@ -567,14 +568,16 @@ class Autonomy:
         """Add confirmed tracks of buildings that are not on the map; never remove one."""
         added = False
         known = self.map_world.obstacles
-        for t in tracks:
-            if t.kind != "cylinder" or not t.confirmed:
+        cyl = [t for t in tracks if t.kind == "cylinder" and t.confirmed]
+        if not cyl:
+            return False
+        xys = np.array([np.asarray(t.pos_enu_m, float)[:2] for t in cyl])
+        # Tracks of mapped buildings, all at once (the same norms as one track at a time).
+        mapped = (np.any(np.linalg.norm(known.cyl_xy_m[None, :, :] - xys[:, None, :], axis=2) - known.cyl_radius_m
+                         < self.params.known_match_m, axis=1) if len(known.cyl_radius_m) else np.zeros(len(cyl), bool))
+        for t, xy, on_map in zip(cyl, xys, mapped):
+            if on_map:
                 continue
-            xy = np.asarray(t.pos_enu_m, float)[:2]
-            if len(known.cyl_radius_m):
-                d = np.linalg.norm(known.cyl_xy_m - xy, axis=1) - known.cyl_radius_m
-                if np.any(d < self.params.known_match_m):
-                    continue
             sigma = math.sqrt(max(float(np.trace(np.asarray(t.pos_cov)[:2, :2])) / 2.0, 0.0))
             radius = float(t.radius_m) + self.params.track_radius_margin_sigmas * sigma
             height = float(t.height_m) if t.height_m else self.scenario.fence.max_alt_m + 100.0
@@ -597,9 +600,15 @@ class Autonomy:
         ms_unsafe = False
         ms_risk = 0.0
         if next_ms is not None:
-            p = self.plan.all_milestones_m[next_ms]
-            ms_unsafe = bool(world.clearance_m(p) < node_clearance_m(self.scenario))
-            ms_risk = float(self.plan.grid.risk_at(p))
+            # The same for the same milestone in the same world (a World is an immutable value, and
+            # self.world() returns the same object until a building is found): asked every step.
+            c = self._milestone_cache
+            if c is None or c[0] is not world or c[1] != next_ms:
+                p = self.plan.all_milestones_m[next_ms]
+                c = (world, next_ms, bool(world.clearance_m(p) < node_clearance_m(self.scenario)),
+                     float(self.plan.grid.risk_at(p)))
+                self._milestone_cache = c
+            ms_unsafe, ms_risk = c[2], c[3]
         fence_d = float(self.scenario.fence.distance_to_edge_m(vehicle.pos_enu_m[:2]))
         base = dict(survey_left=survey_left, milestone_unsafe=ms_unsafe, milestone_risk=ms_risk,
                     fence_distance_m=fence_d, all_done=self.all_done, returning=self.returning,

@@ -535,11 +535,26 @@ def conflicts_on_track(
         pos = np.array([m.pos_m for m in moving], float)
         vel = np.array([m.vel_mps for m in moving], float)
         rad = np.array([m.radius_m for m in moving], float)
-        sig = np.stack([m.sigma_h_m(t) for m in moving], axis=1)
+        sig = _sigma_h_m(moving, t)
         centres = pos[None] + t[:, None, None] * vel[None]
         d = np.linalg.norm(pts[:, None, :] - centres, axis=-1) - rad
         _collect(out, d - K_SIGMA * sig, d, buffer_m, t, pts, idx, [m.id for m in moving], "dynamic")
     return tuple(sorted(out, key=lambda c: c.t_s))
+
+
+def _sigma_h_m(moving: Sequence[MovingObstacle], t_s: np.ndarray) -> np.ndarray:
+    """(T, M): ``MovingObstacle.sigma_h_m`` of every obstacle at the times ``t_s``, with one batched
+    eigvalsh over the obstacles' 2x2 covariances (the same LAPACK routine per matrix, the same
+    elementwise operations: equal to the per-obstacle calls, which cost most of a step with 20
+    tracks)."""
+    cov = np.array([np.asarray(m.pos_cov, float)[:2, :2] for m in moving]).reshape(-1, 2, 2)
+    var0 = np.zeros(len(cov))
+    nonzero = np.any(cov.reshape(len(cov), -1) != 0.0, axis=1)
+    if nonzero.any():
+        sym = 0.5 * (cov[nonzero] + np.swapaxes(cov[nonzero], 1, 2))
+        var0[nonzero] = np.linalg.eigvalsh(sym).max(axis=1)
+    grow = PROCESS_NOISE_M2PS * np.maximum(np.asarray(t_s, float), 0.0)
+    return np.sqrt(np.maximum(var0, 0.0)[None, :] + grow[:, None])
 
 
 def _collect(out, d_check, d_mean, buffer_m, t, pts, idx, ids, kind):
