@@ -529,12 +529,46 @@ def conflicts_on_track(
     out: list[Conflict] = []
     ids = list(static_ids) if static_ids is not None else list(range(static.count))
     if static.count and len(t):
-        d = static.signed_distance_each_m(pts)
-        _collect(out, d, d, buffer_m, t, pts, idx, ids, "static")
+        # Buildings (and spheres) the track cannot come within the buffer of are left out, as for
+        # the aircraft below: the track stays within `reach` of its first point, and the distance to
+        # a building is at least the horizontal distance to its axis less its radius.
+        reach = float(np.sqrt(((pts - pts[0]) ** 2).sum(axis=1)).max())
+        n_cyl = len(static.cyl_radius_m)
+        kc = (np.sqrt(((static.cyl_xy_m - pts[0, :2]) ** 2).sum(axis=1)) - reach - static.cyl_radius_m
+              < buffer_m + 1e-6)
+        ks = (np.sqrt(((static.sph_xyz_m - pts[0]) ** 2).sum(axis=1)) - reach - static.sph_radius_m
+              < buffer_m + 1e-6)
+        if not (kc.all() and ks.all()):
+            ids = [ids[j] for j in np.flatnonzero(kc)] + [ids[n_cyl + j] for j in np.flatnonzero(ks)]
+            static = ObstacleSet(static.cyl_xy_m[kc], static.cyl_radius_m[kc], static.cyl_height_m[kc],
+                                 static.sph_xyz_m[ks], static.sph_radius_m[ks])
+        if static.count:
+            d = static.signed_distance_each_m(pts)
+            _collect(out, d, d, buffer_m, t, pts, idx, ids, "static")
     if moving and len(t):
         pos = np.array([m.pos_m for m in moving], float)
         vel = np.array([m.vel_mps for m in moving], float)
         rad = np.array([m.radius_m for m in moving], float)
+        # Obstacles that cannot come within the buffer over these times are left out (they would
+        # give no conflict): the track stays within `reach` of its first point, the obstacle within
+        # |v| t_max of where it is, and its inflation is largest at t_max (the triangle inequality;
+        # 1e-6 m of slack for rounding).  Most tracks of a busy sky are far away.
+        t_abs = float(np.abs(t).max())
+        reach = float(np.sqrt(((pts - pts[0]) ** 2).sum(axis=1)).max())
+        # (an upper bound of the inflation: Gershgorin's bound of the largest eigenvalue of the
+        # symmetrised 2x2 covariance, no eigvalsh for obstacles that are far anyway)
+        cov = np.array([np.asarray(m.pos_cov, float)[:2, :2] for m in moving]).reshape(-1, 2, 2)
+        off = 0.5 * np.abs(cov[:, 0, 1] + cov[:, 1, 0])
+        lam = np.maximum(np.abs(cov[:, 0, 0]), np.abs(cov[:, 1, 1])) + off
+        sig_end = np.sqrt(lam + PROCESS_NOISE_M2PS * t_abs)
+        lower = (np.sqrt(((pos - pts[0]) ** 2).sum(axis=1)) - reach - np.sqrt((vel ** 2).sum(axis=1)) * t_abs
+                 - rad - K_SIGMA * sig_end)
+        near = lower < buffer_m + 1e-6
+        if not near.all():
+            moving = [m for m, k in zip(moving, near) if k]
+            if not moving:
+                return tuple(sorted(out, key=lambda c: c.t_s))
+            pos, vel, rad = pos[near], vel[near], rad[near]
         sig = _sigma_h_m(moving, t)
         centres = pos[None] + t[:, None, None] * vel[None]
         d = np.linalg.norm(pts[:, None, :] - centres, axis=-1) - rad
