@@ -239,6 +239,9 @@ def run_sitl(args, scenario) -> int:
             procs[name] = subprocess.Popen(cmds[name], stdout=logs[name], stderr=subprocess.STDOUT, env=env, cwd=cwd,
                                            start_new_session=True)
         t_end = time.monotonic() + timeout_s
+        from sitl.simulate import SimConfig, events_end_s
+
+        hold_until_s = events_end_s(scenario) + SimConfig().hold_after_events_s
         while time.monotonic() < t_end:
             time.sleep(0.1)
             dead = [n for n, p in procs.items() if p.poll() is not None]
@@ -248,8 +251,14 @@ def run_sitl(args, scenario) -> int:
             with lock:
                 st = status.get("state")
             if st == "complete":
-                result = "complete"
-                break
+                # As in `simulate`: the aircraft circles its hold (in AUTO, the daemon still
+                # stepping) until 30 s after the scenario's last scheduled event, so what the
+                # scenario throws at it then (dtu-paper's head-on aircraft at 150 s) meets the
+                # whole stack too.  Out of AUTO (an RTL, a mission without hold) it ends at once.
+                since_arm = rec._boot_s - rec.armed_boot_s if rec.armed_boot_s is not None else 0.0
+                if rec.mode != 10 or since_arm >= hold_until_s:
+                    result = "complete"
+                    break
             if rec.mode == 11 and rec.seq > FIRST_WAYPOINT_SEQ and st in ("returning",):
                 result = "returning"
                 break

@@ -16,7 +16,9 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_sitl_dtu_paper_matches_simulate():
     """The whole stack flies what the in-process simulator flies: completed, no collision, the
     coverage within 3 points, and the detections really reach the daemon (the pop-up building
-    at 60 s must be a track: a feed that never arrives flew this test into it once)."""
+    at 60 s must be a track: a feed that never arrives flew this test into it once).  The run goes
+    on around the hold until 30 s after the head-on aircraft (150 s), which the daemon must dodge
+    there: measured 95.4% / 96.6% coverage (simulate 95.4%), min separation 3.1 m, 2-4 local replans."""
     run = lambda *a: subprocess.run([sys.executable, "-m", "daemon.cli", *a], cwd=str(ROOT), capture_output=True,  # noqa: E731
                                     text=True, timeout=240)
     r = run("sitl", "dtu-paper", "--speedup", "5", "--json")
@@ -24,6 +26,7 @@ def test_sitl_dtu_paper_matches_simulate():
     rep = json.loads(r.stdout)
     sim = json.loads(run("simulate", "dtu-paper", "--json").stdout)
     assert rep["collisions"] == 0
+    assert rep["replans"]["local"] >= 1  # the head-on aircraft, met on the hold circle
     assert rep["completed"]
     assert rep["feed_messages_ok"] > 100  # 10 Hz of detection messages for the whole flight
     assert abs(rep["coverage_fraction"] - sim["coverage_fraction"]) <= 0.03
