@@ -39,6 +39,7 @@ import numpy as np
 
 from .arbiter import Action, Arbiter, RuleArbiter, Situation
 from .errors import InfeasibleDodgeError, PlanningError
+from .flight import _line_path_proportion
 from .hold import Hold, hold_is_clear, plan_hold
 from .local import DodgeResult, MovingObstacle, conflicts_on_track, plan_dynamic_dodge, plan_static_dodge, turn_then_straight_m
 from .predict import PredictedTrack, predict_track
@@ -475,14 +476,9 @@ class Autonomy:
         if i >= len(self.mission) or i >= len(new_mission):
             return None
         old = self.mission[i].pos_enu_m
-        new = new_mission[i].pos_enu_m
-        dx, dy = float(new[0] - old[0]), float(new[1] - old[1])
-        d2 = dx * dx + dy * dy
-        if d2 < 1e-3:
-            return None  # the same target set again: ArduPlane restarts it from here
-        p = vehicle.pos_enu_m
-        along = ((float(p[0]) - float(old[0])) * dx + (float(p[1]) - float(old[1])) * dy) / d2
-        return None if along >= 1.0 else np.asarray(old, float).copy()
+        # The navigator's own test (1 also when the same target is set again: restarted from here).
+        past = _line_path_proportion(old, new_mission[i].pos_enu_m, vehicle.pos_enu_m) >= 1.0
+        return None if past else np.asarray(old, float).copy()
 
     def _predict(self, vehicle: VehicleState, waypoints, origin, horizon_s: float | None = None) -> PredictedTrack:
         loiter_r = self.hold.loiter_param_m if (self.hold is not None and len(waypoints) and waypoints[-1].role == "hold") else None

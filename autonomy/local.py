@@ -528,11 +528,11 @@ def conflicts_on_track(
     idx = np.asarray(index, int)
     out: list[Conflict] = []
     ids = list(static_ids) if static_ids is not None else list(range(static.count))
+    # Obstacles the track cannot come within the buffer of are left out (they would give no
+    # conflict): the track stays within `reach` of its first point (the triangle inequality).
+    reach = float(np.sqrt(((pts - pts[0]) ** 2).sum(axis=1)).max()) if len(t) else 0.0
     if static.count and len(t):
-        # Buildings (and spheres) the track cannot come within the buffer of are left out, as for
-        # the aircraft below: the track stays within `reach` of its first point, and the distance to
-        # a building is at least the horizontal distance to its axis less its radius.
-        reach = float(np.sqrt(((pts - pts[0]) ** 2).sum(axis=1)).max())
+        # The distance to a building is at least the horizontal distance to its axis less its radius.
         n_cyl = len(static.cyl_radius_m)
         kc = (np.sqrt(((static.cyl_xy_m - pts[0, :2]) ** 2).sum(axis=1)) - reach - static.cyl_radius_m
               < buffer_m + 1e-6)
@@ -549,12 +549,9 @@ def conflicts_on_track(
         pos = np.array([m.pos_m for m in moving], float)
         vel = np.array([m.vel_mps for m in moving], float)
         rad = np.array([m.radius_m for m in moving], float)
-        # Obstacles that cannot come within the buffer over these times are left out (they would
-        # give no conflict): the track stays within `reach` of its first point, the obstacle within
-        # |v| t_max of where it is, and its inflation is largest at t_max (the triangle inequality;
-        # 1e-6 m of slack for rounding).  Most tracks of a busy sky are far away.
+        # An aircraft stays within |v| t_max of where it is, and its inflation is largest at t_max
+        # (1e-6 m of slack for rounding).  Most tracks of a busy sky are far away.
         t_abs = float(np.abs(t).max())
-        reach = float(np.sqrt(((pts - pts[0]) ** 2).sum(axis=1)).max())
         # (an upper bound of the inflation: Gershgorin's bound of the largest eigenvalue of the
         # symmetrised 2x2 covariance, no eigvalsh for obstacles that are far anyway)
         cov = np.array([np.asarray(m.pos_cov, float)[:2, :2] for m in moving]).reshape(-1, 2, 2)

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .hold import DEFAULT_LOITER_RADIUS_M
 from .scenario import Cylinder, Scenario
 
 MAV_FRAME_GLOBAL = 0
@@ -88,8 +89,6 @@ def mission_items(scenario: Scenario, waypoints: list[Waypoint], *, takeoff: boo
     hold = bool(waypoints) and waypoints[-1].role == "hold"
     for k, wp in enumerate(waypoints):
         if hold and k == len(waypoints) - 1:
-            from .hold import DEFAULT_LOITER_RADIUS_M
-
             r = float(loiter_radius_m) if loiter_radius_m else DEFAULT_LOITER_RADIUS_M
             items.append(MissionItem(len(items), MAV_FRAME_GLOBAL_RELATIVE_ALT, MAV_CMD_NAV_LOITER_UNLIM, 0, 1,
                                      0, 0, r, 0, wp.lat_deg, wp.lon_deg, wp.alt_m))

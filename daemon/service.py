@@ -195,6 +195,7 @@ class Daemon:
         self.bus: StatusBus | None = None
         self.plan_time_s = 0.0
         self._t0_mono = time.monotonic()
+        self._bank_sample = None  # the last velocity sample and the bank it gave (_bank_from_turn_rate)
         self._t0_unix = time.time()
         self._last_tick_mono = time.monotonic()
         self._last_decision: dict | None = None
@@ -457,19 +458,21 @@ class Daemon:
         """The bank of a coordinated turn at the ground track's turn rate: tan(roll) = V omega / g
         (right turn positive).  The prediction starts in the turn the aircraft is in; the rate comes
         from the last two velocity samples (no attitude stream needed), 0 when they are too close
-        together or too far apart to tell."""
+        together or too far apart to tell.  Asked again before a new velocity sample arrives (the
+        tick and an operator's replan), it gives the same answer."""
         t = time.monotonic()
-        course = math.atan2(ve, vn)  # compass course [rad], clockwise
+        last = self._bank_sample  # (t, vn, ve, compass course [rad, clockwise], roll) or None
+        if last is not None and (vn, ve) == (last[1], last[2]):
+            return last[4]
+        course = math.atan2(ve, vn)
         speed = math.hypot(vn, ve)
-        prev, self._course_sample = getattr(self, "_course_sample", None), (t, course)
-        if prev is None or speed < 5.0:
-            return 0.0
-        dt = t - prev[0]
-        if not 0.05 <= dt <= 1.0:
-            return 0.0
-        rate = (course - prev[1] + math.pi) % (2.0 * math.pi) - math.pi
-        limit = math.radians(self.scenario.uav.max_roll_deg)
-        return max(-limit, min(limit, math.atan(speed * (rate / dt) / 9.80665)))
+        roll = 0.0
+        if last is not None and speed >= 5.0 and 0.05 <= t - last[0] <= 1.0:
+            rate = (course - last[3] + math.pi) % (2.0 * math.pi) - math.pi
+            limit = math.radians(self.scenario.uav.max_roll_deg)
+            roll = max(-limit, min(limit, math.atan(speed * (rate / (t - last[0])) / 9.80665)))
+        self._bank_sample = (t, vn, ve, course, roll)
+        return roll
 
     async def _autonomy_loop(self) -> None:
         """``tick`` at ``loop_hz``, and at once when the feed confirms a new track: an obstacle the

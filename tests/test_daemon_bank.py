@@ -12,7 +12,7 @@ from autonomy.scenario import builtin_scenario_path, load_scenario
 
 def _bank(samples, monkeypatch):
     s = load_scenario(builtin_scenario_path("dtu-paper"))
-    d = types.SimpleNamespace(scenario=s)
+    d = types.SimpleNamespace(scenario=s, _bank_sample=None)
     out = []
     for t, vn, ve in samples:
         monkeypatch.setattr(service.time, "monotonic", lambda t=t: t)
@@ -31,6 +31,14 @@ def test_bank_of_a_steady_turn(monkeypatch, rate_dps):
     want = math.atan(v * math.radians(rate_dps) / 9.80665)
     assert out[0] == 0.0  # nothing to compare with yet
     assert out[1] == pytest.approx(want, rel=1e-6) and out[2] == pytest.approx(want, rel=1e-6)
+
+
+def test_asked_again_before_a_new_velocity_sample_the_bank_is_the_same(monkeypatch):
+    v = 30.0
+    c = math.radians(2.0)
+    out, _ = _bank([(0.0, v, 0.0), (0.1, v * math.cos(c), v * math.sin(c)), (0.12, v * math.cos(c), v * math.sin(c))],
+                   monkeypatch)
+    assert out[1] != 0.0 and out[2] == out[1]
 
 
 def test_bank_is_zero_for_stale_or_slow_samples_and_clipped_to_the_roll_limit(monkeypatch):
