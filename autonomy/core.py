@@ -144,7 +144,9 @@ class AutonomyParams:
     track_radius_margin_sigmas: float = 2.0  # tracked building radius grown by this many position sigmas
     dodge_buffer_extra_m: float = 2.0  # dodges keep d_buff + this (room for tracking error)
     dodge_buffer_steps_m: tuple[float, ...] = (0.0, 10.0, 25.0)  # static dodges retried with these extra buffers
+    dodge_earlier_starts: int = 3  # ... and from up to this many waypoints earlier (or the aircraft)
     amend_attempts: int = 3
+    amend_hold_circles: float = 2.0  # an amendment's predicted flight circles the hold this often
     # The escape fan (Autonomy._escape): yaw offsets off the course [deg], tried on both sides
     # smallest first, and how long the aircraft holds the new course before rejoining [s].
     escape_offsets_deg: tuple[float, ...] = (20.0, 35.0, 50.0, 70.0, 90.0, 120.0)
@@ -480,7 +482,8 @@ class Autonomy:
         past = _line_path_proportion(old, new_mission[i].pos_enu_m, vehicle.pos_enu_m) >= 1.0
         return None if past else np.asarray(old, float).copy()
 
-    def _predict(self, vehicle: VehicleState, waypoints, origin, horizon_s: float | None = None) -> PredictedTrack:
+    def _predict(self, vehicle: VehicleState, waypoints, origin, horizon_s: float | None = None,
+                 loiter_max_s: float | None = None) -> PredictedTrack:
         loiter_r = self.hold.loiter_param_m if (self.hold is not None and len(waypoints) and waypoints[-1].role == "hold") else None
         return predict_track(
             self.scenario.uav, vehicle.wind_enu_mps, vehicle.pos_enu_m, vehicle.vel_enu_mps, vehicle.airspeed_mps,
@@ -490,6 +493,7 @@ class Autonomy:
             airspeed_target_mps=self.speed_target_mps,
             loiter_last_radius_m=loiter_r,
             roll_rad=float(vehicle.roll_rad),
+            loiter_max_s=loiter_max_s,
         )
 
     def _predicted(self, now_s: float, vehicle: VehicleState, i: int):
@@ -585,6 +589,10 @@ class Autonomy:
                 added = True
         return added
 
+    def _routing_only(self, a: int, b: int) -> bool:
+        """Whether mission[a:b] holds only routing points (no milestone, entry or hold) a dodge may drop."""
+        return not any(w.milestone is not None or w.role in ("entry", "hold") for w in self.mission[a:b])
+
     def _static_ids(self, world: World) -> list:
         n_map = len(self.map_world.obstacles.cyl_radius_m)
         return [f"map-{k}" for k in range(n_map)] + [f"track-{k}" for k in self._found]
@@ -654,13 +662,23 @@ class Autonomy:
             cyl = self._cylinder_of(c.obstacle_id)
             if cyl is None:
                 return f"unknown obstacle id {c.obstacle_id!r}"
+            starts = []  # (start, heading, insert_at), the preferred first
             if j == 0:
-                start, heading, insert_at = vehicle.pos_enu_m, vehicle.course_rad, i
+                starts.append((vehicle.pos_enu_m, vehicle.course_rad, i))
             else:
-                a = vehicle.pos_enu_m if j == 1 else self.mission[k - 2].pos_enu_m
-                start = self.mission[k - 1].pos_enu_m
-                heading = math.atan2(start[1] - a[1], start[0] - a[0])
-                insert_at = k
+                # From the waypoint before the building the dodge keeps the tour's shape, but a
+                # building found near that waypoint leaves no room to turn (R_min) there: then
+                # from a waypoint or two earlier, or from the aircraft itself, dropping the routing
+                # points up to the building (never a milestone or the entry: those are flown to).
+                q = k - 1
+                while q >= i - 1 and len(starts) <= self.params.dodge_earlier_starts and self._routing_only(q + 1, k):
+                    if q >= i:
+                        a = vehicle.pos_enu_m if q == i else self.mission[q - 1].pos_enu_m
+                        start = self.mission[q].pos_enu_m
+                        starts.append((start, math.atan2(start[1] - a[1], start[0] - a[0]), q + 1))
+                    else:
+                        starts.append((vehicle.pos_enu_m, vehicle.course_rad, i))
+                    q -= 1
             # Waypoints inside the obstacle's buffer (a building popped up on them) are dropped:
             # the dodge aims at the first one beyond.  A milestone there is unsafe anyway.
             clear_of = World(world.fence, ObstacleSet.from_obstacles([cyl]))
@@ -669,21 +687,24 @@ class Autonomy:
             why = "no dodge"
             # The autopilot flies wider than the dodge polygon: grow the buffer, and aim further
             # along the mission (more room to turn), until the predicted flight keeps the clearance.
-            for extra in self.params.dodge_buffer_steps_m:
-                for k_t in range(k, min(k + 3, len(self.mission))):
-                    if self.mission[k_t].milestone is not None and k_t > k:
-                        break  # never dodge past a milestone
-                    try:
-                        res = plan_static_dodge(start, heading, self.mission[k_t].pos_enu_m, cyl,
-                                                d_buff_m=d_buff + extra, uav=uav, world=world)
-                    except InfeasibleDodgeError as exc:
-                        why = str(exc)
-                        continue
-                    found = self._validated(vehicle, i, world, moving, insert_at, k_t, res,
-                                            f"the {res.kind} dodge with a {d_buff + extra:g} m buffer")
-                    if isinstance(found, tuple):
-                        return found
-                    why = found
+            for start, heading, insert_at in starts:
+                for extra in self.params.dodge_buffer_steps_m:
+                    for k_t in range(k, min(k + 3, len(self.mission))):
+                        if k_t > k and not self._routing_only(k_t - 1, k_t):
+                            break  # never dodge past a milestone (or the entry)
+                        try:
+                            res = plan_static_dodge(start, heading, self.mission[k_t].pos_enu_m, cyl,
+                                                    d_buff_m=d_buff + extra, uav=uav, world=world)
+                        except InfeasibleDodgeError as exc:
+                            why = str(exc)
+                            continue
+                        found = self._validated(vehicle, i, world, moving, insert_at, k_t, res,
+                                                f"the {res.kind} dodge with a {d_buff + extra:g} m buffer"
+                                                + (" from the aircraft" if insert_at == i and j > 0 else
+                                                   " from an earlier waypoint" if insert_at < starts[0][2] else ""))
+                        if isinstance(found, tuple):
+                            return found
+                        why = found
             # The escape fan only for a building close ahead: further out, the global amendment
             # has room to route around it (and keeps the tour's shape).
             if c.t_s > self.params.static_escape_within_s:
@@ -813,6 +834,9 @@ class Autonomy:
         # Milestones the current mission no longer flies to (skipped by an earlier amendment) stay out.
         grown_world, extra = world, self.found_obstacles()
         fence_inset = np.zeros(len(self.scenario.fence.polygon_enu_m))
+        # The hold's capture and first circles; the prediction need not circle it to the horizon.
+        hold_s = (self.params.amend_hold_circles * 2.0 * math.pi * self.hold.radius_m / self.scenario.uav.cruise_speed_mps
+                  if self.hold is not None else None)
         route = None
         why = ""
         for _ in range(self.params.amend_attempts):
@@ -829,7 +853,7 @@ class Autonomy:
             # the rest of the tour, and nothing else checks its far end against the fence.
             remaining_m = np.vstack([vehicle.pos_enu_m[None, :], [w.pos_enu_m for w in new[i:]]])
             tr = self._predict(vehicle, new[i:], self._set_current_origin(vehicle, i, new),
-                               horizon_s=mission_horizon_s(self.scenario, remaining_m))
+                               horizon_s=mission_horizon_s(self.scenario, remaining_m), loiter_max_s=hold_s)
             # Buildings within the conflict horizon (beyond it the step's own checks see them in
             # time, as they do on every mission), the fence along all of it.
             near = tr.t_s <= self.params.horizon_s

@@ -56,6 +56,7 @@ def predict_track(
     airspeed_target_mps: float | None = None,
     loiter_last_radius_m: float | None = None,
     roll_rad: float | None = None,
+    loiter_max_s: float | None = None,
 ) -> PredictedTrack:
     """Fly ``waypoints_m`` (M, 3) from the given state for ``horizon_s`` and return the track.
 
@@ -68,6 +69,8 @@ def predict_track(
     in the turn and the climb (the vertical speed of ``vel_ground_mps``) the aircraft is in (a
     wings-level start is ~10 m off within 3 s when a 50 deg turn is under way); None starts it
     level and wings level (a plan's flight, from a waypoint).
+    ``loiter_max_s``: with ``loiter_last_radius_m``, stop this long [s] after the hold became the
+    current item (its capture and first circles; more circles only repeat them), before the horizon.
     """
     wps = np.asarray(waypoints_m, float).reshape(-1, 3)
     pos = np.asarray(pos_m, float)
@@ -103,11 +106,18 @@ def predict_track(
     m_last = len(wps) - 1
     done = False
     k = 0
+    loiter_end = None  # the step at which the prediction stops circling the hold (loiter_max_s)
     while k < n:
+        if loiter_max_s is not None and loiter_last_radius_m is not None and nav.current_index == last:
+            if loiter_end is None:
+                loiter_end = k + max(1, int(math.ceil(loiter_max_s / dt_s)))
+            if k >= loiter_end:
+                break
         # Whole legs and the waypoint switches between them run fused (same numbers as the calls
         # below, several times faster); a step the fused loop does not fly (the first one, a
         # zero-length leg ...) runs the ordinary way.
-        state, m = fly_auto_waypoints(model, nav, state, dt_s, n - k, track, seq)
+        state, m = fly_auto_waypoints(model, nav, state, dt_s, (n if loiter_end is None else min(n, loiter_end)) - k,
+                                      track, seq)
         if m:
             k += m
             if nav.current_index > last or nav.mode != FlightMode.AUTO:

@@ -149,3 +149,64 @@ def test_the_predicted_flight_of_a_mission_change_is_what_the_autopilot_flies(au
     for t, p in flown.items():
         q = pred.pos_m[int(np.argmin(np.abs(pred.t_s - t)))]
         assert float(np.linalg.norm(q - p)) < 10.0, (t, q, p)
+
+
+class _BuildingTrack:
+    """A confirmed building track (the attributes Autonomy reads of sensors.tracker.Track)."""
+
+    def __init__(self, ident, xy, radius):
+        self.id, self.kind = ident, "cylinder"
+        self.pos_enu_m, self.vel_enu_mps = np.array([xy[0], xy[1], 0.0]), np.zeros(3)
+        self.pos_cov = np.diag([1.0, 1.0, 0.0])
+        self.radius_m, self.height_m = float(radius), 400.0
+        self.confirmed, self.static = True, True
+
+
+def _legs_with_a_routing_start(a, first: int):
+    """(q, i): mission[q] is a routing point ('path' / 'turn') starting a leg >= 120 m long, the
+    aircraft flies toward mission[i], only routing points in between (a dodge may start earlier)."""
+    out = []
+    for q in range(first + 1, len(a.mission) - 2):
+        w0, w1 = a.mission[q], a.mission[q + 1]
+        if w0.role not in ("path", "turn") or np.linalg.norm(w1.pos_enu_m - w0.pos_enu_m) < 120.0:
+            continue
+        i = q
+        while i > first and a.mission[i - 1].role in ("path", "turn"):
+            i -= 1
+        out.append((q, i))
+    return out
+
+
+@pytest.mark.parametrize("offset_m", [20.0, 30.0, 40.0])
+def test_a_building_found_just_past_a_routing_waypoint_is_dodged_locally(autonomy_parts, offset_m):
+    """A 25 m building found 20-40 m beyond a routing waypoint, on the leg after it: from that
+    waypoint no dodge fits the turn radius (42.8 m) and the rules amended the global path;
+    the dodge now starts from an earlier routing waypoint or from the aircraft (dropping only
+    routing points): a local answer whose predicted flight keeps the clearance and every
+    milestone."""
+    from dataclasses import replace
+
+    s, plan = autonomy_parts
+    a = Autonomy(replace(s, arbiter="rules"), plan)
+    legs = [(q, i) for q, i in _legs_with_a_routing_start(a, int(a.entry_seq - FIRST_WAYPOINT_SEQ) + 1) if q - i >= 3]
+    assert legs  # dtu-paper's tour has one: a leg of 136 m after five routing points
+    q, i = legs[0]
+    w0, w1 = a.mission[q].pos_enu_m, a.mission[q + 1].pos_enu_m
+    u = (w1 - w0) / np.linalg.norm(w1 - w0)
+    radius = 25.0
+    xy = (w0 + offset_m * u)[:2]
+    p_prev = a.mission[i - 1].pos_enu_m
+    v = a.mission[i].pos_enu_m - p_prev
+    vs = VehicleState(90.0, p_prev + 0.2 * v, 30.0 * v / np.linalg.norm(v), 30.0, FIRST_WAYPOINT_SEQ + i,
+                      wind_enu_mps=s.wind.velocity_enu_mps)
+    grown = radius + 2.0  # the track's radius grows by 2 position sigmas
+    cur = a._predict(vs, a.mission[i:], p_prev, horizon_s=40.0)
+    assert (np.hypot(*(cur.pos_m[:, :2] - xy).T) - grown).min() < s.planner.safety_clearance_m  # a real conflict
+    milestones = [w.milestone for w in a.mission[i:] if w.milestone is not None]
+    res = a.step(90.0, vs, [_BuildingTrack("B1", xy, radius)])
+    missions = [c for c in res.commands if isinstance(c, SetMission)]
+    assert missions and res.decisions[0].kind == "local", [d.reason for d in res.decisions]
+    new = missions[0]
+    assert [w.milestone for w in new.waypoints[i:] if w.milestone is not None] == milestones
+    tr = a._predict(vs, new.waypoints[new.current_seq - FIRST_WAYPOINT_SEQ:], None, horizon_s=40.0)
+    assert (np.hypot(*(tr.pos_m[:, :2] - xy).T) - grown).min() >= s.planner.safety_clearance_m, res.decisions[0].reason

@@ -189,3 +189,26 @@ def test_a_milestone_no_longer_in_the_mission_is_accounted_when_the_hold_is_reac
                       a.hold_seq, wind_enu_mps=s.wind.velocity_enu_mps)
     a.observe(300.0, vs)
     assert lost in a.unsafe and a.all_done and a.returned(vs.mission_seq)
+
+
+def test_a_prediction_capped_on_the_hold_is_the_uncapped_one_cut_short(parts):
+    """loiter_max_s stops a whole-mission prediction that long after the hold became current
+    (an amendment's check needs its capture and first circles, not a minute of circling);
+    up to there it is the same flight, step for step."""
+    from autonomy.predict import predict_track
+
+    s, plan = parts
+    a = Autonomy(s, plan)
+    wps = np.array([w.pos_enu_m for w in a.mission[-6:]])
+    start = wps[0]
+    u = (wps[1] - wps[0]) / np.linalg.norm(wps[1] - wps[0])
+    args = (s.uav, s.wind.velocity_enu_mps, start, 30.0 * u, 30.0, wps[1:])
+    kw = dict(leg_origin_m=start, horizon_s=200.0, loiter_last_radius_m=a.hold_loiter_param_m)
+    full = predict_track(*args, **kw)
+    cut = predict_track(*args, loiter_max_s=25.0, **kw)
+    n = len(cut.t_s)
+    assert n < len(full.t_s)
+    np.testing.assert_array_equal(cut.pos_m, full.pos_m[:n])
+    on_hold = np.nonzero(full.index == len(wps) - 2)[0]
+    assert on_hold.size and full.t_s[on_hold[0]] > 5.0
+    assert abs(cut.t_s[-1] - (full.t_s[on_hold[0]] + 25.0)) <= 0.5  # the step the hold became current
