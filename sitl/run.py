@@ -305,12 +305,14 @@ def run_sitl(args, scenario) -> int:
     entered = np.nonzero(s[:, 7] > entry_seq)[0]
     truth = TruthWorld(scenario, seed=0)
     seps = np.empty(len(s))
+    seps_b = np.empty(len(s))
     for k in range(len(s)):
         t = s[k, 0] - t0
         truth.advance(t, s[k, 1:4], s[k, 4:7])
-        seps[k] = truth.separation_m(t, s[k, 1:4])[0]
+        seps_b[k], sep_a = truth.separation_by_kind_m(t, s[k, 1:4])
+        seps[k] = min(seps_b[k], sep_a)
     if len(entered):
-        s, seps = s[entered[0]:], seps[entered[0]:]
+        s, seps, seps_b = s[entered[0]:], seps[entered[0]:], seps_b[entered[0]:]
     metrics, _ = flight_metrics(s[:, 0] - t0, s[:, 1:4], seps, scenario.fence, scenario.camera,
                                 scenario.planner.safety_clearance_m)
     report = flight_report(
@@ -318,6 +320,7 @@ def run_sitl(args, scenario) -> int:
         milestones_visited=final.get("milestones_visited", 0),
         milestones_unsafe=final.get("milestones_unsafe", 0),
         milestones_total=final.get("mission", {}).get("milestones_total", 0),
+        min_building_separation_m=float(seps_b.min()) if len(seps_b) and np.isfinite(seps_b.min()) else None,
         speedup=args.speedup,
         samples=int(len(s)),
         feed_drops=final.get("feed", {}).get("messages_dropped", None),

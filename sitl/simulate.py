@@ -79,6 +79,7 @@ class SimResult:
     sphere_tracks: dict = field(default_factory=dict)  # id -> (t, xyz)
     dodge_points_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     wall_time_s: float = 0.0
+    building_separation_m: np.ndarray = field(default_factory=lambda: np.zeros(0))  # times_s' samples, buildings only
 
 
 def plan_for(scenario: Scenario) -> GlobalPlan:
@@ -153,7 +154,7 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
     dt = config.dt_s
     sensor_every = max(1, int(round(1.0 / (scenario.sensor.rate_hz * dt))))
     autonomy_every = max(1, int(round(1.0 / (config.autonomy_hz * dt))))
-    times, track, seps = [], [], []
+    times, track, seps, seps_b = [], [], [], []
     sphere_tracks: dict[str, list] = {}
     dodge_pts: list[np.ndarray] = []
     tracks = ()
@@ -184,10 +185,11 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
             if progress is not None and n % (autonomy_every * 50) == 0:
                 progress(t)
         if entered and n % config.record_every == 0:
-            sep, _ = truth.separation_m(t, state.pos_enu_m)
+            sep_b, sep_a = truth.separation_by_kind_m(t, state.pos_enu_m)
             times.append(t)
             track.append(state.pos_enu_m.copy())
-            seps.append(sep)
+            seps.append(min(sep_b, sep_a))
+            seps_b.append(sep_b)
             sph = truth.sphere_states(t)
             for k, ident in enumerate(sph.ids):
                 sphere_tracks.setdefault(ident, []).append((t, *np.asarray(sph.pos_enu_m[k], float)))
@@ -198,13 +200,14 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
         if autonomy.returned(nav.current_index) and (t >= hold_until_s or nav.mode != FlightMode.AUTO):
             returned = True
             break
+    sep_b, sep_a = truth.separation_by_kind_m(t, state.pos_enu_m)
     if entered:
-        sep, _ = truth.separation_m(t, state.pos_enu_m)
         times.append(t)
         track.append(state.pos_enu_m.copy())
-        seps.append(sep)
+        seps.append(min(sep_b, sep_a))
+        seps_b.append(sep_b)
     else:
-        times, track, seps = [t], [state.pos_enu_m.copy()], [truth.separation_m(t, state.pos_enu_m)[0]]
+        times, track, seps, seps_b = [t], [state.pos_enu_m.copy()], [min(sep_b, sep_a)], [sep_b]
     times_a, track_a, seps_a = np.array(times), np.array(track), np.array(seps)
     metrics, raster = flight_metrics(times_a, track_a, seps_a, scenario.fence, scenario.camera,
                                      scenario.planner.safety_clearance_m)
@@ -215,6 +218,9 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
         milestones_unsafe=len(autonomy.unsafe),
         milestones_total=len(plan.all_milestones_m),
         planned_length_m=plan.length_m,
+        # The nearest building alone (the minimum above is often an aircraft's): what the
+        # collision-risk threshold trades against coverage.
+        min_building_separation_m=float(np.min(seps_b)) if np.isfinite(np.min(seps_b)) else None,
         decisions=[{"t_s": d.t_s, "action": d.action, "reason": d.reason, "kind": d.kind,
                     "situation": d.detail.get("situation")} for d in autonomy.decisions],
     )
@@ -224,6 +230,7 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
         coverage_resolution_m=raster.resolution_m,
         sphere_tracks={k: np.array(v) for k, v in sphere_tracks.items()},
         dodge_points_m=np.array(dodge_pts).reshape(-1, 3), wall_time_s=time.perf_counter() - wall0,
+        building_separation_m=np.array(seps_b),
     )
 
 
@@ -235,7 +242,8 @@ def format_report(report: dict, wall_time_s: float | None = None) -> str:
         f"  coverage          {r['coverage_fraction'] * 100:.1f}% of the fence",
         f"  path length       {r['path_length_m']:.0f} m (planned {r.get('planned_length_m', float('nan')):.0f} m)",
         f"  flight time       {r['flight_time_s']:.1f} s",
-        f"  min separation    {r['min_separation_m']:.2f} m",
+        f"  min separation    {r['min_separation_m']:.2f} m"
+        + (f" (buildings {r['min_building_separation_m']:.2f} m)" if r.get("min_building_separation_m") is not None else ""),
         f"  collisions        {r['collisions']}",
         f"  clearance viol.   {r['clearance_violations']}",
         f"  fence breaches    {r['fence_breaches']}",

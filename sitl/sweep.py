@@ -46,6 +46,7 @@ REPORT_FIELDS = (
     "completed", "coverage_fraction", "path_length_m", "flight_time_s", "min_separation_m", "collisions",
     "clearance_violations", "fence_breaches", "replans_speed", "replans_local", "replans_global", "plan_time_s",
     "milestones_visited", "milestones_unsafe", "milestones_total", "planned_length_m", "wall_time_s",
+    "min_building_separation_m",
 )
 
 
@@ -210,8 +211,13 @@ def write_figures(out: Path, key: str, rows: list[dict]) -> list[Path]:
         errbar(ax, area, "coverage (mean, min-max over runs)", "tab:blue")
         sep = _by_value(rows, "min_separation_m")
         ax2 = ax.twinx()
-        ax2.plot(sep[:, 0], sep[:, 1], "s--", color="tab:red", label="min separation")
-        ax2.set_ylabel("min separation from obstacles [m]", color="tab:red")
+        ax2.plot(sep[:, 0], sep[:, 1], "s--", color="tab:red", label="min separation, any obstacle (mean)")
+        # The aircraft that come at the UAV set the overall minimum wherever the tour runs; the
+        # buildings' is what the threshold moves.
+        bsep = _by_value(rows, "min_building_separation_m")
+        ax2.plot(bsep[:, 0], bsep[:, 1], "^-", color="tab:purple", label="min separation from buildings (mean)")
+        ax2.set_ylabel("min separation [m]", color="tab:red")
+        ax2.legend(loc="upper left", fontsize=7)
         ax.set_xlabel("collision-risk threshold")
         ax.set_ylabel("area surveyed [% of fence]")
         ax.set_title("Area surveyed vs collision-risk threshold")

@@ -333,6 +333,18 @@ class TruthWorld:
         k = int(np.argmin(d))
         return float(d[k]), (cyl[0] + sph.ids)[k]
 
+    def separation_by_kind_m(self, t_s: float, pos_enu_m) -> tuple[float, float]:
+        """(buildings, aircraft): the minimum signed distance [m] from ``pos_enu_m`` (3,) to the
+        surface of any existing building, and of any aircraft (+inf where none exists).  Their
+        minimum is :meth:`separation_m`'s distance."""
+        cyl = self._cylinders_at(t_s)
+        sph = self.sphere_states(t_s)
+        if not (cyl[0] or sph.ids):
+            return math.inf, math.inf
+        d = self._distances(cyl, sph, np.asarray(pos_enu_m, float)[:3])
+        nc = len(cyl[2])
+        return (float(d[:nc].min()) if nc else math.inf), (float(d[nc:].min()) if len(d) > nc else math.inf)
+
     # -- sensor --------------------------------------------------------------
     def sense(self, t_s: float, uav_pos_enu_m, *, stamp_s: float | None = None) -> DetectionMessage:
         """One sensor scan at ``t_s`` from ``uav_pos_enu_m``: a schema-1 detection message.

@@ -35,6 +35,8 @@ def test_flight_is_safe_and_completes(flights, name):
     assert rep["completed"]
     assert rep["collisions"] == 0
     assert rep["min_separation_m"] >= s.planner.safety_clearance_m
+    assert rep["min_building_separation_m"] >= rep["min_separation_m"]
+    assert rep["min_building_separation_m"] == pytest.approx(float(r.building_separation_m.min()))
     assert rep["clearance_violations"] == 0
     assert 0.0 < rep["coverage_fraction"] <= 1.0
     # Every milestone visited or declared unsafe.

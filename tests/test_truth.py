@@ -61,6 +61,24 @@ def test_separation_is_signed_and_names_the_obstacle():
     assert ident == "cylinder-1" and inside == pytest.approx(-25.0, abs=1e-6)
     empty = TruthWorld(_with_obstacles([]), seed=0)
     assert empty.separation_m(0.0, [0, 0, 0]) == (math.inf, None)
+    assert empty.separation_by_kind_m(0.0, [0, 0, 0]) == (math.inf, math.inf)
+
+
+def test_separation_by_kind_splits_buildings_from_aircraft():
+    """The head-on sphere of dtu-paper spawned next to the UAV: the aircraft distance is the
+    sphere's, the buildings' the nearest cylinder's, and their minimum is separation_m's."""
+    tw = TruthWorld(DTU, seed=0)
+    rng = np.random.default_rng(3)
+    uav = np.array([0.0, 0.0, 180.0])
+    tw.advance(150.0, uav, np.array([0.0, 30.0, 0.0]))  # spawns the encounter 105 m ahead
+    for _ in range(50):
+        p = uav + rng.uniform([-300, -300, -50], [300, 300, 50])
+        b, a = tw.separation_by_kind_m(150.0, p)
+        d, ident = tw.separation_m(150.0, p)
+        assert min(b, a) == d
+        assert (b <= a) == ident.startswith("cylinder")
+        cyl = [o for o in DTU.obstacles if o.kind == "cylinder"]  # all exist at 150 s, all tall
+        assert b == pytest.approx(min(np.hypot(*(p[:2] - o.center_enu_m)) - o.radius_m for o in cyl), abs=1e-9)
 
 
 # -- the sensor ------------------------------------------------------------------
