@@ -151,6 +151,10 @@ class AutonomyParams:
     # smallest first, and how long the aircraft holds the new course before rejoining [s].
     escape_offsets_deg: tuple[float, ...] = (20.0, 35.0, 50.0, 70.0, 90.0, 120.0)
     escape_runs_s: tuple[float, ...] = (6.0, 10.0)
+    # ... of which only these many are flown by the prediction: those whose turn-then-straight
+    # path clears the obstacle (smallest deviation first), then the best of the others.
+    escape_validate_clear: int = 6
+    escape_validate_best: int = 2
     escape_min_gain_m: float = 5.0  # a best-effort escape must predict at least this much more miss
     escape_min_gain_urgent_m: float = 1.0  # ... or this much when a collision is predicted within urgent_s
     escape_urgent_run_s: float = 3.0  # and the fan also tries this short hold then
@@ -215,6 +219,7 @@ class Autonomy:
         self._track_cache = None
         self._vehicle: VehicleState | None = None
         self._milestone_cache = None  # (world, milestone id, unsafe, risk)
+        self._current_track = None  # this step's predicted flight of the current mission (t, pos, index)
 
     # -- mission bookkeeping -------------------------------------------------
 
@@ -362,6 +367,7 @@ class Autonomy:
             return StepResult()
         world = self.world()
         track = self._predicted(now_s, vehicle, i)
+        self._current_track = track
         conflicts = self._conflicts(track, world, moving)
         if cooling:
             # The cooldown keeps the mission from thrashing, but not against a collision that
@@ -687,7 +693,9 @@ class Autonomy:
             why = "no dodge"
             # The autopilot flies wider than the dodge polygon: grow the buffer, and aim further
             # along the mission (more room to turn), until the predicted flight keeps the clearance.
-            for start, heading, insert_at in starts:
+            # The paper's dodge from the waypoint before the building first, then the detour at the
+            # predicted closest approach, then the paper's dodge from earlier starts.
+            for n_start, (start, heading, insert_at) in enumerate(starts):
                 for extra in self.params.dodge_buffer_steps_m:
                     for k_t in range(k, min(k + 3, len(self.mission))):
                         if k_t > k and not self._routing_only(k_t - 1, k_t):
@@ -705,11 +713,80 @@ class Autonomy:
                         if isinstance(found, tuple):
                             return found
                         why = found
+                if n_start == 0:
+                    det = self._detour(vehicle, i, world, moving, c, cyl, d_buff)
+                    if isinstance(det, tuple):
+                        return det
             # The escape fan only for a building close ahead: further out, the global amendment
             # has room to route around it (and keeps the tour's shape).
             if c.t_s > self.params.static_escape_within_s:
                 return why
             return self._escape(vehicle, i, world, moving, c, k, why)
+
+    def _detour(self, vehicle, i, world, moving, c, cyl: Cylinder, d_buff: float):
+        """One dodge point beside the building where the predicted flight comes closest to it,
+        pushed out to R_obst + d_buff (+ the buffer steps), on the side the flight passes (then
+        the other), inserted before the waypoint flown toward there; each judged by the predicted
+        flight of the spliced mission.  The paper's dodge reasons from the waypoint before the
+        building with its tangents; with a building found near that waypoint (closer than the
+        42.8 m turn radius allows) it has no geometry, while ArduPlane's L1 path through a point
+        beside the building often flies clear.  Returns (insert_at, remove_to, DodgeResult,
+        note) or None."""
+        tr = self._current_track
+        if tr is None or not len(tr[0]):
+            return None
+        t, pos, idx = tr
+        m = min(int(np.searchsorted(t, c.t_closest_s)), len(t) - 1)
+        q = pos[m]
+        centre = np.asarray(cyl.center_enu_m, float)
+        away = q[:2] - centre
+        if float(np.hypot(*away)) < 1e-6:  # straight through the centre: the side to the track's left
+            a = pos[min(m + 1, len(pos) - 1)] - pos[max(m - 1, 0)]
+            away = np.array([-a[1], a[0]])
+        away = away / max(float(np.hypot(*away)), 1e-9)
+        insert_at = min(i + int(idx[m]), len(self.mission) - 1)
+        if self._holding(insert_at):
+            return None  # the hold is moved, not dodged into
+        clear_of = World(world.fence, ObstacleSet.from_obstacles([cyl]))
+        remove_to = insert_at
+        while (remove_to < len(self.mission) - 1 and self.mission[remove_to].role not in ("entry", "hold")
+               and float(clear_of.clearance_m(self.mission[remove_to].pos_enu_m)) < d_buff + 1.0):
+            remove_to += 1  # waypoints the building popped up on (a milestone there is unsafe)
+        prev = self.mission[insert_at - 1].pos_enu_m if insert_at > i else vehicle.pos_enu_m
+        nxt = self.mission[remove_to].pos_enu_m
+        direct = math.atan2(float(nxt[1] - prev[1]), float(nxt[0] - prev[0]))
+        # Along the flight past the building (for the order of the arc's points).
+        along = pos[min(m + 1, len(pos) - 1), :2] - pos[max(m - 1, 0), :2]
+        along = along / max(float(np.hypot(*along)), 1e-9)
+        clearance = self.scenario.planner.planning_clearance_m
+        for side in (1.0, -1.0):
+            out = side * away
+            phi0 = math.atan2(float(out[1]), float(out[0]))
+            # Turning from the flight's direction toward `out`: the arc runs the other way round.
+            turn = 1.0 if float(along[0] * out[1] - along[1] * out[0]) < 0.0 else -1.0
+            for extra in self.params.dodge_buffer_steps_m:
+                r = float(cyl.radius_m) + d_buff + extra
+                # One point abeam the building, then three on an arc around it (L1 flies wide of a
+                # single sharp corner; the arc's polygon circumscribes the buffer circle).
+                for offsets in ((0.0,), tuple(turn * math.radians(a) for a in (-45.0, 0.0, 45.0))):
+                    rv = r / math.cos(math.radians(22.5)) if len(offsets) > 1 else r
+                    pts = np.array([[centre[0] + rv * math.cos(phi0 + o), centre[1] + rv * math.sin(phi0 + o), float(q[2])]
+                                    for o in offsets])
+                    if not all(bool(world.inside(p_)) and float(world.clearance_m(p_)) >= clearance for p_ in pts):
+                        continue
+                    p1 = pts[0]
+                    dev = abs((math.atan2(float(p1[1] - prev[1]), float(p1[0] - prev[0])) - direct + math.pi)
+                              % (2.0 * math.pi) - math.pi)
+                    lr = float(np.sign((nxt[0] - prev[0]) * (p1[1] - prev[1]) - (nxt[1] - prev[1]) * (p1[0] - prev[0])))
+                    length = float(np.linalg.norm(pts[0] - prev) + np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1))
+                                   + np.linalg.norm(nxt - pts[-1]))
+                    res = DodgeResult("ok", "yaw", pts, float(dev), length, int(-lr) or 1)
+                    what = "a detour point" if len(pts) == 1 else "a detour arc"
+                    found = self._validated(vehicle, i, world, moving, insert_at, remove_to, res,
+                                            f"{what} {r:.0f} m from the building's centre")
+                    if isinstance(found, tuple):
+                        return found
+        return None
 
     def _escape(self, vehicle, i, world, moving, c, k: int, why: str):
         """The fallback when the paper's dodge geometry gives no mission that flies clear: one dodge
@@ -737,6 +814,7 @@ class Autonomy:
         cands.insert(min(3, len(cands)), (uav.max_descent_angle_rad, "pitch", 0, vehicle.course_rad,
                                           -uav.max_descent_angle_rad))
         p0 = np.asarray(vehicle.pos_enu_m, float)
+        cands = self._escape_ranked(vehicle, c, cands, speed, moving)
         remove_to = min(max(k, i), len(self.mission) - 1)
         if self._before_entry(vehicle):
             remove_to = min(remove_to, self.entry_seq - FIRST_WAYPOINT_SEQ)  # the survey still starts at the entry
@@ -769,6 +847,48 @@ class Autonomy:
             return (a, b, res, f"best-effort {res.kind} dodge {math.degrees(res.delta_angle_rad):.0f} deg off course: "
                                f"predicted miss {miss:.1f} m instead of {current_miss:.1f} m")
         return why + "; no escape off the course flies clear either"
+
+    def _escape_ranked(self, vehicle, c, cands, speed_mps: float, moving):
+        """The escape candidates worth the predicted flight (~1-3 ms each, 14 candidates x 2-3
+        runs was up to 0.7 s in an emergency): each candidate's turn-then-straight path
+        (turn_then_straight_m, all at once) over the conflict's time window against the
+        conflict's obstacle; those that clear it by the safety clearance in their order
+        (smallest deviation first), then the others by that cheap miss."""
+        pp = self.params
+        uav = self.scenario.uav
+        fence = self.scenario.fence
+        t_end = min(max(float(c.t_closest_s) + 3.0, 4.0), 15.0)
+        ts = np.arange(0.0, t_end + 1e-9, 0.25)
+        psi = np.array([cd[3] for cd in cands])
+        gam = np.array([cd[4] for cd in cands])
+        (x, y, z), _ = turn_then_straight_m(np.asarray(vehicle.pos_enu_m, float), vehicle.course_rad, speed_mps,
+                                            uav.min_turn_radius_m, psi, gam, ts,
+                                            (fence.min_alt_m + 5.0, fence.max_alt_m - 5.0))
+        z = np.broadcast_to(z, x.shape)
+        if c.kind == "dynamic":
+            mv = next((m for m in moving if m.id == c.obstacle_id), None)
+            if mv is None:
+                return cands
+            cx = mv.pos_m[0] + mv.vel_mps[0] * ts
+            cy = mv.pos_m[1] + mv.vel_mps[1] * ts
+            cz = mv.pos_m[2] + mv.vel_mps[2] * ts
+            miss = (np.sqrt((x - cx) ** 2 + (y - cy) ** 2 + (z - cz) ** 2) - mv.radius_m).min(axis=1)
+            soon = ts <= pp.intruder_turn_s  # and kept clear of where it is now (Autonomy._conflicts)
+            still = np.sqrt((x[:, soon] - mv.pos_m[0]) ** 2 + (y[:, soon] - mv.pos_m[1]) ** 2
+                            + (z[:, soon] - mv.pos_m[2]) ** 2) - mv.radius_m
+            miss = np.minimum(miss, still.min(axis=1))
+        else:
+            cyl = self._cylinder_of(c.obstacle_id)
+            if cyl is None:
+                return cands
+            side = np.hypot(x - cyl.center_enu_m[0], y - cyl.center_enu_m[1]) - cyl.radius_m
+            miss = np.maximum(side, z - cyl.height_m).min(axis=1)
+        # Out of the fence (with the dodges' margin) within the window: ranked after the others.
+        inside = fence.contains_xy(np.stack([x.ravel(), y.ravel()], axis=1)).reshape(x.shape).all(axis=1)
+        clear = [n for n in range(len(cands)) if miss[n] >= self.scenario.planner.safety_clearance_m and inside[n]]
+        miss = np.where(inside, miss, miss - 1e3)
+        rest = sorted((n for n in range(len(cands)) if n not in clear), key=lambda n: -miss[n])
+        return [cands[n] for n in clear[: pp.escape_validate_clear] + rest[: pp.escape_validate_best]]
 
     def _validated(self, vehicle, i, world, moving, insert_at: int, remove_to: int, res, label: str):
         """(insert_at, remove_to, res) when the mission with this dodge spliced in is predicted to fly

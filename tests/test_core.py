@@ -210,3 +210,68 @@ def test_a_building_found_just_past_a_routing_waypoint_is_dodged_locally(autonom
     assert [w.milestone for w in new.waypoints[i:] if w.milestone is not None] == milestones
     tr = a._predict(vs, new.waypoints[new.current_seq - FIRST_WAYPOINT_SEQ:], None, horizon_s=40.0)
     assert (np.hypot(*(tr.pos_m[:, :2] - xy).T) - grown).min() >= s.planner.safety_clearance_m, res.decisions[0].reason
+
+
+@pytest.mark.parametrize("offset_m", [20.0, 30.0, 40.0])
+def test_a_building_found_just_past_a_milestone_is_dodged_by_a_detour(autonomy_parts, offset_m):
+    """A 25 m building found 20-40 m past a milestone on the (150 m) leg after it, the aircraft
+    flying toward that milestone: the paper's dodge from the milestone has no room for the
+    42.8 m turn and no routing point may be dropped before it, so the rules amended the global
+    path (roadmap search, 100-300 ms); a detour beside the building where the predicted flight
+    meets it answers locally, keeping the clearance on the predicted flight and every milestone."""
+    from dataclasses import replace
+
+    s, plan = autonomy_parts
+    a = Autonomy(replace(s, arbiter="rules"), plan)
+    first = int(a.entry_seq - FIRST_WAYPOINT_SEQ) + 1
+    legs = [q for q in range(first + 1, len(a.mission) - 2) if a.mission[q].milestone is not None
+            and np.linalg.norm(a.mission[q + 1].pos_enu_m - a.mission[q].pos_enu_m) >= 140.0
+            and a.mission[q + 1].milestone is not None]
+    assert legs  # dtu-paper: milestone 0 -> milestone 1, 151 m
+    q = legs[0]
+    w0, w1 = a.mission[q].pos_enu_m, a.mission[q + 1].pos_enu_m
+    u = (w1 - w0) / np.linalg.norm(w1 - w0)
+    radius, grown = 25.0, 27.0  # the track's radius grows by 2 position sigmas
+    xy = (w0 + offset_m * u)[:2]
+    p_prev = a.mission[q - 1].pos_enu_m
+    v = w0 - p_prev
+    vs = VehicleState(90.0, p_prev + 0.2 * v, 30.0 * v / np.linalg.norm(v), 30.0, FIRST_WAYPOINT_SEQ + q,
+                      wind_enu_mps=s.wind.velocity_enu_mps)
+    cur = a._predict(vs, a.mission[q:], p_prev, horizon_s=40.0)
+    assert (np.hypot(*(cur.pos_m[:, :2] - xy).T) - grown).min() < s.planner.safety_clearance_m  # a real conflict
+    milestones = [w.milestone for w in a.mission[q:] if w.milestone is not None]
+    res = a.step(90.0, vs, [_BuildingTrack("B1", xy, radius)])
+    missions = [c for c in res.commands if isinstance(c, SetMission)]
+    assert missions and res.decisions[0].kind == "local", [d.reason for d in res.decisions]
+    assert "detour" in res.decisions[0].reason
+    new = missions[0]
+    assert [w.milestone for w in new.waypoints[q:] if w.milestone is not None] == milestones
+    tr = a._predict(vs, new.waypoints[new.current_seq - FIRST_WAYPOINT_SEQ:], None, horizon_s=40.0)
+    assert (np.hypot(*(tr.pos_m[:, :2] - xy).T) - grown).min() >= s.planner.safety_clearance_m, res.decisions[0].reason
+
+
+def test_escape_candidates_are_ranked_by_their_cheap_miss_before_the_prediction(autonomy_parts):
+    """Only escape_validate_clear + escape_validate_best candidates reach the predicted flight:
+    first those whose turn-then-straight path clears the intruder, smallest deviation first
+    (the fan's own order), then the best of the others by that cheap miss."""
+    from autonomy.local import Conflict, MovingObstacle
+
+    s, plan = autonomy_parts
+    a = Autonomy(s, plan)
+    i = int(a.entry_seq - FIRST_WAYPOINT_SEQ) + 2
+    p0, p1 = a.mission[i - 1].pos_enu_m, a.mission[i].pos_enu_m
+    u = (p1 - p0) / np.linalg.norm(p1 - p0)
+    vs = VehicleState(80.0, p0.copy(), 30.0 * u, 30.0, FIRST_WAYPOINT_SEQ + i)
+    intruder = MovingObstacle(p0 + 150.0 * u, -15.0 * u, 20.0, np.eye(3), "T1")
+    c = Conflict("T1", "dynamic", 2.5, 3.3, -20.0, 0, p0 + 100.0 * u)
+    cands = [(math.radians(off), "yaw", sd, vs.course_rad + sd * math.radians(off), 0.0)
+             for off in (10.0, 20.0, 35.0, 50.0, 70.0, 90.0, 120.0) for sd in (-1, 1)]
+    ranked = a._escape_ranked(vs, c, cands, 30.0, [intruder])
+    pp = a.params
+    assert 0 < len(ranked) <= pp.escape_validate_clear + pp.escape_validate_best
+    assert all(r in cands for r in ranked)
+    # The 10 deg turns cannot clear a 20 m intruder 3.3 s ahead: never ranked first.
+    assert ranked[0][0] > math.radians(10.0)
+    devs = [r[0] for r in ranked[: pp.escape_validate_clear]]
+    clear_part = [d for d in devs if d >= math.radians(20.0)]
+    assert clear_part == sorted(clear_part)

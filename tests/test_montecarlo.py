@@ -18,16 +18,15 @@ SEEDS = tuple(range(1000, 1030))  # 30 scenarios
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="measured on seeds 1000-1029, default MDP arbiter: all plan, fly and complete; 1 collision "
-                          "(seed 1011, -13.2 m: a building that appears 1.8 s ahead of the aircraft, where the escape "
-                          "fan's best turn still meets it), 1 clearance violation, 4 fence breaches; the closed-loop "
-                          "issue is open", strict=True)
 def test_random_scenarios_have_no_collisions():
     """History on seeds 1000-1029, default MDP arbiter: 1 collision (1011, -2.6 m: a dodge flown 13 m
     off its prediction) until the prediction started new legs where ArduPlane starts them; then 0
     collisions (min separation 6.96 m); with aircraft also kept clear of as if they stayed where
     they are for 4 s (an intruder reversing on its route, validation scenario 5056), the flight of
-    1011 changes and meets a building appearing 1.8 s ahead (-13.2 m)."""
+    1011 changes and meets a building appearing 1.8 s ahead (-13.2 m).  With detours beside a
+    building found near a waypoint and the escape fan's candidates ranked before they are
+    predicted, 0 collisions again (min separation 5.70 m, seed 1008): 1011's flight is elsewhere
+    when that building appears."""
     rows = run_jobs([{"random_seed": s, "run": 0, "sensor_seed": s} for s in SEEDS],
                     workers=int(os.environ.get("UAV_MC_JOBS", "2")), progress_label="monte carlo")
     failed = {r["random_seed"]: r["error"] for r in rows if r.get("error")}
