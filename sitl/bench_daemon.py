@@ -10,7 +10,7 @@ connects to publish detections (DESIGN.md schema, ``uav/<id>/detections``).
 
 **Latency** (:func:`bench_latency`).  With the aircraft flying the survey in
 AUTO, a building (a cylinder taller than the ceiling) is placed on the
-mission ahead of it, ``ahead_m`` along the mission path and clear of the
+aircraft's predicted flight of its mission, ``ahead_m`` ahead and clear of the
 mission's waypoints, the fence edge and other buildings, and detected at
 10 Hz like the sensor would.  The tracker confirms a track on its third hit
 (``TrackerParams.confirm_hits``), so the clock starts just before ``put`` of
@@ -258,6 +258,13 @@ class _Stack:
         with self.em._lock:
             return np.array(self.em.state.pos_enu_m, float)
 
+    def state_enu(self) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """(position [m], ground velocity [m/s], airspeed [m/s], bank [rad]) of the emulated aircraft."""
+        with self.em._lock:
+            st = self.em.state
+            return (np.array(st.pos_enu_m, float), np.array(st.vel_enu_mps, float), float(st.airspeed_mps),
+                    float(st.roll_rad))
+
     def put(self, dets) -> float:
         """Publish one detection message (DESIGN.md schema); returns the monotonic time just before put."""
         from sensors.messages import DetectionMessage, encode_detections
@@ -274,26 +281,33 @@ class _Stack:
 
 
 def _place_ahead(stack: _Stack, ahead_m: float, radius_m: float, avoid_xy: list) -> np.ndarray | None:
-    """A point on the mission ``ahead_m`` (or up to 300 m further) along the path from the aircraft,
-    >= radius + 20 m from every mission waypoint, 60 m from the fence edge and 70 m from other buildings."""
+    """A point on the aircraft's predicted flight of its mission (autonomy.predict, from the
+    emulator's state) ``ahead_m`` (or up to 300 m further) ahead, >= radius + 20 m from every
+    mission waypoint, 60 m from the fence edge and 70 m from other buildings.
+
+    On the predicted flight, not on the mission's polyline: L1 guidance cuts the corners by
+    tens of metres, and a building on the polyline the aircraft is predicted to pass clear of
+    asks for no change (the samples would time the flight toward it, not the reaction)."""
+    from autonomy.predict import predict_track
+
     pts, k = stack.mission_enu()
     if k >= len(pts):
         return None
-    p0 = stack.position_enu()[:2]
-    path = np.vstack([p0, pts[k:, :2]])
-    seg = np.diff(path, axis=0)
-    seg_len = np.hypot(seg[:, 0], seg[:, 1])
-    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+    pos, vel, airspeed, roll = stack.state_enu()
+    uav = stack.scenario.uav
+    speed = uav.cruise_speed_mps
+    tr = predict_track(uav, stack.scenario.wind.velocity_enu_mps, pos, vel, airspeed, pts[k:],
+                       leg_origin_m=pts[k - 1] if k >= 1 else None, horizon_s=(ahead_m + 300.0) / speed + 1.0,
+                       wp_radius_m=uav.wp_radius_m, roll_rad=roll)
+    track = tr.pos_m[:, :2]
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(track, axis=0).T))])
     fence = stack.scenario.fence
     others = [np.asarray(o, float) for o in avoid_xy]
     others += [np.asarray(c.center_enu_m, float)[:2] for c in stack.scenario.cylinders]
     for d in np.arange(ahead_m, ahead_m + 300.0, 10.0):
         if d > cum[-1]:
             return None
-        j = int(np.searchsorted(cum, d, side="right") - 1)
-        j = min(j, len(seg) - 1)
-        u = (d - cum[j]) / max(seg_len[j], 1e-9)
-        xy = path[j] + u * seg[j]
+        xy = track[min(int(np.searchsorted(cum, d)), len(track) - 1)]
         if np.min(np.hypot(*(pts[:, :2] - xy).T)) < radius_m + 20.0:
             continue
         if not bool(fence.contains_xy(xy)) or float(fence.distance_to_edge_m(xy)) < 60.0:
