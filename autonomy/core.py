@@ -210,6 +210,7 @@ class Autonomy:
         self.replans = {"speed": 0, "local": 0, "global": 0}
         self.decisions: list[Decision] = []
         self._last_change_s = -math.inf
+        self._amend_retry_s = -math.inf  # a failed amendment is not tried again before this
         self._found_at_s = -math.inf  # when the last building not on the map was added
         self._decided_on: Situation | None = None  # the Situation of the decision being logged
         self._dodge_side: int | None = None
@@ -392,7 +393,20 @@ class Autonomy:
             action, reason = self.arbiter.decide(situation)
             if action is Action.RETURN:
                 return StepResult((), returned_log)
-        res = self._act(now_s, vehicle, i, world, situation, dodge, dodge_error, action, reason)
+        if action in (Action.GLOBAL_REPLAN, Action.SKIP_MILESTONE) and now_s < self._amend_retry_s:
+            res = StepResult()  # the last amendment failed moments ago: the dodge or the escape below, if any
+        else:
+            res = self._act(now_s, vehicle, i, world, situation, dodge, dodge_error, action, reason)
+        if (not res.commands and conflicts and dodge is not None
+                and action in (Action.GLOBAL_REPLAN, Action.SKIP_MILESTONE)):
+            # The arbiter preferred an amendment and it failed (it would wait out the cooldown,
+            # and the aircraft keep flying at the obstacle): the feasible dodge now instead.
+            kind = Action.DODGE_PITCH if dodge[2].kind == "pitch" else Action.DODGE_YAW
+            why = f"the amendment failed: {conflicts[0].kind} obstacle predicted {conflicts[0].miss_distance_m:.1f} m from the path in {conflicts[0].t_s:.1f} s"
+            cmd = self._apply_dodge(i, dodge, why)
+            if cmd is not None:
+                extra = self._command(now_s, kind, f"{why}: dodging ({dodge[3]})", cmd, detail={"kind": dodge[2].kind})
+                res = StepResult(res.commands + extra.commands, res.decisions + extra.decisions)
         if (not res.commands and conflicts and action in (Action.GLOBAL_REPLAN, Action.SKIP_MILESTONE)
                 and conflicts[0].t_s <= self.params.static_escape_within_s):
             extra = self._escape_after_failure(now_s, vehicle, i, world, moving, conflicts[0], situation)
@@ -766,9 +780,9 @@ class Autonomy:
             turn = 1.0 if float(along[0] * out[1] - along[1] * out[0]) < 0.0 else -1.0
             for extra in self.params.dodge_buffer_steps_m:
                 r = float(cyl.radius_m) + d_buff + extra
-                # One point abeam the building, then three on an arc around it (L1 flies wide of a
-                # single sharp corner; the arc's polygon circumscribes the buffer circle).
-                for offsets in ((0.0,), tuple(turn * math.radians(a) for a in (-45.0, 0.0, 45.0))):
+                # Three points on an arc around it (the arc's polygon circumscribes the buffer
+                # circle; L1 flies wide of a single sharp corner), then one point abeam the building.
+                for offsets in (tuple(turn * math.radians(a) for a in (-45.0, 0.0, 45.0)), (0.0,)):
                     rv = r / math.cos(math.radians(22.5)) if len(offsets) > 1 else r
                     pts = np.array([[centre[0] + rv * math.cos(phi0 + o), centre[1] + rv * math.sin(phi0 + o), float(q[2])]
                                     for o in offsets])
@@ -996,7 +1010,9 @@ class Autonomy:
                     break
                 grown_world = World(inset_world.fence, grown_world.obstacles)
         if route is None:
-            self._last_change_s = now_s  # a failed attempt waits out the cooldown too
+            # A failed attempt is not repeated before the cooldown is over (100-300 ms each), but
+            # it does not hold back a dodge or the escape fan meanwhile.
+            self._amend_retry_s = now_s + self.params.cooldown_s
             return self._log(now_s, action, f"{reason}; amendment failed ({why}): keeping the current mission", None)
         self.unsafe.update(route.unsafe)
         self.unsafe.update(route.dropped)

@@ -275,3 +275,57 @@ def test_escape_candidates_are_ranked_by_their_cheap_miss_before_the_prediction(
     devs = [r[0] for r in ranked[: pp.escape_validate_clear]]
     clear_part = [d for d in devs if d >= math.radians(20.0)]
     assert clear_part == sorted(clear_part)
+
+
+class _AlwaysAmend:
+    """An arbiter that amends the global path whenever there is a conflict (the MDP may)."""
+
+    name = "always-amend"
+
+    def decide(self, s):
+        from autonomy.arbiter import Action
+
+        return (Action.GLOBAL_REPLAN, "amend") if s.conflict else (Action.CONTINUE, "no conflict")
+
+
+def test_a_failed_amendment_falls_back_to_the_feasible_dodge_and_is_not_retried_at_once(autonomy_parts, monkeypatch):
+    """The arbiter wants a global amendment, the roadmap finds none: the feasible dodge is flown
+    in the same step (not a cooldown later with the aircraft still heading for the building),
+    and the failed amendment is not searched again before the cooldown is over."""
+    import autonomy.core as core
+    from autonomy.errors import PlanningError
+
+    s, plan = autonomy_parts
+    calls = []
+
+    def no_route(*a, **k):
+        calls.append(1)
+        raise PlanningError("no route (test)")
+
+    monkeypatch.setattr(core, "replan_route", no_route)
+    a = Autonomy(s, plan, arbiter=_AlwaysAmend())
+    legs = [(q, i) for q, i in _legs_with_a_routing_start(a, int(a.entry_seq - FIRST_WAYPOINT_SEQ) + 1) if q - i >= 3]
+    q, i = legs[0]
+    w0, w1 = a.mission[q].pos_enu_m, a.mission[q + 1].pos_enu_m
+    u = (w1 - w0) / np.linalg.norm(w1 - w0)
+    xy = (w0 + 60.0 * u)[:2]
+    p_prev = a.mission[i - 1].pos_enu_m
+    v = a.mission[i].pos_enu_m - p_prev
+    vs = VehicleState(90.0, p_prev + 0.2 * v, 30.0 * v / np.linalg.norm(v), 30.0, FIRST_WAYPOINT_SEQ + i,
+                      wind_enu_mps=s.wind.velocity_enu_mps)
+    res = a.step(90.0, vs, [_BuildingTrack("B1", xy, 25.0)])
+    assert calls, "the arbiter's amendment was tried"
+    missions = [c for c in res.commands if isinstance(c, SetMission)]
+    assert missions, [d.reason for d in res.decisions]
+    last = res.decisions[-1]
+    assert last.kind == "local" and "the amendment failed" in last.reason
+    # With no dodge either, the failed amendment is not searched again before the cooldown is
+    # over (100-300 ms each), though every step still looks (a dodge or the escape may appear).
+    b = Autonomy(s, plan, arbiter=_AlwaysAmend())
+    monkeypatch.setattr(b, "_try_dodge", lambda *args: "no dodge (test)")
+    calls.clear()
+    for t in (90.0, 90.1, 90.2):
+        assert b.step(t, vs, [_BuildingTrack("B1", xy, 25.0)]).commands == ()
+    assert len(calls) == 1
+    b.step(90.0 + b.params.cooldown_s + 0.05, vs, [_BuildingTrack("B1", xy, 25.0)])
+    assert len(calls) == 2
