@@ -828,31 +828,43 @@ class Autonomy:
         cands.insert(min(3, len(cands)), (uav.max_descent_angle_rad, "pitch", 0, vehicle.course_rad,
                                           -uav.max_descent_angle_rad))
         p0 = np.asarray(vehicle.pos_enu_m, float)
-        cands = self._escape_ranked(vehicle, c, cands, speed, moving)
+        ranked = self._escape_ranked(vehicle, c, cands, speed, moving)
         remove_to = min(max(k, i), len(self.mission) - 1)
         if self._before_entry(vehicle):
             remove_to = min(remove_to, self.entry_seq - FIRST_WAYPOINT_SEQ)  # the survey still starts at the entry
         current_miss = c.miss_distance_m
         best = None  # (miss, insert_at, remove_to, DodgeResult)
         runs = pp.escape_runs_s if c.t_s > pp.urgent_s else (pp.escape_urgent_run_s, *pp.escape_runs_s)
-        for run_s in runs:
-            for dev, kind, sd, psi_c, gamma_c in cands:
-                (x, y, z), _ = turn_then_straight_m(p0, vehicle.course_rad, speed, uav.min_turn_radius_m,
-                                                    np.array([psi_c]), np.array([gamma_c]), np.array([run_s]),
-                                                    (fence.min_alt_m + 5.0, fence.max_alt_m - 5.0))
-                pt = np.array([x[0, 0], y[0, 0], z[0, 0]])
-                if not bool(world.inside(pt)) or float(world.clearance_m(pt)) < self.scenario.planner.planning_clearance_m:
-                    continue
-                res = DodgeResult("ok", kind, pt[None, :], float(dev), float(np.linalg.norm(pt - p0)), int(sd))
-                new = self._spliced(i, remove_to, res.points_m)
-                bad, beyond = self._flight_conflicts(vehicle, i, new, world, moving)
-                if not bad and beyond <= 0.0:
-                    return (i, remove_to, res, f"escape {kind} dodge {math.degrees(dev):.0f} deg off course")
-                # Leaving the fence is a breach, not a collision: it costs less than any shortfall
-                # of the miss, and the candidate still ranks by its miss.
-                miss = min((b.miss_distance_m for b in bad), default=self.scenario.planner.safety_clearance_m) - 0.1 * beyond
-                if best is None or miss > best[0]:
-                    best = (miss, i, remove_to, res)
+
+        def fly(subset):
+            nonlocal best
+            for run_s in runs:
+                for dev, kind, sd, psi_c, gamma_c in subset:
+                    (x, y, z), _ = turn_then_straight_m(p0, vehicle.course_rad, speed, uav.min_turn_radius_m,
+                                                        np.array([psi_c]), np.array([gamma_c]), np.array([run_s]),
+                                                        (fence.min_alt_m + 5.0, fence.max_alt_m - 5.0))
+                    pt = np.array([x[0, 0], y[0, 0], z[0, 0]])
+                    if not bool(world.inside(pt)) or float(world.clearance_m(pt)) < self.scenario.planner.planning_clearance_m:
+                        continue
+                    res = DodgeResult("ok", kind, pt[None, :], float(dev), float(np.linalg.norm(pt - p0)), int(sd))
+                    new = self._spliced(i, remove_to, res.points_m)
+                    bad, beyond = self._flight_conflicts(vehicle, i, new, world, moving)
+                    if not bad and beyond <= 0.0:
+                        return (i, remove_to, res, f"escape {kind} dodge {math.degrees(dev):.0f} deg off course")
+                    # Leaving the fence is a breach, not a collision: it costs less than any shortfall
+                    # of the miss, and the candidate still ranks by its miss.
+                    miss = min((b.miss_distance_m for b in bad), default=self.scenario.planner.safety_clearance_m) - 0.1 * beyond
+                    if best is None or miss > best[0]:
+                        best = (miss, i, remove_to, res)
+            return None
+
+        found = fly(ranked)
+        if found is None and current_miss < 0.0:
+            # A collision is predicted and the promising few do not fly clear: the whole fan (the
+            # cheap ranking knows neither the autopilot's turn nor the other obstacles).
+            found = fly([cd for cd in cands if cd not in ranked])
+        if found is not None:
+            return found
         # A collision about to happen takes any real improvement; further out, only a clear one.
         urgent = c.t_s <= pp.urgent_s and current_miss < 0.0
         gain = pp.escape_min_gain_m if not urgent else pp.escape_min_gain_urgent_m
@@ -1010,9 +1022,12 @@ class Autonomy:
                     break
                 grown_world = World(inset_world.fence, grown_world.obstacles)
         if route is None:
-            # A failed attempt is not repeated before the cooldown is over (100-300 ms each), but
-            # it does not hold back a dodge or the escape fan meanwhile.
+            # A failed attempt waits out the cooldown too (100-300 ms each; and a step that acts
+            # on nothing new for that long has flown the validation scenarios safer: 5037 met an
+            # aircraft at -0.5 m when dodges went on meanwhile, +1.8 m this way), and even an
+            # urgent conflict that bypasses the cooldown does not search again before then.
             self._amend_retry_s = now_s + self.params.cooldown_s
+            self._last_change_s = now_s
             return self._log(now_s, action, f"{reason}; amendment failed ({why}): keeping the current mission", None)
         self.unsafe.update(route.unsafe)
         self.unsafe.update(route.dropped)

@@ -291,7 +291,7 @@ class _AlwaysAmend:
 def test_a_failed_amendment_falls_back_to_the_feasible_dodge_and_is_not_retried_at_once(autonomy_parts, monkeypatch):
     """The arbiter wants a global amendment, the roadmap finds none: the feasible dodge is flown
     in the same step (not a cooldown later with the aircraft still heading for the building),
-    and the failed amendment is not searched again before the cooldown is over."""
+    and a failed amendment is not searched again before the cooldown is over."""
     import autonomy.core as core
     from autonomy.errors import PlanningError
 
@@ -320,7 +320,7 @@ def test_a_failed_amendment_falls_back_to_the_feasible_dodge_and_is_not_retried_
     last = res.decisions[-1]
     assert last.kind == "local" and "the amendment failed" in last.reason
     # With no dodge either, the failed amendment is not searched again before the cooldown is
-    # over (100-300 ms each), though every step still looks (a dodge or the escape may appear).
+    # over (100-300 ms each).
     b = Autonomy(s, plan, arbiter=_AlwaysAmend())
     monkeypatch.setattr(b, "_try_dodge", lambda *args: "no dodge (test)")
     calls.clear()
