@@ -67,10 +67,11 @@ def test_dtu_paper_head_on_aircraft_causes_a_local_replan(flights):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="measured with the default MDP arbiter: its tour (threshold 0.60) has passed the pop-up "
-                          "building's place when it appears at 60 s and never comes back near it, so no dodge is "
-                          "needed; with the rules it appears 24 m from the aircraft, inside the dodge buffer, and is "
-                          "answered by a global amendment; issue 3 open", strict=True)
+@pytest.mark.xfail(reason="measured with the default MDP arbiter at e7eb475: the pop-up building appears at 60 s, "
+                          "during the climb-out (the survey starts at 66 s), and the MDP's tour (threshold 0.60) passes "
+                          "33 m from its wall, outside every buffer, so no dodge is needed; with the rules' tour it lies "
+                          "across the path and is answered by a global amendment (60.2 s), then a local detour (67.8 s); "
+                          "issue 3 open", strict=True)
 def test_dtu_paper_pop_up_building_causes_a_local_replan(flights):
     _, r = flights["dtu-paper"]
     assert _dodges(r.report, "static", True)
