@@ -220,7 +220,6 @@ class Autonomy:
         self._track_cache = None
         self._vehicle: VehicleState | None = None
         self._milestone_cache = None  # (world, milestone id, unsafe, risk)
-        self._current_track = None  # this step's predicted flight of the current mission (t, pos, index)
 
     # -- mission bookkeeping -------------------------------------------------
 
@@ -368,7 +367,6 @@ class Autonomy:
             return StepResult()
         world = self.world()
         track = self._predicted(now_s, vehicle, i)
-        self._current_track = track
         conflicts = self._conflicts(track, world, moving)
         if cooling:
             # The cooldown keeps the mission from thrashing, but not against a collision that
@@ -376,7 +374,7 @@ class Autonomy:
             c0 = conflicts[0] if conflicts else None
             if c0 is None or c0.t_s > self.params.urgent_s or c0.miss_distance_m >= 0.0:
                 return StepResult()
-        situation, dodge = self._situation(vehicle, i, world, moving, conflicts)
+        situation, dodge = self._situation(vehicle, i, world, moving, conflicts, track)
         self._decided_on = situation
         dodge_error = dodge if isinstance(dodge, str) else None
         dodge = dodge if isinstance(dodge, tuple) else None
@@ -401,12 +399,10 @@ class Autonomy:
                 and action in (Action.GLOBAL_REPLAN, Action.SKIP_MILESTONE)):
             # The arbiter preferred an amendment and it failed (it would wait out the cooldown,
             # and the aircraft keep flying at the obstacle): the feasible dodge now instead.
-            kind = Action.DODGE_PITCH if dodge[2].kind == "pitch" else Action.DODGE_YAW
-            why = f"the amendment failed: {conflicts[0].kind} obstacle predicted {conflicts[0].miss_distance_m:.1f} m from the path in {conflicts[0].t_s:.1f} s"
-            cmd = self._apply_dodge(i, dodge, why)
-            if cmd is not None:
-                extra = self._command(now_s, kind, f"{why}: dodging ({dodge[3]})", cmd, detail={"kind": dodge[2].kind})
-                res = StepResult(res.commands + extra.commands, res.decisions + extra.decisions)
+            c0 = conflicts[0]
+            why = f"the amendment failed: {c0.kind} obstacle predicted {c0.miss_distance_m:.1f} m from the path in {c0.t_s:.1f} s"
+            extra = self._dodge_command(now_s, i, dodge, why, f"{why}: dodging ({dodge[3]})")
+            res = StepResult(res.commands + extra.commands, res.decisions + extra.decisions)
         if (not res.commands and conflicts and action in (Action.GLOBAL_REPLAN, Action.SKIP_MILESTONE)
                 and conflicts[0].t_s <= self.params.static_escape_within_s):
             extra = self._escape_after_failure(now_s, vehicle, i, world, moving, conflicts[0], situation)
@@ -422,10 +418,18 @@ class Autonomy:
         if not isinstance(esc, tuple):
             return StepResult()
         self._decided_on = situation
-        action = Action.DODGE_PITCH if esc[2].kind == "pitch" else Action.DODGE_YAW
         why = f"{c.kind} obstacle predicted {c.miss_distance_m:.1f} m from the path in {c.t_s:.1f} s, the amendment failed"
-        cmd = self._apply_dodge(i, esc, why)
-        return self._command(now_s, action, f"{why}: escaping ({esc[3]})", cmd, detail={"kind": esc[2].kind})
+        return self._dodge_command(now_s, i, esc, why, f"{why}: escaping ({esc[3]})")
+
+    def _dodge_command(self, now_s, i, dodge, why: str, reason: str) -> StepResult:
+        """Fly ``dodge`` (insert_at, remove_to, DodgeResult, note) as a yaw or pitch dodge decided
+        by the autonomy itself (a fallback, not the arbiter's action); nothing if it breaks an
+        invariant of the mission."""
+        cmd = self._apply_dodge(i, dodge, why)
+        if cmd is None:
+            return StepResult()
+        action = Action.DODGE_PITCH if dodge[2].kind == "pitch" else Action.DODGE_YAW
+        return self._command(now_s, action, reason, cmd, detail={"kind": dodge[2].kind})
 
     def _act(self, now_s, vehicle, i, world, situation, dodge, dodge_error, action, reason) -> StepResult:
         """Carry out the arbiter's action."""
@@ -609,6 +613,16 @@ class Autonomy:
                 added = True
         return added
 
+    def _beyond_buffer(self, k: int, world: World, cyl: Cylinder, d_buff: float) -> int:
+        """The first mission index from ``k`` whose waypoint lies outside the building's buffer
+        (d_buff + 1 m): a dodge drops those the building popped up on and aims beyond them (a
+        milestone there is unsafe anyway); never past the entry, the hold or the last waypoint."""
+        clear_of = World(world.fence, ObstacleSet.from_obstacles([cyl]))
+        while (k < len(self.mission) - 1 and self.mission[k].role not in ("entry", "hold")
+               and float(clear_of.clearance_m(self.mission[k].pos_enu_m)) < d_buff + 1.0):
+            k += 1
+        return k
+
     def _routing_only(self, a: int, b: int) -> bool:
         """Whether mission[a:b] holds only routing points (no milestone, entry or hold) a dodge may drop."""
         return not any(w.milestone is not None or w.role in ("entry", "hold") for w in self.mission[a:b])
@@ -617,7 +631,7 @@ class Autonomy:
         n_map = len(self.map_world.obstacles.cyl_radius_m)
         return [f"map-{k}" for k in range(n_map)] + [f"track-{k}" for k in self._found]
 
-    def _situation(self, vehicle, i, world, moving, conflicts):
+    def _situation(self, vehicle, i, world, moving, conflicts, track):
         ms_left = [m for m in self.milestone_ids if m not in self.visited and m not in self.unsafe]
         survey_left = len(ms_left) / max(1, len(self.milestone_ids))
         next_ms = next((w.milestone for w in self.mission[i:] if w.milestone is not None and w.milestone in ms_left), None)
@@ -640,7 +654,7 @@ class Autonomy:
         if not conflicts:
             return Situation(**base), None
         c = conflicts[0]
-        dodge = self._try_dodge(vehicle, i, world, moving, c)
+        dodge = self._try_dodge(vehicle, i, world, moving, c, track)
         kind = dodge[2].kind if isinstance(dodge, tuple) else None
         return Situation(
             conflict=True, time_to_conflict_s=c.t_s, time_to_closest_s=c.t_closest_s, miss_distance_m=c.miss_distance_m,
@@ -648,8 +662,9 @@ class Autonomy:
             yaw_dodge_feasible=kind == "yaw", pitch_dodge_feasible=kind == "pitch", **base,
         ), dodge
 
-    def _try_dodge(self, vehicle, i, world, moving, c):
-        """(insert_at, remove_to, DodgeResult) for the first conflict, or a one-line reason why no valid dodge exists."""
+    def _try_dodge(self, vehicle, i, world, moving, c, track):
+        """(insert_at, remove_to, DodgeResult) for the first conflict, or a one-line reason why no valid dodge exists.
+        ``track``: the current mission's predicted flight (t, pos, index) the conflict was found on."""
         uav = self.scenario.uav
         d_buff = self.scenario.planner.safety_clearance_m + self.params.dodge_buffer_extra_m
         j = int(c.path_index)
@@ -699,11 +714,7 @@ class Autonomy:
                     else:
                         starts.append((vehicle.pos_enu_m, vehicle.course_rad, i))
                     q -= 1
-            # Waypoints inside the obstacle's buffer (a building popped up on them) are dropped:
-            # the dodge aims at the first one beyond.  A milestone there is unsafe anyway.
-            clear_of = World(world.fence, ObstacleSet.from_obstacles([cyl]))
-            while k < len(self.mission) - 1 and float(clear_of.clearance_m(self.mission[k].pos_enu_m)) < d_buff + 1.0:
-                k += 1
+            k = self._beyond_buffer(k, world, cyl, d_buff)
             why = "no dodge"
             # The autopilot flies wider than the dodge polygon: grow the buffer, and aim further
             # along the mission (more room to turn), until the predicted flight keeps the clearance.
@@ -728,7 +739,7 @@ class Autonomy:
                             return found
                         why = found
                 if n_start == 0:
-                    det = self._detour(vehicle, i, world, moving, c, cyl, d_buff)
+                    det = self._detour(vehicle, i, world, moving, c, cyl, d_buff, track)
                     if isinstance(det, tuple):
                         return det
             # The escape fan only for a building close ahead: further out, the global amendment
@@ -737,7 +748,7 @@ class Autonomy:
                 return why
             return self._escape(vehicle, i, world, moving, c, k, why)
 
-    def _detour(self, vehicle, i, world, moving, c, cyl: Cylinder, d_buff: float):
+    def _detour(self, vehicle, i, world, moving, c, cyl: Cylinder, d_buff: float, track):
         """One dodge point beside the building where the predicted flight comes closest to it,
         pushed out to R_obst + d_buff (+ the buffer steps), on the side the flight passes (then
         the other), inserted before the waypoint flown toward there; each judged by the predicted
@@ -746,10 +757,9 @@ class Autonomy:
         42.8 m turn radius allows) it has no geometry, while ArduPlane's L1 path through a point
         beside the building often flies clear.  Returns (insert_at, remove_to, DodgeResult,
         note) or None."""
-        tr = self._current_track
-        if tr is None or not len(tr[0]):
+        t, pos, idx = track
+        if not len(t):
             return None
-        t, pos, idx = tr
         m = min(int(np.searchsorted(t, c.t_closest_s)), len(t) - 1)
         q = pos[m]
         centre = np.asarray(cyl.center_enu_m, float)
@@ -761,11 +771,7 @@ class Autonomy:
         insert_at = min(i + int(idx[m]), len(self.mission) - 1)
         if self._holding(insert_at):
             return None  # the hold is moved, not dodged into
-        clear_of = World(world.fence, ObstacleSet.from_obstacles([cyl]))
-        remove_to = insert_at
-        while (remove_to < len(self.mission) - 1 and self.mission[remove_to].role not in ("entry", "hold")
-               and float(clear_of.clearance_m(self.mission[remove_to].pos_enu_m)) < d_buff + 1.0):
-            remove_to += 1  # waypoints the building popped up on (a milestone there is unsafe)
+        remove_to = self._beyond_buffer(insert_at, world, cyl, d_buff)
         prev = self.mission[insert_at - 1].pos_enu_m if insert_at > i else vehicle.pos_enu_m
         nxt = self.mission[remove_to].pos_enu_m
         direct = math.atan2(float(nxt[1] - prev[1]), float(nxt[0] - prev[0]))
@@ -875,8 +881,8 @@ class Autonomy:
         return why + "; no escape off the course flies clear either"
 
     def _escape_ranked(self, vehicle, c, cands, speed_mps: float, moving):
-        """The escape candidates worth the predicted flight (~1-3 ms each, 14 candidates x 2-3
-        runs was up to 0.7 s in an emergency): each candidate's turn-then-straight path
+        """The escape candidates worth the predicted flight (3-5 ms each; all 14 candidates x 2-3
+        runs took up to ~0.2 s in an emergency): each candidate's turn-then-straight path
         (turn_then_straight_m, all at once) over the conflict's time window against the
         conflict's obstacle; those that clear it by the safety clearance in their order
         (smallest deviation first), then the others by that cheap miss."""

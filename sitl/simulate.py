@@ -209,6 +209,7 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
     else:
         times, track, seps, seps_b = [t], [state.pos_enu_m.copy()], [min(sep_b, sep_a)], [sep_b]
     times_a, track_a, seps_a = np.array(times), np.array(track), np.array(seps)
+    nearest_building_m = float(np.min(seps_b))
     metrics, raster = flight_metrics(times_a, track_a, seps_a, scenario.fence, scenario.camera,
                                      scenario.planner.safety_clearance_m)
     report = flight_report(
@@ -220,7 +221,7 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
         planned_length_m=plan.length_m,
         # The nearest building alone (the minimum above is often an aircraft's): what the
         # collision-risk threshold trades against coverage.
-        min_building_separation_m=float(np.min(seps_b)) if np.isfinite(np.min(seps_b)) else None,
+        min_building_separation_m=nearest_building_m if math.isfinite(nearest_building_m) else None,
         decisions=[{"t_s": d.t_s, "action": d.action, "reason": d.reason, "kind": d.kind,
                     "situation": d.detail.get("situation")} for d in autonomy.decisions],
     )

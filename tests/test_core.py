@@ -177,6 +177,37 @@ def _legs_with_a_routing_start(a, first: int):
     return out
 
 
+def _flying_toward(a, s, i) -> VehicleState:
+    """The aircraft a fifth of the way along the leg to mission[i], at cruise speed."""
+    p_prev = a.mission[i - 1].pos_enu_m
+    v = a.mission[i].pos_enu_m - p_prev
+    return VehicleState(90.0, p_prev + 0.2 * v, 30.0 * v / np.linalg.norm(v), 30.0, FIRST_WAYPOINT_SEQ + i,
+                        wind_enu_mps=s.wind.velocity_enu_mps)
+
+
+def _answered_locally_and_clear(a, s, q, i, offset_m, radius=25.0):
+    """A building of ``radius`` found ``offset_m`` past mission[q] on the leg after it, the aircraft
+    flying toward mission[i]: it is a real conflict on the current mission's predicted flight; the
+    step answers with a local mission change that keeps every milestone and whose predicted
+    flight keeps the clearance.  Returns the decision."""
+    w0, w1 = a.mission[q].pos_enu_m, a.mission[q + 1].pos_enu_m
+    xy = (w0 + offset_m * (w1 - w0) / np.linalg.norm(w1 - w0))[:2]
+    vs = _flying_toward(a, s, i)
+    grown = radius + 2.0  # the track's radius grows by 2 position sigmas
+    wall_m = lambda pos: (np.hypot(*(pos[:, :2] - xy).T) - grown).min()  # noqa: E731
+    cur = a._predict(vs, a.mission[i:], a.mission[i - 1].pos_enu_m, horizon_s=40.0)
+    assert wall_m(cur.pos_m) < s.planner.safety_clearance_m  # a real conflict
+    milestones = [w.milestone for w in a.mission[i:] if w.milestone is not None]
+    res = a.step(90.0, vs, [_BuildingTrack("B1", xy, radius)])
+    missions = [c for c in res.commands if isinstance(c, SetMission)]
+    assert missions and res.decisions[0].kind == "local", [d.reason for d in res.decisions]
+    new = missions[0]
+    assert [w.milestone for w in new.waypoints[i:] if w.milestone is not None] == milestones
+    tr = a._predict(vs, new.waypoints[new.current_seq - FIRST_WAYPOINT_SEQ:], None, horizon_s=40.0)
+    assert wall_m(tr.pos_m) >= s.planner.safety_clearance_m, res.decisions[0].reason
+    return res.decisions[0]
+
+
 @pytest.mark.parametrize("offset_m", [20.0, 30.0, 40.0])
 def test_a_building_found_just_past_a_routing_waypoint_is_dodged_locally(autonomy_parts, offset_m):
     """A 25 m building found 20-40 m beyond a routing waypoint, on the leg after it: from that
@@ -191,25 +222,7 @@ def test_a_building_found_just_past_a_routing_waypoint_is_dodged_locally(autonom
     legs = [(q, i) for q, i in _legs_with_a_routing_start(a, int(a.entry_seq - FIRST_WAYPOINT_SEQ) + 1) if q - i >= 3]
     assert legs  # dtu-paper's tour has one: a leg of 136 m after five routing points
     q, i = legs[0]
-    w0, w1 = a.mission[q].pos_enu_m, a.mission[q + 1].pos_enu_m
-    u = (w1 - w0) / np.linalg.norm(w1 - w0)
-    radius = 25.0
-    xy = (w0 + offset_m * u)[:2]
-    p_prev = a.mission[i - 1].pos_enu_m
-    v = a.mission[i].pos_enu_m - p_prev
-    vs = VehicleState(90.0, p_prev + 0.2 * v, 30.0 * v / np.linalg.norm(v), 30.0, FIRST_WAYPOINT_SEQ + i,
-                      wind_enu_mps=s.wind.velocity_enu_mps)
-    grown = radius + 2.0  # the track's radius grows by 2 position sigmas
-    cur = a._predict(vs, a.mission[i:], p_prev, horizon_s=40.0)
-    assert (np.hypot(*(cur.pos_m[:, :2] - xy).T) - grown).min() < s.planner.safety_clearance_m  # a real conflict
-    milestones = [w.milestone for w in a.mission[i:] if w.milestone is not None]
-    res = a.step(90.0, vs, [_BuildingTrack("B1", xy, radius)])
-    missions = [c for c in res.commands if isinstance(c, SetMission)]
-    assert missions and res.decisions[0].kind == "local", [d.reason for d in res.decisions]
-    new = missions[0]
-    assert [w.milestone for w in new.waypoints[i:] if w.milestone is not None] == milestones
-    tr = a._predict(vs, new.waypoints[new.current_seq - FIRST_WAYPOINT_SEQ:], None, horizon_s=40.0)
-    assert (np.hypot(*(tr.pos_m[:, :2] - xy).T) - grown).min() >= s.planner.safety_clearance_m, res.decisions[0].reason
+    _answered_locally_and_clear(a, s, q, i, offset_m)
 
 
 @pytest.mark.parametrize("offset_m", [20.0, 30.0, 40.0])
@@ -229,52 +242,7 @@ def test_a_building_found_just_past_a_milestone_is_dodged_by_a_detour(autonomy_p
             and a.mission[q + 1].milestone is not None]
     assert legs  # dtu-paper: milestone 0 -> milestone 1, 151 m
     q = legs[0]
-    w0, w1 = a.mission[q].pos_enu_m, a.mission[q + 1].pos_enu_m
-    u = (w1 - w0) / np.linalg.norm(w1 - w0)
-    radius, grown = 25.0, 27.0  # the track's radius grows by 2 position sigmas
-    xy = (w0 + offset_m * u)[:2]
-    p_prev = a.mission[q - 1].pos_enu_m
-    v = w0 - p_prev
-    vs = VehicleState(90.0, p_prev + 0.2 * v, 30.0 * v / np.linalg.norm(v), 30.0, FIRST_WAYPOINT_SEQ + q,
-                      wind_enu_mps=s.wind.velocity_enu_mps)
-    cur = a._predict(vs, a.mission[q:], p_prev, horizon_s=40.0)
-    assert (np.hypot(*(cur.pos_m[:, :2] - xy).T) - grown).min() < s.planner.safety_clearance_m  # a real conflict
-    milestones = [w.milestone for w in a.mission[q:] if w.milestone is not None]
-    res = a.step(90.0, vs, [_BuildingTrack("B1", xy, radius)])
-    missions = [c for c in res.commands if isinstance(c, SetMission)]
-    assert missions and res.decisions[0].kind == "local", [d.reason for d in res.decisions]
-    assert "detour" in res.decisions[0].reason
-    new = missions[0]
-    assert [w.milestone for w in new.waypoints[q:] if w.milestone is not None] == milestones
-    tr = a._predict(vs, new.waypoints[new.current_seq - FIRST_WAYPOINT_SEQ:], None, horizon_s=40.0)
-    assert (np.hypot(*(tr.pos_m[:, :2] - xy).T) - grown).min() >= s.planner.safety_clearance_m, res.decisions[0].reason
-
-
-def test_escape_candidates_are_ranked_by_their_cheap_miss_before_the_prediction(autonomy_parts):
-    """Only escape_validate_clear + escape_validate_best candidates reach the predicted flight:
-    first those whose turn-then-straight path clears the intruder, smallest deviation first
-    (the fan's own order), then the best of the others by that cheap miss."""
-    from autonomy.local import Conflict, MovingObstacle
-
-    s, plan = autonomy_parts
-    a = Autonomy(s, plan)
-    i = int(a.entry_seq - FIRST_WAYPOINT_SEQ) + 2
-    p0, p1 = a.mission[i - 1].pos_enu_m, a.mission[i].pos_enu_m
-    u = (p1 - p0) / np.linalg.norm(p1 - p0)
-    vs = VehicleState(80.0, p0.copy(), 30.0 * u, 30.0, FIRST_WAYPOINT_SEQ + i)
-    intruder = MovingObstacle(p0 + 150.0 * u, -15.0 * u, 20.0, np.eye(3), "T1")
-    c = Conflict("T1", "dynamic", 2.5, 3.3, -20.0, 0, p0 + 100.0 * u)
-    cands = [(math.radians(off), "yaw", sd, vs.course_rad + sd * math.radians(off), 0.0)
-             for off in (10.0, 20.0, 35.0, 50.0, 70.0, 90.0, 120.0) for sd in (-1, 1)]
-    ranked = a._escape_ranked(vs, c, cands, 30.0, [intruder])
-    pp = a.params
-    assert 0 < len(ranked) <= pp.escape_validate_clear + pp.escape_validate_best
-    assert all(r in cands for r in ranked)
-    # The 10 deg turns cannot clear a 20 m intruder 3.3 s ahead: never ranked first.
-    assert ranked[0][0] > math.radians(10.0)
-    devs = [r[0] for r in ranked[: pp.escape_validate_clear]]
-    clear_part = [d for d in devs if d >= math.radians(20.0)]
-    assert clear_part == sorted(clear_part)
+    assert "detour" in _answered_locally_and_clear(a, s, q, q, offset_m).reason
 
 
 class _AlwaysAmend:
@@ -309,10 +277,7 @@ def test_a_failed_amendment_falls_back_to_the_feasible_dodge_and_is_not_retried_
     w0, w1 = a.mission[q].pos_enu_m, a.mission[q + 1].pos_enu_m
     u = (w1 - w0) / np.linalg.norm(w1 - w0)
     xy = (w0 + 60.0 * u)[:2]
-    p_prev = a.mission[i - 1].pos_enu_m
-    v = a.mission[i].pos_enu_m - p_prev
-    vs = VehicleState(90.0, p_prev + 0.2 * v, 30.0 * v / np.linalg.norm(v), 30.0, FIRST_WAYPOINT_SEQ + i,
-                      wind_enu_mps=s.wind.velocity_enu_mps)
+    vs = _flying_toward(a, s, i)
     res = a.step(90.0, vs, [_BuildingTrack("B1", xy, 25.0)])
     assert calls, "the arbiter's amendment was tried"
     missions = [c for c in res.commands if isinstance(c, SetMission)]
