@@ -678,6 +678,7 @@ STEP_PARTS = (
     ("Autonomy", "_conflicts", "conflicts"),  # conflict search on a predicted flight
     ("Autonomy", "_situation", "situation"),  # Situation incl. the dodge attempt
     ("Autonomy", "_try_dodge", "dodge"),  # the paper's dodge + its validation + the escape fan
+    ("Autonomy", "_detour", "detour"),  # the detour beside a building (inside "dodge")
     ("Autonomy", "_validated", "validate"),  # predicted-flight validation of one dodge candidate
     ("Autonomy", "_escape", "escape"),  # the escape fan
     ("Autonomy", "_flight_conflicts", "flight_check"),  # predict + conflicts + fence of one candidate
@@ -753,12 +754,12 @@ def _instrument(rec: dict) -> None:
     situation = Autonomy._situation
 
     @functools.wraps(situation)
-    def situation_noted(self, vehicle, i, world, moving, conflicts):
+    def situation_noted(self, vehicle, i, world, moving, conflicts, *rest):
         st = getattr(tls, "step", None)
         if st is not None and conflicts:
             c = conflicts[0]
             st["conflict"] = [round(float(c.t_s), 2), round(float(c.miss_distance_m), 2), str(c.kind)]
-        return situation(self, vehicle, i, world, moving, conflicts)
+        return situation(self, vehicle, i, world, moving, conflicts, *rest)
     Autonomy._situation = situation_noted
 
     for cls in (RuleArbiter, MdpArbiter):
