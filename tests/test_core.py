@@ -245,6 +245,33 @@ def test_a_building_found_just_past_a_milestone_is_dodged_by_a_detour(autonomy_p
     assert "detour" in _answered_locally_and_clear(a, s, q, q, offset_m).reason
 
 
+def test_escape_candidates_are_ranked_by_their_cheap_miss_before_the_prediction(autonomy_parts):
+    """Only escape_validate_clear + escape_validate_best candidates reach the predicted flight:
+    first those whose turn-then-straight path clears the intruder, smallest deviation first
+    (the fan's own order), then the best of the others by that cheap miss."""
+    from autonomy.local import Conflict, MovingObstacle
+
+    s, plan = autonomy_parts
+    a = Autonomy(s, plan)
+    i = int(a.entry_seq - FIRST_WAYPOINT_SEQ) + 2
+    p0, p1 = a.mission[i - 1].pos_enu_m, a.mission[i].pos_enu_m
+    u = (p1 - p0) / np.linalg.norm(p1 - p0)
+    vs = VehicleState(80.0, p0.copy(), 30.0 * u, 30.0, FIRST_WAYPOINT_SEQ + i)
+    intruder = MovingObstacle(p0 + 150.0 * u, -15.0 * u, 20.0, np.eye(3), "T1")
+    c = Conflict("T1", "dynamic", 2.5, 3.3, -20.0, 0, p0 + 100.0 * u)
+    cands = [(math.radians(off), "yaw", sd, vs.course_rad + sd * math.radians(off), 0.0)
+             for off in (10.0, 20.0, 35.0, 50.0, 70.0, 90.0, 120.0) for sd in (-1, 1)]
+    ranked = a._escape_ranked(vs, c, cands, 30.0, [intruder])
+    pp = a.params
+    assert 0 < len(ranked) <= pp.escape_validate_clear + pp.escape_validate_best
+    assert all(r in cands for r in ranked)
+    # The 10 deg turns cannot clear a 20 m intruder 3.3 s ahead: never ranked first.
+    assert ranked[0][0] > math.radians(10.0)
+    devs = [r[0] for r in ranked[: pp.escape_validate_clear]]
+    clear_part = [d for d in devs if d >= math.radians(20.0)]
+    assert clear_part == sorted(clear_part)
+
+
 class _AlwaysAmend:
     """An arbiter that amends the global path whenever there is a conflict (the MDP may)."""
 
