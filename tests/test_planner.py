@@ -211,3 +211,45 @@ def test_cli_formats_to_stdout():
             assert r.stdout.startswith("QGC WPL 110")
         else:
             json.loads(r.stdout)
+
+
+def _corner_world():
+    """A 90 deg corner at (200, 0) and a building inside it, 28 m from the corner on its bisector:
+    the 53.7 m turn polygon passes 22.2 m from the corner (5.8 m from the wall), the 42.8 m one
+    17.7 m (10.3 m from the wall); both legs pass 13.9 m from the wall."""
+    from autonomy.scenario import Cylinder, Fence, UavLimits
+    from autonomy.world import ObstacleSet
+
+    uav = UavLimits(cruise_speed_mps=30.0, min_turn_radius_m=42.8, max_climb_rate_mps=8.0, max_climb_angle_deg=30.0,
+                    max_roll_deg=65.0, max_pitch_deg=25.0, min_pitch_deg=-20.0, l1_damping=0.75, l1_period_s=15.0,
+                    declared_turn_radius_m=42.8)
+    c = (28.0 + 20.0) / np.sqrt(2.0)
+    cyl = Cylinder(np.array([200.0 - c, c]), 20.0, 400.0)
+    fence = Fence(np.array([[-100.0, -100.0], [400.0, -100.0], [400.0, 400.0], [-100.0, 400.0]]), (), 50.0, 300.0)
+    pts = np.array([[0.0, 0.0, 150.0], [200.0, 0.0, 150.0], [200.0, 200.0, 150.0]])
+    return pts, World(fence, ObstacleSet.from_obstacles([cyl])), uav
+
+
+def test_mission_corner_that_a_wide_turn_cuts_into_a_building_is_drawn_at_r_min():
+    from autonomy.planner import mission_from_corners
+
+    pts, world, uav = _corner_world()
+    assert not check_path(pts, world, uav, 8.0)  # the corner path is valid at R_min
+    wide, _, _ = mission_from_corners(pts, ["entry", "path", "return"], [None] * 3, 53.7, min_radius_m=42.8)
+    assert any(v.kind == "clearance" for v in check_path(wide, world, uav, 8.0))
+    kept, roles, ms = mission_from_corners(pts, ["entry", "path", "return"], [None] * 3, 53.7, min_radius_m=42.8,
+                                           clear_of=world, uav=uav, clearance_m=8.0)
+    assert not check_path(kept, world, uav, 8.0)
+    assert len(kept) == len(wide) and roles.count("path") == 1 and roles.count("turn") == len(kept) - 3
+    # Where the wide turn keeps the clearance it is kept: same mission with and without the world.
+    far, _, _ = mission_from_corners(pts, ["entry", "path", "return"], [None] * 3, 53.7, min_radius_m=42.8,
+                                     clear_of=World(world.fence, world.obstacles.__class__.from_obstacles([])),
+                                     uav=uav, clearance_m=8.0)
+    np.testing.assert_array_equal(far, wide)
+
+
+def test_random_scenario_whose_wide_corner_cut_a_building_plans():
+    """Monte Carlo seed 1042 raised PlanValidationError (a mission corner 3.3 m from a building for
+    8 m of planning clearance) before such corners fell back to R_min."""
+    s = random_scenario(1042)
+    assert_plan_valid(plan_global(s), s)
