@@ -49,7 +49,7 @@ from .planner import (
     _shortcut,
     dubins_bridge_m,
     dubins_polyline_m,
-    mission_from_corners,
+    valid_mission_from_corners,
     with_approach,
     node_clearance_m,
     polyline_length_m,
@@ -361,10 +361,8 @@ def plan_lawnmower(scenario: Scenario, world: World | None = None) -> GlobalPlan
                 ms_index = [i for i, r in enumerate(roles) if r == "milestone"]
                 require_valid(waypoints, plan_world, uav, p.planning_clearance_m, milestones_m=waypoints[ms_index],
                               what="lawnmower plan")
-                m_pts, m_roles, m_ms = mission_from_corners(waypoints, roles, ms, uav.corner_radius_m,
-                                                            min_radius_m=uav.min_turn_radius_m, clear_of=plan_world,
-                                                            uav=uav, clearance_m=p.planning_clearance_m)
-                require_valid(m_pts, plan_world, uav, p.planning_clearance_m, what="lawnmower mission")
+                m_pts, m_roles, m_ms = valid_mission_from_corners(waypoints, roles, ms, uav, plan_world,
+                                                                  p.planning_clearance_m, what="lawnmower mission")
                 short, breach = _predicted_shortfall_m(scenario, world, m_pts)
                 if not np.any(short > 0) and not np.any(breach > 0):
                     break

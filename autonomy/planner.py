@@ -302,10 +302,8 @@ def _route(scenario, world, roadmap, node_risk, resolution, entry_node, goals, p
     ms_pts = waypoints[list(ms_index)]
     require_valid(waypoints, world, uav, p.planning_clearance_m, milestones_m=ms_pts, what="global plan")
     ms_of_wp = {idx: m for idx, m in zip(ms_index, kept)}
-    m_pts, m_roles, m_ms = mission_from_corners(waypoints, roles, [ms_of_wp.get(i) for i in range(len(roles))],
-                                                uav.corner_radius_m, min_radius_m=uav.min_turn_radius_m,
-                                                clear_of=world, uav=uav, clearance_m=p.planning_clearance_m)
-    require_valid(m_pts, world, uav, p.planning_clearance_m, what="global plan's mission")
+    m_pts, m_roles, m_ms = valid_mission_from_corners(waypoints, roles, [ms_of_wp.get(i) for i in range(len(roles))],
+                                                      uav, world, p.planning_clearance_m, what="global plan's mission")
     return _Route(waypoints, tuple(roles), tuple(ms_index), tuple(dropped), tuple(kept), m_pts, tuple(m_roles), tuple(m_ms))
 
 
@@ -491,31 +489,19 @@ def mission_horizon_s(scenario: Scenario, mission_m: np.ndarray) -> float:
 MISSION_MAX_TURN_RAD = math.radians(45.0)
 
 
-def mission_from_corners(points_m, roles, milestones, radius_m: float, first: int = 1, min_radius_m: float | None = None,
-                         *, clear_of: World | None = None, uav=None, clearance_m: float = 0.0):
+def mission_from_corners(points_m, roles, milestones, radius_m: float, first: int = 1, min_radius_m: float | None = None):
     """Densify sharp corners (autonomy.turns) keeping per-waypoint roles and milestone ids.
 
     A replaced corner's middle polygon vertex keeps its role and milestone; the other
     vertices are "turn" waypoints.
-
-    ``clear_of`` (with ``uav`` and ``clearance_m``): a corner whose polygon at ``radius_m``
-    breaks the clearance, the fence or the turn fit in that world (a wider turn cuts further
-    inside the corner, towards a building there) is drawn at ``min_radius_m`` instead: that
-    polygon circumscribes the R_min fillet the corner was validated with, between that arc and
-    the two legs, so it keeps what they keep.  The caller still validates the result.
     """
     r_min = min_radius_m if min_radius_m is not None else radius_m
-    n = len(points_m)
-    r_max = np.full(n, float(radius_m))
-    for _ in range(n if clear_of is not None else 1):
-        radii = corner_radii_m(points_m, min(r_min, radius_m), r_max, MISSION_MAX_TURN_RAD, first=first)
-        pts, origin, middle = densify_corners(points_m, radii, MISSION_MAX_TURN_RAD, first=first)
-        if clear_of is None:
-            break
-        bad = _corners_breaking(pts, origin, clear_of, uav, clearance_m) & (r_max > r_min + 1e-9)
-        if not bad.any():
-            break
-        r_max[bad] = min(r_min, radius_m)
+    radii = corner_radii_m(points_m, min(r_min, radius_m), radius_m, MISSION_MAX_TURN_RAD, first=first)
+    return _densified_mission(points_m, roles, milestones, radii, first)[:3]
+
+
+def _densified_mission(points_m, roles, milestones, radii, first: int):
+    pts, origin, middle = densify_corners(points_m, radii, MISSION_MAX_TURN_RAD, first=first)
     mids = {v: k for k, v in middle.items()}
     out_roles, out_ms = [], []
     for j, o in enumerate(origin):
@@ -525,21 +511,34 @@ def mission_from_corners(points_m, roles, milestones, radius_m: float, first: in
         else:
             out_roles.append(roles[o])
             out_ms.append(milestones[o])
-    return pts, out_roles, out_ms
+    return pts, out_roles, out_ms, origin
 
 
-def _corners_breaking(pts: np.ndarray, origin, world: World, uav, clearance_m: float) -> np.ndarray:
-    """Per input corner (len(origin[-1]) + 1,): does a violation of the densified path touch it."""
-    from .validate import check_path  # (the module imports stay as they are)
+def valid_mission_from_corners(points_m, roles, milestones, uav, world: World, clearance_m: float, *, what: str):
+    """:func:`mission_from_corners` at the guidance's corner radius (``uav.corner_radius_m``), validated
+    (autonomy.validate) in ``world`` with ``clearance_m``; PlanValidationError if it is not flyable.
 
-    origin = np.asarray(origin)
-    bad = np.zeros(int(origin[-1]) + 1, dtype=bool)
-    for v in check_path(pts, world, uav, clearance_m):
+    A corner whose polygon at that radius breaks the clearance, the fence or the turn fit (a
+    wider turn cuts further inside the corner, towards a building standing there) is drawn at
+    R_min instead: that polygon circumscribes the R_min fillet the corner path was validated
+    with and lies between that arc and the two legs, so it keeps what they keep.  Corners that
+    keep everything at the wider radius are left as :func:`mission_from_corners` draws them.
+    """
+    from .validate import check_path, raise_violations  # (the module imports stay as they are)
+
+    r_min = min(uav.min_turn_radius_m, uav.corner_radius_m)
+    r_max = np.full(len(points_m), float(uav.corner_radius_m))
+    while True:
+        radii = corner_radii_m(points_m, r_min, r_max, MISSION_MAX_TURN_RAD)
+        pts, m_roles, m_ms, origin = _densified_mission(points_m, roles, milestones, radii, 1)
+        violations = check_path(pts, world, uav, clearance_m)
         # A violation's index is a waypoint or the segment starting there: both ends count.
-        for j in (v.index, v.index + 1):
-            if 0 <= j < len(origin):
-                bad[origin[j]] = True
-    return bad
+        touched = {origin[j] for v in violations for j in (v.index, v.index + 1) if 0 <= j < len(origin)}
+        wide = [k for k in touched if r_max[k] > r_min + 1e-9]
+        if not wide:
+            raise_violations(violations, what)
+            return pts, m_roles, m_ms
+        r_max[wide] = r_min
 
 
 def _arrival(roadmap: Roadmap, nodes: np.ndarray) -> tuple[float, float]:
@@ -987,10 +986,8 @@ def replan_route(
     ms_iter = iter(keep_ms)
     ms_ids2 = [next(ms_iter) if r == "milestone" else None for r in roles2]
     keep_roles = list(roles2)
-    pts2, roles2, ms_ids2 = mission_from_corners(pts2, keep_roles, ms_ids2, uav.corner_radius_m,
-                                                   min_radius_m=uav.min_turn_radius_m,
-                                                   clear_of=world, uav=uav, clearance_m=start_clearance)
-    require_valid(pts2, world, uav, start_clearance, what="amended path")
+    pts2, roles2, ms_ids2 = valid_mission_from_corners(pts2, keep_roles, ms_ids2, uav, world, start_clearance,
+                                                         what="amended path")
     # The start turn: the aircraft flies ``heading_rad`` into the start point (the virtual point
     # behind it only gives the heading; it is not flown, so it enters no clearance check).
     t = fillet_tangent_lengths_m(np.vstack([behind[None, :], pts2]), uav.min_turn_radius_m)

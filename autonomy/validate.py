@@ -202,7 +202,11 @@ def check_path(
 
 def require_valid(waypoints_m, world: World, uav: UavLimits, clearance_m: float, *, what: str = "plan", **kw) -> None:
     """Raise PlanValidationError (one line, the first few violations) if the path breaks an invariant."""
-    v = check_path(waypoints_m, world, uav, clearance_m, **kw)
+    raise_violations(check_path(waypoints_m, world, uav, clearance_m, **kw), what)
+
+
+def raise_violations(v: tuple[Violation, ...], what: str) -> None:
+    """Raise PlanValidationError for the violations ``v`` of ``what`` (nothing when empty)."""
     if v:
         more = f" (+{len(v) - 3} more)" if len(v) > 3 else ""
         raise PlanValidationError(f"{what} is not flyable: " + "; ".join(str(x) for x in v[:3]) + more, v)

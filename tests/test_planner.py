@@ -231,21 +231,27 @@ def _corner_world():
 
 
 def test_mission_corner_that_a_wide_turn_cuts_into_a_building_is_drawn_at_r_min():
-    from autonomy.planner import mission_from_corners
+    from autonomy.errors import PlanValidationError
+    from autonomy.planner import mission_from_corners, valid_mission_from_corners
+    from autonomy.world import ObstacleSet
 
     pts, world, uav = _corner_world()
+    roles = ["entry", "path", "return"]
+    assert uav.corner_radius_m == pytest.approx(53.7, abs=0.05)
     assert not check_path(pts, world, uav, 8.0)  # the corner path is valid at R_min
-    wide, _, _ = mission_from_corners(pts, ["entry", "path", "return"], [None] * 3, 53.7, min_radius_m=42.8)
+    wide, _, _ = mission_from_corners(pts, roles, [None] * 3, uav.corner_radius_m, min_radius_m=42.8)
     assert any(v.kind == "clearance" for v in check_path(wide, world, uav, 8.0))
-    kept, roles, ms = mission_from_corners(pts, ["entry", "path", "return"], [None] * 3, 53.7, min_radius_m=42.8,
-                                           clear_of=world, uav=uav, clearance_m=8.0)
+    kept, k_roles, _ = valid_mission_from_corners(pts, roles, [None] * 3, uav, world, 8.0, what="test")
     assert not check_path(kept, world, uav, 8.0)
-    assert len(kept) == len(wide) and roles.count("path") == 1 and roles.count("turn") == len(kept) - 3
-    # Where the wide turn keeps the clearance it is kept: same mission with and without the world.
-    far, _, _ = mission_from_corners(pts, ["entry", "path", "return"], [None] * 3, 53.7, min_radius_m=42.8,
-                                     clear_of=World(world.fence, world.obstacles.__class__.from_obstacles([])),
-                                     uav=uav, clearance_m=8.0)
+    assert len(kept) == len(wide) and k_roles.count("path") == 1 and k_roles.count("turn") == len(kept) - 3
+    assert not np.allclose(kept, wide)
+    # Where the wide turn keeps the clearance it is kept: the same mission as without the check.
+    empty = World(world.fence, ObstacleSet.from_obstacles([]))
+    far, _, _ = valid_mission_from_corners(pts, roles, [None] * 3, uav, empty, 8.0, what="test")
     np.testing.assert_array_equal(far, wide)
+    # What R_min cannot fix is still refused: a clearance the corner path itself does not keep.
+    with pytest.raises(PlanValidationError, match="^test is not flyable: "):
+        valid_mission_from_corners(pts, roles, [None] * 3, uav, world, 15.0, what="test")
 
 
 def test_random_scenario_whose_wide_corner_cut_a_building_plans():
