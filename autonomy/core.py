@@ -45,7 +45,7 @@ from .local import DodgeResult, MovingObstacle, conflicts_on_track, plan_dynamic
 from .predict import PredictedTrack, predict_track
 from .planner import (GlobalPlan, _planning_world, edge_breaches_m, mission_from_corners, mission_horizon_s,
                       node_clearance_m, replan_route)
-from .scenario import Cylinder, Scenario
+from .scenario import Cylinder, Scenario, points_in_polygon
 from .world import ObstacleSet, World
 
 FIRST_WAYPOINT_SEQ = 2  # 0 = home, 1 = NAV_TAKEOFF
@@ -164,6 +164,10 @@ class AutonomyParams:
     # random scenarios), and a dodge that grazes the edge on the prediction breaches it in flight.
     fence_margin_m: float = 8.0
     intruder_turn_s: float = 4.0  # aircraft are also kept clear of as if they stayed where they are, this long
+    # The current mission's predicted flight leaving the fence by more than this within the
+    # horizon (a dodge flown earlier made the aircraft meet a later corner at another heading):
+    # the rest of the tour is amended inside the fence (Autonomy._fence_watch).
+    fence_watch_m: float = 0.0
     slow_factor: float = 0.75  # SLOW_DOWN flies this share of cruise speed
     fast_factor: float = 1.15
 
@@ -374,6 +378,10 @@ class Autonomy:
             c0 = conflicts[0] if conflicts else None
             if c0 is None or c0.t_s > self.params.urgent_s or c0.miss_distance_m >= 0.0:
                 return StepResult()
+        if not conflicts and not cooling:
+            watched = self._fence_watch(now_s, vehicle, i, world, track)
+            if watched is not None:
+                return watched
         situation, dodge = self._situation(vehicle, i, world, moving, conflicts, track)
         self._decided_on = situation
         dodge_error = dodge if isinstance(dodge, str) else None
@@ -408,6 +416,33 @@ class Autonomy:
             extra = self._escape_after_failure(now_s, vehicle, i, world, moving, conflicts[0], situation)
             res = StepResult(res.commands + extra.commands, res.decisions + extra.decisions)
         return StepResult(res.commands, returned_log + res.decisions) if returned_log else res
+
+    def _fence_watch(self, now_s, vehicle, i, world, track) -> StepResult | None:
+        """No obstacle in the way, but the current mission's predicted flight leaves the fence within
+        the horizon: amend the rest of the tour (the amendment's whole predicted flight is kept
+        inside the fence, :meth:`_global`).  ArduPlane answers a breach with its fence action (RTL),
+        which ends the survey.  Outside the arbiter: the breach is an invariant of the mission, as the
+        hold's clearance is, not a state the policy weighs.  Not before the entry (the run-in may
+        start outside the fence), not on the hold (chosen inside it), not from outside the fence."""
+        t, pos, _ = track
+        if self._before_entry(vehicle) or self._holding(i) or not len(t):
+            return None
+        poly = self.scenario.fence.polygon_enu_m
+        if not points_in_polygon(np.asarray(vehicle.pos_enu_m, float)[None, :2], poly)[0]:
+            return None
+        outside = ~points_in_polygon(pos[:, :2], poly)
+        if not outside.any():
+            return None
+        beyond = float(edge_breaches_m(poly, pos).max(initial=0.0))
+        if beyond <= self.params.fence_watch_m:
+            return None
+        t_out = float(t[int(np.argmax(outside))])
+        reason = f"predicted flight leaves the fence by {beyond:.1f} m in {t_out:.1f} s: amending the global path"
+        # A breach deeper than the prediction's error (fence_margin_m) ends the survey on the real
+        # autopilot (its fence action): then an amendment may give up milestones to stay inside;
+        # a shallower one is no reason to.
+        return self._global(now_s, vehicle, i, world, Action.GLOBAL_REPLAN, reason,
+                            keep_milestones=beyond <= self.params.fence_margin_m)
 
     def _escape_after_failure(self, now_s, vehicle, i, world, moving, c, situation) -> StepResult:
         """The amendment failed (often: the aircraft, next to a building that just appeared, reaches
@@ -968,7 +1003,10 @@ class Autonomy:
         self._dodge_side = res.side or self._dodge_side
         return self._set_mission(new, FIRST_WAYPOINT_SEQ + i, FIRST_WAYPOINT_SEQ + min(insert_at, i), reason)
 
-    def _global(self, now_s, vehicle, i, world, action, reason) -> StepResult:
+    def _global(self, now_s, vehicle, i, world, action, reason, keep_milestones: bool = False) -> StepResult:
+        """Amend the rest of the tour (replan_route from the aircraft, or from the entry before it).
+        ``keep_milestones``: an amendment that drops a milestone or declares one unsafe counts as
+        failed (the fence watch, for a breach predicted within the prediction's error)."""
         ms = [w.milestone for w in self.mission[i:] if w.milestone is not None
               and w.milestone not in self.visited and w.milestone not in self.unsafe]
         # Before the entry the amendment starts at the entry (the aircraft may be outside the
@@ -1027,6 +1065,9 @@ class Autonomy:
                 if inset_world is None:
                     break
                 grown_world = World(inset_world.fence, grown_world.obstacles)
+        if route is not None and keep_milestones and (route.dropped or route.unsafe):
+            why = f"it drops milestones {sorted(set(route.dropped) | set(route.unsafe))}"
+            route = None
         if route is None:
             # A failed attempt waits out the cooldown too (100-300 ms each; and a step that acts
             # on nothing new for that long has flown the validation scenarios safer: 5037 met an

@@ -321,3 +321,70 @@ def test_a_failed_amendment_falls_back_to_the_feasible_dodge_and_is_not_retried_
     assert len(calls) == 1
     b.step(90.0 + b.params.cooldown_s + 0.05, vs, [_BuildingTrack("B1", xy, 25.0)])
     assert len(calls) == 2
+
+
+def _heading_out_of_the_fence(a, s, edge: int, inside_m: float):
+    """The aircraft ``inside_m`` inside the middle of fence edge ``edge``, flying straight out of the
+    fence, its current waypoint 250 m back inside (a mission it cannot turn onto in time)."""
+    from autonomy.core import MissionWaypoint
+
+    poly = s.fence.polygon_enu_m
+    p0, p1 = poly[edge], poly[(edge + 1) % len(poly)]
+    mid = 0.5 * (p0 + p1)
+    along = (p1 - p0) / np.linalg.norm(p1 - p0)
+    inward = np.array([-along[1], along[0]])  # the polygon is counter-clockwise
+    i = int(a.entry_seq - FIRST_WAYPOINT_SEQ) + 2
+    a.mission = a.mission[:i] + (MissionWaypoint(np.array([*(mid + 250.0 * inward), 180.0]), "path"),) + a.mission[i:]
+    a._track_cache = None
+    return VehicleState(90.0, np.array([*(mid + inside_m * inward), 180.0]), np.array([*(-30.0 * inward), 0.0]), 30.0,
+                        FIRST_WAYPOINT_SEQ + i, wind_enu_mps=s.wind.velocity_enu_mps), i
+
+
+def test_a_predicted_fence_breach_is_answered_by_an_amendment_and_not_retried_at_once(autonomy_parts, monkeypatch):
+    """No obstacle in the way, but the current mission's predicted flight leaves the fence: the step
+    tries to amend the tour (here nothing can turn in time: it fails, keeps the mission, and waits
+    out the cooldown before searching again); flying inside the fence, nothing happens."""
+    import autonomy.core as core
+    from autonomy.planner import edge_breaches_m
+
+    s, plan = autonomy_parts
+    a = Autonomy(s, plan)
+    vs, i = _heading_out_of_the_fence(a, s, edge=0, inside_m=40.0)
+    assert edge_breaches_m(s.fence.polygon_enu_m, a._predict(vs, a.mission[i:], None).pos_m).max() > 20.0
+    calls = []
+    real = core.replan_route
+    monkeypatch.setattr(core, "replan_route", lambda *args, **kw: calls.append(1) or real(*args, **kw))
+    before = a.mission
+    res = a.step(90.0, vs, [])
+    assert calls and res.commands == () and a.mission is before
+    (d,) = res.decisions
+    assert d.action == "global_replan" and d.kind is None
+    assert d.reason.startswith("predicted flight leaves the fence by ") and "amendment failed" in d.reason
+    assert a.step(90.5, vs, []).decisions == () and len(calls) == 1  # within the cooldown
+    # The same aircraft on its planned leg, inside the fence: no decision at all.
+    b = Autonomy(s, plan)
+    first = int(b.entry_seq - FIRST_WAYPOINT_SEQ) + 2
+    assert b.step(90.0, _flying_toward(b, s, first), []).decisions == ()
+
+
+@pytest.mark.slow
+def test_the_fence_watch_keeps_a_random_scenario_inside_the_fence():
+    """Monte Carlo seed 1016: after a dodge, the tour's later corners are met at another heading and
+    the flight swings 10-20 m out of the fence twice.  The fence watch amends the tour in time (the
+    first three searches fail, the fourth, 16.7 s ahead, succeeds): no breach.  Without it, the
+    same flight breaches."""
+    import dataclasses
+
+    from autonomy.mdp import configure
+    from sitl.scenario_gen import random_scenario
+    from sitl.simulate import SimConfig, run_simulation
+
+    sc = random_scenario(1016)
+    r = run_simulation(sc, config=SimConfig(seed=1016))
+    assert r.report["fence_breaches"] == 0 and r.report["collisions"] == 0 and r.report["completed"]
+    watched = [d for d in r.autonomy.decisions if d.reason.startswith("predicted flight leaves the fence")]
+    assert any(d.kind == "global" for d in watched)
+    tuned_sc, arbiter, tuned = configure(sc, tune_planner=True)
+    off = run_simulation(tuned_sc, config=SimConfig(seed=1016), arbiter=arbiter,
+                         params=dataclasses.replace(tuned, fence_watch_m=math.inf))
+    assert off.report["fence_breaches"] >= 1

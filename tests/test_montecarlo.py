@@ -14,7 +14,7 @@ import pytest
 
 from sitl.sweep import run_jobs
 
-SEEDS = tuple(range(1000, 1030))  # 30 scenarios
+SEEDS = tuple(range(1000, 1060))  # 60 scenarios
 
 
 @pytest.mark.slow
@@ -26,7 +26,9 @@ def test_random_scenarios_have_no_collisions():
     1011 changes and meets a building appearing 1.8 s ahead (-13.2 m).  With detours beside a
     building found near a waypoint and the escape fan's candidates ranked before they are
     predicted, 0 collisions again (min separation 5.70 m, seed 1008): 1011's flight is elsewhere
-    when that building appears."""
+    when that building appears.  With mission corners that cut into a building drawn at R_min
+    (seed 1042 raised PlanValidationError before), seeds 1000-1059: all 60 plan, fly and complete,
+    0 collisions, 0 clearance violations (lowest 5.25 m, seed 1025), 13 fence breaches."""
     rows = run_jobs([{"random_seed": s, "run": 0, "sensor_seed": s} for s in SEEDS],
                     workers=int(os.environ.get("UAV_MC_JOBS", "2")), progress_label="monte carlo")
     failed = {r["random_seed"]: r["error"] for r in rows if r.get("error")}
@@ -36,6 +38,6 @@ def test_random_scenarios_have_no_collisions():
                f"in seeds {collided}; min separation {min((r['min_separation_m'] for r in flown), default=float('nan')):.2f} m; "
                f"planning failures {failed}")
     print(summary)
-    assert len(rows) >= 30
+    assert len(rows) >= 60
     assert not collided, summary
     assert not failed, summary
