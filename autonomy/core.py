@@ -222,6 +222,7 @@ class Autonomy:
         self.speed_target_mps = scenario.uav.cruise_speed_mps
         self._origin: tuple[int, np.ndarray] | None = None  # (seq made current, position then)
         self._track_cache = None
+        self._fence_cache = None  # (the prediction, its points outside the fence): Autonomy._fence_watch
         self._vehicle: VehicleState | None = None
         self._milestone_cache = None  # (world, milestone id, unsafe, risk)
 
@@ -425,13 +426,18 @@ class Autonomy:
         hold's clearance is, not a state the policy weighs.  Not before the entry (the run-in may
         start outside the fence), not on the hold (chosen inside it), not from outside the fence."""
         t, pos, _ = track
-        if self._before_entry(vehicle) or self._holding(i) or not len(t):
+        if self._before_entry(vehicle) or self._holding(i) or not len(t) or self._track_cache is None:
+            return None
+        # Which points of the prediction lie outside: once per prediction (every repredict_s),
+        # not every step (0.2-0.4 ms each on 250 points: the daemon's CPU budget).
+        full = self._track_cache[2]
+        if self._fence_cache is None or self._fence_cache[0] is not full:
+            self._fence_cache = (full, ~points_in_polygon(full.pos_m[:, :2], self.scenario.fence.polygon_enu_m))
+        outside = self._fence_cache[1][len(full.t_s) - len(t):]
+        if not outside.any():
             return None
         poly = self.scenario.fence.polygon_enu_m
         if not points_in_polygon(np.asarray(vehicle.pos_enu_m, float)[None, :2], poly)[0]:
-            return None
-        outside = ~points_in_polygon(pos[:, :2], poly)
-        if not outside.any():
             return None
         beyond = float(edge_breaches_m(poly, pos).max(initial=0.0))
         if beyond <= self.params.fence_watch_m:
