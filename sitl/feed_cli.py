@@ -23,6 +23,9 @@ def add_feed_arguments(parser) -> None:
                         help="mission time zero for pop-ups and encounters: first pose received (default), "
                              "first armed heartbeat, or vehicle boot (all measured on the vehicle's time_boot_ms)")
     parser.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    parser.add_argument("--speedup", type=float, default=1.0, metavar="X",
+                        help="the vehicle runs X times faster than real time (a sped-up emulator): publish at "
+                             "X times [sensor] rate_hz of wall time, so the sensor keeps its rate in simulated time")
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S wall-clock seconds")
     parser.add_argument("--silence", type=float, default=2.0, metavar="S",
                         help="stop publishing when no pose arrived for S seconds (default 2)")
@@ -35,6 +38,8 @@ def run_feed(args, scenario) -> int:
 
     from .feed import run_sensor_feed
 
+    if not args.speedup > 0:
+        raise CliError("--speedup: must be > 0")
     try:
         settings = ZenohSettings.connecting_to(args.zenoh)
     except ZenohSettingsError as e:
@@ -44,6 +49,7 @@ def run_feed(args, scenario) -> int:
             run_sensor_feed(
                 scenario, args.mavlink, settings, args.vehicle_id, time_base=args.time_base, seed=args.seed,
                 silence_s=args.silence, duration_s=args.duration,
+                rate_hz=scenario.sensor.rate_hz * args.speedup,
             )
         )
     except KeyboardInterrupt:

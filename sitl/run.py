@@ -223,7 +223,7 @@ def run_sitl(args, scenario) -> int:
         "emulator": [py, "-c", "from sitl.run import _emulator_main; _emulator_main()", scen_path, str(args.speedup),
                      "1" if args.trust_turn_radius else "0"] + [f"udpout:127.0.0.1:{p}" for p in ports],
         "feed": [py, "-m", "daemon.cli", "feed", scen_path, *trust, *sets, "--mavlink", feed_url,
-                 "--zenoh", endpoint, "--vehicle-id", VEHICLE_ID, "--time-base", "armed"],
+                 "--zenoh", endpoint, "--vehicle-id", VEHICLE_ID, "--time-base", "armed", "--speedup", str(args.speedup)],
         "daemon": [py, "-m", "daemon.cli", "run", "--config", str(tmp / "daemon.toml")],
     }
     procs: dict[str, subprocess.Popen] = {}

@@ -210,3 +210,30 @@ async def test_feed_against_the_emulator_at_home():
     assert len(msgs) >= 8
     assert all(sorted(d.id for d in m.detections) == ["cylinder-0", "cylinder-1"] for m in msgs)
     assert 0.07 <= float(np.median(np.diff([m.stamp_s for m in msgs]))) <= 0.14
+
+
+def test_feed_cli_publishes_at_the_sensor_rate_of_simulated_time(monkeypatch):
+    """`feed --speedup X` (what `sitl --speedup X` passes) publishes X times [sensor] rate_hz of wall
+    time, so a sped-up vehicle still sees its sensor at rate_hz; a non-positive X is a one-line error."""
+    import argparse
+
+    import sitl.feed as feed_mod
+    from daemon.cli import CliError
+    from sitl.feed import FeedStats
+    from sitl.feed_cli import add_feed_arguments, run_feed
+
+    seen = {}
+
+    async def fake_feed(scenario, url, settings, vehicle_id, **kw):
+        seen.update(kw)
+        return FeedStats()
+
+    monkeypatch.setattr(feed_mod, "run_sensor_feed", fake_feed)
+    parser = argparse.ArgumentParser()
+    add_feed_arguments(parser)
+    assert run_feed(parser.parse_args(["--mavlink", "udpin:127.0.0.1:1", "--speedup", "5"]), DTU) == 0
+    assert seen["rate_hz"] == pytest.approx(5 * DTU.sensor.rate_hz)
+    assert run_feed(parser.parse_args(["--mavlink", "udpin:127.0.0.1:1"]), DTU) == 0
+    assert seen["rate_hz"] == pytest.approx(DTU.sensor.rate_hz)
+    with pytest.raises(CliError, match="^--speedup: must be > 0$"):
+        run_feed(parser.parse_args(["--mavlink", "udpin:127.0.0.1:1", "--speedup", "0"]), DTU)
