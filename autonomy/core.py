@@ -45,7 +45,7 @@ from .local import DodgeResult, MovingObstacle, conflicts_on_track, plan_dynamic
 from .predict import PredictedTrack, predict_track
 from .planner import (GlobalPlan, _planning_world, edge_breaches_m, mission_from_corners, mission_horizon_s,
                       node_clearance_m, replan_route)
-from .scenario import Cylinder, Scenario, points_in_polygon
+from .scenario import Cylinder, Scenario
 from .world import ObstacleSet, World
 
 FIRST_WAYPOINT_SEQ = 2  # 0 = home, 1 = NAV_TAKEOFF
@@ -430,16 +430,14 @@ class Autonomy:
             return None
         # Which points of the prediction lie outside: once per prediction (every repredict_s),
         # not every step (0.2-0.4 ms each on 250 points: the daemon's CPU budget).
+        fence = self.scenario.fence
         full = self._track_cache[2]
         if self._fence_cache is None or self._fence_cache[0] is not full:
-            self._fence_cache = (full, ~points_in_polygon(full.pos_m[:, :2], self.scenario.fence.polygon_enu_m))
-        outside = self._fence_cache[1][len(full.t_s) - len(t):]
-        if not outside.any():
+            self._fence_cache = (full, ~fence.contains_xy(full.pos_m[:, :2]))
+        outside = self._fence_cache[1][len(full.t_s) - len(t):]  # the step's track is a suffix of it
+        if not outside.any() or not bool(fence.contains_xy(np.asarray(vehicle.pos_enu_m, float)[:2])):
             return None
-        poly = self.scenario.fence.polygon_enu_m
-        if not points_in_polygon(np.asarray(vehicle.pos_enu_m, float)[None, :2], poly)[0]:
-            return None
-        beyond = float(edge_breaches_m(poly, pos).max(initial=0.0))
+        beyond = float(edge_breaches_m(fence.polygon_enu_m, pos[outside]).max(initial=0.0))
         if beyond <= self.params.fence_watch_m:
             return None
         t_out = float(t[int(np.argmax(outside))])

@@ -49,7 +49,7 @@ from .scenario import Fence, Scenario, inset_polygon, points_in_polygon, with_pl
 from .search import astar_roadmap
 from .predict import predict_track
 from .turns import corner_radii_m, densify_corners
-from .validate import fillet_arcs_m, fillet_tangent_lengths_m, require_valid
+from .validate import check_path, fillet_arcs_m, fillet_tangent_lengths_m, raise_violations, require_valid
 from .world import ObstacleSet, World
 
 
@@ -524,8 +524,6 @@ def valid_mission_from_corners(points_m, roles, milestones, uav, world: World, c
     with and lies between that arc and the two legs, so it keeps what they keep.  Corners that
     keep everything at the wider radius are left as :func:`mission_from_corners` draws them.
     """
-    from .validate import check_path, raise_violations  # (the module imports stay as they are)
-
     r_min = min(uav.min_turn_radius_m, uav.corner_radius_m)
     r_max = np.full(len(points_m), float(uav.corner_radius_m))
     while True:
