@@ -79,6 +79,7 @@ class SimResult:
     sphere_tracks: dict = field(default_factory=dict)  # id -> (t, xyz)
     dodge_points_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     wall_time_s: float = 0.0
+    building_separation_m: np.ndarray = field(default_factory=lambda: np.zeros(0))  # times_s' samples, buildings only
 
 
 def plan_for(scenario: Scenario) -> GlobalPlan:
@@ -230,6 +231,7 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
         coverage_resolution_m=raster.resolution_m,
         sphere_tracks={k: np.array(v) for k, v in sphere_tracks.items()},
         dodge_points_m=np.array(dodge_pts).reshape(-1, 3), wall_time_s=time.perf_counter() - wall0,
+        building_separation_m=np.array(seps_b),
     )
 
 
