@@ -588,20 +588,69 @@ class _LegSearch:
         self.extra_points.extend(br[:-1].tolist())
         return np.concatenate([[int(prev[-1])], np.arange(first, first + len(br) - 1), [goal]]).astype(np.int64)
 
-    def leg(self, start: int, goal: int, visits, arrived_by: np.ndarray | None) -> tuple[np.ndarray, ...]:
+    def leg(self, start: int, goal: int, visits, arrived_by: np.ndarray | None) -> "_Arrivals | tuple":
         """Candidate paths start -> goal (cheapest first, distinct final edges), flown on from the
-        heading of ``arrived_by`` (the previous leg's nodes; None = free heading). Empty if none."""
+        heading of ``arrived_by`` (the previous leg's nodes; None = free heading). Empty if none.
+
+        The search stops at its first arrival; the other arrivals (the same search run on, about
+        five times its cost) are searched only when a caller goes past the first (:class:`_Arrivals`)."""
         heading, straight = (None, math.inf) if arrived_by is None or len(arrived_by) < 2 else self.heading_of(arrived_by)
-        res = astar_roadmap(
-            self.roadmap, start, goal,
-            node_risk=self.node_risk, visit_counts=visits, revisit_penalty=self.revisit_penalty,
-            risk_weight_m=self.risk_weight_m, turn_radius_m=self.turn_radius_m,
-            start_heading_rad=heading, start_straight_m=straight, goal_arrivals=self.arrivals,
-            turn_weight_m=self.turn_weight_m,
-        )
+        visits = np.array(visits, copy=True)  # the later search must see the counts of now
+
+        def search(arrivals: int):
+            return astar_roadmap(
+                self.roadmap, start, goal,
+                node_risk=self.node_risk, visit_counts=visits, revisit_penalty=self.revisit_penalty,
+                risk_weight_m=self.risk_weight_m, turn_radius_m=self.turn_radius_m,
+                start_heading_rad=heading, start_straight_m=straight, goal_arrivals=arrivals,
+                turn_weight_m=self.turn_weight_m,
+            )
+
+        res = search(1)
         if res.status != "found":
             return ()
-        return res.alternatives or (np.asarray(res.nodes, dtype=np.int64),)
+        first = np.asarray(res.nodes, dtype=np.int64)
+        if self.arrivals <= 1:
+            return (first,)
+        return _Arrivals(first, lambda: search(self.arrivals))
+
+
+class _Arrivals:
+    """A leg's candidate paths, cheapest first, the first known and the rest searched on demand.
+
+    A* pops states in the same order whether it stops at the first arrival at the goal or runs on
+    for more, so the first path is the full search's first one and the rest are the full search's
+    too: the tour chains the same legs, the extra search is made only for a leg whose first arrival
+    leaves the next leg no flyable start (measured: most legs never need it)."""
+
+    __slots__ = ("_items", "_more")
+
+    def __init__(self, first: np.ndarray, more):
+        self._items = [first]
+        self._more = more  # () -> SearchResult with every arrival; None once run
+
+    def _expand(self) -> None:
+        if self._more is not None:
+            res, self._more = self._more(), None
+            if res.status == "found" and res.alternatives:
+                self._items = [self._items[0]] + [np.asarray(a, np.int64) for a in res.alternatives[1:]]
+
+    def __bool__(self) -> bool:
+        return True
+
+    def __len__(self) -> int:
+        self._expand()
+        return len(self._items)
+
+    def __getitem__(self, k: int) -> np.ndarray:
+        if k != 0:
+            self._expand()
+        return self._items[k]
+
+    def __iter__(self):
+        yield self._items[0]
+        self._expand()
+        yield from self._items[1:]
 
 
 def _chain_legs(search: _LegSearch, base: np.ndarray, goals: list[int], return_node: int, visits: np.ndarray):

@@ -156,6 +156,12 @@ class Roadmap:
         return {}
 
     @functools.cached_property
+    def _exhausted_memo(self) -> dict:
+        """Per (goal, turn radius): closed flags of heading-constrained searches that emptied their
+        heap without reaching the goal (autonomy.search: a later search from inside one fails too)."""
+        return {}
+
+    @functools.cached_property
     def reverse_edge(self) -> np.ndarray | None:
         """Index of the reverse of each directed edge (2E,) (memoised, derived data); None when the
         CSR holds a pair twice (only :func:`roadmap_from_edges` with repeated edges builds that)."""

@@ -188,6 +188,16 @@ def astar_roadmap(
         start_c = float(corner_limits(start_straight_m, turn_radius_m))
         start_dir = (math.cos(start_heading_rad), math.sin(start_heading_rad), start_c)
     arrivals = max(1, int(goal_arrivals))
+    # A search that emptied its heap without reaching the goal closed every state reachable from
+    # its start (each popped state is expanded, its successors pushed): from a start whose first
+    # states all lie among those, no search reaches the goal either, whatever the node costs, and
+    # it would explore the same states again (tens of thousands, ~90 ms, when the way back to the
+    # entry is cut and the tour tries it from every milestone and arrival in turn).
+    exhausted = roadmap._exhausted_memo.setdefault((goal, float(turn_radius_m)), [])
+    if exhausted:
+        first = _first_states(adj.rows[start], limits, start_dir)
+        if any(bool(c[first].all()) for c in exhausted):
+            return _fail("no_path", 0)
     # A search run earlier in this planning call (the memo lives on the base roadmap's adjacency)
     # with the same inputs would repeat itself step by step if no edge it popped is blocked now
     # and no edge it examined while blocked is kept now (see _search_repeats): reuse its outcome.
@@ -206,7 +216,25 @@ def astar_roadmap(
     )
     earlier.append({"result": res, "record": record, "closed": closed_out[0], "kept": kept, "examined": None,
                     "popped": None})
+    if res.status == "no_path":
+        exhausted.append(np.frombuffer(closed_out[0], np.uint8)[:-1].astype(bool))
     return _copy_result(res)
+
+
+def _first_states(rows, limits, start_dir) -> np.ndarray:
+    """The directed edges a heading-constrained search from this node's ``rows`` pushes first
+    (the start expansion of :func:`_astar_states`)."""
+    out = []
+    for e, _v, _length, x, y, _c in rows:
+        c = limits[e]
+        if c >= _BLOCKED:
+            continue
+        if start_dir is not None:
+            dot = start_dir[0] * x + start_dir[1] * y
+            if dot < start_dir[2] or dot < c:
+                continue
+        out.append(e)
+    return np.asarray(out, np.int64)
 
 
 _BLOCKED = 2.0  # corner limit of an edge a filtered roadmap lacks: no dot product reaches it

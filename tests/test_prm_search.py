@@ -256,7 +256,9 @@ def test_astar_matches_brute_force_and_corners_are_flyable(seed):
 
 
 def _same_result(a, b):
-    assert a.status == b.status and a.expansions == b.expansions
+    # A failed search's expansions depend on which earlier failures each roadmap remembers (a
+    # search from inside an exhausted one is not run again: 0 expansions); all else must agree.
+    assert a.status == b.status and (a.expansions == b.expansions or a.status == "no_path")
     assert a.nodes.tolist() == b.nodes.tolist()
     assert a.cost == b.cost or (math.isinf(a.cost) and math.isinf(b.cost))
     assert [x.tolist() for x in a.alternatives] == [x.tolist() for x in b.alternatives]
@@ -503,3 +505,64 @@ def test_world_inside_is_fence_contains_on_random_and_boundary_points():
         q = np.column_stack([np.vstack([on_edge, poly]), z])
         for pts in (p, q, p.reshape(100, 200, 3)):
             assert np.array_equal(world.inside(pts), fence.contains(pts))
+
+
+def test_a_search_from_inside_an_exhausted_one_fails_without_searching():
+    """A heading-constrained search that empties its heap short of the goal is remembered: the same
+    search again, or one from a start whose first states it closed, is no_path at once (0
+    expansions); searches it cannot speak for (another goal, a start it never reached) still run
+    and give what a fresh roadmap gives."""
+    rng = np.random.default_rng(2)
+    a = rng.uniform([0, 0, 95], [60, 60, 105], (6, 3))
+    b = rng.uniform([340, 340, 95], [400, 400, 105], (6, 3))
+    pts = np.vstack([a, b])
+    rm = build_roadmap(pts, box_world(), UAV, k_neighbors=3, clearance_m=1.0)
+    kw = dict(node_risk=np.zeros(12), visit_counts=np.zeros(12, int), revisit_penalty=1.0, risk_weight_m=1.0,
+              turn_radius_m=22.0)
+    first = astar_roadmap(rm, 0, 11, **kw)
+    assert first.status == "no_path" and first.expansions > 0
+    again = astar_roadmap(rm, 0, 11, **kw)
+    assert again.status == "no_path" and again.expansions == 0
+    for start in range(6):  # every start in the cut-off part: no_path, as a fresh roadmap says
+        fresh = roadmap_from_edges(pts, rm.edges())
+        for heading in (None, 0.0, 2.0):
+            r = astar_roadmap(rm, start, 11, start_heading_rad=heading, **kw)
+            assert r.status == astar_roadmap(fresh, start, 11, start_heading_rad=heading, **kw).status == "no_path"
+    fresh = roadmap_from_edges(pts, rm.edges())
+    for start, goal in ((0, 5), (6, 11), (11, 6)):
+        _same_result(astar_roadmap(rm, start, goal, **kw), astar_roadmap(fresh, start, goal, **kw))
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_leg_arrivals_searched_on_demand_are_the_full_searchs(seed):
+    """The tour's leg search stops at the first arrival and searches the others only when asked:
+    its first path, and all of them once asked, are what one search for every arrival returns."""
+    from autonomy.planner import _LegSearch
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(20, 90))
+    pts = rng.uniform([0, 0, 95], [400, 400, 105], (n, 3))
+    rm = build_roadmap(pts, box_world(), UAV, k_neighbors=int(rng.integers(3, 12)), clearance_m=1.0)
+    fresh = roadmap_from_edges(pts, rm.edges())
+    risk = rng.uniform(0, 1, n)
+    R = float(rng.uniform(5, 60))
+    search = _LegSearch(rm, risk, 20.0, 30.0, R, box_world(), None, arrivals=8, turn_weight_m=40.0)
+    for _ in range(4):
+        start, goal = (int(v) for v in rng.integers(0, n, 2))
+        visits = rng.integers(0, 2, n)
+        prev = np.array([int(rng.integers(0, n)), start]) if rng.random() < 0.5 and start != goal else None
+        if prev is not None and prev[0] == prev[1]:
+            prev = None
+        legs = search.leg(start, goal, visits, prev)
+        heading, straight = (None, math.inf) if prev is None else search.heading_of(prev)
+        full = astar_roadmap(fresh, start, goal, node_risk=risk, visit_counts=visits, revisit_penalty=20.0,
+                             risk_weight_m=30.0, turn_radius_m=R, start_heading_rad=heading, start_straight_m=straight,
+                             goal_arrivals=8, turn_weight_m=40.0)
+        if full.status != "found":
+            assert not legs
+            continue
+        want = [x.tolist() for x in (full.alternatives or (full.nodes,))]
+        assert legs[0].tolist() == want[0]
+        visits[:] = 0  # the later search must use the counts of the call, not of now
+        assert [x.tolist() for x in legs] == want and len(legs) == len(want)
