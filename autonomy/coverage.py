@@ -226,11 +226,16 @@ def flight_metrics(
     camera: Camera,
     safety_clearance_m: float,
     coverage_resolution_m: float = 5.0,
+    flight_separation_m: np.ndarray | None = None,
 ) -> tuple[FlightMetrics, CoverageRaster]:
-    """Metrics of a flight recorded from entry to the end (DESIGN.md "Flight report")."""
+    """Metrics of a flight (DESIGN.md "Flight report"): ``times_s`` [s], ``track_m`` (n, 3) ENU [m]
+    and ``separation_m`` [m] recorded from entry to the end give coverage, path length, flight
+    time and fence breaches; the separations, collisions and clearance violations are "over the
+    flight", from take-off: ``flight_separation_m`` (default ``separation_m``), so that the climb-out
+    and the run-in to the entry are judged too."""
     t = np.asarray(times_s, float)
     x = np.asarray(track_m, float)
-    sep = np.asarray(separation_m, float)
+    sep = np.asarray(separation_m if flight_separation_m is None else flight_separation_m, float)
     raster = CoverageRaster.for_fence(fence, coverage_resolution_m)
     raster.sweep_track(x, camera)
     outside = ~fence.contains(x)

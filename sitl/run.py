@@ -311,10 +311,12 @@ def run_sitl(args, scenario) -> int:
         truth.advance(t, s[k, 1:4], s[k, 4:7])
         seps_b[k], sep_a = truth.separation_by_kind_m(t, s[k, 1:4])
         seps[k] = min(seps_b[k], sep_a)
+    # Separations over the whole flight from take-off (the report's definition); the rest from the entry.
+    flight_seps = seps.copy()
     if len(entered):
-        s, seps, seps_b = s[entered[0]:], seps[entered[0]:], seps_b[entered[0]:]
+        s, seps = s[entered[0]:], seps[entered[0]:]
     metrics, _ = flight_metrics(s[:, 0] - t0, s[:, 1:4], seps, scenario.fence, scenario.camera,
-                                scenario.planner.safety_clearance_m)
+                                scenario.planner.safety_clearance_m, flight_separation_m=flight_seps)
     report = flight_report(
         scenario.name, result == "complete", metrics, final.get("replans", {}), final.get("plan_time_s", 0.0),
         milestones_visited=final.get("milestones_visited", 0),

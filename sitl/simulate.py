@@ -79,7 +79,10 @@ class SimResult:
     sphere_tracks: dict = field(default_factory=dict)  # id -> (t, xyz)
     dodge_points_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     wall_time_s: float = 0.0
-    building_separation_m: np.ndarray = field(default_factory=lambda: np.zeros(0))  # times_s' samples, buildings only
+    # From take-off (times_s, track_m and separation_m start at the entry): the report's separations.
+    flight_times_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    flight_separation_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    building_separation_m: np.ndarray = field(default_factory=lambda: np.zeros(0))  # flight_times_s', buildings only
 
 
 def plan_for(scenario: Scenario) -> GlobalPlan:
@@ -154,7 +157,8 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
     dt = config.dt_s
     sensor_every = max(1, int(round(1.0 / (scenario.sensor.rate_hz * dt))))
     autonomy_every = max(1, int(round(1.0 / (config.autonomy_hz * dt))))
-    times, track, seps, seps_b = [], [], [], []
+    times, track, seps = [], [], []
+    flight_times, flight_seps, flight_seps_b = [], [], []
     sphere_tracks: dict[str, list] = {}
     dodge_pts: list[np.ndarray] = []
     tracks = ()
@@ -184,12 +188,16 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
                     nav.new_airspeed_mps = cmd.airspeed_mps  # what MAV_CMD_DO_CHANGE_SPEED sets
             if progress is not None and n % (autonomy_every * 50) == 0:
                 progress(t)
-        if entered and n % config.record_every == 0:
+        if n % config.record_every == 0:
             sep_b, sep_a = truth.separation_by_kind_m(t, state.pos_enu_m)
+            # Separations from take-off (the report's "over the flight"), the rest from the entry.
+            flight_times.append(t)
+            flight_seps.append(min(sep_b, sep_a))
+            flight_seps_b.append(sep_b)
+        if entered and n % config.record_every == 0:
             times.append(t)
             track.append(state.pos_enu_m.copy())
             seps.append(min(sep_b, sep_a))
-            seps_b.append(sep_b)
             sph = truth.sphere_states(t)
             for k, ident in enumerate(sph.ids):
                 sphere_tracks.setdefault(ident, []).append((t, *np.asarray(sph.pos_enu_m[k], float)))
@@ -201,17 +209,19 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
             returned = True
             break
     sep_b, sep_a = truth.separation_by_kind_m(t, state.pos_enu_m)
+    flight_times.append(t)
+    flight_seps.append(min(sep_b, sep_a))
+    flight_seps_b.append(sep_b)
     if entered:
         times.append(t)
         track.append(state.pos_enu_m.copy())
         seps.append(min(sep_b, sep_a))
-        seps_b.append(sep_b)
     else:
-        times, track, seps, seps_b = [t], [state.pos_enu_m.copy()], [min(sep_b, sep_a)], [sep_b]
+        times, track, seps = [t], [state.pos_enu_m.copy()], [min(sep_b, sep_a)]
     times_a, track_a, seps_a = np.array(times), np.array(track), np.array(seps)
-    nearest_building_m = float(np.min(seps_b))
+    nearest_building_m = float(np.min(flight_seps_b))
     metrics, raster = flight_metrics(times_a, track_a, seps_a, scenario.fence, scenario.camera,
-                                     scenario.planner.safety_clearance_m)
+                                     scenario.planner.safety_clearance_m, flight_separation_m=np.array(flight_seps))
     report = flight_report(
         scenario.name, returned and autonomy.all_done, metrics, autonomy.replans, plan_time_s,
         # Extensions (DESIGN: extend compatibly).
@@ -231,7 +241,8 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
         coverage_resolution_m=raster.resolution_m,
         sphere_tracks={k: np.array(v) for k, v in sphere_tracks.items()},
         dodge_points_m=np.array(dodge_pts).reshape(-1, 3), wall_time_s=time.perf_counter() - wall0,
-        building_separation_m=np.array(seps_b),
+        flight_times_s=np.array(flight_times), flight_separation_m=np.array(flight_seps),
+        building_separation_m=np.array(flight_seps_b),
     )
 
 

@@ -75,6 +75,25 @@ def test_separation_intervals_are_counted_not_samples():
     assert m.fence_breaches == 0
 
 
+def test_separations_are_judged_from_take_off_the_rest_from_the_entry():
+    """DESIGN.md: separations, collisions and clearance violations over the flight; coverage, path,
+    time and breaches after the entry.  A collision on the run-in (outside the fence, before the
+    entry) is counted though the after-entry series never sees it."""
+    fence = _rect(1000.0, 1000.0)
+    cam = Camera(60.0, 180.0)
+    n = 10
+    tr = np.column_stack([np.linspace(100, 900, n), np.full(n, 500.0), np.full(n, 180.0)])
+    after = np.full(n, 20.0)
+    whole = np.concatenate([[30.0, 4.0, -1.5, 2.0, 30.0], after])  # the run-in: one collision, one violation
+    m, _ = flight_metrics(np.arange(n, dtype=float), tr, after, fence, cam, 3.0, flight_separation_m=whole)
+    assert m.collisions == 1 and m.clearance_violations == 1
+    assert m.min_separation_m == pytest.approx(-1.5)
+    plain, _ = flight_metrics(np.arange(n, dtype=float), tr, after, fence, cam, 3.0)
+    assert plain.collisions == 0 and plain.min_separation_m == pytest.approx(20.0)
+    assert (m.coverage_fraction, m.path_length_m, m.flight_time_s, m.fence_breaches) == (
+        plain.coverage_fraction, plain.path_length_m, plain.flight_time_s, plain.fence_breaches)
+
+
 def test_the_dtu_paper_plan_as_flown_by_the_autopilot_keeps_its_predicted_coverage():
     """The tour through the 10 medoids, flown through ArduPlane's guidance model from the entry,
     sweeps the fence with the camera (the flight report's coverage, on the prediction): measured

@@ -37,6 +37,9 @@ def test_flight_is_safe_and_completes(flights, name):
     assert rep["min_separation_m"] >= s.planner.safety_clearance_m
     assert rep["min_building_separation_m"] >= rep["min_separation_m"]
     assert rep["min_building_separation_m"] == pytest.approx(float(r.building_separation_m.min()))
+    # Separations from take-off (the climb-out and the run-in count), the track from the entry.
+    assert r.flight_times_s[0] == 0.0 and r.flight_times_s[0] < r.times_s[0]
+    assert rep["min_separation_m"] == pytest.approx(float(r.flight_separation_m.min()))
     assert rep["clearance_violations"] == 0
     assert 0.0 < rep["coverage_fraction"] <= 1.0
     # Every milestone visited or declared unsafe.
