@@ -45,7 +45,7 @@ from .local import DodgeResult, MovingObstacle, conflicts_on_track, plan_dynamic
 from .predict import PredictedTrack, predict_track
 from .planner import (GlobalPlan, _planning_world, edge_breaches_m, mission_from_corners, mission_horizon_s,
                       node_clearance_m, replan_route)
-from .scenario import Cylinder, Scenario
+from .scenario import Cylinder, Fence, Scenario
 from .world import ObstacleSet, World
 
 FIRST_WAYPOINT_SEQ = 2  # 0 = home, 1 = NAV_TAKEOFF
@@ -189,6 +189,12 @@ class Autonomy:
         self.arbiter: Arbiter = arbiter
         self.params = params or AutonomyParams()
         self.map_world = World.known_from(scenario)
+        # The run-in from the take-off to the entry flies outside the fence by design: dodges there
+        # keep the altitude band and the clearance, not the polygon (Autonomy._dodge_world).
+        f = scenario.fence
+        big = 1e7
+        self._run_in_fence = Fence(np.array([[-big, -big], [big, -big], [big, big], [-big, big]]), (),
+                                   f.min_alt_m, f.max_alt_m)
         self._found: dict[str, Cylinder] = {}  # tracked buildings not on the map, by track id
         self.mission: tuple[MissionWaypoint, ...] = tuple(
             MissionWaypoint(np.asarray(p, float), r, m)
@@ -595,13 +601,30 @@ class Autonomy:
         current at index i."""
         tr = self._predict(vehicle, new_mission[i:], self._set_current_origin(vehicle, i, new_mission))
         fence = self.scenario.fence
-        beyond = float(edge_breaches_m(fence.polygon_enu_m, tr.pos_m).max(initial=0.0))
+        beyond = float(edge_breaches_m(fence.polygon_enu_m, self._from_entry(tr, new_mission, i)).max(initial=0.0))
         if beyond <= 0.0 and self.params.fence_margin_m > 0.0:
             here = float(fence.distance_to_edge_m(vehicle.pos_enu_m[:2])) if bool(fence.contains_xy(vehicle.pos_enu_m[:2])) else 0.0
             margin = min(self.params.fence_margin_m, here)
             if margin > 0.0:
                 beyond = max(0.0, margin - float(fence.distance_to_edge_m(tr.pos_m[:, :2]).min()))
         return self._conflicts((tr.t_s, tr.pos_m, tr.index), world, moving), beyond
+
+    @staticmethod
+    def _from_entry(tr: PredictedTrack, mission, i: int) -> np.ndarray:
+        """The predicted points of ``mission`` (flown from index i) from its entry on: the run-in
+        before it lies outside the fence by design, the fence is judged after it."""
+        e = next((q for q, w in enumerate(mission) if w.role == "entry"), None)
+        if e is None or i > e:
+            return tr.pos_m
+        return tr.pos_m[tr.index > e - i]
+
+    def _dodge_world(self, vehicle: VehicleState, world: World) -> World:
+        """The world a dodge is planned in: ``world``, or before the entry the same obstacles in the
+        altitude band only (a dodge there lies before the entry, on the run-in outside the fence:
+        one that would skip the entry is refused, Autonomy._validated)."""
+        if not self._before_entry(vehicle):
+            return world
+        return World(self._run_in_fence, world.obstacles)
 
     def _flies_clear(self, vehicle: VehicleState, i: int, new_mission, world: World, moving) -> str | None:
         """None when the predicted flight of ``new_mission`` (set current at index i) keeps the
@@ -705,6 +728,7 @@ class Autonomy:
         """(insert_at, remove_to, DodgeResult) for the first conflict, or a one-line reason why no valid dodge exists.
         ``track``: the current mission's predicted flight (t, pos, index) the conflict was found on."""
         uav = self.scenario.uav
+        world = self._dodge_world(vehicle, world)
         d_buff = self.scenario.planner.safety_clearance_m + self.params.dodge_buffer_extra_m
         j = int(c.path_index)
         k = min(i + j, len(self.mission) - 1)  # the waypoint ending the conflicting segment
@@ -861,7 +885,8 @@ class Autonomy:
         uav = self.scenario.uav
         pp = self.params
         speed = max(float(np.linalg.norm(vehicle.vel_enu_mps[:2])), 1.0)
-        fence = self.scenario.fence
+        world = self._dodge_world(vehicle, world)
+        fence = world.fence
         sides = [self._dodge_side or -1]
         sides.append(-sides[0])
         cands = []  # (deviation rad, kind, side, psi_c, gamma_c)
@@ -927,7 +952,7 @@ class Autonomy:
         (smallest deviation first), then the others by that cheap miss."""
         pp = self.params
         uav = self.scenario.uav
-        fence = self.scenario.fence
+        fence = self._dodge_world(vehicle, self.map_world).fence
         t_end = min(max(float(c.t_closest_s) + 3.0, 4.0), 15.0)
         ts = np.arange(0.0, t_end + 1e-9, 0.25)
         psi = np.array([cd[3] for cd in cands])
@@ -1052,7 +1077,7 @@ class Autonomy:
             # time, as they do on every mission), the fence along all of it.
             near = tr.t_s <= self.params.horizon_s
             bad = self._conflicts((tr.t_s[near], tr.pos_m[near], tr.index[near]), world, [])
-            beyond = edge_breaches_m(self.scenario.fence.polygon_enu_m, tr.pos_m)
+            beyond = edge_breaches_m(self.scenario.fence.polygon_enu_m, self._from_entry(tr, new[i:], 0))
             if not bad and not np.any(beyond > 0):
                 route = cand
                 break

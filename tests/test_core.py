@@ -388,3 +388,36 @@ def test_the_fence_watch_keeps_a_random_scenario_inside_the_fence():
     off = run_simulation(tuned_sc, config=SimConfig(seed=1016), arbiter=arbiter,
                          params=dataclasses.replace(tuned, fence_watch_m=math.inf))
     assert off.report["fence_breaches"] >= 1
+
+
+def test_a_building_on_the_run_in_outside_the_fence_is_dodged_there():
+    """Monte Carlo seed 1004 at 31.9 s: the aircraft, 800 m outside the fence, flies its run-in
+    toward the approach point straight at a mapped building (predicted -6 m, 21 s ahead).  The run-in
+    lies outside the fence by design: the dodge is planned and judged there in the altitude band
+    (the fence from the entry on).  Before, every dodge and amendment failed on the fence (an
+    amendment was judged to "leave the fence by 632 m"), and the aircraft flew on for 17 s."""
+    from autonomy.planner import edge_breaches_m
+    from sitl.scenario_gen import random_scenario
+
+    from autonomy.mdp import configure
+
+    s, arbiter, params = configure(random_scenario(1004))  # as simulate flies it (the policy's threshold)
+    a = Autonomy(s, plan_global(s), arbiter, params)
+    assert a.mission[0].role == "approach" and a.mission[1].role == "entry"
+    vs = VehicleState(31.9, np.array([-672.7, 285.6, 183.1]), np.array([19.5, -22.2, -0.8]), 30.0, FIRST_WAYPOINT_SEQ,
+                      wind_enu_mps=s.wind.velocity_enu_mps, roll_rad=-0.615)
+    assert not s.fence.contains_xy(vs.pos_enu_m[:2])
+    cur = a._predict(vs, a.mission, None)
+    assert any(c.obstacle_id == "map-2" and c.miss_distance_m < 0.0 for c in a._conflicts((cur.t_s, cur.pos_m, cur.index), a.world(), []))
+    before = a.mission
+    res = a.step(31.9, vs, [])
+    (d,) = res.decisions
+    assert d.kind == "local" and d.action.startswith("dodge"), d.reason
+    (cmd,) = [c for c in res.commands if isinstance(c, SetMission)]
+    roles = [w.role for w in cmd.waypoints]
+    e = roles.index("entry")
+    assert "dodge" in roles[:e] and roles[e:] == [w.role for w in before[1:]]  # the entry and the tour kept
+    new = a._predict(vs, cmd.waypoints, None)
+    assert not a._conflicts((new.t_s, new.pos_m, new.index), a.world(), [])
+    after_entry = new.pos_m[new.index > e]
+    assert edge_breaches_m(s.fence.polygon_enu_m, after_entry).max() <= 0.0
