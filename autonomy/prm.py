@@ -198,7 +198,7 @@ class StateAdjacency:
     flyable, and at R <= 0 every cone is the full circle, where ``rows`` is used.)
     """
 
-    rows: list
+    rows: "_NodeRows"  # per node, made on first access (as the two below)
     cone_rows: list
     cone_theta: list
     cmin: list
@@ -223,9 +223,6 @@ class StateAdjacency:
         # acos(cmin) + pad >= the angle between unit vectors whose float dot product is >= cmin.
         half = np.where(cmin <= -1.0, math.inf, np.arccos(np.clip(cmin, -1.0, 1.0)) + 1e-6)
         cmin_l = cmin.tolist()
-        table = list(zip(range(len(indices)), indices, length, ux, uy, cmin_l))
-        ptr = roadmap.indptr.tolist()
-        rows = [table[a:b] for a, b in zip(ptr[:-1], ptr[1:])]
         src = roadmap.edge_sources()
         has_dir = hlen > 0
         # Directed edges with a heading, grouped by source node, sorted by heading within a node.
@@ -234,15 +231,70 @@ class StateAdjacency:
         counts = np.bincount(src[order], minlength=roadmap.n_nodes)
         cptr = np.zeros(roadmap.n_nodes + 1, np.int64)
         np.cumsum(counts, out=cptr[1:])
-        th_sorted = theta[order]
-        th_list, th_wrap = th_sorted.tolist(), (th_sorted + 2.0 * math.pi).tolist()
-        ordered = [table[e] for e in order.tolist()]
-        cone_rows, cone_theta = [], []
-        for a, b in zip(cptr[:-1].tolist(), cptr[1:].tolist()):
-            r = ordered[a:b]
-            cone_rows.append(r + r)
-            cone_theta.append(th_list[a:b] + th_wrap[a:b])
-        return StateAdjacency(rows, cone_rows, cone_theta, cmin_l, theta.tolist(), half.tolist(), order, cptr)
+        # A search touches a few hundred of the thousands of nodes: their rows are made when first
+        # asked for (an amendment's new roadmap spent ~30 ms building every row of every node).
+        node_rows = _NodeRows(indices, length, ux, uy, cmin_l, roadmap.indptr.tolist(), order.tolist(), cptr.tolist(),
+                              theta[order].tolist())
+        return StateAdjacency(node_rows, node_rows.cone, node_rows.cone_theta, cmin_l, theta.tolist(), half.tolist(),
+                              order, cptr)
+
+
+class _NodeRows:
+    """``StateAdjacency.rows`` (``rows[u]``: the (edge, head, step, ux, uy, corner limit) tuples of
+    u's out-edges in CSR order), with ``cone`` and ``cone_theta`` (the same tuples of the edges with
+    a heading, sorted by heading and listed twice, and their headings, the second copy + 2 pi),
+    each node's made on first access and kept."""
+
+    __slots__ = ("_cols", "_ptr", "_order", "_cptr", "_theta", "_rows", "cone", "cone_theta")
+
+    def __init__(self, indices, step, ux, uy, cmin, ptr, order, cptr, theta_sorted):
+        self._cols = (indices, step, ux, uy, cmin)
+        self._ptr, self._order, self._cptr, self._theta = ptr, order, cptr, theta_sorted
+        n = len(ptr) - 1
+        self._rows = [None] * n
+        self.cone = _Lazy(n, self._cone_of)
+        self.cone_theta = _Lazy(n, self._cone_theta_of)
+
+    def _row(self, e: int) -> tuple:
+        indices, step, ux, uy, cmin = self._cols
+        return (e, indices[e], step[e], ux[e], uy[e], cmin[e])
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    def __getitem__(self, u: int) -> list:
+        r = self._rows[u]
+        if r is None:
+            r = self._rows[u] = [self._row(e) for e in range(self._ptr[u], self._ptr[u + 1])]
+        return r
+
+    def _cone_of(self, u: int) -> list:
+        r = [self._row(e) for e in self._order[self._cptr[u]:self._cptr[u + 1]]]
+        return r + r
+
+    def _cone_theta_of(self, u: int) -> list:
+        th = self._theta[self._cptr[u]:self._cptr[u + 1]]
+        tau = 2.0 * math.pi
+        return th + [t + tau for t in th]
+
+
+class _Lazy:
+    """A per-node list whose items are made by ``make(u)`` on first access."""
+
+    __slots__ = ("_items", "_make")
+
+    def __init__(self, n: int, make):
+        self._items = [None] * n
+        self._make = make
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def __getitem__(self, u: int):
+        v = self._items[u]
+        if v is None:
+            v = self._items[u] = self._make(u)
+        return v
 
 
 def max_edge_angle_rad(uav: UavLimits) -> float:
