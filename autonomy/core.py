@@ -168,6 +168,10 @@ class AutonomyParams:
     # horizon (a dodge flown earlier made the aircraft meet a later corner at another heading):
     # the rest of the tour is amended inside the fence (Autonomy._fence_watch).
     fence_watch_m: float = 0.0
+    # A fence-watch amendment that failed is tried again after cooldown_s, then twice, four and
+    # eight times that while it keeps failing on the same mission (each search costs 0.1-0.3 s:
+    # Monte Carlo seed 1057 searched 11 times for a breach none could avoid).
+    fence_watch_backoff_max: int = 8
     slow_factor: float = 0.75  # SLOW_DOWN flies this share of cruise speed
     fast_factor: float = 1.15
 
@@ -221,6 +225,8 @@ class Autonomy:
         self.decisions: list[Decision] = []
         self._last_change_s = -math.inf
         self._amend_retry_s = -math.inf  # a failed amendment is not tried again before this
+        # Fence watch: (mission it failed on, consecutive failures, not again before) (Autonomy._fence_watch).
+        self._fence_watch_failed: tuple = (None, 0, -math.inf)
         self._found_at_s = -math.inf  # when the last building not on the map was added
         self._decided_on: Situation | None = None  # the Situation of the decision being logged
         self._dodge_side: int | None = None
@@ -446,13 +452,24 @@ class Autonomy:
         beyond = float(edge_breaches_m(fence.polygon_enu_m, pos[outside]).max(initial=0.0))
         if beyond <= self.params.fence_watch_m:
             return None
+        failed_on, fails, not_before = self._fence_watch_failed
+        if failed_on is self.mission and now_s < not_before:
+            return None  # backing off: the same mission's amendment failed moments ago
         t_out = float(t[int(np.argmax(outside))])
         reason = f"predicted flight leaves the fence by {beyond:.1f} m in {t_out:.1f} s: amending the global path"
         # A breach deeper than the prediction's error (fence_margin_m) ends the survey on the real
         # autopilot (its fence action): then an amendment may give up milestones to stay inside;
         # a shallower one is no reason to.
-        return self._global(now_s, vehicle, i, world, Action.GLOBAL_REPLAN, reason,
-                            keep_milestones=beyond <= self.params.fence_margin_m)
+        mission = self.mission
+        res = self._global(now_s, vehicle, i, world, Action.GLOBAL_REPLAN, reason,
+                           keep_milestones=beyond <= self.params.fence_margin_m)
+        if res.commands:
+            self._fence_watch_failed = (None, 0, -math.inf)
+        else:
+            fails = fails + 1 if failed_on is mission else 1
+            wait = self.params.cooldown_s * min(2 ** (fails - 1), self.params.fence_watch_backoff_max)
+            self._fence_watch_failed = (mission, fails, now_s + wait)
+        return res
 
     def _escape_after_failure(self, now_s, vehicle, i, world, moving, c, situation) -> StepResult:
         """The amendment failed (often: the aircraft, next to a building that just appeared, reaches

@@ -361,6 +361,17 @@ def test_a_predicted_fence_breach_is_answered_by_an_amendment_and_not_retried_at
     assert d.action == "global_replan" and d.kind is None
     assert d.reason.startswith("predicted flight leaves the fence by ") and "amendment failed" in d.reason
     assert a.step(90.5, vs, []).decisions == () and len(calls) == 1  # within the cooldown
+    # Failing again on the same mission, it backs off: after 1x, then 2x, 4x the cooldown.
+    cd = a.params.cooldown_s
+    tries = []
+    for t in np.arange(90.0 + cd + 0.05, 90.0 + 8.0 * cd + 0.1, 0.1):
+        n = len(calls)
+        a.step(float(t), vs, [])
+        if len(calls) > n:
+            tries.append(round(float(t) - 90.0, 2))
+    assert a.mission is before
+    gaps = [b - a_ for a_, b in zip([0.0] + tries, tries)]
+    assert len(gaps) == 3 and all(k * cd - 1e-6 <= g <= k * cd + 0.11 for k, g in zip((1, 2, 4), gaps)), (cd, tries)
     # The same aircraft on its planned leg, inside the fence: no decision at all.
     b = Autonomy(s, plan)
     first = int(b.entry_seq - FIRST_WAYPOINT_SEQ) + 2
