@@ -554,13 +554,14 @@ def policy_autonomy_params(policy: Policy, base=None):
 def configure(scenario, policy: Policy | None = None, tune_planner: bool = True):
     """(scenario, arbiter, AutonomyParams) for ``scenario.arbiter``: the rules with the defaults, or the MDP with
     the policy's parameters (and, with ``tune_planner``, its collision-risk threshold in the scenario the global
-    plan is made from)."""
+    plan is made from, unless the operator set ``planner.collision_risk_threshold`` over the file: ``--set``
+    is an explicit choice, the sweep's among them)."""
     from .core import AutonomyParams
     from .scenario import with_planner
 
     if scenario.arbiter == "rules":
         return scenario, RuleArbiter(), AutonomyParams()
     pol = load_policy() if policy is None else policy
-    if tune_planner:
+    if tune_planner and "planner.collision_risk_threshold" not in scenario.set_keys:
         scenario = with_planner(scenario, collision_risk_threshold=pol.param("collision_risk_threshold"))
     return scenario, MdpArbiter(pol), policy_autonomy_params(pol)

@@ -262,6 +262,9 @@ class Scenario:
     obstacles: tuple[Obstacle, ...]
     arbiter: str = "mdp"
     warnings: tuple[str, ...] = ()
+    # The dotted keys the operator set over the file (``--set``): an explicit choice that nothing
+    # tuned replaces (autonomy.mdp.configure keeps a set collision-risk threshold).
+    set_keys: frozenset = frozenset()
 
     @property
     def known_cylinders(self) -> tuple[Cylinder, ...]:
@@ -637,7 +640,7 @@ def parse_scenario(
         raise ScenarioError(source, "-", f"not valid TOML: {exc}") from None
     for dotted, value in (overrides or {}).items():
         apply_override(data, dotted, value, r)
-    return _build(data, r, trust_turn_radius)
+    return _build(data, r, trust_turn_radius, frozenset(overrides or ()))
 
 
 def scenario_from_dict(
@@ -650,7 +653,7 @@ def scenario_from_dict(
     r = _Reader(source)
     for dotted, value in (overrides or {}).items():
         apply_override(d, dotted, value, r)
-    return _build(d, r, trust_turn_radius)
+    return _build(d, r, trust_turn_radius, frozenset(overrides or ()))
 
 
 def parse_override(text: str) -> tuple[str, Any]:
@@ -684,7 +687,7 @@ def apply_override(data: dict, dotted: str, value: Any, r: _Reader | None = None
     node[parts[-1]] = value
 
 
-def _build(data: dict, r: _Reader, trust_turn_radius: bool) -> Scenario:
+def _build(data: dict, r: _Reader, trust_turn_radius: bool, set_keys: frozenset = frozenset()) -> Scenario:
     for k in data:
         if k not in _TOP_KEYS:
             raise r.fail(k, f"unknown key (expected one of: {', '.join(sorted(_TOP_KEYS))})")
@@ -836,6 +839,7 @@ def _build(data: dict, r: _Reader, trust_turn_radius: bool) -> Scenario:
         obstacles=obstacles,
         arbiter=arbiter,
         warnings=tuple(warnings),
+        set_keys=set_keys,
     )
 
 

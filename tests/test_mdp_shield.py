@@ -191,3 +191,21 @@ def test_the_mdp_is_the_default_arbiter_and_the_rules_stay_available():
     rules = load_scenario(builtin_scenario_path(), overrides={"arbiter": "rules"})
     _, arb, _ = configure(rules)
     assert isinstance(arb, RuleArbiter)
+
+
+def test_a_threshold_the_operator_sets_is_not_replaced_by_the_policys():
+    """``--set planner.collision_risk_threshold=X`` (and the sweep's values) is an explicit choice:
+    the MDP plans with X, and tunes only a threshold the file alone gives; other keys set do not
+    stop the tuning."""
+    from autonomy.mdp import configure
+    from autonomy.scenario import builtin_scenario_path, load_scenario
+
+    pol = load_policy()
+    for x in (0.2, 0.5, 0.8):
+        sc = load_scenario(builtin_scenario_path(), overrides={"planner.collision_risk_threshold": x})
+        assert "planner.collision_risk_threshold" in sc.set_keys
+        tuned, arb, params = configure(sc)
+        assert isinstance(arb, MdpArbiter) and tuned.planner.collision_risk_threshold == pytest.approx(x)
+        assert params.horizon_s == pol.param("horizon_s")  # the policy's other parameters still apply
+    other = load_scenario(builtin_scenario_path(), overrides={"planner.seed": 3})
+    assert configure(other)[0].planner.collision_risk_threshold == pytest.approx(pol.param("collision_risk_threshold"))
