@@ -195,7 +195,7 @@ def astar_roadmap(
     # entry is cut and the tour tries it from every milestone and arrival in turn).
     exhausted = roadmap._exhausted_memo.setdefault((goal, float(turn_radius_m)), [])
     if exhausted:
-        first = _first_states(adj.rows[start], limits, start_dir)
+        first = np.asarray([row[0] for row in _first_rows(adj.rows[start], limits, start_dir)], np.int64)
         if any(bool(c[first].all()) for c in exhausted):
             return _fail("no_path", 0)
     # A search run earlier in this planning call (the memo lives on the base roadmap's adjacency)
@@ -221,11 +221,12 @@ def astar_roadmap(
     return _copy_result(res)
 
 
-def _first_states(rows, limits, start_dir) -> np.ndarray:
-    """The directed edges a heading-constrained search from this node's ``rows`` pushes first
-    (the start expansion of :func:`_astar_states`)."""
+def _first_rows(rows, limits, start_dir) -> list:
+    """The rows of the directed edges a heading-constrained search from this node's ``rows``
+    pushes first (its start expansion): not blocked, and flyable from ``start_dir`` if given."""
     out = []
-    for e, _v, _length, x, y, _c in rows:
+    for row in rows:
+        e, _v, _length, x, y, _c = row
         c = limits[e]
         if c >= _BLOCKED:
             continue
@@ -233,8 +234,8 @@ def _first_states(rows, limits, start_dir) -> np.ndarray:
             dot = start_dir[0] * x + start_dir[1] * y
             if dot < start_dir[2] or dot < c:
                 continue
-        out.append(e)
-    return np.asarray(out, np.int64)
+        out.append(row)
+    return out
 
 
 _BLOCKED = 2.0  # corner limit of an edge a filtered roadmap lacks: no dot product reaches it
@@ -383,14 +384,7 @@ def _astar_states(start, goal, adj, node_of, hx_of, hy_of, node_cost, h, start_d
     # main loop's dot-product test cannot express.
     heap = []
     rec((start, -1, -1))
-    for e, v, length, x, y, c in rows_of[start]:
-        c = limit[e]
-        if c >= _BLOCKED:
-            continue
-        if start_dir is not None:
-            dot = start_dir[0] * x + start_dir[1] * y
-            if dot < start_dir[2] or dot < c:
-                continue
+    for e, v, length, _x, _y, _c in _first_rows(rows_of[start], limit, start_dir):
         ng = length + node_cost[v]
         g[e] = ng
         parent[e] = s0
