@@ -635,10 +635,14 @@ class Autonomy:
             return tr.pos_m
         return tr.pos_m[tr.index > e - i]
 
+    def _dodge_fence(self, vehicle: VehicleState) -> Fence:
+        """The fence a dodge keeps to: the scenario's, or before the entry the altitude band only (a
+        dodge there lies before the entry, on the run-in outside the fence: one that would skip the
+        entry is refused, Autonomy._validated)."""
+        return self._run_in_fence if self._before_entry(vehicle) else self.scenario.fence
+
     def _dodge_world(self, vehicle: VehicleState, world: World) -> World:
-        """The world a dodge is planned in: ``world``, or before the entry the same obstacles in the
-        altitude band only (a dodge there lies before the entry, on the run-in outside the fence:
-        one that would skip the entry is refused, Autonomy._validated)."""
+        """``world`` with :meth:`_dodge_fence` (the same obstacles)."""
         if not self._before_entry(vehicle):
             return world
         return World(self._run_in_fence, world.obstacles)
@@ -969,7 +973,7 @@ class Autonomy:
         (smallest deviation first), then the others by that cheap miss."""
         pp = self.params
         uav = self.scenario.uav
-        fence = self._dodge_world(vehicle, self.map_world).fence
+        fence = self._dodge_fence(vehicle)
         t_end = min(max(float(c.t_closest_s) + 3.0, 4.0), 15.0)
         ts = np.arange(0.0, t_end + 1e-9, 0.25)
         psi = np.array([cd[3] for cd in cands])

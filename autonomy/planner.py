@@ -592,8 +592,8 @@ class _LegSearch:
         """Candidate paths start -> goal (cheapest first, distinct final edges), flown on from the
         heading of ``arrived_by`` (the previous leg's nodes; None = free heading). Empty if none.
 
-        The search stops at its first arrival; the other arrivals (the same search run on, about
-        five times its cost) are searched only when a caller goes past the first (:class:`_Arrivals`)."""
+        The search stops at its first arrival; the other arrivals (the same search run on for up to
+        4x its expansions + 200) are searched only when a caller goes past the first (:class:`_Arrivals`)."""
         heading, straight = (None, math.inf) if arrived_by is None or len(arrived_by) < 2 else self.heading_of(arrived_by)
         visits = np.array(visits, copy=True)  # the later search must see the counts of now
 

@@ -251,22 +251,22 @@ class _NodeRows:
         self._cols = (indices, step, ux, uy, cmin)
         self._ptr, self._order, self._cptr, self._theta = ptr, order, cptr, theta_sorted
         n = len(ptr) - 1
-        self._rows = [None] * n
+        self._rows = _Lazy(n, self._rows_of)
         self.cone = _Lazy(n, self._cone_of)
         self.cone_theta = _Lazy(n, self._cone_theta_of)
-
-    def _row(self, e: int) -> tuple:
-        indices, step, ux, uy, cmin = self._cols
-        return (e, indices[e], step[e], ux[e], uy[e], cmin[e])
 
     def __len__(self) -> int:
         return len(self._rows)
 
     def __getitem__(self, u: int) -> list:
-        r = self._rows[u]
-        if r is None:
-            r = self._rows[u] = [self._row(e) for e in range(self._ptr[u], self._ptr[u + 1])]
-        return r
+        return self._rows[u]
+
+    def _row(self, e: int) -> tuple:
+        indices, step, ux, uy, cmin = self._cols
+        return (e, indices[e], step[e], ux[e], uy[e], cmin[e])
+
+    def _rows_of(self, u: int) -> list:
+        return [self._row(e) for e in range(self._ptr[u], self._ptr[u + 1])]
 
     def _cone_of(self, u: int) -> list:
         r = [self._row(e) for e in self._order[self._cptr[u]:self._cptr[u + 1]]]
