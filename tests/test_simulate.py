@@ -70,7 +70,7 @@ def test_dtu_paper_head_on_aircraft_causes_a_local_replan(flights):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="measured with the default MDP arbiter at e7eb475 and again at a39ac7e (same flight): the pop-up building appears at 60 s, "
+@pytest.mark.xfail(reason="measured with the default MDP arbiter at e7eb475, a39ac7e and f119907 (the same flight): the pop-up building appears at 60 s, "
                           "during the climb-out (the survey starts at 66 s), and the MDP's tour (threshold 0.60) passes "
                           "33 m from its wall, outside every buffer, so no dodge is needed; with the rules' tour it lies "
                           "across the path and is answered by a global amendment (60.2 s), then a local detour (67.8 s); "
