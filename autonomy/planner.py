@@ -1028,16 +1028,25 @@ def replan_route(
     roles[-1] = "return"
     # Shortcut between the fixed points (the start counts as fixed).
     roles_fixed = ["entry"] + roles[1:]
-    pts2, roles2, _ = _shortcut(pts, roles_fixed, world, scenario)
     keep_ms = [m for m in ms_ids if m is not None]
-    ms_iter = iter(keep_ms)
-    ms_ids2 = [next(ms_iter) if r == "milestone" else None for r in roles2]
-    keep_roles = list(roles2)
-    pts2, roles2, ms_ids2 = valid_mission_from_corners(pts2, keep_roles, ms_ids2, uav, world, start_clearance,
-                                                         what="amended path")
-    # The start turn: the aircraft flies ``heading_rad`` into the start point (the virtual point
-    # behind it only gives the heading; it is not flown, so it enters no clearance check).
-    t = fillet_tangent_lengths_m(np.vstack([behind[None, :], pts2]), uav.min_turn_radius_m)
-    if len(pts2) > 1 and t[1] + t[2] > float(np.linalg.norm((pts2[1] - pts2[0])[:2])) + 1e-6:
-        raise NoPathError("the amended path's first turn is tighter than R_min", milestone_index=None)
-    return Route(pts2[1:].copy(), tuple(roles2[1:]), tuple(ms_ids2[1:]), dropped, unsafe)
+    shortcut = _shortcut(pts, roles_fixed, world, scenario)
+    # The shortcut knows no heading at the start: where it leaves the aircraft a first turn
+    # tighter than R_min (or a corner that does not fly), the path as searched from that heading
+    # is tried.
+    failure: PlanningError | None = None
+    for pts2, roles2, _ in (shortcut, (pts, roles_fixed, None)):
+        ms_iter = iter(keep_ms)
+        ms_ids2 = [next(ms_iter) if r == "milestone" else None for r in roles2]
+        try:
+            pts2, roles2, ms_ids2 = valid_mission_from_corners(pts2, list(roles2), ms_ids2, uav, world,
+                                                                 start_clearance, what="amended path")
+        except PlanningError as exc:
+            failure = failure or exc
+            continue
+        # The start turn: the aircraft flies ``heading_rad`` into the start point (the virtual point
+        # behind it only gives the heading; it is not flown, so it enters no clearance check).
+        t = fillet_tangent_lengths_m(np.vstack([behind[None, :], pts2]), uav.min_turn_radius_m)
+        if len(pts2) <= 1 or t[1] + t[2] <= float(np.linalg.norm((pts2[1] - pts2[0])[:2])) + 1e-6:
+            return Route(pts2[1:].copy(), tuple(roles2[1:]), tuple(ms_ids2[1:]), dropped, unsafe)
+        failure = failure or NoPathError("the amended path's first turn is tighter than R_min", milestone_index=None)
+    raise failure

@@ -259,3 +259,39 @@ def test_random_scenario_whose_wide_corner_cut_a_building_plans():
     8 m of planning clearance) before such corners fell back to R_min."""
     s = random_scenario(1042)
     assert_plan_valid(plan_global(s), s)
+
+
+def test_an_amendment_whose_shortcut_turns_too_tight_at_the_aircraft_flies_the_searched_path(dtu, monkeypatch):
+    """The leg search starts from the aircraft's heading; the shortcut after it does not know that
+    heading and may leave a first turn tighter than R_min.  Then the path as searched is flown
+    instead of failing the amendment ("the amended path's first turn is tighter than R_min", the
+    reason of a failed amendment in the latency bench's in-process replica).  Here the shortcut is
+    made to put a point 30 m behind the aircraft (a reversal no aircraft can fly)."""
+    import math
+
+    import autonomy.planner as planner
+    from autonomy.validate import fillet_tangent_lengths_m
+    from autonomy.world import ObstacleSet
+
+    s, plan = dtu
+    world = World.known_from(s)
+    start = np.asarray(plan.mission_waypoints_m[3], float)
+    heading = math.atan2(*(plan.mission_waypoints_m[4] - start)[1::-1])
+    ms = [m for m in range(len(plan.all_milestones_m))]
+    ok = planner.replan_route(plan, s, world, ObstacleSet.from_obstacles([]), start, heading, ms)
+    real = planner._shortcut
+
+    def reversing(pts, roles, w, sc):
+        p2, r2, extra = real(pts, roles, w, sc)
+        back = p2[0] - 30.0 * np.array([math.cos(heading), math.sin(heading), 0.0])
+        return np.vstack([p2[:1], back[None, :], p2[1:]]), [r2[0], "path", *r2[1:]], extra
+
+    monkeypatch.setattr(planner, "_shortcut", reversing)
+    route = planner.replan_route(plan, s, world, ObstacleSet.from_obstacles([]), start, heading, ms)
+    visits = lambda r: [m for m in r.milestone_ids if m is not None]  # noqa: E731
+    assert visits(route) == visits(ok) and route.dropped == ok.dropped  # the same milestones, in order
+    behind = start - 2.0 * s.uav.min_turn_radius_m * np.array([math.cos(heading), math.sin(heading), 0.0])
+    pts = np.vstack([behind[None, :], start[None, :], route.waypoints_m])
+    t = fillet_tangent_lengths_m(pts, s.uav.min_turn_radius_m)
+    assert t[1] + t[2] <= float(np.linalg.norm((pts[2] - pts[1])[:2])) + 1e-6  # the first turn fits R_min
+    assert check_path(np.vstack([start[None, :], route.waypoints_m]), world, s.uav, s.planner.safety_clearance_m) == ()
