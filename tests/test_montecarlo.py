@@ -28,7 +28,9 @@ def test_random_scenarios_have_no_collisions():
     predicted, 0 collisions again (min separation 5.70 m, seed 1008): 1011's flight is elsewhere
     when that building appears.  With mission corners that cut into a building drawn at R_min
     (seed 1042 raised PlanValidationError before), seeds 1000-1059: all 60 plan, fly and complete,
-    0 collisions, 0 clearance violations (lowest 5.25 m, seed 1025), 13 fence breaches."""
+    0 collisions, 0 clearance violations (lowest 5.25 m, seed 1025), 13 fence breaches.  At ac7df42,
+    separations judged from take-off (the run-in included) and the run-in dodged: 0 collisions, 1
+    clearance violation (1004, an aircraft at 1.65 m), 3 fence breaches."""
     rows = run_jobs([{"random_seed": s, "run": 0, "sensor_seed": s} for s in SEEDS],
                     workers=int(os.environ.get("UAV_MC_JOBS", "2")), progress_label="monte carlo")
     failed = {r["random_seed"]: r["error"] for r in rows if r.get("error")}
