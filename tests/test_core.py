@@ -360,7 +360,8 @@ def test_a_predicted_fence_breach_is_answered_by_an_amendment_and_not_retried_at
     (d,) = res.decisions
     assert d.action == "global_replan" and d.kind is None
     assert d.reason.startswith("predicted flight leaves the fence by ") and "amendment failed" in d.reason
-    assert a.step(90.5, vs, []).decisions == () and len(calls) == 1  # within the cooldown
+    searched = len(calls)  # route searches of that amendment (one per attempt)
+    assert a.step(90.5, vs, []).decisions == () and len(calls) == searched  # within the cooldown
     # Failing again on the same mission, it backs off: after 1x, then 2x, 4x the cooldown.
     cd = a.params.cooldown_s
     tries = []
