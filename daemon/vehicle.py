@@ -38,6 +38,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from autonomy.scenario import Wind
+
 log = logging.getLogger(__name__)
 mavsdk_log = logging.getLogger("mavsdk")
 
@@ -374,10 +376,11 @@ class VehicleLink:
                 if m.system_id != (self._sysid or m.system_id):
                     return
                 f = json.loads(m.fields_json)
-                d = math.radians(float(f["direction"]))  # where the wind comes from [deg]
-                speed, down = float(f["speed"]), float(f.get("speed_z", 0.0))
-                if math.isfinite(d) and math.isfinite(speed) and math.isfinite(down) and 0.0 <= speed < 100.0:
-                    self._update(wind_ned_mps=(-speed * math.cos(d), -speed * math.sin(d), down))
+                frm, speed, down = float(f["direction"]), float(f["speed"]), float(f.get("speed_z", 0.0))
+                if math.isfinite(frm) and math.isfinite(speed) and math.isfinite(down) and 0.0 <= speed < 100.0:
+                    # ``direction`` is where the wind comes from, as Wind.from_deg.
+                    e, n, _ = Wind(speed, frm).velocity_enu_mps
+                    self._update(wind_ned_mps=(float(n), float(e), down))
             except (ValueError, TypeError, KeyError):
                 pass  # a malformed estimate keeps the last one
 

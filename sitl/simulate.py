@@ -157,8 +157,10 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
     dt = config.dt_s
     sensor_every = max(1, int(round(1.0 / (scenario.sensor.rate_hz * dt))))
     autonomy_every = max(1, int(round(1.0 / (config.autonomy_hz * dt))))
-    times, track, seps = [], [], []
-    flight_times, flight_seps, flight_seps_b = [], [], []
+    # Recorded from take-off: the report's separations are "over the flight"; coverage, path, time
+    # and breaches are judged from the entry, on the samples from entry_k on.
+    times, track, seps, seps_b = [], [], [], []
+    entry_k = None
     sphere_tracks: dict[str, list] = {}
     dodge_pts: list[np.ndarray] = []
     tracks = ()
@@ -170,6 +172,7 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
     while t <= config.max_time_s:
         if not entered and nav.current_index > autonomy.entry_seq:
             entered = True  # the entry waypoint was reached: the survey (and the report) starts
+            entry_k = len(times)
         truth.advance(t, state.pos_enu_m, state.vel_enu_mps)
         if n % sensor_every == 0:
             msg = truth.sense(t, state.pos_enu_m)
@@ -190,17 +193,14 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
                 progress(t)
         if n % config.record_every == 0:
             sep_b, sep_a = truth.separation_by_kind_m(t, state.pos_enu_m)
-            # Separations from take-off (the report's "over the flight"), the rest from the entry.
-            flight_times.append(t)
-            flight_seps.append(min(sep_b, sep_a))
-            flight_seps_b.append(sep_b)
-        if entered and n % config.record_every == 0:
             times.append(t)
             track.append(state.pos_enu_m.copy())
             seps.append(min(sep_b, sep_a))
-            sph = truth.sphere_states(t)
-            for k, ident in enumerate(sph.ids):
-                sphere_tracks.setdefault(ident, []).append((t, *np.asarray(sph.pos_enu_m[k], float)))
+            seps_b.append(sep_b)
+            if entered:
+                sph = truth.sphere_states(t)
+                for k, ident in enumerate(sph.ids):
+                    sphere_tracks.setdefault(ident, []).append((t, *np.asarray(sph.pos_enu_m[k], float)))
         cmd = nav.update(state, dt)
         state = model.step(state, cmd, dt)
         n += 1
@@ -209,19 +209,17 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
             returned = True
             break
     sep_b, sep_a = truth.separation_by_kind_m(t, state.pos_enu_m)
-    flight_times.append(t)
-    flight_seps.append(min(sep_b, sep_a))
-    flight_seps_b.append(sep_b)
-    if entered:
-        times.append(t)
-        track.append(state.pos_enu_m.copy())
-        seps.append(min(sep_b, sep_a))
-    else:
-        times, track, seps = [t], [state.pos_enu_m.copy()], [min(sep_b, sep_a)]
-    times_a, track_a, seps_a = np.array(times), np.array(track), np.array(seps)
-    nearest_building_m = float(np.min(flight_seps_b))
+    times.append(t)
+    track.append(state.pos_enu_m.copy())
+    seps.append(min(sep_b, sep_a))
+    seps_b.append(sep_b)
+    if entry_k is None:
+        entry_k = len(times) - 1  # never entered: the report judges the last sample only
+    flight_times, flight_seps = np.array(times), np.array(seps)
+    times_a, track_a, seps_a = flight_times[entry_k:], np.array(track)[entry_k:], flight_seps[entry_k:]
+    nearest_building_m = float(np.min(seps_b))
     metrics, raster = flight_metrics(times_a, track_a, seps_a, scenario.fence, scenario.camera,
-                                     scenario.planner.safety_clearance_m, flight_separation_m=np.array(flight_seps))
+                                     scenario.planner.safety_clearance_m, flight_separation_m=flight_seps)
     report = flight_report(
         scenario.name, returned and autonomy.all_done, metrics, autonomy.replans, plan_time_s,
         # Extensions (DESIGN: extend compatibly).
@@ -241,8 +239,8 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
         coverage_resolution_m=raster.resolution_m,
         sphere_tracks={k: np.array(v) for k, v in sphere_tracks.items()},
         dodge_points_m=np.array(dodge_pts).reshape(-1, 3), wall_time_s=time.perf_counter() - wall0,
-        flight_times_s=np.array(flight_times), flight_separation_m=np.array(flight_seps),
-        building_separation_m=np.array(flight_seps_b),
+        flight_times_s=flight_times, flight_separation_m=flight_seps,
+        building_separation_m=np.array(seps_b),
     )
 
 
