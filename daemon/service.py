@@ -459,8 +459,11 @@ class Daemon:
         (right turn positive).  The prediction starts in the turn the aircraft is in; the rate comes
         from the last two velocity samples (no attitude stream needed), 0 when they are too close
         together or too far apart to tell.  Asked again before a new velocity sample arrives (the
-        tick and an operator's replan), it gives the same answer."""
-        t = time.monotonic()
+        tick and an operator's replan), it gives the same answer.  Times are the aircraft's: with a
+        sped-up emulator (clock_scale X) the course changes X times faster per wall second, and a
+        wall-clock rate would be X times too steep (at 2x and 5x it banked every prediction at the
+        roll limit)."""
+        t = time.monotonic() * self.cfg.clock_scale
         last = self._bank_sample  # (t, vn, ve, compass course [rad, clockwise], roll) or None
         if last is not None and (vn, ve) == (last[1], last[2]):
             return last[4]

@@ -10,9 +10,9 @@ import daemon.service as service
 from autonomy.scenario import builtin_scenario_path, load_scenario
 
 
-def _bank(samples, monkeypatch):
+def _bank(samples, monkeypatch, clock_scale=1.0):
     s = load_scenario(builtin_scenario_path("dtu-paper"))
-    d = types.SimpleNamespace(scenario=s, _bank_sample=None)
+    d = types.SimpleNamespace(scenario=s, _bank_sample=None, cfg=types.SimpleNamespace(clock_scale=clock_scale))
     out = []
     for t, vn, ve in samples:
         monkeypatch.setattr(service.time, "monotonic", lambda t=t: t)
@@ -31,6 +31,19 @@ def test_bank_of_a_steady_turn(monkeypatch, rate_dps):
     want = math.atan(v * math.radians(rate_dps) / 9.80665)
     assert out[0] == 0.0  # nothing to compare with yet
     assert out[1] == pytest.approx(want, rel=1e-6) and out[2] == pytest.approx(want, rel=1e-6)
+
+
+@pytest.mark.parametrize("clock_scale", [2.0, 5.0])
+def test_with_a_sped_up_emulator_the_turn_rate_is_the_aircrafts(monkeypatch, clock_scale):
+    """At clock_scale X the aircraft turns X times faster per wall second: the same 10 deg/s turn
+    flown at X gives the same bank as at 1x (before: the rate from wall time, X times too steep)."""
+    v, rate_dps, dt_s = 30.0, 10.0, 0.2  # 0.2 s of the aircraft's time between samples
+    samples = []
+    for k in range(3):
+        c = math.radians(rate_dps) * dt_s * k
+        samples.append((100.0 + dt_s * k / clock_scale, v * math.cos(c), v * math.sin(c)))  # wall times
+    out, _ = _bank(samples, monkeypatch, clock_scale)
+    assert out[1] == pytest.approx(math.atan(v * math.radians(rate_dps) / 9.80665), rel=1e-6)
 
 
 def test_asked_again_before_a_new_velocity_sample_the_bank_is_the_same(monkeypatch):
