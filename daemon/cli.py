@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 import time
 from pathlib import Path
@@ -122,8 +123,10 @@ def _plot_plan(path, scenario, plan):
 def cmd_simulate(args) -> int:
     from sitl.simulate import SimConfig, format_report, run_simulation
 
+    if not (math.isfinite(args.reaction_s) and 0.0 <= args.reaction_s <= 10.0):
+        raise CliError("--reaction-s: must be between 0 and 10 seconds")
     scenario = _load(args)
-    result = run_simulation(scenario, config=SimConfig(seed=args.seed))
+    result = run_simulation(scenario, config=SimConfig(seed=args.seed, command_latency_s=args.reaction_s))
     rep = result.report
     if args.json:
         print(json.dumps({k: v for k, v in rep.items() if k != "decisions"} | {"decisions": rep["decisions"]}, indent=2))
@@ -199,6 +202,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the flight report as JSON")
     p.add_argument("--plot", metavar="PNG", help="write a figure of the flight")
     p.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    p.add_argument("--reaction-s", type=float, default=0.0, metavar="S",
+                   help="the daemon's reaction time: each step's commands reach the autopilot S seconds of "
+                        "flight later (step, upload, read-back, current item), no step in between (default 0)")
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("sweep", help="parameter sweep with a progress bar; CSV and plots")

@@ -63,6 +63,12 @@ class SimConfig:
     hold_after_events_s: float = 30.0  # the flight goes on this long after the scenario's last event
     seed: int = 0  # sensor noise
     record_every: int = 5  # keep every Nth physics sample in the recorded track (10 Hz)
+    # The daemon's reaction time [s]: its step, the upload, the read-back and the switch of the
+    # current item take this long; the commands reach the navigator only then, and no step runs
+    # in between (the daemon's loop awaits its upload).  0: the in-process ideal.
+    command_latency_s: float = 0.0
+    # Predict in the scenario's wind (True), or in still air as a daemon without a wind estimate.
+    wind_estimate: bool = True
 
 
 @dataclass
@@ -83,6 +89,7 @@ class SimResult:
     flight_times_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
     flight_separation_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
     building_separation_m: np.ndarray = field(default_factory=lambda: np.zeros(0))  # flight_times_s', buildings only
+    commands_landed_s: list = field(default_factory=list)  # (decided, reached the navigator) [s] per step's commands
 
 
 def plan_for(scenario: Scenario) -> GlobalPlan:
@@ -164,6 +171,20 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
     sphere_tracks: dict[str, list] = {}
     dodge_pts: list[np.ndarray] = []
     tracks = ()
+    latency_steps = int(round(config.command_latency_s / dt))
+    pending: tuple | None = None  # (physics step it lands at, decided at [s], commands) on their way
+    landed: list[tuple[float, float]] = []  # (decided, reached the navigator) [s]
+    wind_estimate = scenario.wind.velocity_enu_mps if config.wind_estimate else np.zeros(3)
+
+    def command(commands) -> None:
+        for cmd in commands:
+            if isinstance(cmd, SetMission):
+                nav.set_mission(nav_items(scenario, cmd.waypoints, autonomy.hold_loiter_param_m))
+                nav.set_current(cmd.current_seq)
+                dodge_pts.extend(w.pos_enu_m for w in cmd.waypoints if w.role == "dodge")
+            elif isinstance(cmd, SetSpeed):
+                nav.new_airspeed_mps = cmd.airspeed_mps  # what MAV_CMD_DO_CHANGE_SPEED sets
+
     hold_until_s = events_end_s(scenario) + config.hold_after_events_s
     n = 0
     t = 0.0
@@ -177,18 +198,20 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
         if n % sensor_every == 0:
             msg = truth.sense(t, state.pos_enu_m)
             tracks = tracker.update(msg.stamp_s, msg.detections)
-        if n % autonomy_every == 0:
+        if pending is not None and n >= pending[0]:
+            command(pending[2])
+            landed.append((pending[1], t))
+            pending = None
+        if n % autonomy_every == 0 and pending is None:
             vs = VehicleState(t, state.pos_enu_m, state.vel_enu_mps, state.airspeed_mps, nav.current_index,
-                              wind_enu_mps=scenario.wind.velocity_enu_mps, roll_rad=state.roll_rad)
+                              wind_enu_mps=wind_estimate, roll_rad=state.roll_rad)
             confirmed = tuple(tr for tr in tracks if tr.confirmed)
             res = autonomy.step(t, vs, confirmed)
-            for cmd in res.commands:
-                if isinstance(cmd, SetMission):
-                    nav.set_mission(nav_items(scenario, cmd.waypoints, autonomy.hold_loiter_param_m))
-                    nav.set_current(cmd.current_seq)
-                    dodge_pts.extend(w.pos_enu_m for w in cmd.waypoints if w.role == "dodge")
-                elif isinstance(cmd, SetSpeed):
-                    nav.new_airspeed_mps = cmd.airspeed_mps  # what MAV_CMD_DO_CHANGE_SPEED sets
+            if latency_steps == 0:
+                command(res.commands)
+                landed.extend([(t, t)] if res.commands else [])
+            elif res.commands:
+                pending = (n + latency_steps, t, res.commands)
             if progress is not None and n % (autonomy_every * 50) == 0:
                 progress(t)
         if n % config.record_every == 0:
@@ -240,7 +263,7 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
         sphere_tracks={k: np.array(v) for k, v in sphere_tracks.items()},
         dodge_points_m=np.array(dodge_pts).reshape(-1, 3), wall_time_s=time.perf_counter() - wall0,
         flight_times_s=flight_times, flight_separation_m=flight_seps,
-        building_separation_m=np.array(seps_b),
+        building_separation_m=np.array(seps_b), commands_landed_s=landed,
     )
 
 

@@ -8,7 +8,7 @@ show up in every run instead of being quietly dropped.
 import pytest
 
 from autonomy.scenario import builtin_scenario_path, load_scenario
-from sitl.simulate import run_simulation
+from sitl.simulate import SimConfig, run_simulation
 
 REPORT_FIELDS = {
     "scenario", "completed", "coverage_fraction", "path_length_m", "flight_time_s", "min_separation_m",
@@ -78,3 +78,30 @@ def test_dtu_paper_head_on_aircraft_causes_a_local_replan(flights):
 def test_dtu_paper_pop_up_building_causes_a_local_replan(flights):
     _, r = flights["dtu-paper"]
     assert _dodges(r.report, "static", True)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("reaction_s", [0.3, 0.6])
+def test_dtu_paper_flies_clear_when_the_commands_land_late(reaction_s):
+    """The daemon reacts in its step, the upload, the read-back and the switch of the current item:
+    at 5x (the fastest sitl run) about 0.25 s of flight.  With every step's commands reaching the
+    autopilot 0.3 s and 0.6 s later, and no step in between (the daemon's loop awaits its upload),
+    dtu-paper still completes with no collision or clearance violation and the head-on aircraft
+    still gets its dodge (the fence is another matter: both fly one breach, the late dodges' exits)."""
+    s = load_scenario(builtin_scenario_path("dtu-paper"))
+    r = run_simulation(s, config=SimConfig(command_latency_s=reaction_s))
+    rep = r.report
+    assert rep["completed"] and rep["collisions"] == 0 and rep["clearance_violations"] == 0
+    assert _dodges(rep, "dynamic", True)
+    landed = r.commands_landed_s
+    assert landed and all(b - a == pytest.approx(reaction_s, abs=0.021) for a, b in landed)
+    assert not any(a < d["t_s"] < b for d in rep["decisions"] for a, b in landed)
+
+
+@pytest.mark.parametrize("value", ["-0.1", "nan", "inf", "11"])
+def test_a_reaction_time_out_of_range_is_one_line_and_exit_2(value, capsys):
+    from daemon.cli import main
+
+    assert main(["simulate", "dtu-paper", f"--reaction-s={value}"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["uav-survey: --reaction-s: must be between 0 and 10 seconds"]
