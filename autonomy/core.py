@@ -41,7 +41,7 @@ from .arbiter import Action, Arbiter, RuleArbiter, Situation
 from .errors import InfeasibleDodgeError, PlanningError
 from .flight import _line_path_proportion
 from .hold import Hold, hold_is_clear, plan_hold
-from .local import DodgeResult, MovingObstacle, conflicts_on_track, plan_dynamic_dodge, plan_static_dodge, turn_then_straight_m
+from .local import K_SIGMA, DodgeResult, MovingObstacle, conflicts_on_track, plan_dynamic_dodge, plan_static_dodge, turn_then_straight_m
 from .predict import PredictedTrack, predict_track
 from .planner import (GlobalPlan, _planning_world, edge_breaches_m, mission_from_corners, mission_horizon_s,
                       node_clearance_m, replan_route)
@@ -901,7 +901,11 @@ class Autonomy:
         them, and a conflict found on the predicted flight can be one the geometry calls clear.
         When no candidate keeps the clearance, the one with the largest predicted miss is taken
         if it beats the current mission's by ``escape_min_gain_m``: doing nothing (or only a speed
-        change) while a collision is predicted is the worst choice.
+        change) while a collision is predicted is the worst choice.  Within ``urgent_s`` a collision
+        counts as predicted when it lies within the intruder's uncertainty: the mean miss less K_SIGMA
+        standard deviations of the intruder's position at the closest approach (a head-on
+        aircraft 1.9 s out, confirmed from three detections, predicted to pass 4.0 m off with
+        sigma 1.5 m, passed 2.7 m off while the escapes that promised 4 m more were declined).
         Returns (insert_at, remove_to, DodgeResult, note) or the one-line reason none exists."""
         uav = self.scenario.uav
         pp = self.params
@@ -924,6 +928,8 @@ class Autonomy:
         if self._before_entry(vehicle):
             remove_to = min(remove_to, self.entry_seq - FIRST_WAYPOINT_SEQ)  # the survey still starts at the entry
         current_miss = c.miss_distance_m
+        # Within urgent_s a collision the tracker's uncertainty allows is treated as predicted.
+        urgent = c.t_s <= pp.urgent_s and self._plausible_miss_m(c, moving) < 0.0
         best = None  # (miss, insert_at, remove_to, DodgeResult)
         runs = pp.escape_runs_s if c.t_s > pp.urgent_s else (pp.escape_urgent_run_s, *pp.escape_runs_s)
 
@@ -950,20 +956,31 @@ class Autonomy:
             return None
 
         found = fly(ranked)
-        if found is None and current_miss < 0.0:
+        if found is None and (current_miss < 0.0 or urgent):
             # A collision is predicted and the promising few do not fly clear: the whole fan (the
             # cheap ranking knows neither the autopilot's turn nor the other obstacles).
             found = fly([cd for cd in cands if cd not in ranked])
         if found is not None:
             return found
         # A collision about to happen takes any real improvement; further out, only a clear one.
-        urgent = c.t_s <= pp.urgent_s and current_miss < 0.0
         gain = pp.escape_min_gain_m if not urgent else pp.escape_min_gain_urgent_m
         if best is not None and best[0] >= current_miss + gain:
             miss, a, b, res = best
             return (a, b, res, f"best-effort {res.kind} dodge {math.degrees(res.delta_angle_rad):.0f} deg off course: "
                                f"predicted miss {miss:.1f} m instead of {current_miss:.1f} m")
         return why + "; no escape off the course flies clear either"
+
+    @staticmethod
+    def _plausible_miss_m(c, moving) -> float:
+        """The conflict's miss [m] at the edge of what the tracker knows: for an aircraft the mean
+        miss less K_SIGMA standard deviations of its position at the closest approach (what the
+        conflict test itself inflates its radius by); for a building the miss itself."""
+        if c.kind != "dynamic":
+            return float(c.miss_distance_m)
+        mv = next((m for m in moving if m.id == c.obstacle_id), None)
+        if mv is None:
+            return float(c.miss_distance_m)
+        return float(c.miss_distance_m) - K_SIGMA * float(mv.sigma_h_m(max(float(c.t_closest_s), 0.0)))
 
     def _escape_ranked(self, vehicle, c, cands, speed_mps: float, moving):
         """The escape candidates worth the predicted flight (3-5 ms each; all 14 candidates x 2-3

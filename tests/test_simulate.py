@@ -98,6 +98,20 @@ def test_dtu_paper_flies_clear_when_the_commands_land_late(reaction_s):
     assert not any(a < d["t_s"] < b for d in rep["decisions"] for a, b in landed)
 
 
+@pytest.mark.slow
+def test_an_aircraft_predicted_to_pass_within_its_uncertainty_is_escaped():
+    """dtu-paper, sensor seed 2, predicted in still air: the head-on aircraft, confirmed 1.9 s
+    before the closest approach, is predicted 4.0 m off the path with sigma 1.5 m.  No escape
+    keeps the 3-sigma clearance; the one that flies furthest from it is taken because a
+    collision lies within the tracker's uncertainty (before: declined for a speed change, and
+    the aircraft passed 2.7 m off, a clearance violation)."""
+    s = load_scenario(builtin_scenario_path("dtu-paper"))
+    rep = run_simulation(s, config=SimConfig(seed=2, wind_estimate=False)).report
+    first = next(d for d in rep["decisions"] if d["t_s"] >= 150.0)
+    assert first["t_s"] < 150.5 and first["action"].startswith("dodge") and first["kind"] == "local"
+    assert rep["collisions"] == 0 and rep["clearance_violations"] == 0 and rep["min_separation_m"] >= 3.0
+
+
 @pytest.mark.parametrize("value", ["-0.1", "nan", "inf", "11"])
 def test_a_reaction_time_out_of_range_is_one_line_and_exit_2(value, capsys):
     from daemon.cli import main
