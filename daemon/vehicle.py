@@ -38,6 +38,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from autonomy.scenario import Wind
+
 log = logging.getLogger(__name__)
 mavsdk_log = logging.getLogger("mavsdk")
 
@@ -234,7 +236,7 @@ class VehicleLink:
         self.direct = MavlinkDirectAsync(system)
         self._tasks = [asyncio.create_task(c, name=f"telemetry-{c.__name__}") for c in (
             self._t_heartbeat(), self._t_position(), self._t_velocity(), self._t_fw(), self._t_armed(),
-            self._t_in_air(), self._t_progress(), self._t_wind())]
+            self._t_in_air(), self._t_progress(), self._t_wind(), self._t_wind_ardupilot())]
         log.info("autopilot found on %s", self.url)
 
     async def _teardown(self) -> None:
@@ -365,6 +367,24 @@ class VehicleLink:
                 self._update(wind_ned_mps=v)
 
         await self._stream(self.telemetry.subscribe_wind(), fold)
+
+    async def _t_wind_ardupilot(self):
+        # ArduPilot reports its wind estimate in WIND (#168, ardupilotmega), not in the WIND_COV
+        # that MAVSDK's telemetry wind reads: without it the autonomy would predict in still air.
+        def fold(m):
+            try:
+                if m.system_id != (self._sysid or m.system_id):
+                    return
+                f = json.loads(m.fields_json)
+                frm, speed, down = float(f["direction"]), float(f["speed"]), float(f.get("speed_z", 0.0))
+                if math.isfinite(frm) and math.isfinite(speed) and math.isfinite(down) and 0.0 <= speed < 100.0:
+                    # ``direction`` is where the wind comes from, as Wind.from_deg.
+                    e, n, _ = Wind(speed, frm).velocity_enu_mps
+                    self._update(wind_ned_mps=(float(n), float(e), down))
+            except (ValueError, TypeError, KeyError):
+                pass  # a malformed estimate keeps the last one
+
+        await self._stream(self.direct.subscribe_message("WIND"), fold)
 
     async def _t_armed(self):
         await self._stream(self.telemetry.subscribe_armed(), lambda a: self._update(armed=bool(a)))

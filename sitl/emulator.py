@@ -139,6 +139,7 @@ DEFAULT_STREAMS_HZ = {
     M.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
     M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
     M.MAVLINK_MSG_ID_HOME_POSITION: 0.2,
+    M.MAVLINK_MSG_ID_WIND: 1.0,  # ArduPlane's estimate, in its EXTRA3 stream (ardupilotmega WIND, #168)
 }
 
 DEFAULT_PARAMS: dict[str, tuple[float, int]] = {
@@ -895,6 +896,12 @@ class ArduPlaneEmulator:
         alt = self._home_alt + float(st.pos_enu_m[2])
         return M.MAVLink_vfr_hud_message(st.airspeed_mps, st.groundspeed_mps, hdg, thr, alt, st.climb_rate_mps)
 
+    def _msg_wind(self):
+        # ArduPilot: direction the wind comes from [deg], horizontal speed, vertical (NED z) speed;
+        # the emulator's "estimate" is the scenario's steady wind itself.
+        w = self.scenario.wind
+        return M.MAVLink_wind_message(float(w.from_deg) % 360.0, float(w.speed_mps), 0.0)
+
     def _msg_gps_raw_int(self):
         st = self.state
         t_us = int((self._unix_at_boot + self._sim_t) * 1e6)
@@ -961,6 +968,7 @@ class ArduPlaneEmulator:
         M.MAVLINK_MSG_ID_SYSTEM_TIME: _msg_system_time,
         M.MAVLINK_MSG_ID_MISSION_CURRENT: _msg_mission_current,
         M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: _msg_autopilot_version,
+        M.MAVLINK_MSG_ID_WIND: _msg_wind,
     }
 
     # -- streams --------------------------------------------------------------------

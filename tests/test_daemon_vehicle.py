@@ -108,3 +108,16 @@ async def test_ten_seconds_of_silence_then_reconnection(link, emu_scenario):
     new = raw_items(emu_scenario, _pts((0, 100), (100, 100)))
     await v.set_mission(new, None)
     assert same_mission(await v.download(), new)
+
+
+async def test_the_wind_estimate_comes_from_ardupilots_wind_message(link, emu_scenario):
+    """ArduPilot reports its wind in WIND (#168, ardupilotmega: where it blows from, speed, vertical
+    speed), not in the WIND_COV that MAVSDK's telemetry wind reads; the emulator streams it as
+    ArduPlane does, and the snapshot carries the air mass's velocity (NED) the autonomy predicts in
+    (before: always (0, 0, 0), a still-air prediction)."""
+    _, v = link
+    want = emu_scenario.wind.velocity_enu_mps  # (east, north, up)
+    assert float(np.hypot(want[0], want[1])) > 1.0  # the scenario has wind
+    await async_wait_until(lambda: v.snapshot.wind_ned_mps != (0.0, 0.0, 0.0), T)
+    n, e, d = v.snapshot.wind_ned_mps
+    assert n == pytest.approx(want[1], abs=1e-3) and e == pytest.approx(want[0], abs=1e-3) and d == pytest.approx(0.0)
