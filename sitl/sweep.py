@@ -19,8 +19,9 @@ run, seed, every scalar field of the flight report, error if the run failed)
 and the paper's figures as PNG, those that the swept key calls for:
 
 * ``planner.collision_risk_threshold``: ``area-vs-threshold.png`` (area
-  surveyed vs threshold) and ``separation-vs-time.png`` (separation from the
-  obstacles over time, one line per threshold, first run);
+  surveyed vs threshold, with the separations) and ``separation-vs-time.png``
+  (separation from the nearest obstacle over time since the entry, one line
+  per threshold, the mean over its runs: the paper's figure);
 * ``planner.milestones``: ``milestones.png`` (area surveyed and path length vs
   milestone count) and ``tradeoff.png`` (area vs path length);
 * any other key: ``area-vs-<key>.png``.
@@ -48,6 +49,9 @@ REPORT_FIELDS = (
     "milestones_visited", "milestones_unsafe", "milestones_total", "planned_length_m", "wall_time_s",
     "min_building_separation_m",
 )
+# Per-run time averages over the survey (from the entry), written after the report's fields: the
+# paper's separation figure is the average distance from the obstacles during the mission.
+SERIES_FIELDS = ("mean_separation_m", "mean_building_separation_m")
 
 
 def add_sweep_arguments(parser) -> None:
@@ -129,6 +133,10 @@ def fly_one(job: dict) -> dict:
         else:
             row[k] = rep.get(k)
     row["error"] = ""
+    after = np.asarray(res.flight_times_s) >= float(res.times_s[0]) if len(res.times_s) else np.zeros(0, bool)
+    building = np.asarray(res.building_separation_m)[after] if len(res.building_separation_m) == len(after) else np.zeros(0)
+    row["mean_separation_m"] = float(np.mean(res.separation_m)) if len(res.separation_m) else None
+    row["mean_building_separation_m"] = float(np.mean(building)) if len(building) and np.all(np.isfinite(building)) else None
     if job.get("keep_series"):
         row["times_s"] = res.times_s
         row["separation_m"] = res.separation_m
@@ -167,12 +175,12 @@ def sweep_jobs(scenario: str, spec: SweepSpec, runs: int, base_seed: int) -> lis
             ov[spec.key] = v
             ov.setdefault("planner.seed", seed)
             jobs.append({"scenario": scenario, "overrides": ov, "key": spec.key, "value": v, "run": r,
-                         "seed": ov["planner.seed"], "sensor_seed": r, "keep_series": r == 0})
+                         "seed": ov["planner.seed"], "sensor_seed": r, "keep_series": True})
     return jobs
 
 
 def write_csv(path: Path, rows: list[dict]) -> None:
-    cols = ["key", "value", "run", "seed", *REPORT_FIELDS, "error"]
+    cols = ["key", "value", "run", "seed", *REPORT_FIELDS, *SERIES_FIELDS, "error"]
     with open(path, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=cols, extrasaction="ignore")
         w.writeheader()
@@ -188,6 +196,27 @@ def _by_value(rows, field):
         xs = [float(r[field]) for r in rows if r["value"] == v and not r.get("error") and r.get(field) is not None]
         out.append((v, float(np.mean(xs)) if xs else math.nan, min(xs, default=math.nan), max(xs, default=math.nan)))
     return np.array(out, float).reshape(-1, 4)
+
+
+def mean_separation_series(rows, dt_s: float = 0.1) -> tuple[np.ndarray, np.ndarray, int]:
+    """The separation from the nearest obstacle over time since the entry, averaged over the runs
+    that have a series (the paper's Fig. "average distance of separation ... during the course of
+    the mission"): (t [s], mean separation [m], runs).  At each time only the runs still flying
+    count, and the curve ends where fewer than half of them are."""
+    runs = [(np.asarray(r["times_s"], float) - float(r["times_s"][0]), np.asarray(r["separation_m"], float))
+            for r in rows if not r.get("error") and r.get("times_s") is not None and len(r["times_s"]) > 1]
+    if not runs:
+        return np.zeros(0), np.zeros(0), 0
+    end = float(np.median([t[-1] for t, _ in runs]))
+    grid = np.arange(0.0, end + 1e-9, dt_s)
+    stack = np.full((len(runs), len(grid)), np.nan)
+    for k, (t, sep) in enumerate(runs):
+        alive = grid <= t[-1]
+        stack[k, alive] = np.interp(grid[alive], t, sep)
+    n_alive = np.sum(np.isfinite(stack), axis=0)
+    keep = n_alive * 2 >= len(runs)
+    mean = np.nansum(stack, axis=0)[keep] / n_alive[keep]
+    return grid[keep], mean, len(runs)
 
 
 def write_figures(out: Path, key: str, rows: list[dict]) -> list[Path]:
@@ -216,7 +245,9 @@ def write_figures(out: Path, key: str, rows: list[dict]) -> list[Path]:
         # buildings' is what the threshold moves.
         bsep = _by_value(rows, "min_building_separation_m")
         ax2.plot(bsep[:, 0], bsep[:, 1], "^-", color="tab:purple", label="min separation from buildings (mean)")
-        ax2.set_ylabel("min separation [m]", color="tab:red")
+        msep = _by_value(rows, "mean_separation_m")
+        ax2.plot(msep[:, 0], msep[:, 1], "v:", color="tab:brown", label="time-averaged separation (mean)")
+        ax2.set_ylabel("separation [m]", color="tab:red")
         ax2.legend(loc="upper left", fontsize=7)
         ax.set_xlabel("collision-risk threshold")
         ax.set_ylabel("area surveyed [% of fence]")
@@ -230,15 +261,16 @@ def write_figures(out: Path, key: str, rows: list[dict]) -> list[Path]:
         written.append(p)
         fig, ax = plt.subplots(figsize=(7, 4))
         cmap = plt.get_cmap("viridis")
-        firsts = sorted((r for r in rows if r.get("run") == 0 and "times_s" in r), key=lambda r: r["value"])
-        for k, r in enumerate(firsts):
-            t = np.asarray(r["times_s"]) - r["times_s"][0]
-            ax.plot(t, np.minimum(np.asarray(r["separation_m"]), 400.0), color=cmap(k / max(1, len(firsts) - 1)),
-                    lw=1.0, label=f"threshold {r['value']:g}")
+        values = sorted({r["value"] for r in rows})
+        for k, v in enumerate(values):
+            t, mean, n = mean_separation_series([r for r in rows if r["value"] == v])
+            if n:
+                ax.plot(t, mean, color=cmap(k / max(1, len(values) - 1)), lw=1.0,
+                        label=f"threshold {v:g} ({n} runs, time mean {float(np.mean(mean)):.0f} m)")
         ax.axhline(3.0, color="k", ls=":", lw=0.8)
         ax.set_xlabel("time since entry [s]")
         ax.set_ylabel("separation from nearest obstacle [m]")
-        ax.set_title("Separation over time (first run of each threshold)")
+        ax.set_title("Separation over time, mean over the runs of each threshold")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, ncol=2)
         p = out / "separation-vs-time.png"

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from autonomy.scenario import ScenarioError
-from sitl.sweep import REPORT_FIELDS, parse_sweep_sets, sweep_jobs, write_csv, write_figures
+from sitl.sweep import REPORT_FIELDS, SERIES_FIELDS, mean_separation_series, parse_sweep_sets, sweep_jobs, write_csv, write_figures
 
 
 def test_range_and_plain_overrides():
@@ -54,7 +54,7 @@ def test_csv_has_one_row_per_run(tmp_path):
     with open(tmp_path / "s.csv") as fh:
         got = list(csv.DictReader(fh))
     assert len(got) == len(rows)
-    assert set(REPORT_FIELDS) <= set(got[0])
+    assert set(REPORT_FIELDS) | set(SERIES_FIELDS) <= set(got[0])
     assert got[-1]["error"].startswith("NoPathError")
 
 
@@ -67,3 +67,19 @@ def test_figures_are_written(tmp_path, key, names):
     files = write_figures(tmp_path, key, _rows(key, [0.2, 0.5, 0.8]))
     assert {f.name for f in files} == names
     assert all(f.stat().st_size > 1000 for f in files)
+
+
+def test_the_separation_over_time_is_the_mean_of_the_runs_still_flying():
+    """The paper's figure: per threshold the separation averaged over its runs, on a common time
+    grid since each run's entry; a run that has ended no longer counts, and the curve stops
+    where fewer than half the runs fly."""
+    rows = [{"times_s": np.arange(50.0, 60.01, 0.5), "separation_m": np.full(21, 10.0)},
+            {"times_s": np.arange(20.0, 30.01, 0.5), "separation_m": np.full(21, 20.0)},
+            {"times_s": np.arange(0.0, 5.01, 0.5), "separation_m": np.linspace(30.0, 40.0, 11)},
+            {"error": "NoPathError: boxed in"}]
+    t, mean, n = mean_separation_series(rows, dt_s=0.5)
+    assert n == 3 and t[0] == 0.0 and t[-1] == pytest.approx(10.0)
+    assert mean[0] == pytest.approx((10.0 + 20.0 + 30.0) / 3)
+    assert mean[t.tolist().index(2.5)] == pytest.approx((10.0 + 20.0 + 35.0) / 3)
+    assert mean[-1] == pytest.approx(15.0)  # the third run ended at 5 s: two of three still count
+    assert mean_separation_series([{"error": "x"}])[2] == 0
