@@ -67,6 +67,7 @@ PROGRESS_FILE = "progress.json"
 COVERAGE_FILE = "coverage.npy"
 STOP_BUDGET_S = 4.5
 TRACKS_HZ = 2.0  # uav/<id>/tracks rate (while subscribed)
+WIND_WAIT_S = 15.0  # link up this long without a wind estimate: warn that predictions run in still air
 
 
 class AutonomyWorker:
@@ -216,6 +217,8 @@ class Daemon:
         self.mission_failures = 0
         self.events: list[dict] = []  # the last few (tests, status view)
         self.loop_ticks = 0
+        self._linked_since_mono: float | None = None  # the autopilot link up since (the wind check)
+        self._wind_warned = False
 
     # -- clocks ---------------------------------------------------------------------
 
@@ -454,6 +457,22 @@ class Daemon:
         return VehicleState(now_s, np.asarray(pos, float), np.array([e, n, -d]), air, int(s.mission_current),
                             s.mode, np.array([we, wn, -wd]), roll_rad=self._bank_from_turn_rate(n, e))
 
+    def _check_wind(self) -> None:
+        """An operator must know when the predictions run in still air: a warning event once the
+        link has been up WIND_WAIT_S without a wind estimate (the link asks for WIND at 1 Hz),
+        an info event when one arrives after that."""
+        now = time.monotonic()
+        if self._linked_since_mono is None:
+            self._linked_since_mono = now
+        has_wind = self.vehicle.snapshot.wind_mono_s is not None
+        if not has_wind and not self._wind_warned and now - self._linked_since_mono >= WIND_WAIT_S:
+            self._wind_warned = True
+            self.event("warning", f"no wind estimate from the autopilot (WIND, #168) in {WIND_WAIT_S:g} s: "
+                       "the autonomy predicts in still air")
+        elif has_wind and self._wind_warned:
+            self._wind_warned = False
+            self.event("info", "wind estimate received from the autopilot: the autonomy predicts in it")
+
     def _bank_from_turn_rate(self, vn: float, ve: float) -> float:
         """The bank of a coordinated turn at the ground track's turn rate: tan(roll) = V omega / g
         (right turn positive).  The prediction starts in the turn the aircraft is in; the rate comes
@@ -523,6 +542,7 @@ class Daemon:
             return
         if self.state == "link_lost":
             self.set_state(getattr(self, "_prev_state", "flying"), "autopilot link back")
+        self._check_wind()
         now = self.now_s()
         vs = self.vehicle_state(now)
         if vs is None:

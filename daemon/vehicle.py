@@ -50,6 +50,9 @@ MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_DO_CHANGE_SPEED = 178
 MAV_CMD_DO_SET_MISSION_CURRENT = 224
 MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+MAVLINK_MSG_ID_WIND = 168  # ardupilotmega: ArduPilot's wind estimate
+WIND_INTERVAL_US = 1_000_000  # 1 Hz, as ArduPlane's EXTRA3 stream sends it
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
 # Frames ArduPilot reads back differently from how they were written.
@@ -133,6 +136,7 @@ class VehicleSnapshot:
     vel_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
     airspeed_mps: float = math.nan
     wind_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    wind_mono_s: float | None = None  # when the last wind estimate arrived (None: never: still air)
     mission_current: int = 0
     mission_total: int = 0
     position_valid: bool = False
@@ -271,6 +275,9 @@ class VehicleLink:
                 if ok != self._snap.connected:
                     self._update(connected=ok)
                     log.warning("autopilot link %s", "up" if ok else "LOST")
+                    if ok:
+                        self._tasks = [t for t in self._tasks if not t.done()]
+                        self._tasks.append(asyncio.create_task(self._request_wind(), name="request-wind"))
                 if ok:
                     self._connected_evt.set()
                     lost_since = None
@@ -282,6 +289,16 @@ class VehicleLink:
                     self.reconnects += 1
                     await self._teardown()
                     break
+
+    async def _request_wind(self) -> None:
+        """Ask for WIND at 1 Hz on every link-up: ArduPilot streams it only where SRn_EXTRA3 is
+        set, and without it the autonomy predicts in still air.  A refusal is logged, not fatal
+        (the daemon then reports that it has no wind estimate)."""
+        try:
+            await self.command_long(MAV_CMD_SET_MESSAGE_INTERVAL, MAVLINK_MSG_ID_WIND, WIND_INTERVAL_US,
+                                    what="WIND at 1 Hz")
+        except VehicleError as e:
+            log.warning("%s; predictions use the last wind estimate, or still air", e)
 
     @property
     def connected(self) -> bool:
@@ -364,7 +381,7 @@ class VehicleLink:
         def fold(w):
             v = (w.wind_x_ned_m_s, w.wind_y_ned_m_s, w.wind_z_ned_m_s)
             if all(math.isfinite(x) for x in v):
-                self._update(wind_ned_mps=v)
+                self._update(wind_ned_mps=v, wind_mono_s=time.monotonic())
 
         await self._stream(self.telemetry.subscribe_wind(), fold)
 
@@ -380,7 +397,7 @@ class VehicleLink:
                 if math.isfinite(frm) and math.isfinite(speed) and math.isfinite(down) and 0.0 <= speed < 100.0:
                     # ``direction`` is where the wind comes from, as Wind.from_deg.
                     e, n, _ = Wind(speed, frm).velocity_enu_mps
-                    self._update(wind_ned_mps=(float(n), float(e), down))
+                    self._update(wind_ned_mps=(float(n), float(e), down), wind_mono_s=time.monotonic())
             except (ValueError, TypeError, KeyError):
                 pass  # a malformed estimate keeps the last one
 

@@ -121,3 +121,21 @@ async def test_the_wind_estimate_comes_from_ardupilots_wind_message(link, emu_sc
     await async_wait_until(lambda: v.snapshot.wind_ned_mps != (0.0, 0.0, 0.0), T)
     n, e, d = v.snapshot.wind_ned_mps
     assert n == pytest.approx(want[1], abs=1e-3) and e == pytest.approx(want[0], abs=1e-3) and d == pytest.approx(0.0)
+
+
+async def test_the_link_asks_for_the_wind_stream_where_the_autopilot_does_not_send_it(make_emulator, emu_scenario):
+    """ArduPilot streams WIND only on links whose SRn_EXTRA3 rate is set: the link asks for it at
+    1 Hz (SET_MESSAGE_INTERVAL) when it comes up, so the snapshot carries a wind estimate and its
+    arrival time (before: an autopilot that did not stream WIND left every prediction in still air)."""
+    from sitl.emulator import DEFAULT_STREAMS_HZ
+
+    streams = {k: v for k, v in DEFAULT_STREAMS_HZ.items() if k != 168}
+    em, port = make_emulator(speedup=10.0, boot_s=1.0, gps_fix_s=2.0, streams_hz=streams)
+    em.start()
+    async with VehicleLink(f"udpin://127.0.0.1:{port}", timeout_s=3.0, heartbeat_timeout_s=2.0) as v:
+        await v.wait_connected(T)
+        await async_wait_until(lambda: v.snapshot.wind_mono_s is not None, T, "a wind estimate")
+        assert em.options.streams_hz.get(168) == pytest.approx(1.0)
+        n, e, _ = v.snapshot.wind_ned_mps
+        want = emu_scenario.wind.velocity_enu_mps
+        assert n == pytest.approx(want[1], abs=1e-3) and e == pytest.approx(want[0], abs=1e-3)
