@@ -135,7 +135,8 @@ def fly_one(job: dict) -> dict:
     row["error"] = ""
     after = np.asarray(res.flight_times_s) >= float(res.times_s[0]) if len(res.times_s) else np.zeros(0, bool)
     building = np.asarray(res.building_separation_m)[after] if len(res.building_separation_m) == len(after) else np.zeros(0)
-    row["mean_separation_m"] = float(np.mean(res.separation_m)) if len(res.separation_m) else None
+    sep = np.asarray(res.separation_m, float)
+    row["mean_separation_m"] = float(np.mean(sep)) if len(sep) and np.all(np.isfinite(sep)) else None  # no obstacle: none
     row["mean_building_separation_m"] = float(np.mean(building)) if len(building) and np.all(np.isfinite(building)) else None
     if job.get("keep_series"):
         row["times_s"] = res.times_s
