@@ -70,6 +70,17 @@ TRACKS_HZ = 2.0  # uav/<id>/tracks rate (while subscribed)
 WIND_WAIT_S = 15.0  # link up this long without a wind estimate: warn that predictions run in still air
 
 
+def wind_status(s) -> dict | None:
+    """The wind the autonomy predicts in, for the status (an extension of the contract): where
+    it blows from [deg true], its horizontal speed [m/s] and the estimate's age [s]; None when
+    the autopilot has sent none (predictions in still air)."""
+    if s is None or s.wind_mono_s is None:
+        return None
+    n, e, _ = s.wind_ned_mps
+    return {"from_deg": round(math.degrees(math.atan2(-e, -n)) % 360.0, 1), "speed_mps": round(math.hypot(n, e), 2),
+            "age_s": round(max(0.0, time.monotonic() - s.wind_mono_s), 1)}
+
+
 class AutonomyWorker:
     """The thread every Autonomy call runs on, one call at a time, in submission order.
 
@@ -707,6 +718,7 @@ class Daemon:
                 "feed": self.feed.stats() if self.feed else {},
                 "mission_time_s": self.now_s(),
                 "entry_seq": a.entry_seq if a else FIRST_WAYPOINT_SEQ,  # the survey starts past this item
+                "wind": wind_status(s),
             })
 
     async def _status_loop(self) -> None:

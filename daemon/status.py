@@ -255,6 +255,10 @@ def _render(status: dict | None, events: list[dict], tracks: dict | None):
     t.add_row("position", f"{fmt(p.get('lat'), '.6f')}, {fmt(p.get('lon'), '.6f')}, {fmt(p.get('alt_m'), '.1f')} m")
     t.add_row("mission", f"item {m.get('current')}/{m.get('total')}   milestones {m.get('milestones_done')}/{m.get('milestones_total')}")
     t.add_row("coverage", f"{100 * status.get('coverage_fraction', 0):.1f} %")
+    w = status.get("wind")
+    t.add_row("wind", "[bold]none from the autopilot: predicting in still air[/]" if not isinstance(w, dict) else
+              f"from {fmt(w.get('from_deg'), '.0f')} deg at {fmt(w.get('speed_mps'), '.1f')} m/s "
+              f"({fmt(w.get('age_s'), '.0f')} s old)")
     t.add_row("links", f"autopilot {'up' if link.get('autopilot') else 'DOWN'}   sensors {'up' if link.get('sensors') else 'DOWN'}")
     ld = status.get("last_decision") or {}
     t.add_row("last decision", f"{ld.get('action')}: {ld.get('reason')}")

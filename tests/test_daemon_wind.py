@@ -38,3 +38,30 @@ def test_a_wind_estimate_in_time_raises_nothing(monkeypatch):
     clock["t"] = 200.0
     service.Daemon._check_wind(d)
     assert events == []
+
+
+def test_the_status_reports_the_wind_as_where_it_blows_from():
+    import math
+
+    from autonomy.scenario import Wind
+
+    e, n, _ = Wind(4.0, 120.0).velocity_enu_mps  # blowing from the south-east
+    snap = types.SimpleNamespace(wind_ned_mps=(n, e, 0.0), wind_mono_s=service.time.monotonic())
+    w = service.wind_status(snap)
+    assert w["from_deg"] == 120.0 and w["speed_mps"] == 4.0 and 0.0 <= w["age_s"] < 1.0
+    assert service.wind_status(types.SimpleNamespace(wind_ned_mps=(0.0, 0.0, 0.0), wind_mono_s=None)) is None
+    assert service.wind_status(None) is None
+    assert math.isfinite(w["age_s"])
+
+
+def test_the_status_view_shows_the_wind_or_its_absence():
+    from rich.console import Console
+
+    from daemon.status import _render
+
+    base = {"vehicle_id": "uav1", "state": "flying", "position": {}, "mission": {}, "link": {}, "coverage_fraction": 0.5}
+    for wind, want in (({"from_deg": 120.0, "speed_mps": 4.0, "age_s": 1.0}, "from 120 deg at 4.0 m/s"),
+                       (None, "predicting in still air")):
+        con = Console(record=True, width=160)
+        con.print(_render(base | {"wind": wind}, [], None))
+        assert want in con.export_text()
