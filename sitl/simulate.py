@@ -273,7 +273,8 @@ def format_report(report: dict, wall_time_s: float | None = None) -> str:
     lines = [
         f"{r['scenario']}: {'completed' if r['completed'] else 'NOT completed'}",
         f"  coverage          {r['coverage_fraction'] * 100:.1f}% of the fence",
-        f"  path length       {r['path_length_m']:.0f} m (planned {r.get('planned_length_m', float('nan')):.0f} m)",
+        f"  path length       {r['path_length_m']:.0f} m"
+        + (f" (planned {r['planned_length_m']:.0f} m)" if r.get("planned_length_m") is not None else ""),
         f"  flight time       {r['flight_time_s']:.1f} s",
         f"  min separation    {r['min_separation_m']:.2f} m"
         + (f" (buildings {r['min_building_separation_m']:.2f} m)" if r.get("min_building_separation_m") is not None else ""),

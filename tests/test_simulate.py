@@ -119,3 +119,15 @@ def test_a_reaction_time_out_of_range_is_one_line_and_exit_2(value, capsys):
     assert main(["simulate", "dtu-paper", f"--reaction-s={value}"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["uav-survey: --reaction-s: must be between 0 and 10 seconds"]
+
+
+def test_a_report_without_a_planned_length_prints_none():
+    """sitl's report has no planned length (the daemon planned it): no "(planned nan m)"."""
+    from sitl.simulate import format_report
+
+    r = {"scenario": "dtu-paper", "completed": True, "coverage_fraction": 0.955, "path_length_m": 3378.0,
+         "flight_time_s": 113.8, "plan_time_s": 0.13, "min_separation_m": 2.8, "collisions": 0,
+         "clearance_violations": 1, "fence_breaches": 0, "replans": {"speed": 1, "local": 1, "global": 0}}
+    text = format_report(r)
+    assert "path length       3378 m\n" in text and "nan" not in text
+    assert "(planned 2031 m)" in format_report(r | {"planned_length_m": 2031.0})
