@@ -67,6 +67,7 @@ PROGRESS_FILE = "progress.json"
 COVERAGE_FILE = "coverage.npy"
 STOP_BUDGET_S = 4.5
 TRACKS_HZ = 2.0  # uav/<id>/tracks rate (while subscribed)
+DEAD_RECKON_MAX_S = 1.0  # a position sample older than this [s of flight] is not carried further
 WIND_WAIT_S = 15.0  # link up this long without a wind estimate: warn that predictions run in still air
 
 
@@ -461,11 +462,17 @@ class Daemon:
         s = self.vehicle.snapshot
         if not (s.connected and s.position_valid):
             return None
-        pos = self.scenario.frame.point_to_enu(s.lat_deg, s.lon_deg, s.rel_alt_m)
+        pos = np.asarray(self.scenario.frame.point_to_enu(s.lat_deg, s.lon_deg, s.rel_alt_m), float)
         n, e, d = s.vel_ned_mps
+        vel = np.array([e, n, -d])
+        # The position is as old as its sample (GLOBAL_POSITION_INT comes at 2-5 Hz: up to 6 m at
+        # 30 m/s): carried forward to now along the velocity, as far as DEAD_RECKON_MAX_S.
+        if s.position_mono_s is not None:
+            age_s = min(max(0.0, time.monotonic() - s.position_mono_s) * self.cfg.clock_scale, DEAD_RECKON_MAX_S)
+            pos = pos + vel * age_s
         wn, we, wd = s.wind_ned_mps
         air = s.airspeed_mps if math.isfinite(s.airspeed_mps) else float(np.hypot(n, e))
-        return VehicleState(now_s, np.asarray(pos, float), np.array([e, n, -d]), air, int(s.mission_current),
+        return VehicleState(now_s, pos, vel, air, int(s.mission_current),
                             s.mode, np.array([we, wn, -wd]), roll_rad=self._bank_from_turn_rate(n, e))
 
     def _check_wind(self) -> None:

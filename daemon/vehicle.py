@@ -137,6 +137,7 @@ class VehicleSnapshot:
     airspeed_mps: float = math.nan
     wind_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
     wind_mono_s: float | None = None  # when the last wind estimate arrived (None: never: still air)
+    position_mono_s: float | None = None  # when the last position sample arrived
     mission_current: int = 0
     mission_total: int = 0
     position_valid: bool = False
@@ -365,7 +366,7 @@ class VehicleLink:
         def fold(p):
             valid = not (p.latitude_deg == 0.0 and p.longitude_deg == 0.0) and math.isfinite(p.latitude_deg)
             self._update(lat_deg=p.latitude_deg, lon_deg=p.longitude_deg, rel_alt_m=p.relative_altitude_m,
-                         position_valid=valid)
+                         position_valid=valid, position_mono_s=time.monotonic())
 
         await self._stream(self.telemetry.subscribe_position(), fold)
 
