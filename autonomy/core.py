@@ -112,6 +112,13 @@ class Decision:
     detail: dict = field(default_factory=dict)
 
 
+def _intruder(c, moving) -> MovingObstacle | None:
+    """The tracked aircraft of a dynamic conflict (None for a building or one no longer tracked)."""
+    if c.kind != "dynamic":
+        return None
+    return next((m for m in moving if m.id == c.obstacle_id), None)
+
+
 def situation_record(s: Situation) -> dict:
     """A Situation as a JSON-able dict (non-finite numbers as None)."""
     out = {}
@@ -975,9 +982,7 @@ class Autonomy:
         """The conflict's miss [m] at the edge of what the tracker knows: for an aircraft the mean
         miss less K_SIGMA standard deviations of its position at the closest approach (what the
         conflict test itself inflates its radius by); for a building the miss itself."""
-        if c.kind != "dynamic":
-            return float(c.miss_distance_m)
-        mv = next((m for m in moving if m.id == c.obstacle_id), None)
+        mv = _intruder(c, moving)
         if mv is None:
             return float(c.miss_distance_m)
         return float(c.miss_distance_m) - K_SIGMA * float(mv.sigma_h_m(max(float(c.t_closest_s), 0.0)))
@@ -1000,7 +1005,7 @@ class Autonomy:
                                             (fence.min_alt_m + 5.0, fence.max_alt_m - 5.0))
         z = np.broadcast_to(z, x.shape)
         if c.kind == "dynamic":
-            mv = next((m for m in moving if m.id == c.obstacle_id), None)
+            mv = _intruder(c, moving)
             if mv is None:
                 return cands
             cx = mv.pos_m[0] + mv.vel_mps[0] * ts

@@ -177,6 +177,13 @@ class Wind:
         to_rad = math.radians(self.from_deg + 180.0)
         return np.array([self.speed_mps * math.sin(to_rad), self.speed_mps * math.cos(to_rad), 0.0])
 
+    @classmethod
+    def from_velocity_enu(cls, east_mps: float, north_mps: float) -> "Wind":
+        """The wind whose air-mass velocity over ground is (east, north) [m/s]: the inverse of
+        ``velocity_enu_mps`` (``from_deg`` in [0, 360))."""
+        from_deg = math.degrees(math.atan2(-east_mps, -north_mps)) % 360.0
+        return cls(math.hypot(east_mps, north_mps), from_deg if from_deg < 360.0 else 0.0)  # -1e-15 % 360 is 360.0
+
 
 @dataclass(frozen=True)
 class Fence:

@@ -48,6 +48,7 @@ import numpy as np
 
 from autonomy.core import FIRST_WAYPOINT_SEQ, Autonomy, MissionWaypoint, SetMission, SetSpeed, VehicleState
 from autonomy.coverage import CoverageRaster
+from autonomy.scenario import Wind
 from daemon.config import DaemonConfig
 from daemon.status import StatusBus, event_message, status_message
 from daemon.vehicle import (
@@ -78,7 +79,8 @@ def wind_status(s) -> dict | None:
     if s is None or s.wind_mono_s is None:
         return None
     n, e, _ = s.wind_ned_mps
-    return {"from_deg": round(math.degrees(math.atan2(-e, -n)) % 360.0, 1), "speed_mps": round(math.hypot(n, e), 2),
+    w = Wind.from_velocity_enu(e, n)
+    return {"from_deg": round(w.from_deg, 1), "speed_mps": round(w.speed_mps, 2),
             "age_s": round(max(0.0, time.monotonic() - s.wind_mono_s), 1)}
 
 

@@ -198,22 +198,19 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
         if n % sensor_every == 0:
             msg = truth.sense(t, state.pos_enu_m)
             tracks = tracker.update(msg.stamp_s, msg.detections)
-        if pending is not None and n >= pending[0]:
-            command(pending[2])
-            landed.append((pending[1], t))
-            pending = None
         if n % autonomy_every == 0 and pending is None:
             vs = VehicleState(t, state.pos_enu_m, state.vel_enu_mps, state.airspeed_mps, nav.current_index,
                               wind_enu_mps=wind_estimate, roll_rad=state.roll_rad)
             confirmed = tuple(tr for tr in tracks if tr.confirmed)
             res = autonomy.step(t, vs, confirmed)
-            if latency_steps == 0:
-                command(res.commands)
-                landed.extend([(t, t)] if res.commands else [])
-            elif res.commands:
+            if res.commands:
                 pending = (n + latency_steps, t, res.commands)
             if progress is not None and n % (autonomy_every * 50) == 0:
                 progress(t)
+        if pending is not None and n >= pending[0]:  # with no latency: before this physics step
+            command(pending[2])
+            landed.append((pending[1], t))
+            pending = None
         if n % config.record_every == 0:
             sep_b, sep_a = truth.separation_by_kind_m(t, state.pos_enu_m)
             times.append(t)

@@ -133,9 +133,9 @@ def fly_one(job: dict) -> dict:
         else:
             row[k] = rep.get(k)
     row["error"] = ""
-    after = np.asarray(res.flight_times_s) >= float(res.times_s[0]) if len(res.times_s) else np.zeros(0, bool)
-    building = np.asarray(res.building_separation_m)[after] if len(res.building_separation_m) == len(after) else np.zeros(0)
     sep = np.asarray(res.separation_m, float)
+    # building_separation_m runs from take-off; its last len(sep) samples are the survey's.
+    building = np.asarray(res.building_separation_m, float)[len(res.building_separation_m) - len(sep):]
     row["mean_separation_m"] = float(np.mean(sep)) if len(sep) and np.all(np.isfinite(sep)) else None  # no obstacle: none
     row["mean_building_separation_m"] = float(np.mean(building)) if len(building) and np.all(np.isfinite(building)) else None
     if job.get("keep_series"):

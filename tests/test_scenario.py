@@ -244,3 +244,15 @@ def test_random_mutations_never_traceback(a, b, which):
         parse(d)
     except ScenarioError as exc:
         assert "\n" not in str(exc)
+
+
+@given(st.floats(0.0, 60.0), st.floats(0.0, 359.999))
+def test_wind_from_its_velocity_is_the_same_wind(speed_mps, from_deg):
+    from autonomy.scenario import Wind
+
+    e, n, _ = Wind(speed_mps, from_deg).velocity_enu_mps
+    w = Wind.from_velocity_enu(e, n)
+    assert w.speed_mps == pytest.approx(speed_mps, abs=1e-9)
+    assert 0.0 <= w.from_deg < 360.0
+    if speed_mps > 1e-6:
+        assert abs((w.from_deg - from_deg + 180.0) % 360.0 - 180.0) < 1e-6
