@@ -12,7 +12,7 @@ def run_daemon(args) -> int:
 
     from daemon.cli import CliError
     from daemon.config import ConfigError, load_config
-    from daemon.service import run_until_signalled
+    from daemon.service import end_stop_deadline, run_until_signalled
     from sensors.feed import FeedError
 
     try:
@@ -23,6 +23,8 @@ def run_daemon(args) -> int:
         return asyncio.run(run_until_signalled(cfg))
     except FeedError as e:
         raise CliError(str(e), status=1) from None
+    finally:
+        end_stop_deadline()
 
 
 def add_status_arguments(parser) -> None:

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import faulthandler
 import json
 import logging
 import math
@@ -66,7 +67,7 @@ log = logging.getLogger(__name__)
 
 PROGRESS_FILE = "progress.json"
 COVERAGE_FILE = "coverage.npy"
-STOP_BUDGET_S = 4.5
+STOP_BUDGET_S = 4.5  # SIGTERM -> exit [s]: the clean stop, or a forced one with a stack dump
 TRACKS_HZ = 2.0  # uav/<id>/tracks rate (while subscribed)
 DEAD_RECKON_MAX_S = 1.0  # a position sample older than this [s of flight] is not carried further
 WIND_WAIT_S = 15.0  # link up this long without a wind estimate: warn that predictions run in still air
@@ -824,11 +825,35 @@ class Daemon:
 
 
 async def run_until_signalled(config: DaemonConfig, scenario=None) -> int:
-    """The daemon until SIGTERM / SIGINT (what `uav-survey run` calls)."""
+    """The daemon until SIGTERM / SIGINT (what `uav-survey run` calls).
+
+    The stop is bounded twice: every await of the clean stop has its own timeout, and the
+    signal also arms a deadline of :data:`STOP_BUDGET_S` outside Python (faulthandler's
+    watchdog thread, which needs neither the event loop nor the GIL): a stop that still hangs
+    -- a task that does not end on cancellation, a native call that never returns, the
+    executor's threads that ``asyncio.run`` joins at its end -- dumps every thread's stack to
+    stderr (the journal) and exits with status 1.  The caller ends the deadline once
+    ``asyncio.run`` has returned (:func:`end_stop_deadline`).  SIGUSR1 dumps the stacks of a
+    running daemon without stopping it."""
     import signal
 
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
+
+    def on_signal(name: str) -> None:
+        if not stop.is_set():
+            log.info("%s: stopping (a stop that hangs ends the process in %.1f s, with a stack dump)",
+                     name, STOP_BUDGET_S)
+            faulthandler.dump_traceback_later(STOP_BUDGET_S, exit=True)
+        stop.set()
+
     for sig in (signal.SIGTERM, signal.SIGINT):
-        loop.add_signal_handler(sig, stop.set)
+        loop.add_signal_handler(sig, on_signal, sig.name)
+    if hasattr(signal, "SIGUSR1"):
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
     return await Daemon(config, scenario).run(stop)
+
+
+def end_stop_deadline() -> None:
+    """The clean stop is over (``asyncio.run`` returned): no forced exit any more."""
+    faulthandler.cancel_dump_traceback_later()

@@ -819,7 +819,7 @@ def _child(config: str, timings: str | None, profile: str | None) -> int:
     import logging
 
     from daemon.config import load_config
-    from daemon.service import run_until_signalled
+    from daemon.service import end_stop_deadline, run_until_signalled
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     cfg = load_config(config)
@@ -849,6 +849,7 @@ def _child(config: str, timings: str | None, profile: str | None) -> int:
     try:
         rc = asyncio.run(run_until_signalled(cfg))
     finally:
+        end_stop_deadline()  # the profile's write-up below is not part of the stop
         if profiles:
             profiles[0].disable()
             import io

@@ -192,7 +192,12 @@ def test_sigterm_mid_mission_then_kill_and_reattach(make_emulator, tmp_path):
         seq = em.current_index
         t0 = time.monotonic()
         p.send_signal(signal.SIGTERM)
-        assert p.wait(10.0) == 0
+        try:
+            rc = p.wait(10.0)
+        except subprocess.TimeoutExpired:
+            rc = None
+        # On failure the log's end says why (a forced stop leaves every thread's stack there).
+        assert rc == 0, (tmp_path / "daemon.log").read_bytes()[-6000:].decode(errors="replace")
         assert time.monotonic() - t0 < 5.0
         assert em.armed and em.custom_mode == 10 and em.current_index >= seq
         progress = json.loads((tmp_path / "state" / "progress.json").read_text())
