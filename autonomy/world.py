@@ -328,7 +328,9 @@ class World:
         d1 = p2 - p1
         denom = d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]
         w = q1[None] - p1
-        with np.errstate(divide="ignore", invalid="ignore"):
+        # Parallel edges (denom 0) and near-parallel ones (|t| or |u| beyond the float range, inf)
+        # are no proper crossing either way: both are filtered below, so their warnings say nothing.
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             t = (w[..., 0] * d2[..., 1] - w[..., 1] * d2[..., 0]) / denom
             u = (w[..., 0] * d1[..., 1] - w[..., 1] * d1[..., 0]) / denom
         eps = 1e-9

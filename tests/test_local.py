@@ -10,6 +10,7 @@ at R_min, against the obstacle at constant velocity, keeps >= d_buff.
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -337,3 +338,15 @@ def test_dodge_dispatcher():
         assert r.status == "ok" and len(r.points_m) >= 1
     r = dodge(conflicts[1], START, math.pi / 2, 30.0, target, static=static, moving=[m], d_buff_m=D_BUFF, uav=UAV)
     assert_dodge_valid(START, r, target, world_of(cyl))
+
+
+def test_segment_inside_a_degenerate_segment_is_inside_without_an_overflow_warning():
+    # A segment of 1e-307 m against a 1.5 km edge: t = u = inf, not a crossing (as the
+    # hypothesis dodge test found it); inside, and no RuntimeWarning.
+    w = World(Fence(np.array([[-300.0, -600.0], [300.0, -600.0], [300.0, 900.0], [-300.0, 900.0]]), (), 60, 300),
+              ObstacleSet.from_obstacles([]))
+    a = np.array([[0.0, 20.0, 100.0]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert w.segment_inside(a, a + np.array([[1e-307, 0.0, 0.0]])).tolist() == [True]
+        assert w.segment_inside(a, a + np.array([[400.0, 0.0, 0.0]])).tolist() == [False]
