@@ -223,6 +223,7 @@ class Daemon:
         self._failsafe_paused = False
         self._feed_seen = False
         self._entered = False
+        self._restore_after_mono = 0.0  # the next try at undoing an interrupted mission change
         self._reattached = False
         self._last_pos: np.ndarray | None = None
         self._last_saved = None
@@ -563,6 +564,12 @@ class Daemon:
             return
         if self.state == "link_lost":
             self.set_state(getattr(self, "_prev_state", "flying"), "autopilot link back")
+        if v.mission_suspect:
+            # A change cut off half-way (ArduPilot writes items as they come): the autonomy would
+            # step on the mission it believes flies, so that mission is made true first.
+            await self._restore_mission()
+            if v.mission_suspect:
+                return
         self._check_wind()
         now = self.now_s()
         vs = self.vehicle_state(now)
@@ -600,6 +607,19 @@ class Daemon:
         for cmd in res.commands:
             await self.apply(cmd)
         self.save_progress()
+
+    async def _restore_mission(self) -> None:
+        now = time.monotonic()
+        if now < self._restore_after_mono:
+            return
+        try:
+            if await self.vehicle.restore_mission():
+                self.event("warning", "an interrupted mission change was undone: the last good mission is on the "
+                           "vehicle again")
+        except VehicleError as e:
+            self._restore_after_mono = now + 2.0
+            self.event("error", f"the vehicle's mission is unverified after an interrupted change; no autonomy "
+                       f"step until it is restored: {e}")
 
     async def apply(self, cmd) -> bool:
         v, a = self.vehicle, self.autonomy

@@ -19,9 +19,15 @@ instance.  What it guarantees:
   read back as their non-INT twins; MISSION frame (2) reads back as 0), then
   MAV_CMD_DO_SET_MISSION_CURRENT (ArduPlane keeps flying to the old active
   waypoint until the current item is set again).  Any failure is retried
-  with a doubling backoff; when every attempt fails the last good mission is
-  uploaded again so the vehicle never flies a half-checked list, and
-  :class:`MissionUploadError` is raised.
+  with a doubling backoff (not on a lost link); when every attempt fails the
+  last good mission is verified on the vehicle, uploaded again if it differs
+  (ArduPilot writes an upload's items as they arrive, so a change cut off
+  half-way leaves a mixed list), its current item set again, and
+  :class:`MissionUploadError` is raised.  When the link is lost that cannot
+  be done at once: :attr:`VehicleLink.mission_suspect` stays set and the
+  restore runs when the link is back;
+* a call in flight ends as soon as the link is judged lost (LinkLost), not
+  at its timeout.
 
 ArduPlane custom modes used: 10 AUTO, 11 RTL, 12 LOITER.
 """
@@ -194,6 +200,14 @@ class VehicleLink:
         self._supervisor: asyncio.Task | None = None
         self._connected_evt: asyncio.Event | None = None
         self.last_good: list[RawItem] | None = None  # the mission last verified on the vehicle
+        # From an upload's first message until it is verified, what the vehicle holds is not known:
+        # ArduPilot truncates its mission on MISSION_COUNT and writes each item as it arrives, so
+        # a change cut off (NACK, timeout, link loss) leaves a mission half new, half old.  Set,
+        # the last good mission is restored -- at once, or when the link is back.
+        self.mission_suspect = False
+        self.mission_restores = 0
+        self._mission_lock = asyncio.Lock()  # one mission change or restore at a time
+        self._lost_evt: asyncio.Event | None = None  # set while the link is lost: calls in flight end
         self.reconnects = 0
         self.upload_failures = 0
         self.on_change = None  # callable(snapshot) on armed/mode/connected/mission-current changes
@@ -203,6 +217,7 @@ class VehicleLink:
     async def __aenter__(self) -> "VehicleLink":
         route_mavsdk_log()
         self._connected_evt = asyncio.Event()
+        self._lost_evt = asyncio.Event()
         self._supervisor = asyncio.create_task(self._supervise(), name="vehicle-link")
         return self
 
@@ -277,8 +292,13 @@ class VehicleLink:
                     self._update(connected=ok)
                     log.warning("autopilot link %s", "up" if ok else "LOST")
                     if ok:
+                        self._lost_evt.clear()
                         self._tasks = [t for t in self._tasks if not t.done()]
                         self._tasks.append(asyncio.create_task(self._request_wind(), name="request-wind"))
+                        if self.mission_suspect:
+                            self._tasks.append(asyncio.create_task(self._reconcile(), name="restore-mission"))
+                    else:
+                        self._lost_evt.set()  # calls in flight end now, not at their timeout
                 if ok:
                     self._connected_evt.set()
                     lost_since = None
@@ -417,15 +437,28 @@ class VehicleLink:
     # -- calls ------------------------------------------------------------------------
 
     async def _call(self, what: str, coro_fn, timeout_s: float | None = None):
-        """One bounded MAVSDK call with its errors translated."""
+        """One bounded MAVSDK call with its errors translated.  It ends at its timeout, or as soon
+        as the link is judged lost (a mission upload would otherwise hold its caller, the
+        autonomy loop, for its whole 15 s timeout after the aircraft fell silent)."""
         from mavsdk.asyncio import MavsdkError
 
         if self._system is None or not self._snap.connected:
             raise LinkLost(f"{what}: no autopilot link")
+        limit = timeout_s or self.timeout_s
+        call = asyncio.ensure_future(coro_fn())
+        lost = asyncio.ensure_future(self._lost_evt.wait())
         try:
-            return await asyncio.wait_for(coro_fn(), timeout_s or self.timeout_s)
-        except asyncio.TimeoutError:
-            raise VehicleTimeout(f"{what}: no answer within {timeout_s or self.timeout_s:g} s") from None
+            done, _ = await asyncio.wait({call, lost}, timeout=limit, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            lost.cancel()
+            if not call.done():
+                call.cancel()
+        if call not in done:
+            if lost in done:
+                raise LinkLost(f"{what}: the autopilot link was lost during the call")
+            raise VehicleTimeout(f"{what}: no answer within {limit:g} s")
+        try:
+            return call.result()
         except MavsdkError as e:
             raise VehicleError(f"{what}: {_reason(e)}") from e
         except Exception as e:
@@ -489,15 +522,24 @@ class VehicleLink:
     async def set_mission(self, items: Sequence[RawItem], current_seq: int | None) -> None:
         """Upload, verify by download, then set the current item (see the module docstring)."""
         check_layout(items)
+        async with self._mission_lock:
+            await self._set_mission(items, current_seq)
+
+    async def _set_mission(self, items: Sequence[RawItem], current_seq: int | None) -> None:
         delay = self.backoff_s
         last: Exception | None = None
         for attempt in range(self.upload_attempts):
+            if not self._snap.connected:
+                last = last or LinkLost("mission upload: no autopilot link")
+                break  # nothing was sent: retrying a silent link only holds the caller
             try:
+                self.mission_suspect = True  # from the MISSION_COUNT on
                 await self._upload(items)
                 got = await self.download()
                 if not same_mission(got, items):
                     raise VehicleError(f"mission read back differs from the upload ({len(got)} vs {len(items)} items)")
                 self.last_good = list(items)
+                self.mission_suspect = False
                 if current_seq is not None:
                     await self.set_current(current_seq)
                 return
@@ -505,18 +547,66 @@ class VehicleLink:
                 last = e
                 self.upload_failures += 1
                 log.warning("mission change attempt %d/%d failed: %s", attempt + 1, self.upload_attempts, e)
+                if isinstance(e, LinkLost):
+                    break
                 if attempt + 1 < self.upload_attempts:
                     await asyncio.sleep(delay)
                     delay *= 2.0
         # Every attempt failed: make sure what flies is a checked mission.
-        if self.last_good is not None and self.last_good is not items:
-            try:
-                got = await self.download()
-                if not same_mission(got, self.last_good):
-                    await self._upload(self.last_good)
-            except VehicleError as e:
-                log.error("restoring the last good mission failed: %s", e)
+        if self.mission_suspect:
+            if self.last_good is None:
+                self.mission_suspect = False  # nothing known to restore (the first upload, on the ground)
+            else:
+                try:
+                    await self._restore_last_good()
+                except VehicleError as e:
+                    log.error("restoring the last good mission failed (%s): it is restored when the link is back", e)
         raise MissionUploadError(f"mission change failed after {self.upload_attempts} attempts: {last}")
+
+    async def _restore_last_good(self) -> bool:
+        """The vehicle's mission made the last good one again, verified; True if it had to be
+        re-uploaded.  Then the current item is set again (to the one flown, kept in range):
+        ArduPlane flies to the target it loaded from the current item, which may be a
+        half-written one."""
+        good = self.last_good
+        got = await self.download()
+        if same_mission(got, good):
+            self.mission_suspect = False
+            return False
+        await self._upload(good)
+        if not same_mission(await self.download(), good):
+            raise VehicleError("the restored mission reads back different")
+        self.mission_suspect = False
+        self.mission_restores += 1
+        seq = min(max(self._snap.mission_current, 1), len(good) - 1)
+        await self.set_current(seq)
+        log.warning("the last good mission (%d items) restored on the vehicle, current item %d", len(good), seq)
+        return True
+
+    async def restore_mission(self) -> bool:
+        """If a cut-off change left the vehicle's mission unverified (:attr:`mission_suspect`),
+        make it the last good one now; True if it had to be re-uploaded.  VehicleError if the
+        vehicle does not let it (still suspect then)."""
+        async with self._mission_lock:
+            if not self.mission_suspect or self.last_good is None:
+                return False
+            return await self._restore_last_good()
+
+    async def _reconcile(self) -> None:
+        """Link back after an interrupted change: restore the last good mission (retried while
+        the link holds)."""
+        delay = self.backoff_s
+        for _ in range(8):
+            try:
+                await self.restore_mission()
+                return
+            except VehicleError as e:
+                log.warning("restoring the last good mission: %s", e)
+            if not self._snap.connected:
+                return  # tried again at the next link-up
+            await asyncio.sleep(delay)
+            delay = min(2.0 * delay, 2.0)
+        log.error("the last good mission could not be restored; the vehicle's mission is unverified")
 
 
 def same_mission(a: Sequence[RawItem], b: Sequence[RawItem], z_tol_m: float = 0.02, p_tol: float = 1e-3) -> bool:

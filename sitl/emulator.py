@@ -180,7 +180,12 @@ class EmulatorOptions:
     physics_hz: float = 50.0  # sim
     max_stream_hz: float = 50.0  # real: cap of any one stream
     mission_retry_s: float = 1.0  # real: re-request a missing item after this
-    mission_timeout_s: float = 8.0  # real: give the upload up (old mission kept) after this
+    mission_timeout_s: float = 8.0  # real: give the upload up after this
+    # ArduPilot's MissionItemProtocol truncates the stored mission to MISSION_COUNT's count and
+    # writes every item as it arrives (replace or append): an upload cut off by a NACK, a timeout
+    # or a lost link leaves a mission half new, half old.  True keeps the old mission until the
+    # last item (PX4's transactional upload), for tests of a client written for that.
+    atomic_upload: bool = False
     reboot_s: float = 1.0  # real: silent while "rebooting"
     max_mission_items: int = 724  # ArduPilot's limit with the default storage
     streams_hz: dict[int, float] = field(default_factory=lambda: dict(DEFAULT_STREAMS_HZ))
@@ -634,7 +639,7 @@ class ArduPlaneEmulator:
             self.faults.drop_items[int(seq)] = int(times)
 
     def nack_mission_item(self, seq: int, result: int = M.MAV_MISSION_ERROR) -> None:
-        """Refuse the uploaded item ``seq`` with MISSION_ACK ``result`` (the upload ends, old mission kept)."""
+        """Refuse the uploaded item ``seq`` with MISSION_ACK ``result`` (the upload ends; what was written before it stays, see ``atomic_upload``)."""
         with self._lock:
             self.faults.nack_items[int(seq)] = int(result)
 
@@ -1312,6 +1317,8 @@ class ArduPlaneEmulator:
             self._mission_ack(link, peer, msg, M.MAV_MISSION_NO_SPACE)
             return
         self._begin_upload(link, peer, msg, 0, msg.count - 1, msg.count, partial=False)
+        if not self.options.atomic_upload and self._upload is not None and msg.count < len(self._mission):
+            self._set_mission(self._mission[: msg.count])  # AP_Mission::truncate(count)
 
     def _on_mission_write_partial_list(self, link, peer, msg) -> None:
         mtype = getattr(msg, "mission_type", 0)
@@ -1362,6 +1369,14 @@ class ArduPlaneEmulator:
             self._mission_ack(link, peer, msg, exc.result)
             return
         up.items.append(item)
+        if not self.options.atomic_upload and msg.seq > 0:
+            # Written at once (replace_item / append_item); item 0 stays home.
+            stored = list(self._mission)
+            if msg.seq < len(stored):
+                stored[msg.seq] = item
+            else:
+                stored.append(item)
+            self._set_mission(stored)
         if up.next_seq >= up.end:
             self._upload = None
             self._commit(up)

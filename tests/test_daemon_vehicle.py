@@ -74,17 +74,22 @@ async def test_nack_drop_and_silence_leave_no_partial_mission(link, emu_scenario
     await v.set_mission(new, None)
     assert same_mission(await v.download(), new)
     before = em.mission_items()
-    # Refused on every attempt: typed error, the last good mission stays.
+    # Refused on every attempt: typed error.  ArduPilot keeps what it wrote before the refusal
+    # (truncated to the new count, item 1 new); the restore upload is refused too, so the link
+    # says the mission is unverified until the vehicle takes the last good one again.
     em.nack_mission_item(2)
     with pytest.raises(MissionUploadError):
         await v.set_mission(raw_items(emu_scenario, _pts((10, 10))), None)
-    assert em.mission_items() == before
+    assert em.mission_items() != before and v.mission_suspect
     em.clear_faults()
-    # An item lost for good: the vehicle times the upload out, nothing half-written.
-    em.drop_mission_item(2, times=-1)
+    assert await v.restore_mission() is True
+    assert em.mission_items() == before and not v.mission_suspect
+    # An item lost for good: the vehicle times the upload out, half-written, and it is restored
+    # at once where the fault lets the restore through (here: the old mission is shorter).
+    em.drop_mission_item(6, times=-1)
     with pytest.raises(MissionUploadError):
-        await v.set_mission(raw_items(emu_scenario, _pts((20, 20), (40, 40))), None)
-    assert em.mission_items() == before
+        await v.set_mission(raw_items(emu_scenario, _pts((20, 20), (40, 40), (60, 60), (80, 80))), None)
+    assert em.mission_items() == before and not v.mission_suspect and v.mission_restores == 2
     em.clear_faults()
     # Silence: the call is refused (or times out), the mission is untouched.
     em.go_silent(3.0)
@@ -94,6 +99,32 @@ async def test_nack_drop_and_silence_leave_no_partial_mission(link, emu_scenario
     assert em.mission_items() == before
     with pytest.raises(LinkLost):
         await v.set_current(2)
+
+
+async def test_a_change_cut_off_by_link_loss_ends_at_once_and_is_undone_when_the_link_is_back(link, emu_scenario):
+    import time
+
+    em, v = link
+    good = raw_items(emu_scenario, _pts((0, 300), (300, 300)))
+    await v.set_mission(good, None)
+    before = em.mission_items()
+    # The upload stalls at item 4 (items 1-3 already written on the vehicle), then the link goes.
+    em.drop_mission_item(4, times=-1)
+    change = asyncio.create_task(v.set_mission(raw_items(emu_scenario, _pts((0, 200), (200, 200), (200, 0), (0, 0))),
+                                               None))
+    await async_wait_until(lambda: em.mission_items() != before, 5.0, "the upload under way")
+    em.go_silent(5.0)
+    t0 = time.monotonic()
+    with pytest.raises(MissionUploadError, match="lost"):
+        await change
+    # Ended by the link loss (heartbeat timeout 2 s), not by the upload's 9 s timeout.
+    assert time.monotonic() - t0 < 4.0
+    assert v.mission_suspect and em.mission_items() != before  # half new, half old on the vehicle
+    em.clear_faults()
+    await async_wait_until(lambda: v.connected, 15.0, "link back")
+    await async_wait_until(lambda: not v.mission_suspect, 10.0, "restored")
+    assert em.mission_items() == before and v.mission_restores == 1
+    assert same_mission(await v.download(), good)
 
 
 async def test_ten_seconds_of_silence_then_reconnection(link, emu_scenario):
@@ -139,3 +170,34 @@ async def test_the_link_asks_for_the_wind_stream_where_the_autopilot_does_not_se
         n, e, _ = v.snapshot.wind_ned_mps
         want = emu_scenario.wind.velocity_enu_mps
         assert n == pytest.approx(want[1], abs=1e-3) and e == pytest.approx(want[0], abs=1e-3)
+
+
+def test_an_interrupted_mission_change_is_undone_before_the_autonomy_steps_again(monkeypatch):
+    """Daemon._restore_mission: tried at once, again 2 s after a refusal; each outcome an event."""
+    answers = [VehicleError("mission upload: TRANSFER_CANCELLED"), True]
+    calls = []
+
+    async def restore_mission():
+        calls.append(clock["t"])
+        a = answers.pop(0)
+        if isinstance(a, Exception):
+            raise a
+        return a
+
+    import types
+
+    import daemon.service as service
+
+    events = []
+    clock = {"t": 100.0}
+    monkeypatch.setattr(service.time, "monotonic", lambda: clock["t"])
+    d = types.SimpleNamespace(vehicle=types.SimpleNamespace(restore_mission=restore_mission), _restore_after_mono=0.0,
+                              event=lambda kind, message, **f: events.append((kind, message)))
+    asyncio.run(service.Daemon._restore_mission(d))
+    assert events[-1][0] == "error" and "unverified" in events[-1][1]
+    clock["t"] += 1.9
+    asyncio.run(service.Daemon._restore_mission(d))  # not yet
+    clock["t"] += 0.1
+    asyncio.run(service.Daemon._restore_mission(d))
+    assert calls == [100.0, 102.0]
+    assert [k for k, _ in events] == ["error", "warning"] and "undone" in events[-1][1]

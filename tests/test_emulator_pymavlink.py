@@ -259,11 +259,12 @@ def test_mission_upload_download_rewrites(vehicle):
     got = cli.download()
     assert len(got) == 1 and got[0].frame == 0
     assert cli.recv({"MISSION_CURRENT"}, 2.0, cond=lambda m: m.total == 0) is not None
-    # Unsupported frame refused with its code, old (empty) mission kept.
+    # Unsupported frame refused with its code; what came before it stays written (ArduPilot
+    # writes each item as it arrives): home and item 1.
     bad = list(items)
     bad[2] = (M.MAV_FRAME_LOCAL_NED,) + tuple(bad[2][1:])
     assert cli.upload(bad)[0] == M.MAV_MISSION_UNSUPPORTED_FRAME
-    assert len(em.mission_items()) == 1
+    assert len(em.mission_items()) == 2 and em.mission_items()[1].command == items[1][1]
 
 
 def test_mission_faults(vehicle):
@@ -276,21 +277,28 @@ def test_mission_faults(vehicle):
     assert ack == M.MAV_MISSION_ACCEPTED
     assert [s for _, s in requested].count(2) == 2
     assert len(em.mission_items()) == len(items)
-    # A refused item: the client sees the error code, the vehicle keeps its old mission.
+    # A refused item: the client sees the error code.  Like ArduPilot, the vehicle truncated its
+    # mission to the new count at MISSION_COUNT and kept the items written before the refusal.
     before = em.mission_items()
     em.clear_faults()
     em.nack_mission_item(3, M.MAV_MISSION_INVALID_PARAM7)
-    shorter = items[:4]
+    shorter = [items[0], items[2], items[1], items[3]]
     ack, _ = cli.upload(shorter)
     assert ack == M.MAV_MISSION_INVALID_PARAM7
-    assert em.mission_items() == before
-    # An item lost for good: the upload times out with OPERATION_CANCELLED, nothing half-written.
+    assert em.mission_items() == [before[0], before[2], before[1], before[3]]  # items 1-2 new, 3 old, 4- gone
+    # An item lost for good: the upload times out with OPERATION_CANCELLED, item 1 never written.
     em.clear_faults()
-    em.drop_mission_item(1, times=-1)
-    ack, requested = cli.upload(shorter, timeout_s=5.0)
+    em.drop_mission_item(2, times=-1)
+    ack, requested = cli.upload(items, timeout_s=5.0)
     assert ack == M.MAV_MISSION_OPERATION_CANCELLED
-    assert len([s for _, s in requested if s == 1]) >= 3  # re-requested until the timeout
-    assert em.mission_items() == before
+    assert len([s for _, s in requested if s == 2]) >= 3  # re-requested until the timeout
+    assert em.mission_items() == [before[0], before[1], before[1], before[3]]
+    # With atomic_upload (PX4's way) a failed upload leaves the old mission whole.
+    em.options.atomic_upload = True
+    ack, _ = cli.upload(shorter, timeout_s=5.0)
+    assert ack == M.MAV_MISSION_OPERATION_CANCELLED
+    assert em.mission_items() == [before[0], before[1], before[1], before[3]]
+    em.options.atomic_upload = False
     em.clear_faults()
     # Silence: nothing for the duration, then the heartbeat comes back.
     em.go_silent(0.6)
@@ -301,13 +309,14 @@ def test_mission_faults(vehicle):
     assert cli.recv({"HEARTBEAT"}, 3.0) is not None
     assert time.monotonic() - t0 >= 0.55
     # Reboot: initialising again, disarmed, the mission kept (EEPROM).
+    kept = em.mission_items()
     em.reboot()
     time.sleep(0.05)
     cli.drain()
     hb = cli.recv({"HEARTBEAT"}, 3.0)
     assert hb.custom_mode == 16
     _ready(cli)
-    assert len(cli.download()) == len(items)
+    assert len(cli.download()) == len(kept) and em.mission_items() == kept
 
 
 @pytest.mark.slow
