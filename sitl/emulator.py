@@ -498,6 +498,7 @@ class ArduPlaneEmulator:
         self._home_lat, self._home_lon = scenario.home_lat_deg, scenario.home_lon_deg
         self._home_alt = scenario.home_alt_amsl_m
         self._mission: list[RawItem] = [self._home_item()]
+        self._nav_stale = False  # storage written item by item (an upload under way): the navigator reloads it
         self._reboot_until_real = 0.0
         self._last_ack: tuple | None = None  # (peer, sysid, compid, last seq, mission_type) of the last upload
         self.received: list[str] = []  # names of messages received (tests / debugging)
@@ -758,6 +759,12 @@ class ArduPlaneEmulator:
         self._boot_progress()
 
     def _step(self, dt: float) -> None:
+        if self._nav_stale and self._upload is None:
+            # An upload ended without its last item (refused, timed out): the navigator flies
+            # what storage holds now, half new, half old.  (While one runs it flies its copy:
+            # converting the list at every physics step made a 50-item upload 2.5 ms slower.)
+            self._nav_stale = False
+            self.nav.set_mission(self._nav_items(self._mission))
         st = self.state
         cmd = self.nav.update(st, dt)
         new = self.model.step(st, cmd, dt)
@@ -1318,7 +1325,7 @@ class ArduPlaneEmulator:
             return
         self._begin_upload(link, peer, msg, 0, msg.count - 1, msg.count, partial=False)
         if not self.options.atomic_upload and self._upload is not None and msg.count < len(self._mission):
-            self._set_mission(self._mission[: msg.count])  # AP_Mission::truncate(count)
+            self._store_items(self._mission[: msg.count])  # AP_Mission::truncate(count)
 
     def _on_mission_write_partial_list(self, link, peer, msg) -> None:
         mtype = getattr(msg, "mission_type", 0)
@@ -1376,7 +1383,7 @@ class ArduPlaneEmulator:
                 stored[msg.seq] = item
             else:
                 stored.append(item)
-            self._set_mission(stored)
+            self._store_items(stored)
         if up.next_seq >= up.end:
             self._upload = None
             self._commit(up)
@@ -1451,8 +1458,15 @@ class ArduPlaneEmulator:
     def _set_mission(self, items: list[RawItem]) -> None:
         self._mission = items
         self.params["MIS_TOTAL"][0] = float(len(items))
+        self._nav_stale = False
         self.nav.set_mission(self._nav_items(items))
         self._broadcast(self._msg_mission_current())
+
+    def _store_items(self, items: list[RawItem]) -> None:
+        """Storage written during an upload: read back at once, flown once the upload has ended."""
+        self._mission = items
+        self.params["MIS_TOTAL"][0] = float(len(items))
+        self._nav_stale = True
 
     def _clear_mission(self) -> bool:
         nav = self.nav
