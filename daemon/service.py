@@ -365,15 +365,43 @@ class Daemon:
         if not self.cfg.auto_start:
             self.event("info", "waiting for the start command")
             await self._start_evt.wait()
+        told = None
         while True:
             ok, err = await self._start()
             if ok:
                 return
-            self.event("error", f"start failed: {err}; retrying in 2 s")
+            if err != told:  # a blocked take-off is said once, not every 2 s until the aircraft is turned
+                self.event("error", f"start failed: {err}; retrying every 2 s")
+                told = err
             await asyncio.sleep(2.0)
+
+    async def _takeoff_blocked(self) -> str | None:
+        """Why the aircraft must not take off on the heading it stands on (None: clear); see
+        :mod:`autonomy.takeoff`.  Without a heading from the autopilot the climb-out cannot be
+        checked, and it does not take off either."""
+        from autonomy.takeoff import TakeoffBlockedError, check_climb_out
+
+        snap = self.vehicle.snapshot
+        if snap.heading_deg is None:
+            return "the autopilot reports no heading: the take-off climb-out cannot be checked"
+        heading_rad = math.pi / 2.0 - math.radians(snap.heading_deg)
+        n, e, _ = snap.wind_ned_mps if snap.wind_mono_s is not None else (0.0, 0.0, 0.0)
+        a = self.autonomy
+        try:
+            c = await self._worker.submit(check_climb_out, a.scenario, a.world(), heading_rad, (e, n, 0.0))
+        except TakeoffBlockedError as exc:
+            return str(exc)
+        self.event("info", f"take-off climb-out on heading {snap.heading_deg:.0f} deg: clear of the known buildings "
+                   f"by {c.clearance_m:.0f} m" if math.isfinite(c.clearance_m) else
+                   f"take-off climb-out on heading {snap.heading_deg:.0f} deg: no known building")
+        return None
 
     async def _start(self) -> tuple[bool, str]:
         v = self.vehicle
+        if not v.snapshot.flying:
+            blocked = await self._takeoff_blocked()
+            if blocked is not None:
+                return False, blocked
         try:
             if not v.snapshot.armed:
                 await v.arm()
@@ -665,6 +693,9 @@ class Daemon:
                 if self.state != "ready":
                     return False, f"start: only when ready (state is {self.state})"
                 if not self.cfg.auto_start and not self._start_evt.is_set():
+                    blocked = None if v.snapshot.flying else await self._takeoff_blocked()
+                    if blocked is not None:
+                        return False, f"start: {blocked}"
                     self._start_evt.set()
                     for _ in range(100):
                         await asyncio.sleep(0.05)

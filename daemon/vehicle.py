@@ -147,6 +147,7 @@ class VehicleSnapshot:
     mission_current: int = 0
     mission_total: int = 0
     position_valid: bool = False
+    heading_deg: float | None = None  # compass heading [deg] (GLOBAL_POSITION_INT hdg); None: not reported
 
     @property
     def flying(self) -> bool:
@@ -256,7 +257,7 @@ class VehicleLink:
         self.direct = MavlinkDirectAsync(system)
         self._tasks = [asyncio.create_task(c, name=f"telemetry-{c.__name__}") for c in (
             self._t_heartbeat(), self._t_position(), self._t_velocity(), self._t_fw(), self._t_armed(),
-            self._t_in_air(), self._t_progress(), self._t_wind(), self._t_wind_ardupilot())]
+            self._t_in_air(), self._t_progress(), self._t_wind(), self._t_wind_ardupilot(), self._t_heading())]
         log.info("autopilot found on %s", self.url)
 
     async def _teardown(self) -> None:
@@ -423,6 +424,14 @@ class VehicleLink:
                 pass  # a malformed estimate keeps the last one
 
         await self._stream(self.direct.subscribe_message("WIND"), fold)
+
+    async def _t_heading(self):
+        def fold(h):
+            deg = float(h.heading_deg)
+            # ArduPilot sends hdg = UINT16_MAX (655.35 deg) while it has no yaw estimate.
+            self._update(heading_deg=deg % 360.0 if math.isfinite(deg) and 0.0 <= deg <= 360.0 else None)
+
+        await self._stream(self.telemetry.subscribe_heading(), fold)
 
     async def _t_armed(self):
         await self._stream(self.telemetry.subscribe_armed(), lambda a: self._update(armed=bool(a)))

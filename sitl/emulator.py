@@ -649,6 +649,14 @@ class ArduPlaneEmulator:
         with self._lock:
             self.faults.denied_modes.add(int(mode))
 
+    def turn_on_ground(self, heading_deg: float) -> None:
+        """The ground crew turns the disarmed aircraft onto another runway heading [deg, compass]."""
+        with self._lock:
+            if self.state.armed or not self.state.on_ground:
+                raise RuntimeError("turn_on_ground: only a disarmed aircraft on the ground")
+            yaw = math.pi / 2 - math.radians(float(heading_deg))
+            self.state = self.model.state_on_ground(self.state.pos_enu_m, yaw, armed=False, t_s=self.state.t_s)
+
     def go_silent(self, duration_s: float) -> None:
         """Send nothing and ignore every input for ``duration_s`` real seconds (the aircraft flies on)."""
         with self._lock:

@@ -39,6 +39,8 @@ from autonomy.coverage import flight_metrics, flight_report
 from autonomy.planner import GlobalPlan, plan_global
 from autonomy.hold import DEFAULT_LOITER_RADIUS_M
 from autonomy.scenario import Cylinder, Scenario, Sphere
+from autonomy.takeoff import check_climb_out
+from autonomy.world import World
 from sensors.tracker import Tracker
 from sitl.plane import (
     MAV_CMD_NAV_LOITER_UNLIM,
@@ -157,6 +159,8 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
                         mode=FlightMode.AUTO)
     model = PlaneModel(uav, scenario.wind)
     # Take off pointing away from the fence's centroid: the climb-out stays clear of the buildings.
+    # Checked as the daemon checks it before arming (TakeoffBlockedError if a known building is in the way).
+    check_climb_out(scenario, World.known_from(scenario), runway_heading_rad(scenario), scenario.wind.velocity_enu_mps)
     state = model.state_on_ground((0.0, 0.0, 0.0), runway_heading_rad(scenario), armed=True)
     nav.set_current(1)
     truth = TruthWorld(scenario, seed=config.seed)

@@ -131,6 +131,36 @@ async def test_commands_status_and_events(running):
     assert "flying" in {s["state"] for s in statuses}
 
 
+async def test_start_is_refused_while_the_aircraft_faces_a_building_then_flies_once_turned(running):
+    import math
+
+    from autonomy.takeoff import fly_climb_out
+    from autonomy.world import World
+    from sitl.truth import runway_heading_rad
+
+    em, d, client, col = running
+    sc = d.autonomy.scenario
+    world = World.known_from(sc)
+    # The compass bearing whose climb-out runs deepest into a known building of dtu-paper.
+    blocked = min(range(0, 360, 5), key=lambda b: fly_climb_out(sc, world, math.pi / 2 - math.radians(b)).clearance_m)
+    em.turn_on_ground(blocked)
+    await async_wait_until(lambda: d.vehicle.snapshot.heading_deg is not None
+                           and abs((d.vehicle.snapshot.heading_deg - blocked + 180) % 360 - 180) < 1.0, 10.0, "turned")
+    r = await _cmd(client, "start")
+    assert r["ok"] is False and f"climb-out on heading {blocked} deg passes" in r["error"], r
+    assert not em.armed and d.state == "ready"
+    runway = math.degrees(math.pi / 2 - runway_heading_rad(sc)) % 360.0
+    em.turn_on_ground(runway)
+    await async_wait_until(lambda: abs((d.vehicle.snapshot.heading_deg - runway + 180) % 360 - 180) < 1.0, 10.0,
+                           "turned back")
+    r = await _cmd(client, "start")
+    assert r == {"ok": True, "error": ""}
+    assert em.armed and em.custom_mode == 10
+    with col.lock:
+        msgs = [e["message"] for e in col.events]
+    assert any("take-off climb-out on heading" in m and "clear of the known buildings" in m for m in msgs)
+
+
 async def test_malformed_detections_change_only_drop_counters(running):
     em, d, client, col = running
     assert (await _cmd(client, "start"))["ok"]

@@ -1,0 +1,94 @@
+"""The take-off climb-out check (autonomy.takeoff): flown like the simulator, measured against the known buildings."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from autonomy.scenario import Cylinder, builtin_scenario_path, load_scenario
+from autonomy.takeoff import CLIMB_OUT_MARGIN_M, TakeoffBlockedError, check_climb_out, fly_climb_out
+from autonomy.world import ObstacleSet, World
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return load_scenario(builtin_scenario_path("dtu-paper"))
+
+
+def _world(scenario, *cylinders):
+    return World(scenario.fence, ObstacleSet.from_obstacles(cylinders))
+
+
+def _cyl(x, y, r=20.0, h=400.0):
+    return Cylinder(np.array([x, y], float), r, h, True, 0.0)
+
+
+def test_the_climb_out_is_a_straight_climb_to_the_entry_altitude_in_still_air(scenario):
+    heading = math.radians(30.0)
+    c = fly_climb_out(scenario, _world(scenario), heading)
+    assert c.completed and c.clearance_m == math.inf and c.obstacle_index is None
+    p = c.track_m
+    assert p[0].tolist() == [0.0, 0.0, 0.0]
+    assert p[-1, 2] == pytest.approx(float(scenario.entry_enu_m[2]), abs=2.0)
+    along = p[:, :2] @ np.array([math.cos(heading), math.sin(heading)])
+    across = p[:, :2] @ np.array([-math.sin(heading), math.cos(heading)])
+    assert np.all(np.diff(along) >= -1e-9) and np.max(np.abs(across)) < 0.5
+    # No steeper than the airframe climbs: max_climb_rate at no more than cruise speed.
+    uav = scenario.uav
+    assert along[-1] > p[-1, 2] / math.tan(math.radians(uav.max_climb_angle_deg))
+    assert np.all(np.diff(p[:, 2]) <= uav.max_climb_rate_mps * 0.1 + 1e-6)
+
+
+def test_a_crosswind_drifts_the_climb_out_downwind(scenario):
+    heading = 0.0  # east
+    c = fly_climb_out(scenario, _world(scenario), heading, wind_enu_mps=(0.0, 5.0, 0.0))  # blowing north
+    assert c.completed and c.track_m[-1, 1] > 50.0
+
+
+def test_a_building_on_the_climb_out_blocks_the_take_off_and_is_named(scenario):
+    heading = math.radians(60.0)
+    on_line = _cyl(300.0 * math.cos(heading), 300.0 * math.sin(heading))
+    aside = _cyl(300.0 * math.cos(heading + math.pi / 2), 300.0 * math.sin(heading + math.pi / 2))
+    world = _world(scenario, aside, on_line)
+    with pytest.raises(TakeoffBlockedError, match=r"heading 30 deg passes -\d+\.\d m from known building 1 \(3\d\d m out"):
+        check_climb_out(scenario, world, heading)
+    # The same buildings, the aircraft turned away from both: clear, and by how much.
+    c = check_climb_out(scenario, world, heading + math.pi)
+    assert c.clearance_m > 250.0 and c.obstacle_index in (0, 1)
+
+
+def test_a_low_building_is_cleared_when_the_climb_is_above_it_with_the_margin(scenario):
+    heading = 0.0
+    c0 = fly_climb_out(scenario, _world(scenario), heading)
+    k = int(np.searchsorted(c0.track_m[:, 0], 500.0))
+    alt_there = float(c0.track_m[k, 2])
+    need = scenario.planner.safety_clearance_m + CLIMB_OUT_MARGIN_M
+    # 5 m wide, under the climb by more than the clearance needed (the top of the roof counts): clear.
+    low = _cyl(500.0, 0.0, r=5.0, h=alt_there - need - 25.0)
+    check_climb_out(scenario, _world(scenario, low), heading)
+    # As tall as the climb there: blocked.
+    with pytest.raises(TakeoffBlockedError):
+        check_climb_out(scenario, _world(scenario, dataclasses.replace(low, height_m=alt_there)), heading)
+
+
+def test_the_built_in_scenarios_take_off_clear_on_the_simulators_runway():
+    from sitl.truth import runway_heading_rad
+
+    for name in ("dtu-paper", "wide-834x577"):
+        sc = load_scenario(builtin_scenario_path(name))
+        c = check_climb_out(sc, World.known_from(sc), runway_heading_rad(sc), sc.wind.velocity_enu_mps)
+        assert c.clearance_m > 100.0
+
+
+def test_simulate_refuses_a_take_off_into_a_known_building(scenario):
+    from sitl.simulate import run_simulation
+    from sitl.truth import runway_heading_rad
+
+    h = runway_heading_rad(scenario)
+    wall = _cyl(250.0 * math.cos(h), 250.0 * math.sin(h), r=30.0)
+    blocked = dataclasses.replace(scenario, obstacles=tuple(scenario.obstacles) + (wall,))
+    with pytest.raises(TakeoffBlockedError, match="climb-out"):
+        run_simulation(blocked)
