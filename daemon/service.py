@@ -221,6 +221,7 @@ class Daemon:
         self._wake: asyncio.Future | None = None  # what the autonomy loop waits on between ticks
         self._confirmed_ids: frozenset = frozenset()
         self._failsafe_paused = False
+        self._seen_mode: int | None = None  # the autopilot's mode at the last tick (mode changes are edges)
         self._feed_seen = False
         self._entered = False
         self._restore_after_mono = 0.0  # the next try at undoing an interrupted mission change
@@ -598,6 +599,7 @@ class Daemon:
             await self._restore_mission()
             if v.mission_suspect:
                 return
+        self._follow_mode(v.snapshot)
         self._check_wind()
         now = self.now_s()
         vs = self.vehicle_state(now)
@@ -635,6 +637,31 @@ class Daemon:
         for cmd in res.commands:
             await self.apply(cmd)
         self.save_progress()
+
+    def _follow_mode(self, snap) -> None:
+        """The autopilot's mode is the truth, whoever changed it (the pilot's switch, another
+        ground station, an autopilot failsafe): a change away from AUTO while flying stands the
+        autonomy by (state paused: no mission or speed command while someone else flies the
+        aircraft), a change to AUTO while paused or returning means the mission flies and is
+        protected again, RTL means returning.  Edges only: the daemon's own mode commands set
+        the state first, and the heartbeat reporting them (up to 1 s later) changes nothing."""
+        mode, seen = snap.custom_mode, self._seen_mode
+        self._seen_mode = mode
+        if mode is None or mode == seen or seen is None or not snap.flying:
+            return
+        name = snap.mode
+        if mode == MODE_AUTO and self.state in ("paused", "returning"):
+            self._failsafe_paused = False
+            self.set_state("flying", "the autopilot is in AUTO again: the autonomy protects the mission")
+        elif mode == MODE_RTL and self.state in ("flying", "paused"):
+            self.set_state("returning", "the autopilot is in RTL")
+        elif mode not in (MODE_AUTO, MODE_RTL) and self.state == "flying":
+            self.set_state("paused", f"the autopilot was switched to {name}: the autonomy stands by "
+                           "(no mission or speed command) until AUTO or the resume command")
+        elif mode not in (MODE_AUTO, MODE_RTL, MODE_LOITER) and self._failsafe_paused:
+            self._failsafe_paused = False  # the pilot has it: the feed's return does not switch back to AUTO
+            self.event("warning", f"the autopilot was switched to {name} during the feed-loss LOITER: it stays "
+                       "there when the feed comes back")
 
     async def _restore_mission(self) -> None:
         now = time.monotonic()
@@ -823,6 +850,9 @@ class Daemon:
             except VehicleError as e:
                 self.event("error", f"feed-loss failsafe {fs} failed: {e}")
         elif alive and self.state == "paused" and self._failsafe_paused:
+            if self.vehicle.snapshot.custom_mode != MODE_LOITER:
+                self._failsafe_paused = False  # someone else changed the mode meanwhile: theirs stands
+                return
             try:
                 await self.vehicle.set_mode(MODE_AUTO)
                 self._failsafe_paused = False

@@ -649,6 +649,11 @@ class ArduPlaneEmulator:
         with self._lock:
             self.faults.denied_modes.add(int(mode))
 
+    def pilot_mode(self, mode: int) -> bool:
+        """The pilot's mode switch (RC): the mode changes as a ground station's command would change it."""
+        with self._lock:
+            return self._set_mode(int(mode))
+
     def turn_on_ground(self, heading_deg: float) -> None:
         """The ground crew turns the disarmed aircraft onto another runway heading [deg, compass]."""
         with self._lock:

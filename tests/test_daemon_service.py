@@ -161,6 +161,42 @@ async def test_start_is_refused_while_the_aircraft_faces_a_building_then_flies_o
     assert any("take-off climb-out on heading" in m and "clear of the known buildings" in m for m in msgs)
 
 
+async def test_a_pilot_taking_over_stands_the_autonomy_by_and_auto_brings_it_back(running):
+    em, d, client, col = running
+    assert (await _cmd(client, "start"))["ok"]
+    await async_wait_until(lambda: em.current_index >= 3, 60.0, "past the entry")
+    steps = []
+    real_step = d.autonomy.step
+    d.autonomy.step = lambda *a, **k: (steps.append(1), real_step(*a, **k))[1]
+    assert em.pilot_mode(5)  # FBWA on the pilot's switch
+    await async_wait_until(lambda: d.state == "paused", 5.0, "standing by")
+    n = len(steps)
+    await asyncio.sleep(1.0)
+    assert len(steps) == n  # no autonomy step (so no mission or speed command) while the pilot flies
+    assert em.custom_mode == 5  # and the daemon did not switch back
+    assert em.pilot_mode(10)  # AUTO again
+    await async_wait_until(lambda: d.state == "flying", 5.0, "flying again")
+    await async_wait_until(lambda: len(steps) > n, 5.0, "stepping again")
+    with col.lock:
+        msgs = [e["message"] for e in col.events]
+    assert any("switched to FBWA" in m for m in msgs) and any("AUTO again" in m for m in msgs)
+
+
+def test_the_feed_loss_loiter_does_not_switch_back_to_auto_over_a_pilot():
+    import types
+
+    from daemon.service import Daemon
+
+    events, states = [], []
+    snap = types.SimpleNamespace(custom_mode=12, flying=True, mode="LOITER")
+    d = types.SimpleNamespace(_seen_mode=12, state="paused", _failsafe_paused=True,
+                              event=lambda kind, message, **f: events.append((kind, message)),
+                              set_state=lambda st, why="": states.append(st))
+    snap.custom_mode, snap.mode = 5, "FBWA"
+    Daemon._follow_mode(d, snap)
+    assert d._failsafe_paused is False and states == [] and events[0][0] == "warning"
+
+
 async def test_malformed_detections_change_only_drop_counters(running):
     em, d, client, col = running
     assert (await _cmd(client, "start"))["ok"]
