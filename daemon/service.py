@@ -60,6 +60,7 @@ from daemon.vehicle import (
     VehicleError,
     VehicleLink,
     raw_items,
+    same_mission,
     waypoints_from_items,
 )
 
@@ -679,14 +680,24 @@ class Daemon:
     async def apply(self, cmd) -> bool:
         v, a = self.vehicle, self.autonomy
         if isinstance(cmd, SetMission):
+            items = self._items(cmd.waypoints)
             try:
-                await v.set_mission(self._items(cmd.waypoints), cmd.current_seq)
+                await v.set_mission(items, cmd.current_seq)
                 self.mission_changes += 1
                 self.event("info", f"mission changed: {len(cmd.waypoints)} waypoints, current {cmd.current_seq} "
                            f"({cmd.reason})", current_seq=cmd.current_seq)
                 self.save_progress(force=True)
                 return True
             except (MissionUploadError, VehicleError) as e:
+                if v.last_good is not None and same_mission(v.last_good, items):
+                    # Uploaded and verified, only setting the current item failed: the new mission
+                    # is the one on the vehicle (the autonomy keeps it; its next step sees the flight).
+                    self.mission_changes += 1
+                    self.mission_failures += 1
+                    self.event("error", f"mission changed but its current item {cmd.current_seq} was not set: "
+                               f"the autopilot flies its old target first: {e}", current_seq=cmd.current_seq)
+                    self.save_progress(force=True)
+                    return False
                 a.mission_rejected()
                 self.mission_failures += 1
                 self.event("error", f"mission change refused, the previous mission keeps flying: {e}")

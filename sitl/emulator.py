@@ -198,6 +198,7 @@ class Faults:
     drop_items: dict[int, int] = field(default_factory=dict)  # seq -> times to drop (-1 always)
     nack_items: dict[int, int] = field(default_factory=dict)  # seq -> MAV_MISSION_RESULT to answer
     denied_modes: set[int] = field(default_factory=set)
+    denied_commands: set[int] = field(default_factory=set)  # MAV_CMD numbers answered MAV_RESULT_DENIED
     silent_until_real: float = 0.0
 
 
@@ -644,6 +645,11 @@ class ArduPlaneEmulator:
         with self._lock:
             self.faults.nack_items[int(seq)] = int(result)
 
+    def deny_command(self, command: int) -> None:
+        """Answer COMMAND_LONG / COMMAND_INT ``command`` (MAV_CMD number) with MAV_RESULT_DENIED."""
+        with self._lock:
+            self.faults.denied_commands.add(int(command))
+
     def deny_mode(self, mode: int) -> None:
         """Refuse changes to ``mode`` (custom_mode number) with MAV_RESULT_FAILED."""
         with self._lock:
@@ -1063,7 +1069,9 @@ class ArduPlaneEmulator:
 
     def _command(self, link, peer, msg, command: int, p: list, frame: int, is_int: bool) -> None:
         fn = self._COMMANDS.get(command)
-        if fn is None:
+        if command in self.faults.denied_commands:
+            result = M.MAV_RESULT_DENIED
+        elif fn is None:
             result = M.MAV_RESULT_UNSUPPORTED
         else:
             result = fn(self, link, peer, msg, p, frame)

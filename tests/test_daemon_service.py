@@ -197,6 +197,27 @@ def test_the_feed_loss_loiter_does_not_switch_back_to_auto_over_a_pilot():
     assert d._failsafe_paused is False and states == [] and events[0][0] == "warning"
 
 
+async def test_a_mission_verified_on_the_vehicle_is_kept_when_only_its_current_item_is_refused(running):
+    from autonomy.core import SetMission
+
+    em, d, client, col = running
+    assert (await _cmd(client, "start"))["ok"]
+    await async_wait_until(lambda: em.current_index >= 3, 60.0, "past the entry")
+    a = d.autonomy
+    before = a.mission
+    changed = tuple(before[:-1])  # one waypoint fewer: a different mission
+    em.deny_command(224)
+    cmd = SetMission(changed, 3, 3, "test")
+    a.mission = changed  # as Autonomy._set_mission leaves it when it returns the command
+    a._previous_mission = before
+    assert await d.apply(cmd) is False
+    assert a.mission == changed  # not reverted: the vehicle holds it
+    em.clear_faults()
+    with col.lock:
+        msgs = [e["message"] for e in col.events]
+    assert any("current item 3 was not set" in m for m in msgs)
+
+
 async def test_malformed_detections_change_only_drop_counters(running):
     em, d, client, col = running
     assert (await _cmd(client, "start"))["ok"]

@@ -127,6 +127,17 @@ async def test_a_change_cut_off_by_link_loss_ends_at_once_and_is_undone_when_the
     assert same_mission(await v.download(), good)
 
 
+async def test_a_refused_current_item_leaves_the_verified_new_mission_as_the_last_good_one(link, emu_scenario):
+    em, v = link
+    await v.set_mission(raw_items(emu_scenario, _pts((0, 300), (300, 300))), None)
+    new = raw_items(emu_scenario, _pts((0, 200), (200, 200), (200, 0)))
+    em.deny_command(224)  # MAV_CMD_DO_SET_MISSION_CURRENT
+    with pytest.raises(MissionUploadError, match="DENIED|refused"):
+        await v.set_mission(new, 3)
+    assert v.last_good == new and not v.mission_suspect  # the new mission is on the vehicle, verified
+    assert same_mission(await v.download(), new)
+
+
 async def test_ten_seconds_of_silence_then_reconnection(link, emu_scenario):
     em, v = link
     await v.set_mission(raw_items(emu_scenario, _pts((0, 300), (300, 300))), None)
