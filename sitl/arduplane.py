@@ -82,9 +82,13 @@ def home_string(lat_deg: float, lon_deg: float, alt_amsl_m: float, heading_deg: 
 
 
 def scenario_home(scenario) -> str:
-    """--home from a Scenario: home, heading towards the entry point (north if it is overhead)."""
-    e = scenario.entry_enu_m
-    hdg = math.degrees(math.atan2(float(e[0]), float(e[1]))) if math.hypot(e[0], e[1]) > 1.0 else 0.0
+    """--home from a Scenario: home, on the runway the simulator and the emulator take off along
+    (:func:`sitl.truth.runway_heading_rad`, away from the fence's centroid).  (It used to face the
+    entry, north where the entry is overhead: on dtu-paper that climb-out runs through building 0,
+    which the daemon's take-off check refuses.)"""
+    from sitl.truth import runway_heading_rad
+
+    hdg = math.degrees(math.pi / 2.0 - runway_heading_rad(scenario))
     return home_string(scenario.home_lat_deg, scenario.home_lon_deg, scenario.home_alt_amsl_m, hdg)
 
 

@@ -63,6 +63,15 @@ def test_command_lines(tmp_path, emu_scenario):
     assert cmd[cmd.index("--defaults") + 1].endswith("Tools/autotest/default_params/plane-jsbsim.parm")
     assert cmd[cmd.index("--autotest-dir") + 1].endswith("Tools/autotest")
     assert scenario_home(emu_scenario) == cmd[cmd.index("--home") + 1]
+    # Real SITL takes off on the simulator's and the emulator's runway, whose climb-out is clear.
+    import math
+
+    from autonomy.takeoff import check_climb_out
+    from autonomy.world import World
+    from sitl.truth import runway_heading_rad
+
+    assert hdg == pytest.approx(math.degrees(math.pi / 2 - runway_heading_rad(emu_scenario)) % 360.0, abs=0.05)
+    check_climb_out(emu_scenario, World.known_from(emu_scenario), math.pi / 2 - math.radians(hdg))
     with pytest.raises(ValueError):
         ArduPlaneSitl(emu_scenario, binary=b, model="gazebo")
 
