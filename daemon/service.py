@@ -818,6 +818,8 @@ class Daemon:
                 "mission_time_s": self.now_s(),
                 "entry_seq": a.entry_seq if a else FIRST_WAYPOINT_SEQ,  # the survey starts past this item
                 "wind": wind_status(s),
+                # False while an interrupted change may have left the vehicle a half-written mission.
+                "mission_verified": not (self.vehicle is not None and self.vehicle.mission_suspect),
             })
 
     async def _status_loop(self) -> None:

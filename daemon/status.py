@@ -253,7 +253,10 @@ def _render(status: dict | None, events: list[dict], tracks: dict | None):
     fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
     t.add_row("vehicle", f"{status.get('vehicle_id')}   state [bold]{status.get('state')}[/]   mode {status.get('mode', '-')}")
     t.add_row("position", f"{fmt(p.get('lat'), '.6f')}, {fmt(p.get('lon'), '.6f')}, {fmt(p.get('alt_m'), '.1f')} m")
-    t.add_row("mission", f"item {m.get('current')}/{m.get('total')}   milestones {m.get('milestones_done')}/{m.get('milestones_total')}")
+    unverified = "   [bold red]UNVERIFIED on the vehicle (an interrupted change)[/]" \
+        if status.get("mission_verified") is False else ""
+    t.add_row("mission", f"item {m.get('current')}/{m.get('total')}   milestones {m.get('milestones_done')}/"
+              f"{m.get('milestones_total')}{unverified}")
     t.add_row("coverage", f"{100 * status.get('coverage_fraction', 0):.1f} %")
     w = status.get("wind")
     t.add_row("wind", "[bold]none from the autopilot: predicting in still air[/]" if not isinstance(w, dict) else

@@ -1,4 +1,4 @@
-"""The daemon tells the operator when its predictions run in still air (no wind estimate)."""
+"""The daemon tells the operator when its predictions run in still air (no wind estimate); the status view's other flags."""
 
 import types
 
@@ -65,3 +65,17 @@ def test_the_status_view_shows_the_wind_or_its_absence():
         con = Console(record=True, width=160)
         con.print(_render(base | {"wind": wind}, [], None))
         assert want in con.export_text()
+
+
+def test_the_status_view_flags_an_unverified_mission():
+    from rich.console import Console
+
+    from daemon.status import _render
+
+    base = {"vehicle_id": "uav1", "state": "flying", "position": {}, "mission": {"current": 5, "total": 30},
+            "link": {}, "coverage_fraction": 0.5}
+    for verified, flagged in ((False, True), (True, False), (None, False)):
+        con = Console(record=True, width=160)
+        con.print(_render(base | ({} if verified is None else {"mission_verified": verified}), [], None))
+        assert ("UNVERIFIED" in con.export_text()) is flagged
+
