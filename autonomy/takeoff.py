@@ -97,3 +97,42 @@ def check_climb_out(scenario: Scenario, world: World, heading_rad: float, wind_e
             f"building {c.obstacle_index} ({d:.0f} m out, at {c.track_m[k, 2]:.0f} m; at least {need_m:.0f} m needed): "
             f"turn the aircraft onto a clear heading")
     return c
+
+
+def clear_takeoff_sectors_deg(scenario: Scenario, world: World, wind_enu_mps=(0.0, 0.0, 0.0), *,
+                              step_deg: float = 10.0) -> list[tuple[float, float]]:
+    """The compass bearings [deg] a take-off may face, as (first, last) clear bearings of each
+    run of ``step_deg``-spaced bearings that pass :func:`check_climb_out` (a run may wrap past
+    north: first > last).  [(0, 360 - step_deg)] when every bearing is clear, [] when none is."""
+    bearings = np.arange(0.0, 360.0, step_deg)
+    ok = []
+    for b in bearings:
+        try:
+            check_climb_out(scenario, world, math.pi / 2.0 - math.radians(float(b)), wind_enu_mps)
+            ok.append(True)
+        except TakeoffBlockedError:
+            ok.append(False)
+    ok = np.array(ok)
+    if ok.all():
+        return [(0.0, float(bearings[-1]))]
+    if not ok.any():
+        return []
+    # Start the scan just after a blocked bearing so that a run across north stays in one piece.
+    start = int(np.flatnonzero(~ok)[0]) + 1
+    runs, first = [], None
+    n = len(bearings)
+    for k in range(start, start + n):
+        i = k % n
+        if ok[i] and first is None:
+            first = i
+        if first is not None and (not ok[(k + 1) % n] or k == start + n - 1):
+            runs.append((float(bearings[first]), float(bearings[i])))
+            first = None
+    return runs
+
+
+def format_sectors(sectors: list[tuple[float, float]]) -> str:
+    """'250-330, 10-40 deg' (compass bearings), or 'none'."""
+    if not sectors:
+        return "none"
+    return ", ".join(f"{a:.0f}" if a == b else f"{a:.0f}-{b:.0f}" for a, b in sectors) + " deg"

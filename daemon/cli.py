@@ -88,6 +88,13 @@ def cmd_plan(args) -> int:
     outputs = _plan_outputs(scenario, plan, plan_time_s)
     for w in plan.warnings[len(scenario.warnings):]:
         print(f"warning: {w}", file=sys.stderr)
+    from autonomy.takeoff import clear_takeoff_sectors_deg, format_sectors
+    from autonomy.world import World
+
+    # Which way the aircraft may stand for take-off (the daemon refuses the others before arming).
+    sectors = clear_takeoff_sectors_deg(scenario, World.known_from(scenario), scenario.wind.velocity_enu_mps)
+    print(f"{scenario.name}: take-off headings clear of the known buildings (compass, 10 deg steps, in the "
+          f"scenario's wind): {format_sectors(sectors)}", file=sys.stderr)
     if args.out_dir:
         out = Path(args.out_dir)
         out.mkdir(parents=True, exist_ok=True)

@@ -381,7 +381,7 @@ class Daemon:
         """Why the aircraft must not take off on the heading it stands on (None: clear); see
         :mod:`autonomy.takeoff`.  Without a heading from the autopilot the climb-out cannot be
         checked, and it does not take off either."""
-        from autonomy.takeoff import TakeoffBlockedError, check_climb_out
+        from autonomy.takeoff import TakeoffBlockedError, check_climb_out, clear_takeoff_sectors_deg, format_sectors
 
         snap = self.vehicle.snapshot
         if snap.heading_deg is None:
@@ -392,7 +392,8 @@ class Daemon:
         try:
             c = await self._worker.submit(check_climb_out, a.scenario, a.world(), heading_rad, (e, n, 0.0))
         except TakeoffBlockedError as exc:
-            return str(exc)
+            sectors = await self._worker.submit(clear_takeoff_sectors_deg, a.scenario, a.world(), (e, n, 0.0))
+            return f"{exc} (clear headings: {format_sectors(sectors)})"
         self.event("info", f"take-off climb-out on heading {snap.heading_deg:.0f} deg: clear of the known buildings "
                    f"by {c.clearance_m:.0f} m" if math.isfinite(c.clearance_m) else
                    f"take-off climb-out on heading {snap.heading_deg:.0f} deg: no known building")

@@ -148,6 +148,7 @@ async def test_start_is_refused_while_the_aircraft_faces_a_building_then_flies_o
                            and abs((d.vehicle.snapshot.heading_deg - blocked + 180) % 360 - 180) < 1.0, 10.0, "turned")
     r = await _cmd(client, "start")
     assert r["ok"] is False and f"climb-out on heading {blocked} deg passes" in r["error"], r
+    assert "(clear headings: " in r["error"] and "130-340" in r["error"]
     assert not em.armed and d.state == "ready"
     runway = math.degrees(math.pi / 2 - runway_heading_rad(sc)) % 360.0
     em.turn_on_ground(runway)

@@ -207,6 +207,7 @@ def test_cli_formats_to_stdout():
     for fmt in ("json", "plan", "waypoints", "geojson"):
         r = subprocess.run([sys.executable, "-m", "daemon.cli", "plan", "dtu-paper", "--format", fmt], capture_output=True, text=True)
         assert r.returncode == 0, r.stderr
+        assert "take-off headings clear of the known buildings" in r.stderr and "130-340 deg" in r.stderr
         if fmt == "waypoints":
             assert r.stdout.startswith("QGC WPL 110")
         else:

@@ -92,3 +92,29 @@ def test_simulate_refuses_a_take_off_into_a_known_building(scenario):
     blocked = dataclasses.replace(scenario, obstacles=tuple(scenario.obstacles) + (wall,))
     with pytest.raises(TakeoffBlockedError, match="climb-out"):
         run_simulation(blocked)
+
+
+def _in_sector(b, sectors):
+    return any((a <= b <= z) if a <= z else (b >= a or b <= z) for a, z in sectors)
+
+
+def test_the_clear_take_off_sectors_hold_the_runway_and_not_the_blocked_bearings():
+    from autonomy.takeoff import clear_takeoff_sectors_deg, format_sectors
+    from sitl.truth import runway_heading_rad
+
+    sc = load_scenario(builtin_scenario_path("dtu-paper"))
+    w = World.known_from(sc)
+    sectors = clear_takeoff_sectors_deg(sc, w, sc.wind.velocity_enu_mps)
+    runway = math.degrees(math.pi / 2 - runway_heading_rad(sc)) % 360.0
+    assert _in_sector(round(runway, -1), sectors)
+    for b in range(0, 360, 10):  # every bearing reported clear is, every other is blocked
+        try:
+            check_climb_out(sc, w, math.pi / 2 - math.radians(b), sc.wind.velocity_enu_mps)
+            clear = True
+        except TakeoffBlockedError:
+            clear = False
+        assert clear == _in_sector(b, sectors), b
+    assert format_sectors(sectors).endswith(" deg")
+    assert clear_takeoff_sectors_deg(sc, _world(sc)) == [(0.0, 350.0)]  # no building
+    assert clear_takeoff_sectors_deg(sc, _world(sc, _cyl(0.0, 0.0, r=100.0))) == []  # standing in one
+    assert format_sectors([]) == "none" and format_sectors([(350.0, 20.0), (90.0, 90.0)]) == "350-20, 90 deg"
