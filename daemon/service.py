@@ -71,6 +71,7 @@ COVERAGE_FILE = "coverage.npy"
 STOP_BUDGET_S = 4.5  # SIGTERM -> exit [s]: the clean stop, or a forced one with a stack dump
 TRACKS_HZ = 2.0  # uav/<id>/tracks rate (while subscribed)
 DEAD_RECKON_MAX_S = 1.0  # a position sample older than this [s of flight] is not carried further
+TICK_FAILURES_FAILSAFE = 3  # autonomy ticks failing in a row before the daemon_loss failsafe applies
 WIND_WAIT_S = 15.0  # link up this long without a wind estimate: warn that predictions run in still air
 
 
@@ -235,6 +236,8 @@ class Daemon:
         self.mission_failures = 0
         self.events: list[dict] = []  # the last few (tests, status view)
         self.loop_ticks = 0
+        self.tick_errors = 0  # autonomy ticks that raised (a defect): counted, told, survived
+        self._tick_errors_in_row = 0
         self._linked_since_mono: float | None = None  # the autopilot link up since (the wind check)
         self._wind_warned = False
 
@@ -574,7 +577,38 @@ class Daemon:
                 next_t = time.monotonic() + period  # fell behind (a long upload): do not burst
             self._last_tick_mono = time.monotonic()
             self.loop_ticks += 1
-            await self.tick()
+            try:
+                await self.tick()
+                self._tick_errors_in_row = 0
+            except Exception as e:  # noqa: BLE001 - a defect in a step must not end the daemon
+                await self._tick_failed(e)
+
+    async def _tick_failed(self, e: Exception) -> None:
+        """A tick raised (a defect, in the autonomy or here): the loop goes on, the aircraft keeps
+        its last good mission; the first failure of a run is an error event with the traceback in
+        the log, and TICK_FAILURES_FAILSAFE in a row -- the daemon can no longer protect the
+        aircraft -- apply the daemon_loss failsafe as a stopping daemon would."""
+        self.tick_errors += 1
+        self._tick_errors_in_row += 1
+        n = self._tick_errors_in_row
+        if n == 1:
+            log.error("autonomy tick failed", exc_info=e)
+            self.event("error", f"autonomy step failed ({type(e).__name__}: {e}); the aircraft keeps its last "
+                       "good mission")
+        if n != TICK_FAILURES_FAILSAFE:
+            return
+        fs = self.cfg.failsafe.daemon_loss
+        snap = self.vehicle.snapshot if self.vehicle else None
+        if fs == "continue" or snap is None or not snap.flying or self.state not in ("flying", "complete"):
+            self.event("error", f"autonomy step failed {n} times in a row: the aircraft flies its last good "
+                       f"mission unprotected (failsafe daemon_loss = {fs})")
+            return
+        try:
+            await self.vehicle.set_mode(MODE_LOITER if fs == "loiter" else MODE_RTL)
+            self.set_state("paused" if fs == "loiter" else "returning",
+                           f"autonomy step failed {n} times in a row: failsafe {fs}")
+        except VehicleError as exc:
+            self.event("error", f"autonomy step failed {n} times in a row; failsafe {fs} failed: {exc}")
 
     def _poke_autonomy(self) -> None:
         """Step at once (event loop thread): the feed confirmed a new track."""
@@ -814,7 +848,7 @@ class Daemon:
                 "milestones_visited": len(a.visited) if a else 0, "milestones_unsafe": len(a.unsafe) if a else 0,
                 "replans": dict(a.replans) if a else {"speed": 0, "local": 0, "global": 0},
                 "plan_time_s": self.plan_time_s, "mission_changes": self.mission_changes,
-                "mission_failures": self.mission_failures,
+                "mission_failures": self.mission_failures, "tick_errors": self.tick_errors,
                 "feed": self.feed.stats() if self.feed else {},
                 "mission_time_s": self.now_s(),
                 "entry_seq": a.entry_seq if a else FIRST_WAYPOINT_SEQ,  # the survey starts past this item

@@ -219,6 +219,34 @@ async def test_a_mission_verified_on_the_vehicle_is_kept_when_only_its_current_i
     assert any("current item 3 was not set" in m for m in msgs)
 
 
+async def test_a_failing_autonomy_step_is_survived_and_three_in_a_row_apply_the_daemon_loss_failsafe(running):
+    import dataclasses
+
+    em, d, client, col = running
+    assert (await _cmd(client, "start"))["ok"]
+    await async_wait_until(lambda: em.current_index >= 3, 60.0, "past the entry")
+    d.cfg = dataclasses.replace(d.cfg, failsafe=dataclasses.replace(d.cfg.failsafe, daemon_loss="loiter"))
+    real_step = d.autonomy.step
+
+    def broken(*a, **k):
+        raise RuntimeError("boom")
+
+    d.autonomy.step = broken
+    await async_wait_until(lambda: em.custom_mode == 12 and d.state == "paused", 10.0, "failsafe LOITER")
+    assert d.tick_errors >= 3
+    ticks = d.loop_ticks
+    await asyncio.sleep(0.5)
+    assert d.loop_ticks > ticks  # the loop lives on
+    with col.lock:
+        msgs = [e["message"] for e in col.events if e["kind"] == "error"]
+    assert sum("autonomy step failed (RuntimeError: boom)" in m for m in msgs) == 1  # told once per run
+    d.autonomy.step = real_step
+    assert (await _cmd(client, "resume"))["ok"] and d.state == "flying"
+    errors = d.tick_errors
+    await asyncio.sleep(1.0)
+    assert d.tick_errors == errors and d.status()["tick_errors"] == errors
+
+
 async def test_malformed_detections_change_only_drop_counters(running):
     em, d, client, col = running
     assert (await _cmd(client, "start"))["ok"]
