@@ -299,4 +299,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # `python -m daemon.cli` runs this file as __main__: run the imported module's main, so that
+    # the CliError the subcommands raise (daemon.cli.CliError) is the class caught there.
+    from daemon.cli import main as _main
+
+    sys.exit(_main())

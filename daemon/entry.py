@@ -7,10 +7,18 @@ def add_run_arguments(parser) -> None:
     parser.add_argument("--config", required=True, help="daemon config TOML (see config/default.toml)")
 
 
+def _leaf(e: BaseException) -> BaseException:
+    """The one exception inside (nested) exception groups of one member each; else ``e``."""
+    while isinstance(e, BaseExceptionGroup) and len(e.exceptions) == 1:
+        e = e.exceptions[0]
+    return e
+
+
 def run_daemon(args) -> int:
     import asyncio
 
-    from daemon.cli import CliError
+    from autonomy.errors import PlanningError
+    from daemon.cli import EXIT_NO_PLAN, CliError
     from daemon.config import ConfigError, load_config
     from daemon.service import end_stop_deadline, run_until_signalled
     from sensors.feed import FeedError
@@ -21,8 +29,14 @@ def run_daemon(args) -> int:
         raise CliError(str(e)) from None
     try:
         return asyncio.run(run_until_signalled(cfg))
-    except FeedError as e:
-        raise CliError(str(e), status=1) from None
+    except (FeedError, BaseExceptionGroup) as e:
+        # A task of the daemon's TaskGroup failed: its own error, one line, not the group's.
+        inner = _leaf(e)
+        if isinstance(inner, FeedError):
+            raise CliError(str(inner), status=1) from None
+        if isinstance(inner, PlanningError):
+            raise CliError(f"no safe plan: {inner}", status=EXIT_NO_PLAN) from None
+        raise inner if inner is not e else e
     finally:
         end_stop_deadline()
 

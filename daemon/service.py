@@ -329,6 +329,7 @@ class Daemon:
     # -- lifecycle -----------------------------------------------------------------------
 
     async def _lifecycle(self) -> None:
+        from autonomy.errors import PlanningError
         from autonomy.planner import plan_global
 
         v = self.vehicle
@@ -346,7 +347,13 @@ class Daemon:
         # The scenario's arbiter as it was validated (the MDP policy's threshold and parameters, or the rules).
         scenario = self._planning_scenario
         t0 = time.perf_counter()
-        plan = self._plan if self._plan is not None else await asyncio.to_thread(plan_global, scenario)
+        try:
+            plan = self._plan if self._plan is not None else await asyncio.to_thread(plan_global, scenario)
+        except PlanningError as e:
+            # Told on the bus before the daemon ends (exit status 3, the same line on stderr).
+            self.event("error", f"no safe plan: {e}")
+            self.set_state("no_plan", str(e))
+            raise
         self.plan_time_s = time.perf_counter() - t0 if self._plan is None else 0.0
         self.autonomy = Autonomy(scenario, plan, self._arbiter, params=self._arbiter_params)
         self.event("info", f"global plan: {len(plan.mission_waypoints_m)} waypoints, {plan.length_m:.0f} m, "

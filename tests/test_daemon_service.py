@@ -293,6 +293,28 @@ def _write_cfg(path, raw):
 
 
 @pytest.mark.slow
+def test_a_daemon_that_cannot_plan_says_so_in_one_line_and_exits_3(make_emulator, tmp_path):
+    em, port = make_emulator(speedup=5.0, boot_s=1.0, gps_fix_s=2.0)
+    em.start()
+    cfgp = tmp_path / "d.toml"
+    _write_cfg(cfgp, _raw_cfg(port, _tcp_port(), tmp_path / "state", auto_start=True,
+                              planner={"collision_risk_threshold": 0.002}))
+    r = subprocess.run([sys.executable, "-m", "daemon.cli", "run", "--config", str(cfgp)], cwd=str(ROOT),
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 3, r.stderr
+    last = r.stderr.strip().splitlines()[-1]
+    assert last.startswith("uav-survey: no safe plan: ") and "threshold" in last
+    assert "Traceback" not in r.stderr and "internal error" not in r.stderr
+    assert not em.armed
+
+
+def test_a_bad_config_path_is_one_line_exit_2():
+    r = subprocess.run([sys.executable, "-m", "daemon.cli", "run", "--config", "/nonexistent/d.toml"], cwd=str(ROOT),
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "internal error" not in r.stderr, r.stderr
+    assert "/nonexistent/d.toml" in r.stderr
+
+
 def test_sigterm_mid_mission_then_kill_and_reattach(make_emulator, tmp_path):
     em, port = make_emulator(speedup=5.0, boot_s=1.0, gps_fix_s=2.0)
     em.start()
