@@ -181,6 +181,11 @@ class AutonomyParams:
     fence_watch_backoff_max: int = 8
     slow_factor: float = 0.75  # SLOW_DOWN flies this share of cruise speed
     fast_factor: float = 1.15
+    # During NAV_TAKEOFF (which no dodge can change) an obstacle in the way of the rest of the
+    # climb breaks the take-off off: the first waypoint is set current and the steps after it
+    # protect the aircraft as on any leg.  Not below this height above home [m] (ArduPlane banks
+    # freely once out of its take-off stage: no manoeuvre close to the ground).
+    takeoff_breakoff_min_alt_m: float = 30.0
 
 
 class Autonomy:
@@ -361,8 +366,9 @@ class Autonomy:
         ]
         if vehicle.mission_seq < FIRST_WAYPOINT_SEQ:
             # Taking off: the autopilot flies NAV_TAKEOFF; a mission change now would skip it
-            # (setting a later item current), and a prediction from the ground means nothing.
-            return StepResult()
+            # (setting a later item current), and a prediction from the ground means nothing --
+            # unless the climb is about to meet an obstacle (_takeoff_watch).
+            return self._takeoff_watch(now_s, vehicle, moving)
         if i >= len(self.mission):  # past the last waypoint: the autopilot's RTL is flying
             ended = self._account_mission_end(now_s)
             if ended is not None:
@@ -436,6 +442,34 @@ class Autonomy:
             extra = self._escape_after_failure(now_s, vehicle, i, world, moving, conflicts[0], situation)
             res = StepResult(res.commands + extra.commands, res.decisions + extra.decisions)
         return StepResult(res.commands, returned_log + res.decisions) if returned_log else res
+
+    def _takeoff_watch(self, now_s, vehicle: VehicleState, moving) -> StepResult:
+        """NAV_TAKEOFF flies straight on at its climb until the take-off altitude; a building or an
+        aircraft in the buffer of that climb within the horizon breaks the take-off off (the first
+        waypoint set current: from the next step on the mission is protected as any leg is).  The
+        known buildings were checked before arming (autonomy.takeoff); this answers the ones found
+        and the aircraft met in the climb."""
+        alt_m = float(vehicle.pos_enu_m[2])
+        if vehicle.mission_seq != FIRST_WAYPOINT_SEQ - 1 or alt_m < self.params.takeoff_breakoff_min_alt_m:
+            return StepResult()
+        if now_s - self._last_change_s < self.params.cooldown_s:
+            return StepResult()  # broken off already: the command is on its way
+        v = np.asarray(vehicle.vel_enu_mps, float)
+        if float(np.hypot(v[0], v[1])) < 0.5 * self.scenario.uav.cruise_speed_mps:
+            return StepResult()
+        top_m = float(self.scenario.entry_enu_m[2])
+        t = np.arange(0.0, self.params.horizon_s + 1e-9, self.params.predict_dt_s)
+        pos = np.asarray(vehicle.pos_enu_m, float)[None, :] + t[:, None] * np.array([v[0], v[1], 0.0])
+        climb = max(float(v[2]), 0.0)
+        pos[:, 2] = np.minimum(alt_m + climb * t, max(top_m, alt_m))
+        conflicts = self._conflicts((t, pos, np.zeros(len(t), int)), self.world(), moving)
+        if not conflicts:
+            return StepResult()
+        c = conflicts[0]
+        reason = (f"{c.kind} obstacle predicted {c.miss_distance_m:.1f} m from the take-off climb in {c.t_s:.1f} s: "
+                  f"take-off broken off at {alt_m:.0f} m, flying the mission from its first waypoint")
+        cmd = self._set_mission(self.mission, FIRST_WAYPOINT_SEQ, FIRST_WAYPOINT_SEQ, reason)
+        return self._command(now_s, Action.DODGE_YAW, reason, cmd)
 
     def _fence_watch(self, now_s, vehicle, i, world, track) -> StepResult | None:
         """No obstacle in the way, but the current mission's predicted flight leaves the fence within

@@ -118,3 +118,58 @@ def test_the_clear_take_off_sectors_hold_the_runway_and_not_the_blocked_bearings
     assert clear_takeoff_sectors_deg(sc, _world(sc)) == [(0.0, 350.0)]  # no building
     assert clear_takeoff_sectors_deg(sc, _world(sc, _cyl(0.0, 0.0, r=100.0))) == []  # standing in one
     assert format_sectors([]) == "none" and format_sectors([(350.0, 20.0), (90.0, 90.0)]) == "350-20, 90 deg"
+
+
+# -- the take-off watch: NAV_TAKEOFF broken off for an obstacle in the climb (Autonomy._takeoff_watch) --
+
+
+def _climbing(alt_m, heading_rad=0.0):
+    from autonomy.core import VehicleState
+
+    v = np.array([28.0 * math.cos(heading_rad), 28.0 * math.sin(heading_rad), 8.0])
+    return VehicleState(t_s=20.0, pos_enu_m=np.array([0.0, 0.0, alt_m]), vel_enu_mps=v, airspeed_mps=29.0, mission_seq=1)
+
+
+def _intruder_ahead(dist_m, heading_rad=0.0, alt_m=60.0):
+    import types
+
+    p = np.array([dist_m * math.cos(heading_rad), dist_m * math.sin(heading_rad), alt_m])
+    return types.SimpleNamespace(id="s1", kind="sphere", pos_enu_m=p, vel_enu_mps=-15.0 * p / np.linalg.norm(p) * [1, 1, 0],
+                                 pos_cov=np.eye(3), radius_m=20.0, height_m=None, confirmed=True, static=False)
+
+
+def test_an_aircraft_in_the_climb_breaks_the_take_off_off_above_the_minimum_height(scenario):
+    from autonomy.core import FIRST_WAYPOINT_SEQ, Autonomy, SetMission
+    from sitl.simulate import plan_for
+
+    from sitl.truth import runway_heading_rad
+
+    h = runway_heading_rad(scenario)  # climbing out on the runway, clear of the known buildings
+    plan = plan_for(scenario)
+    a = Autonomy(scenario, plan)
+    low = a.step(20.0, _climbing(20.0, h), [_intruder_ahead(200.0, h, alt_m=20.0)])
+    assert low.commands == ()  # 20 m above home: no manoeuvre that close to the ground
+    res = a.step(20.1, _climbing(60.0, h), [_intruder_ahead(200.0, h, alt_m=90.0)])  # where the climb meets it
+    assert len(res.commands) == 1 and isinstance(res.commands[0], SetMission)
+    assert res.commands[0].current_seq == FIRST_WAYPOINT_SEQ
+    assert "take-off broken off at 60 m" in res.decisions[-1].reason
+    # Nothing in the way (the intruder behind, flying away): the take-off goes on.
+    b = Autonomy(scenario, plan)
+    away = _intruder_ahead(200.0, heading_rad=h + math.pi)
+    away.vel_enu_mps = -away.vel_enu_mps
+    assert b.step(20.0, _climbing(60.0, h), [away]).commands == ()
+    assert b.step(20.1, _climbing(60.0, h), []).commands == ()
+
+
+def test_simulate_an_aircraft_met_in_the_climb_is_escaped(scenario):
+    """dtu-paper's head-on aircraft moved into the climb (16 s, 150 m): it collided (-4.2 m) while
+    the take-off ran on; broken off at 104 m, it passes 12.4 m off."""
+    from autonomy.scenario import Encounter, Sphere
+    from sitl.simulate import SimConfig, run_simulation
+
+    sph = next(o for o in scenario.obstacles if isinstance(o, Sphere))
+    moved = dataclasses.replace(sph, encounter=Encounter(at_s=16.0, range_m=150.0, bearing_deg=0.0))
+    sc = dataclasses.replace(scenario, obstacles=tuple(moved if o is sph else o for o in scenario.obstacles))
+    rep = run_simulation(sc, config=SimConfig(seed=0)).report
+    assert rep["collisions"] == 0 and rep["min_separation_m"] >= scenario.planner.safety_clearance_m
+    assert any("take-off broken off" in d["reason"] for d in rep["decisions"])
