@@ -462,6 +462,11 @@ class Autonomy:
         pos = np.asarray(vehicle.pos_enu_m, float)[None, :] + t[:, None] * np.array([v[0], v[1], 0.0])
         climb = max(float(v[2]), 0.0)
         pos[:, 2] = np.minimum(alt_m + climb * t, max(top_m, alt_m))
+        # The take-off completes at the top and the aircraft turns to the mission, which the steps
+        # then predict: straight on only until then (at least urgent_s, the turn starts slowly).
+        t_top = (top_m - alt_m) / climb if climb > 0.1 else math.inf
+        keep = t <= max(t_top, self.params.urgent_s)
+        t, pos = t[keep], pos[keep]
         conflicts = self._conflicts((t, pos, np.zeros(len(t), int)), self.world(), moving)
         if not conflicts:
             return StepResult()

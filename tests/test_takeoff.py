@@ -159,6 +159,19 @@ def test_an_aircraft_in_the_climb_breaks_the_take_off_off_above_the_minimum_heig
     away.vel_enu_mps = -away.vel_enu_mps
     assert b.step(20.0, _climbing(60.0, h), [away]).commands == ()
     assert b.step(20.1, _climbing(60.0, h), []).commands == ()
+    # A building found straight ahead beyond the top of the climb (where the aircraft turns to the
+    # mission, which the steps then predict): no break-off; within the climb: broken off.
+    import types
+
+    def found(dist_m):
+        p = np.array([dist_m * math.cos(h), dist_m * math.sin(h), 0.0])
+        return types.SimpleNamespace(id=f"b{dist_m:.0f}", kind="cylinder", pos_enu_m=p, vel_enu_mps=np.zeros(3),
+                                     pos_cov=np.eye(3), radius_m=20.0, height_m=400.0, confirmed=True, static=True)
+
+    c = Autonomy(scenario, plan)
+    assert c.step(20.0, _climbing(172.0, h), [found(400.0)]).commands == ()
+    d = Autonomy(scenario, plan)
+    assert len(d.step(20.0, _climbing(100.0, h), [found(200.0)]).commands) == 1  # top reached 280 m out
 
 
 def test_simulate_an_aircraft_met_in_the_climb_is_escaped(scenario):
