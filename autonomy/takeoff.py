@@ -1,10 +1,10 @@
 """The take-off climb-out, checked against the known buildings before the aircraft is armed.
 
-NAV_TAKEOFF is the one part of the mission the autonomy cannot change in flight:
+NAV_TAKEOFF is the one part of the mission the autonomy cannot reshape in flight:
 ArduPlane holds the runway heading until the take-off altitude (the entry's,
-180 m in the paper's scenario: about 650 m of straight climb at 30 m/s), and a
-mission change before it completes would skip it (``Autonomy.step`` stays out
-until then).  So the climb-out is flown beforehand with the same model the
+180 m in the paper's scenario: about 740 m of ground roll and climb, 26 s), and a
+mission change before it completes would skip it (``Autonomy.step`` breaks it off
+only for an obstacle met in the climb).  So the climb-out is flown beforehand with the same model the
 simulator and the emulator fly (:mod:`autonomy.flight`: the ground roll, the
 rotation, the climb at NAV_TAKEOFF's minimum pitch, in the estimated wind)
 from the take-off point along the heading the aircraft stands on, and its
