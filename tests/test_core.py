@@ -18,13 +18,33 @@ def autonomy_parts():
 
 
 def test_no_mission_change_while_taking_off(autonomy_parts):
-    """During NAV_TAKEOFF a mission change would set a later item current and skip the take-off."""
+    """During NAV_TAKEOFF a mission change would set a later item current and skip the take-off:
+    none on a clear climb-out (the runway's), with nothing met in the climb."""
+    from sitl.truth import runway_heading_rad
+
     s, plan = autonomy_parts
     a = Autonomy(s, plan)
+    h = runway_heading_rad(s)
+    v = np.array([28.0 * np.cos(h), 28.0 * np.sin(h), 5.0])
     for t in np.arange(0.0, 20.0, 0.1):
-        on_ground = VehicleState(float(t), np.array([0.0, 0.0, min(5.0 * t, 150.0)]), np.array([0.0, 28.0, 5.0]), 28.0, 1)
-        res = a.step(float(t), on_ground)
+        climbing = VehicleState(float(t), np.array([28.0 * t * np.cos(h), 28.0 * t * np.sin(h), min(5.0 * t, 150.0)]),
+                                v, 28.0, 1)
+        res = a.step(float(t), climbing)
         assert res.commands == () and res.decisions == ()
+
+
+def test_a_climb_out_into_a_known_building_is_broken_off_above_30_m(autonomy_parts):
+    """North from home on dtu-paper the climb meets building 0 (the take-off check refuses that
+    heading before arming; were it flown, the take-off watch breaks it off at 30 m)."""
+    s, plan = autonomy_parts
+    a = Autonomy(s, plan)
+    cmds = []
+    for t in np.arange(0.0, 20.0, 0.1):
+        climbing = VehicleState(float(t), np.array([0.0, 28.0 * t, min(5.0 * t, 150.0)]), np.array([0.0, 28.0, 5.0]), 28.0, 1)
+        res = a.step(float(t), climbing)
+        cmds += [(float(t), c) for c in res.commands]
+    assert len(cmds) >= 1 and cmds[0][0] == pytest.approx(6.0, abs=0.05)  # 30 m reached at 6 s
+    assert cmds[0][1].current_seq == FIRST_WAYPOINT_SEQ and "take-off broken off at 30 m" in cmds[0][1].reason
 
 
 def test_initial_mission_and_rejection_keep_the_last_good_mission(autonomy_parts):

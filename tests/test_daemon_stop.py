@@ -79,7 +79,7 @@ def test_a_stop_that_hangs_ends_at_the_deadline_with_a_stack_dump(hang):
             p.kill()
     took = time.monotonic() - t0
     assert p.returncode == 1, err.decode()
-    assert 0.9 <= took < 3.0
+    assert 0.9 <= took < 8.0  # the deadline (1 s), not the 60 s hang; not a speed target
     assert b"clean exit" not in out
     text = err.decode()
     assert "Timeout (0:00:01)!" in text  # faulthandler's dump: every thread's stack

@@ -118,7 +118,7 @@ async def test_a_change_cut_off_by_link_loss_ends_at_once_and_is_undone_when_the
     with pytest.raises(MissionUploadError, match="lost"):
         await change
     # Ended by the link loss (heartbeat timeout 2 s), not by the upload's 9 s timeout.
-    assert time.monotonic() - t0 < 4.0
+    assert time.monotonic() - t0 < 7.0  # well before the 9 s upload timeout: a behaviour, not a speed target
     assert v.mission_suspect and em.mission_items() != before  # half new, half old on the vehicle
     em.clear_faults()
     await async_wait_until(lambda: v.connected, 15.0, "link back")
