@@ -263,6 +263,10 @@ def _render(status: dict | None, events: list[dict], tracks: dict | None):
               f"from {fmt(w.get('from_deg'), '.0f')} deg at {fmt(w.get('speed_mps'), '.1f')} m/s "
               f"({fmt(w.get('age_s'), '.0f')} s old)")
     t.add_row("links", f"autopilot {'up' if link.get('autopilot') else 'DOWN'}   sensors {'up' if link.get('sensors') else 'DOWN'}")
+    errors = status.get("tick_errors")
+    if isinstance(errors, int) and errors > 0:
+        t.add_row("autonomy", f"[bold red]{errors} failed steps[/] (see the error events; 3 in a row apply the "
+                  "daemon_loss failsafe)")
     ld = status.get("last_decision") or {}
     t.add_row("last decision", f"{ld.get('action')}: {ld.get('reason')}")
     tr = Table(title=f"tracks ({status.get('tracks', 0)})", expand=True)

@@ -79,3 +79,15 @@ def test_the_status_view_flags_an_unverified_mission():
         con.print(_render(base | ({} if verified is None else {"mission_verified": verified}), [], None))
         assert ("UNVERIFIED" in con.export_text()) is flagged
 
+
+def test_the_status_view_flags_failed_autonomy_steps():
+    from rich.console import Console
+
+    from daemon.status import _render
+
+    base = {"vehicle_id": "uav1", "state": "flying", "position": {}, "mission": {}, "link": {}, "coverage_fraction": 0.5}
+    for errors, flagged in ((0, False), (4, True), (None, False)):
+        con = Console(record=True, width=160)
+        con.print(_render(base | ({} if errors is None else {"tick_errors": errors}), [], None))
+        assert ("4 failed steps" in con.export_text()) is flagged
+
