@@ -41,6 +41,7 @@ class ClimbOut:
     clearance_m: float  # smallest distance from a known building's surface along it [m] (inf: none)
     obstacle_index: int | None  # that building's index in the world's cylinders
     completed: bool  # the take-off altitude was reached within the flown time
+    closest_k: int | None = None  # the sample of track_m closest to that building
 
 
 def fly_climb_out(scenario: Scenario, world: World, heading_rad: float, wind_enu_mps=(0.0, 0.0, 0.0), *,
@@ -67,15 +68,14 @@ def fly_climb_out(scenario: Scenario, world: World, heading_rad: float, wind_enu
             completed = True
             break
     pts = np.array(track)
-    clearance, index = math.inf, None
+    clearance, index, closest = math.inf, None, None
     o = world.obstacles
     if len(o.cyl_radius_m):
-        per = o.signed_distance_each_m(pts)  # (N, K): cylinders first
-        k_cyl = len(o.cyl_radius_m)
-        worst = per[:, :k_cyl].min(axis=0)
-        index = int(np.argmin(worst))
-        clearance = float(worst[index])
-    return ClimbOut(float(heading_rad), pts, clearance, index, completed)
+        per = o.signed_distance_each_m(pts)[:, :len(o.cyl_radius_m)]  # (N, C): the cylinders come first
+        index = int(np.argmin(per.min(axis=0)))
+        closest = int(np.argmin(per[:, index]))
+        clearance = float(per[closest, index])
+    return ClimbOut(float(heading_rad), pts, clearance, index, completed, closest)
 
 
 def check_climb_out(scenario: Scenario, world: World, heading_rad: float, wind_enu_mps=(0.0, 0.0, 0.0), *,
@@ -90,7 +90,7 @@ def check_climb_out(scenario: Scenario, world: World, heading_rad: float, wind_e
         raise TakeoffBlockedError(f"the take-off on heading {bearing_deg:.0f} deg does not reach "
                                   f"{float(scenario.entry_enu_m[2]):.0f} m in the model")
     if c.clearance_m < need_m:
-        k = int(np.argmin(world.obstacles.signed_distance_each_m(c.track_m)[:, c.obstacle_index]))
+        k = c.closest_k
         d = float(np.hypot(*c.track_m[k, :2]))
         raise TakeoffBlockedError(
             f"the take-off climb-out on heading {bearing_deg:.0f} deg passes {c.clearance_m:.1f} m from known "

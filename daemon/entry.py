@@ -36,7 +36,7 @@ def run_daemon(args) -> int:
             raise CliError(str(inner), status=1) from None
         if isinstance(inner, PlanningError):
             raise CliError(f"no safe plan: {inner}", status=EXIT_NO_PLAN) from None
-        raise inner if inner is not e else e
+        raise inner
     finally:
         end_stop_deadline()
 

@@ -226,7 +226,8 @@ class Daemon:
         self._seen_mode: int | None = None  # the autopilot's mode at the last tick (mode changes are edges)
         self._feed_seen = False
         self._entered = False
-        self._restore_after_mono = 0.0  # the next try at undoing an interrupted mission change
+        self._told_unverified = False  # the last mission_suspect the events told of
+        self._clear_headings: tuple | None = None  # ((buildings, wind e, wind n), "20-40, ... deg") of the last scan
         self._reattached = False
         self._last_pos: np.ndarray | None = None
         self._last_saved = None
@@ -399,11 +400,17 @@ class Daemon:
         heading_rad = math.pi / 2.0 - math.radians(snap.heading_deg)
         n, e, _ = snap.wind_ned_mps if snap.wind_mono_s is not None else (0.0, 0.0, 0.0)
         a = self.autonomy
+        world = a.world()
         try:
-            c = await self._worker.submit(check_climb_out, a.scenario, a.world(), heading_rad, (e, n, 0.0))
+            c = await self._worker.submit(check_climb_out, a.scenario, world, heading_rad, (e, n, 0.0))
         except TakeoffBlockedError as exc:
-            sectors = await self._worker.submit(clear_takeoff_sectors_deg, a.scenario, a.world(), (e, n, 0.0))
-            return f"{exc} (clear headings: {format_sectors(sectors)})"
+            # The clear headings depend on the buildings and the wind, not on the heading: one scan
+            # (36 climb-outs, 0.2 s) per change of those, not one per start retry (every 2 s).
+            key = (len(world.obstacles.cyl_radius_m), round(e), round(n))
+            if self._clear_headings is None or self._clear_headings[0] != key:
+                sectors = await self._worker.submit(clear_takeoff_sectors_deg, a.scenario, world, (e, n, 0.0))
+                self._clear_headings = (key, format_sectors(sectors))
+            return f"{exc} (clear headings: {self._clear_headings[1]})"
         self.event("info", f"take-off climb-out on heading {snap.heading_deg:.0f} deg: clear of the known buildings "
                    f"by {c.clearance_m:.0f} m" if math.isfinite(c.clearance_m) else
                    f"take-off climb-out on heading {snap.heading_deg:.0f} deg: no known building")
@@ -636,12 +643,10 @@ class Daemon:
             return
         if self.state == "link_lost":
             self.set_state(getattr(self, "_prev_state", "flying"), "autopilot link back")
-        if v.mission_suspect:
+        if self._mission_unverified(v.mission_suspect):
             # A change cut off half-way (ArduPilot writes items as they come): the autonomy would
-            # step on the mission it believes flies, so that mission is made true first.
-            await self._restore_mission()
-            if v.mission_suspect:
-                return
+            # step on the mission it believes flies; the link restores that mission first.
+            return
         self._follow_mode(v.snapshot)
         self._check_wind()
         now = self.now_s()
@@ -701,23 +706,20 @@ class Daemon:
         elif mode not in (MODE_AUTO, MODE_RTL) and self.state == "flying":
             self.set_state("paused", f"the autopilot was switched to {name}: the autonomy stands by "
                            "(no mission or speed command) until AUTO or the resume command")
-        elif mode not in (MODE_AUTO, MODE_RTL, MODE_LOITER) and self._failsafe_paused:
-            self._failsafe_paused = False  # the pilot has it: the feed's return does not switch back to AUTO
-            self.event("warning", f"the autopilot was switched to {name} during the feed-loss LOITER: it stays "
-                       "there when the feed comes back")
 
-    async def _restore_mission(self) -> None:
-        now = time.monotonic()
-        if now < self._restore_after_mono:
-            return
-        try:
-            if await self.vehicle.restore_mission():
+    def _mission_unverified(self, suspect: bool) -> bool:
+        """``suspect`` (VehicleLink.mission_suspect, which the link restores by itself), told on
+        each change: an error event when the vehicle's mission becomes unverified, a warning
+        when the last good one is back."""
+        if suspect != self._told_unverified:
+            self._told_unverified = suspect
+            if suspect:
+                self.event("error", "the vehicle's mission is unverified after an interrupted change: no autonomy "
+                           "step until the last good mission is restored")
+            else:
                 self.event("warning", "an interrupted mission change was undone: the last good mission is on the "
                            "vehicle again")
-        except VehicleError as e:
-            self._restore_after_mono = now + 2.0
-            self.event("error", f"the vehicle's mission is unverified after an interrupted change; no autonomy "
-                       f"step until it is restored: {e}")
+        return suspect
 
     async def apply(self, cmd) -> bool:
         v, a = self.vehicle, self.autonomy
@@ -905,8 +907,11 @@ class Daemon:
             except VehicleError as e:
                 self.event("error", f"feed-loss failsafe {fs} failed: {e}")
         elif alive and self.state == "paused" and self._failsafe_paused:
-            if self.vehicle.snapshot.custom_mode != MODE_LOITER:
+            snap = self.vehicle.snapshot
+            if snap.custom_mode != MODE_LOITER:
                 self._failsafe_paused = False  # someone else changed the mode meanwhile: theirs stands
+                self.event("warning", f"the sensor feed is back, but the autopilot was switched to {snap.mode} "
+                           "during the feed-loss LOITER: it stays there")
                 return
             try:
                 await self.vehicle.set_mode(MODE_AUTO)

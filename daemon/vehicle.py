@@ -23,9 +23,10 @@ instance.  What it guarantees:
   last good mission is verified on the vehicle, uploaded again if it differs
   (ArduPilot writes an upload's items as they arrive, so a change cut off
   half-way leaves a mixed list), its current item set again, and
-  :class:`MissionUploadError` is raised.  When the link is lost that cannot
-  be done at once: :attr:`VehicleLink.mission_suspect` stays set and the
-  restore runs when the link is back;
+  :class:`MissionUploadError` is raised.  When that fails too (the link lost,
+  the vehicle refusing), :attr:`VehicleLink.mission_suspect` stays set and the
+  restore is retried in the background (while the link is up, and again at
+  every link-up) until it holds;
 * a call in flight ends as soon as the link is judged lost (LinkLost), not
   at its timeout.
 
@@ -209,6 +210,7 @@ class VehicleLink:
         self.mission_restores = 0
         self._mission_lock = asyncio.Lock()  # one mission change or restore at a time
         self._lost_evt: asyncio.Event | None = None  # set while the link is lost: calls in flight end
+        self._restoring: asyncio.Task | None = None  # the background restore (_reconcile), if running
         self.reconnects = 0
         self.upload_failures = 0
         self.on_change = None  # callable(snapshot) on armed/mode/connected/mission-current changes
@@ -297,7 +299,7 @@ class VehicleLink:
                         self._tasks = [t for t in self._tasks if not t.done()]
                         self._tasks.append(asyncio.create_task(self._request_wind(), name="request-wind"))
                         if self.mission_suspect:
-                            self._tasks.append(asyncio.create_task(self._reconcile(), name="restore-mission"))
+                            self._start_restoring()
                     else:
                         self._lost_evt.set()  # calls in flight end now, not at their timeout
                 if ok:
@@ -569,7 +571,8 @@ class VehicleLink:
                 try:
                     await self._restore_last_good()
                 except VehicleError as e:
-                    log.error("restoring the last good mission failed (%s): it is restored when the link is back", e)
+                    log.error("restoring the last good mission failed (%s): retried in the background", e)
+                    self._start_restoring()
         raise MissionUploadError(f"mission change failed after {self.upload_attempts} attempts: {last}")
 
     async def _restore_last_good(self) -> bool:
@@ -601,21 +604,24 @@ class VehicleLink:
                 return False
             return await self._restore_last_good()
 
+    def _start_restoring(self) -> None:
+        """The one retry of a restore (after a refused one, and at every link-up while the mission
+        is suspect): a background task, at most one at a time."""
+        if self._restoring is None or self._restoring.done():
+            self._restoring = asyncio.create_task(self._reconcile(), name="restore-mission")
+            self._tasks.append(self._restoring)
+
     async def _reconcile(self) -> None:
-        """Link back after an interrupted change: restore the last good mission (retried while
-        the link holds)."""
+        """Restore the last good mission until it holds, backing off to 2 s between tries, while
+        the link is up (a lost link ends it; the next link-up starts it again)."""
         delay = self.backoff_s
-        for _ in range(8):
+        while self.mission_suspect and self._snap.connected:
+            await asyncio.sleep(delay)
             try:
                 await self.restore_mission()
-                return
             except VehicleError as e:
                 log.warning("restoring the last good mission: %s", e)
-            if not self._snap.connected:
-                return  # tried again at the next link-up
-            await asyncio.sleep(delay)
             delay = min(2.0 * delay, 2.0)
-        log.error("the last good mission could not be restored; the vehicle's mission is unverified")
 
 
 def same_mission(a: Sequence[RawItem], b: Sequence[RawItem], z_tol_m: float = 0.02, p_tol: float = 1e-3) -> bool:

@@ -1477,8 +1477,7 @@ class ArduPlaneEmulator:
         self._set_mission(new)
 
     def _set_mission(self, items: list[RawItem]) -> None:
-        self._mission = items
-        self.params["MIS_TOTAL"][0] = float(len(items))
+        self._store_items(items)
         self._nav_stale = False
         self.nav.set_mission(self._nav_items(items))
         self._broadcast(self._msg_mission_current())

@@ -160,8 +160,9 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
     model = PlaneModel(uav, scenario.wind)
     # Take off pointing away from the fence's centroid: the climb-out stays clear of the buildings.
     # Checked as the daemon checks it before arming (TakeoffBlockedError if a known building is in the way).
-    check_climb_out(scenario, World.known_from(scenario), runway_heading_rad(scenario), scenario.wind.velocity_enu_mps)
-    state = model.state_on_ground((0.0, 0.0, 0.0), runway_heading_rad(scenario), armed=True)
+    runway_rad = runway_heading_rad(scenario)
+    check_climb_out(scenario, World.known_from(scenario), runway_rad, scenario.wind.velocity_enu_mps)
+    state = model.state_on_ground((0.0, 0.0, 0.0), runway_rad, armed=True)
     nav.set_current(1)
     truth = TruthWorld(scenario, seed=config.seed)
     tracker = Tracker(scenario.frame)

@@ -188,14 +188,20 @@ def test_the_feed_loss_loiter_does_not_switch_back_to_auto_over_a_pilot():
 
     from daemon.service import Daemon
 
-    events, states = [], []
-    snap = types.SimpleNamespace(custom_mode=12, flying=True, mode="LOITER")
-    d = types.SimpleNamespace(_seen_mode=12, state="paused", _failsafe_paused=True,
+    events, states, modes = [], [], []
+
+    async def set_mode(m):
+        modes.append(m)
+
+    snap = types.SimpleNamespace(custom_mode=5, flying=True, mode="FBWA")  # the pilot switched during the LOITER
+    d = types.SimpleNamespace(state="paused", _failsafe_paused=True, _feed_seen=True, feed_alive=lambda: True,
+                              cfg=types.SimpleNamespace(failsafe=types.SimpleNamespace(feed_loss="loiter")),
+                              vehicle=types.SimpleNamespace(snapshot=snap, set_mode=set_mode),
                               event=lambda kind, message, **f: events.append((kind, message)),
                               set_state=lambda st, why="": states.append(st))
-    snap.custom_mode, snap.mode = 5, "FBWA"
-    Daemon._follow_mode(d, snap)
+    asyncio.run(Daemon._feed_failsafe(d))  # the feed is back
     assert d._failsafe_paused is False and states == [] and events[0][0] == "warning"
+    assert modes == []  # not switched back to AUTO over the pilot
 
 
 async def test_a_mission_verified_on_the_vehicle_is_kept_when_only_its_current_item_is_refused(running):

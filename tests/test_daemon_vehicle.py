@@ -82,8 +82,9 @@ async def test_nack_drop_and_silence_leave_no_partial_mission(link, emu_scenario
         await v.set_mission(raw_items(emu_scenario, _pts((10, 10))), None)
     assert em.mission_items() != before and v.mission_suspect
     em.clear_faults()
-    assert await v.restore_mission() is True
-    assert em.mission_items() == before and not v.mission_suspect
+    await async_wait_until(lambda: not v.mission_suspect, 10.0, "restored")  # the link's background retry
+    assert await v.restore_mission() is False  # nothing left to restore
+    assert em.mission_items() == before and not v.mission_suspect and v.mission_restores == 1
     # An item lost for good: the vehicle times the upload out, half-written, and it is restored
     # at once where the fault lets the restore through (here: the old mission is shorter).
     em.drop_mission_item(6, times=-1)
@@ -183,32 +184,33 @@ async def test_the_link_asks_for_the_wind_stream_where_the_autopilot_does_not_se
         assert n == pytest.approx(want[1], abs=1e-3) and e == pytest.approx(want[0], abs=1e-3)
 
 
-def test_an_interrupted_mission_change_is_undone_before_the_autonomy_steps_again(monkeypatch):
-    """Daemon._restore_mission: tried at once, again 2 s after a refusal; each outcome an event."""
-    answers = [VehicleError("mission upload: TRANSFER_CANCELLED"), True]
-    calls = []
-
-    async def restore_mission():
-        calls.append(clock["t"])
-        a = answers.pop(0)
-        if isinstance(a, Exception):
-            raise a
-        return a
-
+def test_an_unverified_mission_stops_the_autonomy_steps_and_each_change_is_told():
+    """Daemon._mission_unverified: no step while the link's mission is suspect; an error event
+    when it becomes so, a warning when the link has restored it, nothing in between."""
     import types
 
     import daemon.service as service
 
     events = []
-    clock = {"t": 100.0}
-    monkeypatch.setattr(service.time, "monotonic", lambda: clock["t"])
-    d = types.SimpleNamespace(vehicle=types.SimpleNamespace(restore_mission=restore_mission), _restore_after_mono=0.0,
-                              event=lambda kind, message, **f: events.append((kind, message)))
-    asyncio.run(service.Daemon._restore_mission(d))
+    d = types.SimpleNamespace(_told_unverified=False, event=lambda kind, message, **f: events.append((kind, message)))
+    assert service.Daemon._mission_unverified(d, False) is False and events == []
+    assert service.Daemon._mission_unverified(d, True) is True
+    assert service.Daemon._mission_unverified(d, True) is True  # still: told once
     assert events[-1][0] == "error" and "unverified" in events[-1][1]
-    clock["t"] += 1.9
-    asyncio.run(service.Daemon._restore_mission(d))  # not yet
-    clock["t"] += 0.1
-    asyncio.run(service.Daemon._restore_mission(d))
-    assert calls == [100.0, 102.0]
+    assert service.Daemon._mission_unverified(d, False) is False
     assert [k for k, _ in events] == ["error", "warning"] and "undone" in events[-1][1]
+
+
+async def test_a_refused_restore_is_retried_in_the_background_until_it_holds(link, emu_scenario):
+    em, v = link
+    good = raw_items(emu_scenario, _pts((0, 300), (300, 300)))
+    await v.set_mission(good, None)
+    before = em.mission_items()
+    em.nack_mission_item(2)  # every upload refused at item 2, the restore's too
+    with pytest.raises(MissionUploadError):
+        await v.set_mission(raw_items(emu_scenario, _pts((10, 10))), None)
+    await asyncio.sleep(0.5)
+    assert v.mission_suspect and em.mission_items() != before  # retried, still refused
+    em.clear_faults()
+    await async_wait_until(lambda: not v.mission_suspect, 10.0, "restored in the background")
+    assert em.mission_items() == before and v.mission_restores == 1
