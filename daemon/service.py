@@ -68,6 +68,9 @@ log = logging.getLogger(__name__)
 
 PROGRESS_FILE = "progress.json"
 COVERAGE_FILE = "coverage.npy"
+# The vehicle's last verified mission and the change being written (VehicleLink.on_mission_record):
+# what a restarted daemon compares the vehicle's mission with.
+MISSION_FILE = "mission.json"
 STOP_BUDGET_S = 4.5  # SIGTERM -> exit [s]: the clean stop, or a forced one with a stack dump
 TRACKS_HZ = 2.0  # uav/<id>/tracks rate (while subscribed)
 DEAD_RECKON_MAX_S = 1.0  # a position sample older than this [s of flight] is not carried further
@@ -229,6 +232,7 @@ class Daemon:
         self._told_unverified = False  # the last mission_suspect the events told of
         self._clear_headings: tuple | None = None  # ((buildings, wind e, wind n), "20-40, ... deg") of the last scan
         self._reattached = False
+        self._mission_record = None  # (last_good, pending) the previous run left in MISSION_FILE
         self._last_pos: np.ndarray | None = None
         self._last_saved = None
         self.raster = CoverageRaster.for_fence(self.scenario.fence, 5.0)
@@ -288,6 +292,9 @@ class Daemon:
                         DetectionFeed(self.cfg.zenoh, self.cfg.vehicle_id, session=session, close_timeout_s=1.0) as feed:
                     self.vehicle, self.feed = vehicle, feed
                     vehicle.on_change = lambda s: self._status_dirty.set()
+                    # Read before anything can be written: what the previous run left (re-attach).
+                    self._mission_record = self._load_mission_record()
+                    vehicle.on_mission_record = self._save_mission_record
                     self.notify.notify("READY=1")
                     self.notify.notify("STATUS=connecting to the autopilot")
                     try:
@@ -436,17 +443,31 @@ class Daemon:
         """The vehicle is flying: take over its mission and the saved progress; never take off again."""
         v = self.vehicle
         a = self.autonomy
+        # Without the vehicle's mission nothing the autonomy would command is safe (it would amend
+        # a mission it only guesses): keep asking while the aircraft flies its own mission.  The
+        # autopilot refuses downloads while an upload is under way, up to its 8 s upload timeout
+        # after a daemon killed mid-change.
         items = None
-        for _ in range(5):
+        told = False
+        while items is None:
             try:
                 items = await v.download()
-                break
             except VehicleError as e:
-                self.event("warning", f"re-attach: mission download failed: {e}")
+                if not told:
+                    self.event("warning", f"re-attach: mission download failed: {e}; retrying every 1 s, the aircraft "
+                               "flies its own mission meanwhile")
+                    told = True
                 await asyncio.sleep(1.0)
         saved = self._load_progress()
         if items is not None:
-            v.last_good = items
+            items, finish = self._vehicle_mission_on_reattach(items)
+            if finish:
+                seq = min(max(v.snapshot.mission_current, 1), len(items) - 1)
+                try:
+                    await v.set_current(seq)
+                    self._save_mission_record(items, None)
+                except VehicleError as e:
+                    self.event("error", f"re-attach: setting the current item {seq} again failed: {e}")
             pts = waypoints_from_items(self.scenario, items)
             mission = None
             if saved and len(saved.get("mission", [])) == len(pts):
@@ -475,6 +496,80 @@ class Daemon:
         self.event("info", f"re-attached to a flying vehicle (mode {v.snapshot.mode}, item {v.snapshot.mission_current}, "
                    f"{len(a.visited)} milestones visited before)")
         self.set_state("flying" if mode == MODE_AUTO else ("returning" if mode == MODE_RTL else "paused"), "re-attached")
+
+    def _vehicle_mission_on_reattach(self, items: list) -> tuple[list, bool]:
+        """The mission to take over from a flying vehicle whose mission read back as ``items``,
+        judged against what the previous run recorded (:data:`MISSION_FILE`):
+
+        * the last mission it verified: taken over;
+        * the change it was making when it stopped, whole on the vehicle (killed between the
+          upload and the set-current): taken over, and its current item set again (ArduPlane
+          flies to the target it loaded before the upload until then);
+        * neither, with a change recorded as under way: the change was cut off half-written
+          (ArduPilot writes items as they arrive), so the last verified mission is restored
+          (:meth:`VehicleLink.begin_restore`; no autonomy step until it holds);
+        * neither, with no change under way: someone else (another ground station) changed the
+          mission; it is flown as found and said so;
+        * no record (the first run on this state directory): taken over as found.
+
+        Returns (the mission the autonomy should take as flying -- the last good one if it is
+        being restored --, whether its current item must be set again)."""
+        v = self.vehicle
+        good, pending = self._mission_record if self._mission_record is not None else (None, None)
+        if good is None or same_mission(items, good):
+            v.last_good = items
+            self._save_mission_record(items, None)
+            return items, False
+        if pending is not None and same_mission(items, pending):
+            v.last_good = items  # the record keeps it pending until the current item is set
+            self.event("warning", "re-attach: the mission change under way when the daemon stopped is whole on the "
+                       "vehicle; its current item is set again")
+            return items, True
+        if pending is not None:
+            self.event("error", f"re-attach: the vehicle holds a half-written mission ({len(items)} items), cut off "
+                       f"when the daemon stopped; restoring the last verified one ({len(good)} items)")
+            v.begin_restore(good)
+            return list(good), False
+        v.last_good = items
+        self._save_mission_record(items, None)
+        self.event("warning", f"re-attach: the vehicle's mission ({len(items)} items) is not the one this daemon "
+                   "last verified: changed by someone else; flying it as found")
+        return items, False
+
+    def _save_mission_record(self, last_good, pending) -> None:
+        """Persist (last_good, pending) atomically (VehicleLink.on_mission_record)."""
+        from dataclasses import astuple
+
+        data = {"schema": 1, "scenario": self.scenario.name, "vehicle_id": self.cfg.vehicle_id,
+                "last_good": None if last_good is None else [astuple(i) for i in last_good],
+                "pending": None if pending is None else [astuple(i) for i in pending]}
+        try:
+            tmp = self.state_dir / (MISSION_FILE + ".tmp")
+            tmp.write_text(json.dumps(data))
+            os.replace(tmp, self.state_dir / MISSION_FILE)
+        except OSError as e:
+            log.warning("cannot save the mission record in %s: %s", self.state_dir, e)
+
+    def _load_mission_record(self):
+        """(last_good, pending) as the previous run left them, or None (none, another vehicle or
+        scenario, or unreadable: said in the log, and the vehicle's mission is taken as found)."""
+        from daemon.vehicle import RawItem
+
+        path = self.state_dir / MISSION_FILE
+        if not path.exists():
+            return None
+        try:
+            d = json.loads(path.read_text())
+            if d.get("scenario") != self.scenario.name or d.get("vehicle_id") != self.cfg.vehicle_id:
+                return None
+
+            def items(rows):
+                return None if rows is None else [RawItem(*r) for r in rows]
+
+            return items(d["last_good"]), items(d["pending"])
+        except (OSError, ValueError, TypeError, KeyError, AttributeError) as e:
+            log.warning("ignoring the mission record %s: %s", path, e)
+            return None
 
     def _items(self, waypoints) -> list:
         pts = np.array([w.pos_enu_m for w in waypoints], float).reshape(-1, 3)
@@ -643,6 +738,8 @@ class Daemon:
             return
         if self.state == "link_lost":
             self.set_state(getattr(self, "_prev_state", "flying"), "autopilot link back")
+        if v.mission_suspect and v.mission_changing:
+            return  # a change (an operator replan) is being written: step once it is verified or undone
         if self._mission_unverified(v.mission_suspect):
             # A change cut off half-way (ArduPilot writes items as they come): the autonomy would
             # step on the mission it believes flies; the link restores that mission first.
@@ -953,16 +1050,34 @@ class Daemon:
             d = json.loads((self.state_dir / PROGRESS_FILE).read_text())
         except (OSError, ValueError):
             return None
+        if not _progress_ok(d):
+            log.warning("ignoring %s: not a progress record of this daemon", self.state_dir / PROGRESS_FILE)
+            return None
         if d.get("scenario") != self.scenario.name or d.get("vehicle_id") != self.cfg.vehicle_id:
             return None
         return d
 
     def _clear_progress(self) -> None:
-        for f in (PROGRESS_FILE, COVERAGE_FILE):
+        for f in (PROGRESS_FILE, COVERAGE_FILE, MISSION_FILE):
             try:
                 (self.state_dir / f).unlink()
             except OSError:
                 pass
+
+
+def _progress_ok(d) -> bool:
+    """Whether a parsed progress file has the fields and types :meth:`Daemon.save_progress` writes
+    (a damaged one would otherwise fail the re-attach, and the restarted daemon with it, every time)."""
+    def ints(v):
+        return isinstance(v, list) and all(isinstance(x, int) for x in v)
+
+    def waypoint(w):
+        return (isinstance(w, list) and len(w) == 5 and all(isinstance(x, (int, float)) for x in w[:3])
+                and isinstance(w[3], str) and (w[4] is None or isinstance(w[4], int)))
+
+    return (isinstance(d, dict) and ints(d.get("visited", [])) and ints(d.get("unsafe", []))
+            and isinstance(d.get("replans", {}), dict) and all(isinstance(n, int) for n in d.get("replans", {}).values())
+            and isinstance(d.get("mission", []), list) and all(waypoint(w) for w in d.get("mission", [])))
 
 
 async def run_until_signalled(config: DaemonConfig, scenario=None) -> int:

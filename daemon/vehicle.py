@@ -214,6 +214,11 @@ class VehicleLink:
         self.reconnects = 0
         self.upload_failures = 0
         self.on_change = None  # callable(snapshot) on armed/mode/connected/mission-current changes
+        # callable(last_good, pending) whenever either changes: ``pending`` is the list being
+        # written to the vehicle (a change, or a restore of the last good one) until that change is
+        # done, or still the cut-off one while the mission is suspect.  The daemon persists both,
+        # so that a daemon killed mid-upload knows at its restart what the vehicle may hold.
+        self.on_mission_record = None
 
     # -- lifecycle ------------------------------------------------------------
 
@@ -545,6 +550,7 @@ class VehicleLink:
                 break  # nothing was sent: retrying a silent link only holds the caller
             try:
                 self.mission_suspect = True  # from the MISSION_COUNT on
+                self._record(items)
                 await self._upload(items)
                 got = await self.download()
                 if not same_mission(got, items):
@@ -553,6 +559,7 @@ class VehicleLink:
                 self.mission_suspect = False
                 if current_seq is not None:
                     await self.set_current(current_seq)
+                self._record(None)  # done only now: killed before the set-current, a restart sets it again
                 return
             except VehicleError as e:
                 last = e
@@ -573,6 +580,8 @@ class VehicleLink:
                 except VehicleError as e:
                     log.error("restoring the last good mission failed (%s): retried in the background", e)
                     self._start_restoring()
+        if not self.mission_suspect:
+            self._record(None)
         raise MissionUploadError(f"mission change failed after {self.upload_attempts} attempts: {last}")
 
     async def _restore_last_good(self) -> bool:
@@ -584,7 +593,9 @@ class VehicleLink:
         got = await self.download()
         if same_mission(got, good):
             self.mission_suspect = False
+            self._record(None)
             return False
+        self._record(good)
         await self._upload(good)
         if not same_mission(await self.download(), good):
             raise VehicleError("the restored mission reads back different")
@@ -592,6 +603,7 @@ class VehicleLink:
         self.mission_restores += 1
         seq = min(max(self._snap.mission_current, 1), len(good) - 1)
         await self.set_current(seq)
+        self._record(None)
         log.warning("the last good mission (%d items) restored on the vehicle, current item %d", len(good), seq)
         return True
 
@@ -603,6 +615,28 @@ class VehicleLink:
             if not self.mission_suspect or self.last_good is None:
                 return False
             return await self._restore_last_good()
+
+    @property
+    def mission_changing(self) -> bool:
+        """A mission change or restore is being written right now (its outcome not yet known)."""
+        return self._mission_lock.locked()
+
+    def begin_restore(self, last_good: Sequence[RawItem]) -> None:
+        """The vehicle's mission is known not to be ``last_good`` (a restarted daemon found the
+        change it was killed in half-written): make ``last_good`` the one to restore, mark the
+        mission suspect and restore it in the background, as after a cut-off change."""
+        self.last_good = list(last_good)
+        self.mission_suspect = True
+        self._start_restoring()
+
+    def _record(self, pending: Sequence[RawItem] | None) -> None:
+        """Tell :attr:`on_mission_record` (a failing recorder is logged: the change goes on)."""
+        if self.on_mission_record is None:
+            return
+        try:
+            self.on_mission_record(self.last_good, None if pending is None else list(pending))
+        except Exception as e:  # noqa: BLE001 - persistence must not stop a mission change
+            log.warning("cannot record the mission state: %s", e)
 
     def _start_restoring(self) -> None:
         """The one retry of a restore (after a refused one, and at every link-up while the mission

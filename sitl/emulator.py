@@ -1511,14 +1511,19 @@ class ArduPlaneEmulator:
 
     def _on_mission_request_list(self, link, peer, msg) -> None:
         mtype = getattr(msg, "mission_type", 0)
+        if self._upload is not None:
+            # MissionItemProtocol: someone is uploading; no fetching until done or timed out.
+            self._mission_ack(link, peer, msg, M.MAV_MISSION_DENIED, mtype)
+            return
         count = len(self._mission) if mtype == M.MAV_MISSION_TYPE_MISSION else 0
         self._reply(link, peer, M.MAVLink_mission_count_message(msg.get_srcSystem(), msg.get_srcComponent(), count,
                                                                 mtype))
 
     def _on_mission_request(self, link, peer, msg) -> None:
         mtype = getattr(msg, "mission_type", 0)
-        if self._upload is not None and self._upload.peer is peer:
-            return  # a request during our upload would be the client confused; ignore as AP does
+        if self._upload is not None:
+            self._mission_ack(link, peer, msg, M.MAV_MISSION_DENIED, mtype)  # as MISSION_REQUEST_LIST
+            return
         if mtype != M.MAV_MISSION_TYPE_MISSION or not 0 <= msg.seq < len(self._mission):
             self._mission_ack(link, peer, msg, M.MAV_MISSION_INVALID_SEQUENCE, mtype)
             return

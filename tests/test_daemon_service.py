@@ -364,3 +364,70 @@ def test_sigterm_mid_mission_then_kill_and_reattach(make_emulator, tmp_path):
             p.send_signal(signal.SIGTERM)
             p.wait(10.0)
         log.close()
+
+
+@pytest.mark.slow
+def test_a_daemon_killed_mid_upload_restores_the_half_written_mission_at_its_restart(make_emulator, tmp_path):
+    """ArduPilot writes an upload's items as they arrive: a daemon killed (SIGKILL, a crash, power)
+    while an operator replan is being written leaves the vehicle a mission half new, half old.
+    The restarted daemon must not take that over: its mission record says a change was under
+    way, so it restores the last verified mission (then resumes, never taking off again)."""
+    from daemon.vehicle import RawItem, same_mission
+
+    def held():  # the emulator's stored mission in the daemon's item form
+        return [RawItem(k, it.frame, it.command, int(k == 0), it.autocontinue, it.param1, it.param2, it.param3,
+                        it.param4, it.x, it.y, it.z) for k, it in enumerate(em.mission_items())]
+
+    em, port = make_emulator(speedup=5.0, boot_s=1.0, gps_fix_s=2.0, mission_timeout_s=30.0)
+    em.start()
+    zport = _tcp_port()
+    cfgp = tmp_path / "d.toml"
+    _write_cfg(cfgp, _raw_cfg(port, zport, tmp_path / "state", auto_start=True))
+    logp = tmp_path / "daemon.log"
+    log = open(logp, "wb")
+    p = _spawn_daemon(cfgp, log)
+    client = None
+    try:
+        wait_until(lambda: em.armed and em.current_index >= 3, 90.0, "flying the survey")
+        good = held()
+        record = json.loads((tmp_path / "state" / "mission.json").read_text())
+        assert record["pending"] is None and len(record["last_good"]) == len(good)
+        # Every item from the one after the current target on is lost: the replan's upload writes
+        # the items up to there and stalls (the emulator waits 30 s before giving up).
+        first_lost = em.current_index + 2
+        for seq in range(first_lost, 400):
+            em.drop_mission_item(seq, times=-1)
+        client = _client(zport)
+        threading.Thread(target=send_command, args=(client, "t1", "replan", 20.0), daemon=True).start()
+        wait_until(lambda: json.loads((tmp_path / "state" / "mission.json").read_text())["pending"] is not None,
+                   30.0, "the replan's upload under way")
+        pending = json.loads((tmp_path / "state" / "mission.json").read_text())["pending"]
+        wait_until(lambda: not same_mission(held(), good), 10.0, "items written")
+        time.sleep(0.5)
+        # A change being written is not an interrupted one: the autonomy waits for it, unannounced.
+        assert b"unverified after an interrupted change" not in logp.read_bytes()
+        p.kill()
+        p.wait(5.0)
+        em.clear_faults()
+        mixed = held()
+        assert not same_mission(mixed, good), "the cut-off upload changed nothing: the test proves nothing"
+        assert not same_mission(mixed, [RawItem(*r) for r in pending])
+        # Restart: the half-written mission is replaced by the last verified one before any step.
+        p = _spawn_daemon(cfgp, log)
+        wait_until(lambda: logp.read_bytes().count(b"re-attached") >= 1, 60.0, "re-attached")
+        wait_until(lambda: same_mission(held(), good), 20.0, "the last good mission restored")
+        text = logp.read_bytes().decode(errors="replace")
+        assert "half-written mission" in text
+        seq = em.current_index
+        time.sleep(2.0)
+        assert em.armed and em.custom_mode == 10 and em.current_index >= seq
+        assert em.reached.count(1) == 1  # never a second take-off
+        rec = json.loads((tmp_path / "state" / "mission.json").read_text())
+        assert rec["pending"] is None
+    finally:
+        if client is not None:
+            client.close()
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+            p.wait(10.0)
+        log.close()

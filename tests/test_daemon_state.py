@@ -42,3 +42,22 @@ def test_a_stale_sample_is_not_carried_beyond_the_limit(monkeypatch):
     vs = service.Daemon.vehicle_state(d, 0.0)
     here = np.asarray(s.frame.point_to_enu(snap.lat_deg, snap.lon_deg, snap.rel_alt_m), float)
     assert vs.pos_enu_m - here == pytest.approx([20.0 * service.DEAD_RECKON_MAX_S, 0.0, 0.0], abs=1e-6)
+
+
+def test_a_damaged_progress_file_is_ignored_not_fatal(tmp_path, caplog):
+    """The re-attach reads the progress file; a damaged one must not fail it (a restarted daemon
+    would fail the same way every time while the aircraft flies unprotected)."""
+    import json
+
+    s = load_scenario(builtin_scenario_path("dtu-paper"))
+    d = types.SimpleNamespace(state_dir=tmp_path, scenario=s, cfg=types.SimpleNamespace(vehicle_id="v"))
+    ok = {"schema": 1, "scenario": s.name, "vehicle_id": "v", "visited": [1, 2], "unsafe": [], "replans": {"local": 2},
+          "entered": True, "mission": [[0.0, 1.0, 180.0, "path", None], [5.0, 6.0, 180.0, "milestone", 3]]}
+    path = tmp_path / service.PROGRESS_FILE
+    path.write_text(json.dumps(ok))
+    assert service.Daemon._load_progress(d) == ok
+    for bad in ([], {**ok, "visited": "12"}, {**ok, "mission": [["a", 1, 2, "path", None]]},
+                {**ok, "mission": [[0.0, 1.0]]}, {**ok, "replans": {"local": "x"}}, {**ok, "unsafe": None}):
+        path.write_text(json.dumps(bad))
+        assert service.Daemon._load_progress(d) is None, bad
+    assert "not a progress record" in caplog.text

@@ -214,3 +214,85 @@ async def test_a_refused_restore_is_retried_in_the_background_until_it_holds(lin
     em.clear_faults()
     await async_wait_until(lambda: not v.mission_suspect, 10.0, "restored in the background")
     assert em.mission_items() == before and v.mission_restores == 1
+
+
+async def test_every_change_is_recorded_pending_until_done_and_a_cut_off_one_until_restored(link, emu_scenario):
+    """VehicleLink.on_mission_record: what a daemon killed at any moment finds at its restart."""
+    em, v = link
+    rec = []
+    v.on_mission_record = lambda good, pending: rec.append((good, pending))
+    good = raw_items(emu_scenario, _pts((0, 300), (300, 300)))
+    await v.set_mission(good, 2)
+    assert rec == [(None, good), (good, None)]  # pending from the first item to the set-current
+    rec.clear()
+    new = raw_items(emu_scenario, _pts((0, 200), (200, 200), (200, 0)))
+    em.nack_mission_item(3)  # refused half-way (items 1-2 written), the restore's upload too
+    with pytest.raises(MissionUploadError):
+        await v.set_mission(new, None)
+    assert rec[0] == (good, new) and all(g == good and p in (new, good) for g, p in rec)
+    assert v.mission_suspect  # a restart now would find a change under way (pending), not "nothing"
+    em.clear_faults()
+    await async_wait_until(lambda: not v.mission_suspect, 10.0, "restored in the background")
+    assert rec[-1] == (good, None)  # restored: nothing pending
+    rec.clear()
+    v.on_mission_record = lambda good, pending: 1 / 0  # a failing recorder does not stop a change
+    await v.set_mission(new, None)
+    assert v.last_good == new
+
+
+def _reattach_daemon(record, tmp_path):
+    import types
+
+    import daemon.service as service
+
+    events, saved, restored = [], [], []
+    vehicle = types.SimpleNamespace(last_good=None, begin_restore=lambda good: restored.append(list(good)))
+    d = types.SimpleNamespace(vehicle=vehicle, _mission_record=record,
+                              _save_mission_record=lambda g, p: saved.append((g, p)),
+                              event=lambda kind, message, **f: events.append((kind, message)))
+    return (lambda items: service.Daemon._vehicle_mission_on_reattach(d, items)), vehicle, events, saved, restored
+
+
+def test_a_restarted_daemon_judges_the_vehicles_mission_by_the_record_of_the_last_run(emu_scenario, tmp_path):
+    good = raw_items(emu_scenario, _pts((0, 300), (300, 300)))
+    new = raw_items(emu_scenario, _pts((0, 200), (200, 200), (200, 0)))
+    mixed = new[:3] + good[3:]
+    # The last verified mission: taken over, nothing to finish.
+    judge, vehicle, events, saved, restored = _reattach_daemon((good, None), tmp_path)
+    assert judge(list(good)) == (good, False) and vehicle.last_good == good and not restored and not events
+    # The change under way reached the vehicle whole: taken over, its current item set again.
+    judge, vehicle, events, saved, restored = _reattach_daemon((good, new), tmp_path)
+    assert judge(list(new)) == (new, True) and vehicle.last_good == new and not saved  # pending until then
+    assert events[0][0] == "warning" and "whole" in events[0][1]
+    # Cut off half-written: the last verified one is restored, and is what the autonomy flies.
+    judge, vehicle, events, saved, restored = _reattach_daemon((good, new), tmp_path)
+    assert judge(list(mixed)) == (good, False) and restored == [good]
+    assert events[0][0] == "error" and "half-written" in events[0][1]
+    # No change under way, yet another mission: someone else's; flown as found, said so.
+    judge, vehicle, events, saved, restored = _reattach_daemon((good, None), tmp_path)
+    assert judge(list(new)) == (new, False) and not restored and vehicle.last_good == new
+    assert events[0][0] == "warning" and "someone else" in events[0][1] and saved == [(new, None)]
+    # No record (a first run on this state directory): as found.
+    judge, vehicle, events, saved, restored = _reattach_daemon(None, tmp_path)
+    assert judge(list(mixed)) == (mixed, False) and not restored and not events
+
+
+def test_a_mission_record_that_does_not_parse_is_ignored_with_a_log_line(emu_scenario, tmp_path, caplog):
+    import types
+
+    import daemon.service as service
+
+    d = types.SimpleNamespace(state_dir=tmp_path, scenario=emu_scenario,
+                              cfg=types.SimpleNamespace(vehicle_id="t1"))
+    good = raw_items(emu_scenario, _pts((0, 300), (300, 300)))
+    service.Daemon._save_mission_record(d, good, None)
+    assert service.Daemon._load_mission_record(d) == (good, None)  # the round trip
+    for bad in ("{not json", '{"scenario": "%s", "vehicle_id": "t1", "last_good": [[1, 2]], "pending": null}'
+                % emu_scenario.name, '[]'):
+        (tmp_path / service.MISSION_FILE).write_text(bad)
+        assert service.Daemon._load_mission_record(d) is None
+    assert "ignoring the mission record" in caplog.text
+    d.cfg.vehicle_id = "another"  # another vehicle's record is not this one's
+    service.Daemon._save_mission_record(types.SimpleNamespace(state_dir=tmp_path, scenario=emu_scenario,
+                                                              cfg=types.SimpleNamespace(vehicle_id="t1")), good, None)
+    assert service.Daemon._load_mission_record(d) is None
