@@ -538,11 +538,13 @@ class Daemon:
 
     def _save_mission_record(self, last_good, pending) -> None:
         """Persist (last_good, pending) atomically (VehicleLink.on_mission_record)."""
-        from dataclasses import astuple
+        def rows(items):  # RawItem's fields in order (dataclasses.astuple deep-copies: 30x slower)
+            return None if items is None else [[i.seq, i.frame, i.command, i.current, i.autocontinue, i.param1,
+                                                i.param2, i.param3, i.param4, i.x, i.y, i.z, i.mission_type]
+                                               for i in items]
 
         data = {"schema": 1, "scenario": self.scenario.name, "vehicle_id": self.cfg.vehicle_id,
-                "last_good": None if last_good is None else [astuple(i) for i in last_good],
-                "pending": None if pending is None else [astuple(i) for i in pending]}
+                "last_good": rows(last_good), "pending": rows(pending)}
         try:
             tmp = self.state_dir / (MISSION_FILE + ".tmp")
             tmp.write_text(json.dumps(data))
