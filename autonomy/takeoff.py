@@ -31,7 +31,14 @@ CLIMB_OUT_MARGIN_M = 10.0  # beyond the planning clearance: the model is not the
 
 
 class TakeoffBlockedError(PlanningError):
-    """The take-off climb-out along the aircraft's heading passes a known building too closely."""
+    """The take-off climb-out along the aircraft's heading passes a known building too closely.
+
+    ``key`` names the refusal without its measured numbers (which move with the wind estimate):
+    an operator is told again only when it changes."""
+
+    def __init__(self, message: str, key: tuple = ()):
+        super().__init__(message)
+        self.key = key
 
 
 @dataclass(frozen=True)
@@ -88,14 +95,15 @@ def check_climb_out(scenario: Scenario, world: World, heading_rad: float, wind_e
     need_m = float(scenario.planner.safety_clearance_m) + float(margin_m)
     if not c.completed:
         raise TakeoffBlockedError(f"the take-off on heading {bearing_deg:.0f} deg does not reach "
-                                  f"{float(scenario.entry_enu_m[2]):.0f} m in the model")
+                                  f"{float(scenario.entry_enu_m[2]):.0f} m in the model",
+                                  key=("no climb", round(bearing_deg)))
     if c.clearance_m < need_m:
         k = c.closest_k
         d = float(np.hypot(*c.track_m[k, :2]))
         raise TakeoffBlockedError(
             f"the take-off climb-out on heading {bearing_deg:.0f} deg passes {c.clearance_m:.1f} m from known "
             f"building {c.obstacle_index} ({d:.0f} m out, at {c.track_m[k, 2]:.0f} m; at least {need_m:.0f} m needed): "
-            f"turn the aircraft onto a clear heading")
+            f"turn the aircraft onto a clear heading", key=("building", c.obstacle_index, round(bearing_deg)))
     return c
 
 

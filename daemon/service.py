@@ -230,6 +230,7 @@ class Daemon:
         self._feed_seen = False
         self._entered = False
         self._told_unverified = False  # the last mission_suspect the events told of
+        self._refusal_key: tuple | None = None  # what the last refused start was refused for (told once)
         self._clear_headings: tuple | None = None  # ((buildings, wind e, wind n), "20-40, ... deg") of the last scan
         self._reattached = False
         self._mission_record = None  # (last_good, pending) the previous run left in MISSION_FILE
@@ -387,12 +388,16 @@ class Daemon:
             await self._start_evt.wait()
         told = None
         while True:
+            self._refusal_key = None
             ok, err = await self._start()
             if ok:
                 return
-            if err != told:  # a blocked take-off is said once, not every 2 s until the aircraft is turned
+            # A blocked take-off is said once, not every 2 s until the aircraft is turned, and not
+            # again when only its measured clearance moves with the wind estimate.
+            key = self._refusal_key if self._refusal_key is not None else err
+            if key != told:
                 self.event("error", f"start failed: {err}; retrying every 2 s")
-                told = err
+                told = key
             await asyncio.sleep(2.0)
 
     async def _takeoff_blocked(self) -> str | None:
@@ -403,6 +408,7 @@ class Daemon:
 
         snap = self.vehicle.snapshot
         if snap.heading_deg is None:
+            self._refusal_key = ("no heading",)
             return "the autopilot reports no heading: the take-off climb-out cannot be checked"
         heading_rad = math.pi / 2.0 - math.radians(snap.heading_deg)
         n, e, _ = snap.wind_ned_mps if snap.wind_mono_s is not None else (0.0, 0.0, 0.0)
@@ -411,6 +417,7 @@ class Daemon:
         try:
             c = await self._worker.submit(check_climb_out, a.scenario, world, heading_rad, (e, n, 0.0))
         except TakeoffBlockedError as exc:
+            self._refusal_key = exc.key
             # The clear headings depend on the buildings and the wind, not on the heading: one scan
             # (36 climb-outs, 0.2 s) per change of those, not one per start retry (every 2 s).
             key = (len(world.obstacles.cyl_radius_m), round(e), round(n))

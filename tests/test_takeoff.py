@@ -58,6 +58,13 @@ def test_a_building_on_the_climb_out_blocks_the_take_off_and_is_named(scenario):
     # The same buildings, the aircraft turned away from both: clear, and by how much.
     c = check_climb_out(scenario, world, heading + math.pi)
     assert c.clearance_m > 250.0 and c.obstacle_index in (0, 1)
+    # A wind estimate that moves changes the measured pass, not what the refusal is (told once).
+    refusals = []
+    for wind in ((0.0, 0.0, 0.0), (1.5, -1.0, 0.0)):
+        with pytest.raises(TakeoffBlockedError) as e:
+            check_climb_out(scenario, world, heading, wind)
+        refusals.append(e.value)
+    assert str(refusals[0]) != str(refusals[1]) and refusals[0].key == refusals[1].key == ("building", 1, 30)
 
 
 def test_a_low_building_is_cleared_when_the_climb_is_above_it_with_the_margin(scenario):
