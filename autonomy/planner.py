@@ -659,8 +659,11 @@ def _chain_legs(search: _LegSearch, base: np.ndarray, goals: list[int], return_n
 
     Each leg keeps its alternative arrivals; the next leg is tried from each
     until one is flyable (and that arrival is committed).  A milestone no
-    arrival can fly to is dropped; when the way back to the entry fails, the
-    last milestone is dropped and the return is tried from the one before.
+    arrival can fly to is dropped -- unless nothing at all (no later
+    milestone, not the way back) is flyable from the milestone before it:
+    then that dead end is dropped instead and the tour goes on from the one
+    before it.  When the way back to the entry fails, the last milestone is
+    dropped and the return is tried from the one before.
     Returns (legs as node arrays, indices into ``goals`` of dropped ones).
     """
     # Stack of (goal index, alternatives of the leg that reached it); the entry is the base.
@@ -708,6 +711,14 @@ def _chain_legs(search: _LegSearch, base: np.ndarray, goals: list[int], return_n
                     count(nxt[0], 1)
                 break
             if gi is not None:
+                if len(stack) > 1 and _dead_end(try_from, alts, goals[gi + 1:] + [return_node]):
+                    # Nothing at all is flyable on from the top milestone's arrival (a milestone
+                    # just past the entry, reached heading for a close fence edge): dropping every
+                    # later milestone for it would leave no tour; drop it and go on from the one before.
+                    last_i, _ = stack.pop()
+                    dropped.append(last_i)
+                    count(stack[-1][1][0], -1)  # un-commit, as for a failed return below
+                    continue
                 dropped.append(gi)
                 break
             # No way back to the entry from the last milestone: drop it, retry from the one before.
@@ -720,6 +731,11 @@ def _chain_legs(search: _LegSearch, base: np.ndarray, goals: list[int], return_n
             count(stack[-1][1][0], -1)
     legs = [alts[0] for _, alts in stack[1:]]
     return legs, sorted(dropped)
+
+
+def _dead_end(try_from, alts, targets) -> bool:
+    """Whether no target is reachable on a flyable leg from any of the arrivals ``alts``."""
+    return all(try_from(alts, t)[0] is None for t in targets)
 
 
 def _edges_clear_of(roadmap: Roadmap, obstacles: ObstacleSet, clearance_m: float) -> Roadmap:

@@ -30,7 +30,9 @@ def test_random_scenarios_have_no_collisions():
     (seed 1042 raised PlanValidationError before), seeds 1000-1059: all 60 plan, fly and complete,
     0 collisions, 0 clearance violations (lowest 5.25 m, seed 1025), 13 fence breaches.  At ac7df42,
     separations judged from take-off (the run-in included) and the run-in dodged: 0 collisions, 1
-    clearance violation (1004, an aircraft at 1.65 m), 3 fence breaches."""
+    clearance violation (1004, an aircraft at 1.65 m), 3 fence breaches (1043, 1057, 1059).  With a
+    dead-end milestone dropped instead of every milestone after it (the tour and the in-flight
+    amendments): 0 fence breaches, coverage mean 82.9% -> 85.3%, held below."""
     rows = run_jobs([{"random_seed": s, "run": 0, "sensor_seed": s} for s in SEEDS],
                     workers=int(os.environ.get("UAV_MC_JOBS", "2")), progress_label="monte carlo")
     failed = {r["random_seed"]: r["error"] for r in rows if r.get("error")}
@@ -43,3 +45,5 @@ def test_random_scenarios_have_no_collisions():
     assert len(rows) >= 60
     assert not collided, summary
     assert not failed, summary
+    breached = {r["random_seed"]: r["fence_breaches"] for r in flown if r["fence_breaches"]}
+    assert not breached, f"fence breaches in seeds {breached}"

@@ -296,3 +296,52 @@ def test_an_amendment_whose_shortcut_turns_too_tight_at_the_aircraft_flies_the_s
     t = fillet_tangent_lengths_m(pts, s.uav.min_turn_radius_m)
     assert t[1] + t[2] <= float(np.linalg.norm((pts[2] - pts[1])[:2])) + 1e-6  # the first turn fits R_min
     assert check_path(np.vstack([start[None, :], route.waypoints_m]), world, s.uav, s.planner.safety_clearance_m) == ()
+
+
+class _TableSearch:
+    """A stand-in for the planner's leg search: a leg start -> goal exists iff it is in ``legs``."""
+
+    turn_radius_m = 40.0
+
+    def __init__(self, legs):
+        self.legs = set(legs)
+
+    def leg(self, start, goal, visits, arrived_by):
+        return (np.array([start, goal], np.int64),) if (start, goal) in self.legs else ()
+
+    def bridge(self, prev, goal, *, run_in_m):
+        return None
+
+
+@pytest.mark.parametrize("legs, dropped", [
+    # Milestone 1 is a dead end (nothing flies on from it): it is dropped, not every milestone after it.
+    ({(0, 1), (0, 2), (2, 3), (3, 0)}, [0]),
+    # Milestone 2 cannot be reached from 1, but 3 can: 2 is dropped, as before.
+    ({(0, 1), (1, 3), (3, 0), (0, 2)}, [1]),
+    # Everything flies: nothing dropped.
+    ({(0, 1), (1, 2), (2, 3), (3, 0)}, []),
+])
+def test_a_dead_end_milestone_is_dropped_instead_of_every_milestone_after_it(legs, dropped):
+    """Monte Carlo seed 1043: the first milestone, 9 m past the entry and reached heading for a
+    fence edge, left no flyable leg on in the world inset to keep the predicted flight inside the
+    fence; every later milestone was dropped for it, the tour failed, and the plan kept the tour
+    that swings 19.7 m out of the fence."""
+    from autonomy.planner import _chain_legs
+
+    legs_out, dropped_out = _chain_legs(_TableSearch(legs), np.array([0]), [1, 2, 3], 0, np.zeros(4, np.int64))
+    assert dropped_out == dropped
+    flown = [int(leg[-1]) for leg in legs_out]
+    assert flown[-1] == 0 and [g for g in (1, 2, 3) if g not in flown] == [[1, 2, 3][i] for i in dropped]
+
+
+@pytest.mark.slow
+def test_monte_carlo_1043_plans_a_tour_predicted_inside_the_fence():
+    from autonomy.mdp import configure
+    from autonomy.planner import _predicted_shortfall_m
+
+    sc, _, _ = configure(random_scenario(1043), tune_planner=True)
+    plan = plan_global(sc)
+    assert not any("beyond the fence" in w for w in plan.warnings), plan.warnings
+    m = plan.mission_waypoints_m[1:] if plan.mission_roles[0] == "approach" else plan.mission_waypoints_m
+    _, breach = _predicted_shortfall_m(sc, World.known_from(sc), m)  # flown from the entry, as the fly-check does
+    assert not np.any(breach > 0)
