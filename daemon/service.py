@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import dataclasses
 import faulthandler
 import json
 import logging
@@ -230,6 +231,9 @@ class Daemon:
         self._feed_seen = False
         self._entered = False
         self._told_unverified = False  # the last mission_suspect the events told of
+        self._replaced: tuple | None = None  # (items reported, own item then) once someone else's mission flies
+        self._replaced_reports: set = set()  # stamps of the MISSION_CURRENT reports that disagreed
+        self._own_seq = FIRST_WAYPOINT_SEQ
         self._refusal_key: tuple | None = None  # what the last refused start was refused for (told once)
         self._clear_headings: tuple | None = None  # ((buildings, wind e, wind n), "20-40, ... deg") of the last scan
         self._reattached = False
@@ -436,6 +440,17 @@ class Daemon:
             blocked = await self._takeoff_blocked()
             if blocked is not None:
                 return False, blocked
+            # What arms is what flies: a mission another ground station uploaded since this daemon's
+            # would take off unprotected (the autonomy counts its progress on its own items).
+            try:
+                held = await v.download()
+                if v.last_good is not None and not same_mission(held, v.last_good):
+                    self.event("warning", f"the vehicle's mission ({len(held)} items) is not the one this daemon "
+                               "uploaded (another ground station?): uploading it again before the take-off")
+                    await v.set_mission(v.last_good, None)
+            except VehicleError as e:
+                self._refusal_key = ("mission check",)
+                return False, f"the vehicle's mission could not be checked before the take-off: {e}"
         try:
             if not v.snapshot.armed:
                 await v.arm()
@@ -524,11 +539,11 @@ class Daemon:
         v = self.vehicle
         good, pending = self._mission_record if self._mission_record is not None else (None, None)
         if good is None or same_mission(items, good):
-            v.last_good = items
+            v.adopt_mission(items)
             self._save_mission_record(items, None)
             return items, False
         if pending is not None and same_mission(items, pending):
-            v.last_good = items  # the record keeps it pending until the current item is set
+            v.adopt_mission(items)  # the record keeps it pending until the current item is set
             self.event("warning", "re-attach: the mission change under way when the daemon stopped is whole on the "
                        "vehicle; its current item is set again")
             return items, True
@@ -537,7 +552,7 @@ class Daemon:
                        f"when the daemon stopped; restoring the last verified one ({len(good)} items)")
             v.begin_restore(good)
             return list(good), False
-        v.last_good = items
+        v.adopt_mission(items)
         self._save_mission_record(items, None)
         self.event("warning", f"re-attach: the vehicle's mission ({len(items)} items) is not the one this daemon "
                    "last verified: changed by someone else; flying it as found")
@@ -753,6 +768,8 @@ class Daemon:
             # A change cut off half-way (ArduPilot writes items as they come): the autonomy would
             # step on the mission it believes flies; the link restores that mission first.
             return
+        if self._mission_replaced(v):
+            return
         self._follow_mode(v.snapshot)
         self._check_wind()
         now = self.now_s()
@@ -762,6 +779,7 @@ class Daemon:
         self._sweep(vs)
         # Progress first: the last milestone passed since the previous step counts before the
         # completion check (the autopilot may already be in RTL, where no step runs).
+        self._own_seq = vs.mission_seq  # the item of this daemon's mission being flown (see _mission_replaced)
         async with self._autonomy_lock:
             seen = a.observe(now, vs)  # bookkeeping only (tens of us): on the loop, no thread hop
         for d in seen.decisions:
@@ -804,6 +822,8 @@ class Daemon:
         if mode is None or mode == seen or seen is None or not snap.flying:
             return
         name = snap.mode
+        if mode == MODE_AUTO and self.state in ("paused", "returning") and self._replaced is not None:
+            return  # AUTO flies someone else's mission: still standing by (resume / replan takes over)
         if mode == MODE_AUTO and self.state in ("paused", "returning"):
             self._failsafe_paused = False
             self.set_state("flying", "the autopilot is in AUTO again: the autonomy protects the mission")
@@ -812,6 +832,32 @@ class Daemon:
         elif mode not in (MODE_AUTO, MODE_RTL) and self.state == "flying":
             self.set_state("paused", f"the autopilot was switched to {name}: the autonomy stands by "
                            "(no mission or speed command) until AUTO or the resume command")
+
+    def _mission_replaced(self, v) -> bool:
+        """Whether the vehicle's mission is someone else's now (another ground station uploaded
+        one in flight): its item count, as the autopilot reports it in MISSION_CURRENT, differs
+        from the mission this daemon last verified, in two reports sent after that verification
+        (one could be a report in flight from before it).  Then the autonomy stands by (state
+        paused, no step: its progress is counted on its own mission's items, which no longer
+        fly) until ``resume`` or ``replan`` plans the rest of the survey from where the aircraft
+        is.  A change with the same item count is not seen this way."""
+        if self._replaced is not None:
+            return True
+        snap = v.snapshot
+        n, at = snap.mission_count_reported, snap.mission_count_mono_s
+        if (n is None or at is None or v.last_good is None or v.mission_changing or v.mission_suspect
+                or at <= v.last_good_mono_s or n == len(v.last_good) or not snap.flying):
+            self._replaced_reports = set()
+            return False
+        self._replaced_reports.add(at)
+        if len(self._replaced_reports) < 2:
+            return False
+        self._replaced = (n, self._own_seq)
+        self.event("warning", f"the vehicle's mission was changed by someone else ({n} items, not the "
+                   f"{len(v.last_good)} this daemon verified): the autonomy stands by; resume or replan plans "
+                   "the rest of the survey from where the aircraft is")
+        self.set_state("paused", "the vehicle's mission was changed by someone else")
+        return True
 
     def _mission_unverified(self, suspect: bool) -> bool:
         """``suspect`` (VehicleLink.mission_suspect, which the link restores by itself), told on
@@ -900,6 +946,10 @@ class Daemon:
             if name == "resume":
                 if self.state != "paused":
                     return False, f"resume: not paused (state is {self.state})"
+                if self._replaced is not None:
+                    ok, err = await self._replan()
+                    if not ok:
+                        return False, f"resume: {err}"
                 await v.set_mode(MODE_AUTO)
                 self._failsafe_paused = False
                 self.set_state("flying", "operator resume (AUTO)")
@@ -924,6 +974,10 @@ class Daemon:
         vs = self.vehicle_state(self.now_s())
         if vs is None:
             return False, "replan: no vehicle position"
+        if self._replaced is not None:
+            # The vehicle flies someone else's mission: its item numbers mean nothing to the
+            # autonomy, which plans on from the item of its own mission it was flying.
+            vs = dataclasses.replace(vs, mission_seq=self._replaced[1])
         i = max(0, vs.mission_seq - FIRST_WAYPOINT_SEQ)
         if i >= len(a.mission):
             return False, "replan: the mission is already complete"
@@ -942,6 +996,12 @@ class Daemon:
         for c in res.commands:
             if not await self.apply(c):
                 return False, "replan: the vehicle refused the new mission; the previous one keeps flying"
+        if self._replaced is not None:
+            self._replaced = None
+            self._replaced_reports = set()
+            self.event("info", "the autonomy's mission is on the vehicle again: the survey goes on from here")
+            if self.state == "paused":
+                self.set_state("flying", "replanned over someone else's mission")
         return True, ""
 
     # -- status, watchdog, failsafe ---------------------------------------------------------

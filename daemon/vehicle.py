@@ -147,6 +147,10 @@ class VehicleSnapshot:
     position_mono_s: float | None = None  # when the last position sample arrived
     mission_current: int = 0
     mission_total: int = 0
+    # MISSION_CURRENT.total + 1 (ArduPilot counts without home): how many items the vehicle holds,
+    # whoever wrote them (MAVSDK's mission progress keeps the count of its own last transfer).
+    mission_count_reported: int | None = None
+    mission_count_mono_s: float | None = None  # when that report arrived
     position_valid: bool = False
     heading_deg: float | None = None  # compass heading [deg] (GLOBAL_POSITION_INT hdg); None: not reported
 
@@ -202,6 +206,7 @@ class VehicleLink:
         self._supervisor: asyncio.Task | None = None
         self._connected_evt: asyncio.Event | None = None
         self.last_good: list[RawItem] | None = None  # the mission last verified on the vehicle
+        self.last_good_mono_s = -math.inf  # when it was (reports sent before it are about another mission)
         # From an upload's first message until it is verified, what the vehicle holds is not known:
         # ArduPilot truncates its mission on MISSION_COUNT and writes each item as it arrives, so
         # a change cut off (NACK, timeout, link loss) leaves a mission half new, half old.  Set,
@@ -264,7 +269,8 @@ class VehicleLink:
         self.direct = MavlinkDirectAsync(system)
         self._tasks = [asyncio.create_task(c, name=f"telemetry-{c.__name__}") for c in (
             self._t_heartbeat(), self._t_position(), self._t_velocity(), self._t_fw(), self._t_armed(),
-            self._t_in_air(), self._t_progress(), self._t_wind(), self._t_wind_ardupilot(), self._t_heading())]
+            self._t_in_air(), self._t_progress(), self._t_wind(), self._t_wind_ardupilot(), self._t_heading(),
+            self._t_mission_current())]
         log.info("autopilot found on %s", self.url)
 
     async def _teardown(self) -> None:
@@ -432,6 +438,20 @@ class VehicleLink:
 
         await self._stream(self.direct.subscribe_message("WIND"), fold)
 
+    async def _t_mission_current(self):
+        def fold(m):
+            try:
+                if m.system_id != (self._sysid or m.system_id):
+                    return
+                total = json.loads(m.fields_json).get("total")
+                # 0: not supported; UINT16_MAX: no mission (then there is no count to compare either).
+                if isinstance(total, int) and 0 < total < 65535:
+                    self._update(mission_count_reported=total + 1, mission_count_mono_s=time.monotonic())
+            except (ValueError, TypeError, AttributeError):
+                pass
+
+        await self._stream(self.direct.subscribe_message("MISSION_CURRENT"), fold)
+
     async def _t_heading(self):
         def fold(h):
             deg = float(h.heading_deg)
@@ -555,7 +575,7 @@ class VehicleLink:
                 got = await self.download()
                 if not same_mission(got, items):
                     raise VehicleError(f"mission read back differs from the upload ({len(got)} vs {len(items)} items)")
-                self.last_good = list(items)
+                self.adopt_mission(items)
                 self.mission_suspect = False
                 if current_seq is not None:
                     await self.set_current(current_seq)
@@ -600,6 +620,7 @@ class VehicleLink:
         if not same_mission(await self.download(), good):
             raise VehicleError("the restored mission reads back different")
         self.mission_suspect = False
+        self.last_good_mono_s = time.monotonic()
         self.mission_restores += 1
         seq = min(max(self._snap.mission_current, 1), len(good) - 1)
         await self.set_current(seq)
@@ -620,6 +641,11 @@ class VehicleLink:
     def mission_changing(self) -> bool:
         """A mission change or restore is being written right now (its outcome not yet known)."""
         return self._mission_lock.locked()
+
+    def adopt_mission(self, items: Sequence[RawItem]) -> None:
+        """``items`` is the vehicle's mission as of now (verified, or read back at a re-attach)."""
+        self.last_good = list(items)
+        self.last_good_mono_s = time.monotonic()
 
     def begin_restore(self, last_good: Sequence[RawItem]) -> None:
         """The vehicle's mission is known not to be ``last_good`` (a restarted daemon found the

@@ -680,6 +680,17 @@ class ArduPlaneEmulator:
             self._do_reboot()
         self._wake()
 
+    def other_gcs_upload(self, items) -> None:
+        """Another ground station uploads ``items`` (MISSION_ITEM_INT fields: seq, frame, command,
+        current, autocontinue, param1-4, x, y, z), completed: stored and flown, as on its final ACK."""
+        msgs = [M.MAVLink_mission_item_int_message(1, 1, i.seq, i.frame, i.command, i.current, i.autocontinue,
+                                                   i.param1, i.param2, i.param3, i.param4, i.x, i.y, i.z, 0)
+                for i in items]
+        with self._lock:
+            new = [self._convert_item(m, True) for m in msgs]
+            new[0] = self._home_item()
+            self._set_mission(new)
+
     def clear_faults(self) -> None:
         with self._lock:
             self.faults = Faults()

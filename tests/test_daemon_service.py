@@ -183,6 +183,57 @@ async def test_a_pilot_taking_over_stands_the_autonomy_by_and_auto_brings_it_bac
     assert any("switched to FBWA" in m for m in msgs) and any("AUTO again" in m for m in msgs)
 
 
+def _foreign_mission(emu_scenario, n_waypoints):
+    """Another ground station's mission: a box of ``n_waypoints`` waypoints near the entry."""
+    import numpy as np
+
+    from daemon.vehicle import raw_items
+
+    ring = [(150.0 * np.cos(k * 2 * np.pi / n_waypoints), 150.0 * np.sin(k * 2 * np.pi / n_waypoints), 180.0)
+            for k in range(n_waypoints)]
+    return raw_items(emu_scenario, np.array(ring), takeoff=False)
+
+
+async def test_a_mission_uploaded_by_another_ground_station_in_flight_stands_the_autonomy_by(running, emu_scenario):
+    """The autonomy counts its progress on its own mission's items: flying someone else's, it would
+    mark milestones visited that were never flown and amend a mission that is gone.  It stands by
+    until resume, which plans the rest of the survey from where the aircraft is."""
+    em, d, client, col = running
+    assert (await _cmd(client, "start"))["ok"]
+    await async_wait_until(lambda: em.current_index >= 3, 60.0, "past the entry")
+    visited = set(d.autonomy.visited)
+    foreign = _foreign_mission(emu_scenario, 5)
+    assert len(foreign) != len(d.vehicle.last_good)
+    em.other_gcs_upload(foreign)
+    await async_wait_until(lambda: d.state == "paused", 10.0, "standing by")
+    changes = d.mission_changes
+    held = em.mission_items()
+    await asyncio.sleep(1.5)
+    assert d.mission_changes == changes and em.mission_items() == held  # nothing written over it
+    assert d.autonomy.visited == visited  # no progress counted on someone else's items
+    with col.lock:
+        msgs = [e["message"] for e in col.events]
+    assert any("changed by someone else" in m for m in msgs)
+    r = await _cmd(client, "resume")
+    assert r["ok"], r
+    await async_wait_until(lambda: d.state == "flying", 10.0, "flying the survey again")
+    assert d.mission_changes == changes + 1 and em.mission_items() != held
+    assert len(em.mission_items()) == len(d.vehicle.last_good) and d._replaced is None
+
+
+async def test_a_mission_changed_on_the_ground_is_uploaded_again_before_the_take_off(running, emu_scenario):
+    em, d, client, col = running
+    ours = list(d.vehicle.last_good)
+    em.other_gcs_upload(_foreign_mission(emu_scenario, 4))
+    assert (await _cmd(client, "start"))["ok"]
+    from daemon.vehicle import same_mission
+
+    assert same_mission(await d.vehicle.download(), ours)
+    with col.lock:
+        msgs = [e["message"] for e in col.events]
+    assert any("uploading it again before the take-off" in m for m in msgs)
+
+
 def test_the_feed_loss_loiter_does_not_switch_back_to_auto_over_a_pilot():
     import types
 

@@ -247,6 +247,7 @@ def _reattach_daemon(record, tmp_path):
 
     events, saved, restored = [], [], []
     vehicle = types.SimpleNamespace(last_good=None, begin_restore=lambda good: restored.append(list(good)))
+    vehicle.adopt_mission = lambda items: setattr(vehicle, "last_good", list(items))
     d = types.SimpleNamespace(vehicle=vehicle, _mission_record=record,
                               _save_mission_record=lambda g, p: saved.append((g, p)),
                               event=lambda kind, message, **f: events.append((kind, message)))
