@@ -948,8 +948,8 @@ class Daemon:
                     return False, f"resume: not paused (state is {self.state})"
                 if self._replaced is not None:
                     ok, err = await self._replan()
-                    if not ok:
-                        return False, f"resume: {err}"
+                    if not ok:  # e.g. someone else's mission took the aircraft where no route starts
+                        return False, f"resume: {err} (still standing by: try again from elsewhere)"
                 await v.set_mode(MODE_AUTO)
                 self._failsafe_paused = False
                 self.set_state("flying", "operator resume (AUTO)")

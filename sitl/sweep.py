@@ -30,6 +30,7 @@ and the paper's figures as PNG, those that the swept key calls for:
 from __future__ import annotations
 
 import csv
+import json
 import math
 import re
 import sys
@@ -322,6 +323,34 @@ def write_figures(out: Path, key: str, rows: list[dict]) -> list[Path]:
     return written
 
 
+TREND_FIELDS = ("coverage_fraction", "min_separation_m", "min_building_separation_m", "mean_separation_m",
+                "mean_building_separation_m")
+
+
+def trend(rows: list[dict], field: str, n_boot: int = 2000, seed: int = 0) -> dict | None:
+    """How ``field`` moves with the swept value over every flown run: the least-squares slope
+    [field units per unit of the swept value] with a 95% bootstrap interval (runs resampled),
+    and Spearman's rank correlation with its p-value.  None with fewer than 3 values or runs."""
+    from scipy.stats import spearmanr
+
+    pts = [(float(r["value"]), float(r[field])) for r in rows
+           if not r.get("error") and r.get(field) is not None and np.isfinite(float(r[field]))]
+    if len(pts) < 3 or len({x for x, _ in pts}) < 3:
+        return None
+    x, y = np.array(pts).T
+    slope = float(np.polyfit(x, y, 1)[0])
+    rng = np.random.default_rng(seed)
+    boot = []
+    for _ in range(n_boot):
+        k = rng.integers(0, len(x), len(x))
+        if np.ptp(x[k]) > 0:
+            boot.append(np.polyfit(x[k], y[k], 1)[0])
+    lo, hi = np.percentile(boot, [2.5, 97.5])
+    rho, p = spearmanr(x, y)
+    return {"field": field, "slope": slope, "slope_lo": float(lo), "slope_hi": float(hi), "spearman": float(rho),
+            "p_value": float(p), "runs": len(x)}
+
+
 def run_sweep(args, scenario=None) -> int:
     """The ``sweep`` command (``scenario`` unused: each point is loaded with its own overrides)."""
     from autonomy.scenario import load_scenario, resolve_scenario_path
@@ -341,5 +370,13 @@ def run_sweep(args, scenario=None) -> int:
         print(f"warning: {spec.key}={r['value']} run {r['run']}: {r['error']}", file=sys.stderr)
     for s in _by_value(rows, "coverage_fraction"):
         print(f"{spec.key}={s[0]:g}: coverage {100 * s[1]:.1f}% (min {100 * s[2]:.1f}%, max {100 * s[3]:.1f}%)")
+    trends = [t for t in (trend(rows, f) for f in TREND_FIELDS if rows and f in rows[0]) if t is not None]
+    for t in trends:
+        sure = "rises" if t["slope_lo"] > 0 else "falls" if t["slope_hi"] < 0 else "no clear trend"
+        print(f"trend of {t['field']} over {spec.key}: slope {t['slope']:+.3g} per unit "
+              f"(95% {t['slope_lo']:+.3g} .. {t['slope_hi']:+.3g}), Spearman {t['spearman']:+.2f} "
+              f"(p {t['p_value']:.3f}): {sure}")
+    if trends:
+        (out / "trend.json").write_text(json.dumps(trends, indent=1))
     print(f"wrote {out / 'sweep.csv'} ({len(rows)} runs, {len(failed)} failed), " + ", ".join(p.name for p in figs))
     return 0

@@ -202,8 +202,9 @@ async def test_a_mission_uploaded_by_another_ground_station_in_flight_stands_the
     assert (await _cmd(client, "start"))["ok"]
     await async_wait_until(lambda: em.current_index >= 3, 60.0, "past the entry")
     visited = set(d.autonomy.visited)
-    foreign = _foreign_mission(emu_scenario, 5)
-    assert len(foreign) != len(d.vehicle.last_good)
+    # The operator cuts the last two items off in a ground station: same airspace, another mission.
+    foreign = list(d.vehicle.last_good)[:-2]
+    assert len(foreign) > em.current_index + 3
     em.other_gcs_upload(foreign)
     await async_wait_until(lambda: d.state == "paused", 10.0, "standing by")
     changes = d.mission_changes

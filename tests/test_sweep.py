@@ -83,3 +83,21 @@ def test_the_separation_over_time_is_the_mean_of_the_runs_still_flying():
     assert mean[t.tolist().index(2.5)] == pytest.approx((10.0 + 20.0 + 35.0) / 3)
     assert mean[-1] == pytest.approx(15.0)  # the third run ended at 5 s: two of three still count
     assert mean_separation_series([{"error": "x"}])[2] == 0
+
+
+def test_the_trend_is_a_slope_with_its_interval_and_a_rank_correlation():
+    import numpy as np
+
+    from sitl.sweep import trend
+
+    rng = np.random.default_rng(1)
+    rows = [{"value": v, "run": r, "falls": 90.0 - 5.0 * v + rng.normal(0.0, 0.5), "flat": rng.normal(10.0, 1.0)}
+            for v in (0.2, 0.4, 0.6, 0.8) for r in range(10)]
+    t = trend(rows, "falls")
+    assert t["slope"] == pytest.approx(-5.0, abs=0.8) and t["slope_hi"] < 0 and t["spearman"] < -0.8
+    assert t["p_value"] < 1e-6 and t["runs"] == 40
+    flat = trend(rows, "flat")
+    assert flat["slope_lo"] < 0 < flat["slope_hi"]  # no trend: the interval holds 0
+    rows.append({"value": 0.5, "run": 0, "falls": float("nan"), "flat": 1.0, "error": "boom"})
+    assert trend(rows, "falls")["runs"] == 40  # a failed run counts for nothing
+    assert trend(rows[:10], "falls") is None  # one swept value: no trend to speak of
