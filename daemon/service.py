@@ -837,7 +837,8 @@ class Daemon:
         """Whether the vehicle's mission is someone else's now (another ground station uploaded
         one in flight): its item count, as the autopilot reports it in MISSION_CURRENT, differs
         from the mission this daemon last verified, in two reports sent after that verification
-        (one could be a report in flight from before it).  Then the autonomy stands by (state
+        (one could be a report in flight from before it; after the first no step is taken until
+        the next report tells).  Then the autonomy stands by (state
         paused, no step: its progress is counted on its own mission's items, which no longer
         fly) until ``resume`` or ``replan`` plans the rest of the survey from where the aircraft
         is.  A change with the same item count is not seen this way."""
@@ -847,11 +848,13 @@ class Daemon:
         n, at = snap.mission_count_reported, snap.mission_count_mono_s
         if (n is None or at is None or v.last_good is None or v.mission_changing or v.mission_suspect
                 or at <= v.last_good_mono_s or n == len(v.last_good) or not snap.flying):
+            if self._replaced_reports:
+                log.info("one mission count report disagreed with the verified mission, the next agrees: stepping again")
             self._replaced_reports = set()
             return False
         self._replaced_reports.add(at)
         if len(self._replaced_reports) < 2:
-            return False
+            return True  # no step (no progress counted on items that may be someone else's) until the next report
         self._replaced = (n, self._own_seq)
         self.event("warning", f"the vehicle's mission was changed by someone else ({n} items, not the "
                    f"{len(v.last_good)} this daemon verified): the autonomy stands by; resume or replan plans "

@@ -333,8 +333,15 @@ def trend(rows: list[dict], field: str, n_boot: int = 2000, seed: int = 0) -> di
     and Spearman's rank correlation with its p-value.  None with fewer than 3 values or runs."""
     from scipy.stats import spearmanr
 
-    pts = [(float(r["value"]), float(r[field])) for r in rows
-           if not r.get("error") and r.get(field) is not None and np.isfinite(float(r[field]))]
+    def number(v):  # run rows hold floats; rows read back from sweep.csv hold strings ("" when absent)
+        try:
+            x = float(v)
+        except (TypeError, ValueError):
+            return None
+        return x if math.isfinite(x) else None
+
+    pts = [(float(r["value"]), number(r.get(field))) for r in rows if not r.get("error")]
+    pts = [(x, y) for x, y in pts if y is not None]
     if len(pts) < 3 or len({x for x, _ in pts}) < 3:
         return None
     x, y = np.array(pts).T

@@ -194,7 +194,7 @@ def _foreign_mission(emu_scenario, n_waypoints):
     return raw_items(emu_scenario, np.array(ring), takeoff=False)
 
 
-async def test_a_mission_uploaded_by_another_ground_station_in_flight_stands_the_autonomy_by(running, emu_scenario):
+async def test_a_mission_uploaded_by_another_ground_station_in_flight_stands_the_autonomy_by(running):
     """The autonomy counts its progress on its own mission's items: flying someone else's, it would
     mark milestones visited that were never flown and amend a mission that is gone.  It stands by
     until resume, which plans the rest of the survey from where the aircraft is."""

@@ -297,3 +297,34 @@ def test_a_mission_record_that_does_not_parse_is_ignored_with_a_log_line(emu_sce
     service.Daemon._save_mission_record(types.SimpleNamespace(state_dir=tmp_path, scenario=emu_scenario,
                                                               cfg=types.SimpleNamespace(vehicle_id="t1")), good, None)
     assert service.Daemon._load_mission_record(d) is None
+
+
+def test_someone_elses_mission_is_judged_on_two_reports_and_the_first_holds_the_steps():
+    """Daemon._mission_replaced: one MISSION_CURRENT count that disagrees with the verified mission
+    holds the steps (no progress counted on items that may be someone else's) without a word; the
+    next agreeing one lets them go on; two that disagree stand the autonomy by, told once."""
+    import types
+
+    import daemon.service as service
+
+    events, states = [], []
+    v = types.SimpleNamespace(last_good=[0] * 10, last_good_mono_s=100.0, mission_changing=False, mission_suspect=False)
+    d = types.SimpleNamespace(_replaced=None, _replaced_reports=set(), _own_seq=7, vehicle=v,
+                              event=lambda kind, message, **f: events.append((kind, message)),
+                              set_state=lambda st, why="": states.append(st))
+
+    def report(n, at, flying=True):
+        v.snapshot = types.SimpleNamespace(mission_count_reported=n, mission_count_mono_s=at, flying=flying)
+        return service.Daemon._mission_replaced(d, v)
+
+    assert report(10, 101.0) is False  # agrees
+    assert report(8, 99.0) is False  # sent before the verification: about the mission before it
+    assert report(8, 102.0) is True and not events  # one disagrees: steps held, nothing said
+    assert report(10, 103.0) is False and not d._replaced_reports  # the next agrees: going on
+    v.mission_changing = True
+    assert report(8, 104.0) is False  # our own change being written
+    v.mission_changing = False
+    assert report(8, 105.0) is True and report(8, 105.0) is True and not events  # the same report twice is one
+    assert report(8, 106.0) is True and d._replaced == (8, 7) and states == ["paused"]
+    assert events[0][0] == "warning" and "someone else" in events[0][1]
+    assert report(10, 107.0) is True and len(events) == 1  # standing by until resume / replan

@@ -101,3 +101,5 @@ def test_the_trend_is_a_slope_with_its_interval_and_a_rank_correlation():
     rows.append({"value": 0.5, "run": 0, "falls": float("nan"), "flat": 1.0, "error": "boom"})
     assert trend(rows, "falls")["runs"] == 40  # a failed run counts for nothing
     assert trend(rows[:10], "falls") is None  # one swept value: no trend to speak of
+    as_read = [{k: ("" if k == "falls" and r["run"] == 0 else str(v)) for k, v in r.items()} for r in rows]
+    assert trend(as_read, "falls")["runs"] == 36  # read back from sweep.csv: strings, empty where absent
