@@ -711,7 +711,8 @@ def _chain_legs(search: _LegSearch, base: np.ndarray, goals: list[int], return_n
                     count(nxt[0], 1)
                 break
             if gi is not None:
-                if len(stack) > 1 and _dead_end(try_from, alts, goals[gi + 1:] + [return_node]):
+                later = [(goals[j], search.turn_radius_m) for j in range(gi + 1, len(goals))] + [(return_node, 0.0)]
+                if len(stack) > 1 and _dead_end(search, try_from, alts, later):
                     # Nothing at all is flyable on from the top milestone's arrival (a milestone
                     # just past the entry, reached heading for a close fence edge): dropping every
                     # later milestone for it would leave no tour; drop it and go on from the one before.
@@ -733,9 +734,11 @@ def _chain_legs(search: _LegSearch, base: np.ndarray, goals: list[int], return_n
     return legs, sorted(dropped)
 
 
-def _dead_end(try_from, alts, targets) -> bool:
-    """Whether no target is reachable on a flyable leg from any of the arrivals ``alts``."""
-    return all(try_from(alts, t)[0] is None for t in targets)
+def _dead_end(search: _LegSearch, try_from, alts, targets) -> bool:
+    """Whether no target of ``targets`` ((node, Dubins run-in [m]) pairs) is reachable from any of
+    the arrivals ``alts``: neither on a roadmap leg nor on a Dubins bridge, as the chain tries them."""
+    return all(try_from(alts, t)[0] is None and all(search.bridge(prev, t, run_in_m=run_in) is None for prev in alts)
+               for t, run_in in targets)
 
 
 def _edges_clear_of(roadmap: Roadmap, obstacles: ObstacleSet, clearance_m: float) -> Roadmap:

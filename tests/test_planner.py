@@ -303,32 +303,34 @@ class _TableSearch:
 
     turn_radius_m = 40.0
 
-    def __init__(self, legs):
-        self.legs = set(legs)
+    def __init__(self, legs, bridges=()):
+        self.legs, self.bridges = set(legs), set(bridges)
 
     def leg(self, start, goal, visits, arrived_by):
         return (np.array([start, goal], np.int64),) if (start, goal) in self.legs else ()
 
     def bridge(self, prev, goal, *, run_in_m):
-        return None
+        return np.array([prev[-1], goal], np.int64) if (int(prev[-1]), goal) in self.bridges else None
 
 
-@pytest.mark.parametrize("legs, dropped", [
+@pytest.mark.parametrize("legs, bridges, dropped", [
     # Milestone 1 is a dead end (nothing flies on from it): it is dropped, not every milestone after it.
-    ({(0, 1), (0, 2), (2, 3), (3, 0)}, [0]),
+    ({(0, 1), (0, 2), (2, 3), (3, 0)}, (), [0]),
     # Milestone 2 cannot be reached from 1, but 3 can: 2 is dropped, as before.
-    ({(0, 1), (1, 3), (3, 0), (0, 2)}, [1]),
+    ({(0, 1), (1, 3), (3, 0), (0, 2)}, (), [1]),
+    # ... also when 3 is reached from 1 only on a Dubins bridge: 1 is no dead end.
+    ({(0, 1), (0, 2), (3, 0)}, {(1, 3)}, [1]),
     # Everything flies: nothing dropped.
-    ({(0, 1), (1, 2), (2, 3), (3, 0)}, []),
+    ({(0, 1), (1, 2), (2, 3), (3, 0)}, (), []),
 ])
-def test_a_dead_end_milestone_is_dropped_instead_of_every_milestone_after_it(legs, dropped):
+def test_a_dead_end_milestone_is_dropped_instead_of_every_milestone_after_it(legs, bridges, dropped):
     """Monte Carlo seed 1043: the first milestone, 9 m past the entry and reached heading for a
     fence edge, left no flyable leg on in the world inset to keep the predicted flight inside the
     fence; every later milestone was dropped for it, the tour failed, and the plan kept the tour
     that swings 19.7 m out of the fence."""
     from autonomy.planner import _chain_legs
 
-    legs_out, dropped_out = _chain_legs(_TableSearch(legs), np.array([0]), [1, 2, 3], 0, np.zeros(4, np.int64))
+    legs_out, dropped_out = _chain_legs(_TableSearch(legs, bridges), np.array([0]), [1, 2, 3], 0, np.zeros(4, np.int64))
     assert dropped_out == dropped
     flown = [int(leg[-1]) for leg in legs_out]
     assert flown[-1] == 0 and [g for g in (1, 2, 3) if g not in flown] == [[1, 2, 3][i] for i in dropped]
