@@ -660,9 +660,9 @@ def _chain_legs(search: _LegSearch, base: np.ndarray, goals: list[int], return_n
     Each leg keeps its alternative arrivals; the next leg is tried from each
     until one is flyable (and that arrival is committed).  A milestone no
     arrival can fly to is dropped -- unless nothing at all (no later
-    milestone, not the way back) is flyable from the milestone before it:
-    then that dead end is dropped instead and the tour goes on from the one
-    before it.  When the way back to the entry fails, the last milestone is
+    milestone, not the way back) is flyable from the milestone before it
+    while the one before that reaches it: then that dead end is dropped
+    instead and the tour goes on from the one before it.  When the way back to the entry fails, the last milestone is
     dropped and the return is tried from the one before.
     Returns (legs as node arrays, indices into ``goals`` of dropped ones).
     """
@@ -672,8 +672,14 @@ def _chain_legs(search: _LegSearch, base: np.ndarray, goals: list[int], return_n
 
     n_roadmap = len(visits)
 
+    # (id(alts), target) -> (alts, (k, legs)): an attempt made before from the same arrivals.
+    # Valid while ``visits`` stands (it weighs the legs' costs), so cleared whenever it changes.
+    memo: dict = {}
+
     def count(nodes: np.ndarray, delta: int, into: np.ndarray | None = None) -> None:
         """V_count over roadmap nodes only (bridge points are not searchable nodes)."""
+        if into is None:
+            memo.clear()
         v = visits if into is None else into
         idx = nodes[1:]
         v[idx[idx < n_roadmap]] += delta
@@ -687,19 +693,31 @@ def _chain_legs(search: _LegSearch, base: np.ndarray, goals: list[int], return_n
                 return k, nxt
         return None, ()
 
+    def attempt(alts, target: int, run_in_m: float):
+        """(index of the arrival used, candidate legs) from ``alts`` to ``target``: a roadmap leg,
+        else a Dubins bridge; (None, ()) if neither flies."""
+        hit = memo.get((id(alts), target))
+        if hit is not None and hit[0] is alts:
+            return hit[1]
+        k, nxt = try_from(alts, target)
+        if not nxt:
+            k = None
+            for j, prev in enumerate(alts):
+                br = search.bridge(prev, target, run_in_m=run_in_m)
+                if br is not None:
+                    k, nxt = j, (br,)
+                    break
+        memo[(id(alts), target)] = (alts, (k, nxt))
+        return k, nxt
+
+    def run_in_for(gi):  # a milestone is reached with a straight run-in; the way back needs none
+        return 0.0 if gi is None else search.turn_radius_m
+
     for gi in list(range(len(goals))) + [None]:
         while True:
             top_i, alts = stack[-1]
             target = return_node if gi is None else goals[gi]
-            k, nxt = try_from(alts, target)
-            if not nxt:
-                # The roadmap has no flyable way from any arrival: try a Dubins bridge.
-                run_in = 0.0 if gi is None else search.turn_radius_m
-                for k, prev in enumerate(alts):
-                    br = search.bridge(prev, target, run_in_m=run_in)
-                    if br is not None:
-                        nxt = (br,)
-                        break
+            k, nxt = attempt(alts, target, run_in_for(gi))
             if nxt:
                 chosen = alts[k]
                 count(chosen, 1)
@@ -711,11 +729,15 @@ def _chain_legs(search: _LegSearch, base: np.ndarray, goals: list[int], return_n
                     count(nxt[0], 1)
                 break
             if gi is not None:
-                later = [(goals[j], search.turn_radius_m) for j in range(gi + 1, len(goals))] + [(return_node, 0.0)]
-                if len(stack) > 1 and _dead_end(search, try_from, alts, later):
-                    # Nothing at all is flyable on from the top milestone's arrival (a milestone
-                    # just past the entry, reached heading for a close fence edge): dropping every
-                    # later milestone for it would leave no tour; drop it and go on from the one before.
+                # A dead end: the top milestone's arrival flies on to nothing at all (a milestone
+                # just past the entry, reached heading for a close fence edge), while the one
+                # before it reaches this goal.  Dropping every later milestone for it would leave
+                # no tour: drop it and go on from the one before.  (Asked in that order: the goal
+                # from below is one search, the dead end one per later goal.)
+                if (len(stack) > 1 and attempt(stack[-2][1], target, run_in_for(gi))[1]
+                        and not any(attempt(alts, goals[j] if j < len(goals) else return_node,
+                                            run_in_for(j if j < len(goals) else None))[1]
+                                    for j in range(gi + 1, len(goals) + 1))):
                     last_i, _ = stack.pop()
                     dropped.append(last_i)
                     count(stack[-1][1][0], -1)  # un-commit, as for a failed return below
@@ -732,13 +754,6 @@ def _chain_legs(search: _LegSearch, base: np.ndarray, goals: list[int], return_n
             count(stack[-1][1][0], -1)
     legs = [alts[0] for _, alts in stack[1:]]
     return legs, sorted(dropped)
-
-
-def _dead_end(search: _LegSearch, try_from, alts, targets) -> bool:
-    """Whether no target of ``targets`` ((node, Dubins run-in [m]) pairs) is reachable from any of
-    the arrivals ``alts``: neither on a roadmap leg nor on a Dubins bridge, as the chain tries them."""
-    return all(try_from(alts, t)[0] is None and all(search.bridge(prev, t, run_in_m=run_in) is None for prev in alts)
-               for t, run_in in targets)
 
 
 def _edges_clear_of(roadmap: Roadmap, obstacles: ObstacleSet, clearance_m: float) -> Roadmap:

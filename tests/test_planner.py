@@ -347,3 +347,23 @@ def test_monte_carlo_1043_plans_a_tour_predicted_inside_the_fence():
     m = plan.mission_waypoints_m[1:] if plan.mission_roles[0] == "approach" else plan.mission_waypoints_m
     _, breach = _predicted_shortfall_m(sc, World.known_from(sc), m)  # flown from the entry, as the fly-check does
     assert not np.any(breach > 0)
+
+
+def test_a_chain_of_unreachable_milestones_costs_a_bounded_number_of_leg_searches():
+    """The dead-end rule asks from the milestone below first (one search) and reuses every
+    attempt made from the same arrivals: milestones no leg reaches cost a few searches each, not
+    one per later milestone each (a daemon amendment once took 951 ms on such a chain)."""
+    from autonomy.planner import _chain_legs
+
+    class Counting(_TableSearch):
+        calls = 0
+
+        def leg(self, start, goal, visits, arrived_by):
+            Counting.calls += 1
+            return super().leg(start, goal, visits, arrived_by)
+
+    goals = list(range(1, 13))  # 12 milestones; only 1 and 2 are reachable, and the way back from 2
+    search = Counting({(0, 1), (1, 2), (2, 0)})
+    legs, dropped = _chain_legs(search, np.array([0]), goals, 0, np.zeros(13, np.int64))
+    assert dropped == list(range(2, 12)) and [int(leg[-1]) for leg in legs] == [1, 2, 0]
+    assert Counting.calls <= 4 * len(goals), Counting.calls
