@@ -86,8 +86,27 @@ async def running(make_emulator, emu_scenario, plan, tmp_path):
     yield em, d, client, col
     stop.set()
     t0 = time.monotonic()
-    assert await asyncio.wait_for(task, 10.0) == 0
-    assert time.monotonic() - t0 < 5.0
+    try:
+        rc = await asyncio.wait_for(asyncio.shield(task), 5.0)
+    except asyncio.TimeoutError:
+        # A stop that hangs: what every task and thread was doing, for the failure message.
+        import faulthandler
+        import io
+        import tempfile
+
+        out = io.StringIO()
+        for t in asyncio.all_tasks():
+            t.print_stack(limit=12, file=out)
+        with tempfile.TemporaryFile("w+") as f:
+            faulthandler.dump_traceback(f, all_threads=True)
+            f.seek(0)
+            threads = f.read()
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        client.close()
+        raise AssertionError(f"the daemon did not stop within 5 s\n--- tasks ---\n{out.getvalue()[-8000:]}"
+                             f"\n--- threads ---\n{threads[-8000:]}")
+    assert rc == 0 and time.monotonic() - t0 < 5.0
     client.close()
 
 
