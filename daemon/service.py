@@ -481,27 +481,26 @@ class Daemon:
                     told = True
                 await asyncio.sleep(1.0)
         saved = self._load_progress()
-        if items is not None:
-            items, finish = self._vehicle_mission_on_reattach(items)
-            if finish:
-                seq = min(max(v.snapshot.mission_current, 1), len(items) - 1)
-                try:
-                    await v.set_current(seq)
-                    self._save_mission_record(items, None)
-                except VehicleError as e:
-                    self.event("error", f"re-attach: setting the current item {seq} again failed: {e}")
-            pts = waypoints_from_items(self.scenario, items)
-            mission = None
-            if saved and len(saved.get("mission", [])) == len(pts):
-                sm = saved["mission"]
-                if all(np.linalg.norm(np.array(w[:3]) - p) < 2.0 for w, p in zip(sm, pts)):
-                    mission = tuple(MissionWaypoint(np.array(w[:3], float), w[3], w[4]) for w in sm)
-            if mission is None and len(pts):
-                hold_last = bool(items[2:]) and items[-1].command == 17  # the tour's hold (NAV_LOITER_UNLIM)
-                mission = tuple(MissionWaypoint(p, "hold" if hold_last and k == len(pts) - 1 else "path", None)
-                                for k, p in enumerate(pts))
-            if mission:
-                a.restore(mission, a.visited, a.unsafe)  # a refused first change falls back to what flies
+        items, finish = self._vehicle_mission_on_reattach(items)
+        if finish:
+            seq = min(max(v.snapshot.mission_current, 1), len(items) - 1)
+            try:
+                await v.set_current(seq)
+                self._save_mission_record(items, None)
+            except VehicleError as e:
+                self.event("error", f"re-attach: setting the current item {seq} again failed: {e}")
+        pts = waypoints_from_items(self.scenario, items)
+        mission = None
+        if saved and len(saved.get("mission", [])) == len(pts):
+            sm = saved["mission"]
+            if all(np.linalg.norm(np.array(w[:3]) - p) < 2.0 for w, p in zip(sm, pts)):
+                mission = tuple(MissionWaypoint(np.array(w[:3], float), w[3], w[4]) for w in sm)
+        if mission is None and len(pts):
+            hold_last = bool(items[2:]) and items[-1].command == 17  # the tour's hold (NAV_LOITER_UNLIM)
+            mission = tuple(MissionWaypoint(p, "hold" if hold_last and k == len(pts) - 1 else "path", None)
+                            for k, p in enumerate(pts))
+        if mission:
+            a.restore(mission, a.visited, a.unsafe)  # a refused first change falls back to what flies
         if saved:
             replans = {k: max(a.replans.get(k, 0), int(n)) for k, n in saved.get("replans", {}).items()}
             a.restore(a.mission, a.visited | set(saved.get("visited", [])), a.unsafe | set(saved.get("unsafe", [])), replans)
@@ -561,16 +560,10 @@ class Daemon:
     def _save_mission_record(self, last_good, pending) -> None:
         """Persist (last_good, pending) atomically (VehicleLink.on_mission_record)."""
         def rows(items):  # RawItem's fields in order (dataclasses.astuple deep-copies: 30x slower)
-            return None if items is None else [[i.seq, i.frame, i.command, i.current, i.autocontinue, i.param1,
-                                                i.param2, i.param3, i.param4, i.x, i.y, i.z, i.mission_type]
-                                               for i in items]
+            return None if items is None else [list(vars(i).values()) for i in items]
 
-        data = {"schema": 1, "scenario": self.scenario.name, "vehicle_id": self.cfg.vehicle_id,
-                "last_good": rows(last_good), "pending": rows(pending)}
         try:
-            tmp = self.state_dir / (MISSION_FILE + ".tmp")
-            tmp.write_text(json.dumps(data))
-            os.replace(tmp, self.state_dir / MISSION_FILE)
+            self._write_state(MISSION_FILE, {"last_good": rows(last_good), "pending": rows(pending)})
         except OSError as e:
             log.warning("cannot save the mission record in %s: %s", self.state_dir, e)
 
@@ -579,21 +572,37 @@ class Daemon:
         scenario, or unreadable: said in the log, and the vehicle's mission is taken as found)."""
         from daemon.vehicle import RawItem
 
-        path = self.state_dir / MISSION_FILE
-        if not path.exists():
-            return None
+        def items(rows):
+            return None if rows is None else [RawItem(*r) for r in rows]
+
         try:
-            d = json.loads(path.read_text())
-            if d.get("scenario") != self.scenario.name or d.get("vehicle_id") != self.cfg.vehicle_id:
-                return None
-
-            def items(rows):
-                return None if rows is None else [RawItem(*r) for r in rows]
-
-            return items(d["last_good"]), items(d["pending"])
-        except (OSError, ValueError, TypeError, KeyError, AttributeError) as e:
-            log.warning("ignoring the mission record %s: %s", path, e)
+            d = self._read_state(MISSION_FILE)
+            return None if d is None else (items(d["last_good"]), items(d["pending"]))
+        except (OSError, ValueError, TypeError, KeyError) as e:
+            log.warning("ignoring the mission record %s: %s", self.state_dir / MISSION_FILE, e)
             return None
+
+    def _write_state(self, name: str, fields: dict) -> None:
+        """``fields`` as the state file ``name``, this vehicle's and scenario's, written atomically
+        (a temporary file replaced: a daemon killed meanwhile leaves the previous one).  OSError."""
+        data = {"schema": 1, "scenario": self.scenario.name, "vehicle_id": self.cfg.vehicle_id, **fields}
+        tmp = self.state_dir / (name + ".tmp")
+        tmp.write_text(json.dumps(data))
+        os.replace(tmp, self.state_dir / name)
+
+    def _read_state(self, name: str) -> dict | None:
+        """The state file ``name`` parsed, if it is this vehicle's and scenario's; None if absent or
+        another's.  ValueError if it is not a JSON object; OSError if it cannot be read."""
+        try:
+            text = (self.state_dir / name).read_text()
+        except FileNotFoundError:
+            return None
+        d = json.loads(text)
+        if not isinstance(d, dict):
+            raise ValueError("not a JSON object")
+        if d.get("scenario") != self.scenario.name or d.get("vehicle_id") != self.cfg.vehicle_id:
+            return None
+        return d
 
     def _items(self, waypoints) -> list:
         pts = np.array([w.pos_enu_m for w in waypoints], float).reshape(-1, 3)
@@ -1100,7 +1109,7 @@ class Daemon:
             return
         self._last_saved = key
         data = {
-            "schema": 1, "scenario": self.scenario.name, "vehicle_id": self.cfg.vehicle_id, "saved_unix": time.time(),
+            "saved_unix": time.time(),
             "visited": sorted(int(m) for m in a.visited), "unsafe": sorted(int(m) for m in a.unsafe),
             "replans": dict(a.replans), "entered": self._entered,
             "mission": [[*map(float, w.pos_enu_m), w.role, None if w.milestone is None else int(w.milestone)]
@@ -1108,9 +1117,7 @@ class Daemon:
             "coverage_fraction": self.raster.fraction,
         }
         try:
-            tmp = self.state_dir / (PROGRESS_FILE + ".tmp")
-            tmp.write_text(json.dumps(data))
-            os.replace(tmp, self.state_dir / PROGRESS_FILE)
+            self._write_state(PROGRESS_FILE, data)
             ctmp = self.state_dir / "coverage.tmp.npy"
             np.save(ctmp, self.raster.seen)
             os.replace(ctmp, self.state_dir / COVERAGE_FILE)
@@ -1119,15 +1126,13 @@ class Daemon:
 
     def _load_progress(self) -> dict | None:
         try:
-            d = json.loads((self.state_dir / PROGRESS_FILE).read_text())
+            d = self._read_state(PROGRESS_FILE)
+            if d is None or _progress_ok(d):
+                return d
         except (OSError, ValueError):
-            return None
-        if not _progress_ok(d):
-            log.warning("ignoring %s: not a progress record of this daemon", self.state_dir / PROGRESS_FILE)
-            return None
-        if d.get("scenario") != self.scenario.name or d.get("vehicle_id") != self.cfg.vehicle_id:
-            return None
-        return d
+            pass
+        log.warning("ignoring %s: not a progress record of this daemon", self.state_dir / PROGRESS_FILE)
+        return None
 
     def _clear_progress(self) -> None:
         for f in (PROGRESS_FILE, COVERAGE_FILE, MISSION_FILE):

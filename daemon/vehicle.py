@@ -570,7 +570,8 @@ class VehicleLink:
                 break  # nothing was sent: retrying a silent link only holds the caller
             try:
                 self.mission_suspect = True  # from the MISSION_COUNT on
-                self._record(items)
+                if attempt == 0:
+                    self._record(items)  # pending until done; a retry leaves the record as it is
                 await self._upload(items)
                 got = await self.download()
                 if not same_mission(got, items):
@@ -620,7 +621,7 @@ class VehicleLink:
         if not same_mission(await self.download(), good):
             raise VehicleError("the restored mission reads back different")
         self.mission_suspect = False
-        self.last_good_mono_s = time.monotonic()
+        self.adopt_mission(good)  # verified on the vehicle again, as of now
         self.mission_restores += 1
         seq = min(max(self._snap.mission_current, 1), len(good) - 1)
         await self.set_current(seq)

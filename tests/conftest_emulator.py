@@ -67,3 +67,15 @@ async def async_wait_until(pred, timeout_s: float, what: str = "condition", poll
 def mission_geo(scenario, points_enu):
     """ENU points (m, z above home) -> [(lat_deg, lon_deg, alt_m above home)]."""
     return [scenario.frame.enu_to_point(p) for p in points_enu]
+
+
+def state_daemon(state_dir, scenario, vehicle_id):
+    """A stand-in Daemon with just what its state-file methods use (called unbound on it)."""
+    import types
+
+    import daemon.service as service
+
+    d = types.SimpleNamespace(state_dir=state_dir, scenario=scenario, cfg=types.SimpleNamespace(vehicle_id=vehicle_id))
+    for name in ("_write_state", "_read_state"):
+        setattr(d, name, types.MethodType(getattr(service.Daemon, name), d))
+    return d

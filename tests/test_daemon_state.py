@@ -50,7 +50,9 @@ def test_a_damaged_progress_file_is_ignored_not_fatal(tmp_path, caplog):
     import json
 
     s = load_scenario(builtin_scenario_path("dtu-paper"))
-    d = types.SimpleNamespace(state_dir=tmp_path, scenario=s, cfg=types.SimpleNamespace(vehicle_id="v"))
+    from tests.conftest_emulator import state_daemon
+
+    d = state_daemon(tmp_path, s, "v")
     ok = {"schema": 1, "scenario": s.name, "vehicle_id": "v", "visited": [1, 2], "unsafe": [], "replans": {"local": 2},
           "entered": True, "mission": [[0.0, 1.0, 180.0, "path", None], [5.0, 6.0, 180.0, "milestone", 3]]}
     path = tmp_path / service.PROGRESS_FILE

@@ -279,12 +279,10 @@ def test_a_restarted_daemon_judges_the_vehicles_mission_by_the_record_of_the_las
 
 
 def test_a_mission_record_that_does_not_parse_is_ignored_with_a_log_line(emu_scenario, tmp_path, caplog):
-    import types
-
     import daemon.service as service
+    from tests.conftest_emulator import state_daemon
 
-    d = types.SimpleNamespace(state_dir=tmp_path, scenario=emu_scenario,
-                              cfg=types.SimpleNamespace(vehicle_id="t1"))
+    d = state_daemon(tmp_path, emu_scenario, "t1")
     good = raw_items(emu_scenario, _pts((0, 300), (300, 300)))
     service.Daemon._save_mission_record(d, good, None)
     assert service.Daemon._load_mission_record(d) == (good, None)  # the round trip
@@ -294,8 +292,7 @@ def test_a_mission_record_that_does_not_parse_is_ignored_with_a_log_line(emu_sce
         assert service.Daemon._load_mission_record(d) is None
     assert "ignoring the mission record" in caplog.text
     d.cfg.vehicle_id = "another"  # another vehicle's record is not this one's
-    service.Daemon._save_mission_record(types.SimpleNamespace(state_dir=tmp_path, scenario=emu_scenario,
-                                                              cfg=types.SimpleNamespace(vehicle_id="t1")), good, None)
+    service.Daemon._save_mission_record(state_daemon(tmp_path, emu_scenario, "t1"), good, None)
     assert service.Daemon._load_mission_record(d) is None
 
 
