@@ -1178,6 +1178,9 @@ async def run_until_signalled(config: DaemonConfig, scenario=None) -> int:
             log.info("%s: stopping (a stop that hangs ends the process in %.1f s, with a stack dump)",
                      name, STOP_BUDGET_S)
             faulthandler.dump_traceback_later(STOP_BUDGET_S, exit=True)
+            # The thread dump shows an idle event loop when the stop hangs on an await that never
+            # ends: name those awaits too, while the loop still runs, just before the deadline.
+            loop.call_later(STOP_BUDGET_S - 0.5, _log_pending_tasks)
         stop.set()
 
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -1185,6 +1188,17 @@ async def run_until_signalled(config: DaemonConfig, scenario=None) -> int:
     if hasattr(signal, "SIGUSR1"):
         faulthandler.register(signal.SIGUSR1, all_threads=True)
     return await Daemon(config, scenario).run(stop)
+
+
+def _log_pending_tasks() -> None:
+    """Every asyncio task still pending, with where it awaits (a stop that has not ended)."""
+    import io
+
+    out = io.StringIO()
+    for t in asyncio.all_tasks():
+        out.write(f"task {t.get_name()}:\n")
+        t.print_stack(limit=8, file=out)
+    log.error("the stop has not ended; pending tasks:\n%s", out.getvalue())
 
 
 def end_stop_deadline() -> None:

@@ -84,6 +84,8 @@ def test_a_stop_that_hangs_ends_at_the_deadline_with_a_stack_dump(hang):
     text = err.decode()
     assert "Timeout (0:00:01)!" in text  # faulthandler's dump: every thread's stack
     assert "in run" in text  # the frame the stop hung in
+    if hang == "task":  # the loop still runs: the awaits that do not end are named before the deadline
+        assert "the stop has not ended; pending tasks" in text and "in deaf" in text
 
 
 def test_a_clean_stop_is_not_cut_short_and_leaves_no_deadline_behind():
