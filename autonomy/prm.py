@@ -127,6 +127,11 @@ class Roadmap:
         return step.tolist()
 
     @functools.cached_property
+    def step_and_sources(self) -> tuple[np.ndarray, np.ndarray]:
+        """:attr:`step_m` as an array and :meth:`edge_sources` (2E,) each (memoised, derived data)."""
+        return np.asarray(self.step_m, float), self.edge_sources()
+
+    @functools.cached_property
     def node_adjacency(self) -> list[list[tuple[int, float]]]:
         """Per node, its out-edges as (neighbour, step [m]) tuples in CSR order (memoised, derived data).
 

@@ -14,8 +14,17 @@ caller passes the array) and K = ``revisit_penalty``.  The paper's formula
 gives K/e (368 with K = 1000) to every never-visited node too: a constant
 offset per step that only punishes paths with many nodes and defeats its
 purpose of steering the tour off used nodes; the zero case fixes that.  The
-heuristic is the Euclidean distance to the goal: admissible and consistent,
-because every step costs at least its length (the added terms are >= 0).
+heuristic of the plain node search is the Euclidean distance to the goal:
+admissible and consistent, because every step costs at least its length (the
+added terms are >= 0).  The heading-constrained search below uses the exact
+cost to the goal over the roadmap's nodes with the heading constraint dropped
+(:func:`node_cost_to_goal`, one Dijkstra from the goal): every flyable path is
+a path of that graph and costs at least as much there (the corner term is
+>= 0), so it is admissible; it is consistent by the triangle inequality of
+shortest paths; and it dominates the Euclidean one.  Where a new obstacle cuts
+the straight way it already knows the detour, so the search no longer fans out
+over every state cheaper than the straight line (2,500 pops per amendment leg
+became tens to hundreds).  With no ties in cost the path found is the same.
 
 Kinematic successors (the paper's "only successors reachable from the current
 heading").  The search state is (node, predecessor) so the arrival heading is
@@ -42,6 +51,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
 
 from .prm import Roadmap
 
@@ -162,7 +173,8 @@ def astar_roadmap(
         return SearchResult("found", np.array([start], np.int64), 0.0, 0.0, 0)
 
     pts = roadmap.points_m
-    node_cost = (risk_weight_m * risk + revisit_cost(visits, revisit_penalty)).tolist()
+    node_cost_a = risk_weight_m * risk + revisit_cost(visits, revisit_penalty)
+    node_cost = node_cost_a.tolist()
     h = np.linalg.norm(pts - pts[goal], axis=1).tolist()
 
     if turn_radius_m <= 0 and start_heading_rad is None:
@@ -201,8 +213,14 @@ def astar_roadmap(
     # A search run earlier in this planning call (the memo lives on the base roadmap's adjacency)
     # with the same inputs would repeat itself step by step if no edge it popped is blocked now
     # and no edge it examined while blocked is kept now (see _search_repeats): reuse its outcome.
+    # The heuristic depends on this roadmap's edges too (not only the base's): it is part of the key.
+    h_graph = node_cost_to_goal(roadmap, goal, node_cost_a)
+    if h_graph is not None:
+        if not math.isfinite(h_graph[start]):
+            return _fail("no_path", 0)  # not even without the heading constraint
+        h = h_graph.tolist()
     key = (start, goal, start_dir, arrivals, float(turn_weight_m), max_expansions,
-           np.asarray(node_cost).tobytes())
+           np.asarray(node_cost).tobytes(), h_graph.tobytes() if h_graph is not None else None)
     earlier = adj.searches.setdefault(key, [])
     for old in earlier:
         if _search_repeats(adj, base, old, kept):
@@ -219,6 +237,23 @@ def astar_roadmap(
     if res.status == "no_path":
         exhausted.append(np.frombuffer(closed_out[0], np.uint8)[:-1].astype(bool))
     return _copy_result(res)
+
+
+def node_cost_to_goal(roadmap: Roadmap, goal: int, node_cost) -> np.ndarray | None:
+    """Cheapest cost [m] from every node to ``goal`` over the roadmap's edges, heading constraint
+    dropped: a step u -> v costs ``step_m`` + ``node_cost[v]`` as in the search (inf: no path).
+
+    One Dijkstra from the goal over the reversed edges (the reverse of edge u -> v costs what
+    v -> u costs).  None when the roadmap holds an edge twice (no reverse map): the caller keeps
+    the Euclidean heuristic.
+    """
+    rev = roadmap.reverse_edge
+    if rev is None:
+        return None
+    step, src = roadmap.step_and_sources
+    n = roadmap.n_nodes
+    graph = csr_matrix((step[rev] + np.asarray(node_cost, float)[src], roadmap.indices, roadmap.indptr), shape=(n, n))
+    return dijkstra(graph, directed=True, indices=goal)
 
 
 def _first_rows(rows, limits, start_dir) -> list:

@@ -511,26 +511,44 @@ def test_a_search_from_inside_an_exhausted_one_fails_without_searching():
     """A heading-constrained search that empties its heap short of the goal is remembered: the same
     search again, or one from a start whose first states it closed, is no_path at once (0
     expansions); searches it cannot speak for (another goal, a start it never reached) still run
-    and give what a fresh roadmap gives."""
+    and give what a fresh roadmap gives.
+
+    The goal is connected over the nodes (the node-graph heuristic is finite, the search runs) but
+    not flyably: the only way to it leaves a straight line at 90 deg by a 10 m edge, a corner no
+    22 m turn fits, and the line ends in dead ends (no reversal at R > 0)."""
+    pts = np.array([[0, 0, 100], [200, 0, 100], [400, 0, 100],  # the line
+                    [200, 10, 100], [200, 210, 100], [200, 410, 100]], float)  # the branch to the goal 5
+    rm = roadmap_from_edges(pts, np.array([[0, 1], [1, 2], [1, 3], [3, 4], [4, 5]]))
+    kw = dict(node_risk=np.zeros(6), visit_counts=np.zeros(6, int), revisit_penalty=1.0, risk_weight_m=1.0,
+              turn_radius_m=22.0)
+    first = astar_roadmap(rm, 0, 5, **kw)
+    assert first.status == "no_path" and first.expansions > 0
+    again = astar_roadmap(rm, 0, 5, **kw)
+    assert again.status == "no_path" and again.expansions == 0
+    for start in (0, 2):  # every start on the line: no_path, as a fresh roadmap says
+        fresh = roadmap_from_edges(pts, rm.edges())
+        for heading in (None, 0.0, math.pi):
+            r = astar_roadmap(rm, start, 5, start_heading_rad=heading, **kw)
+            assert r.status == astar_roadmap(fresh, start, 5, start_heading_rad=heading, **kw).status == "no_path"
+    fresh = roadmap_from_edges(pts, rm.edges())
+    for start, goal in ((0, 2), (3, 5), (5, 3), (1, 5)):
+        res = astar_roadmap(rm, start, goal, **kw)
+        assert res.status == "found"
+        _same_result(res, astar_roadmap(fresh, start, goal, **kw))
+
+
+def test_a_goal_cut_off_over_the_nodes_is_no_path_without_searching():
+    """The heuristic is the cost to the goal over the nodes: a goal no node path reaches is known
+    unreachable before any state is expanded."""
     rng = np.random.default_rng(2)
     a = rng.uniform([0, 0, 95], [60, 60, 105], (6, 3))
     b = rng.uniform([340, 340, 95], [400, 400, 105], (6, 3))
-    pts = np.vstack([a, b])
-    rm = build_roadmap(pts, box_world(), UAV, k_neighbors=3, clearance_m=1.0)
+    rm = build_roadmap(np.vstack([a, b]), box_world(), UAV, k_neighbors=3, clearance_m=1.0)
     kw = dict(node_risk=np.zeros(12), visit_counts=np.zeros(12, int), revisit_penalty=1.0, risk_weight_m=1.0,
               turn_radius_m=22.0)
-    first = astar_roadmap(rm, 0, 11, **kw)
-    assert first.status == "no_path" and first.expansions > 0
-    again = astar_roadmap(rm, 0, 11, **kw)
-    assert again.status == "no_path" and again.expansions == 0
-    for start in range(6):  # every start in the cut-off part: no_path, as a fresh roadmap says
-        fresh = roadmap_from_edges(pts, rm.edges())
-        for heading in (None, 0.0, 2.0):
-            r = astar_roadmap(rm, start, 11, start_heading_rad=heading, **kw)
-            assert r.status == astar_roadmap(fresh, start, 11, start_heading_rad=heading, **kw).status == "no_path"
-    fresh = roadmap_from_edges(pts, rm.edges())
-    for start, goal in ((0, 5), (6, 11), (11, 6)):
-        _same_result(astar_roadmap(rm, start, goal, **kw), astar_roadmap(fresh, start, goal, **kw))
+    for start in range(6):
+        r = astar_roadmap(rm, start, 11, **kw)
+        assert r.status == "no_path" and r.expansions == 0
 
 
 @settings(max_examples=30, deadline=None)
