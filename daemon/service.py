@@ -52,6 +52,7 @@ from autonomy.core import FIRST_WAYPOINT_SEQ, Autonomy, MissionWaypoint, SetMiss
 from autonomy.coverage import CoverageRaster
 from autonomy.scenario import Wind
 from daemon.config import DaemonConfig
+from sensors.aio import cancel_and_wait, wait_for
 from daemon.status import StatusBus, event_message, status_message
 from daemon.vehicle import (
     MODE_AUTO,
@@ -309,8 +310,11 @@ class Daemon:
                                 ("autonomy", self._autonomy_loop()), ("status", self._status_loop()),
                                 ("watchdog", self._watchdog()))]
                             await stop.wait()
-                            for t in tasks:
-                                t.cancel()
+                            # Each task cancelled until it ends: the stop never rests on every
+                            # library honouring one cancel (a lost one hung the stop for ever).
+                            stubborn = await cancel_and_wait(tasks, what="daemon task")
+                            if stubborn:
+                                self.event("warning", f"stop: {', '.join(stubborn)} survived a cancel")
                     except* asyncio.CancelledError:
                         pass
                     self.notify.notify("STOPPING=1")
@@ -328,7 +332,7 @@ class Daemon:
         if snap is not None and snap.connected and snap.flying and fs != "continue" \
                 and self.state in ("flying", "paused"):
             try:
-                await asyncio.wait_for(v.set_mode(MODE_LOITER if fs == "loiter" else MODE_RTL), 2.0)
+                await wait_for(v.set_mode(MODE_LOITER if fs == "loiter" else MODE_RTL), 2.0)
                 self.event("warning", f"daemon stopping: failsafe {fs}")
             except (VehicleError, asyncio.TimeoutError) as e:
                 self.event("error", f"daemon stopping: failsafe {fs} failed: {e}")
@@ -1048,7 +1052,7 @@ class Daemon:
         period = 1.0 / self.cfg.status_hz
         while True:
             try:
-                await asyncio.wait_for(self._status_dirty.wait(), period)
+                await wait_for(self._status_dirty.wait(), period)
             except asyncio.TimeoutError:
                 pass
             self._status_dirty.clear()

@@ -46,6 +46,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from autonomy.scenario import Wind
+from sensors.aio import cancel_and_wait, wait_for
 
 log = logging.getLogger(__name__)
 mavsdk_log = logging.getLogger("mavsdk")
@@ -239,8 +240,7 @@ class VehicleLink:
 
     async def close(self) -> None:
         if self._supervisor is not None:
-            self._supervisor.cancel()
-            await asyncio.gather(self._supervisor, return_exceptions=True)
+            await cancel_and_wait([self._supervisor], what="vehicle link")
             self._supervisor = None
         await self._teardown()
 
@@ -255,7 +255,7 @@ class VehicleLink:
         cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
         self._mavsdk = Mavsdk(cfg)
         try:
-            await asyncio.wait_for(self._mavsdk.add_any_connection(self.url), self.timeout_s)
+            await wait_for(self._mavsdk.add_any_connection(self.url), self.timeout_s)
         except Exception as e:
             raise VehicleError(f"cannot open {self.url}: {e}") from e
         system = None
@@ -274,14 +274,12 @@ class VehicleLink:
         log.info("autopilot found on %s", self.url)
 
     async def _teardown(self) -> None:
-        for t in self._tasks:
-            t.cancel()
-        await asyncio.gather(*self._tasks, return_exceptions=True)
+        await cancel_and_wait(self._tasks, what="telemetry stream")
         self._tasks = []
         if self._mavsdk is not None:
             m, self._mavsdk = self._mavsdk, None
             try:
-                await asyncio.wait_for(asyncio.to_thread(m.destroy), 1.5)
+                await wait_for(asyncio.to_thread(m.destroy), 1.5)
             except Exception as e:  # noqa: BLE001 - shutdown goes on
                 log.warning("MAVSDK destroy: %s", e)
         self._system = None
@@ -345,7 +343,7 @@ class VehicleLink:
 
     async def wait_connected(self, timeout_s: float | None = None) -> None:
         try:
-            await asyncio.wait_for(self._connected_evt.wait(), timeout_s)
+            await wait_for(self._connected_evt.wait(), timeout_s)
         except asyncio.TimeoutError:
             raise VehicleTimeout(f"no autopilot heartbeat on {self.url} within {timeout_s:g} s") from None
 

@@ -33,6 +33,7 @@ import time
 from collections.abc import Callable, Mapping
 from typing import Any
 
+from .aio import wait_for
 from .messages import DEFAULT_LIMITS, DetectionMessage, DropCounters, MessageLimits, parse_detections
 from .zenoh_config import ZenohSettings, to_zenoh_config
 
@@ -69,7 +70,7 @@ async def open_session(settings: ZenohSettings, timeout_s: float = OPEN_TIMEOUT_
 
     config = to_zenoh_config(settings)
     try:
-        return await asyncio.wait_for(asyncio.to_thread(zenoh.open, config), timeout_s)
+        return await wait_for(asyncio.to_thread(zenoh.open, config), timeout_s)
     except asyncio.TimeoutError as e:
         raise FeedError(f"zenoh: session did not open within {timeout_s:g} s ({settings.connect or settings.listen})") from e
     except zenoh.ZError as e:
@@ -90,7 +91,7 @@ async def close_quietly(*entities: Any, session: Any = None, timeout_s: float = 
             session.close()
 
     try:
-        await asyncio.wait_for(asyncio.to_thread(work), timeout_s)
+        await wait_for(asyncio.to_thread(work), timeout_s)
         return True
     except asyncio.TimeoutError:
         log.warning("zenoh: close did not finish within %.1f s; abandoning it", timeout_s)
@@ -258,7 +259,7 @@ class DetectionFeed:
 
         if timeout_s is None:
             return await wait()
-        return await asyncio.wait_for(wait(), timeout_s)
+        return await wait_for(wait(), timeout_s)
 
     def __aiter__(self) -> "DetectionFeed":
         return self

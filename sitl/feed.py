@@ -49,6 +49,7 @@ import numpy as np
 
 from autonomy.scenario import Scenario
 from sensors.feed import ZenohPublisher, detections_key
+from sensors.aio import wait_for
 from sensors.messages import encode_detections
 from sensors.zenoh_config import ZenohSettings
 
@@ -324,7 +325,7 @@ async def _sleep_or_stop(delay_s: float, stop: asyncio.Event | None) -> None:
         await asyncio.sleep(delay_s)
         return
     try:
-        await asyncio.wait_for(stop.wait(), delay_s)
+        await wait_for(stop.wait(), delay_s)
     except asyncio.TimeoutError:
         pass
 
