@@ -567,7 +567,9 @@ class Daemon:
             return None if items is None else [list(vars(i).values()) for i in items]
 
         try:
-            self._write_state(MISSION_FILE, {"last_good": rows(last_good), "pending": rows(pending)})
+            # Durable: after a power loss mid-upload an old record would have the restarted daemon
+            # take the half-written mission for someone else's and fly it (1 ms here, more on SD).
+            self._write_state(MISSION_FILE, {"last_good": rows(last_good), "pending": rows(pending)}, durable=True)
         except OSError as e:
             log.warning("cannot save the mission record in %s: %s", self.state_dir, e)
 
@@ -586,13 +588,25 @@ class Daemon:
             log.warning("ignoring the mission record %s: %s", self.state_dir / MISSION_FILE, e)
             return None
 
-    def _write_state(self, name: str, fields: dict) -> None:
+    def _write_state(self, name: str, fields: dict, durable: bool = False) -> None:
         """``fields`` as the state file ``name``, this vehicle's and scenario's, written atomically
-        (a temporary file replaced: a daemon killed meanwhile leaves the previous one).  OSError."""
+        (a temporary file replaced: a daemon killed meanwhile leaves the previous one).  With
+        ``durable`` the data and the rename are on the disk when this returns (fsync of the file,
+        then of the directory): it survives the companion computer's power loss too.  OSError."""
         data = {"schema": 1, "scenario": self.scenario.name, "vehicle_id": self.cfg.vehicle_id, **fields}
         tmp = self.state_dir / (name + ".tmp")
-        tmp.write_text(json.dumps(data))
+        with open(tmp, "w") as f:
+            f.write(json.dumps(data))
+            if durable:
+                f.flush()
+                os.fsync(f.fileno())
         os.replace(tmp, self.state_dir / name)
+        if durable:
+            fd = os.open(self.state_dir, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
 
     def _read_state(self, name: str) -> dict | None:
         """The state file ``name`` parsed, if it is this vehicle's and scenario's; None if absent or

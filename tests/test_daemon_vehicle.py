@@ -296,6 +296,30 @@ def test_a_mission_record_that_does_not_parse_is_ignored_with_a_log_line(emu_sce
     assert service.Daemon._load_mission_record(d) is None
 
 
+def test_the_mission_record_is_on_the_disk_before_the_upload_the_progress_need_not_be(emu_scenario, tmp_path,
+                                                                                      monkeypatch):
+    """A record lost to a power cut mid-upload would make the restarted daemon take the half-written
+    mission for someone else's and fly it: the file and its rename are fsynced; the progress file
+    (coverage, rewritten every few seconds) is not worth an fsync each time."""
+    import os
+
+    import daemon.service as service
+    from tests.conftest_emulator import state_daemon
+
+    synced = []
+    real_fsync = os.fsync
+    monkeypatch.setattr(service.os, "fsync", lambda fd: (synced.append(os.path.basename(os.readlink(
+        f"/proc/self/fd/{fd}"))), real_fsync(fd))[1])
+    d = state_daemon(tmp_path, emu_scenario, "t1")
+    good = raw_items(emu_scenario, _pts((0, 300), (300, 300)))
+    service.Daemon._save_mission_record(d, good, good[:2])
+    assert synced == [service.MISSION_FILE + ".tmp", tmp_path.name]  # the data, then the directory's rename
+    assert service.Daemon._load_mission_record(d) == (good, good[:2])
+    synced.clear()
+    service.Daemon._write_state(d, service.PROGRESS_FILE, {"visited": []})
+    assert synced == []
+
+
 def test_someone_elses_mission_is_judged_on_two_reports_and_the_first_holds_the_steps():
     """Daemon._mission_replaced: one MISSION_CURRENT count that disagrees with the verified mission
     holds the steps (no progress counted on items that may be someone else's) without a word; the
