@@ -35,6 +35,9 @@ class AutopilotConfig:
     reconnect_after_s: float = 10.0  # lost this long: tear the MAVSDK instance down and connect anew
     upload_attempts: int = 4  # a mission change is tried this often (backoff doubling from 0.2 s)
     set_wp_radius: bool = True  # set WP_RADIUS at start to what the autonomy predicts with (the L1 distance)
+    # In flight, read the vehicle's mission back this often and compare it with the one last
+    # verified: another ground station's upload of the same item count is seen no other way. 0: off.
+    mission_audit_s: float = 10.0
 
 
 @dataclass(frozen=True)
@@ -150,6 +153,8 @@ def parse_config(raw: dict, source: str = "<config>", base_dir: Path | None = No
         kw["upload_attempts"] = v
     if "set_wp_radius" in ap_raw:
         kw["set_wp_radius"] = _bool(src, "autopilot.set_wp_radius", ap_raw["set_wp_radius"])
+    if "mission_audit_s" in ap_raw:
+        kw["mission_audit_s"] = _num(src, "autopilot.mission_audit_s", ap_raw["mission_audit_s"], strict=False)
     ap = AutopilotConfig(**kw)
 
     fs_raw = _table(src, raw, "failsafe")

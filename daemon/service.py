@@ -234,6 +234,7 @@ class Daemon:
         self._told_unverified = False  # the last mission_suspect the events told of
         self._replaced: tuple | None = None  # (items reported, own item then) once someone else's mission flies
         self._replaced_reports: set = set()  # stamps of the MISSION_CURRENT reports that disagreed
+        self.mission_audits = 0  # in-flight read-backs of the vehicle's mission (see _mission_audit_loop)
         self._own_seq = FIRST_WAYPOINT_SEQ
         self._refusal_key: tuple | None = None  # what the last refused start was refused for (told once)
         self._clear_headings: tuple | None = None  # ((buildings, wind e, wind n), "20-40, ... deg") of the last scan
@@ -308,6 +309,7 @@ class Daemon:
                             tasks = [tg.create_task(c, name=n) for n, c in (
                                 ("lifecycle", self._lifecycle()), ("feed", self._feed_loop()),
                                 ("autonomy", self._autonomy_loop()), ("status", self._status_loop()),
+                                ("mission-audit", self._mission_audit_loop()),
                                 ("watchdog", self._watchdog()))]
                             await stop.wait()
                             # Each task cancelled until it ends: the stop never rests on every
@@ -882,12 +884,42 @@ class Daemon:
         self._replaced_reports.add(at)
         if len(self._replaced_reports) < 2:
             return True  # no step (no progress counted on items that may be someone else's) until the next report
-        self._replaced = (n, self._own_seq)
-        self.event("warning", f"the vehicle's mission was changed by someone else ({n} items, not the "
-                   f"{len(v.last_good)} this daemon verified): the autonomy stands by; resume or replan plans "
-                   "the rest of the survey from where the aircraft is")
-        self.set_state("paused", "the vehicle's mission was changed by someone else")
+        self._stand_by_for_foreign_mission(n, f"{n} items, not the {len(v.last_good)} this daemon verified")
         return True
+
+    def _stand_by_for_foreign_mission(self, n_items: int, how: str) -> None:
+        """Someone else's mission of ``n_items`` flies (``how``: what showed it): the autonomy stands by (state
+        paused, no step) until ``resume`` or ``replan`` plans the rest of the survey from where the
+        aircraft is (:meth:`_replan`, which plans on from the item of its own mission it flew)."""
+        self._replaced = (n_items, self._own_seq)
+        self.event("warning", f"the vehicle's mission was changed by someone else ({how}): the autonomy stands "
+                   "by; resume or replan plans the rest of the survey from where the aircraft is")
+        self.set_state("paused", "the vehicle's mission was changed by someone else")
+
+    async def _mission_audit_loop(self) -> None:
+        """Every ``autopilot.mission_audit_s`` in flight, the vehicle's mission read back and compared
+        with the one last verified (:meth:`VehicleLink.audit_mission`): an upload by another ground
+        station with the same item count changes nothing that MISSION_CURRENT reports, so
+        :meth:`_mission_replaced` cannot see it; flying it the autonomy would count progress on
+        items that are not its own.  A failed download is retried at the next period."""
+        period = self.cfg.autopilot.mission_audit_s
+        if period <= 0:
+            await asyncio.Event().wait()  # off: idle until the stop cancels it (a TaskGroup member)
+        while True:
+            await asyncio.sleep(period)
+            v = self.vehicle
+            if (v is None or not v.connected or self._replaced is not None or not v.snapshot.flying
+                    or self.state not in ("flying", "paused", "complete")):
+                continue
+            try:
+                got = await v.audit_mission()
+            except VehicleError as e:
+                log.info("mission audit: %s; asking again in %g s", e, period)
+                continue
+            self.mission_audits += 1
+            if got is not None and self._replaced is None:
+                self._stand_by_for_foreign_mission(len(got), f"read back, its {len(got)} items differ from the "
+                                                   f"{len(v.last_good)} this daemon verified")
 
     def _mission_unverified(self, suspect: bool) -> bool:
         """``suspect`` (VehicleLink.mission_suspect, which the link restores by itself), told on

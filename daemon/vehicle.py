@@ -627,6 +627,24 @@ class VehicleLink:
         log.warning("the last good mission (%d items) restored on the vehicle, current item %d", len(good), seq)
         return True
 
+    async def audit_mission(self) -> list[RawItem] | None:
+        """The vehicle's mission read back, if it is no longer the one last verified (another
+        ground station uploaded one: same item count or not); None if it still is, or if it
+        cannot be judged now (a change of ours under way, nothing verified yet, the mission
+        suspect: those paths verify it themselves).  VehicleError if the download fails (the
+        autopilot refuses one while someone uploads: the next audit asks again).
+
+        Holds the mission lock for the download (MAVSDK runs one mission transfer at a time, and
+        a change must not be judged half-way): a change asked for meanwhile waits that long."""
+        if self._mission_lock.locked() or self.last_good is None or self.mission_suspect:
+            return None
+        async with self._mission_lock:
+            good = self.last_good
+            if good is None or self.mission_suspect:
+                return None
+            got = await self.download()
+            return None if same_mission(got, good) else got
+
     async def restore_mission(self) -> bool:
         """If a cut-off change left the vehicle's mission unverified (:attr:`mission_suspect`),
         make it the last good one now; True if it had to be re-uploaded.  VehicleError if the

@@ -19,6 +19,7 @@ def test_shipped_configs_parse():
     assert cfg.vehicle_id == "uav1" and not cfg.auto_start
     assert cfg.failsafe.feed_loss == "loiter" and cfg.autopilot.url.startswith("serial://")
     assert not cfg.zenoh.multicast_scouting
+    assert cfg.autopilot.mission_audit_s == 10.0
     sitl = load_config(ROOT / "config" / "sitl.toml")
     assert sitl.auto_start and sitl.autopilot.url == "udpin://127.0.0.1:14550"
     assert sitl.load_scenario().name == "dtu-paper"
@@ -36,6 +37,8 @@ def _write(tmp_path, text):
     ("[autopilot]\nurl = 'http://x'\n", "autopilot.url"),
     ("[autopilot]\ntimeout_s = -1\n", "autopilot.timeout_s"),
     ("[autopilot]\nupload_attempts = 0\n", "autopilot.upload_attempts"),
+    ("[autopilot]\nmission_audit_s = -1\n", "autopilot.mission_audit_s"),
+    ("[autopilot]\nmission_audit_s = 'often'\n", "autopilot.mission_audit_s"),
     ("[failsafe]\nfeed_loss = 'panic'\n", "failsafe.feed_loss"),
     ("[failsafe]\nwhat = 1\n", "failsafe.what"),
     ("[zenoh]\nmode = 'router'\n", "zenoh.mode"),

@@ -42,7 +42,8 @@ def plan():
 def _raw_cfg(port, zport, state_dir, **kw):
     raw = {"vehicle_id": "t1", "scenario": str(SCENARIO_PATH), "state_dir": str(state_dir), "auto_start": False,
            "clock_scale": 5.0, "status_hz": 5.0,
-           "autopilot": {"url": f"udpin://127.0.0.1:{port}", "heartbeat_timeout_s": 2.0, "upload_attempts": 3},
+           "autopilot": {"url": f"udpin://127.0.0.1:{port}", "heartbeat_timeout_s": 2.0, "upload_attempts": 3,
+                         "mission_audit_s": 1.0},
            "zenoh": {"mode": "peer", "listen": [f"tcp/127.0.0.1:{zport}"], "multicast_scouting": False}}
     raw.update(kw)
     return raw
@@ -241,6 +242,31 @@ async def test_a_mission_uploaded_by_another_ground_station_in_flight_stands_the
     await async_wait_until(lambda: d.state == "flying", 10.0, "flying the survey again")
     assert d.mission_changes == changes + 1 and em.mission_items() != held
     assert len(em.mission_items()) == len(d.vehicle.last_good) and d._replaced is None
+
+
+async def test_another_stations_upload_of_the_same_item_count_is_seen_by_the_in_flight_audit(running):
+    """MISSION_CURRENT's count cannot tell this upload from ours: the audit's read-back does."""
+    import dataclasses
+
+    em, d, client, col = running
+    assert (await _cmd(client, "start"))["ok"]
+    await async_wait_until(lambda: em.current_index >= 3, 60.0, "past the entry")
+    audits = d.mission_audits
+    await async_wait_until(lambda: d.mission_audits >= audits + 1, 5.0, "an audit that agrees")
+    assert d.state == "flying"  # our own mission read back: nothing to say
+    ours = list(d.vehicle.last_good)
+    k = len(ours) - 2  # a waypoint ahead moved ~30 m north: same count, another mission
+    foreign = ours[:k] + [dataclasses.replace(ours[k], x=ours[k].x + 2700)] + ours[k + 1:]
+    em.other_gcs_upload(foreign)
+    await async_wait_until(lambda: d.state == "paused", 5.0, "standing by")
+    assert any("read back" in e["message"] and "someone else" in e["message"] for e in d.events)
+    changes, held = d.mission_changes, em.mission_items()
+    await asyncio.sleep(1.5)
+    assert d.mission_changes == changes and em.mission_items() == held  # nothing written over it
+    r = await _cmd(client, "resume")
+    assert r["ok"], r
+    await async_wait_until(lambda: d.state == "flying", 10.0, "flying the survey again")
+    assert d.mission_changes == changes + 1 and d._replaced is None and em.mission_items() != held
 
 
 async def test_a_mission_changed_on_the_ground_is_uploaded_again_before_the_take_off(running, emu_scenario):

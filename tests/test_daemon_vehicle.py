@@ -333,6 +333,7 @@ def test_someone_elses_mission_is_judged_on_two_reports_and_the_first_holds_the_
     d = types.SimpleNamespace(_replaced=None, _replaced_reports=set(), _own_seq=7, vehicle=v,
                               event=lambda kind, message, **f: events.append((kind, message)),
                               set_state=lambda st, why="": states.append(st))
+    d._stand_by_for_foreign_mission = lambda n, how: service.Daemon._stand_by_for_foreign_mission(d, n, how)
 
     def report(n, at, flying=True):
         v.snapshot = types.SimpleNamespace(mission_count_reported=n, mission_count_mono_s=at, flying=flying)
