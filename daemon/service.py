@@ -487,6 +487,8 @@ class Daemon:
                     told = True
                 await asyncio.sleep(1.0)
         saved = self._load_progress()
+        if saved and saved.get("own_seq", 0) >= FIRST_WAYPOINT_SEQ:
+            self._own_seq = int(saved["own_seq"])
         items, finish = self._vehicle_mission_on_reattach(items)
         if finish:
             seq = min(max(v.snapshot.mission_current, 1), len(items) - 1)
@@ -522,7 +524,11 @@ class Daemon:
         mode = v.snapshot.custom_mode
         self.event("info", f"re-attached to a flying vehicle (mode {v.snapshot.mode}, item {v.snapshot.mission_current}, "
                    f"{len(a.visited)} milestones visited before)")
-        self.set_state("flying" if mode == MODE_AUTO else ("returning" if mode == MODE_RTL else "paused"), "re-attached")
+        if self._replaced is not None:
+            self.set_state("paused", "re-attached to a vehicle flying someone else's mission")
+        else:
+            self.set_state("flying" if mode == MODE_AUTO else ("returning" if mode == MODE_RTL else "paused"),
+                           "re-attached")
 
     def _vehicle_mission_on_reattach(self, items: list) -> tuple[list, bool]:
         """The mission to take over from a flying vehicle whose mission read back as ``items``,
@@ -536,11 +542,14 @@ class Daemon:
           (ArduPilot writes items as they arrive), so the last verified mission is restored
           (:meth:`VehicleLink.begin_restore`; no autonomy step until it holds);
         * neither, with no change under way: someone else (another ground station) changed the
-          mission; it is flown as found and said so;
+          mission while this daemon was down.  As in flight (:meth:`_mission_replaced`) the
+          autonomy stands by (its own mission restored as the one it last verified, no step)
+          until ``resume`` or ``replan`` plans the rest of the survey from where the aircraft is;
+          the aircraft flies the other mission meanwhile, untouched;
         * no record (the first run on this state directory): taken over as found.
 
-        Returns (the mission the autonomy should take as flying -- the last good one if it is
-        being restored --, whether its current item must be set again)."""
+        Returns (the mission the autonomy takes as its own -- the last good one if it is being
+        restored or someone else's flies --, whether its current item must be set again)."""
         v = self.vehicle
         good, pending = self._mission_record if self._mission_record is not None else (None, None)
         if good is None or same_mission(items, good):
@@ -557,11 +566,10 @@ class Daemon:
                        f"when the daemon stopped; restoring the last verified one ({len(good)} items)")
             v.begin_restore(good)
             return list(good), False
-        v.adopt_mission(items)
-        self._save_mission_record(items, None)
-        self.event("warning", f"re-attach: the vehicle's mission ({len(items)} items) is not the one this daemon "
-                   "last verified: changed by someone else; flying it as found")
-        return items, False
+        v.adopt_mission(good)  # ours, as in flight after someone else's upload (the record stays)
+        self._stand_by_for_foreign_mission(len(items), f"re-attach: the vehicle's {len(items)} items are not the "
+                                           f"{len(good)} this daemon last verified")
+        return list(good), False
 
     def _save_mission_record(self, last_good, pending) -> None:
         """Persist (last_good, pending) atomically (VehicleLink.on_mission_record)."""
@@ -1162,6 +1170,9 @@ class Daemon:
             "saved_unix": time.time(),
             "visited": sorted(int(m) for m in a.visited), "unsafe": sorted(int(m) for m in a.unsafe),
             "replans": dict(a.replans), "entered": self._entered,
+            # The item of this daemon's mission being flown: a restart that finds someone else's
+            # mission on the vehicle plans on from here when the operator resumes (see _reattach).
+            "own_seq": int(self._own_seq),
             "mission": [[*map(float, w.pos_enu_m), w.role, None if w.milestone is None else int(w.milestone)]
                         for w in a.mission],
             "coverage_fraction": self.raster.fraction,
@@ -1204,7 +1215,8 @@ def _progress_ok(d) -> bool:
 
     return (isinstance(d, dict) and ints(d.get("visited", [])) and ints(d.get("unsafe", []))
             and isinstance(d.get("replans", {}), dict) and all(isinstance(n, int) for n in d.get("replans", {}).values())
-            and isinstance(d.get("mission", []), list) and all(waypoint(w) for w in d.get("mission", [])))
+            and isinstance(d.get("mission", []), list) and all(waypoint(w) for w in d.get("mission", []))
+            and isinstance(d.get("own_seq", 0), int) and not isinstance(d.get("own_seq", 0), bool))
 
 
 async def run_until_signalled(config: DaemonConfig, scenario=None) -> int:

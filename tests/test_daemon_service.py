@@ -269,6 +269,54 @@ async def test_another_stations_upload_of_the_same_item_count_is_seen_by_the_in_
     assert d.mission_changes == changes + 1 and d._replaced is None and em.mission_items() != held
 
 
+async def test_a_daemon_restarted_over_someone_elses_mission_stands_by_until_resume(make_emulator, plan, tmp_path):
+    """Changed by another ground station while the daemon was down: the restarted daemon treats it
+    as it would in flight -- the vehicle's mission untouched, the autonomy standing by on its own
+    progress -- and resume plans the rest of its survey from where the aircraft is."""
+    import dataclasses
+
+    em, port = make_emulator(speedup=5.0, boot_s=1.0, gps_fix_s=2.0, mission_retry_s=0.3, mission_timeout_s=1.5)
+    em.start()
+    zport = _tcp_port()
+    cfg = parse_config(_raw_cfg(port, zport, tmp_path / "state", auto_start=True), "test")
+
+    async def run_daemon():
+        d = Daemon(cfg, None, notifier=SdNotify(path=""), plan=plan)
+        stop = asyncio.Event()
+        return d, stop, asyncio.create_task(d.run(stop))
+
+    d, stop, task = await run_daemon()
+    await async_wait_until(lambda: d.state == "flying" and em.current_index >= 3, 60.0, "flying the survey")
+    ours = list(d.vehicle.last_good)
+    stop.set()
+    assert await asyncio.wait_for(task, 5.0) == 0
+    progress = json.loads((tmp_path / "state" / "progress.json").read_text())
+    assert progress["own_seq"] >= 2  # (telemetry of the current item lags the emulator a little)
+    k = len(ours) - 2
+    em.other_gcs_upload(ours[:k] + [dataclasses.replace(ours[k], y=ours[k].y + 3000)] + ours[k + 1:])
+    held = em.mission_items()
+    d, stop, task = await run_daemon()
+    try:
+        await async_wait_until(lambda: any("re-attach" in e["message"] and "someone else" in e["message"]
+                                           for e in d.events), 30.0, "someone else's mission told")
+        await async_wait_until(lambda: d.state == "paused", 5.0, "standing by")
+        assert d._replaced == (len(held), progress["own_seq"]) and d.vehicle.last_good == ours
+        await asyncio.sleep(1.5)
+        assert em.mission_items() == held and d.mission_changes == 0 and em.custom_mode == 10
+        client = await asyncio.to_thread(_client, zport)
+        try:
+            r = await asyncio.to_thread(send_command, client, "t1", "resume", 10.0)
+        finally:
+            client.close()
+        assert r["ok"], r
+        await async_wait_until(lambda: d.state == "flying", 10.0, "flying its survey again")
+        assert d.mission_changes == 1 and em.mission_items() != held and d._replaced is None
+        assert em.reached.count(1) == 1  # never a second take-off
+    finally:
+        stop.set()
+        assert await asyncio.wait_for(task, 5.0) == 0
+
+
 async def test_a_mission_changed_on_the_ground_is_uploaded_again_before_the_take_off(running, emu_scenario):
     em, d, client, col = running
     ours = list(d.vehicle.last_good)

@@ -248,10 +248,14 @@ def _reattach_daemon(record, tmp_path):
     events, saved, restored = [], [], []
     vehicle = types.SimpleNamespace(last_good=None, begin_restore=lambda good: restored.append(list(good)))
     vehicle.adopt_mission = lambda items: setattr(vehicle, "last_good", list(items))
-    d = types.SimpleNamespace(vehicle=vehicle, _mission_record=record,
+    d = types.SimpleNamespace(vehicle=vehicle, _mission_record=record, _replaced=None, _own_seq=5,
                               _save_mission_record=lambda g, p: saved.append((g, p)),
-                              event=lambda kind, message, **f: events.append((kind, message)))
-    return (lambda items: service.Daemon._vehicle_mission_on_reattach(d, items)), vehicle, events, saved, restored
+                              event=lambda kind, message, **f: events.append((kind, message)),
+                              set_state=lambda st, why="": events.append(("state", st)))
+    d._stand_by_for_foreign_mission = lambda n, how: service.Daemon._stand_by_for_foreign_mission(d, n, how)
+    judge = (lambda items: service.Daemon._vehicle_mission_on_reattach(d, items))
+    judge.daemon = d
+    return judge, vehicle, events, saved, restored
 
 
 def test_a_restarted_daemon_judges_the_vehicles_mission_by_the_record_of_the_last_run(emu_scenario, tmp_path):
@@ -269,10 +273,12 @@ def test_a_restarted_daemon_judges_the_vehicles_mission_by_the_record_of_the_las
     judge, vehicle, events, saved, restored = _reattach_daemon((good, new), tmp_path)
     assert judge(list(mixed)) == (good, False) and restored == [good]
     assert events[0][0] == "error" and "half-written" in events[0][1]
-    # No change under way, yet another mission: someone else's; flown as found, said so.
+    # No change under way, yet another mission: someone else's.  As in flight, the autonomy stands
+    # by on its own mission (the vehicle's is left alone) until resume / replan; said so.
     judge, vehicle, events, saved, restored = _reattach_daemon((good, None), tmp_path)
-    assert judge(list(new)) == (new, False) and not restored and vehicle.last_good == new
-    assert events[0][0] == "warning" and "someone else" in events[0][1] and saved == [(new, None)]
+    assert judge(list(new)) == (good, False) and not restored and vehicle.last_good == good and not saved
+    assert judge.daemon._replaced == (len(new), 5)  # plans on from its own item 5 on resume
+    assert events[0][0] == "warning" and "someone else" in events[0][1] and ("state", "paused") in events
     # No record (a first run on this state directory): as found.
     judge, vehicle, events, saved, restored = _reattach_daemon(None, tmp_path)
     assert judge(list(mixed)) == (mixed, False) and not restored and not events
