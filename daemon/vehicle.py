@@ -57,6 +57,7 @@ MODE_NAMES = {0: "MANUAL", 1: "CIRCLE", 2: "STABILIZE", 5: "FBWA", 6: "FBWB", 7:
 MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_DO_CHANGE_SPEED = 178
 MAV_CMD_DO_SET_MISSION_CURRENT = 224
+AUDIT_GRACE_S = 0.05  # a mission change waits this long for a running audit's read-back, then preempts it
 MAV_CMD_COMPONENT_ARM_DISARM = 400
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
 MAVLINK_MSG_ID_WIND = 168  # ardupilotmega: ArduPilot's wind estimate
@@ -217,6 +218,8 @@ class VehicleLink:
         self._mission_lock = asyncio.Lock()  # one mission change or restore at a time
         self._lost_evt: asyncio.Event | None = None  # set while the link is lost: calls in flight end
         self._restoring: asyncio.Task | None = None  # the background restore (_reconcile), if running
+        self._audit_dl: asyncio.Future | None = None  # the mission audit's read-back, while it runs
+        self.audits_preempted = 0
         self.reconnects = 0
         self.upload_failures = 0
         self.on_change = None  # callable(snapshot) on armed/mode/connected/mission-current changes
@@ -556,6 +559,7 @@ class VehicleLink:
     async def set_mission(self, items: Sequence[RawItem], current_seq: int | None) -> None:
         """Upload, verify by download, then set the current item (see the module docstring)."""
         check_layout(items)
+        await self._preempt_audit()
         async with self._mission_lock:
             await self._set_mission(items, current_seq)
 
@@ -635,15 +639,50 @@ class VehicleLink:
         autopilot refuses one while someone uploads: the next audit asks again).
 
         Holds the mission lock for the download (MAVSDK runs one mission transfer at a time, and
-        a change must not be judged half-way): a change asked for meanwhile waits that long."""
+        a change must not be judged half-way).  A change asked for meanwhile waits at most
+        :data:`AUDIT_GRACE_S` for it, then preempts it (:meth:`_preempt_audit`): an audit never
+        holds a dodge for a stalled read-back's timeout."""
         if self._mission_lock.locked() or self.last_good is None or self.mission_suspect:
             return None
         async with self._mission_lock:
             good = self.last_good
             if good is None or self.mission_suspect:
                 return None
-            got = await self.download()
+            dl = self._audit_dl = asyncio.ensure_future(self.download())
+            try:
+                await asyncio.wait({dl})  # (a preempting change cancels dl, not this task)
+            finally:
+                self._audit_dl = None
+                if not dl.done():
+                    dl.cancel()  # this task was cancelled (a stop)
+            if dl.cancelled():
+                await self._cancel_download()
+                return None
+            got = dl.result()  # VehicleError as the download raised it
             return None if same_mission(got, good) else got
+
+    async def _preempt_audit(self) -> None:
+        """A change wants the mission lock: let a running audit's read-back finish if it does within
+        :data:`AUDIT_GRACE_S`, else cancel it (the next audit asks again)."""
+        dl = self._audit_dl
+        if dl is None or dl.done():
+            return
+        try:
+            await wait_for(asyncio.shield(dl), AUDIT_GRACE_S)
+        except Exception:  # noqa: BLE001 - a timeout, or the audit's own failure: not the change's business
+            pass
+        if not dl.done():
+            dl.cancel()
+            self.audits_preempted += 1
+            log.info("mission audit preempted by a mission change")
+
+    async def _cancel_download(self) -> None:
+        """End MAVSDK's side of a cancelled read-back (its transfer queue would hold the change's
+        upload until the download timed out)."""
+        try:
+            await self._call("cancel mission download", self.mission_raw.cancel_mission_download, 1.0)
+        except VehicleError as e:
+            log.debug("cancel mission download: %s", e)
 
     async def restore_mission(self) -> bool:
         """If a cut-off change left the vehicle's mission unverified (:attr:`mission_suspect`),

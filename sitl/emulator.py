@@ -200,6 +200,7 @@ class Faults:
     denied_modes: set[int] = field(default_factory=set)
     denied_commands: set[int] = field(default_factory=set)  # MAV_CMD numbers answered MAV_RESULT_DENIED
     silent_until_real: float = 0.0
+    ignore_item_requests: int = 0  # download item requests left unanswered (-1: all), as a congested link
 
 
 class RawItem(NamedTuple):
@@ -690,6 +691,11 @@ class ArduPlaneEmulator:
             new = [self._convert_item(m, True) for m in msgs]
             new[0] = self._home_item()
             self._set_mission(new)
+
+    def stall_downloads(self, requests: int = -1) -> None:
+        """Leave the next ``requests`` download item requests unanswered (-1: every one until cleared)."""
+        with self._lock:
+            self.faults.ignore_item_requests = int(requests)
 
     def clear_faults(self) -> None:
         with self._lock:
@@ -1538,6 +1544,9 @@ class ArduPlaneEmulator:
         if mtype != M.MAV_MISSION_TYPE_MISSION or not 0 <= msg.seq < len(self._mission):
             self._mission_ack(link, peer, msg, M.MAV_MISSION_INVALID_SEQUENCE, mtype)
             return
+        if self.faults.ignore_item_requests:
+            self.faults.ignore_item_requests -= self.faults.ignore_item_requests > 0
+            return  # lost: the client asks again after its timeout
         it = self._mission[msg.seq]
         current = 1 if msg.seq == self.nav.current_index else 0
         sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 
 import numpy as np
 import pytest
@@ -137,6 +138,33 @@ async def test_a_refused_current_item_leaves_the_verified_new_mission_as_the_las
         await v.set_mission(new, 3)
     assert v.last_good == new and not v.mission_suspect  # the new mission is on the vehicle, verified
     assert same_mission(await v.download(), new)
+
+
+async def test_the_mission_audit_sees_another_upload_and_never_holds_a_change_for_a_stalled_read_back(link, emu_scenario):
+    import time
+
+    em, v = link
+    ours = raw_items(emu_scenario, _pts((0, 300), (300, 300), (300, 0)))
+    await v.set_mission(ours, None)
+    assert await v.audit_mission() is None  # our own mission read back
+    # A read-back that stalls (item requests lost): a change asked for meanwhile preempts it.
+    em.stall_downloads(-1)
+    audit = asyncio.create_task(v.audit_mission())
+    await asyncio.sleep(0.3)
+    assert v.mission_changing and not audit.done()  # the audit holds the lock, waiting for items
+    em.clear_faults()
+    new = raw_items(emu_scenario, _pts((0, 200), (200, 200), (200, 0)))
+    t0 = time.monotonic()
+    await v.set_mission(new, 3)
+    took = time.monotonic() - t0
+    assert await audit is None and v.audits_preempted == 1  # the change waited its grace, then preempted
+    assert took < 1.5, took  # and MAVSDK's transfer queue did not hold the upload behind the read-back
+    assert v.last_good == new and not v.mission_suspect and same_mission(await v.download(), new)
+    # Another station's upload of the same item count: seen.
+    moved = new[:3] + [dataclasses.replace(new[3], x=new[3].x + 2700)] + new[4:]
+    em.other_gcs_upload(moved)
+    got = await v.audit_mission()
+    assert got is not None and same_mission(got, moved) and v.last_good == new
 
 
 async def test_ten_seconds_of_silence_then_reconnection(link, emu_scenario):
