@@ -334,6 +334,10 @@ def _sample_breakdown(rec: dict, t_pub: float, t_ack: float, t_cur: float) -> di
            "step_cpu_ms": st[4] * 1e3, "action": st[3]}
     if up:
         out["to_upload_ms"] = (up[0] - st[1]) * 1e3
+        sm = first("set_mission", st[1] - 1e-4, up[0] + 1e-4)
+        if sm:  # to_upload split: the step's result reaching apply(), then the lock and the record
+            out["to_set_mission_ms"] = (sm[0] - st[1]) * 1e3
+            out["set_mission_to_upload_ms"] = (up[0] - sm[0]) * 1e3
         out["upload_ms"] = (up[1] - up[0]) * 1e3
     if dl:
         out["verify_ms"] = (dl[1] - dl[0]) * 1e3
@@ -476,7 +480,8 @@ def bench_latency(samples: int = 50, per_flight: int = 10, *, speedup: float = 3
     from_conflict = _pcts(r["from_conflict_ms"] for r in rows if "from_conflict_ms" in r)
     ack = _pcts(r["ack_ms"] for r in rows)
     phases = {}
-    for key in ("feed_ms", "react_ms", "wait_ms", "step_ms", "step_cpu_ms", "to_upload_ms", "upload_ms", "verify_ms", "set_current_ms"):
+    for key in ("feed_ms", "react_ms", "wait_ms", "step_ms", "step_cpu_ms", "to_upload_ms", "to_set_mission_ms",
+                "set_mission_to_upload_ms", "upload_ms", "verify_ms", "set_current_ms"):
         vals = [r[key] for r in rows if key in r]
         if vals:
             phases[key] = {"p50": float(np.percentile(vals, 50)), "p99": float(np.percentile(vals, 99)),
@@ -791,6 +796,7 @@ def _instrument(rec: dict) -> None:
     Autonomy.step = step_timed
 
     wrap_sync(Tracker, "update", "tracker", lambda r: (sum(1 for t in r if t.confirmed),))
+    wrap_async(VehicleLink, "set_mission", "set_mission")
     wrap_async(VehicleLink, "_upload", "upload")
     wrap_async(VehicleLink, "download", "download")
     wrap_async(VehicleLink, "set_current", "set_current")
