@@ -9,15 +9,19 @@ state change), ``uav/<id>/command`` (queryable: ``{"command": ...}`` ->
 Zenoh calls the queryables on its own threads.  The status queryable answers
 from the last encoded status (no loop round trip); the command queryable
 hands the command to the event loop with ``run_coroutine_threadsafe`` and
-waits (bounded) for its answer on the Zenoh thread.
+waits (bounded) for its answer on the Zenoh thread.  Events are published
+from a thread of their own (the event pump, a bounded queue that drops its
+oldest): their publisher blocks under congestion, and the event loop must not.
 """
 
 from __future__ import annotations
 
 import asyncio
+import collections
 import json
 import logging
 import math
+import threading
 import time
 from typing import Any, Awaitable, Callable
 
@@ -28,6 +32,10 @@ COMMANDS = ("start", "pause", "resume", "return", "replan")
 STATES = ("connecting", "planning", "ready", "flying", "paused", "returning", "complete", "link_lost", "stopped")
 EVENT_KINDS = ("decision", "replan", "warning", "error", "state", "info", "command")
 COMMAND_TIMEOUT_S = 10.0
+# Events wait here for the network (their publisher blocks under congestion, on its own thread);
+# beyond this many the oldest is dropped and counted.  The stop gives the last ones this long.
+EVENT_QUEUE = 256
+EVENT_DRAIN_S = 1.0
 
 STATUS_KEYS = ("schema", "stamp", "vehicle_id", "state", "position", "mission", "coverage_fraction", "tracks",
                "last_decision", "link")
@@ -127,7 +135,12 @@ class StatusBus:
         self._entities: list = []
         self._last_status = _dumps({})
         self.published = {"status": 0, "tracks": 0, "events": 0}
+        self.dropped = {"events": 0}  # events lost to a full EVENT_QUEUE (a network stalled that long)
         self.commands_answered = 0
+        self._events: collections.deque = collections.deque()
+        self._events_cond = threading.Condition()
+        self._events_closing = False
+        self._event_pump: threading.Thread | None = None
 
     def __enter__(self) -> "StatusBus":
         import zenoh
@@ -137,9 +150,14 @@ class StatusBus:
         cc = zenoh.CongestionControl.DROP
         self._pub = {k: self.session.declare_publisher(self.keys[k], encoding=enc, congestion_control=cc)
                      for k in ("status", "tracks")}
-        # Events are rare and matter: blocked rather than dropped under congestion.
+        # Events are rare and matter: blocked rather than dropped under congestion -- on the event
+        # pump's thread: a put that blocks (a slow or lost ground link: up to Zenoh's
+        # wait_before_close, seconds) must never hold the event loop, which flies the aircraft.
         self._pub["events"] = self.session.declare_publisher(self.keys["events"], encoding=enc,
                                                              congestion_control=zenoh.CongestionControl.BLOCK)
+        self._events_closing = False
+        self._event_pump = threading.Thread(target=self._pump_events, name="event-pump", daemon=True)
+        self._event_pump.start()
         self._entities = list(self._pub.values())
         self._entities.append(self.session.declare_queryable(self.keys["status"], self._on_status_query))
         self._entities.append(self.session.declare_queryable(self.keys["command"], self._on_command_query))
@@ -149,6 +167,15 @@ class StatusBus:
         self.close()
 
     def close(self) -> None:
+        pump, self._event_pump = self._event_pump, None
+        if pump is not None:
+            with self._events_cond:
+                self._events_closing = True
+                self._events_cond.notify()
+            pump.join(EVENT_DRAIN_S)  # the last events (the stop's own) get out if the network lets them
+            if pump.is_alive():
+                log.warning("zenoh: %d events not sent within %.1f s of the stop (the publisher is blocked)",
+                            len(self._events), EVENT_DRAIN_S)
         for e in self._entities:
             try:
                 e.undeclare()
@@ -179,7 +206,25 @@ class StatusBus:
             return True
 
     def publish_event(self, msg: dict) -> None:
-        self._put("events", _dumps(msg))
+        """Queue ``msg`` for the event pump (never blocks: a full queue drops its oldest, counted)."""
+        payload = _dumps(msg)
+        with self._events_cond:
+            if len(self._events) >= EVENT_QUEUE:
+                self._events.popleft()
+                self.dropped["events"] += 1
+            self._events.append(payload)
+            self._events_cond.notify()
+
+    def _pump_events(self) -> None:
+        """The event publisher's thread: the queue in order, until closed and drained."""
+        while True:
+            with self._events_cond:
+                while not self._events and not self._events_closing:
+                    self._events_cond.wait()
+                if not self._events:
+                    return
+                payload = self._events.popleft()
+            self._put("events", payload)
 
     # -- Zenoh threads ----------------------------------------------------------
 
