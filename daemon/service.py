@@ -1094,6 +1094,7 @@ class Daemon:
                 "replans": dict(a.replans) if a else {"speed": 0, "local": 0, "global": 0},
                 "plan_time_s": self.plan_time_s, "mission_changes": self.mission_changes,
                 "mission_failures": self.mission_failures, "tick_errors": self.tick_errors,
+                "events_dropped": self.bus.dropped["events"] if self.bus is not None else 0,  # a stalled ground link
                 "feed": self.feed.stats() if self.feed else {},
                 "mission_time_s": self.now_s(),
                 "entry_seq": a.entry_seq if a else FIRST_WAYPOINT_SEQ,  # the survey starts past this item

@@ -133,7 +133,7 @@ async def test_commands_status_and_events(running):
     from daemon.status import query_status
 
     st = await asyncio.to_thread(query_status, client, "t1")
-    assert validate_status(st) == [] and st["vehicle_id"] == "t1"
+    assert validate_status(st) == [] and st["vehicle_id"] == "t1" and st["events_dropped"] == 0
     bad = await asyncio.to_thread(lambda: list(client.get("uav/t1/command", payload=b"{]", timeout=5)))
     assert json.loads(bad[0].ok.payload.to_bytes())["ok"] is False
     await asyncio.sleep(0.5)
