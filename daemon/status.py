@@ -312,6 +312,9 @@ def _render(status: dict | None, events: list[dict], tracks: dict | None):
     if isinstance(errors, int) and errors > 0:
         t.add_row("autonomy", f"[bold red]{errors} failed steps[/] (see the error events; 3 in a row apply the "
                   "daemon_loss failsafe)")
+    lost = status.get("events_dropped")
+    if isinstance(lost, int) and lost > 0:
+        t.add_row("events", f"[bold]{lost} dropped[/] (the ground link stalled: the event log here is incomplete)")
     ld = status.get("last_decision") or {}
     t.add_row("last decision", f"{ld.get('action')}: {ld.get('reason')}")
     tr = Table(title=f"tracks ({status.get('tracks', 0)})", expand=True)

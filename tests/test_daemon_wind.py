@@ -91,3 +91,14 @@ def test_the_status_view_flags_failed_autonomy_steps():
         con.print(_render(base | ({} if errors is None else {"tick_errors": errors}), [], None))
         assert ("4 failed steps" in con.export_text()) is flagged
 
+
+def test_the_status_view_says_when_events_were_dropped():
+    from rich.console import Console
+
+    from daemon.status import _render
+
+    base = {"vehicle_id": "uav1", "state": "flying", "position": {}, "mission": {}, "link": {}, "coverage_fraction": 0.5}
+    for lost, flagged in ((0, False), (7, True), (None, False)):
+        con = Console(record=True, width=160)
+        con.print(_render(base | ({} if lost is None else {"events_dropped": lost}), [], None))
+        assert ("7 dropped" in con.export_text()) is flagged
