@@ -52,7 +52,6 @@ from autonomy.core import FIRST_WAYPOINT_SEQ, Autonomy, MissionWaypoint, SetMiss
 from autonomy.coverage import CoverageRaster
 from autonomy.scenario import Wind
 from daemon.config import DaemonConfig
-from sensors.aio import cancel_and_wait, wait_for
 from daemon.status import StatusBus, event_message, status_message
 from daemon.vehicle import (
     MODE_AUTO,
@@ -65,6 +64,7 @@ from daemon.vehicle import (
     same_mission,
     waypoints_from_items,
 )
+from sensors.aio import cancel_and_wait, wait_for
 
 log = logging.getLogger(__name__)
 
@@ -912,7 +912,7 @@ class Daemon:
         items that are not its own.  A failed download is retried at the next period."""
         period = self.cfg.autopilot.mission_audit_s
         if period <= 0:
-            await asyncio.Event().wait()  # off: idle until the stop cancels it (a TaskGroup member)
+            return  # off
         while True:
             await asyncio.sleep(period)
             v = self.vehicle

@@ -644,10 +644,8 @@ class VehicleLink:
         holds a dodge for a stalled read-back's timeout."""
         if self._mission_lock.locked() or self.last_good is None or self.mission_suspect:
             return None
-        async with self._mission_lock:
+        async with self._mission_lock:  # free: taken without yielding, so the checks above still hold
             good = self.last_good
-            if good is None or self.mission_suspect:
-                return None
             dl = self._audit_dl = asyncio.ensure_future(self.download())
             try:
                 await asyncio.wait({dl})  # (a preempting change cancels dl, not this task)

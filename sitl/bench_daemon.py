@@ -811,7 +811,7 @@ def _instrument(rec: dict) -> None:
     wrap_sync(messages, "encode_tracks", "tracks_encode")
     wrap_sync(Daemon, "status", "status_build")
     wrap_sync(StatusBus, "publish_status", "status_publish")
-    wrap_sync(StatusBus, "publish_event", "event_publish")
+    wrap_sync(StatusBus, "publish_event", "event_publish")  # encode + enqueue; the put runs on the event pump
     wrap_sync(Daemon, "save_progress", "save_progress")
     wrap_sync(VehicleLink, "_update", "telemetry_fold")
 

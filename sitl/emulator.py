@@ -1545,7 +1545,8 @@ class ArduPlaneEmulator:
             self._mission_ack(link, peer, msg, M.MAV_MISSION_INVALID_SEQUENCE, mtype)
             return
         if self.faults.ignore_item_requests:
-            self.faults.ignore_item_requests -= self.faults.ignore_item_requests > 0
+            if self.faults.ignore_item_requests > 0:  # (-1: every one)
+                self.faults.ignore_item_requests -= 1
             return  # lost: the client asks again after its timeout
         it = self._mission[msg.seq]
         current = 1 if msg.seq == self.nav.current_index else 0

@@ -2,6 +2,8 @@
 
 import types
 
+import pytest
+
 import daemon.service as service
 
 
@@ -80,25 +82,14 @@ def test_the_status_view_flags_an_unverified_mission():
         assert ("UNVERIFIED" in con.export_text()) is flagged
 
 
-def test_the_status_view_flags_failed_autonomy_steps():
+@pytest.mark.parametrize("field, value, shown", [("tick_errors", 4, "4 failed steps"), ("events_dropped", 7, "7 dropped")])
+def test_the_status_view_flags_failed_autonomy_steps_and_dropped_events(field, value, shown):
     from rich.console import Console
 
     from daemon.status import _render
 
     base = {"vehicle_id": "uav1", "state": "flying", "position": {}, "mission": {}, "link": {}, "coverage_fraction": 0.5}
-    for errors, flagged in ((0, False), (4, True), (None, False)):
+    for n, flagged in ((0, False), (value, True), (None, False)):
         con = Console(record=True, width=160)
-        con.print(_render(base | ({} if errors is None else {"tick_errors": errors}), [], None))
-        assert ("4 failed steps" in con.export_text()) is flagged
-
-
-def test_the_status_view_says_when_events_were_dropped():
-    from rich.console import Console
-
-    from daemon.status import _render
-
-    base = {"vehicle_id": "uav1", "state": "flying", "position": {}, "mission": {}, "link": {}, "coverage_fraction": 0.5}
-    for lost, flagged in ((0, False), (7, True), (None, False)):
-        con = Console(record=True, width=160)
-        con.print(_render(base | ({} if lost is None else {"events_dropped": lost}), [], None))
-        assert ("7 dropped" in con.export_text()) is flagged
+        con.print(_render(base | ({} if n is None else {field: n}), [], None))
+        assert (shown in con.export_text()) is flagged
