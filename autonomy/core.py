@@ -323,12 +323,32 @@ class Autonomy:
         self.unsafe.update(left)
         return self._log(now_s, Action.CONTINUE, f"the mission ended without milestones {left}: counted unsafe", None)
 
-    def replan(self, now_s: float, vehicle: VehicleState, reason: str) -> StepResult:
-        """An operator's request for a global amendment from where the aircraft is now."""
+    def replan(self, now_s: float, vehicle: VehicleState, reason: str, *, reorder: bool = False) -> StepResult:
+        """An operator's request for a global amendment from where the aircraft is now.
+        ``reorder``: the milestones left are flown nearest first (then 2-opt / Or-opt) rather than
+        in tour order -- for an aircraft that someone else's mission took elsewhere, where the
+        tour order from the item last flown would send it back over ground already covered."""
         self._decided_on = None
         self._vehicle = vehicle
         i = self._progress(vehicle)
-        return self._global(now_s, vehicle, i, self.world(), Action.GLOBAL_REPLAN, reason)
+        return self._global(now_s, vehicle, i, self.world(), Action.GLOBAL_REPLAN, reason, reorder=reorder)
+
+    def overflown(self, pos_enu_m) -> tuple[int, ...]:
+        """Milestones the aircraft at ``pos_enu_m`` (ENU, m) is over, counted visited: those not yet
+        visited or unsafe within the camera footprint's radius at its height, and no farther than
+        the autopilot's waypoint radius (``uav.wp_radius_m``), horizontally.  For flight that no
+        mission item of the autonomy's accounts for (someone else's mission); returns the ids
+        newly counted."""
+        p = np.asarray(pos_enu_m, float)
+        left = [m for m in self.milestone_ids if m not in self.visited and m not in self.unsafe]
+        if not left:
+            return ()
+        footprint_m = float(self.scenario.camera.footprint_radius_m(np.array([max(0.0, float(p[2]))]))[0])
+        reach_m = min(footprint_m, self.scenario.uav.wp_radius_m)
+        d_m = np.linalg.norm(self.plan.all_milestones_m[left, :2] - p[None, :2], axis=1)
+        over = tuple(int(m) for m, d in zip(left, d_m) if d <= reach_m)
+        self.visited.update(over)
+        return over
 
     def restore(self, mission, visited=(), unsafe=(), replans=None) -> None:
         """Resume from persisted progress (a restarted daemon re-attaching to a flying vehicle)."""
@@ -1114,10 +1134,12 @@ class Autonomy:
         self._dodge_side = res.side or self._dodge_side
         return self._set_mission(new, FIRST_WAYPOINT_SEQ + i, FIRST_WAYPOINT_SEQ + min(insert_at, i), reason)
 
-    def _global(self, now_s, vehicle, i, world, action, reason, keep_milestones: bool = False) -> StepResult:
+    def _global(self, now_s, vehicle, i, world, action, reason, keep_milestones: bool = False,
+                reorder: bool = False) -> StepResult:
         """Amend the rest of the tour (replan_route from the aircraft, or from the entry before it).
         ``keep_milestones``: an amendment that drops a milestone or declares one unsafe counts as
-        failed (the fence watch, for a breach predicted within the prediction's error)."""
+        failed (the fence watch, for a breach predicted within the prediction's error).
+        ``reorder``: the milestones left nearest first (always so for a skipped milestone)."""
         ms = [w.milestone for w in self.mission[i:] if w.milestone is not None
               and w.milestone not in self.visited and w.milestone not in self.unsafe]
         # Before the entry the amendment starts at the entry (the aircraft may be outside the
@@ -1143,7 +1165,7 @@ class Autonomy:
         for _ in range(self.params.amend_attempts):
             try:
                 cand = replan_route(self.plan, self.scenario, grown_world, extra, start,
-                                    heading, ms, reorder=action is Action.SKIP_MILESTONE)
+                                    heading, ms, reorder=reorder or action is Action.SKIP_MILESTONE)
             except PlanningError as exc:
                 why = str(exc)
                 break

@@ -36,6 +36,7 @@ import asyncio
 import concurrent.futures
 import dataclasses
 import faulthandler
+import functools
 import json
 import logging
 import math
@@ -806,6 +807,7 @@ class Daemon:
             # step on the mission it believes flies; the link restores that mission first.
             return
         if self._mission_replaced(v):
+            await self._watch_foreign_flight()
             return
         self._follow_mode(v.snapshot)
         self._check_wind()
@@ -894,6 +896,21 @@ class Daemon:
             return True  # no step (no progress counted on items that may be someone else's) until the next report
         self._stand_by_for_foreign_mission(n, f"{n} items, not the {len(v.last_good)} this daemon verified")
         return True
+
+    async def _watch_foreign_flight(self) -> None:
+        """While someone else's mission flies, what the camera sees still counts: the coverage
+        raster is swept, and the milestones flown over are visited (:meth:`Autonomy.overflown`),
+        so that resume does not send the aircraft back to them."""
+        a, vs = self.autonomy, self.vehicle_state(self.now_s())
+        if a is None or vs is None or self._replaced is None:
+            return
+        if self._entered:
+            self._sweep(dataclasses.replace(vs, mission_seq=self._replaced[1]))
+        async with self._autonomy_lock:  # an operator's replan may be reading the progress on the worker
+            over = a.overflown(vs.pos_enu_m)
+        if over:
+            self.event("info", f"milestones {list(over)} flown over on someone else's mission: counted visited",
+                       milestones=list(over))
 
     def _stand_by_for_foreign_mission(self, n_items: int, how: str) -> None:
         """Someone else's mission of ``n_items`` flies (``how``: what showed it): the autonomy stands by (state
@@ -1053,7 +1070,8 @@ class Daemon:
             return False, "replan: the mission is already complete"
         async with self._autonomy_lock:
             try:
-                res = await self._worker.submit(a.replan, vs.t_s, vs, "operator replan")
+                res = await self._worker.submit(functools.partial(a.replan, reorder=self._replaced is not None),
+                                                vs.t_s, vs, "operator replan")
             except WorkerBusy as e:
                 return False, f"replan: {e}"
         for d in res.decisions:
@@ -1062,7 +1080,11 @@ class Daemon:
                        replan_kind=d.kind)
         missions = [c for c in res.commands if isinstance(c, SetMission)]
         if not missions:
-            return False, "replan: no safe amendment found; the mission is unchanged"
+            # The planner's own account (which building or fence edge ruled the routes out) tells
+            # the operator whether trying again from elsewhere can help.
+            why = next((d.reason.split("amendment failed ", 1)[1].rsplit(": keeping", 1)[0] for d in res.decisions
+                        if "amendment failed " in d.reason), "")
+            return False, f"replan: no safe amendment found{' ' + why if why else ''}; the mission is unchanged"
         for c in res.commands:
             if not await self.apply(c):
                 return False, "replan: the vehicle refused the new mission; the previous one keeps flying"

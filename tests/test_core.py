@@ -453,3 +453,26 @@ def test_a_building_on_the_run_in_outside_the_fence_is_dodged_there():
     assert not a._conflicts((new.t_s, new.pos_m, new.index), a.world(), [])
     after_entry = new.pos_m[new.index > e]
     assert edge_breaches_m(s.fence.polygon_enu_m, after_entry).max() <= 0.0
+
+
+def test_milestones_flown_over_count_visited_within_the_footprint_and_the_waypoint_radius(autonomy_parts):
+    """Flight no mission item of the autonomy's accounts for (someone else's mission): a milestone
+    counts visited when the aircraft is over it, within the camera footprint's radius at its
+    height and the autopilot's waypoint radius -- and only then, once, and never an unsafe one."""
+    s, plan = autonomy_parts
+    a = Autonomy(s, plan)
+    m, other = plan.tour_milestones[0], plan.tour_milestones[1]
+    p = plan.all_milestones_m[m].copy()
+    reach = min(float(s.camera.footprint_radius_m(np.array([p[2]]))[0]), s.uav.wp_radius_m)
+    away = np.array([1.0, 0.0, 0.0])
+    assert m not in a.overflown(p + away * (reach + 1.0)) and m not in a.visited  # (neighbours may be in reach)
+    assert m in a.overflown(p + away * (reach - 1.0)) and m in a.visited
+    assert m not in a.overflown(p)  # counted once
+    c = Autonomy(s, plan)
+    c.unsafe.add(other)
+    assert other not in c.overflown(plan.all_milestones_m[other]) and other not in c.visited
+    # Higher up the footprint grows, but never beyond the waypoint radius.
+    high = p + away * (s.uav.wp_radius_m + 1.0)
+    high[2] = 5000.0
+    b = Autonomy(s, plan)
+    assert m not in b.overflown(high)

@@ -13,6 +13,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from daemon.config import parse_config
@@ -113,6 +114,59 @@ async def running(make_emulator, emu_scenario, plan, tmp_path):
 
 async def _cmd(client, name):
     return await asyncio.to_thread(send_command, client, "t1", name, 10.0)
+
+
+async def _resume_over_someone_elses_mission(client, d, em, tries: int = 10) -> dict:
+    """``resume`` as the daemon tells an operator to: an aircraft where no route starts (turning
+    toward the fence, say) is tried again a second later, from elsewhere.  Each refusal must leave
+    the autonomy standing by and the vehicle's mission untouched."""
+    for _ in range(tries):
+        held = em.mission_items()
+        r = await asyncio.to_thread(send_command, client, "t1", "resume", 10.0)
+        if r["ok"]:
+            return r
+        assert "try again from elsewhere" in r["error"], r
+        assert d.state == "paused" and d._replaced is not None and em.mission_items() == held
+        await asyncio.sleep(1.0)
+    raise AssertionError(f"resume refused {tries} times in a row: {r}")
+
+
+class _FlownTrack:
+    """The aircraft's positions (ENU, m) as the daemon saw them, sampled every ``every_s`` of
+    wall time while the ``async with`` block runs."""
+
+    def __init__(self, d, every_s: float = 0.02):
+        self.d, self.every_s, self.points = d, every_s, []
+
+    async def _sample(self):
+        while True:
+            vs = self.d.vehicle_state(self.d.now_s())
+            if vs is not None:
+                self.points.append(np.asarray(vs.pos_enu_m, float))
+            await asyncio.sleep(self.every_s)
+
+    async def __aenter__(self):
+        self._task = asyncio.create_task(self._sample())
+        return self
+
+    async def __aexit__(self, *exc):
+        self._task.cancel()
+        await asyncio.gather(self._task, return_exceptions=True)
+        self.points = np.array(self.points)
+
+
+def _flown_over(d, milestones, track: np.ndarray) -> bool:
+    """Whether each milestone lies within the camera footprint (and the waypoint radius) of a
+    position of ``track``, horizontally, give or take the longest gap between two samples."""
+    sc = d.scenario
+    slack_m = float(np.max(np.linalg.norm(np.diff(track[:, :2], axis=0), axis=1)))
+    for m in milestones:
+        p = d.autonomy.plan.all_milestones_m[m]
+        dist = np.linalg.norm(track[:, :2] - p[None, :2], axis=1)
+        reach = np.minimum(sc.camera.footprint_radius_m(np.maximum(track[:, 2], 0.0)), sc.uav.wp_radius_m)
+        if not np.any(dist <= reach + slack_m):
+            return False
+    return True
 
 
 async def test_commands_status_and_events(running):
@@ -225,20 +279,21 @@ async def test_a_mission_uploaded_by_another_ground_station_in_flight_stands_the
     em, d, client, col = running
     assert (await _cmd(client, "start"))["ok"]
     await async_wait_until(lambda: em.current_index >= 3, 60.0, "past the entry")
-    visited = set(d.autonomy.visited)
-    # The operator cuts the last two items off in a ground station: same airspace, another mission.
-    foreign = list(d.vehicle.last_good)[:-2]
-    assert len(foreign) > em.current_index + 3
-    em.other_gcs_upload(foreign)
-    await async_wait_until(lambda: d.state == "paused", 10.0, "standing by")
-    changes = d.mission_changes
-    held = em.mission_items()
-    await asyncio.sleep(1.5)
+    async with _FlownTrack(d) as track:
+        visited = set(d.autonomy.visited)
+        # The operator cuts the last two items off in a ground station: same airspace, another mission.
+        foreign = list(d.vehicle.last_good)[:-2]
+        assert len(foreign) > em.current_index + 3
+        em.other_gcs_upload(foreign)
+        await async_wait_until(lambda: d.state == "paused", 10.0, "standing by")
+        changes = d.mission_changes
+        held = em.mission_items()
+        await asyncio.sleep(1.5)
     assert d.mission_changes == changes and em.mission_items() == held  # nothing written over it
-    assert d.autonomy.visited == visited  # no progress counted on someone else's items
+    # No progress counted on someone else's items: only on milestones the aircraft was over.
+    assert _flown_over(d, d.autonomy.visited - visited, track.points)
     assert any("changed by someone else" in e["message"] for e in d.events)  # (the bus: tested elsewhere)
-    r = await _cmd(client, "resume")
-    assert r["ok"], r
+    await _resume_over_someone_elses_mission(client, d, em)
     await async_wait_until(lambda: d.state == "flying", 10.0, "flying the survey again")
     assert d.mission_changes == changes + 1 and em.mission_items() != held
     assert len(em.mission_items()) == len(d.vehicle.last_good) and d._replaced is None
@@ -263,8 +318,7 @@ async def test_another_stations_upload_of_the_same_item_count_is_seen_by_the_in_
     changes, held = d.mission_changes, em.mission_items()
     await asyncio.sleep(1.5)
     assert d.mission_changes == changes and em.mission_items() == held  # nothing written over it
-    r = await _cmd(client, "resume")
-    assert r["ok"], r
+    await _resume_over_someone_elses_mission(client, d, em)
     await async_wait_until(lambda: d.state == "flying", 10.0, "flying the survey again")
     assert d.mission_changes == changes + 1 and d._replaced is None and em.mission_items() != held
 
@@ -305,10 +359,9 @@ async def test_a_daemon_restarted_over_someone_elses_mission_stands_by_until_res
         assert em.mission_items() == held and d.mission_changes == 0 and em.custom_mode == 10
         client = await asyncio.to_thread(_client, zport)
         try:
-            r = await asyncio.to_thread(send_command, client, "t1", "resume", 10.0)
+            await _resume_over_someone_elses_mission(client, d, em)
         finally:
             client.close()
-        assert r["ok"], r
         await async_wait_until(lambda: d.state == "flying", 10.0, "flying its survey again")
         assert d.mission_changes == 1 and em.mission_items() != held and d._replaced is None
         assert em.reached.count(1) == 1  # never a second take-off
