@@ -911,6 +911,7 @@ class Daemon:
         if over:
             self.event("info", f"milestones {list(over)} flown over on someone else's mission: counted visited",
                        milestones=list(over))
+        self.save_progress()  # (a restart while standing by keeps them, and the coverage)
 
     def _stand_by_for_foreign_mission(self, n_items: int, how: str) -> None:
         """Someone else's mission of ``n_items`` flies (``how``: what showed it): the autonomy stands by (state
