@@ -1208,7 +1208,8 @@ class Autonomy:
             # urgent conflict that bypasses the cooldown does not search again before then.
             self._amend_retry_s = now_s + self.params.cooldown_s
             self._last_change_s = now_s
-            return self._log(now_s, action, f"{reason}; amendment failed ({why}): keeping the current mission", None)
+            return self._log(now_s, action, f"{reason}; amendment failed ({why}): keeping the current mission", None,
+                             {"amendment_failed": why})
         self.unsafe.update(route.unsafe)
         self.unsafe.update(route.dropped)
         first = 1 if pre_entry else 0

@@ -904,8 +904,8 @@ class Daemon:
         a, vs = self.autonomy, self.vehicle_state(self.now_s())
         if a is None or vs is None or self._replaced is None:
             return
-        if self._entered:
-            self._sweep(dataclasses.replace(vs, mission_seq=self._replaced[1]))
+        if self._entered:  # (once entered on its own mission: the other mission's items say nothing of the entry)
+            self._sweep(vs)
         async with self._autonomy_lock:  # an operator's replan may be reading the progress on the worker
             over = a.overflown(vs.pos_enu_m)
         if over:
@@ -1083,9 +1083,8 @@ class Daemon:
         if not missions:
             # The planner's own account (which building or fence edge ruled the routes out) tells
             # the operator whether trying again from elsewhere can help.
-            why = next((d.reason.split("amendment failed ", 1)[1].rsplit(": keeping", 1)[0] for d in res.decisions
-                        if "amendment failed " in d.reason), "")
-            return False, f"replan: no safe amendment found{' ' + why if why else ''}; the mission is unchanged"
+            why = next((d.detail["amendment_failed"] for d in res.decisions if d.detail.get("amendment_failed")), "")
+            return False, f"replan: no safe amendment found{f' ({why})' if why else ''}; the mission is unchanged"
         for c in res.commands:
             if not await self.apply(c):
                 return False, "replan: the vehicle refused the new mission; the previous one keeps flying"
