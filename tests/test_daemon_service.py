@@ -71,6 +71,16 @@ class Collector:
                 into.append(json.loads(sample.payload.to_bytes()))
         return cb
 
+    def messages(self, kind=None):
+        with self.lock:
+            return [e["message"] for e in self.events if kind is None or e["kind"] == kind]
+
+    async def told(self, *fragments, timeout_s=5.0):
+        """Wait until an event holding every fragment arrived: events reach a subscriber through Zenoh some
+        time after the daemon published them (a command's reply can overtake them)."""
+        await async_wait_until(lambda: any(all(f in m for f in fragments) for m in self.messages()), timeout_s,
+                               f"an event with {fragments!r}")
+
 
 @pytest.fixture
 async def running(make_emulator, emu_scenario, plan, tmp_path):
@@ -231,9 +241,7 @@ async def test_start_is_refused_while_the_aircraft_faces_a_building_then_flies_o
     r = await _cmd(client, "start")
     assert r == {"ok": True, "error": ""}
     assert em.armed and em.custom_mode == 10
-    with col.lock:
-        msgs = [e["message"] for e in col.events]
-    assert any("take-off climb-out on heading" in m and "clear of the known buildings" in m for m in msgs)
+    await col.told("take-off climb-out on heading", "clear of the known buildings")
 
 
 async def test_a_pilot_taking_over_stands_the_autonomy_by_and_auto_brings_it_back(running):
@@ -253,12 +261,8 @@ async def test_a_pilot_taking_over_stands_the_autonomy_by_and_auto_brings_it_bac
     await async_wait_until(lambda: d.state == "flying", 5.0, "flying again")
     await async_wait_until(lambda: len(steps) > n, 5.0, "stepping again")
 
-    def told():  # events reach a subscriber through Zenoh, some time after the daemon's state
-        with col.lock:
-            msgs = [e["message"] for e in col.events]
-        return any("switched to FBWA" in m for m in msgs) and any("AUTO again" in m for m in msgs)
-
-    await async_wait_until(told, 5.0, "both changes told on the bus")
+    await col.told("switched to FBWA")  # both changes told on the bus
+    await col.told("AUTO again")
 
 
 def _foreign_mission(emu_scenario, n_waypoints):
@@ -418,9 +422,7 @@ async def test_a_mission_verified_on_the_vehicle_is_kept_when_only_its_current_i
     assert await d.apply(cmd) is False
     assert a.mission == changed  # not reverted: the vehicle holds it
     em.clear_faults()
-    with col.lock:
-        msgs = [e["message"] for e in col.events]
-    assert any("current item 3 was not set" in m for m in msgs)
+    await col.told("current item 3 was not set")
 
 
 async def test_a_failing_autonomy_step_is_survived_and_three_in_a_row_apply_the_daemon_loss_failsafe(running):
@@ -441,9 +443,8 @@ async def test_a_failing_autonomy_step_is_survived_and_three_in_a_row_apply_the_
     ticks = d.loop_ticks
     await asyncio.sleep(0.5)
     assert d.loop_ticks > ticks  # the loop lives on
-    with col.lock:
-        msgs = [e["message"] for e in col.events if e["kind"] == "error"]
-    assert sum("autonomy step failed (RuntimeError: boom)" in m for m in msgs) == 1  # told once per run
+    await col.told("autonomy step failed (RuntimeError: boom)")
+    assert sum("autonomy step failed (RuntimeError: boom)" in m for m in col.messages("error")) == 1  # once per run
     d.autonomy.step = real_step
     assert (await _cmd(client, "resume"))["ok"] and d.state == "flying"
     errors = d.tick_errors
