@@ -212,6 +212,7 @@ class Autonomy:
         self._run_in_fence = Fence(np.array([[-big, -big], [big, -big], [big, big], [-big, big]]), (),
                                    f.min_alt_m, f.max_alt_m)
         self._found: dict[str, Cylinder] = {}  # tracked buildings not on the map, by track id
+        self._first_found_s: dict[str, float] = {}  # when each of them was first added (s)
         self.mission: tuple[MissionWaypoint, ...] = tuple(
             MissionWaypoint(np.asarray(p, float), r, m)
             for p, r, m in zip(plan.mission_waypoints_m, plan.mission_roles, plan.mission_milestones)
@@ -377,7 +378,7 @@ class Autonomy:
         self._decided_on = None
         self._vehicle = vehicle
         i = self._progress(vehicle)
-        if self._ingest(tracks):
+        if self._ingest(now_s, tracks):
             self._found_at_s = now_s
         moving = [
             MovingObstacle(np.asarray(t.pos_enu_m, float), np.asarray(t.vel_enu_mps, float), float(t.radius_m),
@@ -420,9 +421,12 @@ class Autonomy:
         conflicts = self._conflicts(track, world, moving)
         if cooling:
             # The cooldown keeps the mission from thrashing, but not against a collision that
-            # is about to happen: a building that popped up right ahead, an aircraft closing in.
+            # is about to happen: a building that popped up right ahead, an aircraft closing in;
+            # nor against a building first found since the change, which no step has answered
+            # yet (news, not a second thought on the same picture).
             c0 = conflicts[0] if conflicts else None
-            if c0 is None or c0.t_s > self.params.urgent_s or c0.miss_distance_m >= 0.0:
+            if c0 is None or not (self._new_since_change(c0)
+                                  or (c0.t_s <= self.params.urgent_s and c0.miss_distance_m < 0.0)):
                 return StepResult()
         if not conflicts and not cooling:
             watched = self._fence_watch(now_s, vehicle, i, world, track)
@@ -737,7 +741,14 @@ class Autonomy:
     def _found_since_change(self) -> bool:
         return self._found_at_s > self._last_change_s
 
-    def _ingest(self, tracks) -> bool:
+    def _new_since_change(self, conflict) -> bool:
+        """Whether ``conflict`` is with a building first found after the last mission change."""
+        sid = conflict.obstacle_id
+        if conflict.kind != "static" or not isinstance(sid, str) or not sid.startswith("track-"):
+            return False
+        return self._first_found_s.get(sid[6:], -math.inf) > self._last_change_s
+
+    def _ingest(self, now_s: float, tracks) -> bool:
         """Add confirmed tracks of buildings that are not on the map; never remove one."""
         added = False
         known = self.map_world.obstacles
@@ -755,6 +766,8 @@ class Autonomy:
             radius = float(t.radius_m) + self.params.track_radius_margin_sigmas * sigma
             height = float(t.height_m) if t.height_m else self.scenario.fence.max_alt_m + 100.0
             old = self._found.get(t.id)
+            if old is None:
+                self._first_found_s[t.id] = now_s
             if old is None or radius > old.radius_m + 0.5 or height > old.height_m + 0.5:
                 r = max(radius, old.radius_m) if old else radius
                 h = max(height, old.height_m) if old else height

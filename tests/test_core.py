@@ -343,6 +343,45 @@ def test_a_failed_amendment_falls_back_to_the_feasible_dodge_and_is_not_retried_
     assert len(calls) == 2
 
 
+def _building_far_ahead(a, s):
+    """(vehicle state, building xy): a 25 m building on a leg the aircraft reaches in more than
+    ``urgent_s`` but within the horizon, its predicted flight into the building's buffer."""
+    for q, i in _legs_with_a_routing_start(a, int(a.entry_seq - FIRST_WAYPOINT_SEQ) + 1):
+        if i < 1:
+            continue
+        vs = _flying_toward(a, s, i - 1) if i - 1 > a.entry_seq - FIRST_WAYPOINT_SEQ else None
+        if vs is None:
+            continue
+        w0, w1 = a.mission[q].pos_enu_m, a.mission[q + 1].pos_enu_m
+        xy = (w0 + 60.0 * (w1 - w0) / np.linalg.norm(w1 - w0))[:2]
+        cur = a._predict(vs, a.mission[i - 1:], a.mission[i - 2].pos_enu_m, horizon_s=a.params.horizon_s)
+        inside = np.hypot(*(cur.pos_m[:, :2] - xy).T) - 27.0 < s.planner.safety_clearance_m
+        if inside.any() and a.params.urgent_s + 2.0 < cur.t_s[np.argmax(inside)] < a.params.horizon_s - 5.0:
+            return vs, xy
+    raise AssertionError("no leg of the tour fits")
+
+
+def test_a_building_first_found_within_the_cooldown_is_answered_at_once(autonomy_parts):
+    """The cooldown after a mission change holds second thoughts on the same picture, not news:
+    a building first found 0.2 s after a change, in the way 7+ s ahead (not urgent), is answered
+    in the step that finds it; a building already known when the change was made waits out the
+    cooldown like any other non-urgent conflict."""
+    s, plan = autonomy_parts
+    a = Autonomy(s, plan)
+    vs, xy = _building_far_ahead(a, s)
+    a._last_change_s = 89.8  # a mission change 0.2 s ago (cooldown_s 1.0)
+    res = a.step(90.0, vs, [_BuildingTrack("B1", xy, 25.0)])
+    assert [c for c in res.commands if isinstance(c, SetMission)], [d.reason for d in res.decisions]
+
+    b = Autonomy(s, plan)
+    assert b._ingest(89.7, [_BuildingTrack("B1", xy, 25.0)])  # found (as a step at 89.7 does) ...
+    b._found_at_s = 89.7
+    b._last_change_s = 89.8  # ... then a change for something else
+    assert b.step(90.0, vs, [_BuildingTrack("B1", xy, 25.0)]).commands == ()  # cooling: no news
+    res = b.step(89.8 + b.params.cooldown_s + 0.05, vs, [_BuildingTrack("B1", xy, 25.0)])
+    assert [c for c in res.commands if isinstance(c, SetMission)], [d.reason for d in res.decisions]
+
+
 def _heading_out_of_the_fence(a, s, edge: int, inside_m: float):
     """The aircraft ``inside_m`` inside the middle of fence edge ``edge``, flying straight out of the
     fence, its current waypoint 250 m back inside (a mission it cannot turn onto in time)."""
