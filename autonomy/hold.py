@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import PlanningError
+from .predict import predict_track
 from .scenario import Scenario
 from .world import World
 
@@ -33,6 +34,7 @@ DEFAULT_LOITER_RADIUS_M = 60.0  # ArduPlane's WP_LOITER_RAD default
 FENCE_MARGIN_M = 30.0
 OBSTACLE_MARGIN_M = 20.0
 SEARCH_STEP_M = 10.0
+CAPTURE_CANDIDATES = 40  # fallback circles (nearest first) whose capture is predicted
 
 
 @dataclass(frozen=True)
@@ -56,13 +58,59 @@ def hold_is_clear(scenario: Scenario, world: World, hold: Hold) -> bool:
     return fence_ok and float(world.clearance_m(c)) >= need
 
 
+def capture_is_clear(scenario: Scenario, world: World, hold: Hold, approach_m) -> bool:
+    """Whether the aircraft flying the mission's last waypoints ``approach_m`` (k >= 2, ENU m,
+    ending at the return point; from the first, heading for the second, at cruise speed in the
+    scenario's wind) is predicted (:func:`autonomy.predict.predict_track`, ArduPlane's L1
+    guidance and waypoint acceptance) to capture ``hold`` and fly its first one and a half
+    circles inside the fence and with the safety clearance from every building.  Only the
+    flight after the hold became the current item is judged: the tour before it was checked
+    when it was planned."""
+    uav = scenario.uav
+    a = np.asarray(approach_m, float).reshape(-1, 3)
+    c = np.asarray(hold.center_enu_m, float)
+    d = (a[1] - a[0])[:2]
+    u = np.array([*(d / max(float(np.linalg.norm(d)), 1e-9)), 0.0])
+    cruise = uav.cruise_speed_mps
+    path_m = float(np.sum(np.linalg.norm(np.diff(np.vstack([a, c]), axis=0)[:, :2], axis=1)))
+    circle_s = 2.0 * np.pi * hold.radius_m / cruise
+    track = predict_track(uav, scenario.wind.velocity_enu_mps, a[0], cruise * u, cruise, np.vstack([a[1:], c]),
+                          leg_origin_m=a[0], horizon_s=path_m / cruise + 1.5 * circle_s + 10.0,
+                          loiter_last_radius_m=hold.loiter_param_m)
+    pts = track.pos_m[np.asarray(track.index) >= len(a) - 1]
+    if len(pts) == 0:
+        return False  # the hold never became current within the horizon
+    if not np.all(scenario.fence.contains_xy(pts[:, :2])):
+        return False
+    return bool(np.min(world.clearance_m(pts)) >= scenario.planner.safety_clearance_m)
+
+
 def plan_hold(scenario: Scenario, world: World, near_enu_m=None, radius_m: float = DEFAULT_LOITER_RADIUS_M,
-              arrival_heading_rad: float | None = None) -> Hold:
+              arrival_heading_rad: float | None = None, approach_m=None) -> Hold:
     """The hold for an aircraft arriving at ``near_enu_m`` (default: the entry) on
     ``arrival_heading_rad`` (ENU, counter-clockwise from east): the tangent circle of ``radius_m``
     to its right (clockwise), else to its left, when it keeps the fence margin and the obstacle
     margin; else the clear circle nearest ``near_enu_m``, the radius shrinking towards 1.2 x the
-    minimum turn radius when none fits.  Raises PlanningError when no circle fits at all."""
+    minimum turn radius when none fits.  Raises PlanningError when no circle fits at all.
+
+    ``approach_m``: the mission's last waypoints (ending at ``near_enu_m``): the circle chosen
+    is then the first of those (the tangent ones, then up to CAPTURE_CANDIDATES of the others,
+    nearest first) whose capture is predicted clear (:func:`capture_is_clear`), and the choice
+    above only when none is.  ArduPlane moves on to the hold a waypoint radius before the
+    return point, and a circle near the return point is captured 70-130 m wide of it: random
+    scenario 1027's hold, 25 m from the return point, was flown 27 m out of the fence."""
+    first = _plan_hold(scenario, world, near_enu_m, radius_m, arrival_heading_rad)
+    if approach_m is None or len(np.asarray(approach_m).reshape(-1, 3)) < 2:
+        return first
+    for hold in _hold_candidates(scenario, world, near_enu_m, radius_m, arrival_heading_rad):
+        if capture_is_clear(scenario, world, hold, approach_m):
+            return hold
+    return first
+
+
+def _hold_candidates(scenario, world, near_enu_m, radius_m, arrival_heading_rad, tangent_only: bool = False):
+    """Clear circles in the order plan_hold prefers them: the tangent ones, then the others
+    (both directions) nearest first, at the largest radius any fits."""
     near = np.asarray(scenario.entry_enu_m if near_enu_m is None else near_enu_m, float)
     alt = float(near[2])
     if arrival_heading_rad is not None and np.isfinite(arrival_heading_rad):
@@ -70,7 +118,23 @@ def plan_hold(scenario: Scenario, world: World, near_enu_m=None, radius_m: float
         for direction in (1, -1):
             hold = Hold(np.array([near[0], near[1], alt]) + direction * radius_m * right, float(radius_m), direction)
             if hold_is_clear(scenario, world, hold):
-                return hold
+                yield hold
+    if tangent_only:
+        return
+    xy, ok, r = _clear_centres(scenario, world, near, radius_m)
+    if xy is None:
+        return
+    cand = xy[ok]
+    for j in np.argsort(np.linalg.norm(cand - near[:2], axis=1), kind="stable")[:CAPTURE_CANDIDATES]:
+        for direction in (1, -1):
+            yield Hold(np.array([cand[j][0], cand[j][1], alt]), r, direction)
+
+
+def _clear_centres(scenario, world, near, radius_m):
+    """(candidate centres (N, 2): ``near`` first, then a SEARCH_STEP_M grid inside the fence;
+    which of them centre a clear circle; its radius) at the largest radius of radius_m,
+    0.75 radius_m and 1.2 R_min that fits somewhere; (None, None, r_floor) when none does."""
+    alt = float(near[2])
     poly = scenario.fence.polygon_enu_m
     lo, hi = poly.min(axis=0), poly.max(axis=0)
     xs = np.arange(lo[0], hi[0] + SEARCH_STEP_M, SEARCH_STEP_M)
@@ -87,7 +151,19 @@ def plan_hold(scenario: Scenario, world: World, near_enu_m=None, radius_m: float
         ok = inside_pts & (edge_m >= r + FENCE_MARGIN_M) & (
             clear_m >= r + scenario.planner.safety_clearance_m + OBSTACLE_MARGIN_M)
         if np.any(ok):
-            cand = xy[ok]
-            best = cand[int(np.argmin(np.linalg.norm(cand - near[:2], axis=1)))]
-            return Hold(np.array([best[0], best[1], alt]), r)
-    raise PlanningError(f"no hold circle of radius >= {r_floor:.0f} m fits inside the fence clear of the buildings")
+            return xy, ok, r
+    return None, None, r_floor
+
+
+def _plan_hold(scenario, world, near_enu_m, radius_m, arrival_heading_rad) -> Hold:
+    """plan_hold without the capture check: the first tangent circle that is clear, else the
+    clear circle nearest the return point."""
+    near = np.asarray(scenario.entry_enu_m if near_enu_m is None else near_enu_m, float)
+    for hold in _hold_candidates(scenario, world, near, radius_m, arrival_heading_rad, tangent_only=True):
+        return hold
+    xy, ok, r = _clear_centres(scenario, world, near, radius_m)
+    if xy is None:
+        raise PlanningError(f"no hold circle of radius >= {r:.0f} m fits inside the fence clear of the buildings")
+    cand = xy[ok]
+    best = cand[int(np.argmin(np.linalg.norm(cand - near[:2], axis=1)))]
+    return Hold(np.array([best[0], best[1], float(near[2])]), r)

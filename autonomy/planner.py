@@ -227,6 +227,12 @@ def plan_global(scenario: Scenario, world: World | None = None, observer=_no_obs
         raise NoPathError("no tour that the autopilot flies clear of every building and inside the fence ("
                           + "; ".join(failures[-1:]) + ")")
     route, grown, inset, fly_warning, scenario_used = best
+    if route.dropped:
+        again = _milestones_where_the_tour_flies(scenario_used, world, roadmap, node_risk, resolution, entry, entry_node,
+                                                 samples, survey_idx, k, route, grown, inset, observer)
+        if again is not None:
+            route, grown, inset, milestones, clustering, tour, milestone_nodes = again
+            fly_warning = None
     p = scenario_used.planner
     warnings = list(scenario.warnings) + [f"milestone {m} dropped: no flyable path to it and on from it" for m in route.dropped]
     if np.any(grown > 0):
@@ -354,6 +360,63 @@ def _fly_checked_route(scenario, world, roadmap, node_risk, resolution, entry_no
     return route, grown, inset, (
         f"the tour as the autopilot's guidance is predicted to fly it comes {worst:.1f} m inside the planning "
         "clearance of a building or beyond the fence; the in-flight checks must correct it")
+
+
+_RECHOSEN_K_LESS = (0, 2)  # milestone counts tried again: K, K - 2 (_milestones_where_the_tour_flies)
+
+
+def _milestones_where_the_tour_flies(scenario, world, roadmap, node_risk, resolution, entry, entry_node, samples,
+                                     survey_idx, k, route, grown, inset, observer):
+    """The tour dropped milestones: the fly check grew buildings and inset fence edges until
+    the autopilot's predicted flight kept clear (on a small or narrow fence an inset by the
+    whole of a wide L1 swing can leave one corridor open, and the milestones beyond it are
+    dropped).  Milestones chosen again among the survey samples of that planning world (K and
+    K - 2 of them), routed and fly-checked from scratch in it and in the real world, can give a
+    tour that reaches more of the fence.  One of them replaces the first plan only if its
+    predicted flight is clean and its predicted coverage higher (the best such): a clean tour
+    that covers less is not preferred to a flawed one the in-flight checks correct (on the
+    Monte Carlo that choice lost coverage on 10 of 13 scenarios, 29 points on one), nor a
+    flawed one that covers more to a clean one.  Random scenario 1027 (threshold 0.60): the
+    first tour keeps 2 of 10 milestones (predicted coverage 50%), 6 of 10 chosen again fly
+    clean at 90%.  Returns (route, grown, inset, milestones, clustering, tour, milestone nodes),
+    or None when the first plan stays the best."""
+    plan_world = _planning_world(world, grown, inset)
+    if plan_world is None:
+        return None
+    survey = samples.points_m[survey_idx]
+    ok = plan_world.inside(survey) & (plan_world.clearance_m(survey) >= node_clearance_m(scenario))
+    sub = np.nonzero(ok)[0]
+
+    def covered(r) -> float:
+        mission = with_approach(scenario, world, r.mission_m, r.mission_roles, r.mission_milestones)[0]
+        return float(predicted_coverage(scenario, mission)[0])
+
+    best_cov = covered(route)
+    best = None
+    rm = _edges_valid_in(roadmap, plan_world, scenario.planner.planning_clearance_m)
+    for less in _RECHOSEN_K_LESS:
+        kk = k - less
+        if kk < 2 or len(sub) < 2 * kk:
+            continue
+        clustering = cluster_milestones(survey[sub, :2], kk, seed=scenario.planner.seed)
+        chosen = sub[clustering.medoid_indices]
+        milestones = survey[chosen]
+        tour = order_tour(entry, milestones)
+        nodes = survey_idx[chosen]
+        order = [int(i) for i in tour.order]
+        for in_world, in_roadmap, g0, i0 in ((plan_world, rm, grown, inset), (world, roadmap, 0.0, 0.0)):
+            try:
+                new_route, g, i, warning = _fly_checked_route(scenario, in_world, in_roadmap, node_risk, resolution,
+                                                             entry_node, [int(nodes[m]) for m in order], order, observer)
+            except NoPathError:
+                continue
+            cov = covered(new_route) if warning is None else -1.0
+            if cov > best_cov:
+                # Labels over every survey sample, for the plan's Voronoi view.
+                labels = np.argmin(np.linalg.norm(survey[:, None, :2] - milestones[None, :, :2], axis=2), axis=1)
+                full = Clustering(chosen, labels, float(clustering.objective), clustering.n_init)
+                best_cov, best = cov, (new_route, g0 + g, i0 + i, milestones, full, tour, nodes)
+    return best
 
 
 def predicted_coverage(scenario: Scenario, mission_m: np.ndarray):

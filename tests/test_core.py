@@ -440,23 +440,25 @@ def test_a_predicted_fence_breach_is_answered_by_an_amendment_and_not_retried_at
 
 @pytest.mark.slow
 def test_the_fence_watch_keeps_a_random_scenario_inside_the_fence():
-    """Monte Carlo seed 1016: after a dodge, the tour's later corners are met at another heading and
-    the flight swings 10-20 m out of the fence twice.  The fence watch amends the tour in time (the
-    first three searches fail, the fourth, 16.7 s ahead, succeeds): no breach.  Without it, the
-    same flight breaches."""
+    """Monte Carlo seed 1037: after pitch and yaw dodges around an aircraft and a detour around a
+    building, the tour's later corners are met at another heading and its predicted flight leaves
+    the fence by 1.6-2.6 m.  The fence watch amends the tour in time (the searches at 80.7, 82.1
+    and 84.9 s fail, the one at 90.4 s, 11.2 s ahead, succeeds): no breach.  Without it, the same
+    flight breaches twice.  (Seed 1016 showed this until its hold was chosen for a clear capture:
+    its flight then never heads out of the fence.)"""
     import dataclasses
 
     from autonomy.mdp import configure
     from sitl.scenario_gen import random_scenario
     from sitl.simulate import SimConfig, run_simulation
 
-    sc = random_scenario(1016)
-    r = run_simulation(sc, config=SimConfig(seed=1016))
+    sc = random_scenario(1037)
+    r = run_simulation(sc, config=SimConfig(seed=1037))
     assert r.report["fence_breaches"] == 0 and r.report["collisions"] == 0 and r.report["completed"]
     watched = [d for d in r.autonomy.decisions if d.reason.startswith("predicted flight leaves the fence")]
     assert any(d.kind == "global" for d in watched)
     tuned_sc, arbiter, tuned = configure(sc, tune_planner=True)
-    off = run_simulation(tuned_sc, config=SimConfig(seed=1016), arbiter=arbiter,
+    off = run_simulation(tuned_sc, config=SimConfig(seed=1037), arbiter=arbiter,
                          params=dataclasses.replace(tuned, fence_watch_m=math.inf))
     assert off.report["fence_breaches"] >= 1
 

@@ -150,13 +150,38 @@ def test_plan_hold_returns_a_clear_circle_or_says_none_fits(w, h, ex, ey, headin
     fence = replace(s.fence, polygon_enu_m=poly)
     s2 = replace(s, fence=fence)
     world = World(fence, World.known_from(s).obstacles)
-    try:
-        hold = plan_hold(s2, world, np.array([0.0, 0.0, 180.0]), arrival_heading_rad=heading)
-    except PlanningError as exc:
-        assert "no hold circle" in str(exc)
-        return
-    assert hold_is_clear(s2, world, hold)
-    assert hold.radius_m >= 1.2 * s.uav.min_turn_radius_m - 1e-9
+    back = 200.0 * np.array([math.cos(heading), math.sin(heading), 0.0])
+    approach = np.array([[0.0, 0.0, 180.0]]) - np.array([2.0, 1.0, 0.0])[:, None] * back  # the last leg
+    for kw in ({}, {"approach_m": np.vstack([approach, [0.0, 0.0, 180.0]])}):
+        try:
+            hold = plan_hold(s2, world, np.array([0.0, 0.0, 180.0]), arrival_heading_rad=heading, **kw)
+        except PlanningError as exc:
+            assert "no hold circle" in str(exc)
+            return
+        assert hold_is_clear(s2, world, hold)
+        assert hold.radius_m >= 1.2 * s.uav.min_turn_radius_m - 1e-9
+
+
+def test_a_hold_whose_capture_leaves_the_fence_is_moved_or_turned_where_the_capture_is_clear():
+    """Random scenario 1027 at threshold 0.60: no circle tangent to the last leg fits, and the
+    nearest clear circle, 25 m from the return point and flown clockwise, was captured 27 m out
+    of the fence (ArduPlane moves on to the hold a waypoint radius, 107 m, before the return
+    point).  With the mission's last leg known the hold is the first candidate whose capture is
+    predicted inside the fence and clear; the one chosen without it is not."""
+    from autonomy.hold import capture_is_clear
+    from autonomy.scenario import with_planner
+    from sitl.scenario_gen import random_scenario
+
+    s = with_planner(random_scenario(1027), collision_risk_threshold=0.6)
+    a = Autonomy(s, plan_global(s))
+    world = World.known_from(s)
+    tour = [w for w in a.mission if w.role != "hold"]
+    approach = np.array([w.pos_enu_m for w in tour[-3:]])
+    d = approach[-1] - approach[-2]
+    blind = plan_hold(s, world, approach[-1], arrival_heading_rad=math.atan2(d[1], d[0]))
+    assert not capture_is_clear(s, world, blind, approach)
+    assert hold_is_clear(s, world, a.hold) and capture_is_clear(s, world, a.hold, approach)
+    assert a.hold.direction != blind.direction or not np.allclose(a.hold.center_enu_m, blind.center_enu_m)
 
 
 def test_the_daemon_uploads_the_hold_as_an_unlimited_loiter_and_reattaches_to_it(parts):

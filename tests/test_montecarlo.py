@@ -33,7 +33,10 @@ def test_random_scenarios_have_no_collisions():
     clearance violation (1004, an aircraft at 1.65 m), 3 fence breaches (1043, 1057, 1059).  With a
     dead-end milestone dropped instead of every milestone after it (the tour and the in-flight
     amendments): 1 fence breach (1051, a flight of 32 dodges and 3 aircraft), coverage mean 82.9% ->
-    85.4%; the breaches are held at that below."""
+    85.4%; the breaches are held at that below.  With milestones chosen again where the fly check's
+    fence insets cut them off, and holds whose capture from the last leg is predicted clear: 0
+    collisions, 1 fence breach (1051), 0 clearance violations (lowest 4.53 m, 1004), coverage mean
+    86.3%; the violations are held at 0 as well."""
     rows = run_jobs([{"random_seed": s, "run": 0, "sensor_seed": s} for s in SEEDS],
                     workers=int(os.environ.get("UAV_MC_JOBS", "2")), progress_label="monte carlo")
     failed = {r["random_seed"]: r["error"] for r in rows if r.get("error")}
@@ -48,3 +51,5 @@ def test_random_scenarios_have_no_collisions():
     assert not failed, summary
     breached = {r["random_seed"]: r["fence_breaches"] for r in flown if r["fence_breaches"]}
     assert sum(breached.values()) <= 1, f"fence breaches in seeds {breached} (measured: 1, seed 1051)"
+    violated = {r["random_seed"]: round(r["min_separation_m"], 2) for r in flown if r["clearance_violations"]}
+    assert not violated, f"clearance violations in seeds {violated} (measured: none, lowest 4.53 m)"

@@ -367,3 +367,28 @@ def test_a_chain_of_unreachable_milestones_costs_a_bounded_number_of_leg_searche
     legs, dropped = _chain_legs(search, np.array([0]), goals, 0, np.zeros(13, np.int64))
     assert dropped == list(range(2, 12)) and [int(leg[-1]) for leg in legs] == [1, 2, 0]
     assert Counting.calls <= 4 * len(goals), Counting.calls
+
+
+def test_milestones_cut_off_by_the_fly_checks_correction_are_chosen_again_where_the_tour_flies(monkeypatch):
+    """Monte Carlo seed 1027 at threshold 0.60 (the MDP's): the fly check's fence insets (34-57 m,
+    the L1 swings of the first tour) leave one corridor open and the tour keeps 2 of its 10
+    milestones (predicted coverage about 50%, 45% flown).  Chosen again inside that planning
+    world, the milestones give a valid tour whose predicted flight is clean and covers more."""
+    import autonomy.planner as planner
+    from autonomy.planner import predicted_coverage
+
+    from autonomy.scenario import with_planner
+
+    s = with_planner(random_scenario(1027), collision_risk_threshold=0.6)
+    plan = plan_global(s)
+    assert_plan_valid(plan, s)
+    kept = len(plan.tour_milestones)
+    assert kept >= 5 and kept + len(plan.dropped_milestones) == len(plan.all_milestones_m)
+    assert not any("in-flight checks must correct" in w for w in plan.warnings), plan.warnings
+    after = predicted_coverage(s, plan.mission_waypoints_m)[0]
+
+    monkeypatch.setattr(planner, "_milestones_where_the_tour_flies", lambda *a: None)
+    first = plan_global(s)
+    assert len(first.tour_milestones) <= 3
+    before = predicted_coverage(s, first.mission_waypoints_m)[0]
+    assert after > before + 0.2, (before, after)  # measured 0.50 -> 0.90
