@@ -13,8 +13,10 @@ it turns to (ArduPlane then captures it within ~5 m: measured on
 :mod:`autonomy.flight` at 30 m/s, every arrival heading, both directions; a
 circle centred on the return point is captured 70-130 m wide).  When neither
 tangent circle keeps the margins below from the fence and every known
-building, the hold is the clear circle nearest the return point.  Pure
-functions; no I/O.
+building, the hold is the clear circle nearest the return point.  Given the
+mission's last waypoints, the hold is the first of these candidates (the
+tangent circles, then the nearest clear ones, both directions) whose capture
+is predicted inside the fence and clear.  Pure functions; no I/O.
 """
 
 from __future__ import annotations

@@ -227,7 +227,7 @@ def plan_global(scenario: Scenario, world: World | None = None, observer=_no_obs
         raise NoPathError("no tour that the autopilot flies clear of every building and inside the fence ("
                           + "; ".join(failures[-1:]) + ")")
     route, grown, inset, fly_warning, scenario_used = best
-    if route.dropped:
+    if route.dropped:  # the fly check's insets may have cut them off: chosen again where the tour flies
         again = _milestones_where_the_tour_flies(scenario_used, world, roadmap, node_risk, resolution, entry, entry_node,
                                                  samples, survey_idx, k, route, grown, inset, observer)
         if again is not None:
