@@ -125,7 +125,8 @@ _AUTO_K_STEP = 2  # "auto" milestone counts tried: Eq. 14's K, K + 2, ... up to 
 _AUTO_K_MAX_FACTOR = 1.5
 
 
-def plan_global(scenario: Scenario, world: World | None = None, observer=_no_observer) -> GlobalPlan:
+def plan_global(scenario: Scenario, world: World | None = None, observer=_no_observer, *,
+                rechoose_dropped: bool = True) -> GlobalPlan:
     """The whole global plan for a scenario (known obstacles only, or ``world`` if given).
 
     ``observer(stage)`` is called as each stage ends ("risk_grid", "samples",
@@ -147,7 +148,8 @@ def plan_global(scenario: Scenario, world: World | None = None, observer=_no_obs
         for k in range(k0, max(k0, int(math.ceil(_AUTO_K_MAX_FACTOR * k0))) + 1, _AUTO_K_STEP):
             sk = dataclasses.replace(scenario, planner=dataclasses.replace(p, milestones=k))
             try:
-                plan = plan_global(sk, world, observer)
+                # Milestones chosen again (when a count's tour drops some) only for the count flown, below.
+                plan = plan_global(sk, world, observer, rechoose_dropped=False)
             except PlanningError as exc:
                 # (Some counts give a tour the planner cannot make valid: the next may.)
                 tried.append(f"{k}: no valid tour ({type(exc).__name__})")
@@ -161,6 +163,9 @@ def plan_global(scenario: Scenario, world: World | None = None, observer=_no_obs
         if best is None:
             raise NoPathError(f"milestones = \"auto\": no valid tour for {', '.join(tried)}")
         cov, k, plan = best
+        if plan.dropped_milestones and rechoose_dropped:
+            # The same tour, unless milestones chosen again give a better one (_milestones_where_the_tour_flies).
+            plan = plan_global(dataclasses.replace(scenario, planner=dataclasses.replace(p, milestones=k)), world, observer)
         note = (f"milestones = \"auto\": {k} (Eq. 14 gives {k0}); predicted coverage {', '.join(tried)} "
                 f"for the target {p.coverage_target * 100:.0f}%")
         return dataclasses.replace(plan, warnings=plan.warnings + (note,))
@@ -227,7 +232,7 @@ def plan_global(scenario: Scenario, world: World | None = None, observer=_no_obs
         raise NoPathError("no tour that the autopilot flies clear of every building and inside the fence ("
                           + "; ".join(failures[-1:]) + ")")
     route, grown, inset, fly_warning, scenario_used = best
-    if route.dropped:  # the fly check's insets may have cut them off: chosen again where the tour flies
+    if route.dropped and rechoose_dropped:  # cut off by the fly check's insets? chosen again where the tour flies
         again = _milestones_where_the_tour_flies(scenario_used, world, roadmap, node_risk, resolution, entry, entry_node,
                                                  samples, survey_idx, k, route, grown, inset, observer)
         if again is not None:
