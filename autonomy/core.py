@@ -139,6 +139,12 @@ class StepResult:
     decisions: tuple[Decision, ...] = ()
 
 
+def _hold_approach_m(tour) -> np.ndarray | None:
+    """The last (up to) three waypoints of ``tour`` (the mission without its hold), ENU m: the leg
+    the hold's capture is predicted from (autonomy.hold.capture_is_clear); None below two."""
+    return np.array([w.pos_enu_m for w in tour[-3:]]) if len(tour) >= 2 else None
+
+
 @dataclass(frozen=True)
 class AutonomyParams:
     horizon_s: float = 25.0  # conflict look-ahead for buildings (predicted flight)
@@ -225,9 +231,8 @@ class Autonomy:
             if len(self.mission) >= 2:
                 d = self.mission[-1].pos_enu_m - self.mission[-2].pos_enu_m
                 arrival = math.atan2(float(d[1]), float(d[0]))
-            approach = np.array([w.pos_enu_m for w in self.mission[-3:]]) if len(self.mission) >= 2 else None
             self.hold: Hold | None = plan_hold(scenario, self.map_world, end, arrival_heading_rad=arrival,
-                                               approach_m=approach)
+                                               approach_m=_hold_approach_m(self.mission))
         except PlanningError:
             self.hold = None
         self.mission = self._with_hold(self.mission)
@@ -614,9 +619,8 @@ class Autonomy:
     def _moved_hold(self, now_s: float) -> StepResult | None:
         """A building found in flight touches the hold circle: hold elsewhere (nearest clear circle)."""
         try:
-            tail = self.mission[:-1][-3:]
             new = plan_hold(self.scenario, self.world(), self.mission[-2].pos_enu_m if len(self.mission) > 1 else None,
-                            self.hold.radius_m, approach_m=np.array([w.pos_enu_m for w in tail]) if len(tail) >= 2 else None)
+                            self.hold.radius_m, approach_m=_hold_approach_m(self.mission[:-1]))
         except PlanningError as exc:
             return self._log(now_s, Action.CONTINUE, f"the hold circle is no longer clear and no other fits ({exc})", None)
         self.hold = new

@@ -21,6 +21,7 @@ is predicted inside the fence and clear.  Pure functions; no I/O.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -101,18 +102,23 @@ def plan_hold(scenario: Scenario, world: World, near_enu_m=None, radius_m: float
     above only when none is.  ArduPlane moves on to the hold a waypoint radius before the
     return point, and a circle near the return point is captured 70-130 m wide of it: random
     scenario 1027's hold, 25 m from the return point, was flown 27 m out of the fence."""
-    first = _plan_hold(scenario, world, near_enu_m, radius_m, arrival_heading_rad)
+    candidates = _hold_candidates(scenario, world, near_enu_m, radius_m, arrival_heading_rad)
+    first = next(candidates, None)  # the choice without the capture check
+    if first is None:
+        raise PlanningError(f"no hold circle of radius >= {1.2 * scenario.uav.min_turn_radius_m:.0f} m fits inside "
+                            "the fence clear of the buildings")
     if approach_m is None or len(np.asarray(approach_m).reshape(-1, 3)) < 2:
         return first
-    for hold in _hold_candidates(scenario, world, near_enu_m, radius_m, arrival_heading_rad):
+    for hold in itertools.chain((first,), candidates):
         if capture_is_clear(scenario, world, hold, approach_m):
             return hold
     return first
 
 
-def _hold_candidates(scenario, world, near_enu_m, radius_m, arrival_heading_rad, tangent_only: bool = False):
-    """Clear circles in the order plan_hold prefers them: the tangent ones, then the others
-    (both directions) nearest first, at the largest radius any fits."""
+def _hold_candidates(scenario, world, near_enu_m, radius_m, arrival_heading_rad):
+    """Clear circles in the order plan_hold prefers them (lazily: the grid search only when no
+    tangent circle is clear): the tangent ones, then the others nearest first, clockwise before
+    counter-clockwise, at the largest radius any fits."""
     near = np.asarray(scenario.entry_enu_m if near_enu_m is None else near_enu_m, float)
     alt = float(near[2])
     if arrival_heading_rad is not None and np.isfinite(arrival_heading_rad):
@@ -121,8 +127,6 @@ def _hold_candidates(scenario, world, near_enu_m, radius_m, arrival_heading_rad,
             hold = Hold(np.array([near[0], near[1], alt]) + direction * radius_m * right, float(radius_m), direction)
             if hold_is_clear(scenario, world, hold):
                 yield hold
-    if tangent_only:
-        return
     xy, ok, r = _clear_centres(scenario, world, near, radius_m)
     if xy is None:
         return
@@ -135,7 +139,7 @@ def _hold_candidates(scenario, world, near_enu_m, radius_m, arrival_heading_rad,
 def _clear_centres(scenario, world, near, radius_m):
     """(candidate centres (N, 2): ``near`` first, then a SEARCH_STEP_M grid inside the fence;
     which of them centre a clear circle; its radius) at the largest radius of radius_m,
-    0.75 radius_m and 1.2 R_min that fits somewhere; (None, None, r_floor) when none does."""
+    0.75 radius_m and 1.2 R_min that fits somewhere; (None, None, None) when none does."""
     alt = float(near[2])
     poly = scenario.fence.polygon_enu_m
     lo, hi = poly.min(axis=0), poly.max(axis=0)
@@ -154,18 +158,4 @@ def _clear_centres(scenario, world, near, radius_m):
             clear_m >= r + scenario.planner.safety_clearance_m + OBSTACLE_MARGIN_M)
         if np.any(ok):
             return xy, ok, r
-    return None, None, r_floor
-
-
-def _plan_hold(scenario, world, near_enu_m, radius_m, arrival_heading_rad) -> Hold:
-    """plan_hold without the capture check: the first tangent circle that is clear, else the
-    clear circle nearest the return point."""
-    near = np.asarray(scenario.entry_enu_m if near_enu_m is None else near_enu_m, float)
-    for hold in _hold_candidates(scenario, world, near, radius_m, arrival_heading_rad, tangent_only=True):
-        return hold
-    xy, ok, r = _clear_centres(scenario, world, near, radius_m)
-    if xy is None:
-        raise PlanningError(f"no hold circle of radius >= {r:.0f} m fits inside the fence clear of the buildings")
-    cand = xy[ok]
-    best = cand[int(np.argmin(np.linalg.norm(cand - near[:2], axis=1)))]
-    return Hold(np.array([best[0], best[1], float(near[2])]), r)
+    return None, None, None

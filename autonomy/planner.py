@@ -409,7 +409,9 @@ def _milestones_where_the_tour_flies(scenario, world, roadmap, node_risk, resolu
         tour = order_tour(entry, milestones)
         nodes = survey_idx[chosen]
         order = [int(i) for i in tour.order]
-        for in_world, in_roadmap, g0, i0 in ((plan_world, rm, grown, inset), (world, roadmap, 0.0, 0.0)):
+        # (The fly check starts every edge at the fence margin: counted once in the sum.)
+        margin = scenario.planner.fence_margin_m
+        for in_world, in_roadmap, g0, i0 in ((plan_world, rm, grown, inset - margin), (world, roadmap, 0.0, 0.0)):
             try:
                 new_route, g, i, warning = _fly_checked_route(scenario, in_world, in_roadmap, node_risk, resolution,
                                                              entry_node, [int(nodes[m]) for m in order], order, observer)
