@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
@@ -181,12 +181,30 @@ def small_instances(draw_):
     return pts, k, draw_(st.integers(0, 2**31 - 1))
 
 
+# FasterPAM is a swap local search: best of its initialisations is a 1-swap local optimum, and
+# the global one only where a single swap reaches it from anywhere (k = 1).  CI found an instance
+# where every initialisation ends in a local optimum two swaps from the best: medoids (0, 0) and
+# (46, 1), 94.0 m, against (1, 0) and (-91, 0), 93.43 m.
+_TWO_SWAPS_FROM_BEST = (np.array([[0.0, 0.0], [0.0, 0.0], [0.0, 1.0], [1.0, 0.0], [46.0, 1.0], [-91.0, 0.0],
+                                  [46.0, 0.0]]), 2, 112)
+
+
 @settings(max_examples=150, deadline=None)
 @given(small_instances())
-def test_fasterpam_best_of_inits_finds_the_brute_force_optimum(inst):
+@example(_TWO_SWAPS_FROM_BEST)
+def test_fasterpam_best_of_inits_is_swap_optimal_and_exact_for_one_medoid(inst):
     pts, k, seed = inst
     c = cluster_milestones(pts, k, seed=seed)
-    assert c.objective == pytest.approx(brute_force_objective(pts, k), abs=1e-9, rel=1e-12)
+    best = brute_force_objective(pts, k)
+    assert c.objective >= best - 1e-9
+    if k == 1:
+        assert c.objective == pytest.approx(best, abs=1e-9, rel=1e-12)
+    # No swap of one medoid for one other point improves Eq. 13.
+    med = c.medoid_indices.tolist()
+    for j in range(k):
+        for q in set(range(len(pts))) - set(med):
+            swapped = med[:j] + [q] + med[j + 1:]
+            assert objective(pts, swapped) >= c.objective - 1e-9 * max(1.0, c.objective)
     assert len(set(c.medoid_indices.tolist())) == k
     # Labels are the nearest medoid and the objective is Eq. 13 for them.
     d = np.linalg.norm(pts[:, None] - pts[c.medoid_indices][None], axis=-1)
