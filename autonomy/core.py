@@ -646,7 +646,7 @@ class Autonomy:
         return None if past else np.asarray(old, float).copy()
 
     def _predict(self, vehicle: VehicleState, waypoints, origin, horizon_s: float | None = None,
-                 loiter_max_s: float | None = None) -> PredictedTrack:
+                 loiter_max_s: float | None = None, both_ways: bool = False) -> PredictedTrack:
         loiter_r = self.hold.loiter_param_m if (self.hold is not None and len(waypoints) and waypoints[-1].role == "hold") else None
         return predict_track(
             self.scenario.uav, vehicle.wind_enu_mps, vehicle.pos_enu_m, vehicle.vel_enu_mps, vehicle.airspeed_mps,
@@ -657,6 +657,7 @@ class Autonomy:
             loiter_last_radius_m=loiter_r,
             roll_rad=float(vehicle.roll_rad),
             loiter_max_s=loiter_max_s,
+            both_ways=both_ways,
         )
 
     def _predicted(self, now_s: float, vehicle: VehicleState, i: int):
@@ -690,18 +691,25 @@ class Autonomy:
                              if c.obstacle_id not in seen)
         return tuple(sorted(out, key=lambda c: c.t_s))
 
-    def _flight_conflicts(self, vehicle: VehicleState, i: int, new_mission, world: World, moving):
+    def _flight_conflicts(self, vehicle: VehicleState, i: int, new_mission, world: World, moving,
+                          both_ways: bool = False):
         """(conflicts, how far [m] beyond the fence) on the predicted flight of ``new_mission`` set
-        current at index i."""
-        tr = self._predict(vehicle, new_mission[i:], self._set_current_origin(vehicle, i, new_mission))
+        current at index i; ``both_ways``: on either flight when it meets a target straight behind
+        (PredictedTrack.other_way)."""
         fence = self.scenario.fence
-        beyond = float(edge_breaches_m(fence.polygon_enu_m, self._from_entry(tr, new_mission, i)).max(initial=0.0))
-        if beyond <= 0.0 and self.params.fence_margin_m > 0.0:
-            here = float(fence.distance_to_edge_m(vehicle.pos_enu_m[:2])) if bool(fence.contains_xy(vehicle.pos_enu_m[:2])) else 0.0
-            margin = min(self.params.fence_margin_m, here)
-            if margin > 0.0:
-                beyond = max(0.0, margin - float(fence.distance_to_edge_m(tr.pos_m[:, :2]).min()))
-        return self._conflicts((tr.t_s, tr.pos_m, tr.index), world, moving), beyond
+        bad: tuple = ()
+        beyond = 0.0
+        for tr in self._predict(vehicle, new_mission[i:], self._set_current_origin(vehicle, i, new_mission),
+                                both_ways=both_ways).both_ways():
+            out = float(edge_breaches_m(fence.polygon_enu_m, self._from_entry(tr, new_mission, i)).max(initial=0.0))
+            if out <= 0.0 and self.params.fence_margin_m > 0.0:
+                here = float(fence.distance_to_edge_m(vehicle.pos_enu_m[:2])) if bool(fence.contains_xy(vehicle.pos_enu_m[:2])) else 0.0
+                margin = min(self.params.fence_margin_m, here)
+                if margin > 0.0:
+                    out = max(0.0, margin - float(fence.distance_to_edge_m(tr.pos_m[:, :2]).min()))
+            beyond = max(beyond, out)
+            bad += self._conflicts((tr.t_s, tr.pos_m, tr.index), world, moving)
+        return tuple(sorted(bad, key=lambda c: c.t_s)), beyond
 
     @staticmethod
     def _from_entry(tr: PredictedTrack, mission, i: int) -> np.ndarray:
@@ -724,10 +732,11 @@ class Autonomy:
             return world
         return World(self._run_in_fence, world.obstacles)
 
-    def _flies_clear(self, vehicle: VehicleState, i: int, new_mission, world: World, moving) -> str | None:
+    def _flies_clear(self, vehicle: VehicleState, i: int, new_mission, world: World, moving,
+                     both_ways: bool = False) -> str | None:
         """None when the predicted flight of ``new_mission`` (set current at index i) keeps the
         safety clearance from every obstacle and stays inside the fence; else what it would hit."""
-        bad, beyond = self._flight_conflicts(vehicle, i, new_mission, world, moving)
+        bad, beyond = self._flight_conflicts(vehicle, i, new_mission, world, moving, both_ways)
         if beyond > 0.0 and not bad:
             return f"its predicted flight leaves the fence by {beyond:.1f} m"
         if bad:
@@ -1115,7 +1124,11 @@ class Autonomy:
             return "the local planner finds the direct course clear"
         if any(w.role == "entry" for w in self.mission[insert_at:remove_to]):
             return f"{label}: it would skip the entry"
-        bad = self._flies_clear(vehicle, i, self._spliced(insert_at, remove_to, res.points_m), world, moving)
+        # Whichever way the autopilot turns to a target it meets straight behind (MC 1051: a
+        # detour predicted to turn right there, flown turning left, 57 m out of the fence).  The
+        # escapes (Autonomy._escape) judge one way: refusing them costs more than it saves.
+        bad = self._flies_clear(vehicle, i, self._spliced(insert_at, remove_to, res.points_m), world, moving,
+                                both_ways=True)
         return (insert_at, remove_to, res, label) if bad is None else f"{label}: {bad}"
 
     def _cylinder_of(self, obstacle_id) -> Cylinder | None:
@@ -1195,13 +1208,19 @@ class Autonomy:
             # The whole amended mission is predicted (not only the conflict horizon): it replaces
             # the rest of the tour, and nothing else checks its far end against the fence.
             remaining_m = np.vstack([vehicle.pos_enu_m[None, :], [w.pos_enu_m for w in new[i:]]])
-            tr = self._predict(vehicle, new[i:], self._set_current_origin(vehicle, i, new),
-                               horizon_s=mission_horizon_s(self.scenario, remaining_m), loiter_max_s=hold_s)
+            flights = self._predict(vehicle, new[i:], self._set_current_origin(vehicle, i, new),
+                                    horizon_s=mission_horizon_s(self.scenario, remaining_m), loiter_max_s=hold_s,
+                                    both_ways=False).both_ways()
             # Buildings within the conflict horizon (beyond it the step's own checks see them in
-            # time, as they do on every mission), the fence along all of it.
-            near = tr.t_s <= self.params.horizon_s
-            bad = self._conflicts((tr.t_s[near], tr.pos_m[near], tr.index[near]), world, [])
-            beyond = edge_breaches_m(self.scenario.fence.polygon_enu_m, self._from_entry(tr, new[i:], 0))
+            # time, as they do on every mission), the fence along all of it; either way the
+            # autopilot may turn to a target straight behind.
+            bad = ()
+            beyond = np.zeros(len(self.scenario.fence.polygon_enu_m))
+            for tr in flights:
+                near = tr.t_s <= self.params.horizon_s
+                bad += self._conflicts((tr.t_s[near], tr.pos_m[near], tr.index[near]), world, [])
+                beyond = np.maximum(beyond, edge_breaches_m(self.scenario.fence.polygon_enu_m, self._from_entry(tr, new[i:], 0)))
+            bad = tuple(sorted(bad, key=lambda c: c.t_s))
             if not bad and not np.any(beyond > 0):
                 route = cand
                 break

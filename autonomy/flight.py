@@ -422,6 +422,12 @@ class L1Controller:
         self.period_s = float(period_s)
         self.damping = float(damping)
         self.xtrack_i_gain = float(xtrack_i_gain)
+        # A target straight behind (|Nu| > 0.9 pi) is a coin toss: the side the autopilot turns to
+        # follows from a few degrees of heading or wind, which no prediction knows that well.
+        # behind_turn_sign (+1 right, -1 left, 0 as the law decides) forces that side on the first
+        # fresh such decision; behind_turn_seen is the side the first one took (0: none met).  The autonomy predicts both sides when one was met (autonomy.predict).
+        self.behind_turn_sign = 0
+        self.behind_turn_seen = 0
         self.reset()
 
     def reset(self) -> None:
@@ -448,6 +454,16 @@ class L1Controller:
             return d90
         a = abs(turn_angle_deg)
         return d90 if a >= 90.0 else d90 * a / 90.0
+
+    def _behind_turn(self, nu: float) -> float:
+        """``nu`` [rad] of a fresh decision on a target behind (|nu| > 0.9 pi, the last |nu| not)
+        with behind_turn_sign applied, or behind_turn_seen noted (see __init__)."""
+        if self.behind_turn_sign:
+            nu = math.copysign(nu, self.behind_turn_sign)
+            self.behind_turn_sign = 0  # the first such decision only: the later ones as the law decides
+        if not self.behind_turn_seen:
+            self.behind_turn_seen = 1 if nu > 0.0 else -1
+        return nu
 
     def _prevent_indecision(self, nu: float, yaw_compass_rad: float) -> float:
         limit = 0.9 * math.pi
@@ -524,8 +540,10 @@ class L1Controller:
             nu1 += self._xtrack_i
             nu = nu1 + nu2
             self.nav_bearing_rad = (atan2(abe, abn) + nu1 + pi) % _TWO_PI - pi
-        # _prevent_indecision
         last_nu = self._last_nu
+        if abs(nu) > _INDECISION and not abs(last_nu) > _INDECISION:
+            nu = self._behind_turn(nu)
+        # _prevent_indecision
         if (
             abs(nu) > _INDECISION
             and abs(last_nu) > _INDECISION
@@ -565,6 +583,8 @@ class L1Controller:
         xtrack_vel_cap = _cross(un, ue, gn, ge)
         ltrack_vel_cap = -(gn * un + ge * ue)
         nu = math.atan2(xtrack_vel_cap, ltrack_vel_cap)
+        if abs(nu) > _INDECISION and not abs(self._last_nu) > _INDECISION:
+            nu = self._behind_turn(nu)
         nu = self._prevent_indecision(nu, yaw)
         self._last_nu = nu
         nu = _clamp(nu, -_HALF_PI, _HALF_PI)
@@ -1749,6 +1769,8 @@ def fly_auto_waypoints(
                 nu1 += xi
                 nu = nu1 + atan2(gn * abe - ge * abn, gn * abn + ge * abe)
                 nav_bearing = None  # wrap(bearing of A->B + nu1), worked out when written back
+            if abs(nu) > indecision and not abs(last_nu) > indecision:
+                nu = l1._behind_turn(nu)
             if (
                 abs(nu) > indecision
                 and abs(last_nu) > indecision
@@ -2041,6 +2063,8 @@ def _fly_loiter_unlim(
             xtrack_vel_cap = un * ge - ue * gn  # _cross(un, ue, gn, ge)
             ltrack_vel_cap = -(gn * un + ge * ue)
             nu = atan2(xtrack_vel_cap, ltrack_vel_cap)
+            if abs(nu) > indecision and not abs(last_nu) > indecision:
+                nu = l1._behind_turn(nu)
             if (  # _prevent_indecision
                 abs(nu) > indecision
                 and abs(last_nu) > indecision

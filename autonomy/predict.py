@@ -29,6 +29,14 @@ class PredictedTrack:
     pos_m: np.ndarray  # (N, 3)
     index: np.ndarray  # (N,) index into the given waypoints of the one being flown to
     done: bool  # the last waypoint was reached within the horizon
+    # The same flight turning the other way at the first target met straight behind (|Nu| > 0.9 pi,
+    # where the side ArduPlane's L1 turns to hangs on a few degrees of heading or wind), when one
+    # was met and asked for (predict_track's both_ways); else None.
+    other_way: "PredictedTrack | None" = None
+
+    def both_ways(self) -> tuple["PredictedTrack", ...]:
+        """This track and, when there is one, the other way's."""
+        return (self,) if self.other_way is None else (self, self.other_way)
 
 
 def wind_from_vector(wind_enu_mps) -> Wind:
@@ -57,6 +65,7 @@ def predict_track(
     loiter_last_radius_m: float | None = None,
     roll_rad: float | None = None,
     loiter_max_s: float | None = None,
+    both_ways: bool = False,
 ) -> PredictedTrack:
     """Fly ``waypoints_m`` (M, 3) from the given state for ``horizon_s`` and return the track.
 
@@ -71,6 +80,8 @@ def predict_track(
     level and wings level (a plan's flight, from a waypoint).
     ``loiter_max_s``: with ``loiter_last_radius_m``, stop this long [s] after the hold became the
     current item (its capture and first circles; more circles only repeat them), before the horizon.
+    ``both_ways``: when the flight meets a target straight behind, fly it again turning the other
+    way there (PredictedTrack.other_way): a decision must hold whichever way the autopilot turns.
     """
     wps = np.asarray(waypoints_m, float).reshape(-1, 3)
     pos = np.asarray(pos_m, float)
@@ -92,18 +103,37 @@ def predict_track(
     items = _waypoint_items(np.vstack(((0.0, 0.0, 0.0), origin, wps)))
     if loiter_last_radius_m is not None:
         items[-1] = NavItem(MAV_CMD_NAV_LOITER_UNLIM, items[-1].pos_enu_m, param3=float(loiter_last_radius_m))
-    nav = AutoNavigator(uav, items, wp_radius_m=wp_radius_m or uav.wp_radius_m, mode=FlightMode.AUTO)
-    if airspeed_target_mps is not None:
-        nav.new_airspeed_mps = float(airspeed_target_mps)
-    if leg_origin_m is None:
-        nav.set_current(2)
-    else:
-        nav.resume_leg(2, origin)
+    def navigator(behind_turn_sign: int) -> AutoNavigator:
+        nav = AutoNavigator(uav, items, wp_radius_m=wp_radius_m or uav.wp_radius_m, mode=FlightMode.AUTO)
+        nav.l1.behind_turn_sign = behind_turn_sign
+        if airspeed_target_mps is not None:
+            nav.new_airspeed_mps = float(airspeed_target_mps)
+        if leg_origin_m is None:
+            nav.set_current(2)
+        else:
+            nav.resume_leg(2, origin)
+        return nav
+
+    def fly(nav: AutoNavigator) -> PredictedTrack:
+        return _fly(model, nav, state, pos, dt_s, horizon_s, loiter_max_s, loiter_last_radius_m, len(items), len(wps))
+
+    nav = navigator(0)
+    nominal = fly(nav)
+    seen = nav.l1.behind_turn_seen
+    if not (both_ways and seen):
+        return nominal
+    other = fly(navigator(-seen))
+    return dataclasses.replace(nominal, other_way=other)
+
+
+def _fly(model: PlaneModel, nav: AutoNavigator, state, pos, dt_s: float, horizon_s: float, loiter_max_s,
+         loiter_last_radius_m, n_items: int, n_wps: int) -> PredictedTrack:
+    """predict_track's flight of ``nav`` from ``state`` (its navigator set up)."""
     n = max(1, int(math.ceil(horizon_s / dt_s)))
     track = [(float(pos[0]), float(pos[1]), float(pos[2]))]
     seq = [2]  # the navigator's current_index after each step (index 0: the start, reported as 0)
-    last = len(items) - 1
-    m_last = len(wps) - 1
+    last = n_items - 1
+    m_last = n_wps - 1
     done = False
     k = 0
     loiter_end = None  # the step at which the prediction stops circling the hold (loiter_max_s)
