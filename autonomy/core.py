@@ -522,24 +522,34 @@ class Autonomy:
         fence = self.scenario.fence
         full = self._track_cache[2]
         if self._fence_cache is None or self._fence_cache[0] is not full:
-            self._fence_cache = (full, ~fence.contains_xy(full.pos_m[:, :2]))
-        outside = self._fence_cache[1][len(full.t_s) - len(t):]  # the step's track is a suffix of it
-        if not outside.any() or not bool(fence.contains_xy(np.asarray(vehicle.pos_enu_m, float)[:2])):
+            self._fence_cache = (full, tuple(~fence.contains_xy(f.pos_m[:, :2]) for f in full.both_ways()))
+        # The step's track is a suffix of the prediction (its age dropped); the other way's too.
+        age = now_s - self._track_cache[1]
+        beyond, t_out, other_only = 0.0, math.inf, False
+        for k, (f, out) in enumerate(zip(full.both_ways(), self._fence_cache[1])):
+            keep = f.t_s >= age
+            if not out[keep].any():
+                continue
+            b = float(edge_breaches_m(fence.polygon_enu_m, f.pos_m[keep][out[keep]]).max(initial=0.0))
+            if b > beyond:
+                other_only = k == 1 and beyond <= self.params.fence_watch_m
+                beyond, t_out = b, float(f.t_s[keep][int(np.argmax(out[keep]))] - age)
+        if beyond <= 0.0 or not bool(fence.contains_xy(np.asarray(vehicle.pos_enu_m, float)[:2])):
             return None
-        beyond = float(edge_breaches_m(fence.polygon_enu_m, pos[outside]).max(initial=0.0))
         if beyond <= self.params.fence_watch_m:
             return None
         failed_on, fails, not_before = self._fence_watch_failed
         if failed_on is self.mission and now_s < not_before:
             return None  # backing off: the same mission's amendment failed moments ago
-        t_out = float(t[int(np.argmax(outside))])
         reason = f"predicted flight leaves the fence by {beyond:.1f} m in {t_out:.1f} s: amending the global path"
         # A breach deeper than the prediction's error (fence_margin_m) ends the survey on the real
         # autopilot (its fence action): then an amendment may give up milestones to stay inside;
         # a shallower one is no reason to.
         mission = self.mission
+        if other_only:
+            reason = reason.replace("predicted flight", "predicted flight turning the other way at a target behind", 1)
         res = self._global(now_s, vehicle, i, world, Action.GLOBAL_REPLAN, reason,
-                           keep_milestones=beyond <= self.params.fence_margin_m)
+                           keep_milestones=beyond <= self.params.fence_margin_m, both_ways=other_only)
         if res.commands:
             self._fence_watch_failed = (None, 0, -math.inf)
         else:
@@ -666,7 +676,8 @@ class Autonomy:
         key = (id(self.mission), vehicle.mission_seq)
         c = self._track_cache
         if c is None or c[0] != key or now_s - c[1] > self.params.repredict_s:
-            c = (key, now_s, self._predict(vehicle, self.mission[i:], self._leg_origin(vehicle, i)))
+            # Both ways at a target straight behind: the fence watch judges both (_fence_watch).
+            c = (key, now_s, self._predict(vehicle, self.mission[i:], self._leg_origin(vehicle, i), both_ways=True))
             self._track_cache = c
         age = now_s - c[1]
         tr = c[2]
@@ -1168,11 +1179,13 @@ class Autonomy:
         return self._set_mission(new, FIRST_WAYPOINT_SEQ + i, FIRST_WAYPOINT_SEQ + min(insert_at, i), reason)
 
     def _global(self, now_s, vehicle, i, world, action, reason, keep_milestones: bool = False,
-                reorder: bool = False) -> StepResult:
+                reorder: bool = False, both_ways: bool = False) -> StepResult:
         """Amend the rest of the tour (replan_route from the aircraft, or from the entry before it).
         ``keep_milestones``: an amendment that drops a milestone or declares one unsafe counts as
         failed (the fence watch, for a breach predicted within the prediction's error).
-        ``reorder``: the milestones left nearest first (always so for a skipped milestone)."""
+        ``reorder``: the milestones left nearest first (always so for a skipped milestone).
+        ``both_ways``: the amendment's flight is judged both ways at a target straight behind (the
+        fence watch, for a breach only the other way gives: else it would amend again at once)."""
         ms = [w.milestone for w in self.mission[i:] if w.milestone is not None
               and w.milestone not in self.visited and w.milestone not in self.unsafe]
         # Before the entry the amendment starts at the entry (the aircraft may be outside the
@@ -1210,7 +1223,7 @@ class Autonomy:
             remaining_m = np.vstack([vehicle.pos_enu_m[None, :], [w.pos_enu_m for w in new[i:]]])
             flights = self._predict(vehicle, new[i:], self._set_current_origin(vehicle, i, new),
                                     horizon_s=mission_horizon_s(self.scenario, remaining_m), loiter_max_s=hold_s,
-                                    both_ways=False).both_ways()
+                                    both_ways=both_ways).both_ways()
             # Buildings within the conflict horizon (beyond it the step's own checks see them in
             # time, as they do on every mission), the fence along all of it; either way the
             # autopilot may turn to a target straight behind.

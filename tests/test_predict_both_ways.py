@@ -112,3 +112,30 @@ def test_a_mission_change_is_judged_on_the_turn_the_prediction_did_not_take():
         assert beyond_one == 0.0 and a._flies_clear(vs, 0, mission, empty, ()) is None
         assert beyond_both > 10.0, beyond_both
         assert "leaves the fence" in a._flies_clear(vs, 0, mission, empty, (), both_ways=True)
+
+
+def test_the_fence_watch_amends_when_only_the_other_way_leaves_the_fence():
+    """The current mission's next waypoint straight behind, the fence on the side the prediction
+    does not turn to: the fence watch amends the tour (judging the amendment both ways too)."""
+    s = load_scenario(builtin_scenario_path("dtu-paper"))
+    a = Autonomy(s, plan_global(s))
+    poly = s.fence.polygon_enu_m
+    k = max(range(len(poly)), key=lambda j: float(np.linalg.norm(poly[(j + 1) % len(poly)] - poly[j])))
+    p, q = poly[k], poly[(k + 1) % len(poly)]
+    along = (q - p) / np.linalg.norm(q - p)
+    inward = np.array([-along[1], along[0]])
+    start = np.r_[0.5 * (p + q) + 60.0 * inward, 180.0]
+    target = np.r_[start[:2] + 250.0 * along + 12.0 * inward, 180.0]  # flying -along: it is behind
+    i = int(a.entry_seq - FIRST_WAYPOINT_SEQ) + 2
+    # The leg to the target starts where the aircraft is (the waypoint before it, just reached).
+    a.mission = a.mission[:i] + (MissionWaypoint(start, "path"), MissionWaypoint(target, "path")) + a.mission[i:]
+    i += 1
+    a._track_cache = None
+    v = s.uav.cruise_speed_mps
+    vs = VehicleState(90.0, start, np.r_[-v * along, 0.0], v, FIRST_WAYPOINT_SEQ + i, wind_enu_mps=np.zeros(3))
+    tr = a._predict(vs, a.mission[i:], None, both_ways=True)
+    assert tr.other_way is not None
+    res = a.step(90.0, vs, [])
+    (d,) = res.decisions
+    assert d.action == "global_replan", d
+    assert d.reason.startswith("predicted flight turning the other way at a target behind leaves the fence by "), d.reason
