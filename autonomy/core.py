@@ -185,6 +185,11 @@ class AutonomyParams:
     # eight times that while it keeps failing on the same mission (each search costs 0.1-0.3 s:
     # Monte Carlo seed 1057 searched 11 times for a breach none could avoid).
     fence_watch_backoff_max: int = 8
+    # A predicted breach within fence_margin_m (the prediction's error) gives up no milestone to
+    # stay inside, unless it is this close [s]: then it is trusted (validation seeds 5010 and 5059
+    # predicted 4.0-4.3 m out 16-20 s ahead, refused every amendment dropping a milestone, and
+    # breached by 4.3 and 2.2 m: ArduPlane's fence action ends the survey at any depth).
+    fence_watch_trust_s: float = 12.0
     slow_factor: float = 0.75  # SLOW_DOWN flies this share of cruise speed
     fast_factor: float = 1.15
     # During NAV_TAKEOFF (which no dodge can change) an obstacle in the way of the rest of the
@@ -246,7 +251,7 @@ class Autonomy:
         self._last_change_s = -math.inf
         self._amend_retry_s = -math.inf  # a failed amendment is not tried again before this
         # Fence watch: (mission it failed on, consecutive failures, not again before) (Autonomy._fence_watch).
-        self._fence_watch_failed: tuple = (None, 0, -math.inf)
+        self._fence_watch_failed: tuple = (None, 0, -math.inf, False)  # mission, fails, not before [s], kept milestones
         self._found_at_s = -math.inf  # when the last building not on the map was added
         self._decided_on: Situation | None = None  # the Situation of the decision being logged
         self._dodge_side: int | None = None
@@ -538,25 +543,37 @@ class Autonomy:
             return None
         if beyond <= self.params.fence_watch_m:
             return None
-        failed_on, fails, not_before = self._fence_watch_failed
-        if failed_on is self.mission and now_s < not_before:
-            return None  # backing off: the same mission's amendment failed moments ago
+        keep_milestones = self._fence_watch_keeps_milestones(beyond, t_out)
+        if self._fence_watch_backing_off(now_s, keep_milestones):
+            return None
+        failed_on, fails, _, failed_keeping = self._fence_watch_failed
         reason = f"predicted flight leaves the fence by {beyond:.1f} m in {t_out:.1f} s: amending the global path"
-        # A breach deeper than the prediction's error (fence_margin_m) ends the survey on the real
-        # autopilot (its fence action): then an amendment may give up milestones to stay inside;
-        # a shallower one is no reason to.
         mission = self.mission
         if other_only:
             reason = reason.replace("predicted flight", "predicted flight turning the other way at a target behind", 1)
         res = self._global(now_s, vehicle, i, world, Action.GLOBAL_REPLAN, reason,
-                           keep_milestones=beyond <= self.params.fence_margin_m, both_ways=other_only)
+                           keep_milestones=keep_milestones, both_ways=other_only)
         if res.commands:
-            self._fence_watch_failed = (None, 0, -math.inf)
+            self._fence_watch_failed = (None, 0, -math.inf, False)
         else:
-            fails = fails + 1 if failed_on is mission else 1
+            fails = fails + 1 if failed_on is mission and failed_keeping == keep_milestones else 1
             wait = self.params.cooldown_s * min(2 ** (fails - 1), self.params.fence_watch_backoff_max)
-            self._fence_watch_failed = (mission, fails, now_s + wait)
+            self._fence_watch_failed = (mission, fails, now_s + wait, keep_milestones)
         return res
+
+    def _fence_watch_keeps_milestones(self, beyond_m: float, t_out_s: float) -> bool:
+        """Whether the fence watch's amendment must keep every milestone: a breach deeper than the
+        prediction's error (fence_margin_m), or one close enough to be trusted (fence_watch_trust_s),
+        ends the survey on the real autopilot (its fence action at any depth), so its amendment may
+        give up milestones to stay inside; a shallow breach far ahead is no reason to."""
+        return beyond_m <= self.params.fence_margin_m and t_out_s > self.params.fence_watch_trust_s
+
+    def _fence_watch_backing_off(self, now_s: float, keep_milestones: bool) -> bool:
+        """Whether the fence watch waits: the same mission's amendment failed moments ago (the
+        backoff of fence_watch_backoff_max), unless this search may give up milestones where that
+        one could not (a different search)."""
+        failed_on, _, not_before, failed_keeping = self._fence_watch_failed
+        return failed_on is self.mission and now_s < not_before and (keep_milestones or not failed_keeping)
 
     def _escape_after_failure(self, now_s, vehicle, i, world, moving, c, situation) -> StepResult:
         """The amendment failed (often: the aircraft, next to a building that just appeared, reaches

@@ -438,6 +438,36 @@ def test_a_predicted_fence_breach_is_answered_by_an_amendment_and_not_retried_at
     assert b.step(90.0, _flying_toward(b, s, first), []).decisions == ()
 
 
+def test_a_shallow_breach_close_ahead_may_cost_a_milestone_and_ends_the_backoff(autonomy_parts, monkeypatch):
+    """A predicted breach within the prediction's error keeps every milestone while it is far
+    ahead; within fence_watch_trust_s it is trusted (validation seed 5059 breached by 2.2 m after
+    refusing, from 20 s out on, every amendment that dropped a milestone): the amendment may then
+    drop one, and the backoff of the failed keeping searches does not delay that search."""
+    import autonomy.core as core
+
+    s, plan = autonomy_parts
+    a = Autonomy(s, plan)
+    p = a.params
+    assert a._fence_watch_keeps_milestones(p.fence_margin_m - 1.0, p.fence_watch_trust_s + 1.0)
+    assert not a._fence_watch_keeps_milestones(p.fence_margin_m - 1.0, p.fence_watch_trust_s - 1.0)
+    assert not a._fence_watch_keeps_milestones(p.fence_margin_m + 1.0, p.fence_watch_trust_s + 1.0)
+    vs, i = _heading_out_of_the_fence(a, s, edge=0, inside_m=40.0)
+    seen = []
+    monkeypatch.setattr(core.Autonomy, "_global", lambda self, *args, **kw: seen.append(kw["keep_milestones"]) or core.StepResult())
+    # The same mission's keeping search failed 0.1 s ago: a keeping search waits, a dropping one does not.
+    a._fence_watch_failed = (a.mission, 3, 95.0, True)
+    monkeypatch.setattr(core.Autonomy, "_fence_watch_keeps_milestones", lambda self, b, t: True)
+    a.step(90.0, vs, [])
+    assert seen == []
+    monkeypatch.setattr(core.Autonomy, "_fence_watch_keeps_milestones", lambda self, b, t: False)
+    a.step(90.1, vs, [])
+    assert seen == [False]
+    mission, fails, not_before, kept = a._fence_watch_failed
+    assert mission is a.mission and fails == 1 and not kept and not_before == pytest.approx(90.1 + p.cooldown_s)
+    a.step(90.2, vs, [])  # that search failed too: now it backs off
+    assert seen == [False]
+
+
 @pytest.mark.slow
 def test_the_fence_watch_keeps_a_random_scenario_inside_the_fence():
     """Monte Carlo seed 1037: after pitch and yaw dodges around an aircraft and a detour around a
