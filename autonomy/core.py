@@ -40,7 +40,7 @@ import numpy as np
 from .arbiter import Action, Arbiter, RuleArbiter, Situation
 from .errors import InfeasibleDodgeError, PlanningError
 from .flight import _line_path_proportion
-from .hold import Hold, hold_is_clear, plan_hold
+from .hold import Hold, hold_candidates, hold_is_clear, plan_hold
 from .local import K_SIGMA, DodgeResult, MovingObstacle, conflicts_on_track, plan_dynamic_dodge, plan_static_dodge, turn_then_straight_m
 from .predict import PredictedTrack, predict_track
 from .planner import (GlobalPlan, _planning_world, edge_breaches_m, mission_from_corners, mission_horizon_s,
@@ -160,6 +160,7 @@ class AutonomyParams:
     dodge_earlier_starts: int = 3  # ... and from up to this many waypoints earlier (or the aircraft)
     amend_attempts: int = 3
     amend_hold_circles: float = 2.0  # an amendment's predicted flight circles the hold this often
+    amend_hold_candidates: int = 8  # other holds tried when only the capture of the hold leaves the fence
     # The escape fan (Autonomy._escape): yaw offsets off the course [deg], tried on both sides
     # smallest first, and how long the aircraft holds the new course before rejoining [s].
     escape_offsets_deg: tuple[float, ...] = (20.0, 35.0, 50.0, 70.0, 90.0, 120.0)
@@ -363,8 +364,18 @@ class Autonomy:
         self.visited.update(over)
         return over
 
-    def restore(self, mission, visited=(), unsafe=(), replans=None) -> None:
-        """Resume from persisted progress (a restarted daemon re-attaching to a flying vehicle)."""
+    def restore(self, mission, visited=(), unsafe=(), replans=None, hold_loiter_param_m: float | None = None) -> None:
+        """Resume from persisted progress (a restarted daemon re-attaching to a flying vehicle).
+
+        A ``mission`` ending with its hold makes that circle the hold (an amendment or a found
+        building may have moved it since the plan): its centre, and the radius and direction of
+        ``hold_loiter_param_m`` (NAV_LOITER_UNLIM param3 as the vehicle flies it; None: the
+        plan's)."""
+        mission = tuple(mission)
+        if self.hold is not None and mission and mission[-1].role == "hold":
+            radius = abs(float(hold_loiter_param_m)) if hold_loiter_param_m else self.hold.radius_m
+            direction = self.hold.direction if not hold_loiter_param_m else (1 if hold_loiter_param_m > 0 else -1)
+            self.hold = Hold(np.asarray(mission[-1].pos_enu_m, float).copy(), radius, direction)
         self.mission = self._with_hold(mission)
         self._previous_mission = self.mission
         self.visited = set(visited)
@@ -673,8 +684,11 @@ class Autonomy:
         return None if past else np.asarray(old, float).copy()
 
     def _predict(self, vehicle: VehicleState, waypoints, origin, horizon_s: float | None = None,
-                 loiter_max_s: float | None = None, both_ways: bool = False) -> PredictedTrack:
-        loiter_r = self.hold.loiter_param_m if (self.hold is not None and len(waypoints) and waypoints[-1].role == "hold") else None
+                 loiter_max_s: float | None = None, both_ways: bool = False, hold: Hold | None = None) -> PredictedTrack:
+        """The predicted flight of ``waypoints``; a last waypoint of role "hold" is circled as
+        ``hold`` (default: the autonomy's hold)."""
+        hold = self.hold if hold is None else hold
+        loiter_r = hold.loiter_param_m if (hold is not None and len(waypoints) and waypoints[-1].role == "hold") else None
         return predict_track(
             self.scenario.uav, vehicle.wind_enu_mps, vehicle.pos_enu_m, vehicle.vel_enu_mps, vehicle.airspeed_mps,
             np.array([w.pos_enu_m for w in waypoints]).reshape(-1, 3), leg_origin_m=origin,
@@ -1224,6 +1238,7 @@ class Autonomy:
         hold_s = (self.params.amend_hold_circles * 2.0 * math.pi * self.hold.radius_m / self.scenario.uav.cruise_speed_mps
                   if self.hold is not None else None)
         route = None
+        new_hold = None  # a hold moved for the amended tour's end
         why = ""
         for _ in range(self.params.amend_attempts):
             try:
@@ -1237,23 +1252,22 @@ class Autonomy:
                                               list(zip(cand.waypoints_m, cand.roles, cand.milestone_ids))[first:]))
             # The whole amended mission is predicted (not only the conflict horizon): it replaces
             # the rest of the tour, and nothing else checks its far end against the fence.
-            remaining_m = np.vstack([vehicle.pos_enu_m[None, :], [w.pos_enu_m for w in new[i:]]])
-            flights = self._predict(vehicle, new[i:], self._set_current_origin(vehicle, i, new),
-                                    horizon_s=mission_horizon_s(self.scenario, remaining_m), loiter_max_s=hold_s,
-                                    both_ways=both_ways).both_ways()
-            # Buildings within the conflict horizon (beyond it the step's own checks see them in
-            # time, as they do on every mission), the fence along all of it; either way the
-            # autopilot may turn to a target straight behind.
-            bad = ()
-            beyond = np.zeros(len(self.scenario.fence.polygon_enu_m))
-            for tr in flights:
-                near = tr.t_s <= self.params.horizon_s
-                bad += self._conflicts((tr.t_s[near], tr.pos_m[near], tr.index[near]), world, [])
-                beyond = np.maximum(beyond, edge_breaches_m(self.scenario.fence.polygon_enu_m, self._from_entry(tr, new[i:], 0)))
-            bad = tuple(sorted(bad, key=lambda c: c.t_s))
+            bad, beyond, in_hold = self._amendment_flight(vehicle, i, new, world, hold_s, both_ways)
             if not bad and not np.any(beyond > 0):
                 route = cand
                 break
+            if not bad and in_hold:
+                # Only the hold's capture from the amended tour's last leg leaves the fence (the
+                # hold was chosen for the tour's old end; validation 5060 flew it 8.8 m out):
+                # hold where the capture from this tour is predicted inside (plan_hold's check).
+                for moved in self._holds_for(new[:-1], world):
+                    bad2, beyond2, _ = self._amendment_flight(vehicle, i, new[:-1] + (MissionWaypoint(
+                        np.asarray(moved.center_enu_m, float).copy(), "hold"),), world, hold_s, both_ways, moved)
+                    if not bad2 and not np.any(beyond2 > 0):
+                        route, new_hold = cand, moved
+                        break
+                if route is not None:
+                    break
             if bad:
                 # The amendment flown by the autopilot comes too close to a building: grow it and retry.
                 why = f"its predicted flight passes {bad[0].miss_distance_m:.1f} m from {bad[0].obstacle_id}"
@@ -1281,6 +1295,9 @@ class Autonomy:
                              {"amendment_failed": why})
         self.unsafe.update(route.unsafe)
         self.unsafe.update(route.dropped)
+        if new_hold is not None:
+            self.hold = new_hold
+            reason += "; the hold moved for the amended tour's end"
         first = 1 if pre_entry else 0
         new_wps = tuple(MissionWaypoint(p, r, m) for p, r, m in
                         list(zip(route.waypoints_m, route.roles, route.milestone_ids))[first:])
@@ -1289,6 +1306,54 @@ class Autonomy:
                                 reason)
         detail = {"unsafe": sorted(route.unsafe), "dropped": sorted(route.dropped)}
         return self._command(now_s, action, reason, cmd, detail)
+
+    def _amendment_flight(self, vehicle: VehicleState, i: int, new, world: World, hold_s, both_ways: bool,
+                          hold: Hold | None = None):
+        """(conflicts, per-edge fence breach [m], whether the first breach lies in the hold's
+        capture) on the predicted flight of the amended mission ``new`` set current at index i.
+        The whole mission is predicted (not only the conflict horizon): it replaces the rest of
+        the tour, and nothing else checks its far end against the fence.  Buildings within the
+        conflict horizon (beyond it the step's own checks see them in time, as they do on every
+        mission), the fence along all of it; both ways at a target straight behind (``both_ways``)."""
+        remaining_m = np.vstack([vehicle.pos_enu_m[None, :], [w.pos_enu_m for w in new[i:]]])
+        flights = self._predict(vehicle, new[i:], self._set_current_origin(vehicle, i, new),
+                                horizon_s=mission_horizon_s(self.scenario, remaining_m), loiter_max_s=hold_s,
+                                both_ways=both_ways, hold=hold).both_ways()
+        poly = self.scenario.fence.polygon_enu_m
+        bad = ()
+        beyond = np.zeros(len(poly))
+        in_hold = True
+        last = len(new) - i - 1
+        for tr in flights:
+            near = tr.t_s <= self.params.horizon_s
+            bad += self._conflicts((tr.t_s[near], tr.pos_m[near], tr.index[near]), world, [])
+            pts = self._from_entry(tr, new[i:], 0)
+            out = edge_breaches_m(poly, pts)
+            if np.any(out > 0):
+                outside = ~self.scenario.fence.contains_xy(pts[:, :2])
+                idx = tr.index if len(pts) == len(tr.index) else tr.index[-len(pts):]
+                in_hold = in_hold and new[-1].role == "hold" and bool(idx[int(np.argmax(outside))] == last)
+            beyond = np.maximum(beyond, out)
+        return tuple(sorted(bad, key=lambda c: c.t_s)), beyond, bool(np.any(beyond > 0) and in_hold)
+
+    def _holds_for(self, tour, world: World):
+        """Holds for the end of ``tour`` (a mission without its hold) other than the current one,
+        in plan_hold's order (tangent to the last leg, then the nearest clear circles), at most
+        ``amend_hold_candidates``: each is judged by the amendment's own predicted flight (the
+        capture predicted from the last leg alone, autonomy.hold.capture_is_clear, called the
+        hold of validation 5060 clear; from the aircraft it was flown 8.8 m out of the fence)."""
+        if self.hold is None or len(tour) < 2:
+            return
+        end, before = tour[-1].pos_enu_m, tour[-2].pos_enu_m
+        arrival = math.atan2(float(end[1] - before[1]), float(end[0] - before[0]))
+        n = 0
+        for h in hold_candidates(self.scenario, world, end, self.hold.radius_m, arrival):
+            if n >= self.params.amend_hold_candidates:
+                return
+            if np.allclose(h.center_enu_m, self.hold.center_enu_m) and h.loiter_param_m == self.hold.loiter_param_m:
+                continue
+            yield h
+            n += 1
 
     def _grown(self, world: World, extra: ObstacleSet, conflicts) -> tuple[World, ObstacleSet]:
         """World and new-obstacle set with the buildings of ``conflicts`` grown by their shortfall + 10 m."""

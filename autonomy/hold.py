@@ -102,7 +102,7 @@ def plan_hold(scenario: Scenario, world: World, near_enu_m=None, radius_m: float
     above only when none is.  ArduPlane moves on to the hold a waypoint radius before the
     return point, and a circle near the return point is captured 70-130 m wide of it: random
     scenario 1027's hold, 25 m from the return point, was flown 27 m out of the fence."""
-    candidates = _hold_candidates(scenario, world, near_enu_m, radius_m, arrival_heading_rad)
+    candidates = hold_candidates(scenario, world, near_enu_m, radius_m, arrival_heading_rad)
     first = next(candidates, None)  # the choice without the capture check
     if first is None:
         raise PlanningError(f"no hold circle of radius >= {1.2 * scenario.uav.min_turn_radius_m:.0f} m fits inside "
@@ -115,7 +115,7 @@ def plan_hold(scenario: Scenario, world: World, near_enu_m=None, radius_m: float
     return first
 
 
-def _hold_candidates(scenario, world, near_enu_m, radius_m, arrival_heading_rad):
+def hold_candidates(scenario, world, near_enu_m, radius_m, arrival_heading_rad):
     """Clear circles in the order plan_hold prefers them (lazily: the grid search only when no
     tangent circle is clear): the tangent ones, then the others nearest first, clockwise before
     counter-clockwise, at the largest radius any fits."""

@@ -509,7 +509,9 @@ class Daemon:
             mission = tuple(MissionWaypoint(p, "hold" if hold_last and k == len(pts) - 1 else "path", None)
                             for k, p in enumerate(pts))
         if mission:
-            a.restore(mission, a.visited, a.unsafe)  # a refused first change falls back to what flies
+            # (a refused first change falls back to what flies; the hold as the vehicle flies it)
+            a.restore(mission, a.visited, a.unsafe,
+                      hold_loiter_param_m=float(items[-1].param3) if items[2:] and items[-1].command == 17 else None)
         if saved:
             replans = {k: max(a.replans.get(k, 0), int(n)) for k, n in saved.get("replans", {}).items()}
             a.restore(a.mission, a.visited | set(saved.get("visited", [])), a.unsafe | set(saved.get("unsafe", [])), replans)

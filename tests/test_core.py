@@ -493,6 +493,31 @@ def test_the_fence_watch_keeps_a_random_scenario_inside_the_fence():
     assert off.report["fence_breaches"] >= 1
 
 
+@pytest.mark.slow
+def test_an_amendment_whose_hold_capture_leaves_the_fence_moves_the_hold():
+    """Validation scenario 5060: from 100 s the fence watch predicts the aircraft out of the fence
+    5.6-7.0 m where it captures the hold, chosen for the tour's original end; every amendment of
+    the route ended in the same capture and failed, and the flight breached by 8.8 m.  Now the
+    amendment whose only breach is the hold's capture is judged again with other holds for its
+    end (Autonomy._holds_for), and one is flown: no breach.  With no other hold to try, the
+    same flight still breaches."""
+    import dataclasses
+
+    from autonomy.mdp import configure
+    from sitl.scenario_gen import random_scenario
+    from sitl.simulate import SimConfig, run_simulation
+
+    sc = random_scenario(5060)
+    r = run_simulation(sc, config=SimConfig(seed=5060))
+    assert r.report["fence_breaches"] == 0 and r.report["collisions"] == 0 and r.report["completed"]
+    moved = [d for d in r.autonomy.decisions if "the hold moved for the amended tour's end" in d.reason]
+    assert moved and moved[0].kind == "global"
+    tuned_sc, arbiter, tuned = configure(sc, tune_planner=True)
+    off = run_simulation(tuned_sc, config=SimConfig(seed=5060), arbiter=arbiter,
+                         params=dataclasses.replace(tuned, amend_hold_candidates=0))
+    assert off.report["fence_breaches"] >= 1
+
+
 def test_a_building_on_the_run_in_outside_the_fence_is_dodged_there():
     """Monte Carlo seed 1004 at 31.9 s: the aircraft, 800 m outside the fence, flies its run-in
     toward the approach point straight at a mapped building (predicted -6 m, 21 s ahead).  The run-in
@@ -547,3 +572,22 @@ def test_milestones_flown_over_count_visited_within_the_footprint_and_the_waypoi
     high[2] = 5000.0
     b = Autonomy(s, plan)
     assert m not in b.overflown(high)
+
+
+def test_a_restored_mission_brings_its_moved_hold_back(autonomy_parts):
+    """A restarted daemon re-attaching to a mission whose hold an amendment moved: the hold is the
+    mission's last circle as the vehicle flies it, not the plan's, and later changes keep it."""
+    from autonomy.core import MissionWaypoint
+
+    s, plan = autonomy_parts
+    a = Autonomy(s, plan)
+    planned = a.hold
+    moved_c = np.asarray(planned.center_enu_m, float) + np.array([30.0, -20.0, 0.0])
+    mission = a.mission[:-1] + (MissionWaypoint(moved_c, "hold"),)
+    a.restore(mission, hold_loiter_param_m=-0.8 * planned.radius_m)
+    assert np.allclose(a.hold.center_enu_m, moved_c) and a.hold.direction == -1
+    assert a.hold.radius_m == pytest.approx(0.8 * planned.radius_m) and a.hold_loiter_param_m < 0
+    assert a._with_hold(a.mission[:-1])[-1].pos_enu_m == pytest.approx(moved_c)
+    b = Autonomy(s, plan)
+    b.restore(mission)  # no param known: the plan's radius and direction at the mission's centre
+    assert np.allclose(b.hold.center_enu_m, moved_c) and b.hold.loiter_param_m == planned.loiter_param_m

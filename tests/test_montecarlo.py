@@ -40,8 +40,9 @@ def test_random_scenarios_have_no_collisions():
     behind (dodges, the fence watch, the watch's amendments): 0 fence breaches (1051's, 57 m out,
     came from a turn predicted right and flown left), 1 clearance violation (1051 again: a flight
     changed from 88 s on meets an intruder on its hold circle at 189 s, 2.61 m off after five
-    best-effort dodges), coverage mean 86.4%; breaches held at 0, violations at that 1 and above
-    2 m (a miss inside the 3 m clearance, not a collision)."""
+    best-effort dodges), coverage mean 86.4%.  With a hold moved for an amended tour whose only
+    breach is the hold's capture: 0 breaches, 0 violations (lowest 3.31 m), coverage mean 86.6%;
+    both held at 0."""
     rows = run_jobs([{"random_seed": s, "run": 0, "sensor_seed": s} for s in SEEDS],
                     workers=int(os.environ.get("UAV_MC_JOBS", "2")), progress_label="monte carlo")
     failed = {r["random_seed"]: r["error"] for r in rows if r.get("error")}
@@ -57,5 +58,4 @@ def test_random_scenarios_have_no_collisions():
     breached = {r["random_seed"]: r["fence_breaches"] for r in flown if r["fence_breaches"]}
     assert not breached, f"fence breaches in seeds {breached} (measured: none)"
     violated = {r["random_seed"]: round(r["min_separation_m"], 2) for r in flown if r["clearance_violations"]}
-    assert len(violated) <= 1 and all(v > 2.0 for v in violated.values()), \
-        f"clearance violations in seeds {violated} (measured: 1051 at 2.61 m)"
+    assert not violated, f"clearance violations in seeds {violated} (measured: none, lowest 3.31 m)"
