@@ -530,8 +530,7 @@ class Autonomy:
         which ends the survey.  Outside the arbiter: the breach is an invariant of the mission, as the
         hold's clearance is, not a state the policy weighs.  Not before the entry (the run-in may
         start outside the fence), not on the hold (chosen inside it), not from outside the fence."""
-        t, pos, _ = track
-        if self._before_entry(vehicle) or self._holding(i) or not len(t) or self._track_cache is None:
+        if self._before_entry(vehicle) or self._holding(i) or not len(track[0]) or self._track_cache is None:
             return None
         # Which points of the prediction lie outside: once per prediction (every repredict_s),
         # not every step (0.2-0.4 ms each on 250 points: the daemon's CPU budget).
@@ -1259,7 +1258,7 @@ class Autonomy:
             if not bad and in_hold:
                 # Only the hold's capture from the amended tour's last leg leaves the fence (the
                 # hold was chosen for the tour's old end; validation 5060 flew it 8.8 m out):
-                # hold where the capture from this tour is predicted inside (plan_hold's check).
+                # another hold for this tour's end whose capture the amendment's flight keeps inside.
                 for moved in self._holds_for(new[:-1], world):
                     bad2, beyond2, _ = self._amendment_flight(vehicle, i, new[:-1] + (MissionWaypoint(
                         np.asarray(moved.center_enu_m, float).copy(), "hold"),), world, hold_s, both_ways, moved)

@@ -425,7 +425,8 @@ class L1Controller:
         # A target straight behind (|Nu| > 0.9 pi) is a coin toss: the side the autopilot turns to
         # follows from a few degrees of heading or wind, which no prediction knows that well.
         # behind_turn_sign (+1 right, -1 left, 0 as the law decides) forces that side on the first
-        # fresh such decision; behind_turn_seen is the side the first one took (0: none met).  The autonomy predicts both sides when one was met (autonomy.predict).
+        # fresh such decision; behind_turn_seen is the side the first one took (0: none met).
+        # The autonomy predicts both sides when one was met (autonomy.predict, both_ways).
         self.behind_turn_sign = 0
         self.behind_turn_seen = 0
         self.reset()

@@ -103,6 +103,7 @@ def predict_track(
     items = _waypoint_items(np.vstack(((0.0, 0.0, 0.0), origin, wps)))
     if loiter_last_radius_m is not None:
         items[-1] = NavItem(MAV_CMD_NAV_LOITER_UNLIM, items[-1].pos_enu_m, param3=float(loiter_last_radius_m))
+
     def navigator(behind_turn_sign: int) -> AutoNavigator:
         nav = AutoNavigator(uav, items, wp_radius_m=wp_radius_m or uav.wp_radius_m, mode=FlightMode.AUTO)
         nav.l1.behind_turn_sign = behind_turn_sign
