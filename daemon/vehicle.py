@@ -58,6 +58,9 @@ MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_DO_CHANGE_SPEED = 178
 MAV_CMD_DO_SET_MISSION_CURRENT = 224
 AUDIT_GRACE_S = 0.05  # a mission change waits this long for a running audit's read-back, then preempts it
+# The teardown waits this long [s] for MAVSDK calls still running (VehicleLink._inflight) before it
+# destroys MAVSDK: within the daemon's stop budget (daemon.service.STOP_BUDGET_S) with the rest.
+TEARDOWN_CALLS_S = 1.5
 MAV_CMD_COMPONENT_ARM_DISARM = 400
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
 MAVLINK_MSG_ID_WIND = 168  # ardupilotmega: ArduPilot's wind estimate
@@ -205,6 +208,10 @@ class VehicleLink:
         self._mavsdk = None
         self._system = None
         self._tasks: list[asyncio.Task] = []
+        # MAVSDK calls whose thread has not returned (a timed-out or abandoned call runs on in its
+        # executor thread): the teardown lets them end before it destroys MAVSDK, whose pending
+        # callbacks are then never called and whose threads the event loop's end would wait for.
+        self._inflight: set[asyncio.Future] = set()
         self._supervisor: asyncio.Task | None = None
         self._connected_evt: asyncio.Event | None = None
         self.last_good: list[RawItem] | None = None  # the mission last verified on the vehicle
@@ -279,6 +286,16 @@ class VehicleLink:
     async def _teardown(self) -> None:
         await cancel_and_wait(self._tasks, what="telemetry stream")
         self._tasks = []
+        if self._inflight and getattr(self, "mission_raw", None) is not None:
+            # A read-back in flight ends at once when cancelled; the other calls within their own
+            # MAVSDK timeouts, bounded here by TEARDOWN_CALLS_S.
+            try:
+                await wait_for(self.mission_raw.cancel_mission_download(), 0.5)
+            except Exception as e:  # noqa: BLE001 - shutdown goes on
+                log.debug("cancel mission download at teardown: %s", e)
+            _, left = await asyncio.wait(set(self._inflight), timeout=TEARDOWN_CALLS_S)
+            if left:
+                log.warning("%d MAVSDK call(s) still running at teardown", len(left))
         if self._mavsdk is not None:
             m, self._mavsdk = self._mavsdk, None
             try:
@@ -483,13 +500,15 @@ class VehicleLink:
             raise LinkLost(f"{what}: no autopilot link")
         limit = timeout_s or self.timeout_s
         call = asyncio.ensure_future(coro_fn())
+        self._inflight.add(call)
+        call.add_done_callback(self._call_ended)
         lost = asyncio.ensure_future(self._lost_evt.wait())
         try:
             done, _ = await asyncio.wait({call, lost}, timeout=limit, return_when=asyncio.FIRST_COMPLETED)
         finally:
+            # The call is not cancelled: its thread runs on whatever asyncio does, and it stays
+            # tracked until it returns (_teardown waits for it).
             lost.cancel()
-            if not call.done():
-                call.cancel()
         if call not in done:
             if lost in done:
                 raise LinkLost(f"{what}: the autopilot link was lost during the call")
@@ -504,6 +523,11 @@ class VehicleLink:
             if isinstance(e, CoreError):
                 raise VehicleError(f"{what}: {_reason(e)}") from e
             raise
+
+    def _call_ended(self, fut: asyncio.Future) -> None:
+        self._inflight.discard(fut)
+        if not fut.cancelled():
+            fut.exception()  # retrieved: an abandoned call's error was already reported as its timeout
 
     async def command_long(self, command: int, *params: float, what: str | None = None) -> None:
         """COMMAND_LONG through MAVSDK's MavlinkDirect; CommandDenied unless ACCEPTED."""

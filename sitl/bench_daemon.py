@@ -385,10 +385,14 @@ def _step_outcome(detail: dict, row) -> str:
 
 
 def _flight_samples(stack: _Stack, n: int, *, ahead_m: float, radius_m: float, rate_hz: float,
-                    timeout_s: float, skips: dict) -> list[dict]:
+                    timeout_s: float, skips: dict, link_loss: float = 0.0, loss_seed: int = 0) -> list[dict]:
     from sensors.messages import Detection
 
     stack.wait_flying(timeout_s)
+    if link_loss > 0.0:
+        # From the survey on (a take-off through a congested link is another test): every MAVLink
+        # message either way lost with this probability (ArduPlaneEmulator.lose_messages).
+        stack.em.lose_messages(link_loss, seed=loss_seed)
     samples: list[dict] = []
     placed: list[np.ndarray] = []
     attempts = 0
@@ -457,8 +461,11 @@ def _pcts(xs) -> dict:
 
 def bench_latency(samples: int = 50, per_flight: int = 10, *, speedup: float = 3.0, ahead_m: float = 250.0,
                   radius_m: float = 15.0, rate_hz: float = 10.0, timeout_s: float = 120.0,
-                  max_flights: int | None = None) -> dict:
-    """Detection published -> changed mission acknowledged by the emulator (see the module docstring)."""
+                  max_flights: int | None = None, link_loss: float = 0.0) -> dict:
+    """Detection published -> changed mission acknowledged by the emulator (see the module docstring).
+
+    ``link_loss``: once the survey flies, every MAVLink message either way is lost with this
+    probability (a congested radio link; seeded per flight)."""
     rows: list[dict] = []
     skips: dict[str, int] = {}
     flights = 0
@@ -470,7 +477,8 @@ def bench_latency(samples: int = 50, per_flight: int = 10, *, speedup: float = 3
             work = Path(tmp) / f"flight{flights}"
             with _Stack(work, speedup=speedup, timings=True) as stack:
                 got = _flight_samples(stack, min(per_flight, samples - len(rows)), ahead_m=ahead_m,
-                                      radius_m=radius_m, rate_hz=rate_hz, timeout_s=timeout_s, skips=skips)
+                                      radius_m=radius_m, rate_hz=rate_hz, timeout_s=timeout_s, skips=skips,
+                                      link_loss=link_loss, loss_seed=flights)
             rec = json.loads(stack.timings_path.read_text()) if stack.timings_path.exists() else {}
             for s in got:
                 s.update(_sample_breakdown(rec, s["t_pub"], s["t_ack"], s["t_cur"]) or {})
@@ -505,7 +513,7 @@ def bench_latency(samples: int = 50, per_flight: int = 10, *, speedup: float = 3
         for k, n in r.get("before_outcomes", {}).items():
             outcomes[k] = outcomes.get(k, 0) + n
     return {
-        "name": "daemon_latency", "samples": len(rows), "flights": flights, "speedup": speedup,
+        "name": "daemon_latency", "samples": len(rows), "flights": flights, "speedup": speedup, "link_loss": link_loss,
         "measured": "put of the confirming (3rd) detection -> emulator accepts DO_SET_MISSION_CURRENT after the "
                     "new mission's MISSION_ACK",
         "current_ms": cur, "ack_ms": ack, "from_conflict_ms": from_conflict, "phases_ms": phases,
@@ -887,6 +895,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--window", type=float, default=60.0)
     p.add_argument("--speedup", type=float, default=3.0)
     p.add_argument("--max-flights", type=int, default=None, help="latency: stop after this many flights")
+    p.add_argument("--link-loss", type=float, default=0.0,
+                   help="latency: share of MAVLink messages lost either way once the survey flies (0 .. 1)")
     p.add_argument("--cpu-profile", action="store_true")
     p.add_argument("--cpu-timings", action="store_true", help="split the CPU window into the daemon's parts")
     a = p.parse_args(argv)
@@ -894,7 +904,8 @@ def main(argv: list[str] | None = None) -> int:
         return _child(a.child, a.timings, a.profile)
     out = {}
     if a.what in ("latency", "both"):
-        out["latency"] = bench_latency(samples=a.samples, speedup=a.speedup, max_flights=a.max_flights)
+        out["latency"] = bench_latency(samples=a.samples, speedup=a.speedup, max_flights=a.max_flights,
+                                       link_loss=a.link_loss)
     if a.what in ("cpu", "both"):
         out["cpu"] = bench_cpu(window_s=a.window, profile=a.cpu_profile, timings=a.cpu_timings)
     print(json.dumps(out, indent=1))

@@ -33,6 +33,7 @@ import asyncio
 import dataclasses
 import logging
 import math
+import random
 import select
 import socket
 import threading
@@ -201,6 +202,10 @@ class Faults:
     denied_commands: set[int] = field(default_factory=set)  # MAV_CMD numbers answered MAV_RESULT_DENIED
     silent_until_real: float = 0.0
     ignore_item_requests: int = 0  # download item requests left unanswered (-1: all), as a congested link
+    # Each MAVLink message lost with this probability, either way (a congested radio link: every
+    # message, telemetry, mission protocol, commands and their acks alike), from a seeded stream.
+    link_loss: float = 0.0
+    link_loss_rng: random.Random = field(default_factory=lambda: random.Random(0))
 
 
 class RawItem(NamedTuple):
@@ -641,6 +646,21 @@ class ArduPlaneEmulator:
         with self._lock:
             self.faults.drop_items[int(seq)] = int(times)
 
+    def lose_messages(self, probability: float, seed: int = 0) -> None:
+        """Lose every MAVLink message, incoming and outgoing, with ``probability`` (0 .. 1), each
+        draw from a stream seeded with ``seed``: a congested link, the loss spread over the
+        mission protocol, the commands, their acks and the telemetry alike."""
+        if not 0.0 <= probability <= 1.0:
+            raise ValueError(f"message loss probability must be within 0 .. 1, got {probability}")
+        with self._lock:
+            self.faults.link_loss = float(probability)
+            self.faults.link_loss_rng = random.Random(seed)
+
+    def _lost(self) -> bool:
+        """Whether the message being sent or received is lost (Faults.link_loss); under the lock."""
+        f = self.faults
+        return f.link_loss > 0.0 and f.link_loss_rng.random() < f.link_loss
+
     def nack_mission_item(self, seq: int, result: int = M.MAV_MISSION_ERROR) -> None:
         """Refuse the uploaded item ``seq`` with MISSION_ACK ``result`` (the upload ends; what was written before it stays, see ``atomic_upload``)."""
         with self._lock:
@@ -768,7 +788,7 @@ class ArduPlaneEmulator:
                     if silent or not msgs:
                         continue
                     for msg in msgs:
-                        if msg.get_type() == "BAD_DATA":
+                        if msg.get_type() == "BAD_DATA" or self._lost():
                             continue
                         self._handle(link, peer, msg)
                 now = _now_real()
@@ -855,10 +875,11 @@ class ArduPlaneEmulator:
         if self.silent:
             return
         for link in self._links:
-            link.send(link.pack(msg))
+            if not self._lost():
+                link.send(link.pack(msg))
 
     def _reply(self, link: _Link, peer: _Peer, msg) -> None:
-        if self.silent:
+        if self.silent or self._lost():
             return
         link.send(link.pack(msg), peer)
 

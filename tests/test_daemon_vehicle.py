@@ -129,6 +129,56 @@ async def test_a_change_cut_off_by_link_loss_ends_at_once_and_is_undone_when_the
     assert same_mission(await v.download(), good)
 
 
+async def test_a_congested_link_never_leaves_a_half_written_mission(link, emu_scenario):
+    """20% of every MAVLink message lost, both ways, over five mission changes: each either is
+    verified on the vehicle or fails with a typed error; once the link is clean again the vehicle
+    flies the last verified mission, never a mix of two."""
+    em, v = link
+    first = raw_items(emu_scenario, _pts((0, 300), (300, 300)))
+    await v.set_mission(first, None)
+    em.lose_messages(0.2, seed=7)
+    done = failed = 0
+    for k in range(5):
+        new = raw_items(emu_scenario, _pts((0, 100 + 20 * k), (200, 200 + 10 * k), (300, 20 * k)))
+        try:
+            await v.set_mission(new, None)
+        except VehicleError:
+            failed += 1
+            continue
+        done += 1
+        assert v.last_good == new
+    em.lose_messages(0.0)
+    await async_wait_until(lambda: not v.mission_suspect and v.connected, 15.0, "the link settled")
+    await v.restore_mission()
+    assert done >= 1, (done, failed)
+    assert same_mission(await v.download(), v.last_good)  # read back over the clean link
+    print(f"congested link: {done} changes verified, {failed} failed with a typed error")
+
+
+@pytest.mark.timeout(60)  # without the fix the event loop's end waits on the blocked thread for ever
+async def test_a_read_back_still_running_at_close_is_ended_before_mavsdk_goes(make_emulator, emu_scenario):
+    """A download that outlived its caller's timeout (the vehicle answers no item request) still
+    runs in its executor thread: close cancels it and waits for it before destroying MAVSDK, so no
+    thread is left blocked in MAVSDK for the event loop's end to wait on (a CI run hung there,
+    its audit's read-back pending at the daemon's stop)."""
+    import time
+
+    em, port = make_emulator(speedup=10.0, boot_s=1.0, gps_fix_s=2.0, mission_retry_s=0.3, mission_timeout_s=1.5)
+    em.start()
+    v = VehicleLink(f"udpin://127.0.0.1:{port}", timeout_s=3.0, heartbeat_timeout_s=2.0, reconnect_after_s=30.0,
+                    upload_attempts=3, backoff_s=0.05)
+    async with v:
+        await v.wait_connected(T)
+        await v.wait_position(T)
+        await v.set_mission(raw_items(emu_scenario, _pts((0, 300), (300, 300))), None)
+        em.stall_downloads(-1)
+        with pytest.raises(VehicleError):
+            await v._call("mission download", v.mission_raw.download_mission, 0.3)
+        assert v._inflight  # the abandoned read-back runs on
+        t0 = time.monotonic()
+    assert not v._inflight and time.monotonic() - t0 < 3.5
+
+
 async def test_a_refused_current_item_leaves_the_verified_new_mission_as_the_last_good_one(link, emu_scenario):
     em, v = link
     await v.set_mission(raw_items(emu_scenario, _pts((0, 300), (300, 300))), None)
