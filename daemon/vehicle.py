@@ -286,16 +286,10 @@ class VehicleLink:
     async def _teardown(self) -> None:
         await cancel_and_wait(self._tasks, what="telemetry stream")
         self._tasks = []
-        if self._inflight and getattr(self, "mission_raw", None) is not None:
-            # A read-back in flight ends at once when cancelled; the other calls within their own
-            # MAVSDK timeouts, bounded here by TEARDOWN_CALLS_S.
-            try:
-                await wait_for(self.mission_raw.cancel_mission_download(), 0.5)
-            except Exception as e:  # noqa: BLE001 - shutdown goes on
-                log.debug("cancel mission download at teardown: %s", e)
-            _, left = await asyncio.wait(set(self._inflight), timeout=TEARDOWN_CALLS_S)
-            if left:
-                log.warning("%d MAVSDK call(s) still running at teardown", len(left))
+        try:
+            await self._end_inflight_calls()
+        except Exception as e:  # noqa: BLE001 - MAVSDK is destroyed below whatever happened here
+            log.warning("ending MAVSDK calls at teardown: %s", e)
         if self._mavsdk is not None:
             m, self._mavsdk = self._mavsdk, None
             try:
@@ -303,6 +297,21 @@ class VehicleLink:
             except Exception as e:  # noqa: BLE001 - shutdown goes on
                 log.warning("MAVSDK destroy: %s", e)
         self._system = None
+
+    async def _end_inflight_calls(self) -> None:
+        """Let the MAVSDK calls still running end before MAVSDK is destroyed: a read-back in flight
+        ends at once when cancelled, the other calls within their own MAVSDK timeouts, bounded
+        here by TEARDOWN_CALLS_S."""
+        if not self._inflight or getattr(self, "mission_raw", None) is None:
+            return
+        try:
+            await wait_for(self.mission_raw.cancel_mission_download(), 0.5)
+        except Exception as e:  # noqa: BLE001 - shutdown goes on
+            log.debug("cancel mission download at teardown: %s", e)
+        if self._inflight:  # (the cancel may have ended them all)
+            _, left = await asyncio.wait(set(self._inflight), timeout=TEARDOWN_CALLS_S)
+            if left:
+                log.warning("%d MAVSDK call(s) still running at teardown", len(left))
 
     async def _supervise(self) -> None:
         """Open the link; watch the heartbeats; rebuild MAVSDK after a long silence."""
