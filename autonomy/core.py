@@ -373,8 +373,11 @@ class Autonomy:
         plan's)."""
         mission = tuple(mission)
         if self.hold is not None and mission and mission[-1].role == "hold":
-            radius = abs(float(hold_loiter_param_m)) if hold_loiter_param_m else self.hold.radius_m
-            direction = self.hold.direction if not hold_loiter_param_m else (1 if hold_loiter_param_m > 0 else -1)
+            radius, direction = self.hold.radius_m, self.hold.direction
+            # The vehicle's param3 only when it is a radius at all (0, NaN or absurd: the plan's).
+            p = float(hold_loiter_param_m) if hold_loiter_param_m is not None else 0.0
+            if math.isfinite(p) and 1.0 <= abs(p) <= 10_000.0:
+                radius, direction = abs(p), (1 if p > 0 else -1)
             self.hold = Hold(np.asarray(mission[-1].pos_enu_m, float).copy(), radius, direction)
         self.mission = self._with_hold(mission)
         self._previous_mission = self.mission
@@ -557,10 +560,9 @@ class Autonomy:
         if self._fence_watch_backing_off(now_s, keep_milestones):
             return None
         failed_on, fails, _, failed_keeping = self._fence_watch_failed
-        reason = f"predicted flight leaves the fence by {beyond:.1f} m in {t_out:.1f} s: amending the global path"
+        which = "predicted flight turning the other way at a target behind" if other_only else "predicted flight"
+        reason = f"{which} leaves the fence by {beyond:.1f} m in {t_out:.1f} s: amending the global path"
         mission = self.mission
-        if other_only:
-            reason = reason.replace("predicted flight", "predicted flight turning the other way at a target behind", 1)
         res = self._global(now_s, vehicle, i, world, Action.GLOBAL_REPLAN, reason,
                            keep_milestones=keep_milestones, both_ways=other_only)
         if res.commands:

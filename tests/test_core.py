@@ -591,3 +591,6 @@ def test_a_restored_mission_brings_its_moved_hold_back(autonomy_parts):
     b = Autonomy(s, plan)
     b.restore(mission)  # no param known: the plan's radius and direction at the mission's centre
     assert np.allclose(b.hold.center_enu_m, moved_c) and b.hold.loiter_param_m == planned.loiter_param_m
+    c = Autonomy(s, plan)
+    c.restore(mission, hold_loiter_param_m=float("nan"))  # a vehicle's garbage param3: the plan's too
+    assert np.allclose(c.hold.center_enu_m, moved_c) and c.hold.loiter_param_m == planned.loiter_param_m
