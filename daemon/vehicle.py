@@ -27,6 +27,11 @@ instance.  What it guarantees:
   the vehicle refusing), :attr:`VehicleLink.mission_suspect` stays set and the
   restore is retried in the background (while the link is up, and again at
   every link-up) until it holds;
+* an upload that MAVSDK ends as a TIMEOUT is read back before it counts as
+  failed: MAVSDK sends nothing after the last item and waits for the
+  vehicle's final MISSION_ACK, so a lost ACK ends a complete upload so
+  (:class:`TransferTimeout`); the mission read back as uploaded is the upload
+  done;
 * a call in flight ends as soon as the link is judged lost (LinkLost), not
   at its timeout.
 
@@ -77,6 +82,11 @@ class VehicleError(RuntimeError):
 
 class VehicleTimeout(VehicleError):
     """A MAVSDK call did not finish in time."""
+
+
+class TransferTimeout(VehicleTimeout):
+    """MAVSDK itself gave a mission transfer up (its result TIMEOUT): the transfer has ended,
+    unlike a call that outlived our own wait, which runs on."""
 
 
 class LinkLost(VehicleError):
@@ -174,6 +184,11 @@ def _reason(e: Exception) -> str:
     return getattr(r, "name", None) or str(e)
 
 
+def _translated(what: str, e: Exception) -> VehicleError:
+    reason = _reason(e)
+    return (TransferTimeout if reason == "TIMEOUT" else VehicleError)(f"{what}: {reason}")
+
+
 def route_mavsdk_log() -> None:
     """MAVSDK's C log -> Python ``logging`` (logger "mavsdk"); idempotent."""
     try:
@@ -229,6 +244,8 @@ class VehicleLink:
         self.audits_preempted = 0
         self.reconnects = 0
         self.upload_failures = 0
+        self.upload_acks_lost = 0  # uploads MAVSDK timed out that the read-back showed complete
+        self._item_requested = -1  # the highest item seq the vehicle asked for in the upload under way
         self.on_change = None  # callable(snapshot) on armed/mode/connected/mission-current changes
         # callable(last_good, pending) whenever either changes: ``pending`` is the list being
         # written to the vehicle (a change, or a restore of the last good one) until that change is
@@ -280,7 +297,8 @@ class VehicleLink:
         self._tasks = [asyncio.create_task(c, name=f"telemetry-{c.__name__}") for c in (
             self._t_heartbeat(), self._t_position(), self._t_velocity(), self._t_fw(), self._t_armed(),
             self._t_in_air(), self._t_progress(), self._t_wind(), self._t_wind_ardupilot(), self._t_heading(),
-            self._t_mission_current())]
+            self._t_mission_current(), self._t_item_requests("MISSION_REQUEST_INT"),
+            self._t_item_requests("MISSION_REQUEST"))]
         log.info("autopilot found on %s", self.url)
 
     async def _teardown(self) -> None:
@@ -299,15 +317,18 @@ class VehicleLink:
         self._system = None
 
     async def _end_inflight_calls(self) -> None:
-        """Let the MAVSDK calls still running end before MAVSDK is destroyed: a read-back in flight
-        ends at once when cancelled, the other calls within their own MAVSDK timeouts, bounded
-        here by TEARDOWN_CALLS_S."""
+        """Let the MAVSDK calls still running end before MAVSDK is destroyed: a mission transfer in
+        flight (an upload over a lossy link takes seconds) ends at once when cancelled, the other
+        calls within their own MAVSDK timeouts, bounded here by TEARDOWN_CALLS_S.  (A cancelled
+        upload leaves the vehicle's mission half-written: the mission record, still pending,
+        has the restarted daemon restore the last good one.)"""
         if not self._inflight or getattr(self, "mission_raw", None) is None:
             return
-        try:
-            await wait_for(self.mission_raw.cancel_mission_download(), 0.5)
-        except Exception as e:  # noqa: BLE001 - shutdown goes on
-            log.debug("cancel mission download at teardown: %s", e)
+        for cancel in (self.mission_raw.cancel_mission_upload, self.mission_raw.cancel_mission_download):
+            try:
+                await wait_for(cancel(), 0.5)
+            except Exception as e:  # noqa: BLE001 - shutdown goes on
+                log.debug("%s at teardown: %s", cancel.__name__, e)
         if self._inflight:  # (the cancel may have ended them all)
             _, left = await asyncio.wait(set(self._inflight), timeout=TEARDOWN_CALLS_S)
             if left:
@@ -479,6 +500,22 @@ class VehicleLink:
 
         await self._stream(self.direct.subscribe_message("MISSION_CURRENT"), fold)
 
+    async def _t_item_requests(self, name: str):
+        """The highest item seq the vehicle asked for during the upload under way: once it asked
+        for the last one it holds every item before it (see _write)."""
+        def fold(m):
+            try:
+                if m.system_id != (self._sysid or m.system_id):
+                    return
+                f = json.loads(m.fields_json)
+                seq = f.get("seq")
+                if isinstance(seq, int) and f.get("mission_type", 0) == 0:
+                    self._item_requested = max(self._item_requested, seq)
+            except (ValueError, TypeError, AttributeError):
+                pass
+
+        await self._stream(self.direct.subscribe_message(name), fold)
+
     async def _t_heading(self):
         def fold(h):
             deg = float(h.heading_deg)
@@ -525,12 +562,12 @@ class VehicleLink:
         try:
             return call.result()
         except MavsdkError as e:
-            raise VehicleError(f"{what}: {_reason(e)}") from e
+            raise _translated(what, e) from e
         except Exception as e:
             from mavsdk.exceptions import MavsdkError as CoreError
 
             if isinstance(e, CoreError):
-                raise VehicleError(f"{what}: {_reason(e)}") from e
+                raise _translated(what, e) from e
             raise
 
     def _call_ended(self, fut: asyncio.Future) -> None:
@@ -587,7 +624,28 @@ class VehicleLink:
 
         mi = [MissionItem(i.seq, i.frame, i.command, i.current, i.autocontinue, i.param1, i.param2, i.param3,
                           i.param4, i.x, i.y, i.z, i.mission_type) for i in items]
+        self._item_requested = -1
         await self._call("mission upload", lambda: self.mission_raw.upload_mission(mi), 3 * self.timeout_s)
+
+    async def _write(self, items: Sequence[RawItem]) -> list[RawItem]:
+        """Upload ``items``, then read the vehicle's mission back (returned).  An upload that MAVSDK
+        ends as a TIMEOUT after the vehicle asked for the last item may be complete on the vehicle,
+        its final MISSION_ACK lost (MAVSDK resends nothing after the last item): the read-back
+        decides, and a mission read back as uploaded is the upload done.  Otherwise the upload's
+        error is raised.  (Cut off before the last item, the vehicle is still receiving and
+        refuses a read-back until its own upload timeout, 8 s on ArduPilot: no read-back then.)"""
+        try:
+            await self._upload(items)
+        except TransferTimeout as e:
+            if self._item_requested < len(items) - 1:
+                raise
+            got = await self.download()
+            if not same_mission(got, items):
+                raise
+            self.upload_acks_lost += 1
+            log.info("%s, but the vehicle holds the whole new mission (its final ACK was lost)", e)
+            return got
+        return await self.download()
 
     async def set_mission(self, items: Sequence[RawItem], current_seq: int | None) -> None:
         """Upload, verify by download, then set the current item (see the module docstring)."""
@@ -607,8 +665,7 @@ class VehicleLink:
                 self.mission_suspect = True  # from the MISSION_COUNT on
                 if attempt == 0:
                     self._record(items)  # pending until done; a retry leaves the record as it is
-                await self._upload(items)
-                got = await self.download()
+                got = await self._write(items)
                 if not same_mission(got, items):
                     raise VehicleError(f"mission read back differs from the upload ({len(got)} vs {len(items)} items)")
                 self.adopt_mission(items)
@@ -632,7 +689,10 @@ class VehicleLink:
                 self.mission_suspect = False  # nothing known to restore (the first upload, on the ground)
             else:
                 try:
-                    await self._restore_last_good()
+                    # Cut off before its last item, the vehicle is still receiving that upload and
+                    # refuses a read-back for seconds; a new upload restarts its receive at once.
+                    cut_off = isinstance(last, TransferTimeout) and self._item_requested < len(items) - 1
+                    await self._restore_last_good(read_first=not cut_off)
                 except VehicleError as e:
                     log.error("restoring the last good mission failed (%s): retried in the background", e)
                     self._start_restoring()
@@ -640,20 +700,18 @@ class VehicleLink:
             self._record(None)
         raise MissionUploadError(f"mission change failed after {self.upload_attempts} attempts: {last}")
 
-    async def _restore_last_good(self) -> bool:
+    async def _restore_last_good(self, read_first: bool = True) -> bool:
         """The vehicle's mission made the last good one again, verified; True if it had to be
-        re-uploaded.  Then the current item is set again (to the one flown, kept in range):
-        ArduPlane flies to the target it loaded from the current item, which may be a
-        half-written one."""
+        re-uploaded (``read_first``: not if it still holds it).  Then the current item is set
+        again (to the one flown, kept in range): ArduPlane flies to the target it loaded from the
+        current item, which may be a half-written one."""
         good = self.last_good
-        got = await self.download()
-        if same_mission(got, good):
+        if read_first and same_mission(await self.download(), good):
             self.mission_suspect = False
             self._record(None)
             return False
         self._record(good)
-        await self._upload(good)
-        if not same_mission(await self.download(), good):
+        if not same_mission(await self._write(good), good):
             raise VehicleError("the restored mission reads back different")
         self.mission_suspect = False
         self.adopt_mission(good)  # verified on the vehicle again, as of now

@@ -47,6 +47,11 @@ would (the daemon encodes its tracks only while someone listens).
 the top functions by cumulative time; ``timings=True`` splits the window's
 CPU into the daemon's parts (:data:`CPU_PARTS`, thread CPU of each call).
 
+**Lossy link** (:func:`bench_lossy_link`, ``link``).  Mission changes alone, through the
+vehicle adapter, with a share of every MAVLink message lost either way: the time a verified
+change takes there is ArduPilot's mission protocol (a lost item costs its 1 s re-request), not
+the daemon's.
+
 **Where a latency sample's step time goes.**  With ``--timings`` each
 ``Autonomy.step`` of the child also records the inclusive wall time of its
 parts (:data:`STEP_PARTS`: the current mission's prediction, conflict
@@ -424,7 +429,9 @@ def _flight_samples(stack: _Stack, n: int, *, ahead_m: float, radius_m: float, r
         det = Detection("cylinder", lat, lon, None, radius_m, 400.0, None, 1.0, f"b{len(placed)}")
         n_commits = len(stack.commits)
         pubs = []
-        t_end = time.monotonic() + 3.0
+        # Through a lossy link a change takes seconds (ArduPilot re-requests a lost item after 1 s):
+        # the sample waits for it, and for its set-current, that much longer.
+        t_end = time.monotonic() + (3.0 if link_loss == 0.0 else 30.0)
         next_t = time.monotonic()
         while len(stack.commits) == n_commits and time.monotonic() < t_end:
             pubs.append(stack.put([det]))
@@ -436,7 +443,7 @@ def _flight_samples(stack: _Stack, n: int, *, ahead_m: float, radius_m: float, r
             skips[key] = skips.get(key, 0) + 1
             continue  # no change (the building was judged clear, or a change came before confirmation)
         t_ack = stack.commits[n_commits][0]
-        t_cur_wait = time.monotonic() + 2.0
+        t_cur_wait = time.monotonic() + (2.0 if link_loss == 0.0 else 30.0)
         cur = None
         while cur is None and time.monotonic() < t_cur_wait:
             cur = next((c for c in stack.currents if c[0] >= t_ack), None)
@@ -885,24 +892,84 @@ def _child(config: str, timings: str | None, profile: str | None) -> int:
     return rc
 
 
+# ---------------------------------------------------------------------------
+# mission changes through a lossy link
+# ---------------------------------------------------------------------------
+
+
+def bench_lossy_link(losses=(0.01, 0.03, 0.1), changes: int = 20, waypoints: int = 28, seed: int = 3) -> dict:
+    """``daemon.vehicle.VehicleLink.set_mission`` (upload, read-back, compare; 4 attempts, as the
+    daemon makes them) through a link that loses each MAVLink message either way with each
+    probability of ``losses``: the emulator (at 10x, in this process) re-requests a missing item
+    after 1 s and gives an upload up after 8 s of silence, as ArduPilot does.  Per loss level,
+    ``changes`` changes of a ``waypoints + 3``-item mission: how many were verified, how long each
+    took (wall clock), how many attempts failed, how many final ACKs were lost and the read-back
+    found the mission complete, how many times the last good mission had to be restored."""
+    from autonomy.scenario import builtin_scenario_path, load_scenario
+    from daemon.vehicle import VehicleError, VehicleLink, raw_items
+    from sitl.emulator import ArduPlaneEmulator, EmulatorOptions, free_port
+
+    scenario = load_scenario(builtin_scenario_path("dtu-paper"))
+    rng = np.random.default_rng(seed)
+
+    def mission():
+        return raw_items(scenario, np.c_[rng.uniform(-100, 100, (waypoints, 2)), np.full(waypoints, 150.0)])
+
+    async def level(loss: float) -> dict:
+        port = free_port()
+        em = ArduPlaneEmulator(scenario, [f"udpout:127.0.0.1:{port}"], speedup=10.0,
+                               options=EmulatorOptions(boot_s=1.0, gps_fix_s=2.0))
+        em.start()
+        try:
+            async with VehicleLink(f"udpin://127.0.0.1:{port}", timeout_s=5.0, heartbeat_timeout_s=3.0,
+                                   reconnect_after_s=30.0, upload_attempts=4, backoff_s=0.2) as v:
+                await v.wait_connected(20.0)
+                await v.wait_position(20.0)
+                await v.set_mission(mission(), None)
+                em.lose_messages(loss, seed=seed)
+                took, failed = [], 0
+                for _ in range(changes):
+                    t0 = time.monotonic()
+                    try:
+                        await v.set_mission(mission(), None)
+                        took.append(time.monotonic() - t0)
+                    except VehicleError:
+                        failed += 1
+                em.lose_messages(0.0)
+                return {"loss": loss, "items": waypoints + 3, "verified": len(took), "failed": failed,
+                        "s_p50": float(np.median(took)) if took else math.nan,
+                        "s_max": float(np.max(took)) if took else math.nan,
+                        "attempts_failed": v.upload_failures, "final_acks_lost_read_back": v.upload_acks_lost,
+                        "restores": v.mission_restores}
+        finally:
+            em.stop()
+
+    return {"name": "lossy_link_mission_changes", "changes_per_level": changes,
+            "levels": [asyncio.run(level(x)) for x in losses]}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--child", metavar="CONFIG", help=argparse.SUPPRESS)
     p.add_argument("--timings", help=argparse.SUPPRESS)
     p.add_argument("--profile", help=argparse.SUPPRESS)
-    p.add_argument("what", nargs="?", choices=("latency", "cpu", "both"), default="both")
+    p.add_argument("what", nargs="?", choices=("latency", "cpu", "both", "link"), default="both")
     p.add_argument("--samples", type=int, default=50)
     p.add_argument("--window", type=float, default=60.0)
     p.add_argument("--speedup", type=float, default=3.0)
     p.add_argument("--max-flights", type=int, default=None, help="latency: stop after this many flights")
     p.add_argument("--link-loss", type=float, default=0.0,
                    help="latency: share of MAVLink messages lost either way once the survey flies (0 .. 1)")
+    p.add_argument("--loss", default="0.01,0.03,0.1",
+                   help="link: comma-separated message-loss probabilities, one run of --samples changes each")
     p.add_argument("--cpu-profile", action="store_true")
     p.add_argument("--cpu-timings", action="store_true", help="split the CPU window into the daemon's parts")
     a = p.parse_args(argv)
     if a.child:
         return _child(a.child, a.timings, a.profile)
     out = {}
+    if a.what == "link":
+        out["link"] = bench_lossy_link(tuple(float(x) for x in a.loss.split(",")), changes=a.samples)
     if a.what in ("latency", "both"):
         out["latency"] = bench_latency(samples=a.samples, speedup=a.speedup, max_flights=a.max_flights,
                                        link_loss=a.link_loss)

@@ -202,6 +202,7 @@ class Faults:
     denied_commands: set[int] = field(default_factory=set)  # MAV_CMD numbers answered MAV_RESULT_DENIED
     silent_until_real: float = 0.0
     ignore_item_requests: int = 0  # download item requests left unanswered (-1: all), as a congested link
+    lose_upload_acks: int = 0  # final MISSION_ACKs of completed uploads lost on the way (-1: all)
     # Each MAVLink message lost with this probability, either way (a congested radio link: every
     # message, telemetry, mission protocol, commands and their acks alike), from a seeded stream.
     link_loss: float = 0.0
@@ -660,6 +661,12 @@ class ArduPlaneEmulator:
         """Whether the message being sent or received is lost (Faults.link_loss); under the lock."""
         f = self.faults
         return f.link_loss > 0.0 and f.link_loss_rng.random() < f.link_loss
+
+    def lose_upload_acks(self, times: int = 1) -> None:
+        """Lose the final MISSION_ACK of the next ``times`` completed uploads (-1: every one): the
+        mission is stored and flown, the client never hears so."""
+        with self._lock:
+            self.faults.lose_upload_acks = int(times)
 
     def nack_mission_item(self, seq: int, result: int = M.MAV_MISSION_ERROR) -> None:
         """Refuse the uploaded item ``seq`` with MISSION_ACK ``result`` (the upload ends; what was written before it stays, see ``atomic_upload``)."""
@@ -1447,7 +1454,11 @@ class ArduPlaneEmulator:
             self._upload = None
             self._commit(up)
             self._last_ack = (peer, up.sysid, up.compid, msg.seq, 0)
-            self._mission_ack(link, peer, msg, M.MAV_MISSION_ACCEPTED)
+            if self.faults.lose_upload_acks:
+                if self.faults.lose_upload_acks > 0:
+                    self.faults.lose_upload_acks -= 1
+            else:
+                self._mission_ack(link, peer, msg, M.MAV_MISSION_ACCEPTED)
             self._text("Flight plan received")
             return
         up.next_seq += 1

@@ -155,6 +155,85 @@ async def test_a_congested_link_never_leaves_a_half_written_mission(link, emu_sc
     print(f"congested link: {done} changes verified, {failed} failed with a typed error")
 
 
+async def test_an_upload_whose_final_ack_is_lost_is_read_back_and_done_without_a_second_upload(link, emu_scenario):
+    """MAVSDK sends nothing after the last item and waits for the final MISSION_ACK: with that ACK
+    lost it ends the upload as a TIMEOUT, though the vehicle stored and flies the whole mission.
+    The read-back shows it: the change is done, not uploaded again (which under a lossy link is
+    another chance to fail, and writes the mission half-new meanwhile)."""
+    em, v = link
+    await v.set_mission(raw_items(emu_scenario, _pts((0, 300), (300, 300))), None)
+    commits = []
+    real_commit = em._commit
+    em._commit = lambda up: (commits.append(len(up.items)), real_commit(up))
+    new = raw_items(emu_scenario, _pts((0, 200), (200, 200), (200, 0)))
+    em.lose_upload_acks(1)
+    await v.set_mission(new, 3)
+    assert commits == [len(new)]  # one upload, stored once
+    assert v.upload_acks_lost == 1 and v.upload_failures == 0
+    assert v.last_good == new and not v.mission_suspect and em.current_index == 3
+    assert same_mission(await v.download(), new)
+
+
+async def test_a_change_cut_off_mid_upload_is_undone_at_once_though_the_vehicle_is_still_receiving(
+        make_emulator, emu_scenario):
+    """An upload MAVSDK gives up before the last item leaves the vehicle receiving it (ArduPilot
+    ends its side only after 8 s of silence) and refusing every read-back meanwhile.  The last
+    good mission is uploaded again at once (a new MISSION_COUNT restarts the vehicle's receive),
+    not read back first: the half-written mission does not fly for those seconds."""
+    import time
+
+    em, port = make_emulator(speedup=10.0, boot_s=1.0, gps_fix_s=2.0, mission_retry_s=0.7, mission_timeout_s=30.0)
+    em.start()
+    async with VehicleLink(f"udpin://127.0.0.1:{port}", timeout_s=10.0, heartbeat_timeout_s=2.0,
+                           reconnect_after_s=30.0, upload_attempts=1, backoff_s=0.05) as v:
+        await v.wait_connected(T)
+        await v.wait_position(T)
+        good = raw_items(emu_scenario, _pts((0, 300), (300, 300)))
+        await v.set_mission(good, None)
+        before = em.mission_items()
+        em.drop_mission_item(2, times=-1)  # until MAVSDK gives the upload up
+        restore = v._restore_last_good
+
+        async def restore_over_a_clean_link(**kw):
+            em.clear_faults()
+            return await restore(**kw)
+
+        v._restore_last_good = restore_over_a_clean_link
+        with pytest.raises(MissionUploadError, match="TIMEOUT"):
+            await v.set_mission(raw_items(emu_scenario, _pts((0, 200), (200, 200), (200, 0))), None)
+        t0 = time.monotonic()
+        await async_wait_until(lambda: not v.mission_suspect, 2.0, "the last good mission restored")
+        assert time.monotonic() - t0 < 2.0 and v.mission_restores == 1
+        assert em.mission_items() == before and v.last_good == good
+
+
+@pytest.mark.timeout(60)  # without the fix the event loop's end waits on the blocked upload thread for ever
+async def test_an_upload_still_running_at_close_is_cancelled_before_mavsdk_goes(make_emulator, emu_scenario):
+    """A stop in the middle of an upload over a bad link (here one item never arrives, and the
+    vehicle re-requests it each second as ArduPilot does, so MAVSDK's upload runs on for seconds):
+    close cancels the upload and is done within its budget, no thread left blocked in MAVSDK.
+    (Seen under 10% message loss: the daemon's stop ran past its deadline, exit 1.)"""
+    import time
+
+    em, port = make_emulator(speedup=10.0, boot_s=1.0, gps_fix_s=2.0, mission_retry_s=1.0, mission_timeout_s=30.0)
+    em.start()
+    v = VehicleLink(f"udpin://127.0.0.1:{port}", timeout_s=10.0, heartbeat_timeout_s=2.0, reconnect_after_s=30.0,
+                    upload_attempts=1, backoff_s=0.05)
+    async with v:
+        await v.wait_connected(T)
+        await v.wait_position(T)
+        before = em.mission_items()
+        em.drop_mission_item(2, times=-1)
+        change = asyncio.create_task(v.set_mission(raw_items(emu_scenario, _pts((0, 200), (200, 200))), None))
+        await async_wait_until(lambda: em.mission_items() != before, 5.0, "the upload under way")
+        change.cancel()  # the daemon's stop cancels its tasks first
+        with pytest.raises(asyncio.CancelledError):
+            await change
+        assert v._inflight  # MAVSDK's upload runs on in its thread
+        t0 = time.monotonic()
+    assert not v._inflight and time.monotonic() - t0 < 3.5
+
+
 @pytest.mark.timeout(60)  # without the fix the event loop's end waits on the blocked thread for ever
 async def test_a_read_back_still_running_at_close_is_ended_before_mavsdk_goes(make_emulator, emu_scenario):
     """A download that outlived its caller's timeout (the vehicle answers no item request) still
