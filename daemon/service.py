@@ -78,6 +78,11 @@ STOP_BUDGET_S = 4.5  # SIGTERM -> exit [s]: the clean stop, or a forced one with
 TRACKS_HZ = 2.0  # uav/<id>/tracks rate (while subscribed)
 DEAD_RECKON_MAX_S = 1.0  # a position sample older than this [s of flight] is not carried further
 TICK_FAILURES_FAILSAFE = 3  # autonomy ticks failing in a row before the daemon_loss failsafe applies
+# A mission change taking longer than this [s] is told as a warning: on a clean link it takes
+# tens of ms, and the flight was measured safe with commands landing 0.6 s late (tests/
+# test_simulate.py); through a link that loses messages each lost item costs ArduPilot's 1 s
+# re-request, and every reaction lands that much later.
+SLOW_CHANGE_S = 1.0
 WIND_WAIT_S = 15.0  # link up this long without a wind estimate: warn that predictions run in still air
 
 
@@ -247,6 +252,7 @@ class Daemon:
         self.state_dir = Path(config.state_dir)
         self.mission_changes = 0
         self.mission_failures = 0
+        self.last_change_s: float | None = None  # how long the last mission change took [s, wall clock]
         self.events: list[dict] = []  # the last few (tests, status view)
         self.loop_ticks = 0
         self.tick_errors = 0  # autonomy ticks that raised (a defect): counted, told, survived
@@ -967,9 +973,11 @@ class Daemon:
         v, a = self.vehicle, self.autonomy
         if isinstance(cmd, SetMission):
             items = self._items(cmd.waypoints)
+            t0, failed0 = time.monotonic(), v.upload_failures
             try:
                 await v.set_mission(items, cmd.current_seq)
                 self.mission_changes += 1
+                self._timed_change(time.monotonic() - t0, v.upload_failures - failed0)
                 self.event("info", f"mission changed: {len(cmd.waypoints)} waypoints, current {cmd.current_seq} "
                            f"({cmd.reason})", current_seq=cmd.current_seq)
                 self.save_progress(force=True)
@@ -995,6 +1003,13 @@ class Daemon:
             except VehicleError as e:
                 self.event("warning", f"speed change to {cmd.airspeed_mps:.1f} m/s failed: {e}")
         return False
+
+    def _timed_change(self, took_s: float, failed_attempts: int) -> None:
+        self.last_change_s = took_s
+        if took_s > SLOW_CHANGE_S:
+            self.event("warning", f"the mission change took {took_s:.1f} s ({failed_attempts} failed attempts): the "
+                       "link to the autopilot loses messages, and every reaction lands that much later",
+                       took_s=round(took_s, 3), failed_attempts=failed_attempts)
 
     def _sweep(self, vs: VehicleState) -> None:
         entry = self.autonomy.entry_seq if self.autonomy else FIRST_WAYPOINT_SEQ
@@ -1125,6 +1140,13 @@ class Daemon:
                 "wind": wind_status(s),
                 # False while an interrupted change may have left the vehicle a half-written mission.
                 "mission_verified": not (self.vehicle is not None and self.vehicle.mission_suspect),
+                # How the mission protocol fares on the autopilot link (a lossy one slows every change).
+                "mission_link": {
+                    "last_change_s": None if self.last_change_s is None else round(self.last_change_s, 3),
+                    "attempts_failed": self.vehicle.upload_failures if self.vehicle else 0,
+                    "final_acks_lost": self.vehicle.upload_acks_lost if self.vehicle else 0,
+                    "restores": self.vehicle.mission_restores if self.vehicle else 0,
+                },
             })
 
     async def _status_loop(self) -> None:

@@ -425,6 +425,28 @@ async def test_a_mission_verified_on_the_vehicle_is_kept_when_only_its_current_i
     await col.told("current item 3 was not set")
 
 
+async def test_a_change_whose_final_ack_is_lost_is_done_and_its_slowness_told(running):
+    """The vehicle stores the new mission but its final MISSION_ACK is lost: MAVSDK gives the upload
+    up after its retries (seconds), the read-back shows the mission complete, and the change is
+    done -- told as slow (the link loses messages), and counted in the status."""
+    from autonomy.core import SetMission
+
+    em, d, client, col = running
+    assert (await _cmd(client, "start"))["ok"]
+    await async_wait_until(lambda: em.current_index >= 3, 60.0, "past the entry")
+    a = d.autonomy
+    before = a.mission
+    changed = tuple(before[:-1])
+    a.mission = changed
+    a._previous_mission = before
+    em.lose_upload_acks(1)
+    assert await d.apply(SetMission(changed, 3, 3, "test")) is True
+    await col.told("the mission change took")
+    link = d.status()["mission_link"]
+    assert link["final_acks_lost"] == 1 and link["attempts_failed"] == 0 and link["last_change_s"] > 1.0
+    assert d.vehicle.last_good is not None and not d.vehicle.mission_suspect
+
+
 async def test_a_failing_autonomy_step_is_survived_and_three_in_a_row_apply_the_daemon_loss_failsafe(running):
     import dataclasses
 
