@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 
 import numpy as np
@@ -29,15 +30,25 @@ def _pts(*xy, alt=60.0):
     return np.array([(x, y, alt) for x, y in xy], float)
 
 
-@pytest.fixture
-async def link(make_emulator):
-    em, port = make_emulator(speedup=10.0, boot_s=1.0, gps_fix_s=2.0, mission_retry_s=0.3, mission_timeout_s=1.5)
+@contextlib.asynccontextmanager
+async def _link_to(make_emulator, *, mission_retry_s: float, mission_timeout_s: float, timeout_s: float,
+                   upload_attempts: int):
+    """A connected link to a fresh emulator with these mission-protocol timers (real seconds)."""
+    em, port = make_emulator(speedup=10.0, boot_s=1.0, gps_fix_s=2.0, mission_retry_s=mission_retry_s,
+                             mission_timeout_s=mission_timeout_s)
     em.start()
-    async with VehicleLink(f"udpin://127.0.0.1:{port}", timeout_s=3.0, heartbeat_timeout_s=2.0,
-                           reconnect_after_s=30.0, upload_attempts=3, backoff_s=0.05) as v:
+    async with VehicleLink(f"udpin://127.0.0.1:{port}", timeout_s=timeout_s, heartbeat_timeout_s=2.0,
+                           reconnect_after_s=30.0, upload_attempts=upload_attempts, backoff_s=0.05) as v:
         await v.wait_connected(T)
         await v.wait_position(T)
         yield em, v
+
+
+@pytest.fixture
+async def link(make_emulator):
+    async with _link_to(make_emulator, mission_retry_s=0.3, mission_timeout_s=1.5, timeout_s=3.0,
+                        upload_attempts=3) as em_v:
+        yield em_v
 
 
 def test_normalisation_folds_ardupilot_rewrites():
@@ -182,12 +193,8 @@ async def test_a_change_cut_off_mid_upload_is_undone_at_once_though_the_vehicle_
     not read back first: the half-written mission does not fly for those seconds."""
     import time
 
-    em, port = make_emulator(speedup=10.0, boot_s=1.0, gps_fix_s=2.0, mission_retry_s=0.7, mission_timeout_s=30.0)
-    em.start()
-    async with VehicleLink(f"udpin://127.0.0.1:{port}", timeout_s=10.0, heartbeat_timeout_s=2.0,
-                           reconnect_after_s=30.0, upload_attempts=1, backoff_s=0.05) as v:
-        await v.wait_connected(T)
-        await v.wait_position(T)
+    async with _link_to(make_emulator, mission_retry_s=0.7, mission_timeout_s=30.0, timeout_s=10.0,
+                        upload_attempts=1) as (em, v):
         good = raw_items(emu_scenario, _pts((0, 300), (300, 300)))
         await v.set_mission(good, None)
         before = em.mission_items()
@@ -215,13 +222,8 @@ async def test_an_upload_still_running_at_close_is_cancelled_before_mavsdk_goes(
     (Seen under 10% message loss: the daemon's stop ran past its deadline, exit 1.)"""
     import time
 
-    em, port = make_emulator(speedup=10.0, boot_s=1.0, gps_fix_s=2.0, mission_retry_s=1.0, mission_timeout_s=30.0)
-    em.start()
-    v = VehicleLink(f"udpin://127.0.0.1:{port}", timeout_s=10.0, heartbeat_timeout_s=2.0, reconnect_after_s=30.0,
-                    upload_attempts=1, backoff_s=0.05)
-    async with v:
-        await v.wait_connected(T)
-        await v.wait_position(T)
+    async with _link_to(make_emulator, mission_retry_s=1.0, mission_timeout_s=30.0, timeout_s=10.0,
+                        upload_attempts=1) as (em, v):
         before = em.mission_items()
         em.drop_mission_item(2, times=-1)
         change = asyncio.create_task(v.set_mission(raw_items(emu_scenario, _pts((0, 200), (200, 200))), None))
@@ -242,13 +244,8 @@ async def test_a_read_back_still_running_at_close_is_ended_before_mavsdk_goes(ma
     its audit's read-back pending at the daemon's stop)."""
     import time
 
-    em, port = make_emulator(speedup=10.0, boot_s=1.0, gps_fix_s=2.0, mission_retry_s=0.3, mission_timeout_s=1.5)
-    em.start()
-    v = VehicleLink(f"udpin://127.0.0.1:{port}", timeout_s=3.0, heartbeat_timeout_s=2.0, reconnect_after_s=30.0,
-                    upload_attempts=3, backoff_s=0.05)
-    async with v:
-        await v.wait_connected(T)
-        await v.wait_position(T)
+    async with _link_to(make_emulator, mission_retry_s=0.3, mission_timeout_s=1.5, timeout_s=3.0,
+                        upload_attempts=3) as (em, v):
         await v.set_mission(raw_items(emu_scenario, _pts((0, 300), (300, 300))), None)
         em.stall_downloads(-1)
         with pytest.raises(VehicleError):
