@@ -1118,6 +1118,8 @@ class Daemon:
     def status(self) -> dict:
         a = self.autonomy
         s = self.vehicle.snapshot if self.vehicle else None
+        started = self.vehicle.change_started_mono if self.vehicle else None
+        changing_s = None if started is None else round(time.monotonic() - started, 3)  # the change under way
         total = a.last_waypoint_seq + 2 if a else 0  # home .. RTL
         return status_message(
             vehicle_id=self.cfg.vehicle_id, state=self.state,
@@ -1143,6 +1145,7 @@ class Daemon:
                 # How the mission protocol fares on the autopilot link (a lossy one slows every change).
                 "mission_link": {
                     "last_change_s": None if self.last_change_s is None else round(self.last_change_s, 3),
+                    "changing_s": changing_s,
                     "attempts_failed": self.vehicle.upload_failures if self.vehicle else 0,
                     "final_acks_lost": self.vehicle.upload_acks_lost if self.vehicle else 0,
                     "restores": self.vehicle.mission_restores if self.vehicle else 0,
@@ -1160,12 +1163,22 @@ class Daemon:
             self.bus.publish_status(self.status())
             await asyncio.sleep(0.05)  # at most 20 Hz on a burst of changes
 
+    def _loop_healthy(self, now_mono: float) -> bool:
+        """The autonomy loop ticks, or its tick awaits a mission change still within the change's
+        own bound (through a link that loses messages a change takes seconds, 10 s at 10% loss:
+        systemd's watchdog must not kill the daemon in the middle of it, whose restart would write
+        the mission again through the same link)."""
+        if now_mono - self._last_tick_mono < max(2.0, 5.0 / self.cfg.loop_hz):
+            return True
+        v = self.vehicle
+        started = v.change_started_mono if v is not None else None
+        return started is not None and now_mono - started < v.change_budget_s
+
     async def _watchdog(self) -> None:
         interval = self.notify.watchdog_interval_s() or 2.0
         while True:
             await asyncio.sleep(min(1.0, interval / 3))
-            healthy = time.monotonic() - self._last_tick_mono < max(2.0, 5.0 / self.cfg.loop_hz)
-            if healthy:
+            if self._loop_healthy(time.monotonic()):
                 self.notify.notify("WATCHDOG=1")
             await self._feed_failsafe()
 

@@ -246,6 +246,7 @@ class VehicleLink:
         self.upload_failures = 0
         self.upload_acks_lost = 0  # uploads MAVSDK timed out that the read-back showed complete
         self._item_requested = -1  # the highest item seq the vehicle asked for in the upload under way
+        self.change_started_mono: float | None = None  # when the set_mission under way began
         self.on_change = None  # callable(snapshot) on armed/mode/connected/mission-current changes
         # callable(last_good, pending) whenever either changes: ``pending`` is the list being
         # written to the vehicle (a change, or a restore of the last good one) until that change is
@@ -650,9 +651,26 @@ class VehicleLink:
     async def set_mission(self, items: Sequence[RawItem], current_seq: int | None) -> None:
         """Upload, verify by download, then set the current item (see the module docstring)."""
         check_layout(items)
-        await self._preempt_audit()
-        async with self._mission_lock:
-            await self._set_mission(items, current_seq)
+        self.change_started_mono = time.monotonic()
+        try:
+            await self._preempt_audit()
+            async with self._mission_lock:
+                await self._set_mission(items, current_seq)
+        finally:
+            self.change_started_mono = None
+
+    @property
+    def change_budget_s(self) -> float:
+        """The longest a :meth:`set_mission` can take [s], every await at its timeout: waiting for
+        the mission lock (a read-back), each attempt's upload, read-back after a lost ACK,
+        read-back and set-current, the backoffs, then the restore (read-back, upload,
+        read-back, set-current).  A change through a link that loses messages takes seconds;
+        one running longer than this is hung."""
+        t = self.timeout_s
+        transfer = 3.0 * t  # _upload's and download's bound
+        attempt = 3.0 * transfer + t
+        backoffs = self.backoff_s * (2.0 ** max(0, self.upload_attempts - 1) - 1.0)
+        return AUDIT_GRACE_S + transfer + self.upload_attempts * attempt + backoffs + attempt
 
     async def _set_mission(self, items: Sequence[RawItem], current_seq: int | None) -> None:
         delay = self.backoff_s

@@ -425,6 +425,25 @@ async def test_a_mission_verified_on_the_vehicle_is_kept_when_only_its_current_i
     await col.told("current item 3 was not set")
 
 
+def test_the_watchdog_is_petted_through_a_slow_mission_change_within_its_bound():
+    """A tick awaiting a mission change through a lossy link (10 s at 10% loss) is not a hung loop:
+    systemd's watchdog (5 s) would kill the daemon mid-upload and its restart write the mission
+    again through the same link.  Beyond the change's own bound it is hung."""
+    import types
+
+    from daemon.service import Daemon
+
+    v = types.SimpleNamespace(change_started_mono=None, change_budget_s=60.0)
+    d = types.SimpleNamespace(_last_tick_mono=100.0, cfg=types.SimpleNamespace(loop_hz=10.0), vehicle=v)
+    assert Daemon._loop_healthy(d, 101.0)
+    assert not Daemon._loop_healthy(d, 103.0)  # no tick for 3 s and no change: hung
+    v.change_started_mono = 100.0
+    assert Daemon._loop_healthy(d, 159.0)  # 59 s into a change bounded at 60 s
+    assert not Daemon._loop_healthy(d, 161.0)
+    d.vehicle = None
+    assert not Daemon._loop_healthy(d, 103.0)
+
+
 async def test_a_change_whose_final_ack_is_lost_is_done_and_its_slowness_told(running):
     """The vehicle stores the new mission but its final MISSION_ACK is lost: MAVSDK gives the upload
     up after its retries (seconds), the read-back shows the mission complete, and the change is
@@ -443,6 +462,7 @@ async def test_a_change_whose_final_ack_is_lost_is_done_and_its_slowness_told(ru
     assert await d.apply(SetMission(changed, 3, 3, "test")) is True
     await col.told("the mission change took")
     link = d.status()["mission_link"]
+    assert link["changing_s"] is None  # no change under way now
     assert link["final_acks_lost"] == 1 and link["attempts_failed"] == 0 and link["last_change_s"] > 1.0
     assert d.vehicle.last_good is not None and not d.vehicle.mission_suspect
 

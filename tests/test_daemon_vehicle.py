@@ -171,6 +171,8 @@ async def test_an_upload_whose_final_ack_is_lost_is_read_back_and_done_without_a
     lost it ends the upload as a TIMEOUT, though the vehicle stored and flies the whole mission.
     The read-back shows it: the change is done, not uploaded again (which under a lossy link is
     another chance to fail, and writes the mission half-new meanwhile)."""
+    import time
+
     em, v = link
     await v.set_mission(raw_items(emu_scenario, _pts((0, 300), (300, 300))), None)
     commits = []
@@ -178,7 +180,12 @@ async def test_an_upload_whose_final_ack_is_lost_is_read_back_and_done_without_a
     em._commit = lambda up: (commits.append(len(up.items)), real_commit(up))
     new = raw_items(emu_scenario, _pts((0, 200), (200, 200), (200, 0)))
     em.lose_upload_acks(1)
-    await v.set_mission(new, 3)
+    change = asyncio.create_task(v.set_mission(new, 3))
+    await async_wait_until(lambda: commits, 5.0, "the mission stored")
+    started = v.change_started_mono
+    assert started is not None and not change.done()  # MAVSDK still waits for the lost ACK
+    await change
+    assert v.change_started_mono is None and time.monotonic() - started < v.change_budget_s
     assert commits == [len(new)]  # one upload, stored once
     assert v.upload_acks_lost == 1 and v.upload_failures == 0
     assert v.last_good == new and not v.mission_suspect and em.current_index == 3
