@@ -245,7 +245,7 @@ class VehicleLink:
         self.reconnects = 0
         self.upload_failures = 0
         self.upload_acks_lost = 0  # uploads MAVSDK timed out that the read-back showed complete
-        self._item_requested = -1  # the highest item seq the vehicle asked for in the upload under way
+        self._receiving = False  # the last upload was cut off and the vehicle refused its read-back
         self.change_started_mono: float | None = None  # when the set_mission under way began
         self.on_change = None  # callable(snapshot) on armed/mode/connected/mission-current changes
         # callable(last_good, pending) whenever either changes: ``pending`` is the list being
@@ -298,8 +298,7 @@ class VehicleLink:
         self._tasks = [asyncio.create_task(c, name=f"telemetry-{c.__name__}") for c in (
             self._t_heartbeat(), self._t_position(), self._t_velocity(), self._t_fw(), self._t_armed(),
             self._t_in_air(), self._t_progress(), self._t_wind(), self._t_wind_ardupilot(), self._t_heading(),
-            self._t_mission_current(), self._t_item_requests("MISSION_REQUEST_INT"),
-            self._t_item_requests("MISSION_REQUEST"))]
+            self._t_mission_current())]
         log.info("autopilot found on %s", self.url)
 
     async def _teardown(self) -> None:
@@ -501,22 +500,6 @@ class VehicleLink:
 
         await self._stream(self.direct.subscribe_message("MISSION_CURRENT"), fold)
 
-    async def _t_item_requests(self, name: str):
-        """The highest item seq the vehicle asked for during the upload under way: once it asked
-        for the last one it holds every item before it (see _write)."""
-        def fold(m):
-            try:
-                if m.system_id != (self._sysid or m.system_id):
-                    return
-                f = json.loads(m.fields_json)
-                seq = f.get("seq")
-                if isinstance(seq, int) and f.get("mission_type", 0) == 0:
-                    self._item_requested = max(self._item_requested, seq)
-            except (ValueError, TypeError, AttributeError):
-                pass
-
-        await self._stream(self.direct.subscribe_message(name), fold)
-
     async def _t_heading(self):
         def fold(h):
             deg = float(h.heading_deg)
@@ -625,22 +608,26 @@ class VehicleLink:
 
         mi = [MissionItem(i.seq, i.frame, i.command, i.current, i.autocontinue, i.param1, i.param2, i.param3,
                           i.param4, i.x, i.y, i.z, i.mission_type) for i in items]
-        self._item_requested = -1
         await self._call("mission upload", lambda: self.mission_raw.upload_mission(mi), 3 * self.timeout_s)
 
     async def _write(self, items: Sequence[RawItem]) -> list[RawItem]:
         """Upload ``items``, then read the vehicle's mission back (returned).  An upload that MAVSDK
-        ends as a TIMEOUT after the vehicle asked for the last item may be complete on the vehicle,
-        its final MISSION_ACK lost (MAVSDK resends nothing after the last item): the read-back
-        decides, and a mission read back as uploaded is the upload done.  Otherwise the upload's
-        error is raised.  (Cut off before the last item, the vehicle is still receiving and
-        refuses a read-back until its own upload timeout, 8 s on ArduPilot: no read-back then.)"""
+        ends as a TIMEOUT may be complete on the vehicle, its final MISSION_ACK lost (MAVSDK
+        resends nothing after the last item): the read-back decides, and a mission read back as
+        uploaded is the upload done.  Otherwise the upload's error is raised.  Cut off before its
+        last item, the vehicle is still receiving and refuses the read-back until its own upload
+        timeout (8 s on ArduPilot): :attr:`_receiving` is then set.  (Watching the vehicle's item
+        requests instead would tell the two apart at once, but a MAVLink subscription in
+        MAVSDK's receive path slowed every change on a clean link from 10-11 to 17 ms, p50.)"""
+        self._receiving = False
         try:
             await self._upload(items)
         except TransferTimeout as e:
-            if self._item_requested < len(items) - 1:
-                raise
-            got = await self.download()
+            try:
+                got = await self.download()
+            except VehicleError:
+                self._receiving = True
+                raise e from None
             if not same_mission(got, items):
                 raise
             self.upload_acks_lost += 1
@@ -709,8 +696,7 @@ class VehicleLink:
                 try:
                     # Cut off before its last item, the vehicle is still receiving that upload and
                     # refuses a read-back for seconds; a new upload restarts its receive at once.
-                    cut_off = isinstance(last, TransferTimeout) and self._item_requested < len(items) - 1
-                    await self._restore_last_good(read_first=not cut_off)
+                    await self._restore_last_good(read_first=not self._receiving)
                 except VehicleError as e:
                     log.error("restoring the last good mission failed (%s): retried in the background", e)
                     self._start_restoring()
