@@ -12,6 +12,14 @@ static, stamps) and the full state after the last scan.  The digests demand
 bit-identical numbers: the tracks feed the autonomy's decisions, whose
 records (with their Situations) are part of the flight report.
 
+The record was made by numpy's AVX2 loops (its X86_V3 dispatch target).
+Its AVX-512 loops (X86_V4 and above) round some results differently in the
+last bits: on a machine that has them (an AMD EPYC Zen 4 gave 227 of 3,952
+scans different, the final states still identical), the comparison runs in a
+child process with those targets disabled (``NPY_DISABLE_CPU_FEATURES``), so
+the same code runs the same instructions as when it was recorded.  A machine
+without AVX2 cannot reproduce the record's bits and skips the test.
+
 The inputs are stored next to the outputs, so the test does not depend on
 the simulator or on today's random generator.  Regenerate only on purpose
 (the point of the file is that it does not change):
@@ -22,10 +30,13 @@ simulator; takes ~20 s).
 from __future__ import annotations
 
 import hashlib
+import os
+import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from autonomy.geo import LocalFrame
 from sensors.messages import Detection
@@ -180,7 +191,7 @@ def _record() -> None:
     print(f"recorded {len(stamps)} scans, {len(rows)} detections -> {DATA}")
 
 
-def test_tracker_is_bit_identical_to_the_reference():
+def _check_against_the_reference() -> None:
     ref = np.load(DATA)
     sequences = _decode(ref["frames"], ref["stamps"], ref["rows"], ref["ids"])
     digests, finals = _run(sequences)
@@ -191,5 +202,30 @@ def test_tracker_is_bit_identical_to_the_reference():
     assert bad.size == 0, f"{bad.size} scans differ, first at scan {bad[0]}"
 
 
+def _dispatch_targets_above_the_record() -> tuple[list[str], bool]:
+    """(numpy's dispatch targets this CPU has beyond X86_V3, whether it has X86_V3 itself)."""
+    from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+
+    order = list(__cpu_dispatch__)
+    above = order[order.index("X86_V3") + 1:] if "X86_V3" in order else []
+    return [t for t in above if __cpu_features__.get(t)], bool(__cpu_features__.get("X86_V3"))
+
+
+def test_tracker_is_bit_identical_to_the_reference():
+    above, has_avx2 = _dispatch_targets_above_the_record()
+    if not has_avx2:
+        pytest.skip("the reference was recorded with numpy's AVX2 loops, which this CPU does not have")
+    if not above:
+        _check_against_the_reference()
+        return
+    env = dict(os.environ, NPY_DISABLE_CPU_FEATURES=" ".join(above))
+    child = subprocess.run([sys.executable, "-m", "tests.test_tracker_speed_equivalence", "--check"], env=env,
+                           cwd=Path(__file__).resolve().parent.parent, capture_output=True, text=True, timeout=300)
+    assert child.returncode == 0, f"with {above} disabled:\n{child.stdout[-3000:]}{child.stderr[-3000:]}"
+
+
 if __name__ == "__main__" and "--record" in sys.argv:
     _record()
+elif __name__ == "__main__" and "--check" in sys.argv:
+    _check_against_the_reference()
+    print("identical")
