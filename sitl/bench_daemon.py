@@ -370,6 +370,9 @@ def _sample_breakdown(rec: dict, t_pub: float, t_ack: float, t_cur: float) -> di
             key = _step_outcome(d, r)
             why[key] = why.get(key, 0) + 1
         out["before_outcomes"] = why
+        failed = [w for r in between if len(r) > 5 and isinstance(r[5], dict) for w in r[5].get("amendment_failed", ())]
+        if failed:
+            out["amendments_failed_because"] = failed
         d0 = between[0][5] if len(between[0]) > 5 and isinstance(between[0][5], dict) else {}
         out["first_conflict"] = d0.get("conflict")
         out["steps_before_ms"] = round(sum(r[1] - r[0] for r in between) * 1e3, 3)
@@ -716,7 +719,8 @@ def _instrument(rec: dict) -> None:
 
     ``rec["step"]`` rows are (start, end, commands, first decision's action, thread CPU s, detail)
     with detail = {"parts": {name: [calls, s]}, "decided": the arbiter's action or None (not asked),
-    "conflict": [t_s, miss_m, kind] of the first conflict the Situation was built on, or None}.
+    "conflict": [t_s, miss_m, kind] of the first conflict the Situation was built on, or None,
+    "amendment_failed": [why, ...] when the step's amendment failed (absent otherwise)}.
     """
     import functools
 
@@ -804,6 +808,9 @@ def _instrument(rec: dict) -> None:
         finally:
             tls.step = None
         st["parts"] = {k: [n, round(v, 6)] for k, (n, v) in st["parts"].items()}
+        failed = [d.detail["amendment_failed"] for d in r.decisions if "amendment_failed" in d.detail]
+        if failed:
+            st["amendment_failed"] = failed
         rec.setdefault("step", []).append((t0, time.monotonic(), len(r.commands),
                                            r.decisions[0].action if r.decisions else "",
                                            time.thread_time() - c0, st))
