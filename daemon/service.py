@@ -970,39 +970,64 @@ class Daemon:
         return suspect
 
     async def apply(self, cmd) -> bool:
-        v, a = self.vehicle, self.autonomy
         if isinstance(cmd, SetMission):
-            items = self._items(cmd.waypoints)
-            t0, failed0 = time.monotonic(), v.upload_failures
+            sweeper = asyncio.get_running_loop().create_task(self._sweep_while_changing(), name="sweep-during-change")
             try:
-                await v.set_mission(items, cmd.current_seq)
-                self.mission_changes += 1
-                self._timed_change(time.monotonic() - t0, v.upload_failures - failed0)
-                self.event("info", f"mission changed: {len(cmd.waypoints)} waypoints, current {cmd.current_seq} "
-                           f"({cmd.reason})", current_seq=cmd.current_seq)
-                self.save_progress(force=True)
-                return True
-            except (MissionUploadError, VehicleError) as e:
-                if v.last_good is not None and same_mission(v.last_good, items):
-                    # Uploaded and verified, only setting the current item failed: the new mission
-                    # is the one on the vehicle (the autonomy keeps it; its next step sees the flight).
-                    self.mission_changes += 1
-                    self.mission_failures += 1
-                    self.event("error", f"mission changed but its current item {cmd.current_seq} was not set: "
-                               f"the autopilot flies its old target first: {e}", current_seq=cmd.current_seq)
-                    self.save_progress(force=True)
-                    return False
-                a.mission_rejected()
-                self.mission_failures += 1
-                self.event("error", f"mission change refused, the previous mission keeps flying: {e}")
-                return False
+                return await self._apply_mission(cmd)
+            finally:
+                sweeper.cancel()
         if isinstance(cmd, SetSpeed):
             try:
-                await v.set_speed(cmd.airspeed_mps)
+                await self.vehicle.set_speed(cmd.airspeed_mps)
                 return True
             except VehicleError as e:
                 self.event("warning", f"speed change to {cmd.airspeed_mps:.1f} m/s failed: {e}")
         return False
+
+    async def _sweep_while_changing(self) -> None:
+        """The camera's coverage swept at the loop's rate while a mission change is awaited.  The
+        tick, and with it its sweep, waits for the change: seconds through a link that loses
+        messages (3% loss: 2.8 s p50), and swept only after it those seconds of flight would
+        count as one straight chord, not the arc a turn flies.  Only the coverage: the
+        milestones' progress is counted on the mission's item numbers, the old mission's until
+        the change is done.  (A change on a clean link, 10-25 ms, ends before the first sweep.)"""
+        period = 1.0 / self.cfg.loop_hz
+        try:
+            while True:
+                await asyncio.sleep(period)
+                if self._entered and self._replaced is None:
+                    vs = self.vehicle_state(self.now_s())
+                    if vs is not None:
+                        self._sweep(vs)
+        except Exception:  # noqa: BLE001 - bookkeeping: the change goes on, the tick sweeps after it
+            log.exception("coverage sweep during a mission change")
+
+    async def _apply_mission(self, cmd: SetMission) -> bool:
+        v, a = self.vehicle, self.autonomy
+        items = self._items(cmd.waypoints)
+        t0, failed0 = time.monotonic(), v.upload_failures
+        try:
+            await v.set_mission(items, cmd.current_seq)
+            self.mission_changes += 1
+            self._timed_change(time.monotonic() - t0, v.upload_failures - failed0)
+            self.event("info", f"mission changed: {len(cmd.waypoints)} waypoints, current {cmd.current_seq} "
+                       f"({cmd.reason})", current_seq=cmd.current_seq)
+            self.save_progress(force=True)
+            return True
+        except (MissionUploadError, VehicleError) as e:
+            if v.last_good is not None and same_mission(v.last_good, items):
+                # Uploaded and verified, only setting the current item failed: the new mission
+                # is the one on the vehicle (the autonomy keeps it; its next step sees the flight).
+                self.mission_changes += 1
+                self.mission_failures += 1
+                self.event("error", f"mission changed but its current item {cmd.current_seq} was not set: "
+                           f"the autopilot flies its old target first: {e}", current_seq=cmd.current_seq)
+                self.save_progress(force=True)
+                return False
+            a.mission_rejected()
+            self.mission_failures += 1
+            self.event("error", f"mission change refused, the previous mission keeps flying: {e}")
+            return False
 
     def _timed_change(self, took_s: float, failed_attempts: int) -> None:
         self.last_change_s = took_s

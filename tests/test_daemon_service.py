@@ -467,6 +467,50 @@ async def test_a_change_whose_final_ack_is_lost_is_done_and_its_slowness_told(ru
     assert d.vehicle.last_good is not None and not d.vehicle.mission_suspect
 
 
+async def test_the_coverage_is_swept_while_the_tick_awaits_a_slow_mission_change(running):
+    """A change the autonomy step commands holds its tick for as long as the change takes (here a
+    lost final MISSION_ACK: seconds); the camera's coverage is still swept meanwhile, at the loop's
+    rate, not as one chord from before the change to after it."""
+    from autonomy.core import SetMission, StepResult
+
+    em, d, client, col = running
+    assert (await _cmd(client, "start"))["ok"]
+    await async_wait_until(lambda: em.current_index >= 4, 60.0, "past the entry")
+    a = d.autonomy
+    step = a.step
+    before = a.mission
+    changed = tuple(before[:-1])
+
+    def step_once(*args, **kw):  # the next step commands the change, as a dodge would
+        a.step = step
+        a.mission, a._previous_mission = changed, before
+        return StepResult((SetMission(changed, 4, 4, "test"),), ())
+
+    swept = []
+    sweep = d._sweep
+
+    def sweep_seen(vs):
+        if d.vehicle.change_started_mono is not None:
+            swept.append((time.monotonic(), tuple(vs.pos_enu_m)))
+        sweep(vs)
+
+    d._sweep = sweep_seen
+    em.lose_upload_acks(1)
+    a.step = step_once
+    await async_wait_until(lambda: d.vehicle.change_started_mono is not None, 10.0, "the change under way")
+    t0, ticks, fraction0 = time.monotonic(), d.loop_ticks, d.raster.fraction
+    await async_wait_until(lambda: d.vehicle.change_started_mono is None, 60.0, "the change done")
+    took_s = time.monotonic() - t0
+    assert d.loop_ticks in (ticks, ticks + 1)  # the tick awaited the change
+    assert took_s > 1.0
+    # Swept at the loop's rate (10 Hz) as the aircraft flew, not once after the change.
+    assert len(swept) >= 0.5 * took_s * d.cfg.loop_hz, (len(swept), took_s)
+    assert len({p for _, p in swept}) >= 0.5 * len(swept)
+    assert d.raster.fraction > fraction0
+    await col.told("the mission change took")
+    assert d.status()["mission_link"]["final_acks_lost"] == 1
+
+
 async def test_a_failing_autonomy_step_is_survived_and_three_in_a_row_apply_the_daemon_loss_failsafe(running):
     import dataclasses
 
