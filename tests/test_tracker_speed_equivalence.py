@@ -203,12 +203,15 @@ def _check_against_the_reference() -> None:
 
 
 def _dispatch_targets_above_the_record() -> tuple[list[str], bool]:
-    """(numpy's dispatch targets this CPU has beyond X86_V3, whether it has X86_V3 itself)."""
-    from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+    """(numpy's dispatch targets this CPU has beyond X86_V3 = AVX2 + FMA3, whether it has AVX2)."""
+    try:
+        from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+    except ImportError:  # numpy 1.x (its targets are named AVX2, AVX512F, AVX512_SKX, ...)
+        from numpy.core._multiarray_umath import __cpu_dispatch__, __cpu_features__
 
-    order = list(__cpu_dispatch__)
-    above = order[order.index("X86_V3") + 1:] if "X86_V3" in order else []
-    return [t for t in above if __cpu_features__.get(t)], bool(__cpu_features__.get("X86_V3"))
+    above = [t for t in __cpu_dispatch__ if t == "X86_V4" or t.startswith("AVX512")]
+    has_avx2 = bool(__cpu_features__.get("X86_V3") or __cpu_features__.get("AVX2"))
+    return [t for t in above if __cpu_features__.get(t)], has_avx2
 
 
 def test_tracker_is_bit_identical_to_the_reference():
