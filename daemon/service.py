@@ -16,6 +16,8 @@
   mission change (:meth:`daemon.vehicle.VehicleLink.set_mission`), a refused
   one ``Autonomy.mission_rejected()`` (the old mission keeps flying); a
   SetSpeed becomes DO_CHANGE_SPEED; every decision is an event;
+* ``coverage``: the camera footprint swept into the coverage raster at 10 Hz
+  from telemetry, whatever the autonomy tick awaits;
 * ``status``: ``uav/<id>/status`` at ``status_hz`` and on change, tracks;
 * ``watchdog``: sd_notify WATCHDOG=1 only while the autonomy loop ticks;
   feed-loss failsafe.
@@ -200,6 +202,20 @@ class SdNotify:
                 log.debug("sd_notify: %s", e)
 
 
+def position_enu(s, frame, clock_scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """Position [m, ENU] now and velocity [m/s, ENU] of a vehicle snapshot with a valid position.
+    The position is as old as its sample (GLOBAL_POSITION_INT comes at 2-5 Hz: up to 6 m at
+    30 m/s): carried forward to now along the velocity, as far as DEAD_RECKON_MAX_S of flight
+    (``clock_scale``: the aircraft's seconds per wall second)."""
+    pos = np.asarray(frame.point_to_enu(s.lat_deg, s.lon_deg, s.rel_alt_m), float)
+    n, e, d = s.vel_ned_mps
+    vel = np.array([e, n, -d])
+    if s.position_mono_s is not None:
+        age_s = min(max(0.0, time.monotonic() - s.position_mono_s) * clock_scale, DEAD_RECKON_MAX_S)
+        pos = pos + vel * age_s
+    return pos, vel
+
+
 class Daemon:
     """See the module docstring."""
 
@@ -315,7 +331,8 @@ class Daemon:
                         async with asyncio.TaskGroup() as tg:
                             tasks = [tg.create_task(c, name=n) for n, c in (
                                 ("lifecycle", self._lifecycle()), ("feed", self._feed_loop()),
-                                ("autonomy", self._autonomy_loop()), ("status", self._status_loop()),
+                                ("autonomy", self._autonomy_loop()), ("coverage", self._coverage_loop()),
+                                ("status", self._status_loop()),
                                 ("mission-audit", self._mission_audit_loop()),
                                 ("watchdog", self._watchdog()))]
                             await stop.wait()
@@ -679,14 +696,8 @@ class Daemon:
         s = self.vehicle.snapshot
         if not (s.connected and s.position_valid):
             return None
-        pos = np.asarray(self.scenario.frame.point_to_enu(s.lat_deg, s.lon_deg, s.rel_alt_m), float)
-        n, e, d = s.vel_ned_mps
-        vel = np.array([e, n, -d])
-        # The position is as old as its sample (GLOBAL_POSITION_INT comes at 2-5 Hz: up to 6 m at
-        # 30 m/s): carried forward to now along the velocity, as far as DEAD_RECKON_MAX_S.
-        if s.position_mono_s is not None:
-            age_s = min(max(0.0, time.monotonic() - s.position_mono_s) * self.cfg.clock_scale, DEAD_RECKON_MAX_S)
-            pos = pos + vel * age_s
+        pos, vel = position_enu(s, self.scenario.frame, self.cfg.clock_scale)
+        n, e, _ = s.vel_ned_mps
         wn, we, wd = s.wind_ned_mps
         air = s.airspeed_mps if math.isfinite(s.airspeed_mps) else float(np.hypot(n, e))
         return VehicleState(now_s, pos, vel, air, int(s.mission_current),
@@ -823,7 +834,6 @@ class Daemon:
         vs = self.vehicle_state(now)
         if vs is None:
             return
-        self._sweep(vs)
         # Progress first: the last milestone passed since the previous step counts before the
         # completion check (the autopilot may already be in RTL, where no step runs).
         self._own_seq = vs.mission_seq  # the item of this daemon's mission being flown (see _mission_replaced)
@@ -907,13 +917,11 @@ class Daemon:
 
     async def _watch_foreign_flight(self) -> None:
         """While someone else's mission flies, what the camera sees still counts: the coverage
-        raster is swept, and the milestones flown over are visited (:meth:`Autonomy.overflown`),
-        so that resume does not send the aircraft back to them."""
+        raster is swept (:meth:`_coverage_loop`), and the milestones flown over are visited
+        (:meth:`Autonomy.overflown`), so that resume does not send the aircraft back to them."""
         a, vs = self.autonomy, self.vehicle_state(self.now_s())
         if a is None or vs is None or self._replaced is None:
             return
-        if self._entered:  # (once entered on its own mission: the other mission's items say nothing of the entry)
-            self._sweep(vs)
         async with self._autonomy_lock:  # an operator's replan may be reading the progress on the worker
             over = a.overflown(vs.pos_enu_m)
         if over:
@@ -970,64 +978,39 @@ class Daemon:
         return suspect
 
     async def apply(self, cmd) -> bool:
+        v, a = self.vehicle, self.autonomy
         if isinstance(cmd, SetMission):
-            sweeper = asyncio.get_running_loop().create_task(self._sweep_while_changing(), name="sweep-during-change")
+            items = self._items(cmd.waypoints)
+            t0, failed0 = time.monotonic(), v.upload_failures
             try:
-                return await self._apply_mission(cmd)
-            finally:
-                sweeper.cancel()
+                await v.set_mission(items, cmd.current_seq)
+                self.mission_changes += 1
+                self._timed_change(time.monotonic() - t0, v.upload_failures - failed0)
+                self.event("info", f"mission changed: {len(cmd.waypoints)} waypoints, current {cmd.current_seq} "
+                           f"({cmd.reason})", current_seq=cmd.current_seq)
+                self.save_progress(force=True)
+                return True
+            except (MissionUploadError, VehicleError) as e:
+                if v.last_good is not None and same_mission(v.last_good, items):
+                    # Uploaded and verified, only setting the current item failed: the new mission
+                    # is the one on the vehicle (the autonomy keeps it; its next step sees the flight).
+                    self.mission_changes += 1
+                    self.mission_failures += 1
+                    self.event("error", f"mission changed but its current item {cmd.current_seq} was not set: "
+                               f"the autopilot flies its old target first: {e}", current_seq=cmd.current_seq)
+                    self.save_progress(force=True)
+                    return False
+                a.mission_rejected()
+                self.mission_failures += 1
+                self.event("error", f"mission change refused, the previous mission keeps flying: {e}")
+                return False
         if isinstance(cmd, SetSpeed):
             try:
-                await self.vehicle.set_speed(cmd.airspeed_mps)
+                await v.set_speed(cmd.airspeed_mps)
                 return True
             except VehicleError as e:
                 self.event("warning", f"speed change to {cmd.airspeed_mps:.1f} m/s failed: {e}")
         return False
-
-    async def _sweep_while_changing(self) -> None:
-        """The camera's coverage swept at the loop's rate while a mission change is awaited.  The
-        tick, and with it its sweep, waits for the change: seconds through a link that loses
-        messages (3% loss: 2.8 s p50), and swept only after it those seconds of flight would
-        count as one straight chord, not the arc a turn flies.  Only the coverage: the
-        milestones' progress is counted on the mission's item numbers, the old mission's until
-        the change is done.  (A change on a clean link, 10-25 ms, ends before the first sweep.)"""
-        period = 1.0 / self.cfg.loop_hz
-        try:
-            while True:
-                await asyncio.sleep(period)
-                if self._entered and self._replaced is None:
-                    vs = self.vehicle_state(self.now_s())
-                    if vs is not None:
-                        self._sweep(vs)
-        except Exception:  # noqa: BLE001 - bookkeeping: the change goes on, the tick sweeps after it
-            log.exception("coverage sweep during a mission change")
-
-    async def _apply_mission(self, cmd: SetMission) -> bool:
-        v, a = self.vehicle, self.autonomy
-        items = self._items(cmd.waypoints)
-        t0, failed0 = time.monotonic(), v.upload_failures
-        try:
-            await v.set_mission(items, cmd.current_seq)
-            self.mission_changes += 1
-            self._timed_change(time.monotonic() - t0, v.upload_failures - failed0)
-            self.event("info", f"mission changed: {len(cmd.waypoints)} waypoints, current {cmd.current_seq} "
-                       f"({cmd.reason})", current_seq=cmd.current_seq)
-            self.save_progress(force=True)
-            return True
-        except (MissionUploadError, VehicleError) as e:
-            if v.last_good is not None and same_mission(v.last_good, items):
-                # Uploaded and verified, only setting the current item failed: the new mission
-                # is the one on the vehicle (the autonomy keeps it; its next step sees the flight).
-                self.mission_changes += 1
-                self.mission_failures += 1
-                self.event("error", f"mission changed but its current item {cmd.current_seq} was not set: "
-                           f"the autopilot flies its old target first: {e}", current_seq=cmd.current_seq)
-                self.save_progress(force=True)
-                return False
-            a.mission_rejected()
-            self.mission_failures += 1
-            self.event("error", f"mission change refused, the previous mission keeps flying: {e}")
-            return False
 
     def _timed_change(self, took_s: float, failed_attempts: int) -> None:
         self.last_change_s = took_s
@@ -1036,11 +1019,37 @@ class Daemon:
                        "link to the autopilot loses messages, and every reaction lands that much later",
                        took_s=round(took_s, 3), failed_attempts=failed_attempts)
 
-    def _sweep(self, vs: VehicleState) -> None:
+    async def _coverage_loop(self) -> None:
+        """The camera's coverage swept from telemetry at the loop's rate, in a task of its own: what
+        the camera sees does not wait for the tick, which awaits its step, a mission change
+        (seconds through a link that loses messages: 3% loss, 2.8 s p50) or the restore of an
+        interrupted one; swept only after such a wait, its seconds of flight counted as one
+        straight chord, not the arc a turn flies.  The entry is judged on this daemon's own
+        verified mission only (someone else's items, or a half-written mission's, say nothing of it)."""
+        period = 1.0 / self.cfg.loop_hz
+        failures = 0
+        while True:
+            await asyncio.sleep(period)
+            v = self.vehicle
+            if v is None or self.autonomy is None:
+                continue
+            s = v.snapshot
+            if not (s.connected and s.position_valid):
+                continue
+            try:
+                pos, _ = position_enu(s, self.scenario.frame, self.cfg.clock_scale)
+                self._sweep(pos, int(s.mission_current), own_mission=self._replaced is None and not v.mission_suspect)
+            except Exception:  # noqa: BLE001 - bookkeeping must not end the daemon: counted, told once
+                failures += 1
+                if failures == 1:
+                    log.exception("coverage sweep failed (told once; the flight goes on)")
+
+    def _sweep(self, pos_enu_m: np.ndarray, mission_seq: int, *, own_mission: bool) -> None:
+        """Coverage from the last position to ``pos_enu_m`` [m, ENU], once the survey entry is passed."""
         entry = self.autonomy.entry_seq if self.autonomy else FIRST_WAYPOINT_SEQ
-        if not self._entered and vs.mission_seq > entry:
+        if own_mission and not self._entered and mission_seq > entry:
             self._entered = True
-        p = np.asarray(vs.pos_enu_m, float)
+        p = np.asarray(pos_enu_m, float)
         if self._entered and self._last_pos is not None:
             cam = self.scenario.camera
             r0, r1 = (float(cam.footprint_radius_m(np.array([max(0.0, z)]))[0]) for z in (self._last_pos[2], p[2]))

@@ -348,8 +348,8 @@ def _sample_breakdown(rec: dict, t_pub: float, t_ack: float, t_cur: float) -> di
         out["verify_ms"] = (dl[1] - dl[0]) * 1e3
     if sc:
         out["set_current_ms"] = (sc[1] - sc[0]) * 1e3
-    detail = st[5] if len(st) > 5 and isinstance(st[5], dict) else None
-    if detail is not None:
+    detail = _detail(st)
+    if detail:
         out["step_parts_ms"] = {k: round(v[1] * 1e3, 3) for k, v in detail["parts"].items()}
         out["step_part_calls"] = {k: v[0] for k, v in detail["parts"].items()}
         out["conflict"] = detail.get("conflict")
@@ -361,22 +361,25 @@ def _sample_breakdown(rec: dict, t_pub: float, t_ack: float, t_cur: float) -> di
     out["steps_before"] = len(between)
     # From the first step that saw a conflict (the building within the conflict horizon): the
     # latency without the flight toward a building that was confirmed beyond the horizon.
-    seen = next((r for r in between + [st] if len(r) > 5 and isinstance(r[5], dict) and r[5].get("conflict")), st)
+    seen = next((r for r in between + [st] if _detail(r).get("conflict")), st)
     out["from_conflict_ms"] = (t_cur - seen[0]) * 1e3 if math.isfinite(t_cur) else math.nan
     if between:
         why: dict[str, int] = {}
         for r in between:
-            d = r[5] if len(r) > 5 and isinstance(r[5], dict) else {}
-            key = _step_outcome(d, r)
+            key = _step_outcome(_detail(r), r)
             why[key] = why.get(key, 0) + 1
         out["before_outcomes"] = why
-        failed = [w for r in between if len(r) > 5 and isinstance(r[5], dict) for w in r[5].get("amendment_failed", ())]
+        failed = [w for r in between for w in _detail(r).get("amendment_failed", ())]
         if failed:
             out["amendments_failed_because"] = failed
-        d0 = between[0][5] if len(between[0]) > 5 and isinstance(between[0][5], dict) else {}
-        out["first_conflict"] = d0.get("conflict")
+        out["first_conflict"] = _detail(between[0]).get("conflict")
         out["steps_before_ms"] = round(sum(r[1] - r[0] for r in between) * 1e3, 3)
     return out
+
+
+def _detail(row) -> dict:
+    """The instrumentation detail of a ``rec["step"]`` row ({} for a row without one)."""
+    return row[5] if len(row) > 5 and isinstance(row[5], dict) else {}
 
 
 def _step_outcome(detail: dict, row) -> str:
@@ -955,6 +958,17 @@ def bench_lossy_link(losses=(0.01, 0.03, 0.1), changes: int = 20, waypoints: int
             "levels": [asyncio.run(level(x)) for x in losses]}
 
 
+def _loss_levels(text: str) -> tuple[float, ...]:
+    """``--loss``: comma-separated probabilities in [0, 1] (a bad one: argparse's one-line error)."""
+    try:
+        levels = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a comma-separated list of numbers: {text!r}") from None
+    if not all(0.0 <= x <= 1.0 for x in levels):
+        raise argparse.ArgumentTypeError(f"each loss probability must be in [0, 1]: {text!r}")
+    return levels
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--child", metavar="CONFIG", help=argparse.SUPPRESS)
@@ -967,7 +981,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-flights", type=int, default=None, help="latency: stop after this many flights")
     p.add_argument("--link-loss", type=float, default=0.0,
                    help="latency: share of MAVLink messages lost either way once the survey flies (0 .. 1)")
-    p.add_argument("--loss", default="0.01,0.03,0.1",
+    p.add_argument("--loss", type=_loss_levels, default=(0.01, 0.03, 0.1),
                    help="link: comma-separated message-loss probabilities, one run of --samples changes each")
     p.add_argument("--cpu-profile", action="store_true")
     p.add_argument("--cpu-timings", action="store_true", help="split the CPU window into the daemon's parts")
@@ -976,7 +990,7 @@ def main(argv: list[str] | None = None) -> int:
         return _child(a.child, a.timings, a.profile)
     out = {}
     if a.what == "link":
-        out["link"] = bench_lossy_link(tuple(float(x) for x in a.loss.split(",")), changes=a.samples)
+        out["link"] = bench_lossy_link(a.loss, changes=a.samples)
     if a.what in ("latency", "both"):
         out["latency"] = bench_latency(samples=a.samples, speedup=a.speedup, max_flights=a.max_flights,
                                        link_loss=a.link_loss)
