@@ -834,6 +834,7 @@ class Daemon:
         vs = self.vehicle_state(now)
         if vs is None:
             return
+        self._judge_entry(vs.mission_seq)
         # Progress first: the last milestone passed since the previous step counts before the
         # completion check (the autopilot may already be in RTL, where no step runs).
         self._own_seq = vs.mission_seq  # the item of this daemon's mission being flown (see _mission_replaced)
@@ -1024,8 +1025,8 @@ class Daemon:
         the camera sees does not wait for the tick, which awaits its step, a mission change
         (seconds through a link that loses messages: 3% loss, 2.8 s p50) or the restore of an
         interrupted one; swept only after such a wait, its seconds of flight counted as one
-        straight chord, not the arc a turn flies.  The entry is judged on this daemon's own
-        verified mission only (someone else's items, or a half-written mission's, say nothing of it)."""
+        straight chord, not the arc a turn flies.  From the survey entry on, which the tick judges
+        (:meth:`_judge_entry`)."""
         period = 1.0 / self.cfg.loop_hz
         failures = 0
         while True:
@@ -1038,17 +1039,21 @@ class Daemon:
                 continue
             try:
                 pos, _ = position_enu(s, self.scenario.frame, self.cfg.clock_scale)
-                self._sweep(pos, int(s.mission_current), own_mission=self._replaced is None and not v.mission_suspect)
+                self._sweep(pos)
             except Exception:  # noqa: BLE001 - bookkeeping must not end the daemon: counted, told once
                 failures += 1
                 if failures == 1:
                     log.exception("coverage sweep failed (told once; the flight goes on)")
 
-    def _sweep(self, pos_enu_m: np.ndarray, mission_seq: int, *, own_mission: bool) -> None:
-        """Coverage from the last position to ``pos_enu_m`` [m, ENU], once the survey entry is passed."""
+    def _judge_entry(self, mission_seq: int) -> None:
+        """The survey entry is passed once this daemon's own verified mission flies beyond it (the
+        tick asks only then: someone else's items, or a half-written mission's, say nothing of it)."""
         entry = self.autonomy.entry_seq if self.autonomy else FIRST_WAYPOINT_SEQ
-        if own_mission and not self._entered and mission_seq > entry:
+        if not self._entered and mission_seq > entry:
             self._entered = True
+
+    def _sweep(self, pos_enu_m: np.ndarray) -> None:
+        """Coverage from the last position to ``pos_enu_m`` [m, ENU], once the survey entry is passed."""
         p = np.asarray(pos_enu_m, float)
         if self._entered and self._last_pos is not None:
             cam = self.scenario.camera

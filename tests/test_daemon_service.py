@@ -489,10 +489,10 @@ async def test_the_coverage_is_swept_while_the_tick_awaits_a_slow_mission_change
     swept = []
     sweep = d._sweep
 
-    def sweep_seen(pos_enu_m, mission_seq, **kw):
+    def sweep_seen(pos_enu_m):
         if d.vehicle.change_started_mono is not None:
             swept.append((time.monotonic(), tuple(pos_enu_m)))
-        sweep(pos_enu_m, mission_seq, **kw)
+        sweep(pos_enu_m)
 
     d._sweep = sweep_seen
     em.lose_upload_acks(1)
