@@ -1013,8 +1013,9 @@ def dubins_bridge_m(
     radius = scenario.uav.min_turn_radius_m
     # A little larger than R_min: the polygon corners then fit strictly, never on the limit.
     r_arc = radius * 1.05
-    best = None
-    best_len = math.inf
+    # Every arrival heading's polyline first (cheap), then the checks (the cost) shortest first
+    # until one passes: the shortest valid one, the lowest heading index among equal lengths.
+    cands = []
     for j in range(_BRIDGE_GOAL_HEADINGS):
         h = 2.0 * math.pi * j / _BRIDGE_GOAL_HEADINGS
         pre = goal_m[:2] - run_in_m * np.array([math.cos(h), math.sin(h)])
@@ -1026,22 +1027,33 @@ def dubins_bridge_m(
         if len(xy) < 2:
             continue
         seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
-        length = float(seg.sum())
-        if length >= best_len:
+        cands.append((float(seg.sum()), j, xy, seg))
+    cands.sort(key=lambda c: (c[0], c[1]))
+    # Altitude linear in horizontal distance; a candidate climbing steeper than an edge may is out.
+    dz_m = goal_m[2] - start_m[2]
+    max_slope = math.tan(max_edge_angle_rad(scenario.uav))
+    paths = []
+    for length, _, xy, seg in cands:
+        if abs(dz_m) / max(length, 1e-9) > max_slope:
             continue
         s = np.concatenate([[0.0], np.cumsum(seg)]) / max(length, 1e-9)
-        pts = np.column_stack([xy, start_m[2] + s * (goal_m[2] - start_m[2])])
-        if abs(goal_m[2] - start_m[2]) / max(length, 1e-9) > math.tan(max_edge_angle_rad(scenario.uav)):
+        paths.append(np.column_stack([xy, start_m[2] + s * dz_m]))
+    if not paths:
+        return None
+    # Containment of every candidate's segments in one call (a test per segment: the same
+    # numbers as a call per candidate; most candidates fail here, so it was most of the cost).
+    inside = np.split(world.segment_inside(np.vstack([p[:-1] for p in paths]), np.vstack([p[1:] for p in paths])),
+                      np.cumsum([len(p) - 1 for p in paths])[:-1])
+    for pts, seg_inside in zip(paths, inside):
+        if not np.all(seg_inside):
             continue
         a, b = pts[:-1], pts[1:]
-        if not np.all(world.segment_inside(a, b)):
-            continue
         if np.min(world.segment_clearance_m(a, b)) < scenario.planner.planning_clearance_m:
             continue
         if not all(_local_turns_ok(pts, i, i + 1, world, scenario) for i in range(1, len(pts) - 1)):
             continue
-        best, best_len = pts[1:], length
-    return best
+        return pts[1:]
+    return None
 
 
 @dataclass(frozen=True)

@@ -72,3 +72,71 @@ def test_conflicts_with_far_obstacles_left_out_equal_the_plain_form():
             assert g.obstacle_id == w.obstacle_id and g.kind == w.kind and g.path_index == w.path_index
             assert (g.t_s, g.t_closest_s, g.miss_distance_m) == (w.t_s, w.t_closest_s, w.miss_distance_m)
             assert np.array_equal(g.point_m, w.point_m)
+
+
+def _plain_bridge(world, scenario, start_m, heading_rad, goal_m, *, run_in_m):
+    """dubins_bridge_m as it was before its candidates were checked shortest first (the plain form)."""
+    import math
+
+    from autonomy.planner import _BRIDGE_GOAL_HEADINGS, _local_turns_ok, dubins_polyline_m
+    from autonomy.prm import max_edge_angle_rad
+
+    r_arc = scenario.uav.min_turn_radius_m * 1.05
+    best, best_len = None, math.inf
+    for j in range(_BRIDGE_GOAL_HEADINGS):
+        h = 2.0 * math.pi * j / _BRIDGE_GOAL_HEADINGS
+        pre = goal_m[:2] - run_in_m * np.array([math.cos(h), math.sin(h)])
+        mid = dubins_polyline_m((float(start_m[0]), float(start_m[1]), heading_rad), (float(pre[0]), float(pre[1]), h), r_arc)
+        xy = np.vstack([start_m[:2], mid, [pre] if run_in_m > 1e-6 else np.zeros((0, 2)), goal_m[:2]])
+        xy = xy[np.concatenate([[True], np.linalg.norm(np.diff(xy, axis=0), axis=1) > 1e-6])]
+        if len(xy) < 2:
+            continue
+        seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+        length = float(seg.sum())
+        if length >= best_len:
+            continue
+        s = np.concatenate([[0.0], np.cumsum(seg)]) / max(length, 1e-9)
+        pts = np.column_stack([xy, start_m[2] + s * (goal_m[2] - start_m[2])])
+        if abs(goal_m[2] - start_m[2]) / max(length, 1e-9) > math.tan(max_edge_angle_rad(scenario.uav)):
+            continue
+        a, b = pts[:-1], pts[1:]
+        if not np.all(world.segment_inside(a, b)):
+            continue
+        if np.min(world.segment_clearance_m(a, b)) < scenario.planner.planning_clearance_m:
+            continue
+        if not all(_local_turns_ok(pts, i, i + 1, world, scenario) for i in range(1, len(pts) - 1)):
+            continue
+        best, best_len = pts[1:], length
+    return best
+
+
+def test_bridge_checked_shortest_first_equals_the_plain_bridge():
+    """The bridge's candidates checked shortest first, containment in one call, give the bridge the
+    plain loop over all arrival headings gave, bit for bit: found ones and missing ones alike."""
+    import math
+
+    from autonomy.planner import dubins_bridge_m
+    from autonomy.scenario import builtin_scenario_path, load_scenario
+    from autonomy.world import World
+
+    rng = np.random.default_rng(11)
+    found = missing = 0
+    for name in ("dtu-paper", "wide-834x577"):
+        s = load_scenario(builtin_scenario_path(name))
+        world = World.known_from(s)
+        poly = s.fence.polygon_enu_m
+        lo, hi = poly.min(axis=0), poly.max(axis=0)
+        for _ in range(150):
+            a = np.append(rng.uniform(lo, hi), rng.uniform(s.fence.min_alt_m, s.fence.max_alt_m))
+            b = np.append(rng.uniform(lo, hi), a[2] + rng.uniform(-20.0, 20.0))
+            heading = rng.uniform(-math.pi, math.pi)
+            run_in = float(rng.choice([0.0, s.uav.min_turn_radius_m]))
+            got = dubins_bridge_m(world, s, a, heading, b, run_in_m=run_in)
+            want = _plain_bridge(world, s, a, heading, b, run_in_m=run_in)
+            assert (got is None) == (want is None)
+            if want is not None:
+                assert np.array_equal(got, want)
+                found += 1
+            else:
+                missing += 1
+    assert found >= 30 and missing >= 30, (found, missing)  # both outcomes exercised
