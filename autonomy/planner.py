@@ -1044,11 +1044,18 @@ def dubins_bridge_m(
     # numbers as a call per candidate; most candidates fail here, so it was most of the cost).
     inside = np.split(world.segment_inside(np.vstack([p[:-1] for p in paths]), np.vstack([p[1:] for p in paths])),
                       np.cumsum([len(p) - 1 for p in paths])[:-1])
-    for pts, seg_inside in zip(paths, inside):
-        if not np.all(seg_inside):
+    # The obstacle distance at every candidate's corners and segment midpoints, in one call too: a
+    # segment is never clearer than a point on it, so a point inside the clearance fails its
+    # candidate without the costly exact test along the segments (the 1e-6 m keeps rounding on
+    # the exact test's side: it would fail such a candidate too).
+    clearance = scenario.planner.planning_clearance_m
+    probes = np.split(world.clearance_m(np.vstack([np.vstack([p, 0.5 * (p[:-1] + p[1:])]) for p in paths])),
+                      np.cumsum([2 * len(p) - 1 for p in paths])[:-1])
+    for pts, seg_inside, probe_m in zip(paths, inside, probes):
+        if not np.all(seg_inside) or np.min(probe_m) < clearance - 1e-6:
             continue
         a, b = pts[:-1], pts[1:]
-        if np.min(world.segment_clearance_m(a, b)) < scenario.planner.planning_clearance_m:
+        if np.min(world.segment_clearance_m(a, b)) < clearance:
             continue
         if not all(_local_turns_ok(pts, i, i + 1, world, scenario) for i in range(1, len(pts) - 1)):
             continue
