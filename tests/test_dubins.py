@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from autonomy.dubins import (
@@ -48,10 +48,13 @@ def _check_chain_geometry(xy_yaw: np.ndarray, ds_h: np.ndarray, radius_m: float)
     assert np.all(chord <= ds_h + 1e-9)
     assert np.all(chord >= 2 * radius_m * np.sin(np.minimum(ds_h / (2 * radius_m), np.pi / 2)) - 1e-7)
     assert np.all(dyaw * radius_m <= ds_h + 1e-9)
-    # the tangent turns by at most ds / r, and the chord direction lies among the tangents
+    # the tangent turns by at most ds / r, and the chord direction lies among the tangents; a
+    # chord's direction is known only to (position error) / chord: with the 1e-9 m of the checks
+    # above, on a 10 um path 1e-4 rad (the solver's feasibility tolerance reaches ends 1e-10 m off)
     moving = chord > 1e-6
     motion = np.arctan2(d[:, 1], d[:, 0])
-    assert np.all(_angle_diff(motion[moving], xy_yaw[:-1, 2][moving]) <= ds_h[moving] / radius_m + 1e-6)
+    assert np.all(_angle_diff(motion[moving], xy_yaw[:-1, 2][moving])
+                  <= ds_h[moving] / radius_m + 1e-6 + 1e-9 / chord[moving])
 
 
 # ---------------------------------------------------------------------------
@@ -230,6 +233,8 @@ def test_vertical_climb_is_a_helix():
 
 @SETTINGS
 @given(config4, config4, radius, gamma, st.one_of(st.none(), gamma))
+# Found by hypothesis in a full run: a 10 um path whose goal lies 1e-10 m off the start's heading line.
+@example(start=(-1e-05, 0.0, 0.0, -1e-05), goal=(0.0, 0.0, 0.0, -1e-05), r=4.0, gmax=0.5, gdesc=None)
 def test_dubins_airplane_invariants(start, goal, r, gmax, gdesc):
     p = dubins_airplane(start, goal, r, gmax, gdesc)
     dz = goal[2] - start[2]
