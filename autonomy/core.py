@@ -158,7 +158,11 @@ class AutonomyParams:
     dodge_buffer_extra_m: float = 2.0  # dodges keep d_buff + this (room for tracking error)
     dodge_buffer_steps_m: tuple[float, ...] = (0.0, 10.0, 25.0)  # static dodges retried with these extra buffers
     dodge_earlier_starts: int = 3  # ... and from up to this many waypoints earlier (or the aircraft)
-    amend_attempts: int = 3
+    # An amendment whose predicted flight passes a building or leaves the fence is planned again
+    # with that building grown and that fence edge inset, up to this many times in all.  5, not 3
+    # (2026-12-24): from mid-leg on every leg, 182 instead of 166 of 186 amendments succeed on
+    # wide-834x577 (4: 177), and Monte Carlo with validation fail 71 instead of 98.
+    amend_attempts: int = 5
     amend_hold_circles: float = 2.0  # an amendment's predicted flight circles the hold this often
     amend_hold_candidates: int = 8  # other holds tried when only the capture of the hold leaves the fence
     # The escape fan (Autonomy._escape): yaw offsets off the course [deg], tried on both sides

@@ -42,7 +42,8 @@ def test_random_scenarios_have_no_collisions():
     changed from 88 s on meets an intruder on its hold circle at 189 s, 2.61 m off after five
     best-effort dodges), coverage mean 86.4%.  With a hold moved for an amended tour whose only
     breach is the hold's capture: 0 breaches, 0 violations (lowest 3.31 m), coverage mean 86.6%;
-    both held at 0."""
+    both held at 0.  With amendments tried 5 times instead of 3: the same (lowest 3.31 m),
+    coverage mean 86.3%."""
     rows = run_jobs([{"random_seed": s, "run": 0, "sensor_seed": s} for s in SEEDS],
                     workers=int(os.environ.get("UAV_MC_JOBS", "2")), progress_label="monte carlo")
     failed = {r["random_seed"]: r["error"] for r in rows if r.get("error")}
