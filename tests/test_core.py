@@ -594,3 +594,27 @@ def test_a_restored_mission_brings_its_moved_hold_back(autonomy_parts):
     c = Autonomy(s, plan)
     c.restore(mission, hold_loiter_param_m=float("nan"))  # a vehicle's garbage param3: the plan's too
     assert np.allclose(c.hold.center_enu_m, moved_c) and c.hold.loiter_param_m == planned.loiter_param_m
+
+
+def test_edge_distances_of_a_square():
+    from autonomy.core import _edge_distances_m
+
+    square = np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 100.0], [0.0, 100.0]])
+    np.testing.assert_allclose(_edge_distances_m(square, [30.0, 10.0, 180.0]), [10.0, 70.0, 90.0, 30.0])
+    # Beyond an edge's ends the nearest point is its end vertex.
+    np.testing.assert_allclose(_edge_distances_m(square, [130.0, -40.0]), [50.0, 50.0, math.hypot(30.0, 140.0), math.hypot(130.0, 40.0)])
+
+
+def test_an_amendment_never_insets_the_fence_past_the_aircraft():
+    """Monte Carlo 1009: at 69.0 s the fence watch's amendment was retried inside a fence inset by
+    its predicted breach + 5 m, past the aircraft (24 m from that edge): the route would have had
+    to start outside its own fence, and every try failed with "the aircraft's position connects to
+    no roadmap node".  Now no edge is inset closer than 2 m to where the route starts."""
+    from sitl.scenario_gen import random_scenario
+    from sitl.simulate import SimConfig, run_simulation
+
+    r = run_simulation(random_scenario(1009), config=SimConfig(seed=1009))
+    isolated = [(round(d["t_s"], 1), d["reason"][:120]) for d in r.report["decisions"]
+                if "connects to no roadmap node" in d["reason"]]
+    assert not isolated
+    assert r.report["collisions"] == 0 and r.report["fence_breaches"] == 0
