@@ -79,9 +79,12 @@ def _plan_outputs(scenario, plan, plan_time_s: float):
 
 
 def cmd_plan(args) -> int:
+    from autonomy.mdp import configure
     from sitl.simulate import plan_for
 
-    scenario = _load(args)
+    # The tour that flies: with the MDP arbiter the simulator and the daemon plan at the policy's
+    # collision-risk threshold unless it is set (autonomy.mdp.configure), and so does this.
+    scenario, _, _ = configure(_load(args), tune_planner=True)
     t0 = time.perf_counter()
     plan = plan_for(scenario)
     plan_time_s = time.perf_counter() - t0
@@ -105,7 +108,8 @@ def cmd_plan(args) -> int:
         _plot_plan(png, scenario, plan)
         print(
             f"{scenario.name}: {len(plan.milestones_m)} milestones, {len(plan.waypoints_m)} waypoints, "
-            f"{plan.length_m:.0f} m, planned in {plan_time_s:.3f} s; wrote {out}/ "
+            f"{plan.length_m:.0f} m, planned in {plan_time_s:.3f} s at collision-risk threshold "
+            f"{scenario.planner.collision_risk_threshold:.2f} ({scenario.arbiter} arbiter); wrote {out}/ "
             f"({', '.join(scenario.name + s for s in suffix.values())}, {png.name})"
         )
     text = outputs[args.format]

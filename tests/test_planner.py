@@ -143,8 +143,12 @@ def test_checker_catches_broken_paths(dtu):
 # -- exports ------------------------------------------------------------------
 
 
-def test_json_contract_and_exports(dtu, tmp_path):
-    s, plan = dtu
+def test_json_contract_and_exports(tmp_path):
+    from autonomy.mdp import configure
+
+    # The exports are the tour that flies: the MDP arbiter's planning scenario (its threshold).
+    s, _, _ = configure(load_scenario(builtin_scenario_path("dtu-paper")), tune_planner=True)
+    plan = plan_global(s)
     assert main(["plan", str(builtin_scenario_path("dtu-paper")), "--out-dir", str(tmp_path)]) == 0
     data = json.loads((tmp_path / "dtu-paper.json").read_text())
     assert set(data) >= {"waypoints", "milestones", "length_m", "plan_time_s"}
@@ -185,6 +189,25 @@ def test_json_contract_and_exports(dtu, tmp_path):
     ring = gj["features"][0]["geometry"]["coordinates"][0]
     assert ring[0] == ring[-1]
     assert (tmp_path / "dtu-paper-plan.png").stat().st_size > 10_000
+
+
+def test_plan_exports_the_tour_the_simulator_flies(tmp_path):
+    """`plan` planned at the scenario file's threshold while the simulator and the daemon fly the
+    MDP arbiter's (its policy's 0.60 unless the threshold is set): on dtu-paper a 1962 m tour was
+    exported (14 waypoints), a 2031 m one flown (19).  Now both are the same tour, with either arbiter."""
+    from sitl.simulate import run_simulation
+
+    for k, overrides in enumerate(({}, {"arbiter": "rules"}, {"planner.collision_risk_threshold": 0.45})):
+        out = tmp_path / str(k)
+        sets = [a for key, v in overrides.items() for a in ("--set", f"{key}={v}")]
+        assert main(["plan", "dtu-paper", "--out-dir", str(out)] + sets) == 0
+        exported = json.loads((out / "dtu-paper.json").read_text())
+        s = load_scenario(builtin_scenario_path("dtu-paper"), overrides=overrides)
+        flown = run_simulation(s).plan
+        e, n, u = s.frame.to_enu([w["lat"] for w in exported["waypoints"]], [w["lon"] for w in exported["waypoints"]],
+                                 [w["alt_m"] for w in exported["waypoints"]])
+        survey = flown.mission_waypoints_m[[r != "approach" for r in flown.mission_roles]]
+        assert survey.shape == (len(e), 3) and np.allclose(np.column_stack([e, n, u]), survey, atol=1e-3), sets
 
 
 def test_cli_bad_scenario_is_one_line_exit_2(tmp_path):
