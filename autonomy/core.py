@@ -170,7 +170,8 @@ class AutonomyParams:
     # An amendment whose predicted flight passes a building or leaves the fence is planned again
     # with that building grown and that fence edge inset, up to this many times in all.  5, not 3
     # (2026-12-24): from mid-leg on every leg, 182 instead of 166 of 186 amendments succeed on
-    # wide-834x577 (4: 177), and Monte Carlo with validation fail 71 instead of 98.
+    # wide-834x577 (4: 177); over Monte Carlo and validation 71 instead of 98 fail (68 with the
+    # inset capped short of the aircraft, in _global).
     amend_attempts: int = 5
     amend_hold_circles: float = 2.0  # an amendment's predicted flight circles the hold this often
     amend_hold_candidates: int = 8  # other holds tried when only the capture of the hold leaves the fence
