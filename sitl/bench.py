@@ -12,11 +12,14 @@ import time
 
 
 def bench_plan(repetitions: int = 7) -> dict:
-    """Time each stage of the global plan on the built-in dtu-paper scenario (median of runs)."""
+    """Time each stage of the global plan on the built-in dtu-paper scenario (median of runs): the
+    plan that flies, at the arbiter's collision-risk threshold (autonomy.mdp.configure), as `plan`,
+    `simulate` and the daemon make it."""
+    from autonomy.mdp import configure
     from autonomy.planner import plan_global
     from autonomy.scenario import builtin_scenario_path, load_scenario
 
-    scenario = load_scenario(builtin_scenario_path("dtu-paper"))
+    scenario, _, _ = configure(load_scenario(builtin_scenario_path("dtu-paper")), tune_planner=True)
     runs: list[dict[str, float]] = []
     plan = None
     for _ in range(repetitions):
@@ -28,6 +31,7 @@ def bench_plan(repetitions: int = 7) -> dict:
     med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
     return {
         "scenario": scenario.name,
+        "collision_risk_threshold": scenario.planner.collision_risk_threshold,
         "repetitions": repetitions,
         "stages_s": med,
         "total_s": med["total"],
