@@ -139,15 +139,6 @@ class StepResult:
     decisions: tuple[Decision, ...] = ()
 
 
-def _edge_distances_m(polygon_m: np.ndarray, point_m) -> np.ndarray:
-    """Horizontal distance [m] from a point to each edge (vertex k -> k + 1) of a polygon (E,)."""
-    a = polygon_m[:, :2]
-    ab = np.roll(a, -1, axis=0) - a
-    ap = np.asarray(point_m, float)[:2] - a
-    t = np.clip(np.einsum("ek,ek->e", ap, ab) / np.maximum(np.einsum("ek,ek->e", ab, ab), 1e-300), 0.0, 1.0)
-    return np.hypot(*(ap - t[:, None] * ab).T)
-
-
 def _hold_approach_m(tour) -> np.ndarray | None:
     """The last (up to) three waypoints of ``tour`` (the mission without its hold), ENU m: the leg
     the hold's capture is predicted from (autonomy.hold.capture_is_clear); None below two."""
@@ -1291,17 +1282,14 @@ class Autonomy:
                 # ... or swings out of the fence: plan the retry inside the fence by that much more.
                 why = (why + "; " if bad else "") + f"its predicted flight leaves the fence by {beyond.max():.1f} m"
                 fence_inset = fence_inset + np.where(beyond > 0, beyond + 5.0, 0.0)
-                inset_world = _planning_world(World(self.scenario.fence, grown_world.obstacles),
-                                              np.zeros(len(grown_world.obstacles.cyl_radius_m)), fence_inset)
-                if inset_world is not None and not bool(inset_world.fence.contains(start)) \
-                        and bool(self.scenario.fence.contains(start)):
+                if bool(self.scenario.fence.contains(start)):
                     # Inset past the aircraft, the route would have to start outside its fence
                     # (Monte Carlo 1009, validation 5027: "connects to no roadmap node"): no edge
                     # is inset closer than 2 m to where the route starts.
-                    fence_inset = np.minimum(fence_inset, np.maximum(_edge_distances_m(
-                        self.scenario.fence.polygon_enu_m, start) - 2.0, 0.0))
-                    inset_world = _planning_world(World(self.scenario.fence, grown_world.obstacles),
-                                                  np.zeros(len(grown_world.obstacles.cyl_radius_m)), fence_inset)
+                    fence_inset = np.minimum(fence_inset, np.maximum(
+                        self.scenario.fence.distance_to_each_edge_m(start[:2]) - 2.0, 0.0))
+                inset_world = _planning_world(World(self.scenario.fence, grown_world.obstacles),
+                                              np.zeros(len(grown_world.obstacles.cyl_radius_m)), fence_inset)
                 if inset_world is None:
                     break
                 grown_world = World(inset_world.fence, grown_world.obstacles)

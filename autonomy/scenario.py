@@ -212,6 +212,10 @@ class Fence:
         """Horizontal distance from points (..., 2) to the polygon boundary [m]."""
         return distance_to_polyline_m(np.asarray(xy, float), np.vstack([self.polygon_enu_m, self.polygon_enu_m[:1]]))
 
+    def distance_to_each_edge_m(self, xy) -> np.ndarray:
+        """Horizontal distance from points (..., 2) to each edge (vertex i -> i + 1) [m]: (..., E)."""
+        return distance_to_segments_m(np.asarray(xy, float), np.vstack([self.polygon_enu_m, self.polygon_enu_m[:1]]))
+
 
 @dataclass(frozen=True)
 class Cylinder:
@@ -321,6 +325,11 @@ def points_in_polygon(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
 
 def distance_to_polyline_m(points: np.ndarray, polyline: np.ndarray) -> np.ndarray:
     """Distance from points (..., 2) to a polyline (M, 2) [m]."""
+    return distance_to_segments_m(points, polyline).min(axis=-1)
+
+
+def distance_to_segments_m(points: np.ndarray, polyline: np.ndarray) -> np.ndarray:
+    """Distance from points (..., 2) to each segment of a polyline (M, 2): (..., M - 1) [m]."""
     pts = np.asarray(points, float)
     shape = pts.shape[:-1]
     p = pts.reshape(-1, 1, 2)
@@ -329,8 +338,7 @@ def distance_to_polyline_m(points: np.ndarray, polyline: np.ndarray) -> np.ndarr
     denom = np.maximum(np.einsum("...k,...k->...", ab, ab), 1e-300)
     t = np.clip(np.einsum("...k,...k->...", p - a, ab) / denom, 0.0, 1.0)
     closest = a + t[..., None] * ab
-    d = np.linalg.norm(p - closest, axis=-1).min(axis=1)
-    return d.reshape(shape)
+    return np.linalg.norm(p - closest, axis=-1).reshape(shape + (len(polyline) - 1,))
 
 
 def _segments_intersect(p1, p2, p3, p4) -> bool:

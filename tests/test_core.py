@@ -597,12 +597,13 @@ def test_a_restored_mission_brings_its_moved_hold_back(autonomy_parts):
 
 
 def test_edge_distances_of_a_square():
-    from autonomy.core import _edge_distances_m
+    from autonomy.scenario import Fence
 
-    square = np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 100.0], [0.0, 100.0]])
-    np.testing.assert_allclose(_edge_distances_m(square, [30.0, 10.0, 180.0]), [10.0, 70.0, 90.0, 30.0])
+    square = Fence(np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 100.0], [0.0, 100.0]]), ((0.0, 0.0),) * 4, 0.0, 500.0)
+    np.testing.assert_allclose(square.distance_to_each_edge_m([30.0, 10.0]), [10.0, 70.0, 90.0, 30.0])
     # Beyond an edge's ends the nearest point is its end vertex.
-    np.testing.assert_allclose(_edge_distances_m(square, [130.0, -40.0]), [50.0, 50.0, math.hypot(30.0, 140.0), math.hypot(130.0, 40.0)])
+    np.testing.assert_allclose(square.distance_to_each_edge_m([130.0, -40.0]), [50.0, 50.0, math.hypot(30.0, 140.0), math.hypot(130.0, 40.0)])
+    assert square.distance_to_edge_m([30.0, 10.0]) == pytest.approx(10.0)
 
 
 def test_an_amendment_never_insets_the_fence_past_the_aircraft():
