@@ -44,7 +44,7 @@ from .hold import Hold, hold_candidates, hold_is_clear, plan_hold
 from .local import K_SIGMA, DodgeResult, MovingObstacle, conflicts_on_track, plan_dynamic_dodge, plan_static_dodge, turn_then_straight_m
 from .predict import PredictedTrack, predict_track
 from .planner import (GlobalPlan, _planning_world, edge_breaches_m, mission_from_corners, mission_horizon_s,
-                      node_clearance_m, replan_route)
+                      amendment_base, node_clearance_m, replan_route)
 from .scenario import Cylinder, Fence, Scenario
 from .world import ObstacleSet, World
 
@@ -1246,10 +1246,11 @@ class Autonomy:
         route = None
         new_hold = None  # a hold moved for the amended tour's end
         why = ""
+        base = amendment_base(self.plan, self.scenario, start)  # one roadmap adjacency for every try
         for _ in range(self.params.amend_attempts):
             try:
                 cand = replan_route(self.plan, self.scenario, grown_world, extra, start,
-                                    heading, ms, reorder=reorder or action is Action.SKIP_MILESTONE)
+                                    heading, ms, reorder=reorder or action is Action.SKIP_MILESTONE, base=base)
             except PlanningError as exc:
                 why = str(exc)
                 break

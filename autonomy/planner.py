@@ -43,7 +43,8 @@ from .milestones import (
     milestone_count_heuristic,
     order_tour,
 )
-from .prm import Roadmap, build_roadmap, connect_points, max_edge_angle_rad, roadmap_from_edges
+from .prm import (Roadmap, build_roadmap, connect_points, edges_valid_in, join_points, max_edge_angle_rad,
+                  roadmap_from_edges, sub_roadmap)
 from .risk import RiskGrid, build_risk_grid
 from .scenario import Fence, Scenario, inset_polygon, points_in_polygon, with_planner
 from .search import astar_roadmap
@@ -496,8 +497,6 @@ def _edges_valid_in(roadmap: Roadmap, world: World, clearance_m: float) -> Roadm
     if len(idx):
         ok[idx] = world.obstacles.segment_clearance_m(a[idx], b[idx]) >= clearance_m
     if roadmap.edge_cost_m is None:
-        from .prm import sub_roadmap  # (the module imports stay as they are)
-
         # The same CSR, linked to the unfiltered roadmap: A* reuses its adjacency and its searches.
         return sub_roadmap(roadmap, ok)
     return roadmap_from_edges(pts, e[ok], roadmap.stats)
@@ -826,18 +825,6 @@ def _chain_legs(search: _LegSearch, base: np.ndarray, goals: list[int], return_n
     return legs, sorted(dropped)
 
 
-def _edges_clear_of(roadmap: Roadmap, obstacles: ObstacleSet, clearance_m: float) -> Roadmap:
-    """The roadmap without the edges that come closer than ``clearance_m`` to ``obstacles``."""
-    if obstacles.count == 0 or roadmap.n_edges == 0:
-        return roadmap
-    e = roadmap.edges()
-    pts = roadmap.points_m
-    ok = obstacles.segment_clearance_m(pts[e[:, 0]], pts[e[:, 1]]) >= clearance_m
-    if ok.all():
-        return roadmap
-    return roadmap_from_edges(roadmap.points_m, e[ok], roadmap.stats)
-
-
 def _assemble(points_m: np.ndarray, legs, milestone_nodes, entry_node: int):
     """Concatenate legs (node paths over ``points_m``) into one waypoint list with roles."""
     ms_set = {int(n) for n in milestone_nodes}
@@ -1074,6 +1061,49 @@ class Route:
     unsafe: tuple[int, ...]  # milestone ids inside the new obstacles' buffers
 
 
+def amendment_base(plan: GlobalPlan, scenario: Scenario, start_m) -> Roadmap:
+    """The plan's roadmap with ``start_m`` (the aircraft's position [m]) joined to its nearest
+    nodes by every edge that has a length and keeps the climb limit (:func:`autonomy.prm.join_points`):
+    :func:`replan_route` keeps the edges valid in its world from it."""
+    return join_points(plan.roadmap, np.asarray(start_m, float)[None, :], scenario.uav, scenario.planner.prm_neighbors)
+
+
+def amendment_roadmap(plan: GlobalPlan, scenario: Scenario, world: World, new_obstacles: ObstacleSet, start_m,
+                      base: Roadmap | None = None) -> tuple[Roadmap, float]:
+    """The roadmap :func:`replan_route` searches, and the clearance [m] of the start's edges.
+
+    The plan's roadmap without the edges the new obstacles cut; inside an inset fence (the
+    autopilot was predicted to swing out) without those that leave it too; the aircraft's
+    position (``start_m``) its last node, joined as :func:`autonomy.prm.connect_points` joins it.
+    Already closer than the planning clearance to something (it is flying away from it), the
+    start's own edges may keep what it has now, never less than the safety clearance.
+
+    A subset of ``base`` (:func:`amendment_base` for this start; made when None): every retry of
+    one amendment (grown obstacles, an inset fence) is searched on the same adjacency, made once
+    (the searches the same as on a fresh roadmap, :func:`autonomy.prm.sub_roadmap`).
+    """
+    p = scenario.planner
+    start = np.asarray(start_m, float)
+    if base is None:
+        base = amendment_base(plan, scenario, start)
+    elif base.n_nodes != plan.roadmap.n_nodes + 1 or not np.array_equal(base.points_m[-1], start):
+        raise ValueError("the amendment base was joined at another start")
+    start_clearance = max(p.safety_clearance_m, min(p.planning_clearance_m, float(world.clearance_m(start)) - 0.5))
+    e = base.edges()
+    a, b = base.points_m[e[:, 0]], base.points_m[e[:, 1]]
+    from_start = e[:, 1] == base.n_nodes - 1  # (i < j: the start, the last node, is always j)
+    old = ~from_start
+    keep = np.empty(len(e), bool)
+    keep[old] = True
+    if new_obstacles.count:
+        keep[old] = new_obstacles.segment_clearance_m(a[old], b[old]) >= p.planning_clearance_m
+    if world.fence is not scenario.fence:
+        idx = np.flatnonzero(keep & old)
+        keep[idx] = world.segment_inside(a[idx], b[idx])
+    keep[from_start] = edges_valid_in(base.points_m, e[from_start], world, start_clearance)
+    return sub_roadmap(base, keep), start_clearance
+
+
 def replan_route(
     plan: GlobalPlan,
     scenario: Scenario,
@@ -1084,6 +1114,7 @@ def replan_route(
     milestone_ids,
     *,
     reorder: bool = False,
+    base: Roadmap | None = None,
 ) -> Route:
     """Global path amendment in flight: from the aircraft (position, heading) through the given
     unvisited milestones and back to the entry, avoiding ``new_obstacles`` too (``world`` must
@@ -1094,23 +1125,14 @@ def replan_route(
     Milestones that now lie within the node clearance of an obstacle are unsafe and skipped
     (the paper: "marked unsafe"); the rest are chained as in the initial plan.  Raises
     NoPathError when not even the way back to the entry is flyable.
+
+    ``base``: :func:`amendment_base` for this start (made here when None); the retries of one
+    amendment pass the same one.
     """
     p = scenario.planner
     uav = scenario.uav
     start = np.asarray(start_m, float)
-    roadmap = _edges_clear_of(plan.roadmap, new_obstacles, p.planning_clearance_m)
-    if world.fence is not scenario.fence:
-        # Planned inside an inset fence (the autopilot was predicted to swing out): drop the
-        # roadmap edges that leave it.
-        e = roadmap.edges()
-        if len(e):
-            keep = world.segment_inside(roadmap.points_m[e[:, 0]], roadmap.points_m[e[:, 1]])
-            roadmap = roadmap_from_edges(roadmap.points_m, e[keep], roadmap.stats)
-    # The aircraft's position as a node; a virtual point behind it gives the search its heading.
-    # Already closer than the planning clearance to something (it is flying away from it), its
-    # own edges may keep what it has now, never less than the safety clearance.
-    start_clearance = max(p.safety_clearance_m, min(p.planning_clearance_m, float(world.clearance_m(start)) - 0.5))
-    roadmap = connect_points(roadmap, start[None, :], world, uav, p.prm_neighbors, start_clearance)
+    roadmap, start_clearance = amendment_roadmap(plan, scenario, world, new_obstacles, start, base)
     start_node = roadmap.n_nodes - 1
     if roadmap.degree()[start_node] == 0:
         raise StartInvalidError("the aircraft's position connects to no roadmap node")

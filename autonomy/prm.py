@@ -340,6 +340,29 @@ def connect_points(
     return _csr(pts, np.vstack([old, kept]), roadmap.stats + stats, fence=fence)
 
 
+def join_points(roadmap: Roadmap, extra_points_m, uav: UavLimits, k_neighbors: int) -> Roadmap:
+    """:func:`connect_points` without the tests that need a world: the new nodes joined to their
+    ``k_neighbors`` nearest by every edge with a length and within the climb limit.
+
+    A base for :func:`sub_roadmap`: the world's tests (:func:`edges_valid_in`) then pick the edges
+    of each world it is planned in, and every one of those roadmaps is searched on this one's
+    adjacency (an amendment plans its retries from one aircraft position in grown worlds)."""
+    extra = _as_points(extra_points_m)
+    if len(extra) == 0:
+        return roadmap
+    pts = np.vstack([roadmap.points_m, extra])
+    pairs = _knn_pairs(pts, extra, roadmap.n_nodes, k_neighbors)
+    idx, n_degen, n_climb = _shape_ok(pts, pairs, uav)
+    stats = EdgeStats(len(pairs), n_degen, n_climb, 0, 0, len(idx))
+    return _csr(pts, np.vstack([roadmap.edges(), pairs[idx]]), roadmap.stats + stats)
+
+
+def edges_valid_in(points_m: np.ndarray, edges: np.ndarray, world: World, clearance_m: float) -> np.ndarray:
+    """Which undirected ``edges`` (E, 2) over ``points_m`` pass :func:`connect_points`' world tests:
+    inside the fence and band, at least ``clearance_m`` from every obstacle (E,) bool."""
+    return _world_ok(points_m, np.asarray(edges, np.int64).reshape(-1, 2), world, clearance_m)[0]
+
+
 def with_edge_costs(roadmap: Roadmap, edge_cost_m) -> Roadmap:
     """The same roadmap with an extra A* cost per directed edge, ``edge_cost_m`` (2E,) [m] >= 0 in CSR
     order (e.g. a line integral of C_risk along each edge; the two directions of an edge may differ)."""
@@ -420,9 +443,17 @@ def _knn_pairs(all_pts: np.ndarray, query_pts: np.ndarray, query_offset: int, k:
 
 
 def _filter_edges(pts, pairs, world: World, uav: UavLimits, clearance_m: float) -> tuple[np.ndarray, EdgeStats]:
-    a = pts[pairs[:, 0]]
-    b = pts[pairs[:, 1]]
-    d = b - a
+    idx, n_degen, n_climb = _shape_ok(pts, pairs, uav)
+    ok, n_fence, n_clear = _world_ok(pts, pairs[idx], world, clearance_m)
+    idx = idx[ok]
+    stats = EdgeStats(len(pairs), n_degen, n_climb, n_fence, n_clear, len(idx))
+    return pairs[idx], stats
+
+
+def _shape_ok(pts, pairs, uav: UavLimits) -> tuple[np.ndarray, int, int]:
+    """Indices of the ``pairs`` with a length and within the climb limit (the tests that need no
+    world), and how many each removed: (indices, degenerate, climb)."""
+    d = pts[pairs[:, 1]] - pts[pairs[:, 0]]
     horiz = np.hypot(d[:, 0], d[:, 1])
     length = np.linalg.norm(d, axis=1)
     ok = length > _MIN_EDGE_M
@@ -431,20 +462,24 @@ def _filter_edges(pts, pairs, world: World, uav: UavLimits, clearance_m: float) 
     tan_max = math.tan(max_edge_angle_rad(uav))
     climb_ok = np.abs(d[:, 2]) <= tan_max * horiz + 1e-9
     n_climb = int((ok & ~climb_ok).sum())
-    ok &= climb_ok
+    return np.flatnonzero(ok & climb_ok), n_degen, n_climb
+
+
+def _world_ok(pts, pairs, world: World, clearance_m: float) -> tuple[np.ndarray, int, int]:
+    """Which ``pairs`` (P, 2) lie inside ``world``'s fence and band and at least ``clearance_m``
+    from its obstacles (P,), and how many each test removed: (ok, fence, clearance)."""
+    a = pts[pairs[:, 0]]
+    b = pts[pairs[:, 1]]
+    ok = world.segment_inside(a, b) if len(pairs) else np.zeros(0, bool)
+    n_fence = int((~ok).sum())
     idx = np.flatnonzero(ok)
-    fence_ok = world.segment_inside(a[idx], b[idx]) if len(idx) else np.zeros(0, bool)
-    n_fence = int((~fence_ok).sum())
-    idx = idx[fence_ok]
     clear = np.empty(len(idx))
     for s in range(0, len(idx), _CHUNK):
         j = idx[s : s + _CHUNK]
         clear[s : s + _CHUNK] = world.segment_clearance_m(a[j], b[j])
     clear_ok = clear >= clearance_m
-    n_clear = int((~clear_ok).sum())
-    idx = idx[clear_ok]
-    stats = EdgeStats(len(pairs), n_degen, n_climb, n_fence, n_clear, len(idx))
-    return pairs[idx], stats
+    ok[idx[~clear_ok]] = False
+    return ok, n_fence, int((~clear_ok).sum())
 
 
 def _csr(pts: np.ndarray, edges: np.ndarray, stats: EdgeStats, fence=None) -> Roadmap:

@@ -415,3 +415,77 @@ def test_milestones_cut_off_by_the_fly_checks_correction_are_chosen_again_where_
     assert len(first.tour_milestones) <= 3
     before = predicted_coverage(s, first.mission_waypoints_m)[0]
     assert after > before + 0.2, (before, after)  # measured 0.50 -> 0.90
+
+
+def test_an_amendments_retries_search_one_base_as_fresh_roadmaps_would(dtu):
+    """The amended roadmap is a subset of one base per aircraft position (autonomy.planner.
+    amendment_roadmap): the same CSR as the plan's roadmap filtered for the new obstacles and the
+    inset fence with the start joined by connect_points, and routes of retries that share the base
+    (grown buildings, an inset fence, as Autonomy._global retries) equal to those planned alone."""
+    import math
+
+    import autonomy.planner as planner
+    from autonomy.prm import connect_points, roadmap_from_edges
+    from autonomy.scenario import Cylinder
+    from autonomy.world import ObstacleSet
+
+    s, plan = dtu
+    p = s.planner
+    known = World.known_from(s)
+    rng = np.random.default_rng(7)
+    wps = plan.mission_waypoints_m
+    outcomes, near = set(), []
+    for case in range(8):
+        k = int(rng.integers(1, len(wps) - 2))
+        f = float(rng.uniform(0.2, 0.8))
+        start = wps[k] + f * (wps[k + 1] - wps[k])
+        heading = math.atan2(*(wps[k + 1] - wps[k])[1::-1])
+        ahead = start + float(rng.uniform(120, 300)) * np.array([math.cos(heading), math.sin(heading), 0.0])
+        radius = float(rng.uniform(15, 35))
+        if case % 2:  # ahead of the aircraft
+            centre = ahead[:2] + rng.normal(0.0, 20.0, 2)
+        else:  # beside it, 6 m from its wall: the start's edges keep less than the planning clearance
+            centre = start[:2] + (radius + 6.0) * np.array([-math.sin(heading), math.cos(heading)])
+        building = Cylinder(centre, radius, 400.0, known=False)
+        world = known.with_obstacles([building])
+        extra = ObstacleSet.from_obstacles([building])
+        ms = list(range(len(plan.all_milestones_m)))[k // 3:]
+        base = planner.amendment_base(plan, s, start)
+        for attempt in range(3):
+            rm, clearance = planner.amendment_roadmap(plan, s, world, extra, start, base)
+            # The construction before the shared base: filter, inset, connect.
+            e = plan.roadmap.edges()
+            a, b = plan.roadmap.points_m[e[:, 0]], plan.roadmap.points_m[e[:, 1]]
+            ok = extra.segment_clearance_m(a, b) >= p.planning_clearance_m
+            if world.fence is not s.fence:
+                ok &= world.segment_inside(a, b)
+            assert clearance == max(p.safety_clearance_m, min(p.planning_clearance_m, float(world.clearance_m(start)) - 0.5))
+            ref = connect_points(roadmap_from_edges(plan.roadmap.points_m, e[ok]), start[None, :], world, s.uav,
+                                 p.prm_neighbors, clearance)
+            assert rm.base is base
+            near.append(clearance)
+            for field in ("points_m", "indptr", "indices", "length_m"):
+                assert np.array_equal(getattr(rm, field), getattr(ref, field)), (case, attempt, field)
+
+            def route(shared):
+                try:
+                    r = planner.replan_route(plan, s, world, extra, start, heading, ms, base=shared)
+                except PlanningError as exc:
+                    return type(exc).__name__, str(exc)
+                return r.waypoints_m.tolist(), r.roles, r.milestone_ids, r.dropped, r.unsafe
+
+            shared = route(base)
+            assert shared == route(None), (case, attempt)
+            outcomes.add(isinstance(shared[0], str))
+            # The next retry as Autonomy._global makes it: the building grown, then the fence inset.
+            o = world.obstacles
+            grow = np.where(np.arange(len(o.cyl_radius_m)) == len(o.cyl_radius_m) - 1, 12.0, 0.0)
+            world = World(world.fence, ObstacleSet(o.cyl_xy_m, o.cyl_radius_m + grow, o.cyl_height_m + grow))
+            extra = ObstacleSet(o.cyl_xy_m, o.cyl_radius_m + grow, o.cyl_height_m + grow)
+            if attempt == 1:
+                inset = planner._planning_world(world, np.zeros(len(o.cyl_radius_m)), np.full(len(s.fence.polygon_enu_m), 8.0))
+                world = World(inset.fence, world.obstacles)
+    assert False in outcomes  # routes were found (and compared)
+    assert min(near) < p.planning_clearance_m - 1.0  # some starts' edges kept less than the planning clearance
+    with pytest.raises(ValueError, match="another start"):
+        planner.amendment_roadmap(plan, s, known, ObstacleSet.from_obstacles([]), wps[1], base)
