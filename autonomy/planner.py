@@ -825,6 +825,27 @@ def _chain_legs(search: _LegSearch, base: np.ndarray, goals: list[int], return_n
     return legs, sorted(dropped)
 
 
+def _edges_clear_of(roadmap: Roadmap, obstacles: ObstacleSet, clearance_m: float) -> np.ndarray:
+    """Which of ``roadmap.edges()`` keep ``clearance_m`` from every one of ``obstacles`` (E,) bool:
+    ``segment_clearance_m >= clearance_m``, computed only for the edges whose midpoint lies within
+    an obstacle's horizontal reach (radius + clearance + the longest half edge).  Every other edge
+    passes its obstacles horizontally farther than radius + clearance, so it keeps the clearance:
+    a few hundred of the ~10,000 edges are measured instead of all."""
+    e = roadmap.edges()
+    ok = np.ones(len(e), bool)
+    if not len(e) or obstacles.count == 0:
+        return ok
+    tree, half_max_m = roadmap.edge_midpoint_index
+    centres = np.vstack([obstacles.cyl_xy_m, obstacles.sph_xyz_m[:, :2]])
+    reach = np.concatenate([obstacles.cyl_radius_m, obstacles.sph_radius_m]) + clearance_m + half_max_m + 1e-6
+    near = tree.query_ball_point(centres, reach)
+    idx = np.unique(np.concatenate([np.asarray(n, np.int64) for n in near])) if len(near) else np.zeros(0, np.int64)
+    if len(idx):
+        pts = roadmap.points_m
+        ok[idx] = obstacles.segment_clearance_m(pts[e[idx, 0]], pts[e[idx, 1]]) >= clearance_m
+    return ok
+
+
 def _assemble(points_m: np.ndarray, legs, milestone_nodes, entry_node: int):
     """Concatenate legs (node paths over ``points_m``) into one waypoint list with roles."""
     ms_set = {int(n) for n in milestone_nodes}
@@ -1096,7 +1117,7 @@ def amendment_roadmap(plan: GlobalPlan, scenario: Scenario, world: World, new_ob
     keep = np.empty(len(e), bool)
     keep[old] = True
     if new_obstacles.count:
-        keep[old] = new_obstacles.segment_clearance_m(a[old], b[old]) >= p.planning_clearance_m
+        keep[old] = _edges_clear_of(plan.roadmap, new_obstacles, p.planning_clearance_m)  # (the same order)
     if world.fence is not scenario.fence:
         idx = np.flatnonzero(keep & old)
         keep[idx] = world.segment_inside(a[idx], b[idx])

@@ -170,12 +170,26 @@ class Roadmap:
     def reverse_edge(self) -> np.ndarray | None:
         """Index of the reverse of each directed edge (2E,) (memoised, derived data); None when the
         CSR holds a pair twice (only :func:`roadmap_from_edges` with repeated edges builds that)."""
+        if self.base is not None and self.base.reverse_edge is not None:
+            # The kept edges in the base's order, each with its reverse: the base's map renumbered.
+            rank = np.cumsum(self.base_edge_ok) - 1
+            return rank[self.base.reverse_edge[np.flatnonzero(self.base_edge_ok)]]
         n = max(self.n_nodes, 1)
         key = self.edge_sources() * n + self.indices
         if len(key) > 1 and not np.all(np.diff(key) > 0):
             return None
         # The CSR is symmetric and sorted by (source, head): each reverse key is present.
         return np.searchsorted(key, self.indices * n + self.edge_sources())
+
+    @functools.cached_property
+    def edge_midpoint_index(self) -> tuple[cKDTree, float]:
+        """A k-d tree over the horizontal midpoints of :meth:`edges` (E, 2) and the largest half
+        horizontal length of an edge [m] (memoised, derived data): no point of an edge lies
+        horizontally farther from its midpoint than that."""
+        e = self.edges()
+        a, b = self.points_m[e[:, 0], :2], self.points_m[e[:, 1], :2]
+        half = 0.5 * np.hypot(*(b - a).T)
+        return cKDTree(0.5 * (a + b)), float(half.max()) if len(half) else 0.0
 
     def edges(self) -> np.ndarray:
         """Undirected edges (E, 2), i < j."""

@@ -489,3 +489,26 @@ def test_an_amendments_retries_search_one_base_as_fresh_roadmaps_would(dtu):
     assert min(near) < p.planning_clearance_m - 1.0  # some starts' edges kept less than the planning clearance
     with pytest.raises(ValueError, match="another start"):
         planner.amendment_roadmap(plan, s, known, ObstacleSet.from_obstacles([]), wps[1], base)
+
+
+def test_the_edges_clear_of_new_obstacles_are_those_measured_clear(dtu):
+    """planner._edges_clear_of measures only the edges within an obstacle's reach: the same answer
+    as measuring every edge, for buildings and spheres across the roadmap (some cut edges)."""
+    import autonomy.planner as planner
+    from autonomy.world import ObstacleSet
+
+    s, plan = dtu
+    rm = plan.roadmap
+    e = rm.edges()
+    a, b = rm.points_m[e[:, 0]], rm.points_m[e[:, 1]]
+    rng = np.random.default_rng(3)
+    cut = 0
+    for _ in range(6):
+        n_cyl, n_sph = int(rng.integers(0, 4)), int(rng.integers(0, 3))
+        xy = rm.points_m[rng.integers(0, rm.n_nodes, n_cyl + n_sph), :2] + rng.normal(0.0, 30.0, (n_cyl + n_sph, 2))
+        obs = ObstacleSet(xy[:n_cyl], rng.uniform(5, 40, n_cyl), rng.uniform(100, 400, n_cyl),
+                          np.column_stack([xy[n_cyl:], rng.uniform(150, 210, n_sph)]), rng.uniform(10, 40, n_sph))
+        got = planner._edges_clear_of(rm, obs, 8.0)
+        assert np.array_equal(got, obs.segment_clearance_m(a, b) >= 8.0)
+        cut += int((~got).sum())
+    assert cut > 0

@@ -285,7 +285,7 @@ def test_filtered_roadmap_searches_exactly_as_a_fresh_one(seed):
     fresh2 = roadmap_from_edges(pts, fresh1.edges()[keep2])
     for sub, fresh in ((sub1, fresh1), (sub2, fresh2)):
         assert sub.base is rm
-        for f in ("indptr", "indices", "length_m"):
+        for f in ("indptr", "indices", "length_m", "reverse_edge"):  # (the reverse map renumbered from the base's)
             assert np.array_equal(getattr(sub, f), getattr(fresh, f))
     R = float(rng.uniform(5, 60))
     queries = []
