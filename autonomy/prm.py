@@ -80,6 +80,9 @@ class Roadmap:
     # The Fence object every edge was tested inside (by build_roadmap / connect_points; kept by
     # sub_roadmap), so a filter against the same fence can skip that test; None: not known.
     fence_checked: object | None = None
+    # Set by :func:`join_points` for one joined node: the roadmap it was joined to, whose derived
+    # data (search lists, reverse map, state adjacency) this one's are spliced from (_Joined).
+    joined: "_Joined | None" = None
 
     @property
     def n_nodes(self) -> int:
@@ -112,12 +115,9 @@ class Roadmap:
         edges' horizontal lengths (2E,) [m] as an array.  The search loop runs in plain Python,
         where list indexing is several times faster than numpy scalar access.
         """
-        src = self.edge_sources()
-        d = self.points_m[self.indices] - self.points_m[src]
-        hlen = np.hypot(d[:, 0], d[:, 1])
-        safe = np.where(hlen > 0, hlen, 1.0)
-        ux = np.where(hlen > 0, d[:, 0] / safe, 0.0)
-        uy = np.where(hlen > 0, d[:, 1] / safe, 0.0)
+        if self.joined is not None:
+            return self.joined.search_lists(self)
+        ux, uy, hlen = _edge_headings(self.points_m, self.edge_sources(), self.indices)
         return (self.indptr.tolist(), self.indices.tolist(), self.length_m.tolist(), ux.tolist(), uy.tolist(), hlen)
 
     @functools.cached_property
@@ -148,7 +148,7 @@ class Roadmap:
         key = float(turn_radius_m)
         memo = self._state_adjacency_memo
         if key not in memo:
-            memo[key] = StateAdjacency.build(self, key)
+            memo[key] = StateAdjacency.build(self, key) if self.joined is None else self.joined.state_adjacency(self, key)
         return memo[key]
 
     @functools.cached_property
@@ -170,6 +170,8 @@ class Roadmap:
     def reverse_edge(self) -> np.ndarray | None:
         """Index of the reverse of each directed edge (2E,) (memoised, derived data); None when the
         CSR holds a pair twice (only :func:`roadmap_from_edges` with repeated edges builds that)."""
+        if self.joined is not None and self.joined.parent.reverse_edge is not None:
+            return self.joined.reverse_edge()
         if self.base is not None and self.base.reverse_edge is not None:
             # The kept edges in the base's order, each with its reverse: the base's map renumbered.
             rank = np.cumsum(self.base_edge_ok) - 1
@@ -229,19 +231,13 @@ class StateAdjacency:
     # Searches run on this adjacency during one planning call (autonomy.search memoises a leg
     # search whose outcome a changed set of blocked edges provably cannot change).
     searches: dict = field(default_factory=dict)
+    theta_a: np.ndarray = field(default_factory=lambda: np.zeros(0))  # ``theta`` as an array
 
     @staticmethod
     def build(roadmap: "Roadmap", turn_radius_m: float) -> "StateAdjacency":
-        from .search import corner_limits  # search imports this module
-
         _, indices, _, ux, uy, hlen = roadmap.search_lists
         length = roadmap.step_m
-        cmin = corner_limits(hlen, turn_radius_m)
-        ux_a, uy_a = np.asarray(ux), np.asarray(uy)
-        theta = np.arctan2(uy_a, ux_a)
-        # acos(cmin) + pad >= the angle between unit vectors whose float dot product is >= cmin.
-        half = np.where(cmin <= -1.0, math.inf, np.arccos(np.clip(cmin, -1.0, 1.0)) + 1e-6)
-        cmin_l = cmin.tolist()
+        cmin, theta, half = _corner_arrays(np.asarray(ux), np.asarray(uy), hlen, turn_radius_m)
         src = roadmap.edge_sources()
         has_dir = hlen > 0
         # Directed edges with a heading, grouped by source node, sorted by heading within a node.
@@ -250,12 +246,20 @@ class StateAdjacency:
         counts = np.bincount(src[order], minlength=roadmap.n_nodes)
         cptr = np.zeros(roadmap.n_nodes + 1, np.int64)
         np.cumsum(counts, out=cptr[1:])
+        return StateAdjacency.assemble(indices, length, ux, uy, cmin.tolist(), theta, half.tolist(),
+                                       roadmap.indptr.tolist(), order, cptr)
+
+    @staticmethod
+    def assemble(indices: list, length: list, ux: list, uy: list, cmin_l: list, theta: np.ndarray, half_l: list,
+                 indptr_l: list, order: np.ndarray, cptr: np.ndarray, theta_l: list | None = None) -> "StateAdjacency":
+        """The adjacency from its per-edge lists, ``theta`` (2E,) (``theta_l``: as a list, if made) and
+        the heading order (see :meth:`build`)."""
         # A search touches a few hundred of the thousands of nodes: their rows are made when first
         # asked for (an amendment's new roadmap spent ~30 ms building every row of every node).
-        node_rows = _NodeRows(indices, length, ux, uy, cmin_l, roadmap.indptr.tolist(), order.tolist(), cptr.tolist(),
+        node_rows = _NodeRows(indices, length, ux, uy, cmin_l, indptr_l, order.tolist(), cptr.tolist(),
                               theta[order].tolist())
-        return StateAdjacency(node_rows, node_rows.cone, node_rows.cone_theta, cmin_l, theta.tolist(), half.tolist(),
-                              order, cptr)
+        return StateAdjacency(node_rows, node_rows.cone, node_rows.cone_theta, cmin_l,
+                              theta.tolist() if theta_l is None else theta_l, half_l, order, cptr, theta_a=theta)
 
 
 class _NodeRows:
@@ -316,6 +320,134 @@ class _Lazy:
         return v
 
 
+def _edge_headings(points_m: np.ndarray, src: np.ndarray, head: np.ndarray):
+    """Unit horizontal heading (x, y) and horizontal length [m] of directed edges src -> head (0, 0 without extent)."""
+    d = points_m[head] - points_m[src]
+    hlen = np.hypot(d[:, 0], d[:, 1])
+    safe = np.where(hlen > 0, hlen, 1.0)
+    return np.where(hlen > 0, d[:, 0] / safe, 0.0), np.where(hlen > 0, d[:, 1] / safe, 0.0), hlen
+
+
+def _corner_arrays(ux: np.ndarray, uy: np.ndarray, hlen: np.ndarray, turn_radius_m: float):
+    """Per directed edge: the corner limit, the heading [rad] and the cone half-width [rad] (see StateAdjacency)."""
+    from .search import corner_limits  # search imports this module
+
+    cmin = corner_limits(hlen, turn_radius_m)
+    theta = np.arctan2(uy, ux)
+    # acos(cmin) + pad >= the angle between unit vectors whose float dot product is >= cmin.
+    half = np.where(cmin <= -1.0, math.inf, np.arccos(np.clip(cmin, -1.0, 1.0)) + 1e-6)
+    return cmin, theta, half
+
+
+class _Joined:
+    """How a roadmap with one joined node (the last, N) extends the roadmap it was joined to.
+
+    Its CSR is the parent's with the edge u -> N appended to each neighbour u's row and N's own
+    row last, so every derived per-edge list is the parent's (memoised there, once per plan) with
+    those few entries spliced in, instead of computed again over all ~20,000 directed edges
+    (an amendment's base took ~12 ms to derive; the derived data equal, tested)."""
+
+    __slots__ = ("parent", "nbrs", "at", "_old_pos")
+
+    def __init__(self, parent: Roadmap, nbrs: np.ndarray):
+        self.parent = parent
+        self.nbrs = nbrs  # (m,) ascending neighbours of N
+        self.at = parent.indptr[nbrs + 1]  # where each u -> N enters the parent's edge order
+        self._old_pos = None
+
+    def old_pos(self) -> np.ndarray:
+        """Position in the joined roadmap of each parent edge (2E,)."""
+        if self._old_pos is None:
+            e = np.arange(len(self.parent.indices))
+            self._old_pos = e + np.searchsorted(self.at, e, side="right")
+        return self._old_pos
+
+    def new_pos(self) -> tuple[np.ndarray, np.ndarray]:
+        """Positions of the edges u -> N and N -> u (m,) each."""
+        m = len(self.nbrs)
+        e2 = len(self.parent.indices)
+        return self.at + np.arange(m), e2 + m + np.arange(m)
+
+    def splice(self, parent_list: list, to_n: list, from_n: list) -> list:
+        """The parent's per-edge list with u -> N's values inserted and N -> u's appended."""
+        out: list = []
+        prev = 0
+        for a, v in zip(self.at.tolist(), to_n):
+            out.extend(parent_list[prev:a])
+            out.append(v)
+            prev = a
+        out.extend(parent_list[prev:])
+        out.extend(from_n)
+        return out
+
+    def _new_edges(self, roadmap: Roadmap):
+        """(src, head) of u -> N and N -> u, and their heading columns (ux, uy, hlen) each."""
+        n = self.parent.n_nodes
+        to_src, to_head = self.nbrs, np.full(len(self.nbrs), n)
+        to = _edge_headings(roadmap.points_m, to_src, to_head)
+        fr = _edge_headings(roadmap.points_m, to_head, to_src)
+        return to, fr
+
+    def search_lists(self, roadmap: Roadmap):
+        p_ptr, p_idx, p_len, p_ux, p_uy, p_hlen = self.parent.search_lists
+        (tux, tuy, th), (fux, fuy, fh) = self._new_edges(roadmap)
+        n = self.parent.n_nodes
+        to_pos, from_pos = self.new_pos()
+        length = roadmap.length_m
+        hlen = np.empty(len(roadmap.indices))
+        hlen[self.old_pos()] = p_hlen
+        hlen[to_pos], hlen[from_pos] = th, fh
+        return (roadmap.indptr.tolist(), self.splice(p_idx, [n] * len(self.nbrs), self.nbrs.tolist()),
+                self.splice(p_len, length[to_pos].tolist(), length[from_pos].tolist()),
+                self.splice(p_ux, tux.tolist(), fux.tolist()), self.splice(p_uy, tuy.tolist(), fuy.tolist()), hlen)
+
+    def reverse_edge(self) -> np.ndarray:
+        pos = self.old_pos()
+        to_pos, from_pos = self.new_pos()
+        rev = np.empty(len(pos) + 2 * len(self.nbrs), np.int64)
+        rev[pos] = pos[self.parent.reverse_edge]
+        rev[to_pos], rev[from_pos] = from_pos, to_pos
+        return rev
+
+    def state_adjacency(self, roadmap: Roadmap, turn_radius_m: float) -> "StateAdjacency":
+        pa = self.parent.state_adjacency(turn_radius_m)
+        _, indices, _, ux, uy, hlen = roadmap.search_lists
+        step = roadmap.step_m
+        to_pos, from_pos = self.new_pos()
+        new = np.concatenate([to_pos, from_pos])
+        (tux, tuy, th), (fux, fuy, fh) = self._new_edges(roadmap)
+        cmin_n, theta_n, half_n = _corner_arrays(np.concatenate([tux, fux]), np.concatenate([tuy, fuy]),
+                                                 np.concatenate([th, fh]), turn_radius_m)
+        m = len(self.nbrs)
+        theta = np.empty(len(hlen))
+        theta[self.old_pos()] = pa.theta_a
+        theta[new] = theta_n
+        # The heading order: the parent's (renumbered), each u -> N placed among u's edges by heading
+        # (after equal ones: the lexsort is stable and u -> N is the last of u's row), N's row last.
+        pos = self.old_pos()
+        order = pos[pa.cone_order]
+        has_to = hlen[to_pos] > 0
+        ins, ids = [], []
+        cptr_p = pa.cone_ptr
+        for k in np.flatnonzero(has_to).tolist():
+            u = int(self.nbrs[k])
+            lo, hi = int(cptr_p[u]), int(cptr_p[u + 1])
+            ins.append(lo + int(np.searchsorted(theta[order[lo:hi]], theta[to_pos[k]], side="right")))
+            ids.append(int(to_pos[k]))
+        order = np.insert(order, np.asarray(ins, np.int64), np.asarray(ids, np.int64))
+        own = from_pos[hlen[from_pos] > 0]
+        order = np.concatenate([order, own[np.argsort(theta[own], kind="stable")]])
+        counts = np.diff(cptr_p)
+        counts = np.concatenate([counts, [len(own)]])
+        np.add.at(counts, self.nbrs[has_to], 1)
+        cptr = np.zeros(roadmap.n_nodes + 1, np.int64)
+        np.cumsum(counts, out=cptr[1:])
+        return StateAdjacency.assemble(indices, step, ux, uy, self.splice(pa.cmin, cmin_n[:m].tolist(), cmin_n[m:].tolist()),
+                                       theta, self.splice(pa.half, half_n[:m].tolist(), half_n[m:].tolist()),
+                                       roadmap.search_lists[0], order, cptr,
+                                       self.splice(pa.theta, theta_n[:m].tolist(), theta_n[m:].tolist()))
+
+
 def max_edge_angle_rad(uav: UavLimits) -> float:
     """|Flight-path angle| bound of an undirected edge: the tighter of climb and descent [rad]."""
     return min(uav.max_flight_path_angle_rad, uav.max_descent_angle_rad)
@@ -368,7 +500,28 @@ def join_points(roadmap: Roadmap, extra_points_m, uav: UavLimits, k_neighbors: i
     pairs = _knn_pairs(pts, extra, roadmap.n_nodes, k_neighbors)
     idx, n_degen, n_climb = _shape_ok(pts, pairs, uav)
     stats = EdgeStats(len(pairs), n_degen, n_climb, 0, 0, len(idx))
-    return _csr(pts, np.vstack([roadmap.edges(), pairs[idx]]), roadmap.stats + stats)
+    if len(extra) > 1 or roadmap.edge_cost_m is not None:
+        return _csr(pts, np.vstack([roadmap.edges(), pairs[idx]]), roadmap.stats + stats)
+    # One node: the parent's CSR with u -> N appended to each neighbour's row and N's row last,
+    # exactly what _csr sorts into (its derived data spliced from the parent's, see _Joined).
+    n = roadmap.n_nodes
+    nbrs = pairs[idx, 0]  # ascending (_knn_pairs sorts its pairs), all < n
+    joined = _Joined(roadmap, nbrs)
+    to_pos, from_pos = joined.new_pos()
+    total = len(roadmap.indices) + 2 * len(nbrs)
+    indices = np.empty(total, np.int64)
+    indices[joined.old_pos()] = roadmap.indices
+    indices[to_pos], indices[from_pos] = n, nbrs
+    degree = np.concatenate([roadmap.degree(), [len(nbrs)]])
+    degree[nbrs] += 1
+    indptr = np.zeros(n + 2, np.int64)
+    np.cumsum(degree, out=indptr[1:])
+    length = np.empty(total)
+    length[joined.old_pos()] = roadmap.length_m
+    seg = np.concatenate([pts[[n] * len(nbrs)] - pts[nbrs], pts[nbrs] - pts[[n] * len(nbrs)]])
+    new_len = np.linalg.norm(seg, axis=1)
+    length[to_pos], length[from_pos] = new_len[:len(nbrs)], new_len[len(nbrs):]
+    return Roadmap(pts, indptr, indices, length, roadmap.stats + stats, joined=joined)
 
 
 def edges_valid_in(points_m: np.ndarray, edges: np.ndarray, world: World, clearance_m: float) -> np.ndarray:

@@ -303,6 +303,55 @@ def test_filtered_roadmap_searches_exactly_as_a_fresh_one(seed):
             _same_result(astar_roadmap(rmap, start, goal, **kw), astar_roadmap(ref, start, goal, **kw))
 
 
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_a_joined_node_derives_what_a_fresh_roadmap_computes(seed):
+    """join_points with one node splices the parent's derived data (search lists, reverse map,
+    state adjacency) instead of computing it over every edge: all of it equals a roadmap built
+    from the same edges, bit for bit, and so do the searches (a node on a node, vertical edges
+    without a heading, neighbours whose rows were empty, a joined roadmap filtered again)."""
+    from autonomy.prm import StateAdjacency, join_points
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(15, 80))
+    pts = rng.uniform([0, 0, 95], [400, 400, 105], (n, 3))
+    if rng.random() < 0.5:  # a point straight above another: an edge without horizontal extent
+        pts[1] = pts[0] + [0.0, 0.0, 3.0]
+    rm = build_roadmap(pts, box_world(), UAV, k_neighbors=int(rng.integers(2, 10)), clearance_m=1.0)
+    if rng.random() < 0.5:  # some nodes without any edge
+        rm = roadmap_from_edges(pts, rm.edges()[rng.random(rm.n_edges) < 0.6])
+    R = float(rng.choice([0.0, 22.0, float(rng.uniform(5, 60))]))
+    if rng.random() < 0.7:
+        rm.state_adjacency(R)  # the parent's made first (as the plan's is) or on demand
+    new = pts[int(rng.integers(0, n))].copy() if rng.random() < 0.3 else rng.uniform([0, 0, 95], [400, 400, 105])
+    joined = join_points(rm, new[None, :], UAV, int(rng.integers(1, 12)))
+    assert joined.joined is not None
+    fresh = roadmap_from_edges(joined.points_m, joined.edges())
+    for f in ("indptr", "indices", "length_m", "reverse_edge"):
+        assert np.array_equal(getattr(joined, f), getattr(fresh, f)), f
+    for a, b in zip(joined.search_lists, fresh.search_lists):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+    assert joined.step_m == fresh.step_m
+    ja, fa = joined.state_adjacency(R), StateAdjacency.build(fresh, R)
+    assert ja.cmin == fa.cmin and ja.theta == fa.theta and ja.half == fa.half
+    assert np.array_equal(ja.theta_a, fa.theta_a)
+    assert np.array_equal(ja.cone_order, fa.cone_order) and np.array_equal(ja.cone_ptr, fa.cone_ptr)
+    for u in range(joined.n_nodes):
+        assert ja.rows[u] == fa.rows[u] and ja.cone_rows[u] == fa.cone_rows[u] and ja.cone_theta[u] == fa.cone_theta[u]
+    sub = sub_roadmap(joined, rng.random(joined.n_edges) < 0.8)
+    fresh_sub = roadmap_from_edges(joined.points_m, sub.edges())
+    N = joined.n_nodes
+    for _ in range(3):
+        start, goal = (int(v) for v in rng.integers(0, N, 2))
+        if rng.random() < 0.5:
+            start = N - 1
+        kw = dict(node_risk=rng.uniform(0, 1, N), visit_counts=rng.integers(0, 2, N), revisit_penalty=20.0,
+                  risk_weight_m=30.0, turn_radius_m=R,
+                  start_heading_rad=float(rng.uniform(-math.pi, math.pi)) if rng.random() < 0.5 else None)
+        _same_result(astar_roadmap(joined, start, goal, **kw), astar_roadmap(fresh, start, goal, **kw))
+        _same_result(astar_roadmap(sub, start, goal, **kw), astar_roadmap(fresh_sub, start, goal, **kw))
+
+
 def test_state_search_equals_node_search_without_turn_limit():
     rng = np.random.default_rng(11)
     pts = rng.uniform([0, 0, 95], [400, 400, 105], (200, 3))
