@@ -828,22 +828,47 @@ def _chain_legs(search: _LegSearch, base: np.ndarray, goals: list[int], return_n
 def _edges_clear_of(roadmap: Roadmap, obstacles: ObstacleSet, clearance_m: float) -> np.ndarray:
     """Which of ``roadmap.edges()`` keep ``clearance_m`` from every one of ``obstacles`` (E,) bool:
     ``segment_clearance_m >= clearance_m``, computed only for the edges whose midpoint lies within
-    an obstacle's horizontal reach (radius + clearance + the longest half edge).  Every other edge
+    an obstacle's horizontal reach (radius + clearance + the edge's half length).  Every other edge
     passes its obstacles horizontally farther than radius + clearance, so it keeps the clearance:
     a few hundred of the ~10,000 edges are measured instead of all."""
     e = roadmap.edges()
     ok = np.ones(len(e), bool)
     if not len(e) or obstacles.count == 0:
         return ok
-    tree, half_max_m = roadmap.edge_midpoint_index
+    tree, mid, half = roadmap.edge_midpoint_index
     centres = np.vstack([obstacles.cyl_xy_m, obstacles.sph_xyz_m[:, :2]])
-    reach = np.concatenate([obstacles.cyl_radius_m, obstacles.sph_radius_m]) + clearance_m + half_max_m + 1e-6
-    near = tree.query_ball_point(centres, reach)
-    idx = np.unique(np.concatenate([np.asarray(n, np.int64) for n in near])) if len(near) else np.zeros(0, np.int64)
+    reach = np.concatenate([obstacles.cyl_radius_m, obstacles.sph_radius_m]) + clearance_m + 1e-6
+    near = []
+    for c, r, cand in zip(centres, reach, tree.query_ball_point(centres, reach + float(half.max()))):
+        cand = np.asarray(cand, np.int64)
+        # Each edge by its own half length: nearer than that to the centre, it is measured.
+        near.append(cand[np.hypot(*(mid[cand] - c).T) - half[cand] <= r])
+    idx = np.unique(np.concatenate(near)) if near else np.zeros(0, np.int64)
     if len(idx):
         pts = roadmap.points_m
         ok[idx] = obstacles.segment_clearance_m(pts[e[idx, 0]], pts[e[idx, 1]]) >= clearance_m
     return ok
+
+
+def _edges_inside(roadmap: Roadmap, keep: np.ndarray, world: World) -> np.ndarray:
+    """``keep`` (E,) over ``roadmap.edges()`` and'ed with ``world.segment_inside``, which is asked only
+    for the kept edges near the fence's boundary: an edge whose midpoint lies inside the polygon
+    farther from its boundary than half the edge's length (+ 1 mm), with both ends in the band,
+    lies inside as a whole (most of them, the fence inset by metres)."""
+    idx = np.flatnonzero(keep)
+    if not len(idx):
+        return keep.copy()
+    _, mid, half = roadmap.edge_midpoint_index
+    e = roadmap.edges()[idx]
+    a, b = roadmap.points_m[e[:, 0]], roadmap.points_m[e[:, 1]]
+    fence = world.fence
+    z_ok = ((a[:, 2] >= fence.min_alt_m - 1e-9) & (a[:, 2] <= fence.max_alt_m + 1e-9)
+            & (b[:, 2] >= fence.min_alt_m - 1e-9) & (b[:, 2] <= fence.max_alt_m + 1e-9))
+    sure = z_ok & world.deep_inside_xy(mid[idx], half[idx] + 1e-3)
+    out = keep.copy()
+    rest = ~sure
+    out[idx[rest]] = world.segment_inside(a[rest], b[rest])
+    return out
 
 
 def _assemble(points_m: np.ndarray, legs, milestone_nodes, entry_node: int):
@@ -1111,16 +1136,14 @@ def amendment_roadmap(plan: GlobalPlan, scenario: Scenario, world: World, new_ob
         raise ValueError("the amendment base was joined at another start")
     start_clearance = max(p.safety_clearance_m, min(p.planning_clearance_m, float(world.clearance_m(start)) - 0.5))
     e = base.edges()
-    a, b = base.points_m[e[:, 0]], base.points_m[e[:, 1]]
     from_start = e[:, 1] == base.n_nodes - 1  # (i < j: the start, the last node, is always j)
     old = ~from_start
     keep = np.empty(len(e), bool)
-    keep[old] = True
-    if new_obstacles.count:
-        keep[old] = _edges_clear_of(plan.roadmap, new_obstacles, p.planning_clearance_m)  # (the same order)
+    # The plan's own edges, in the same order as among the base's.
+    keep_old = _edges_clear_of(plan.roadmap, new_obstacles, p.planning_clearance_m)
     if world.fence is not scenario.fence:
-        idx = np.flatnonzero(keep & old)
-        keep[idx] = world.segment_inside(a[idx], b[idx])
+        keep_old = _edges_inside(plan.roadmap, keep_old, world)
+    keep[old] = keep_old
     keep[from_start] = edges_valid_in(base.points_m, e[from_start], world, start_clearance)
     return sub_roadmap(base, keep), start_clearance
 

@@ -184,14 +184,14 @@ class Roadmap:
         return np.searchsorted(key, self.indices * n + self.edge_sources())
 
     @functools.cached_property
-    def edge_midpoint_index(self) -> tuple[cKDTree, float]:
-        """A k-d tree over the horizontal midpoints of :meth:`edges` (E, 2) and the largest half
-        horizontal length of an edge [m] (memoised, derived data): no point of an edge lies
+    def edge_midpoint_index(self) -> tuple[cKDTree, np.ndarray, np.ndarray]:
+        """A k-d tree over the horizontal midpoints of :meth:`edges`, the midpoints (E, 2) [m] and each
+        edge's half horizontal length (E,) [m] (memoised, derived data): no point of an edge lies
         horizontally farther from its midpoint than that."""
         e = self.edges()
         a, b = self.points_m[e[:, 0], :2], self.points_m[e[:, 1], :2]
-        half = 0.5 * np.hypot(*(b - a).T)
-        return cKDTree(0.5 * (a + b)), float(half.max()) if len(half) else 0.0
+        mid = 0.5 * (a + b)
+        return cKDTree(mid), mid, 0.5 * np.hypot(*(b - a).T)
 
     def edges(self) -> np.ndarray:
         """Undirected edges (E, 2), i < j."""

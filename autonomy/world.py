@@ -287,6 +287,22 @@ class World:
         q2 = np.roll(q1, -1, axis=0)
         return (q1, q2, (q2 - q1)[None], q1[:, 0], q1[:, 1], q2[:, 0], q2[:, 1], q2[:, 0] - q1[:, 0])
 
+    def deep_inside_xy(self, xy, margin_m) -> np.ndarray:
+        """Whether each point (N, 2) lies inside the fence polygon farther than ``margin_m`` (N,)
+        [m] from the line of every polygon edge (N,): then farther than that from the boundary
+        (a line is never farther than its segment), for a concave polygon too; False says nothing."""
+        xy = np.asarray(xy, float).reshape(-1, 2)
+        q1, _, d, *_ = self._fence_edges
+        d = d[0]
+        length = np.hypot(d[:, 0], d[:, 1])
+        safe = np.where(length > 0, length, 1.0)
+        # |cross(edge direction, p - q1)| / |edge| for every point and edge: (N, E).
+        w0 = xy[:, 0:1] - q1[:, 0]
+        w1 = xy[:, 1:2] - q1[:, 1]
+        line = np.abs(d[:, 0] * w1 - d[:, 1] * w0) / safe
+        margin = np.asarray(margin_m, float).reshape(-1, 1)
+        return _even_odd(xy, self._fence_edges) & np.all((line > margin) & (length > 0), axis=1)
+
     def inside(self, points) -> np.ndarray:
         """Inside the fence polygon and altitude band (..., ): ``Fence.contains``.
 

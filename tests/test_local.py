@@ -340,6 +340,24 @@ def test_dodge_dispatcher():
     assert_dodge_valid(START, r, target, world_of(cyl))
 
 
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_deep_inside_points_are_inside_and_that_far_from_the_boundary(seed):
+    """World.deep_inside_xy (the amendments' shortcut past segment_inside) says True only for points
+    inside the polygon farther than the margin from its boundary, concave polygons included."""
+    rng = np.random.default_rng(seed)
+    k = int(rng.integers(3, 9))
+    ang = np.sort(rng.uniform(0, 2 * math.pi, k))
+    rad = rng.uniform(100.0, 600.0, k)  # a star-shaped polygon, often concave
+    poly = np.column_stack([rad * np.cos(ang), rad * np.sin(ang)])
+    w = World(Fence(poly, (), 60, 300), ObstacleSet.from_obstacles([]))
+    xy = rng.uniform(-650.0, 650.0, (400, 2))
+    margin = rng.uniform(0.0, 80.0, 400)
+    deep = w.deep_inside_xy(xy, margin)
+    assert np.all(w.fence.contains_xy(xy[deep]))
+    assert np.all(w.fence.distance_to_edge_m(xy[deep]) > margin[deep])
+
+
 def test_segment_inside_a_degenerate_segment_is_inside_without_an_overflow_warning():
     # A segment of 1e-307 m against a 1.5 km edge: t = u = inf, not a crossing (as the
     # hypothesis dodge test found it); inside, and no RuntimeWarning.

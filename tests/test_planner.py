@@ -512,3 +512,32 @@ def test_the_edges_clear_of_new_obstacles_are_those_measured_clear(dtu):
         assert np.array_equal(got, obs.segment_clearance_m(a, b) >= 8.0)
         cut += int((~got).sum())
     assert cut > 0
+
+
+def test_the_edges_inside_an_inset_fence_are_those_segment_inside_accepts(dtu):
+    """planner._edges_inside asks segment_inside only near the boundary: the same answer as asking
+    it for every kept edge, for the fence inset by a few metres up to far into the roadmap, and for
+    a concave polygon across it."""
+    import autonomy.planner as planner
+    from autonomy.scenario import Fence
+
+    s, plan = dtu
+    rm = plan.roadmap
+    e = rm.edges()
+    a, b = rm.points_m[e[:, 0]], rm.points_m[e[:, 1]]
+    rng = np.random.default_rng(5)
+    known = World.known_from(s)
+    lo, hi = rm.points_m[:, :2].min(axis=0), rm.points_m[:, :2].max(axis=0)
+    c = 0.5 * (lo + hi)
+    ell = np.array([lo, [hi[0], lo[1]], [hi[0], c[1]], c, [c[0], hi[1]], [lo[0], hi[1]]])  # an L
+    worlds = [planner._planning_world(known, np.zeros(len(known.obstacles.cyl_radius_m)), inset)
+              for inset in (np.full(len(s.fence.polygon_enu_m), 3.0), np.array([40.0, 0.0, 120.0, 7.0]))]
+    worlds.append(World(Fence(ell, (), s.fence.min_alt_m, 185.0), known.obstacles))  # a band cutting nodes off too
+    rejected = 0
+    for w in worlds:
+        keep = rng.random(len(e)) < 0.9
+        got = planner._edges_inside(rm, keep, w)
+        want = keep & w.segment_inside(a, b)
+        assert np.array_equal(got, want)
+        rejected += int((keep & ~got).sum())
+    assert rejected > 100
