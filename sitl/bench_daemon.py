@@ -714,6 +714,8 @@ STEP_PARTS = (
     ("core", "plan_dynamic_dodge", "dodge_geometry"),
     ("core", "predict_track", "predict_track"),
     ("core", "replan_route", "replan_route"),
+    ("core", "amendment_base", "amendment_base"),  # the roadmap base every try of an amendment shares
+    ("Autonomy", "_amendment_flight", "amendment_flight"),  # an amended mission's predicted flight (per try)
 )
 
 
