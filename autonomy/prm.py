@@ -389,7 +389,7 @@ class _Joined:
         return to, fr
 
     def search_lists(self, roadmap: Roadmap):
-        p_ptr, p_idx, p_len, p_ux, p_uy, p_hlen = self.parent.search_lists
+        _, p_idx, p_len, p_ux, p_uy, p_hlen = self.parent.search_lists
         (tux, tuy, th), (fux, fuy, fh) = self._new_edges(roadmap)
         n = self.parent.n_nodes
         to_pos, from_pos = self.new_pos()
