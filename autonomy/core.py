@@ -205,6 +205,22 @@ class AutonomyParams:
     takeoff_breakoff_min_alt_m: float = 30.0
 
 
+def _amendment_flights(autonomy: "Autonomy", vehicle, i: int, world: World, hold_s, both_ways: bool):
+    """``autonomy._amendment_flight`` for one amendment's tries, ``flight(new, hold=None)``, made
+    once per distinct amended mission: a try whose growth or inset changed nothing in the route
+    (11 of 83 tries in the latency replica) flies the same, so its flight is not predicted again."""
+    flown: dict = {}
+
+    def flight(new, hold: Hold | None = None):
+        key = (len(new), tuple((np.asarray(w.pos_enu_m, float).tobytes(), w.role) for w in new[i:]),
+               None if hold is None else float(hold.loiter_param_m))
+        if key not in flown:
+            flown[key] = autonomy._amendment_flight(vehicle, i, new, world, hold_s, both_ways, hold)
+        return flown[key]
+
+    return flight
+
+
 class Autonomy:
     """See the module docstring."""
 
@@ -1247,6 +1263,7 @@ class Autonomy:
         new_hold = None  # a hold moved for the amended tour's end
         why = ""
         base = amendment_base(self.plan, self.scenario, start)  # one roadmap adjacency for every try
+        flight = _amendment_flights(self, vehicle, i, world, hold_s, both_ways)
         for _ in range(self.params.amend_attempts):
             try:
                 cand = replan_route(self.plan, self.scenario, grown_world, extra, start,
@@ -1259,7 +1276,7 @@ class Autonomy:
                                               list(zip(cand.waypoints_m, cand.roles, cand.milestone_ids))[first:]))
             # The whole amended mission is predicted (not only the conflict horizon): it replaces
             # the rest of the tour, and nothing else checks its far end against the fence.
-            bad, beyond, in_hold = self._amendment_flight(vehicle, i, new, world, hold_s, both_ways)
+            bad, beyond, in_hold = flight(new)
             if not bad and not np.any(beyond > 0):
                 route = cand
                 break
@@ -1268,8 +1285,8 @@ class Autonomy:
                 # hold was chosen for the tour's old end; validation 5060 flew it 8.8 m out):
                 # another hold for this tour's end whose capture the amendment's flight keeps inside.
                 for moved in self._holds_for(new[:-1], world):
-                    bad2, beyond2, _ = self._amendment_flight(vehicle, i, new[:-1] + (MissionWaypoint(
-                        np.asarray(moved.center_enu_m, float).copy(), "hold"),), world, hold_s, both_ways, moved)
+                    bad2, beyond2, _ = flight(new[:-1] + (MissionWaypoint(np.asarray(moved.center_enu_m, float).copy(),
+                                                                          "hold"),), moved)
                     if not bad2 and not np.any(beyond2 > 0):
                         route, new_hold = cand, moved
                         break

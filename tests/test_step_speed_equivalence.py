@@ -1,6 +1,7 @@
 """Speed rewrites inside Autonomy.step give the numbers of the code they replaced, bit for bit."""
 
 import numpy as np
+import pytest
 
 from autonomy.local import MovingObstacle, _sigma_h_m
 
@@ -140,3 +141,84 @@ def test_bridge_checked_shortest_first_equals_the_plain_bridge():
             else:
                 missing += 1
     assert found >= 30 and missing >= 30, (found, missing)  # both outcomes exercised
+
+
+@pytest.mark.parametrize("k, f, xy, tries_flights", [
+    (6, 0.2, (104.00751256793245, 155.72176040963384), (5, 3)),
+    (6, 0.8, (114.36854155126534, 144.42086418251105), (3, 2)),
+])
+def test_an_amendment_predicts_a_repeated_try_once_and_decides_the_same(k, f, xy, tries_flights):
+    """A try whose growth or inset changed nothing in the route flies the same: its predicted flight
+    is taken from the try before (core._amendment_flights).  The latency replica's dtu-paper case
+    (leg 6 at 20% and 80%, a 15 m building 250 m ahead) make 5 tries with 3 distinct missions (and
+    fail) and 3 with 2; the step's decisions (the reason why included) and commands equal those of
+    a step that predicts every try.
+    The 160 Monte Carlo and validation flights are the same either way (measured)."""
+    import dataclasses
+
+    import autonomy.core as core
+    from autonomy.core import FIRST_WAYPOINT_SEQ, Autonomy, VehicleState
+    from autonomy.mdp import configure
+    from autonomy.scenario import builtin_scenario_path, load_scenario
+    from sitl.simulate import plan_for
+
+    @dataclasses.dataclass
+    class Track:
+        id: str
+        kind: str
+        pos_enu_m: np.ndarray
+        vel_enu_mps: np.ndarray
+        pos_cov: np.ndarray
+        radius_m: float
+        height_m: float | None
+        confirmed: bool = True
+        static: bool = True
+
+    s, arbiter, params = configure(load_scenario(builtin_scenario_path("dtu-paper")), tune_planner=True)
+    plan = plan_for(s)
+
+    def step(monkey=None):
+        au = Autonomy(s, plan, arbiter, params=params)
+        mission = au.mission
+        au.visited.update(w.milestone for w in mission[:k] if w.milestone is not None)
+        a, b = mission[k - 1].pos_enu_m, mission[k].pos_enu_m
+        d = b - a
+        hd = d[:2] / np.linalg.norm(d[:2])
+        vel = np.array([hd[0], hd[1], 0.0]) * s.uav.cruise_speed_mps
+        v = VehicleState(t_s=100.0, pos_enu_m=a + f * d, vel_enu_mps=vel, airspeed_mps=s.uav.cruise_speed_mps,
+                         mission_seq=FIRST_WAYPOINT_SEQ + k)
+        trk = Track("b1", "cylinder", np.array([xy[0], xy[1], 0.0]), np.zeros(3), np.eye(3) / 3.0, 15.0, 400.0)
+        calls, tries = [], []
+        real_flight, real_route = Autonomy._amendment_flight, core.replan_route
+
+        def counted_flight(self, *args, **kw):
+            calls.append(1)
+            return real_flight(self, *args, **kw)
+
+        def counted_route(*args, **kw):
+            tries.append(1)
+            return real_route(*args, **kw)
+
+        Autonomy._amendment_flight, core.replan_route = counted_flight, counted_route
+        saved = core._amendment_flights
+        if monkey is not None:
+            core._amendment_flights = monkey
+        try:
+            r = au.step(100.0, v, [trk])
+        finally:
+            Autonomy._amendment_flight, core.replan_route, core._amendment_flights = real_flight, real_route, saved
+        return r, len(tries), len(calls)
+
+    def every_try(autonomy, vehicle, i, world, hold_s, both_ways):
+        return lambda new, hold=None: autonomy._amendment_flight(vehicle, i, new, world, hold_s, both_ways, hold)
+
+    once, tries, flights = step()
+    each, tries2, flights2 = step(every_try)
+    assert (tries, flights) == tries_flights and (tries2, flights2) == (tries, tries)
+    assert [(d.action, d.reason, d.kind) for d in once.decisions] == [(d.action, d.reason, d.kind) for d in each.decisions]
+    assert once.decisions[0].detail.get("amendment_failed") == each.decisions[0].detail.get("amendment_failed")
+    assert len(once.commands) == len(each.commands)
+    for a, b in zip(once.commands, each.commands):
+        assert (a.current_seq, a.replace_from_seq) == (b.current_seq, b.replace_from_seq)
+        assert [(w.pos_enu_m.tolist(), w.role, w.milestone) for w in a.waypoints] == \
+               [(w.pos_enu_m.tolist(), w.role, w.milestone) for w in b.waypoints]
