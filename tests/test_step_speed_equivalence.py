@@ -154,25 +154,12 @@ def test_an_amendment_predicts_a_repeated_try_once_and_decides_the_same(k, f, xy
     fail) and 3 with 2; the step's decisions (the reason why included) and commands equal those of
     a step that predicts every try.
     The 160 Monte Carlo and validation flights are the same either way (measured)."""
-    import dataclasses
-
     import autonomy.core as core
     from autonomy.core import FIRST_WAYPOINT_SEQ, Autonomy, VehicleState
     from autonomy.mdp import configure
     from autonomy.scenario import builtin_scenario_path, load_scenario
+    from sensors.tracker import Track
     from sitl.simulate import plan_for
-
-    @dataclasses.dataclass
-    class Track:
-        id: str
-        kind: str
-        pos_enu_m: np.ndarray
-        vel_enu_mps: np.ndarray
-        pos_cov: np.ndarray
-        radius_m: float
-        height_m: float | None
-        confirmed: bool = True
-        static: bool = True
 
     s, arbiter, params = configure(load_scenario(builtin_scenario_path("dtu-paper")), tune_planner=True)
     plan = plan_for(s)
@@ -187,7 +174,9 @@ def test_an_amendment_predicts_a_repeated_try_once_and_decides_the_same(k, f, xy
         vel = np.array([hd[0], hd[1], 0.0]) * s.uav.cruise_speed_mps
         v = VehicleState(t_s=100.0, pos_enu_m=a + f * d, vel_enu_mps=vel, airspeed_mps=s.uav.cruise_speed_mps,
                          mission_seq=FIRST_WAYPOINT_SEQ + k)
-        trk = Track("b1", "cylinder", np.array([xy[0], xy[1], 0.0]), np.zeros(3), np.eye(3) / 3.0, 15.0, 400.0)
+        trk = Track("b1", "cylinder", np.array([xy[0], xy[1], 0.0]), np.zeros(3), np.eye(3) / 3.0, 15.0, 400.0,
+                    age_s=0.2, last_update_s=100.0, hits=3, misses=0, confirmed=True, static=True, stamp_s=100.0,
+                    vel_cov=np.zeros((3, 3)))
         calls, tries = [], []
         real_flight, real_route = Autonomy._amendment_flight, core.replan_route
 
