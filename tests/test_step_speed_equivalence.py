@@ -211,3 +211,36 @@ def test_an_amendment_predicts_a_repeated_try_once_and_decides_the_same(k, f, xy
         assert (a.current_seq, a.replace_from_seq) == (b.current_seq, b.replace_from_seq)
         assert [(w.pos_enu_m.tolist(), w.role, w.milestone) for w in a.waypoints] == \
                [(w.pos_enu_m.tolist(), w.role, w.milestone) for w in b.waypoints]
+
+
+def test_the_amendment_flight_memo_tells_missions_apart_by_every_point_and_the_hold():
+    """core._amendment_flights predicts again for a mission that differs from one before in any
+    waypoint's position or role from the current index on, or in the hold flown, and only then."""
+    import autonomy.core as core
+    from autonomy.core import MissionWaypoint
+
+    calls = []
+
+    class Stub:
+        def _amendment_flight(self, vehicle, i, new, world, hold_s, both_ways, hold=None):
+            calls.append(new)
+            return len(calls)
+
+    def mission(*xs, roles=None):
+        roles = roles or ["path"] * len(xs)
+        return tuple(MissionWaypoint(np.array([x, 0.0, 180.0]), r, None) for x, r in zip(xs, roles))
+
+    class Hold:
+        def __init__(self, p):
+            self.loiter_param_m = p
+
+    flight = core._amendment_flights(Stub(), None, 1, None, None, False)
+    a = flight(mission(0.0, 10.0, 20.0))
+    assert flight(mission(0.0, 10.0, 20.0)) == a  # equal values, other objects: once
+    assert flight(mission(5.0, 10.0, 20.0)) == a  # before the current index: not flown
+    assert flight(mission(0.0, 10.0, 20.0 + 1e-9)) != a
+    assert flight(mission(0.0, 10.0, 20.0, roles=["path", "path", "hold"])) != a
+    assert flight(mission(0.0, 10.0, 20.0, 30.0)) != a
+    h = flight(mission(0.0, 10.0, 20.0), Hold(60.0))
+    assert h != a and flight(mission(0.0, 10.0, 20.0), Hold(-60.0)) != h and flight(mission(0.0, 10.0, 20.0), Hold(60.0)) == h
+    assert len(calls) == 6
