@@ -489,13 +489,11 @@ def _edges_valid_in(roadmap: Roadmap, world: World, clearance_m: float) -> Roadm
     e = roadmap.edges()
     if not len(e):
         return roadmap
-    pts = roadmap.points_m
-    a, b = pts[e[:, 0]], pts[e[:, 1]]
+    ok = _edges_clear_of(roadmap, world.obstacles, clearance_m)
     # Every edge already passed this very fence's test when the roadmap was built: skip it.
-    ok = np.ones(len(e), bool) if roadmap.fence_checked is world.fence else world.segment_inside(a, b)
-    idx = np.nonzero(ok)[0]
-    if len(idx):
-        ok[idx] = world.obstacles.segment_clearance_m(a[idx], b[idx]) >= clearance_m
+    if roadmap.fence_checked is not world.fence:
+        ok = _edges_inside(roadmap, ok, world)
+    pts = roadmap.points_m
     if roadmap.edge_cost_m is None:
         # The same CSR, linked to the unfiltered roadmap: A* reuses its adjacency and its searches.
         return sub_roadmap(roadmap, ok)
@@ -861,10 +859,8 @@ def _edges_inside(roadmap: Roadmap, keep: np.ndarray, world: World) -> np.ndarra
     _, mid, half = roadmap.edge_midpoint_index
     e = roadmap.edges()[idx]
     a, b = roadmap.points_m[e[:, 0]], roadmap.points_m[e[:, 1]]
-    fence = world.fence
-    z_ok = ((a[:, 2] >= fence.min_alt_m - 1e-9) & (a[:, 2] <= fence.max_alt_m + 1e-9)
-            & (b[:, 2] >= fence.min_alt_m - 1e-9) & (b[:, 2] <= fence.max_alt_m + 1e-9))
-    sure = z_ok & world.deep_inside_xy(mid[idx], half[idx] + 1e-3)
+    band = world.fence.in_band
+    sure = band(a[:, 2]) & band(b[:, 2]) & world.deep_inside_xy(mid[idx], half[idx] + 1e-3)
     out = keep.copy()
     rest = ~sure
     out[idx[rest]] = world.segment_inside(a[rest], b[rest])

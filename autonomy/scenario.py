@@ -202,15 +202,19 @@ class Fence:
         """Point-in-polygon for (..., 2) points (boundary counts as inside)."""
         return points_in_polygon(np.asarray(xy, float), self.polygon_enu_m)
 
+    def in_band(self, z_m) -> np.ndarray:
+        """Altitudes (...,) [m] within [min_alt_m, max_alt_m] (1e-9 m of rounding allowed)."""
+        z = np.asarray(z_m, float)
+        return (z >= self.min_alt_m - 1e-9) & (z <= self.max_alt_m + 1e-9)
+
     def contains(self, points_enu) -> np.ndarray:
         """Inside the polygon and within [min_alt_m, max_alt_m] for (..., 3) points."""
         p = np.asarray(points_enu, float)
-        z_ok = (p[..., 2] >= self.min_alt_m - 1e-9) & (p[..., 2] <= self.max_alt_m + 1e-9)
-        return z_ok & self.contains_xy(p[..., :2])
+        return self.in_band(p[..., 2]) & self.contains_xy(p[..., :2])
 
     def distance_to_edge_m(self, xy) -> np.ndarray:
         """Horizontal distance from points (..., 2) to the polygon boundary [m]."""
-        return distance_to_polyline_m(np.asarray(xy, float), np.vstack([self.polygon_enu_m, self.polygon_enu_m[:1]]))
+        return self.distance_to_each_edge_m(xy).min(axis=-1)
 
     def distance_to_each_edge_m(self, xy) -> np.ndarray:
         """Horizontal distance from points (..., 2) to each edge (vertex i -> i + 1) [m]: (..., E)."""

@@ -314,7 +314,7 @@ class World:
         flat = p.reshape(-1, 3)
         fence = self.fence
         z = flat[:, 2]
-        ok = (z >= fence.min_alt_m - 1e-9) & (z <= fence.max_alt_m + 1e-9) & _even_odd(flat[:, :2], self._fence_edges)
+        ok = fence.in_band(z) & _even_odd(flat[:, :2], self._fence_edges)
         rest = np.flatnonzero(~ok)
         if len(rest):
             ok[rest] = fence.contains(flat[rest])
