@@ -687,7 +687,7 @@ class Daemon:
                     self.bus.publish_tracks(encode_tracks(time.time(), tracks, self.scenario.frame))
 
     def feed_alive(self) -> bool:
-        s = self.feed.seconds_since_last_message() if self.feed else None
+        s = self.feed.seconds_since_last_valid_message() if self.feed else None
         return s is not None and s < self.cfg.failsafe.feed_timeout_s
 
     # -- autonomy ----------------------------------------------------------------------------

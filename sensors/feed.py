@@ -147,7 +147,7 @@ class DetectionFeed:
         self._counters = DropCounters()
         self._callback_errors = 0
         self._received = 0
-        self._last_received_s: float | None = None
+        self._last_valid_s: float | None = None  # monotonic time of the last message that validated
         self._wake_pending = False
         self._loop: asyncio.AbstractEventLoop | None = None
         self._event: asyncio.Event | None = None
@@ -196,10 +196,12 @@ class DetectionFeed:
             result = parse_detections(payload, now_s=now_s, limits=self._limits)
             with self._lock:
                 self._received += 1
-                self._last_received_s = time.monotonic()
                 self._counters.record(result)
                 if result.message is None:
                     return
+                # Only a message that validates shows a live sensor: garbage on the key (another
+                # publisher, a broken sensor) must not hold off the feed-loss failsafe.
+                self._last_valid_s = time.monotonic()
                 if len(self._buffer) >= self.queue_size:
                     self._buffer.popleft()
                     self._counters.count("queue_overflow")
@@ -276,10 +278,11 @@ class DetectionFeed:
         with self._lock:
             return len(self._buffer)
 
-    def seconds_since_last_message(self) -> float | None:
-        """Monotonic seconds since the last sample arrived (valid or not), None before any."""
+    def seconds_since_last_valid_message(self) -> float | None:
+        """Monotonic seconds since the last message that parsed and validated arrived (a dropped
+        one does not count: it tells nothing of the sensor), None before any."""
         with self._lock:
-            t = self._last_received_s
+            t = self._last_valid_s
         return None if t is None else time.monotonic() - t
 
     def stats(self) -> dict[str, Any]:

@@ -185,6 +185,29 @@ async def test_malformed_payloads_are_counted_not_raised():
     }
 
 
+
+async def test_only_a_message_that_validates_shows_the_sensor_alive():
+    """Garbage on the detections key (another publisher, a broken sensor) is dropped and counted,
+    and does not make a silent sensor look alive: the feed-loss failsafe reads this age."""
+    port = free_port()
+    async with DetectionFeed(ZenohSettings.listening_on(endpoint(port)), VEHICLE) as feed:
+        async with ZenohPublisher(ZenohSettings.connecting_to(endpoint(port)), KEY) as pub:
+            assert await pub.wait_matching(5.0)
+            pub.put(b"not json at all")
+            await until(lambda: feed.stats()["received"] == 1)
+            assert feed.seconds_since_last_valid_message() is None  # nothing valid yet
+            pub.put(message(1))
+            await feed.get(timeout_s=5.0)
+            await asyncio.sleep(0.3)
+            for _ in range(5):
+                pub.put(b"not json at all")
+            await until(lambda: feed.stats()["received"] == 7)
+            assert feed.seconds_since_last_valid_message() >= 0.3  # the garbage refreshed nothing
+            pub.put(message(2))
+            await feed.get(timeout_s=5.0)
+            assert feed.seconds_since_last_valid_message() < 0.3
+        assert feed.stats()["messages_dropped"] == 6
+
 async def test_iteration_ends_when_the_feed_closes():
     port = free_port()
     async with DetectionFeed(ZenohSettings.listening_on(endpoint(port)), VEHICLE) as feed:
