@@ -32,6 +32,10 @@ COMMANDS = ("start", "pause", "resume", "return", "replan")
 STATES = ("connecting", "planning", "ready", "flying", "paused", "returning", "complete", "link_lost", "stopped")
 EVENT_KINDS = ("decision", "replan", "warning", "error", "state", "info", "command")
 COMMAND_TIMEOUT_S = 10.0
+# A command is a few dozen bytes: a larger query is refused before it is decoded (a ground link
+# that sent megabytes gets a short answer, and Zenoh's thread does not spend a second decoding).
+COMMAND_MAX_BYTES = 65536
+COMMAND_ECHO_CHARS = 40  # an unknown command is quoted this far in the reply
 # Events wait here for the network (their publisher blocks under congestion, on its own thread);
 # beyond this many the oldest is dropped and counted.  The stop gives the last ones this long.
 EVENT_QUEUE = 256
@@ -115,6 +119,26 @@ def validate_event(msg: dict) -> list[str]:
         bad.append(f"kind {msg['kind']!r}")
     return bad
 
+
+def parse_command(raw: bytes) -> tuple[str | None, str]:
+    """(command, "") from a command query's payload, or (None, one-line reason) for anything that is
+    not a JSON object {"command": one of COMMANDS} of at most COMMAND_MAX_BYTES: never raises
+    (invalid UTF-8, nesting deeper than the decoder's recursion limit, a huge number)."""
+    if len(raw) > COMMAND_MAX_BYTES:
+        return None, f"command message of {len(raw)} bytes; at most {COMMAND_MAX_BYTES}"
+    try:
+        req = json.loads(raw or b"null")
+    except (ValueError, UnicodeDecodeError, RecursionError):  # int-digit limits are ValueErrors too
+        req = None
+    if not isinstance(req, dict):
+        return None, 'expected a JSON object {"command": ...}'
+    cmd = req.get("command")
+    if cmd not in COMMANDS:
+        shown = repr(cmd)
+        if len(shown) > COMMAND_ECHO_CHARS:
+            shown = shown[:COMMAND_ECHO_CHARS] + f"... ({len(shown)} characters)"
+        return None, f"unknown command {shown}; expected one of {', '.join(COMMANDS)}"
+    return cmd, ""
 
 def _dumps(obj: Any) -> bytes:
     return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
@@ -238,17 +262,10 @@ class StatusBus:
         try:
             ok, err = False, ""
             raw = query.payload.to_bytes() if query.payload is not None else b""
-            try:
-                req = json.loads(raw or b"null")
-            except (ValueError, UnicodeDecodeError):
-                req = None
-            cmd = req.get("command") if isinstance(req, dict) else None
-            if cmd not in COMMANDS:
-                err = f"unknown command {cmd!r}; expected one of {', '.join(COMMANDS)}" if isinstance(req, dict) \
-                    else 'expected a JSON object {"command": ...}'
-            elif self._loop is None or self._loop.is_closed():
+            cmd, err = parse_command(raw)
+            if cmd is not None and (self._loop is None or self._loop.is_closed()):
                 err = "daemon is shutting down"
-            else:
+            elif cmd is not None:
                 fut = asyncio.run_coroutine_threadsafe(self.on_command(cmd), self._loop)
                 try:
                     ok, err = fut.result(timeout=COMMAND_TIMEOUT_S)

@@ -198,8 +198,10 @@ async def test_commands_status_and_events(running):
 
     st = await asyncio.to_thread(query_status, client, "t1")
     assert validate_status(st) == [] and st["vehicle_id"] == "t1" and st["events_dropped"] == 0
-    bad = await asyncio.to_thread(lambda: list(client.get("uav/t1/command", payload=b"{]", timeout=5)))
-    assert json.loads(bad[0].ok.payload.to_bytes())["ok"] is False
+    for junk in (b"{]", b"[" * 100_000 + b"]" * 100_000, json.dumps({"command": "x" * 1_000_000}).encode()):
+        bad = await asyncio.to_thread(lambda: list(client.get("uav/t1/command", payload=junk, timeout=5)))
+        reply = json.loads(bad[0].ok.payload.to_bytes())  # an answer to each (nesting too deep got none)
+        assert reply["ok"] is False and len(reply["error"]) < 200
     await asyncio.sleep(0.5)
     with col.lock:
         statuses, events = list(col.status), list(col.events)
