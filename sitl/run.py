@@ -29,6 +29,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -143,6 +144,21 @@ def _emulator_main() -> None:
     em.stop()
 
 
+class _Signalled(Exception):
+    """SIGINT or SIGTERM reached ``uav-survey sitl``: stop what it started, exit 128 + the signal."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _stop_on_signal(signum, _frame) -> None:
+    # Once: a second signal during the stop must not cut the stop short (and leave processes behind).
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
+    raise _Signalled(signum)
+
+
 def run_sitl(args, scenario) -> int:
     from autonomy.coverage import flight_metrics, flight_report
     from autonomy.scenario import resolve_scenario_path
@@ -231,6 +247,12 @@ def run_sitl(args, scenario) -> int:
     cwd = str(Path(__file__).resolve().parents[1])
     timeout_s = args.timeout or 1200.0 / args.speedup + 60.0
     result = "timeout"
+    # SIGTERM (timeout(1), CI, systemd) stops the stack as SIGINT does: the children run in
+    # sessions of their own, so nothing else would stop them.
+    handlers = {}
+    if threading.current_thread() is threading.main_thread():
+        handlers = {sig: signal.signal(sig, _stop_on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    signalled = None
     try:
         for name in ("emulator", "feed", "daemon"):
             if name == "emulator" and sitl_vehicle is not None:
@@ -262,9 +284,13 @@ def run_sitl(args, scenario) -> int:
             if rec.mode == 11 and rec.seq > FIRST_WAYPOINT_SEQ and st in ("returning",):
                 result = "returning"
                 break
-    except KeyboardInterrupt:
-        result = "interrupted"
+    except (KeyboardInterrupt, _Signalled) as e:
+        signalled = e.signum if isinstance(e, _Signalled) else signal.SIGINT
+        result = f"interrupted by {signal.Signals(signalled).name}"
     finally:
+        if handlers:  # a signal now (the run ended first) must not cut the stop short either
+            for sig in handlers:
+                signal.signal(sig, signal.SIG_IGN)
         for name in ("daemon", "feed", "emulator"):
             p = procs.get(name)
             if p is not None and p.poll() is None:
@@ -287,6 +313,8 @@ def run_sitl(args, scenario) -> int:
             pass
         for f in logs.values():
             f.close()
+        for sig, h in handlers.items():
+            signal.signal(sig, h)
     if result not in ("complete", "returning"):
         tail = ""
         for name in ("daemon", "feed", "emulator"):
@@ -295,7 +323,8 @@ def run_sitl(args, scenario) -> int:
                 tail += f"\n--- {name} ---\n" + "\n".join(lines[-8:])
             except OSError:
                 pass
-        raise CliError(f"sitl: the flight did not finish ({result}); logs in {logdir}{tail}", status=1)
+        raise CliError(f"sitl: the flight did not finish ({result}); logs in {logdir}{tail}",
+                       status=1 if signalled is None else 128 + int(signalled))
 
     s = np.array(rec.samples, float).reshape(-1, 8)
     t0 = rec.armed_boot_s or (s[0, 0] if len(s) else 0.0)
@@ -334,4 +363,7 @@ def run_sitl(args, scenario) -> int:
         from sitl.simulate import format_report
 
         print(format_report(report))
+    # A finished run leaves nothing behind (its config, state and, without --keep-logs, its logs);
+    # one that did not finish keeps them for the message above.
+    shutil.rmtree(tmp, ignore_errors=True)
     return 0

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -13,7 +16,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.slow
-def test_sitl_dtu_paper_matches_simulate():
+def test_sitl_dtu_paper_matches_simulate(tmp_path):
     """The whole stack flies what the in-process simulator flies: completed, no collision, the
     coverage within 3 points, and the detections really reach the daemon (the pop-up building
     at 60 s must be a track: a feed that never arrives flew this test into it once).  The run goes
@@ -27,8 +30,9 @@ def test_sitl_dtu_paper_matches_simulate():
     2.6-6.1 m, 94.5-95.6% coverage, 94 s a run).  Before the feed kept its rate in simulated
     time (2 Hz of simulated time at 5x), 5x collided with a building after the head-on escape
     in 2 of 5 runs of the previous session's code."""
+    env = dict(os.environ, TMPDIR=str(tmp_path))
     run = lambda *a: subprocess.run([sys.executable, "-m", "daemon.cli", *a], cwd=str(ROOT), capture_output=True,  # noqa: E731
-                                    text=True, timeout=400)
+                                    text=True, timeout=400, env=env)
     r = run("sitl", "dtu-paper", "--speedup", "2", "--json")
     assert r.returncode == 0, r.stderr[-2000:]
     rep = json.loads(r.stdout)
@@ -40,3 +44,54 @@ def test_sitl_dtu_paper_matches_simulate():
     assert rep["feed_messages_ok"] > 1500
     assert abs(rep["coverage_fraction"] - sim["coverage_fraction"]) <= 0.03
     assert set(sim) - {"decisions"} <= set(rep) | {"planned_length_m"}
+    assert not list(tmp_path.glob("uav-survey-sitl-*"))  # a finished run leaves no directory behind
+
+
+def _children(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` (Linux /proc)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(d.name))
+    return out
+
+
+def _gone(pid: int) -> bool:
+    try:
+        return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except OSError:
+        return True
+
+
+@pytest.mark.slow
+def test_sigterm_stops_the_whole_stack(tmp_path):
+    """SIGTERM (timeout(1), CI, systemd) stops `uav-survey sitl` as Ctrl-C does: the emulator, feed
+    and daemon (sessions of their own, which no signal to the runner reaches) are stopped, the
+    exit status is 128 + 15, and the logs stay where the message says (before: the runner died at
+    once, silent, and left all three running)."""
+    p = subprocess.Popen([sys.executable, "-m", "daemon.cli", "sitl", "dtu-paper", "--speedup", "2"], cwd=str(ROOT),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env=dict(os.environ, TMPDIR=str(tmp_path)))
+    try:
+        deadline = time.monotonic() + 60.0
+        kids: list[int] = []
+        while len(kids) < 3 and time.monotonic() < deadline and p.poll() is None:
+            time.sleep(0.2)
+            kids = _children(p.pid)
+        assert len(kids) >= 3, "the stack did not start"
+        time.sleep(3.0)  # flying or about to
+        p.send_signal(signal.SIGTERM)
+        _, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 128 + signal.SIGTERM, err[-2000:]
+    assert "the flight did not finish (interrupted by SIGTERM)" in err
+    assert all(_gone(k) for k in kids)
+    (logs,) = tmp_path.glob("uav-survey-sitl-*")
+    assert (logs / "daemon.log").exists() and str(logs) in err
