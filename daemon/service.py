@@ -250,6 +250,9 @@ class Daemon:
         self._wake: asyncio.Future | None = None  # what the autonomy loop waits on between ticks
         self._confirmed_ids: frozenset = frozenset()
         self._failsafe_paused = False
+        # What the operator's resume goes back to: "returning" for a pause taken during a return
+        # (pause holds the aircraft where it is; resume must not turn the return back into the survey).
+        self._resume_to = "flying"
         self._seen_mode: int | None = None  # the autopilot's mode at the last tick (mode changes are edges)
         self._feed_seen = False
         self._entered = False
@@ -294,6 +297,8 @@ class Daemon:
             self.bus.publish_event(ev)
 
     def set_state(self, state: str, why: str = "") -> None:
+        if state != "paused":
+            self._resume_to = "flying"  # a pause ended by anything (a pilot's AUTO, the feed back) is over
         if state != self.state:
             old, self.state = self.state, state
             self.event("state", f"{old} -> {state}" + (f": {why}" if why else ""), state=state, previous=old)
@@ -1085,11 +1090,17 @@ class Daemon:
                 if self.state not in ("flying", "returning", "complete"):
                     return False, f"pause: nothing to pause (state is {self.state})"
                 await v.set_mode(MODE_LOITER)
-                self.set_state("paused", "operator pause (LOITER)")
+                resume_to = "returning" if self.state == "returning" else "flying"
+                self.set_state("paused", "operator pause (LOITER)" + (" during the return" if resume_to == "returning" else ""))
+                self._resume_to = resume_to
                 return True, ""
             if name == "resume":
                 if self.state != "paused":
                     return False, f"resume: not paused (state is {self.state})"
+                if self._resume_to == "returning":
+                    await v.set_mode(MODE_RTL)
+                    self.set_state("returning", "operator resume: the return goes on (RTL)")
+                    return True, ""
                 if self._replaced is not None:
                     ok, err = await self._replan()
                     if not ok:  # e.g. someone else's mission took the aircraft where no route starts

@@ -194,6 +194,10 @@ async def test_commands_status_and_events(running):
     assert set(r) == {"ok", "error"} and (r["ok"] or r["error"].startswith("replan"))
     assert (await _cmd(client, "return"))["ok"] and em.custom_mode == 11
     assert d.state == "returning"
+    # A pause during the return holds the aircraft; resume goes on with the return, not the survey
+    # (it went back to AUTO and the survey before).
+    assert (await _cmd(client, "pause"))["ok"] and em.custom_mode == 12 and d.state == "paused"
+    assert (await _cmd(client, "resume"))["ok"] and em.custom_mode == 11 and d.state == "returning"
     from daemon.status import query_status
 
     st = await asyncio.to_thread(query_status, client, "t1")
