@@ -345,25 +345,29 @@ def distance_to_segments_m(points: np.ndarray, polyline: np.ndarray) -> np.ndarr
     return np.linalg.norm(p - closest, axis=-1).reshape(shape + (len(polyline) - 1,))
 
 
-def _segments_intersect(p1, p2, p3, p4) -> bool:
-    def orient(a, b, c):
-        v = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
-        return 0 if abs(v) < 1e-9 else (1 if v > 0 else -1)
+def _orient(ax, ay, bx, by, cx, cy) -> np.ndarray:
+    """Sign of the turn a -> b -> c (1 left, -1 right, 0 within 1e-9 m^2: collinear), elementwise."""
+    v = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+    return np.where(np.abs(v) < 1e-9, 0.0, np.sign(v))
 
-    def on_seg(a, b, c):
-        return min(a[0], b[0]) - 1e-9 <= c[0] <= max(a[0], b[0]) + 1e-9 and min(a[1], b[1]) - 1e-9 <= c[1] <= max(
-            a[1], b[1]
-        ) + 1e-9
 
-    o1, o2, o3, o4 = orient(p1, p2, p3), orient(p1, p2, p4), orient(p3, p4, p1), orient(p3, p4, p2)
-    if o1 != o2 and o3 != o4:
-        return True
-    return (
-        (o1 == 0 and on_seg(p1, p2, p3))
-        or (o2 == 0 and on_seg(p1, p2, p4))
-        or (o3 == 0 and on_seg(p3, p4, p1))
-        or (o4 == 0 and on_seg(p3, p4, p2))
-    )
+def _within_box(ax, ay, bx, by, cx, cy) -> np.ndarray:
+    """Whether c lies in the bounding box of segment a-b (1e-9 m slack), elementwise."""
+    return ((np.minimum(ax, bx) - 1e-9 <= cx) & (cx <= np.maximum(ax, bx) + 1e-9)
+            & (np.minimum(ay, by) - 1e-9 <= cy) & (cy <= np.maximum(ay, by) + 1e-9))
+
+
+def _segment_crosses(p1, p2, q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
+    """Whether segment p1-p2 meets each segment q1[k]-q2[k] (touching and collinear overlap count) (K,)."""
+    ax, ay, bx, by = p1[0], p1[1], p2[0], p2[1]
+    cx, cy, dx, dy = q1[:, 0], q1[:, 1], q2[:, 0], q2[:, 1]
+    o1, o2 = _orient(ax, ay, bx, by, cx, cy), _orient(ax, ay, bx, by, dx, dy)
+    o3, o4 = _orient(cx, cy, dx, dy, ax, ay), _orient(cx, cy, dx, dy, bx, by)
+    return (((o1 != o2) & (o3 != o4))
+            | ((o1 == 0) & _within_box(ax, ay, bx, by, cx, cy))
+            | ((o2 == 0) & _within_box(ax, ay, bx, by, dx, dy))
+            | ((o3 == 0) & _within_box(cx, cy, dx, dy, ax, ay))
+            | ((o4 == 0) & _within_box(cx, cy, dx, dy, bx, by)))
 
 
 def inset_polygon(poly: np.ndarray, distance_m) -> np.ndarray | None:
@@ -416,12 +420,18 @@ def polygon_problem(poly: np.ndarray) -> str | None:
         return f"points {i} and {(i + 1) % n} coincide"
     if polygon_area_m2(poly) < 1.0:
         return "has no area (collinear points)"
-    for i in range(n):
-        for j in range(i + 1, n):
-            if j == i or (j + 1) % n == i or (i + 1) % n == j:
-                continue
-            if _segments_intersect(poly[i], poly[(i + 1) % n], poly[j], poly[(j + 1) % n]):
-                return f"self-intersects (edge {i}-{(i + 1) % n} crosses edge {j}-{(j + 1) % n})"
+    # Each edge against every later edge but its neighbours, one row at a time (vectorised: a
+    # 3000-point fence took 20 s pair by pair); the first crossing pair in (i, j) order is named.
+    nxt = np.roll(poly, -1, axis=0)
+    for i in range(n - 2):
+        last = n - 1 if i == 0 else n  # edge n-1 closes the ring onto edge 0
+        j = np.arange(i + 2, last)
+        if not len(j):
+            continue
+        hit = _segment_crosses(poly[i], nxt[i], poly[j], nxt[j])
+        if hit.any():
+            k = int(j[int(np.argmax(hit))])
+            return f"self-intersects (edge {i}-{(i + 1) % n} crosses edge {k}-{(k + 1) % n})"
     return None
 
 
@@ -453,7 +463,7 @@ _TABLE_KEYS: dict[str, dict[str, tuple[str, bool]]] = {
         "prm_neighbors": ("pos_int", True),
         "safety_clearance_m": ("nonneg", True),
         "revisit_penalty": ("nonneg", True),
-        "seed": ("int", True),
+        "seed": ("nonneg_int", True),
         "strategy": ("strategy", False),
         "grid_resolution_m": ("pos", False),
         "samples": ("pos_int", False),
@@ -473,6 +483,12 @@ STRATEGIES = ("prm", "lawnmower")
 ARBITERS = ("rules", "mdp")
 # Physical sanity bounds: a typo of a few orders of magnitude must not pass.
 _MAX_DISTANCE_M = 100_000.0
+_MAX_ALT_M = 10_000.0  # the top of the altitude band, above home
+# Memory and time bounds of what a scenario makes the planner and the flight report allocate (a
+# 0.01 m grid asked for 643 TiB; 2 m on dtu-paper ran out of 4 GB): the risk grid (~2 s to build at
+# the bound) and the 5 m coverage raster (the bound: a 20 x 20 km box).
+MAX_RISK_GRID_CELLS = 2_000_000
+MAX_COVERAGE_CELLS = 16_000_000
 
 
 class _Reader:
@@ -554,6 +570,11 @@ class _Reader:
             return v
         if kind == "int":
             return self.integer(key, value)
+        if kind == "nonneg_int":
+            v = self.integer(key, value)
+            if v < 0:
+                raise self.fail(key, f"must be >= 0, got {v}")
+            return v
         if kind == "pos_int":
             v = self.integer(key, value)
             if v <= 0:
@@ -748,11 +769,18 @@ def _build(data: dict, r: _Reader, trust_turn_radius: bool, set_keys: frozenset 
         raise r.fail("geofence.min_alt_m", f"must be below max_alt_m ({fence_t['min_alt_m']} >= {fence_t['max_alt_m']})")
     if fence_t["min_alt_m"] < 0:
         raise r.fail("geofence.min_alt_m", f"must be >= 0 (metres above home), got {fence_t['min_alt_m']}")
+    if fence_t["max_alt_m"] > _MAX_ALT_M:
+        raise r.fail("geofence.max_alt_m", f"implausibly high: {fence_t['max_alt_m']:g} m above home (at most {_MAX_ALT_M:g})")
+    span = np.ptp(poly, axis=0)
+    cells = float(np.prod(np.maximum(1.0, np.ceil(span / 5.0))))
+    if cells > MAX_COVERAGE_CELLS:
+        raise r.fail("geofence.polygon", f"spans {span[0] / 1000:.1f} x {span[1] / 1000:.1f} km: its 5 m coverage raster "
+                     f"would hold {cells:.3g} cells, at most {MAX_COVERAGE_CELLS:.3g} (about 20 x 20 km)")
     fence = Fence(poly, tuple((float(a), float(b)) for a, b in latlon), fence_t["min_alt_m"], fence_t["max_alt_m"])
 
     entry = frame.point_to_enu(entry_t["lat"], entry_t["lon"], entry_t["alt_m"])
     if not fence.contains_xy(entry[:2]):
-        raise r.fail("entry", "lies outside the geofence polygon")
+        raise r.fail("entry", f"lies outside the geofence polygon (by {float(fence.distance_to_edge_m(entry[:2])):.3g} m)")
     if not fence.min_alt_m <= entry_t["alt_m"] <= fence.max_alt_m:
         raise r.fail("entry.alt_m", f"{entry_t['alt_m']} is outside the altitude band [{fence.min_alt_m}, {fence.max_alt_m}]")
 
@@ -835,6 +863,7 @@ def _build(data: dict, r: _Reader, trust_turn_radius: bool, set_keys: frozenset 
         raise r.fail("planner.prm_neighbors", f"at most 1000, got {planner.prm_neighbors}")
     if planner.samples > 20_000:
         raise r.fail("planner.samples", f"at most 20000, got {planner.samples}")
+    _check_risk_grid(r, fence, planner, uav)
     w = tables["wind"]
     wind = Wind(w["speed_mps"], w["from_deg"]) if w else Wind()
     if wind.speed_mps >= uav.cruise_speed_mps:
@@ -860,6 +889,22 @@ def _build(data: dict, r: _Reader, trust_turn_radius: bool, set_keys: frozenset 
         warnings=tuple(warnings),
         set_keys=set_keys,
     )
+
+
+def _check_risk_grid(r: _Reader, fence: Fence, planner: PlannerParams, uav: UavLimits) -> None:
+    """The risk grid the planner will build (autonomy.risk.grid_layout: cubes of the resolution over
+    the fence's box and altitude band) within MAX_RISK_GRID_CELLS, named by the key that sets it."""
+    resolution = planner.grid_resolution_m or 2.0 * uav.grid_turn_radius_m
+    span = np.append(np.ptp(fence.polygon_enu_m, axis=0), fence.max_alt_m - fence.min_alt_m)
+    shape = np.maximum(1.0, np.ceil(span / resolution - 1e-9))
+    cells = float(np.prod(shape))
+    if cells <= MAX_RISK_GRID_CELLS:
+        return
+    coarsest = float((np.prod(span) / MAX_RISK_GRID_CELLS) ** (1.0 / 3.0))
+    key = "planner.grid_resolution_m" if planner.grid_resolution_m else "geofence"
+    raise r.fail(key, f"a {resolution:g} m risk grid over this fence and altitude band has {cells:.3g} cells "
+                 f"({' x '.join(str(int(k)) for k in shape)}), at most {MAX_RISK_GRID_CELLS:.3g}: "
+                 f"a resolution of {math.ceil(coarsest * 10.5) / 10:g} m or coarser")
 
 
 def _obstacles(raw: Any, r: _Reader, frame: LocalFrame) -> tuple[Obstacle, ...]:

@@ -136,7 +136,7 @@ def test_concave_polygon_accepted():
         (lambda d: d["geofence"].update(polygon="square"), "geofence.polygon", "list"),
         (lambda d: d["geofence"].update(min_alt_m=300.0), "geofence.min_alt_m", "below max_alt_m"),
         (lambda d: d["geofence"].update(min_alt_m=-10.0, max_alt_m=300.0), "geofence.min_alt_m", ">= 0"),
-        (lambda d: d["entry"].update(lat=28.76), "entry", "outside the geofence"),
+        (lambda d: d["entry"].update(lat=28.76), "entry", "outside the geofence polygon (by "),
         (lambda d: d["entry"].update(alt_m=30.0), "entry.alt_m", "altitude band"),
         (lambda d: d["camera"].update(survey_alt_m=400.0), "camera.survey_alt_m", "altitude band"),
         (lambda d: d["camera"].update(fov_deg=180.0), "camera.fov_deg", "within"),
@@ -146,6 +146,13 @@ def test_concave_polygon_accepted():
         (lambda d: d["planner"].update(milestones=2.5), "planner.milestones", "integer"),
         (lambda d: d["planner"].update(prm_neighbors=0), "planner.prm_neighbors", "positive"),
         (lambda d: d["planner"].update(seed=1.5), "planner.seed", "integer"),
+        (lambda d: d["planner"].update(seed=-1), "planner.seed", ">= 0"),  # was: an internal error at planning
+        # Grids the planner could not allocate (0.01 m asked for 643 TiB; 2 m ran out of 4 GB).
+        (lambda d: d["planner"].update(grid_resolution_m=0.01), "planner.grid_resolution_m", "at most 2e+06"),
+        (lambda d: d["planner"].update(grid_resolution_m=2.0), "planner.grid_resolution_m", "3.8 m or coarser"),
+        (lambda d: d["geofence"].update(max_alt_m=1e7), "geofence.max_alt_m", "implausibly high"),
+        (lambda d: d["geofence"].update(polygon=[[28.70, 77.05], [28.70, 77.35], [28.95, 77.35], [28.95, 77.05]]),
+         "geofence.polygon", "coverage raster"),  # 29 x 28 km
         (lambda d: d["planner"].update(strategy="spiral"), "planner.strategy", "one of"),
         (lambda d: d["wind"].update(speed_mps=35.0), "wind.speed_mps", "below"),
         (lambda d: d.update(arbiter="coin"), "arbiter", "one of"),
@@ -169,6 +176,12 @@ def test_invalid_scenarios_give_one_line(mutate, key, problem):
     d = copy.deepcopy(scenario_dict())
     mutate(d)
     expect_error(d, key, problem)
+
+
+def test_the_risk_grid_resolution_the_bound_suggests_is_accepted():
+    d = copy.deepcopy(scenario_dict())
+    d["planner"]["grid_resolution_m"] = 3.8  # what the 2 m refusal suggests on dtu-paper
+    assert parse(d).planner.grid_resolution_m == 3.8
 
 
 def test_sphere_path_validation():
@@ -217,6 +230,58 @@ def test_overrides():
 )
 def test_polygon_problem_never_raises(pts):
     polygon_problem(np.array(pts))
+
+
+def _reference_crossing(poly):
+    """The pair-by-pair self-intersection test polygon_problem made before it was vectorised
+    (the first crossing pair in (i, j) order, or None)."""
+    def orient(a, b, c):
+        v = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+        return 0 if abs(v) < 1e-9 else (1 if v > 0 else -1)
+
+    def on_seg(a, b, c):
+        return (min(a[0], b[0]) - 1e-9 <= c[0] <= max(a[0], b[0]) + 1e-9
+                and min(a[1], b[1]) - 1e-9 <= c[1] <= max(a[1], b[1]) + 1e-9)
+
+    def crosses(p1, p2, p3, p4):
+        o1, o2, o3, o4 = orient(p1, p2, p3), orient(p1, p2, p4), orient(p3, p4, p1), orient(p3, p4, p2)
+        return ((o1 != o2 and o3 != o4) or (o1 == 0 and on_seg(p1, p2, p3)) or (o2 == 0 and on_seg(p1, p2, p4))
+                or (o3 == 0 and on_seg(p3, p4, p1)) or (o4 == 0 and on_seg(p3, p4, p2)))
+
+    n = len(poly)
+    for i in range(n):
+        for j in range(i + 1, n):
+            if (j + 1) % n == i or (i + 1) % n == j:
+                continue
+            if crosses(poly[i], poly[(i + 1) % n], poly[j], poly[(j + 1) % n]):
+                return i, j
+    return None
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.lists(st.tuples(st.integers(-4, 4), st.integers(-4, 4)), min_size=3, max_size=12)
+       | st.lists(st.tuples(st.floats(-1000, 1000), st.floats(-1000, 1000)), min_size=3, max_size=12))
+def test_polygon_problem_names_the_crossing_the_pairwise_test_finds(pts):
+    """On a small integer lattice (collinear overlaps, touching vertices) and on random floats."""
+    poly = np.array(pts, float)
+    problem = polygon_problem(poly)
+    ref = _reference_crossing(poly)
+    if problem is not None and "self-intersects" in problem:
+        n = len(poly)
+        i, j = ref
+        assert problem == f"self-intersects (edge {i}-{(i + 1) % n} crosses edge {j}-{(j + 1) % n})"
+    elif problem is None:
+        assert ref is None
+
+
+def test_a_fence_of_thousands_of_points_is_checked_at_once():
+    """A 3000-point circle (a surveyed boundary) is simple; the same with two points swapped is not."""
+    t = np.linspace(0.0, 2.0 * np.pi, 3000, endpoint=False)
+    circle = np.column_stack([1000.0 * np.cos(t), 1000.0 * np.sin(t)])
+    assert polygon_problem(circle) is None
+    bad = circle.copy()
+    bad[[100, 102]] = bad[[102, 100]]
+    assert polygon_problem(bad) == "self-intersects (edge 99-100 crosses edge 102-103)"  # p99->p102 and p100->p103
 
 
 @settings(max_examples=200, deadline=None)
