@@ -660,7 +660,7 @@ def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None, tru
     except OSError as exc:
         raise ScenarioError(source, "-", f"cannot read file: {exc.strerror or exc}") from None
     try:
-        text = raw.decode("utf-8")
+        text = raw.decode("utf-8-sig")  # a byte-order mark (Windows editors write one) is not TOML
     except UnicodeDecodeError:
         raise ScenarioError(source, "-", "not UTF-8 text") from None
     return parse_scenario(text, source=source, overrides=overrides, trust_turn_radius=trust_turn_radius)

@@ -178,6 +178,13 @@ def test_invalid_scenarios_give_one_line(mutate, key, problem):
     expect_error(d, key, problem)
 
 
+def test_a_file_with_a_byte_order_mark_loads(tmp_path):
+    """As Windows editors save it (was: "not valid TOML: Invalid statement (at line 1, column 1)")."""
+    f = tmp_path / "bom.toml"
+    f.write_bytes(b"\xef\xbb\xbf" + (SCENARIOS / "dtu-paper.toml").read_bytes())
+    assert load_scenario(f).name == "dtu-paper"
+
+
 def test_the_risk_grid_resolution_the_bound_suggests_is_accepted():
     d = copy.deepcopy(scenario_dict())
     d["planner"]["grid_resolution_m"] = 3.8  # what the 2 m refusal suggests on dtu-paper
