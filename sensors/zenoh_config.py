@@ -19,13 +19,20 @@ connect_private_key, listen_certificate, listen_private_key, enable_mtls}``.
 
 from __future__ import annotations
 
+import ipaddress
 import json
+import os
+import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, fields
 from typing import Any
 
 MODES = ("peer", "client")
+# The link protocols of the eclipse-zenoh wheel we use (1.x); its vsock, unixpipe and serial
+# links are not built in ("Unicast not supported").  tls and quic listen with tls_cert/tls_key.
 _PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream")
+_TLS_PROTOCOLS = ("tls", "quic")
+RETRY_PERIOD_MAX_MS = 3_600_000  # one hour: the longest back-off between reconnection attempts
 
 
 class ZenohSettingsError(ValueError):
@@ -58,14 +65,32 @@ class ZenohSettings:
     retry_period_max_ms: int = 2000
 
     def __post_init__(self) -> None:
-        # Accept lists from config parsers, store tuples (hashable, immutable).
-        object.__setattr__(self, "connect", tuple(self.connect))
-        object.__setattr__(self, "listen", tuple(self.listen))
-        if self.mode not in MODES:
+        # Every field's type first: a string "no" for a boolean, a number for a user name or a
+        # float for milliseconds would otherwise reach Zenoh (or ``bool()``) and mean something else.
+        if not isinstance(self.mode, str) or self.mode not in MODES:
             raise ZenohSettingsError(f"zenoh.mode: must be one of {', '.join(MODES)}, got {self.mode!r}")
         for key in ("connect", "listen"):
+            v = getattr(self, key)
+            if isinstance(v, (str, bytes)) or not isinstance(v, Iterable):
+                raise ZenohSettingsError(f"zenoh.{key}: expected a list of endpoints, got {v!r}")
+            # Accept lists from config parsers, store tuples (hashable, immutable).
+            object.__setattr__(self, key, tuple(v))
             for ep in getattr(self, key):
                 _check_endpoint(key, ep)
+        if not isinstance(self.multicast_scouting, bool):
+            raise ZenohSettingsError(f"zenoh.multicast_scouting: expected true or false, got {self.multicast_scouting!r}")
+        for key in ("username", "password", "tls_root_ca", "tls_cert", "tls_key"):
+            v = getattr(self, key)
+            if v is not None and (not isinstance(v, str) or not v):
+                raise ZenohSettingsError(f"zenoh.{key}: expected a non-empty string, got {v!r}")
+        for key in ("retry_period_init_ms", "retry_period_max_ms"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, int) or not (1 <= v <= RETRY_PERIOD_MAX_MS):
+                raise ZenohSettingsError(
+                    f"zenoh.{key}: expected an integer number of milliseconds in [1, {RETRY_PERIOD_MAX_MS}], got {v!r}")
+        if self.retry_period_init_ms > self.retry_period_max_ms:
+            raise ZenohSettingsError(f"zenoh.retry_period_init_ms: must be <= retry_period_max_ms "
+                                     f"({self.retry_period_max_ms}), got {self.retry_period_init_ms}")
         if self.mode == "client" and not self.connect:
             raise ZenohSettingsError("zenoh.connect: client mode needs at least one endpoint to connect to")
         if self.mode == "client" and self.listen:
@@ -74,8 +99,9 @@ class ZenohSettings:
             raise ZenohSettingsError("zenoh.username/password: give both or neither")
         if (self.tls_cert is None) != (self.tls_key is None):
             raise ZenohSettingsError("zenoh.tls_cert/tls_key: give both or neither")
-        if not (0 < self.retry_period_init_ms <= self.retry_period_max_ms):
-            raise ZenohSettingsError("zenoh.retry_period_*_ms: need 0 < init <= max")
+        for ep in self.listen:
+            if ep.split("/", 1)[0] in _TLS_PROTOCOLS and self.tls_cert is None:
+                raise ZenohSettingsError(f"zenoh.listen: {ep!r} needs tls_cert and tls_key (the certificate it presents)")
 
     @staticmethod
     def connecting_to(*endpoints: str, **kw: Any) -> "ZenohSettings":
@@ -94,22 +120,88 @@ class ZenohSettings:
         unknown = sorted(set(data) - known)
         if unknown:
             raise ZenohSettingsError(f"zenoh.{unknown[0]}: unknown key")
-        kw = dict(data)
-        for key in ("connect", "listen"):
-            if key in kw:
-                v = kw[key]
-                if isinstance(v, str) or not isinstance(v, Iterable):
-                    raise ZenohSettingsError(f"zenoh.{key}: expected a list of endpoints")
-                kw[key] = tuple(v)
-        return ZenohSettings(**kw)
+        return ZenohSettings(**dict(data))
 
 
 def _check_endpoint(key: str, ep: Any) -> None:
+    problem = endpoint_problem(ep)
+    if problem:
+        raise ZenohSettingsError(f"zenoh.{key}: {problem}")
+
+
+_LABEL = re.compile(r"(?!-)[A-Za-z0-9_-]{1,63}(?<!-)")
+
+
+def host_problem(host: str) -> str | None:
+    """None for an IPv4 address, a bracketed IPv6 address or a DNS name; else what is wrong."""
+    if not host:
+        return "no host"
+    if host.startswith("["):
+        if not host.endswith("]"):
+            return f"unclosed '[' in host {host!r}"
+        try:
+            ipaddress.IPv6Address(host[1:-1])
+        except ValueError:
+            return f"{host!r} is not an IPv6 address"
+        return None
+    if ":" in host:
+        return f"host {host!r}: an IPv6 address goes in brackets, [addr]:port"
+    name = host[:-1] if host.endswith(".") else host
+    labels = name.split(".")
+    if len(name) > 253 or not all(_LABEL.fullmatch(lb) for lb in labels):
+        return f"{host!r} is not a host name or IP address"
+    if all(lb.isdigit() for lb in labels):
+        try:
+            ipaddress.IPv4Address(name)
+        except ValueError:
+            return f"{host!r} is not an IPv4 address"
+    return None
+
+
+def port_problem(port: str) -> str | None:
+    """None for a decimal port number in 1-65535; else what is wrong."""
+    if not port:
+        return "no port (host:port)"
+    if not (port.isascii() and port.isdigit()) or not (1 <= int(port) <= 65535):
+        return f"port must be an integer in 1-65535, got {port!r}"
+    return None
+
+
+def endpoint_problem(ep: Any) -> str | None:
+    """None for a Zenoh endpoint this build can open (``proto/host:port[?metadata][#config]``,
+    ``unixsock-stream/PATH``); else one line saying what is wrong with it."""
     if not isinstance(ep, str) or "/" not in ep:
-        raise ZenohSettingsError(f"zenoh.{key}: endpoint must look like 'tcp/127.0.0.1:7447', got {ep!r}")
-    proto = ep.split("/", 1)[0]
+        return f"endpoint must look like 'tcp/127.0.0.1:7447', got {ep!r}"
+    if not ep.isprintable() or any(c.isspace() for c in ep):
+        return f"endpoint {ep!r} contains spaces or control characters"
+    proto, address = ep.split("/", 1)
     if proto not in _PROTOCOLS:
-        raise ZenohSettingsError(f"zenoh.{key}: unknown protocol {proto!r} in {ep!r}")
+        return f"unknown protocol {proto!r} in {ep!r} (one of {', '.join(_PROTOCOLS)})"
+    address = address.split("#", 1)[0].split("?", 1)[0]
+    if proto == "unixsock-stream":
+        return None if address else f"no socket path in {ep!r}"
+    host, sep, port = address.rpartition(":")
+    if not sep:
+        return f"no port in {ep!r} (expected {proto}/host:port)"
+    problem = host_problem(host) or port_problem(port)
+    return f"{problem} in {ep!r}" if problem else None
+
+
+def check_files(settings: ZenohSettings) -> None:
+    """Each TLS file named exists and can be read (whatever the endpoints): ZenohSettingsError."""
+    for key in ("tls_root_ca", "tls_cert", "tls_key"):
+        path = getattr(settings, key)
+        if path is None:
+            continue
+        if not os.path.exists(path):
+            raise ZenohSettingsError(f"zenoh.{key}: {path}: no such file")
+        if not os.path.isfile(path):
+            raise ZenohSettingsError(f"zenoh.{key}: {path}: not a regular file")
+        try:
+            with open(path, "rb") as f:
+                f.read(1)
+        except OSError as e:
+            raise ZenohSettingsError(f"zenoh.{key}: {path}: cannot read: {e.strerror or e}") from None
 
 
 def config_items(settings: ZenohSettings) -> dict[str, Any]:
