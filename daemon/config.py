@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sensors.zenoh_config import ZenohSettings, ZenohSettingsError
+from sensors.zenoh_config import ZenohSettings, ZenohSettingsError, check_files
 
 FAILSAFES = ("continue", "loiter", "return")
 URL_SCHEMES = ("udpin://", "udpout://", "udp://", "tcp://", "tcpin://", "tcpout://", "serial://")
@@ -176,6 +176,7 @@ def parse_config(raw: dict, source: str = "<config>", base_dir: Path | None = No
             z_raw[k] = str(base / z_raw[k])
     try:
         zenoh = ZenohSettings.from_mapping(z_raw)
+        check_files(zenoh)  # whatever the endpoints: a file named and missing is a mistake now, not in flight
     except (ZenohSettingsError, TypeError) as e:
         msg = str(e)
         key, _, problem = msg.partition(": ")

@@ -66,3 +66,47 @@ def test_missing_and_relative(tmp_path):
     assert cfg.load_scenario().planner.safety_clearance_m == 12.0
     with pytest.raises(ConfigError, match="toml"):
         load_config(_write(tmp_path, "x = = 1\n"))
+
+
+# -- zenoh ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("line", [
+    'multicast_scouting = "no"', 'listen = ["tcp/127.0.0.1:99999"]', 'listen = ["tcp/127.0.0.1"]',
+    'connect = ["tcp/127.0.0.1:0"]', 'connect = ["tcp/not a host:7447"]', 'username = 3\npassword = 4',
+    'retry_period_init_ms = "x"', 'retry_period_init_ms = 1.5', 'listen = ["tls/127.0.0.1:7448"]',
+])
+def test_zenoh_mistakes_are_config_errors_naming_the_key(tmp_path, line):
+    with pytest.raises(ConfigError) as e:
+        load_config(_write(tmp_path, f"[zenoh]\n{line}\n"))
+    msg = str(e.value)
+    assert "\n" not in msg and e.value.key.startswith("zenoh.") and e.value.key[6:] in line, msg
+
+
+@pytest.mark.parametrize("endpoint", ["tcp/127.0.0.1:7447", "tls/127.0.0.1:7448"])
+@pytest.mark.parametrize("key", ["tls_root_ca", "tls_cert", "tls_key"])
+def test_zenoh_tls_files_must_exist_whatever_the_endpoints(tmp_path, endpoint, key):
+    files = {k: tmp_path / f"{k}.pem" for k in ("tls_root_ca", "tls_cert", "tls_key")}
+    for f in files.values():
+        f.write_text("-----BEGIN CERTIFICATE-----\n")
+    table = f'[zenoh]\nlisten = ["{endpoint}"]\n' + "".join(f'{k} = "{f.name}"\n' for k, f in files.items())
+    cfg = load_config(_write(tmp_path, table))  # relative to the config's directory
+    assert cfg.zenoh.tls_cert == str(files["tls_cert"])
+    files[key].unlink()
+    with pytest.raises(ConfigError, match=rf"zenoh\.{key}: .*no such file"):
+        load_config(_write(tmp_path, table))
+    files[key].mkdir()
+    with pytest.raises(ConfigError, match=rf"zenoh\.{key}: .*not a regular file"):
+        load_config(_write(tmp_path, table))
+
+
+def test_zenoh_tls_file_must_be_readable(tmp_path):
+    import os
+
+    if os.geteuid() == 0:
+        pytest.skip("root reads any file")
+    f = tmp_path / "ca.pem"
+    f.write_text("x")
+    f.chmod(0)
+    with pytest.raises(ConfigError, match=r"zenoh\.tls_root_ca: .*cannot read"):
+        load_config(_write(tmp_path, f'[zenoh]\ntls_root_ca = "{f}"\n'))
