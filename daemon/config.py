@@ -7,16 +7,19 @@ refused with :class:`ConfigError`, one line ``file: key: problem``.  See
 
 from __future__ import annotations
 
+import ipaddress
 import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sensors.zenoh_config import ZenohSettings, ZenohSettingsError, check_files
+from sensors.zenoh_config import ZenohSettings, ZenohSettingsError, check_files, host_problem, port_problem
 
 FAILSAFES = ("continue", "loiter", "return")
-URL_SCHEMES = ("udpin://", "udpout://", "udp://", "tcp://", "tcpin://", "tcpout://", "serial://")
+# MAVSDK 4.x connection URLs (its cli_arg.cpp): udp:// and tcp:// are its deprecated forms.
+URL_SCHEMES = ("udpin://", "udpout://", "udp://", "tcp://", "tcpin://", "tcpout://", "serial://",
+               "serial_flowcontrol://")
 
 
 class ConfigError(ValueError):
@@ -102,6 +105,55 @@ def _bool(src, key: str, v: Any) -> bool:
     return v
 
 
+def mavsdk_url_problem(url: str) -> str | None:
+    """None for a MAVSDK 4.x connection URL it can open; else one line saying what is wrong.
+
+    What MAVSDK itself refuses with CONNECTION_URL_INVALID (or SOCKET_ERROR) is refused here:
+    ``udpin://IPV4:PORT`` and ``tcpin://IPV4:PORT`` listen on a local IPv4 address (0.0.0.0:
+    every interface; not a name), ``udpout://HOST:PORT`` and ``tcpout://HOST:PORT`` send to an
+    IPv4 address or a host name (not 0.0.0.0), ``udp://[HOST]:PORT`` and ``tcp://[HOST]:PORT``
+    (deprecated; no host: listen on every interface), ports 1-65535, no IPv6;
+    ``serial://DEVICE:BAUD`` and ``serial_flowcontrol://DEVICE:BAUD`` with an absolute device
+    path (``serial:///dev/ttyAMA0:921600``) and a baud rate, an integer > 0 (MAVSDK needs one).
+    """
+    scheme, sep, rest = url.partition("://")
+    if not sep or scheme + "://" not in URL_SCHEMES:
+        return f"expected a MAVSDK URL ({', '.join(URL_SCHEMES)}), got {url!r}"
+    if not url.isprintable() or any(c.isspace() for c in url):
+        return f"{url!r} contains spaces or control characters"
+    head, sep, tail = rest.rpartition(":")
+    if scheme.startswith("serial"):
+        if not rest:
+            return f"{scheme}:// needs a device and a baud rate ({scheme}:///dev/ttyAMA0:921600), got {url!r}"
+        if not sep:
+            return f"no baud rate in {url!r} (e.g. {scheme}://{rest}:921600)"
+        if not (head.startswith("/") and len(head) > 1) or ":" in head:
+            return f"the serial device must be an absolute path ({scheme}:///dev/ttyAMA0:921600), got {url!r}"
+        if not (tail.isascii() and tail.isdigit()) or int(tail) <= 0:
+            return f"the baud rate must be an integer > 0, got {tail!r} in {url!r}"
+        return None
+    if not sep:
+        return f"no port in {url!r} (expected {scheme}://host:port)"
+    problem = port_problem(tail)
+    if problem:
+        return f"{problem} in {url!r}"
+    if not head and scheme in ("udp", "tcp"):
+        return None  # the deprecated forms' "every interface"
+    if head.startswith("[") or ":" in head:
+        return f"MAVSDK takes no IPv6 address, got {url!r}"
+    problem = host_problem(head)
+    if problem:
+        return f"{problem} in {url!r}"
+    if scheme in ("udpin", "tcpin"):
+        try:
+            ipaddress.IPv4Address(head)
+        except ValueError:
+            return f"{scheme}:// listens on a local IPv4 address (0.0.0.0: every interface), not a name, got {url!r}"
+    if scheme in ("udpout", "tcpout") and head == "0.0.0.0":
+        return f"{scheme}:// needs the address to send to (0.0.0.0 is for listening), got {url!r}"
+    return None
+
+
 def _unknown(src, prefix: str, data: dict, known) -> None:
     bad = sorted(set(data) - set(known))
     if bad:
@@ -140,8 +192,9 @@ def parse_config(raw: dict, source: str = "<config>", base_dir: Path | None = No
     kw: dict[str, Any] = {}
     if "url" in ap_raw:
         url = _str(src, "autopilot.url", ap_raw["url"])
-        if not url.startswith(URL_SCHEMES):
-            raise ConfigError(src, "autopilot.url", f"expected a MAVSDK URL ({', '.join(URL_SCHEMES)}), got {url!r}")
+        problem = mavsdk_url_problem(url)
+        if problem:
+            raise ConfigError(src, "autopilot.url", problem)
         kw["url"] = url
     for k in ("timeout_s", "heartbeat_timeout_s", "reconnect_after_s"):
         if k in ap_raw:

@@ -6,6 +6,8 @@ import tomllib
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from daemon.config import ConfigError, load_config, parse_config
 
@@ -110,3 +112,78 @@ def test_zenoh_tls_file_must_be_readable(tmp_path):
     f.chmod(0)
     with pytest.raises(ConfigError, match=r"zenoh\.tls_root_ca: .*cannot read"):
         load_config(_write(tmp_path, f'[zenoh]\ntls_root_ca = "{f}"\n'))
+
+
+# -- autopilot.url -------------------------------------------------------------
+# The forms MAVSDK 4.1 opens and those it refuses (CONNECTION_URL_INVALID, or SOCKET_ERROR for
+# a udpin host name), as tried against its add_any_connection.
+
+GOOD_URLS = [
+    "udpin://0.0.0.0:14550", "udpin://127.0.0.1:14550", "udpin://0.0.0.0:65535", "udpout://192.168.144.10:14550",
+    "udpout://gcs.local:14550", "tcpin://0.0.0.0:5760", "tcpout://127.0.0.1:5760", "tcpout://localhost:5760",
+    "udp://:14540", "udp://127.0.0.1:14540", "tcp://:5760", "tcp://127.0.0.1:5760",
+    "serial:///dev/ttyAMA0:921600", "serial:///dev/serial/by-id/usb-ArduPilot_fmuv3-if00:57600",
+    "serial_flowcontrol:///dev/ttyS0:4000000",
+]
+
+BAD_URLS = [
+    "udpin://0.0.0.0:99999", "udpin://0.0.0.0:65536", "udpin://0.0.0.0:0", "udpin://0.0.0.0:-5", "udpin://0.0.0.0:+5",
+    "udpin://0.0.0.0:", "udpin://0.0.0.0", "udpin://:14550", "udpin://not a host:abc", "udpin://localhost:14550",
+    "udpin://[::1]:14550", "udpin://0.0.0.0:14550/", "udpin://0.0.0.0:14550?x", "udpout://0.0.0.0:14550",
+    "tcpout://0.0.0.0:5760", "udpout://999.1.1.1:14550", "udpout://-bad-:14550", "udpout://a..b:14550",
+    "tcp://127.0.0.1", "tcp://", "serial://", "serial:///dev/ttyS0", "serial:///dev/ttyS0:0",
+    "serial:///dev/ttyS0:-1", "serial:///dev/ttyS0:abc", "serial://dev/ttyS0:57600", "serial:///dev/ttyS0:57600:1",
+    "udpin:0.0.0.0:14550", "http://127.0.0.1:14550", "udp:/localhost:99",
+]
+
+
+@pytest.mark.parametrize("url", GOOD_URLS)
+def test_good_autopilot_urls_load(tmp_path, url):
+    assert load_config(_write(tmp_path, f'[autopilot]\nurl = "{url}"\n')).autopilot.url == url
+
+
+@pytest.mark.parametrize("url", BAD_URLS)
+def test_bad_autopilot_urls_are_refused_at_load(tmp_path, url):
+    with pytest.raises(ConfigError) as e:
+        load_config(_write(tmp_path, f'[autopilot]\nurl = "{url}"\n'))
+    assert e.value.key == "autopilot.url" and "\n" not in str(e.value)
+
+
+@settings(max_examples=300, deadline=None)
+@given(scheme=st.sampled_from(["udpin", "tcpin", "udpout", "tcpout", "udp", "tcp"]),
+       host=st.ip_addresses(v=4).map(str).filter(lambda h: h != "0.0.0.0"), port=st.integers(1, 65535))
+def test_every_ipv4_url_passes(scheme, host, port):
+    assert parse_config(_raw({"url": f"{scheme}://{host}:{port}"}), "t").autopilot.url == f"{scheme}://{host}:{port}"
+
+
+@settings(max_examples=300, deadline=None)
+@given(scheme=st.sampled_from(["udpin", "tcpin", "udpout", "tcpout", "udp", "tcp"]),
+       port=st.one_of(st.integers(max_value=0), st.integers(min_value=65536)))
+def test_every_port_out_of_range_is_refused(scheme, port):
+    with pytest.raises(ConfigError, match=r"autopilot\.url: .*port"):
+        parse_config(_raw({"url": f"{scheme}://127.0.0.1:{port}"}), "t")
+
+
+@settings(max_examples=300, deadline=None)
+@given(baud=st.integers(max_value=0))
+def test_every_baud_rate_below_one_is_refused(baud):
+    with pytest.raises(ConfigError, match=r"autopilot\.url: .*baud"):
+        parse_config(_raw({"url": f"serial:///dev/ttyAMA0:{baud}"}), "t")
+
+
+@settings(max_examples=500, deadline=None)
+@given(url=st.one_of(st.text(max_size=40),
+                     st.builds("{}://{}".format, st.sampled_from(["udpin", "udpout", "tcp", "serial"]), st.text(max_size=30))))
+def test_any_url_text_loads_or_is_one_config_error(url):
+    try:
+        cfg = parse_config(_raw({"url": url}), "t")
+    except ConfigError as e:
+        assert e.key == "autopilot.url" and "\n" not in str(e)
+        return
+    assert cfg.autopilot.url == url and " " not in url  # only well-formed ones get here
+    head, _, tail = url.rpartition(":")
+    assert tail.isdigit() and int(tail) > 0
+
+
+def _raw(autopilot: dict | None = None, **top) -> dict:
+    return {"vehicle_id": "uav1", "scenario": "dtu-paper", "state_dir": "st", "autopilot": autopilot or {}, **top}
