@@ -85,11 +85,25 @@ def _table(src, raw: dict, key: str) -> dict:
     return v
 
 
-def _num(src, key: str, v: Any, lo: float = 0.0, strict: bool = True) -> float:
+# Upper bounds of every rate, period and timeout (and lower ones where a tiny value does harm):
+# loop_hz = 1e300 spun the daemon at 100% CPU, deaf to SIGTERM; a 1e300 s timeout never ends.
+# sitl writes loop_hz = min(50, 10 * speedup), status_hz = 4 and clock_scale = speedup.
+LOOP_HZ = (0.1, 100.0)  # a tick at least every 10 s
+STATUS_HZ = (0.01, 50.0)  # status is also published on every change
+CLOCK_SCALE_MAX = 1000.0
+TIMEOUT_MAX_S = 600.0  # autopilot.timeout_s, heartbeat_timeout_s, failsafe.feed_timeout_s
+RECONNECT_MAX_S = 3600.0
+MISSION_AUDIT_S = (1.0, 3600.0)  # or 0: off
+UPLOAD_ATTEMPTS_MAX = 10  # backoff doubling from 0.2 s: the tenth waits 102 s
+
+
+def _num(src, key: str, v: Any, lo: float = 0.0, strict: bool = True, hi: float | None = None) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
         raise ConfigError(src, key, f"expected a finite number, got {v!r}")
     if (v <= lo) if strict else (v < lo):
         raise ConfigError(src, key, f"must be {'>' if strict else '>='} {lo:g}, got {v!r}")
+    if hi is not None and v > hi:
+        raise ConfigError(src, key, f"must be <= {hi:g}, got {v!r}")
     return float(v)
 
 
@@ -196,18 +210,24 @@ def parse_config(raw: dict, source: str = "<config>", base_dir: Path | None = No
         if problem:
             raise ConfigError(src, "autopilot.url", problem)
         kw["url"] = url
-    for k in ("timeout_s", "heartbeat_timeout_s", "reconnect_after_s"):
+    for k, hi in (("timeout_s", TIMEOUT_MAX_S), ("heartbeat_timeout_s", TIMEOUT_MAX_S),
+                  ("reconnect_after_s", RECONNECT_MAX_S)):
         if k in ap_raw:
-            kw[k] = _num(src, f"autopilot.{k}", ap_raw[k])
+            kw[k] = _num(src, f"autopilot.{k}", ap_raw[k], hi=hi)
     if "upload_attempts" in ap_raw:
         v = ap_raw["upload_attempts"]
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise ConfigError(src, "autopilot.upload_attempts", f"expected an integer >= 1, got {v!r}")
+        if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= UPLOAD_ATTEMPTS_MAX:
+            raise ConfigError(src, "autopilot.upload_attempts",
+                              f"expected an integer in [1, {UPLOAD_ATTEMPTS_MAX}], got {v!r}")
         kw["upload_attempts"] = v
     if "set_wp_radius" in ap_raw:
         kw["set_wp_radius"] = _bool(src, "autopilot.set_wp_radius", ap_raw["set_wp_radius"])
     if "mission_audit_s" in ap_raw:
-        kw["mission_audit_s"] = _num(src, "autopilot.mission_audit_s", ap_raw["mission_audit_s"], strict=False)
+        v = _num(src, "autopilot.mission_audit_s", ap_raw["mission_audit_s"], strict=False, hi=MISSION_AUDIT_S[1])
+        if 0 < v < MISSION_AUDIT_S[0]:
+            raise ConfigError(src, "autopilot.mission_audit_s",
+                              f"must be 0 (off) or >= {MISSION_AUDIT_S[0]:g} (a read-back of the mission each time), got {v!r}")
+        kw["mission_audit_s"] = v
     ap = AutopilotConfig(**kw)
 
     fs_raw = _table(src, raw, "failsafe")
@@ -220,7 +240,7 @@ def parse_config(raw: dict, source: str = "<config>", base_dir: Path | None = No
                 raise ConfigError(src, f"failsafe.{k}", f"must be one of {', '.join(FAILSAFES)}, got {v!r}")
             fkw[k] = v
     if "feed_timeout_s" in fs_raw:
-        fkw["feed_timeout_s"] = _num(src, "failsafe.feed_timeout_s", fs_raw["feed_timeout_s"])
+        fkw["feed_timeout_s"] = _num(src, "failsafe.feed_timeout_s", fs_raw["feed_timeout_s"], hi=TIMEOUT_MAX_S)
     fs = FailsafeConfig(**fkw)
 
     z_raw = dict(_table(src, raw, "zenoh"))
@@ -244,9 +264,9 @@ def parse_config(raw: dict, source: str = "<config>", base_dir: Path | None = No
         source=src, vehicle_id=vid, scenario=Path(scenario), state_dir=state_dir,
         auto_start=_bool(src, "auto_start", raw.get("auto_start", False)), autopilot=ap, zenoh=zenoh, failsafe=fs,
         planner_overrides=overrides,
-        loop_hz=_num(src, "loop_hz", raw.get("loop_hz", 10.0)),
-        status_hz=_num(src, "status_hz", raw.get("status_hz", 1.0)),
-        clock_scale=_num(src, "clock_scale", raw.get("clock_scale", 1.0)),
+        loop_hz=_num(src, "loop_hz", raw.get("loop_hz", 10.0), LOOP_HZ[0], strict=False, hi=LOOP_HZ[1]),
+        status_hz=_num(src, "status_hz", raw.get("status_hz", 1.0), STATUS_HZ[0], strict=False, hi=STATUS_HZ[1]),
+        clock_scale=_num(src, "clock_scale", raw.get("clock_scale", 1.0), hi=CLOCK_SCALE_MAX),
         trust_turn_radius=_bool(src, "trust_turn_radius", raw.get("trust_turn_radius", False)),
     )
 

@@ -187,3 +187,40 @@ def test_any_url_text_loads_or_is_one_config_error(url):
 
 def _raw(autopilot: dict | None = None, **top) -> dict:
     return {"vehicle_id": "uav1", "scenario": "dtu-paper", "state_dir": "st", "autopilot": autopilot or {}, **top}
+
+
+# -- rates, periods, timeouts --------------------------------------------------
+
+
+@pytest.mark.parametrize("text, key", [
+    ("loop_hz = 1e300\n", "loop_hz"), ("loop_hz = 1e4\n", "loop_hz"), ("loop_hz = 100.5\n", "loop_hz"),
+    ("loop_hz = 1e-300\n", "loop_hz"), ("loop_hz = 0\n", "loop_hz"),
+    ("status_hz = 1e300\n", "status_hz"), ("status_hz = 51\n", "status_hz"), ("status_hz = 1e-9\n", "status_hz"),
+    ("clock_scale = 1e300\n", "clock_scale"),
+    ("[autopilot]\ntimeout_s = 1e300\n", "autopilot.timeout_s"),
+    ("[autopilot]\nheartbeat_timeout_s = 1e300\n", "autopilot.heartbeat_timeout_s"),
+    ("[autopilot]\nreconnect_after_s = 1e300\n", "autopilot.reconnect_after_s"),
+    ("[autopilot]\nmission_audit_s = 1e300\n", "autopilot.mission_audit_s"),
+    ("[autopilot]\nmission_audit_s = 0.001\n", "autopilot.mission_audit_s"),
+    ("[autopilot]\nupload_attempts = 1000000\n", "autopilot.upload_attempts"),
+    ("[failsafe]\nfeed_timeout_s = 1e300\n", "failsafe.feed_timeout_s"),
+])
+def test_rates_and_timeouts_are_bounded(tmp_path, text, key):
+    with pytest.raises(ConfigError) as e:
+        load_config(_write(tmp_path, text))
+    assert e.value.key == key and "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("speedup", [0.01, 0.5, 1.0, 3.0, 10.0, 100.0])
+def test_what_sitl_writes_stays_valid(tmp_path, speedup):
+    """sitl/run.py writes loop_hz = min(50, 10 * speedup), status_hz = 4 and clock_scale = speedup."""
+    cfg = load_config(_write(tmp_path, f"loop_hz = {min(50.0, 10.0 * speedup)}\nstatus_hz = 4.0\n"
+                                       f"clock_scale = {speedup}\n[autopilot]\nmission_audit_s = 0\n"))
+    assert cfg.loop_hz == min(50.0, 10.0 * speedup) and cfg.status_hz == 4.0 and cfg.autopilot.mission_audit_s == 0
+
+
+@settings(max_examples=200, deadline=None)
+@given(hz=st.floats(min_value=100.0, exclude_min=True, allow_infinity=False))
+def test_no_loop_rate_above_100_hz(hz):
+    with pytest.raises(ConfigError, match="loop_hz"):
+        parse_config(_raw(loop_hz=hz), "t")
