@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import ipaddress
 import math
+import os
+import tempfile
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -269,6 +271,46 @@ def parse_config(raw: dict, source: str = "<config>", base_dir: Path | None = No
         clock_scale=_num(src, "clock_scale", raw.get("clock_scale", 1.0), hi=CLOCK_SCALE_MAX),
         trust_turn_radius=_bool(src, "trust_turn_radius", raw.get("trust_turn_radius", False)),
     )
+
+
+def check_state_dir(path: str | Path, source: str = "<config>") -> None:
+    """At daemon start, before connecting: ``state_dir`` created if missing, and proved writable
+    by creating and removing a file in it (not os.access: a read-only mount, an ACL or another
+    owner's directory answer it wrongly for root or not at all).  Else ConfigError, one line
+    ``FILE: state_dir: PATH is not a writable directory (why)``: a daemon that cannot save its
+    progress would lose the re-attach after a restart, and would only log it in flight."""
+    p = Path(path)
+
+    def refuse(why: str):
+        return ConfigError(source, "state_dir", f"{p} is not a writable directory ({why})")
+
+    try:
+        if p.exists() and not p.is_dir():
+            raise refuse("it is a file" if p.is_file() else "it exists and is not a directory")
+        try:
+            p.mkdir(parents=True, exist_ok=True)
+        except FileExistsError:  # a component of the path is a file
+            raise refuse("a component of the path is not a directory") from None
+        except OSError as e:
+            raise refuse(f"cannot create it: {e.strerror or e}") from None
+        try:
+            fd, probe = tempfile.mkstemp(prefix=".write-test-", dir=p)
+        except OSError as e:
+            raise refuse(f"cannot create a file in it: {e.strerror or e}") from None
+        try:
+            os.write(fd, b"x")
+        except OSError as e:
+            raise refuse(f"cannot write a file in it: {e.strerror or e}") from None
+        finally:
+            os.close(fd)
+            try:
+                os.unlink(probe)
+            except OSError as e:
+                raise refuse(f"cannot remove a file from it: {e.strerror or e}") from None
+    except ConfigError:
+        raise
+    except OSError as e:  # stat of a path we may not look into
+        raise refuse(e.strerror or str(e)) from None
 
 
 def load_config(path: str | Path) -> DaemonConfig:

@@ -19,12 +19,13 @@ def run_daemon(args) -> int:
 
     from autonomy.errors import PlanningError
     from daemon.cli import EXIT_NO_PLAN, CliError
-    from daemon.config import ConfigError, load_config
+    from daemon.config import ConfigError, check_state_dir, load_config
     from daemon.service import end_stop_deadline, run_until_signalled
     from sensors.feed import FeedError
 
     try:
         cfg = load_config(args.config)
+        check_state_dir(cfg.state_dir, cfg.source)  # created, and proved writable, before connecting
     except ConfigError as e:
         raise CliError(str(e)) from None
     try:

@@ -224,3 +224,89 @@ def test_what_sitl_writes_stays_valid(tmp_path, speedup):
 def test_no_loop_rate_above_100_hz(hz):
     with pytest.raises(ConfigError, match="loop_hz"):
         parse_config(_raw(loop_hz=hz), "t")
+
+
+# -- state_dir (checked at daemon start, before connecting) ---------------------
+
+
+def _run(tmp_path, capsys, state_dir) -> tuple[int, str]:
+    from daemon.cli import main
+
+    p = tmp_path / "run.toml"
+    p.write_text(f'vehicle_id = "uav1"\nscenario = "dtu-paper"\nstate_dir = "{state_dir}"\n'
+                 '[zenoh]\nlisten = ["tcp/127.0.0.1:1"]\n[autopilot]\nurl = "udpin://127.0.0.1:1"\n')
+    status = main(["run", "--config", str(p)])
+    return status, capsys.readouterr().err
+
+
+@pytest.mark.parametrize("what", ["file", "under-a-file", "in-proc"])
+def test_the_daemon_refuses_a_state_dir_it_cannot_use_in_one_line(tmp_path, capsys, what):
+    (tmp_path / "afile").write_text("")
+    state_dir = {"file": tmp_path / "afile", "under-a-file": tmp_path / "afile" / "st", "in-proc": "/proc/uav"}[what]
+    status, err = _run(tmp_path, capsys, state_dir)
+    assert status == 2, err
+    assert err.count("\n") == 1 and "Traceback" not in err and "internal error" not in err, err
+    assert f"run.toml: state_dir: {state_dir} is not a writable directory (" in err, err
+
+
+def test_state_dir_is_created_and_proved_writable(tmp_path):
+    from daemon.config import check_state_dir
+
+    d = tmp_path / "a" / "b"
+    check_state_dir(d, "c.toml")
+    assert d.is_dir() and list(d.iterdir()) == []  # the probe file is gone
+    check_state_dir(d, "c.toml")  # an existing, writable one is fine too
+    (d / "progress.json").write_text("{}")
+    check_state_dir(d, "c.toml")
+    assert [f.name for f in d.iterdir()] == ["progress.json"]
+
+
+def test_state_dir_where_no_file_can_be_made_is_refused_even_when_os_access_says_yes(tmp_path):
+    """/sys: os.access(W_OK) is True for root, yet no file can be created in it."""
+    import os
+
+    from daemon.config import check_state_dir
+
+    if not os.path.isdir("/sys"):
+        pytest.skip("no /sys")
+    with pytest.raises(ConfigError, match=r"^c\.toml: state_dir: /sys is not a writable directory \(cannot create a file"):
+        check_state_dir("/sys", "c.toml")
+
+
+def test_read_only_state_dir_of_an_unprivileged_daemon_is_refused(tmp_path):
+    """The daemon run as a user that cannot write its state_dir (owned by root, 0755)."""
+    import os
+    import tempfile
+
+    from daemon.config import check_state_dir
+
+    if os.geteuid() != 0:
+        d = tmp_path / "ro"
+        d.mkdir(mode=0o555)
+        with pytest.raises(ConfigError, match=r"state_dir: .* is not a writable directory \(cannot create a file"):
+            check_state_dir(d, "c.toml")
+        return
+    d = Path(tempfile.mkdtemp(dir="/tmp", prefix="ro-state-"))
+    try:
+        d.chmod(0o755)
+        r, w = os.pipe()
+        pid = os.fork()
+        if pid == 0:  # the child, as nobody
+            try:
+                os.setgid(65534)
+                os.setuid(65534)
+                try:
+                    check_state_dir(d, "c.toml")
+                    msg = "accepted"
+                except ConfigError as e:
+                    msg = str(e)
+                os.write(w, msg.encode())
+            finally:
+                os._exit(0)
+        os.close(w)
+        with os.fdopen(r) as f:
+            msg = f.read()
+        os.waitpid(pid, 0)
+        assert msg == f"c.toml: state_dir: {d} is not a writable directory (cannot create a file in it: Permission denied)"
+    finally:
+        d.rmdir()

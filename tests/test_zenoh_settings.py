@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sensors.zenoh_config import ZenohSettings, ZenohSettingsError, config_items
+from sensors.zenoh_config import ZenohSettings, ZenohSettingsError, config_items, endpoint_problem
 
 TCP = ("tcp/127.0.0.1:7447",)
 
@@ -106,7 +106,8 @@ def test_tls_listen_needs_a_certificate():
 _hosts = st.one_of(
     st.ip_addresses(v=4).map(str),
     st.ip_addresses(v=6).map(lambda a: f"[{a}]"),
-    st.from_regex(r"\A[a-z][a-z0-9]{0,10}(\.[a-z][a-z0-9-]{0,10}[a-z0-9])*\Z"),
+    # A DNS name is at most 253 characters (RFC 1035); longer ones are refused, and tested so.
+    st.from_regex(r"\A[a-z][a-z0-9]{0,10}(\.[a-z][a-z0-9-]{0,10}[a-z0-9])*\Z").filter(lambda h: len(h) <= 253),
 )
 
 
@@ -140,3 +141,10 @@ def test_any_text_is_accepted_or_refused_in_one_line(ep):
         assert 1 <= int(port) <= 65535 and host and " " not in host
         if host.startswith("["):
             ipaddress.IPv6Address(host[1:-1])
+
+
+def test_a_host_name_longer_than_253_characters_is_refused():
+    name_253 = ".".join(["a" * 63] * 3 + ["b" * 61])
+    assert len(name_253) == 253
+    assert endpoint_problem(f"tcp/{name_253}:7447") is None
+    assert "is not a host name" in endpoint_problem(f"tcp/{name_253}c:7447")
