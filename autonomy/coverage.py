@@ -15,6 +15,7 @@ one interval, however long.
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field
 
@@ -216,6 +217,25 @@ def flight_report(scenario_name: str, completed: bool, metrics: FlightMetrics, r
         "plan_time_s": float(plan_time_s),
         **extra,
     }
+
+
+def finite_or_null(v):
+    """``v`` with every float that is not finite (inf, nan) in its dicts, lists and tuples made
+    None, for strict JSON: Python's json writes them as ``Infinity`` and ``NaN``, which jq,
+    JavaScript and most JSON parsers refuse, or raises with ``allow_nan=False``."""
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {k: finite_or_null(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [finite_or_null(x) for x in v]
+    return v
+
+
+def flight_report_json(report: dict) -> str:
+    """The flight report as strict JSON (RFC 8259), a number that is not finite as ``null``:
+    ``min_separation_m`` of a flight with no obstacle at all is +inf (was written ``Infinity``)."""
+    return json.dumps(finite_or_null(report), indent=2, allow_nan=False)
 
 
 def flight_metrics(

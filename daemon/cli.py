@@ -132,6 +132,7 @@ def _plot_plan(path, scenario, plan):
 
 
 def cmd_simulate(args) -> int:
+    from autonomy.coverage import flight_report_json
     from sitl.simulate import SimConfig, format_report, run_simulation
 
     if not (math.isfinite(args.reaction_s) and 0.0 <= args.reaction_s <= 10.0):
@@ -140,7 +141,7 @@ def cmd_simulate(args) -> int:
     result = run_simulation(scenario, config=SimConfig(seed=args.seed, command_latency_s=args.reaction_s))
     rep = result.report
     if args.json:
-        print(json.dumps({k: v for k, v in rep.items() if k != "decisions"} | {"decisions": rep["decisions"]}, indent=2))
+        print(flight_report_json({k: v for k, v in rep.items() if k != "decisions"} | {"decisions": rep["decisions"]}))
     else:
         print(format_report(rep, result.wall_time_s))
     if args.plot:

@@ -25,6 +25,8 @@ import threading
 import time
 from typing import Any, Awaitable, Callable
 
+from autonomy.coverage import finite_or_null
+
 log = logging.getLogger(__name__)
 
 SCHEMA = 1
@@ -140,8 +142,11 @@ def parse_command(raw: bytes) -> tuple[str | None, str]:
         return None, f"unknown command {shown}; expected one of {', '.join(COMMANDS)}"
     return cmd, ""
 
+
 def _dumps(obj: Any) -> bytes:
-    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+    # A stray inf or nan in an event's fields goes out as null: with allow_nan=False alone it
+    # raised in the tick that published the event.
+    return json.dumps(finite_or_null(obj), separators=(",", ":"), allow_nan=False).encode()
 
 
 class StatusBus:

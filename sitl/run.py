@@ -160,7 +160,7 @@ def _stop_on_signal(signum, _frame) -> None:
 
 
 def run_sitl(args, scenario) -> int:
-    from autonomy.coverage import flight_metrics, flight_report
+    from autonomy.coverage import flight_metrics, flight_report, flight_report_json
     from autonomy.scenario import resolve_scenario_path
     from daemon.cli import CliError
     from sensors.zenoh_config import ZenohSettings, to_zenoh_config
@@ -358,7 +358,7 @@ def run_sitl(args, scenario) -> int:
         feed_messages_ok=final.get("feed", {}).get("messages_ok", 0),  # detections the daemon received
     )
     if args.json:
-        print(json.dumps(report, indent=2))
+        print(flight_report_json(report))
     else:
         from sitl.simulate import format_report
 

@@ -278,7 +278,9 @@ def format_report(report: dict, wall_time_s: float | None = None) -> str:
         f"  path length       {r['path_length_m']:.0f} m"
         + (f" (planned {r['planned_length_m']:.0f} m)" if r.get("planned_length_m") is not None else ""),
         f"  flight time       {r['flight_time_s']:.1f} s",
-        f"  min separation    {r['min_separation_m']:.2f} m"
+        (f"  min separation    {r['min_separation_m']:.2f} m"
+         if r["min_separation_m"] is not None and math.isfinite(r["min_separation_m"])
+         else "  min separation    none (no obstacle in the scenario)")
         + (f" (buildings {r['min_building_separation_m']:.2f} m)" if r.get("min_building_separation_m") is not None else ""),
         f"  collisions        {r['collisions']}",
         f"  clearance viol.   {r['clearance_violations']}",

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
-from autonomy.coverage import CoverageRaster, count_intervals, flight_metrics
+from autonomy.coverage import CoverageRaster, count_intervals, finite_or_null, flight_metrics
 from autonomy.scenario import Camera, Fence
 
 
@@ -108,3 +112,47 @@ def test_the_dtu_paper_plan_as_flown_by_the_autopilot_keeps_its_predicted_covera
     fraction, raster = predicted_coverage(s, survey)
     assert 0.87 <= fraction <= 1.0
     assert raster.resolution_m <= 5.0
+
+
+def _strict_loads(text: str):
+    def refuse(token):
+        raise ValueError(f"not JSON: {token}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+_json_values = st.recursive(
+    st.none() | st.booleans() | st.integers(-10**6, 10**6) | st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=5),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=5), inner, max_size=4),
+    max_leaves=20,
+)
+
+
+@given(_json_values)
+def test_finite_or_null_keeps_every_finite_value_and_nulls_the_rest(value):
+    def expected(v):
+        if isinstance(v, float):
+            return v if math.isfinite(v) else None
+        if isinstance(v, dict):
+            return {k: expected(x) for k, x in v.items()}
+        if isinstance(v, list):
+            return [expected(x) for x in v]
+        return v
+
+    assert finite_or_null(value) == expected(value)
+    _strict_loads(json.dumps(finite_or_null(value), allow_nan=False))
+
+
+def test_the_report_of_a_flight_with_no_obstacle_is_strict_json_and_says_none(tmp_path, capsys):
+    """min_separation_m is +inf with nothing to be near: it was written `Infinity` (jq and
+    JavaScript refuse the whole report)."""
+    from daemon.cli import main
+
+    text = (Path(__file__).parent.parent / "scenarios" / "dtu-paper.toml").read_text()
+    bare = tmp_path / "bare.toml"
+    bare.write_text(text.split("[[obstacle]]")[0])
+    assert main(["simulate", str(bare), "--json"]) == 0
+    report = _strict_loads(capsys.readouterr().out)
+    assert report["min_separation_m"] is None and report["collisions"] == 0 and report["completed"]
+    assert main(["simulate", str(bare)]) == 0
+    assert "min separation    none (no obstacle in the scenario)" in capsys.readouterr().out

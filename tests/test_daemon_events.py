@@ -75,3 +75,10 @@ async def test_the_stop_sends_the_last_events_and_does_not_wait_for_ever_on_a_bl
         bus.publish_event(event_message("e1", "info", "stuck"))
     assert time.monotonic() - t0 < 1.5 and pubs["events"].sent == []  # abandoned after the drain time
     gate.set()
+
+
+def test_an_event_with_an_infinite_or_nan_field_is_published_with_null():
+    """allow_nan=False alone raised ValueError in the tick that published such an event."""
+    ev = event_message("uav1", "warning", "w", lag_s=float("inf"), seen=[float("nan"), 2.0])
+    payload = json.loads(status._dumps(ev), parse_constant=lambda c: (_ for _ in ()).throw(ValueError(c)))
+    assert payload["lag_s"] is None and payload["seen"] == [None, 2.0]
