@@ -186,10 +186,29 @@ def cmd_bench(args) -> int:
 # -- wiring -------------------------------------------------------------------
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the contract's error: one line, ``uav-survey plan: <problem> (see uav-survey
+    plan --help)``, exit 2 (argparse prints its usage block first).  The subparsers are of this
+    class too (add_subparsers makes its parsers of the parent's type)."""
+
+    def error(self, message: str):
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: {' '.join(str(message).split())} (see {self.prog} --help)\n")
+
+
+def _common_arguments(p: argparse.ArgumentParser, top: bool = False) -> None:
+    """--debug and -v: on the top parser and, as the README has them after the subcommand too,
+    on every subparser (SUPPRESS: a subparser that did not see them keeps the top's values)."""
+    kw = {} if top else {"default": argparse.SUPPRESS}
+    p.add_argument("--debug", action="store_true", help="show tracebacks of internal errors", **kw)
+    p.add_argument("-v", "--verbose", action="count", help="more logging (-vv: debug)", **({"default": 0} if top else kw))
+    for action in p._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sp in dict.fromkeys(action.choices.values()):
+                _common_arguments(sp)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="uav-survey", description=__doc__.splitlines()[0])
-    ap.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
-    ap.add_argument("-v", "--verbose", action="count", default=0)
+    ap = _Parser(prog="uav-survey", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="command", required=True)
 
     def scenario_args(p, optional=False):
@@ -269,6 +288,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("name", nargs="?", help="one benchmark (default: all)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
+    _common_arguments(ap, top=True)
     return ap
 
 
@@ -278,7 +298,13 @@ def main(argv: list[str] | None = None) -> int:
     from autonomy.scenario import ScenarioError
 
     ap = build_parser()
-    args = ap.parse_args(argv)
+    try:
+        args, extra = ap.parse_known_args(argv)
+        if extra:  # said by the subcommand's parser: the line names the subcommand
+            sub = next(a for a in ap._actions if isinstance(a, argparse._SubParsersAction))
+            sub.choices.get(getattr(args, "command", None), ap).error(f"unrecognized arguments: {' '.join(extra)}")
+    except SystemExit as exc:  # --help (0) or an argument error (2, its one line already printed)
+        return exc.code if isinstance(exc.code, int) else EXIT_BAD_INPUT
     logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2), format="%(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args) or 0)
