@@ -16,6 +16,8 @@ import sys
 import time
 from pathlib import Path
 
+from daemon.argtypes import non_negative_int
+
 EXIT_OK = 0
 EXIT_INTERNAL = 1
 EXIT_BAD_INPUT = 2
@@ -232,7 +234,7 @@ def build_parser() -> argparse.ArgumentParser:
     scenario_args(p, optional=True)
     p.add_argument("--json", action="store_true", help="print the flight report as JSON")
     p.add_argument("--plot", metavar="PNG", help="write a figure of the flight")
-    p.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="sensor noise seed")
     p.add_argument("--reaction-s", type=float, default=0.0, metavar="S",
                    help="the daemon's reaction time: each step's commands reach the autopilot S seconds of "
                         "flight later (step, upload, read-back, current item), no step in between (default 0)")

@@ -7,6 +7,8 @@ import sys
 import threading
 import time
 
+from daemon.argtypes import non_negative_int
+
 
 def _mode_number(text: str) -> int:
     from sitl.emulator import MODE_NAMES
@@ -33,9 +35,9 @@ def add_emulate_arguments(parser) -> None:
     parser.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per real second")
     parser.add_argument("--boot-s", type=float, default=3.0, help="simulated seconds of INITIALISING after boot")
     parser.add_argument("--gps-fix-s", type=float, default=5.0, help="simulated seconds until the GPS fix")
-    parser.add_argument("--drop-item", type=int, action="append", default=[], metavar="SEQ",
+    parser.add_argument("--drop-item", type=non_negative_int, action="append", default=[], metavar="SEQ",
                         help="fault: lose uploaded mission item SEQ once (repeat the flag to lose it more often)")
-    parser.add_argument("--nack-item", type=int, action="append", default=[], metavar="SEQ",
+    parser.add_argument("--nack-item", type=non_negative_int, action="append", default=[], metavar="SEQ",
                         help="fault: refuse uploaded mission item SEQ with MAV_MISSION_ERROR")
     parser.add_argument("--deny-mode", action="append", default=[], metavar="MODE",
                         help="fault: refuse changes to MODE (number or name, e.g. AUTO)")

@@ -6,6 +6,8 @@ import asyncio
 import logging
 import sys
 
+from daemon.argtypes import non_negative_int
+
 DEFAULT_ZENOH_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_VEHICLE_ID = "uav1"
 
@@ -22,7 +24,7 @@ def add_feed_arguments(parser) -> None:
     parser.add_argument("--time-base", choices=("start", "armed", "boot"), default="start",
                         help="mission time zero for pop-ups and encounters: first pose received (default), "
                              "first armed heartbeat, or vehicle boot (all measured on the vehicle's time_boot_ms)")
-    parser.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    parser.add_argument("--seed", type=non_negative_int, default=0, help="sensor noise seed")
     parser.add_argument("--speedup", type=float, default=1.0, metavar="X",
                         help="the vehicle runs X times faster than real time (a sped-up emulator): publish at "
                              "X times [sensor] rate_hz of wall time, so the sensor keeps its rate in simulated time")

@@ -40,6 +40,8 @@ from pathlib import Path
 
 import numpy as np
 
+from daemon.argtypes import non_negative_int
+
 log = logging.getLogger(__name__)
 
 VEHICLE_ID = "sitl"
@@ -58,7 +60,7 @@ def add_sitl_arguments(parser) -> None:
                         "(default: $ARDUPILOT_HOME/build/sitl/bin/arduplane)")
     parser.add_argument("--model", choices=("plane", "jsbsim"), default="plane",
                         help="--vehicle arduplane: SITL's built-in plane physics or JSBSim (Rascal)")
-    parser.add_argument("-I", "--instance", type=int, default=0, help="--vehicle arduplane: SITL instance (ports 5760 + 10 N)")
+    parser.add_argument("-I", "--instance", type=non_negative_int, default=0, help="--vehicle arduplane: SITL instance (ports 5760 + 10 N)")
 
 
 def _free_udp_port() -> int:

@@ -41,6 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
+from daemon.argtypes import positive_int
+
 _RANGE = re.compile(r"^\s*([^=]+?)\s*=\s*([-+0-9.eE]+)\s*:\s*([-+0-9.eE]+)\s*:\s*([-+0-9.eE]+)\s*$")
 
 # Scalar report fields written to the CSV, in this order (the report's dicts are flattened).
@@ -61,9 +63,9 @@ def add_sweep_arguments(parser) -> None:
     for action in parser._actions:  # argparse has no public way to re-point an added option
         if "--set" in action.option_strings:
             action.dest = "sweep_set"
-    parser.add_argument("--runs", type=int, default=1, help="runs per swept value (seeds base .. base+N-1)")
+    parser.add_argument("--runs", type=positive_int, default=1, help="runs per swept value (seeds base .. base+N-1)")
     parser.add_argument("-o", "--out", default="sweep-out", help="output directory (CSV and PNG figures)")
-    parser.add_argument("--jobs", type=int, default=2, help="worker processes")
+    parser.add_argument("--jobs", type=positive_int, default=2, help="worker processes")
 
 
 @dataclass(frozen=True)
@@ -366,8 +368,8 @@ def run_sweep(args, scenario=None) -> int:
     spec = parse_sweep_sets(sets)
     name = args.scenario or "dtu-paper"
     base = load_scenario(resolve_scenario_path(name), overrides=dict(spec.overrides))  # fail fast on bad input
-    jobs = sweep_jobs(name, spec, max(1, args.runs), base.planner.seed)
-    rows = run_jobs(jobs, max(1, getattr(args, "jobs", 2)), f"sweep {spec.key}")
+    jobs = sweep_jobs(name, spec, args.runs, base.planner.seed)
+    rows = run_jobs(jobs, args.jobs, f"sweep {spec.key}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "sweep.csv", rows)

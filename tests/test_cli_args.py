@@ -47,3 +47,32 @@ def test_verbose_after_the_subcommand_counts():
 def test_help_is_exit_0(capsys):
     assert main(["plan", "--help"]) == 0
     assert "usage: uav-survey plan" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, option", [
+    (["simulate", "--seed", "-1"], "--seed"),
+    (["simulate", "--seed", "1.5"], "--seed"),
+    (["feed", "dtu-paper", "--mavlink", "udpin:127.0.0.1:1", "--seed", "-1"], "--seed"),
+    (["emulate", "dtu-paper", "--mavlink", "udpout:127.0.0.1:1", "--drop-item", "-1"], "--drop-item"),
+    (["emulate", "dtu-paper", "--mavlink", "udpout:127.0.0.1:1", "--nack-item", "x"], "--nack-item"),
+    (["sitl", "--instance", "-1"], "--instance"),
+    (["sweep", "--set", "planner.milestones=4:6:1", "--runs", "0"], "--runs"),
+    (["sweep", "--set", "planner.milestones=4:6:1", "--jobs", "0"], "--jobs"),
+    (["sweep", "--set", "planner.milestones=4:6:1", "--jobs", "-2"], "--jobs"),
+])
+def test_negative_integers_are_refused_before_any_work(capsys, monkeypatch, argv, option):
+    import sitl.emulator_cli
+    import sitl.feed_cli
+    import sitl.run
+    import sitl.simulate
+    import sitl.sweep
+
+    def no_flight(*a, **kw):  # the old code flew first (exit 1), or ran the whole stack / sweep
+        raise AssertionError("the simulation ran before the argument was checked")
+
+    for module, name in ((sitl.simulate, "run_simulation"), (sitl.sweep, "run_jobs"), (sitl.run, "run_sitl"),
+                         (sitl.feed_cli, "run_feed"), (sitl.emulator_cli, "run_emulate")):
+        monkeypatch.setattr(module, name, no_flight)
+    assert main(argv) == 2
+    line = _one_line(capsys)
+    assert f"{option}: " in line and ("must be >= " in line or "expected an integer" in line)
