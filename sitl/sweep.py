@@ -43,7 +43,12 @@ import numpy as np
 
 from daemon.argtypes import positive_int
 
-_RANGE = re.compile(r"^\s*([^=]+?)\s*=\s*([-+0-9.eE]+)\s*:\s*([-+0-9.eE]+)\s*:\s*([-+0-9.eE]+)\s*$")
+# A value of three ':'-separated parts is a range, numbers or not: "1:e:1" or "0:nan:1" is a
+# bad range (refused, naming the key), not a plain string override.
+_RANGE = re.compile(r"^\s*([^=]+?)\s*=([^:]*):([^:]*):([^:]*)$")
+# At most this many runs (swept values x --runs) in one sweep: ~1-10 s each on two workers, a
+# thousand is an afternoon; more is a typo in A:B:STEP (0:1:1e-6 asks for a million).
+MAX_SWEEP_RUNS = 1000
 
 # Scalar report fields written to the CSV, in this order (the report's dicts are flattened).
 REPORT_FIELDS = (
@@ -75,8 +80,24 @@ class SweepSpec:
     overrides: tuple[tuple[str, object], ...]  # plain --set values, applied to every run
 
 
-def parse_sweep_sets(sets) -> SweepSpec:
-    """Split ``--set`` strings into the swept key (A:B:STEP, inclusive of B) and plain overrides."""
+def _range_numbers(key: str, parts) -> tuple[float, float, float]:
+    from autonomy.scenario import ScenarioError
+
+    text = ":".join(p.strip() for p in parts)
+    try:
+        a, b, step = (float(p) for p in parts)
+    except ValueError:
+        raise ScenarioError("--set", key, f"expected A:B:STEP, three numbers, got {text!r}") from None
+    if not all(math.isfinite(v) for v in (a, b, step)):
+        raise ScenarioError("--set", key, f"A:B:STEP must be finite numbers, got {text!r}")
+    if step <= 0 or b < a:
+        raise ScenarioError("--set", key, f"expected A:B:STEP with A <= B and STEP > 0, got {text!r}")
+    return a, b, step
+
+
+def parse_sweep_sets(sets, runs: int = 1) -> SweepSpec:
+    """Split ``--set`` strings into the swept key (A:B:STEP, inclusive of B) and plain overrides;
+    at most MAX_SWEEP_RUNS values x ``runs``."""
     from autonomy.scenario import ScenarioError, parse_override
 
     key, values, plain = None, None, []
@@ -87,14 +108,17 @@ def parse_sweep_sets(sets) -> SweepSpec:
             continue
         if key is not None:
             raise ScenarioError("--set", s, f"only one swept key per sweep (already sweeping {key})")
-        a, b, step = (float(g) for g in m.groups()[1:])
-        if step <= 0 or b < a:
-            raise ScenarioError("--set", s, "expected A:B:STEP with A <= B and STEP > 0")
-        n = int(math.floor((b - a) / step + 1e-9)) + 1
+        key = m.group(1).strip()
+        a, b, step = _range_numbers(key, m.groups()[1:])
+        span = (b - a) / step  # inf for 0:1e308:1e-300
+        n = math.floor(span + 1e-9) + 1 if math.isfinite(span) else math.inf
+        if n * runs > MAX_SWEEP_RUNS:  # before the values are made: 0:1e12:1 would fill the memory
+            raise ScenarioError("--set", key, f"{n} values x {runs} runs = {n * runs} runs; at most "
+                                f"{MAX_SWEEP_RUNS} in one sweep (a larger STEP or fewer --runs)")
         vals = [round(a + i * step, 10) for i in range(n)]
         if all(float(v).is_integer() for v in (a, b, step)):
             vals = [int(v) for v in vals]
-        key, values = m.group(1).strip(), tuple(vals)
+        values = tuple(vals)
     if key is None:
         raise ScenarioError("--set", "-", "sweep needs one --set KEY=A:B:STEP")
     return SweepSpec(key, values, tuple(plain))
@@ -364,13 +388,20 @@ def run_sweep(args, scenario=None) -> int:
     """The ``sweep`` command (``scenario`` unused: each point is loaded with its own overrides)."""
     from autonomy.scenario import load_scenario, resolve_scenario_path
 
+    from daemon.outputs import check_output_dir
+
     sets = getattr(args, "sweep_set", None) or getattr(args, "set", None) or []
-    spec = parse_sweep_sets(sets)
+    spec = parse_sweep_sets(sets, args.runs)
+    out = check_output_dir(args.out, "-o")
     name = args.scenario or "dtu-paper"
-    base = load_scenario(resolve_scenario_path(name), overrides=dict(spec.overrides))  # fail fast on bad input
+    path = resolve_scenario_path(name)
+    base = load_scenario(path, overrides=dict(spec.overrides))  # fail fast on bad input
+    for v in spec.values:
+        # Every swept value as `simulate --set` checks it, here: in a worker a bad one broke the
+        # pool (BrokenProcessPool) and lost the whole sweep.  ~3 ms each.
+        load_scenario(path, overrides=dict(spec.overrides) | {spec.key: v})
     jobs = sweep_jobs(name, spec, args.runs, base.planner.seed)
     rows = run_jobs(jobs, args.jobs, f"sweep {spec.key}")
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "sweep.csv", rows)
     figs = write_figures(out, spec.key, rows)

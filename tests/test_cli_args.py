@@ -76,3 +76,46 @@ def test_negative_integers_are_refused_before_any_work(capsys, monkeypatch, argv
     assert main(argv) == 2
     line = _one_line(capsys)
     assert f"{option}: " in line and ("must be >= " in line or "expected an integer" in line)
+
+
+@pytest.fixture
+def no_sweep_runs(monkeypatch):
+    import sitl.sweep
+
+    def no_runs(*a, **kw):  # the old code started the workers (a bad value: BrokenProcessPool, exit 1)
+        raise AssertionError("the sweep ran before its input was checked")
+
+    monkeypatch.setattr(sitl.sweep, "run_jobs", no_runs)
+
+
+@pytest.mark.parametrize("swept, needle", [
+    ("planner.collision_risk_threshold=0.5:2:0.5", "planner.collision_risk_threshold: must be within (0, 1), got 1.0"),
+    ("planner.milestones=4:e:1", "planner.milestones: expected A:B:STEP, three numbers"),
+    ("planner.milestones=a:b:c", "planner.milestones: expected A:B:STEP, three numbers"),
+    ("planner.milestones=0:nan:1", "planner.milestones: A:B:STEP must be finite"),
+    ("planner.milestones=1:inf:1", "planner.milestones: A:B:STEP must be finite"),
+    ("planner.milestones=6:4:1", "planner.milestones: expected A:B:STEP with A <= B and STEP > 0"),
+    ("planner.milestones=4:6:0", "planner.milestones: expected A:B:STEP with A <= B and STEP > 0"),
+    ("planner.milestones=0:1e5:1", "planner.milestones: 100001 values x 1 runs"),
+    ("planner.milestones=0:1e308:1e-300", "planner.milestones: inf values"),
+])
+def test_sweep_ranges_and_every_swept_value_are_checked_first(capsys, tmp_path, no_sweep_runs, swept, needle):
+    assert main(["sweep", "--set", swept, "-o", str(tmp_path / "out")]) == 2
+    line = _one_line(capsys)
+    assert needle in line, line
+    assert not (tmp_path / "out").exists()
+
+
+def test_sweep_points_times_runs_are_capped(capsys, tmp_path, no_sweep_runs):
+    from sitl.sweep import MAX_SWEEP_RUNS
+
+    assert main(["sweep", "--set", "planner.milestones=1:200:1", "--runs", "10", "-o", str(tmp_path)]) == 2
+    assert f"200 values x 10 runs = 2000 runs; at most {MAX_SWEEP_RUNS} in one sweep" in _one_line(capsys)
+
+
+@pytest.mark.parametrize("out, needle", [("file", "exists and is not a directory"), ("file/sub", "is not a directory")])
+def test_sweep_output_that_cannot_be_a_directory_is_refused_first(capsys, tmp_path, no_sweep_runs, out, needle):
+    (tmp_path / "file").write_text("")
+    assert main(["sweep", "--set", "planner.milestones=4:6:1", "-o", str(tmp_path / out)]) == 2
+    line = _one_line(capsys)
+    assert line.startswith(f"uav-survey: -o {tmp_path / out}: ") and needle in line
