@@ -84,9 +84,14 @@ def cmd_plan(args) -> int:
     from autonomy.mdp import configure
     from sitl.simulate import plan_for
 
+    _check_plan_outputs(args)
     # The tour that flies: with the MDP arbiter the simulator and the daemon plan at the policy's
     # collision-risk threshold unless it is set (autonomy.mdp.configure), and so does this.
     scenario, _, _ = configure(_load(args), tune_planner=True)
+    if args.out_dir:
+        from daemon.outputs import check_file_name
+
+        check_file_name(scenario.name, "--out-dir: the scenario's name")
     t0 = time.perf_counter()
     plan = plan_for(scenario)
     plan_time_s = time.perf_counter() - t0
@@ -124,6 +129,18 @@ def cmd_plan(args) -> int:
     return EXIT_OK
 
 
+def _check_plan_outputs(args) -> None:
+    """Where `plan` will write, checked before it plans (it wrote only after planning)."""
+    from daemon.outputs import check_figure_file, check_output_dir, check_output_file
+
+    if args.output:
+        check_output_file(args.output, "-o")
+    if args.plot:
+        check_figure_file(args.plot, "--plot")
+    if args.out_dir:
+        check_output_dir(args.out_dir, "--out-dir")
+
+
 def _plot_plan(path, scenario, plan):
     from sitl.plots import plot_plan
 
@@ -139,6 +156,10 @@ def cmd_simulate(args) -> int:
 
     if not (math.isfinite(args.reaction_s) and 0.0 <= args.reaction_s <= 10.0):
         raise CliError("--reaction-s: must be between 0 and 10 seconds")
+    if args.plot:  # checked before the flight: matplotlib tells only when it saves
+        from daemon.outputs import check_figure_file
+
+        check_figure_file(args.plot, "--plot")
     scenario = _load(args)
     result = run_simulation(scenario, config=SimConfig(seed=args.seed, command_latency_s=args.reaction_s))
     rep = result.report

@@ -28,3 +28,44 @@ def check_output_dir(path, option: str) -> Path:
     if not os.access(base, os.W_OK | os.X_OK):
         raise CliError(f"{option} {out}: {base} is not writable")
     return out
+
+
+def check_output_file(path, option: str) -> Path:
+    """A file to write: its directory must exist (nothing here makes it) and be writable, and the
+    path must not be a directory."""
+    from daemon.cli import CliError
+
+    out = Path(path)
+    if out.is_dir():
+        raise CliError(f"{option} {out}: is a directory")
+    parent = out.absolute().parent
+    if not parent.is_dir():
+        raise CliError(f"{option} {out}: {'no directory' if not parent.exists() else 'not a directory:'} {parent}")
+    if not os.access(parent, os.W_OK | os.X_OK) or (out.exists() and not os.access(out, os.W_OK)):
+        raise CliError(f"{option} {out}: not writable")
+    return out
+
+
+def check_figure_file(path, option: str) -> Path:
+    """``check_output_file``, and a file type matplotlib writes (it tells only when saving, after
+    the work); no suffix is fine (matplotlib then writes PNG)."""
+    from daemon.cli import CliError
+
+    out = check_output_file(path, option)
+    kind = out.suffix[1:].lower()
+    if kind:
+        from matplotlib.figure import Figure
+
+        known = Figure().canvas.get_supported_filetypes()
+        if kind not in known:
+            raise CliError(f"{option} {out}: matplotlib cannot write .{kind} files (it writes {', '.join(sorted(known))})")
+    return out
+
+
+def check_file_name(name: str, what: str) -> str:
+    """``name`` used as a file name inside an output directory: one path component."""
+    from daemon.cli import CliError
+
+    if not name or name in (".", "..") or "/" in name or "\0" in name:
+        raise CliError(f"{what} {name!r}: cannot be a file name (it names the output files); set another name")
+    return name

@@ -119,3 +119,33 @@ def test_sweep_output_that_cannot_be_a_directory_is_refused_first(capsys, tmp_pa
     assert main(["sweep", "--set", "planner.milestones=4:6:1", "-o", str(tmp_path / out)]) == 2
     line = _one_line(capsys)
     assert line.startswith(f"uav-survey: -o {tmp_path / out}: ") and needle in line
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["plan", "-o", "{tmp}"], "-o {tmp}: is a directory"),
+    (["plan", "-o", "{tmp}/missing/plan.json"], "-o {tmp}/missing/plan.json: no directory {tmp}/missing"),
+    (["plan", "--plot", "{tmp}/plan.xyz"], "--plot {tmp}/plan.xyz: matplotlib cannot write .xyz files"),
+    (["plan", "--plot", "{tmp}/file/plan.png"], "--plot {tmp}/file/plan.png: not a directory: {tmp}/file"),
+    (["plan", "--out-dir", "{tmp}/file"], "--out-dir {tmp}/file: exists and is not a directory"),
+    (["plan", "--out-dir", "{tmp}/file/sub"], "--out-dir {tmp}/file/sub: {tmp}/file is not a directory"),
+    (["plan", "--set", "name=a/b", "--out-dir", "{tmp}/out"], "--out-dir: the scenario's name 'a/b': cannot be a file name"),
+    (["plan", "--set", "name=..", "--out-dir", "{tmp}/out"], "--out-dir: the scenario's name '..': cannot be a file name"),
+    (["simulate", "--plot", "{tmp}/flight.xyz"], "--plot {tmp}/flight.xyz: matplotlib cannot write .xyz files"),
+    (["simulate", "--plot", "{tmp}/missing/flight.png"], "--plot {tmp}/missing/flight.png: no directory {tmp}/missing"),
+])
+def test_plan_and_simulate_outputs_are_checked_before_planning(capsys, tmp_path, monkeypatch, argv, needle):
+    import sitl.simulate
+
+    def no_work(*a, **kw):  # the old code planned / flew, then failed writing: internal error, exit 1
+        raise AssertionError("planned or flew before the output was checked")
+
+    monkeypatch.setattr(sitl.simulate, "plan_for", no_work)
+    monkeypatch.setattr(sitl.simulate, "run_simulation", no_work)
+    (tmp_path / "file").write_text("")
+    assert main([a.format(tmp=tmp_path) for a in argv]) == 2
+    err = capsys.readouterr().err
+    # The name is known once the scenario is loaded: its warnings (dtu-paper has one) come first.
+    *warnings, line = err.strip().splitlines()
+    assert all(w.startswith("warning: ") for w in warnings) and (not warnings or "name=" in argv[2]), err
+    assert line.startswith(f"uav-survey: {needle.format(tmp=tmp_path)}"), line
+    assert "Traceback" not in err
