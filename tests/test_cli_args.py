@@ -149,3 +149,24 @@ def test_plan_and_simulate_outputs_are_checked_before_planning(capsys, tmp_path,
     assert all(w.startswith("warning: ") for w in warnings) and (not warnings or "name=" in argv[2]), err
     assert line.startswith(f"uav-survey: {needle.format(tmp=tmp_path)}"), line
     assert "Traceback" not in err
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--vehicle", "a/b", "--once"], "uav-survey: --vehicle: vehicle id 'a/b' is not a valid key-expression chunk"),
+    (["--vehicle", "a*"], "uav-survey: --vehicle: vehicle id 'a*' is not a valid key-expression chunk"),
+    (["--vehicle", "", "--command", "pause"], "uav-survey: --vehicle: vehicle id '' is not a valid key-expression chunk"),
+    (["--duration", "nan"], "uav-survey status: argument --duration: must be a finite number > 0, got 'nan'"),
+    (["--duration", "-1"], "uav-survey status: argument --duration: must be a finite number > 0, got '-1'"),
+    (["--duration", "0"], "uav-survey status: argument --duration: must be a finite number > 0, got '0'"),
+])
+def test_status_vehicle_and_duration_are_checked_before_connecting(capsys, monkeypatch, argv, needle):
+    import daemon.status
+
+    def no_session(*a, **kw):  # the old code followed a key that never comes, or failed inside Zenoh (exit 1)
+        raise AssertionError("connected before the arguments were checked")
+
+    monkeypatch.setattr(daemon.status, "run_status_view", no_session)
+    monkeypatch.setattr(daemon.status, "send_command", no_session)
+    monkeypatch.setattr("zenoh.open", no_session)
+    assert main(["status", *argv]) == 2
+    assert _one_line(capsys).startswith(needle)
