@@ -17,34 +17,58 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 
 
+# Which actions each option is for: given to another one it is refused (policy show --iterations 5
+# showed the policy and said nothing).  Filled by add_policy_arguments: dest -> (flag, actions, default).
+_FOR: dict[str, tuple[str, tuple[str, ...], object]] = {}
+
+
 def add_policy_arguments(parser) -> None:
+    from daemon.argtypes import positive_int
     from sitl.policy_train import TrainConfig
 
     d = TrainConfig()
     parser.add_argument("action", choices=("show", "train", "compare"))
-    parser.add_argument("--policy", type=Path, help="policy file to show/compare (default: the shipped one)")
-    parser.add_argument("--states", type=int, default=25, help="show: how many states (most visited first)")
-    parser.add_argument("--all", action="store_true", help="show: every state")
-    parser.add_argument("--state", dest="state_index", type=int,
-                        help="show: one state (the N of a decision's '[mdp state N]'): its words and every action")
-    parser.add_argument("--iterations", type=int, default=d.iterations, help="train: cross-entropy iterations")
-    parser.add_argument("--population", type=int, default=d.population, help="train: candidates per iteration")
-    parser.add_argument("--train", dest="n_train", type=int, default=d.n_train, help="train: training scenarios")
-    parser.add_argument("--validation", dest="n_validation", type=int, default=d.n_validation,
-                        help="train: validation scenarios")
-    parser.add_argument("--repeats", type=int, default=d.model_repeats, help="train: exploration rollouts per scenario")
-    parser.add_argument("--workers", type=int, default=d.workers, help="parallel simulator processes")
-    parser.add_argument("--seed", type=int, default=d.seed)
-    parser.add_argument("--max-time", dest="max_time_s", type=float, default=d.max_time_s,
-                        help="simulated seconds per rollout")
-    parser.add_argument("--out", type=Path, help="train: policy file to write (default: the shipped one)")
-    parser.add_argument("--plot", type=Path, default=Path("policy-learning-curve.png"), help="train: learning curve PNG")
-    parser.add_argument("--scenarios", type=int, default=100, help="compare: validation scenarios")
-    parser.add_argument("--json", action="store_true", help="compare/train: print the comparison as JSON")
+
+    def option(actions: str, *flags, default=None, **kw):
+        # SUPPRESS: an option not given leaves no attribute, so run_policy tells given from default.
+        a = parser.add_argument(*flags, default=argparse.SUPPRESS, **kw)
+        _FOR[a.dest] = (flags[0], tuple(actions.split("/")), default)
+
+    option("show/compare", "--policy", type=Path, help="policy file to show/compare (default: the shipped one)")
+    option("show", "--states", type=positive_int, default=25, help="show: how many states (most visited first)")
+    option("show", "--all", action="store_true", default=False, help="show: every state")
+    option("show", "--state", dest="state_index", type=int,
+           help="show: one state (the N of a decision's '[mdp state N]'): its words and every action")
+    option("train", "--iterations", type=int, default=d.iterations, help="train: cross-entropy iterations")
+    option("train", "--population", type=int, default=d.population, help="train: candidates per iteration")
+    option("train", "--train", dest="n_train", type=int, default=d.n_train, help="train: training scenarios")
+    option("train", "--validation", dest="n_validation", type=int, default=d.n_validation,
+           help="train: validation scenarios")
+    option("train", "--repeats", type=int, default=d.model_repeats, help="train: exploration rollouts per scenario")
+    option("train/compare", "--workers", type=int, default=d.workers, help="train/compare: parallel simulator processes")
+    option("train", "--seed", type=int, default=d.seed, help="train: the seed")
+    option("train/compare", "--max-time", dest="max_time_s", type=float, default=d.max_time_s,
+           help="train/compare: simulated seconds per rollout")
+    option("train", "--out", type=Path, help="train: policy file to write (default: the shipped one)")
+    option("train", "--plot", type=Path, default=Path("policy-learning-curve.png"), help="train: learning curve PNG")
+    option("compare", "--scenarios", type=int, default=100, help="compare: validation scenarios")
+    option("train/compare", "--json", action="store_true", default=False, help="compare/train: print the comparison as JSON")
+
+
+def _options_for_action(args) -> None:
+    """Refuse an option given to an action it is not for; set the defaults of the others."""
+    from daemon.cli import CliError
+
+    for dest, (flag, actions, default) in _FOR.items():
+        if not hasattr(args, dest):
+            setattr(args, dest, default)
+        elif args.action not in actions:
+            raise CliError(f"policy {args.action}: {flag} is for policy {' and '.join(actions)} only")
 
 
 def _load(args):
@@ -200,4 +224,5 @@ def _compare(args) -> int:
 
 
 def run_policy(args) -> int:
+    _options_for_action(args)
     return {"show": _show, "train": _train, "compare": _compare}[args.action](args)

@@ -170,3 +170,33 @@ def test_status_vehicle_and_duration_are_checked_before_connecting(capsys, monke
     monkeypatch.setattr("zenoh.open", no_session)
     assert main(["status", *argv]) == 2
     assert _one_line(capsys).startswith(needle)
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["show", "--states", "-1"], "uav-survey policy: argument --states: must be >= 1, got -1"),
+    (["show", "--states", "0"], "uav-survey policy: argument --states: must be >= 1, got 0"),
+    (["show", "--iterations", "5"], "uav-survey: policy show: --iterations is for policy train only"),
+    (["show", "--out", "p.json"], "uav-survey: policy show: --out is for policy train only"),
+    (["show", "--workers", "2"], "uav-survey: policy show: --workers is for policy train and compare only"),
+    (["compare", "--states", "3"], "uav-survey: policy compare: --states is for policy show only"),
+    (["train", "--policy", "p.json"], "uav-survey: policy train: --policy is for policy show and compare only"),
+])
+def test_policy_options_are_checked_for_the_action(capsys, monkeypatch, argv, needle):
+    import sitl.policy_cli
+
+    def no_work(*a, **kw):  # the old code showed the policy (exit 0) or trained / compared, ignoring the option
+        raise AssertionError("the action ran with an option it is not for")
+
+    for name in ("_show", "_train", "_compare"):
+        monkeypatch.setattr(sitl.policy_cli, name, no_work)
+    assert main(["policy", *argv]) == 2
+    assert _one_line(capsys).startswith(needle)
+
+
+def test_policy_defaults_still_reach_the_action(monkeypatch):
+    import sitl.policy_cli
+
+    seen = {}
+    monkeypatch.setattr(sitl.policy_cli, "_show", lambda a: seen.update(vars(a)) or 0)
+    assert main(["policy", "show", "--all"]) == 0
+    assert seen["states"] == 25 and seen["all"] is True and seen["policy"] is None and seen["state_index"] is None
