@@ -193,14 +193,24 @@ def cmd_bench(args) -> int:
     from sitl import bench
 
     names = [args.name] if args.name else list(bench.BENCHMARKS)
+    unknown = [n for n in names if n not in bench.BENCHMARKS]
+    if unknown:
+        raise CliError(f"bench: unknown benchmark {unknown[0]!r} (have: {', '.join(bench.BENCHMARKS)})")
+    from sitl.run import _Signalled, restore_signals, stop_on_signals
+
+    # Benchmarks start children (bench daemon: the daemon, in a session of its own): a signal
+    # must reach the with/finally that stops them, as in `uav-survey sitl`.
+    handlers = stop_on_signals()
     results = {}
-    for name in names:
-        fn = bench.BENCHMARKS.get(name)
-        if fn is None:
-            raise CliError(f"bench: unknown benchmark {name!r} (have: {', '.join(bench.BENCHMARKS)})")
-        results[name] = fn()
-        if not args.json:
-            print(bench.format_result(name, results[name]))
+    try:
+        for name in names:
+            results[name] = bench.BENCHMARKS[name]()
+            if not args.json:
+                print(bench.format_result(name, results[name]))
+    except _Signalled as e:
+        raise CliError(f"bench {name}: interrupted by {e}", status=128 + e.signum) from None
+    finally:
+        restore_signals(handlers)
     if args.json:
         print(json.dumps(results[names[0]] if len(names) == 1 else results, indent=2))
     return EXIT_OK

@@ -161,6 +161,22 @@ def _stop_on_signal(signum, _frame) -> None:
     raise _Signalled(signum)
 
 
+def stop_on_signals() -> dict:
+    """SIGINT and SIGTERM raise ``_Signalled`` from here on, so that the ``finally`` / ``__exit__``
+    that stops the children runs (SIGTERM's default kills this process alone and leaves them, in
+    sessions of their own, running).  The old handlers, to put back; none off the main thread
+    (signal handlers are the main thread's)."""
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+    return {sig: signal.signal(sig, _stop_on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+
+def restore_signals(handlers: dict) -> None:
+    """Put back what ``stop_on_signals`` replaced."""
+    for sig, h in handlers.items():
+        signal.signal(sig, h)
+
+
 def run_sitl(args, scenario) -> int:
     from autonomy.coverage import flight_metrics, flight_report, flight_report_json
     from autonomy.scenario import resolve_scenario_path
@@ -249,11 +265,8 @@ def run_sitl(args, scenario) -> int:
     cwd = str(Path(__file__).resolve().parents[1])
     timeout_s = args.timeout or 1200.0 / args.speedup + 60.0
     result = "timeout"
-    # SIGTERM (timeout(1), CI, systemd) stops the stack as SIGINT does: the children run in
-    # sessions of their own, so nothing else would stop them.
-    handlers = {}
-    if threading.current_thread() is threading.main_thread():
-        handlers = {sig: signal.signal(sig, _stop_on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    # SIGTERM (timeout(1), CI, systemd) stops the stack as SIGINT does.
+    handlers = stop_on_signals()
     signalled = None
     try:
         for name in ("emulator", "feed", "daemon"):
@@ -315,8 +328,7 @@ def run_sitl(args, scenario) -> int:
             pass
         for f in logs.values():
             f.close()
-        for sig, h in handlers.items():
-            signal.signal(sig, h)
+        restore_signals(handlers)
     if result not in ("complete", "returning"):
         tail = ""
         for name in ("daemon", "feed", "emulator"):
