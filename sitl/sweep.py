@@ -386,6 +386,7 @@ def trend(rows: list[dict], field: str, n_boot: int = 2000, seed: int = 0) -> di
 
 def run_sweep(args, scenario=None) -> int:
     """The ``sweep`` command (``scenario`` unused: each point is loaded with its own overrides)."""
+    from autonomy.coverage import finite_or_null
     from autonomy.scenario import load_scenario, resolve_scenario_path
 
     from daemon.outputs import check_output_dir
@@ -417,6 +418,7 @@ def run_sweep(args, scenario=None) -> int:
               f"(95% {t['slope_lo']:+.3g} .. {t['slope_hi']:+.3g}), Spearman {t['spearman']:+.2f} "
               f"(p {t['p_value']:.3f}): {sure}")
     if trends:
-        (out / "trend.json").write_text(json.dumps(trends, indent=1))
+        # Strict JSON: a trend over runs with no obstacle has inf / nan in it (null here).
+        (out / "trend.json").write_text(json.dumps(finite_or_null(trends), indent=1, allow_nan=False))
     print(f"wrote {out / 'sweep.csv'} ({len(rows)} runs, {len(failed)} failed), " + ", ".join(p.name for p in figs))
     return 0
