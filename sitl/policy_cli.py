@@ -28,7 +28,7 @@ _FOR: dict[str, tuple[str, tuple[str, ...], object]] = {}
 
 
 def add_policy_arguments(parser) -> None:
-    from daemon.argtypes import positive_int
+    from daemon.argtypes import non_negative_int, positive_float, positive_int
     from sitl.policy_train import TrainConfig
 
     d = TrainConfig()
@@ -44,19 +44,19 @@ def add_policy_arguments(parser) -> None:
     option("show", "--all", action="store_true", default=False, help="show: every state")
     option("show", "--state", dest="state_index", type=int,
            help="show: one state (the N of a decision's '[mdp state N]'): its words and every action")
-    option("train", "--iterations", type=int, default=d.iterations, help="train: cross-entropy iterations")
-    option("train", "--population", type=int, default=d.population, help="train: candidates per iteration")
-    option("train", "--train", dest="n_train", type=int, default=d.n_train, help="train: training scenarios")
-    option("train", "--validation", dest="n_validation", type=int, default=d.n_validation,
+    option("train", "--iterations", type=non_negative_int, default=d.iterations, help="train: cross-entropy iterations")
+    option("train", "--population", type=positive_int, default=d.population, help="train: candidates per iteration")
+    option("train", "--train", dest="n_train", type=positive_int, default=d.n_train, help="train: training scenarios")
+    option("train", "--validation", dest="n_validation", type=positive_int, default=d.n_validation,
            help="train: validation scenarios")
-    option("train", "--repeats", type=int, default=d.model_repeats, help="train: exploration rollouts per scenario")
-    option("train/compare", "--workers", type=int, default=d.workers, help="train/compare: parallel simulator processes")
-    option("train", "--seed", type=int, default=d.seed, help="train: the seed")
-    option("train/compare", "--max-time", dest="max_time_s", type=float, default=d.max_time_s,
+    option("train", "--repeats", type=positive_int, default=d.model_repeats, help="train: exploration rollouts per scenario")
+    option("train/compare", "--workers", type=positive_int, default=d.workers, help="train/compare: parallel simulator processes")
+    option("train", "--seed", type=non_negative_int, default=d.seed, help="train: the seed")
+    option("train/compare", "--max-time", dest="max_time_s", type=positive_float, default=d.max_time_s,
            help="train/compare: simulated seconds per rollout")
     option("train", "--out", type=Path, help="train: policy file to write (default: the shipped one)")
     option("train", "--plot", type=Path, default=Path("policy-learning-curve.png"), help="train: learning curve PNG")
-    option("compare", "--scenarios", type=int, default=100, help="compare: validation scenarios")
+    option("compare", "--scenarios", type=positive_int, default=100, help="compare: validation scenarios")
     option("train/compare", "--json", action="store_true", default=False, help="compare/train: print the comparison as JSON")
 
 

@@ -180,6 +180,16 @@ def test_status_vehicle_and_duration_are_checked_before_connecting(capsys, monke
     (["show", "--workers", "2"], "uav-survey: policy show: --workers is for policy train and compare only"),
     (["compare", "--states", "3"], "uav-survey: policy compare: --states is for policy show only"),
     (["train", "--policy", "p.json"], "uav-survey: policy train: --policy is for policy show and compare only"),
+    # Counts and times of train / compare (0 candidates, 0 scenarios, a nan rollout length ran on).
+    (["train", "--population", "0"], "uav-survey policy: argument --population: must be >= 1, got 0"),
+    (["train", "--train", "0"], "uav-survey policy: argument --train: must be >= 1, got 0"),
+    (["train", "--validation", "0"], "uav-survey policy: argument --validation: must be >= 1, got 0"),
+    (["train", "--repeats", "0"], "uav-survey policy: argument --repeats: must be >= 1, got 0"),
+    (["train", "--iterations", "-1"], "uav-survey policy: argument --iterations: must be >= 0, got -1"),
+    (["train", "--seed", "-1"], "uav-survey policy: argument --seed: must be >= 0, got -1"),
+    (["train", "--max-time", "nan"], "uav-survey policy: argument --max-time: must be a finite number > 0"),
+    (["compare", "--scenarios", "0"], "uav-survey policy: argument --scenarios: must be >= 1, got 0"),
+    (["compare", "--workers", "0"], "uav-survey policy: argument --workers: must be >= 1, got 0"),
 ])
 def test_policy_options_are_checked_for_the_action(capsys, monkeypatch, argv, needle):
     import sitl.policy_cli
