@@ -45,14 +45,27 @@ def _write(tmp_path, text):
     ("[failsafe]\nwhat = 1\n", "failsafe.what"),
     ("[zenoh]\nmode = 'router'\n", "zenoh.mode"),
     ("[zenoh]\nconnect = 'tcp/127.0.0.1:1'\n", "zenoh.connect"),
-    ("[planner]\nno_such_key = 3\n", "planner"),
+    ("[planner]\nno_such_key = 3\n", "planner.no_such_key"),
     ("loop_hz = nan\n", "loop_hz"),
+    # Every rate, period and timeout bounded (loop_hz = 1e300 spun the daemon deaf to SIGTERM).
+    ("loop_hz = 1e300\n", "loop_hz"), ("loop_hz = 1e4\n", "loop_hz"), ("loop_hz = 100.5\n", "loop_hz"),
+    ("loop_hz = 1e-300\n", "loop_hz"), ("loop_hz = 0\n", "loop_hz"),
+    ("status_hz = 1e300\n", "status_hz"), ("status_hz = 51\n", "status_hz"), ("status_hz = 1e-9\n", "status_hz"),
+    ("clock_scale = 1e300\n", "clock_scale"),
+    ("[autopilot]\ntimeout_s = 1e300\n", "autopilot.timeout_s"),
+    ("[autopilot]\nheartbeat_timeout_s = 1e300\n", "autopilot.heartbeat_timeout_s"),
+    ("[autopilot]\nreconnect_after_s = 1e300\n", "autopilot.reconnect_after_s"),
+    ("[autopilot]\nmission_audit_s = 1e300\n", "autopilot.mission_audit_s"),
+    ("[autopilot]\nmission_audit_s = 0.001\n", "autopilot.mission_audit_s"),
+    ("[autopilot]\nupload_attempts = 1000000\n", "autopilot.upload_attempts"),
+    ("[failsafe]\nfeed_timeout_s = 1e300\n", "failsafe.feed_timeout_s"),
 ])
 def test_bad_configs_name_the_key(tmp_path, text, key):
     with pytest.raises(ConfigError) as e:
         load_config(_write(tmp_path, text))
     msg = str(e.value)
     assert "\n" not in msg and str(tmp_path / "d.toml") in msg and key in msg
+    assert e.value.key == key
 
 
 def test_missing_and_relative(tmp_path):
@@ -191,24 +204,6 @@ def _raw(autopilot: dict | None = None, **top) -> dict:
 
 # -- rates, periods, timeouts --------------------------------------------------
 
-
-@pytest.mark.parametrize("text, key", [
-    ("loop_hz = 1e300\n", "loop_hz"), ("loop_hz = 1e4\n", "loop_hz"), ("loop_hz = 100.5\n", "loop_hz"),
-    ("loop_hz = 1e-300\n", "loop_hz"), ("loop_hz = 0\n", "loop_hz"),
-    ("status_hz = 1e300\n", "status_hz"), ("status_hz = 51\n", "status_hz"), ("status_hz = 1e-9\n", "status_hz"),
-    ("clock_scale = 1e300\n", "clock_scale"),
-    ("[autopilot]\ntimeout_s = 1e300\n", "autopilot.timeout_s"),
-    ("[autopilot]\nheartbeat_timeout_s = 1e300\n", "autopilot.heartbeat_timeout_s"),
-    ("[autopilot]\nreconnect_after_s = 1e300\n", "autopilot.reconnect_after_s"),
-    ("[autopilot]\nmission_audit_s = 1e300\n", "autopilot.mission_audit_s"),
-    ("[autopilot]\nmission_audit_s = 0.001\n", "autopilot.mission_audit_s"),
-    ("[autopilot]\nupload_attempts = 1000000\n", "autopilot.upload_attempts"),
-    ("[failsafe]\nfeed_timeout_s = 1e300\n", "failsafe.feed_timeout_s"),
-])
-def test_rates_and_timeouts_are_bounded(tmp_path, text, key):
-    with pytest.raises(ConfigError) as e:
-        load_config(_write(tmp_path, text))
-    assert e.value.key == key and "\n" not in str(e.value)
 
 
 @pytest.mark.parametrize("speedup", [0.01, 0.5, 1.0, 3.0, 10.0, 100.0])
