@@ -60,6 +60,7 @@ from daemon.vehicle import (
     MODE_AUTO,
     MODE_LOITER,
     MODE_RTL,
+    CommandDenied,
     MissionUploadError,
     VehicleError,
     VehicleLink,
@@ -362,11 +363,7 @@ class Daemon:
         snap = v.snapshot if v else None
         if snap is not None and snap.connected and snap.flying and fs != "continue" \
                 and self.state in ("flying", "paused"):
-            try:
-                await wait_for(v.set_mode(MODE_LOITER if fs == "loiter" else MODE_RTL), 2.0)
-                self.event("warning", f"daemon stopping: failsafe {fs}")
-            except (VehicleError, asyncio.TimeoutError) as e:
-                self.event("error", f"daemon stopping: failsafe {fs} failed: {e}")
+            await self._failsafe_mode(fs, "daemon stopping", timeout_s=2.0)
         else:
             self.event("info", "daemon stopping: the aircraft stays on its last good mission")
         self.save_progress(force=True)
@@ -798,12 +795,43 @@ class Daemon:
             self.event("error", f"autonomy step failed {n} times in a row: the aircraft flies its last good "
                        f"mission unprotected (failsafe daemon_loss = {fs})")
             return
-        try:
-            await self.vehicle.set_mode(MODE_LOITER if fs == "loiter" else MODE_RTL)
-            self.set_state("paused" if fs == "loiter" else "returning",
-                           f"autonomy step failed {n} times in a row: failsafe {fs}")
-        except VehicleError as exc:
-            self.event("error", f"autonomy step failed {n} times in a row; failsafe {fs} failed: {exc}")
+        mode = await self._failsafe_mode(fs, f"autonomy step failed {n} times in a row")
+        if mode is not None:
+            self.set_state("paused" if mode == MODE_LOITER else "returning",
+                           f"autonomy step failed {n} times in a row: failsafe {fs}"
+                           + ("" if mode == (MODE_LOITER if fs == "loiter" else MODE_RTL) else
+                              f" refused, {'LOITER' if mode == MODE_LOITER else 'RTL'} instead"))
+
+    async def _failsafe_mode(self, fs: str, why: str, timeout_s: float | None = None) -> int | None:
+        """The failsafe ``fs`` ("loiter" or "return") applied: its mode (LOITER / RTL), or the other
+        safe one if the autopilot refuses it (ArduPlane refuses RTL without a home, a mode denied
+        by a parameter or a failsafe of its own: a refused RTL must not leave the aircraft in AUTO
+        with nobody protecting its mission when LOITER would hold it).  Returns the mode now
+        flown (MODE_LOITER / MODE_RTL), or None if both were refused or failed: the aircraft stays
+        in the mode it flies, which is said in an error event.  Every step is an event."""
+        v = self.vehicle
+        first = MODE_LOITER if fs == "loiter" else MODE_RTL
+        other = MODE_RTL if first == MODE_LOITER else MODE_LOITER
+        names = {MODE_LOITER: "LOITER", MODE_RTL: "RTL"}
+        errors = []
+        for mode in (first, other):
+            try:
+                call = v.set_mode(mode)
+                await (wait_for(call, timeout_s) if timeout_s is not None else call)
+            except (VehicleError, asyncio.TimeoutError) as e:
+                errors.append(f"{names[mode]}: {str(e) or 'no answer in time'}")
+                if not isinstance(e, CommandDenied):
+                    break  # no answer (the link): a second mode change would only hold the caller
+                continue
+            if mode == first:
+                self.event("warning", f"{why}: failsafe {fs} ({names[mode]})")
+            else:
+                self.event("error", f"{why}: failsafe {fs} refused ({errors[0]}): {names[mode]} instead")
+            return mode
+        snap = v.snapshot
+        self.event("error", f"{why}: failsafe {fs} failed ({'; '.join(errors)}): the aircraft stays in {snap.mode}"
+                   + (", flying its last good mission unprotected" if snap.custom_mode == MODE_AUTO else ""))
+        return None
 
     def _poke_autonomy(self) -> None:
         """Step at once (event loop thread): the feed confirmed a new track."""
@@ -1242,16 +1270,12 @@ class Daemon:
             if fs == "continue":
                 self._feed_seen = False  # warn once per outage
                 return
-            try:
-                if fs == "loiter":
-                    await self.vehicle.set_mode(MODE_LOITER)
-                    self._failsafe_paused = True
-                    self.set_state("paused", "sensor feed lost (LOITER)")
-                else:
-                    await self.vehicle.set_mode(MODE_RTL)
-                    self.set_state("returning", "sensor feed lost (RTL)")
-            except VehicleError as e:
-                self.event("error", f"feed-loss failsafe {fs} failed: {e}")
+            mode = await self._failsafe_mode(fs, "sensor feed lost")
+            if mode == MODE_LOITER:
+                self._failsafe_paused = True
+                self.set_state("paused", "sensor feed lost (LOITER)")
+            elif mode == MODE_RTL:
+                self.set_state("returning", "sensor feed lost (RTL)")
         elif alive and self.state == "paused" and self._failsafe_paused:
             snap = self.vehicle.snapshot
             if snap.custom_mode != MODE_LOITER:

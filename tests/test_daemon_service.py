@@ -544,6 +544,40 @@ async def test_a_failing_autonomy_step_is_survived_and_three_in_a_row_apply_the_
     assert d.tick_errors == errors and d.status()["tick_errors"] == errors
 
 
+async def test_a_refused_rtl_failsafe_falls_back_to_loiter_and_says_so(running):
+    """ArduPlane may refuse RTL (a mode denied, no home): the daemon_loss failsafe must then hold
+    the aircraft in LOITER, not leave it in AUTO with nobody protecting its mission, and say so --
+    for three failed steps in a row as for a stopping daemon; with LOITER refused too, it says
+    which mode the aircraft is left in."""
+    import dataclasses
+
+    em, d, client, col = running
+    assert (await _cmd(client, "start"))["ok"]
+    await async_wait_until(lambda: em.current_index >= 3, 60.0, "past the entry")
+    d.cfg = dataclasses.replace(d.cfg, failsafe=dataclasses.replace(d.cfg.failsafe, daemon_loss="return"))
+    em.deny_mode(11)  # RTL
+    real_step = d.autonomy.step
+
+    def broken(*a, **k):
+        raise RuntimeError("boom")
+
+    d.autonomy.step = broken
+    await async_wait_until(lambda: em.custom_mode == 12 and d.state == "paused", 10.0, "LOITER instead of RTL")
+    await col.told("failsafe return refused", "LOITER instead")
+    d.autonomy.step = real_step
+    assert (await _cmd(client, "resume"))["ok"] and em.custom_mode == 10 and d.state == "flying"
+    await d._on_stop()  # the daemon stopping with daemon_loss = return: RTL refused, LOITER
+    assert em.custom_mode == 12
+    await col.told("daemon stopping: failsafe return refused", "LOITER instead")
+    em.pilot_mode(10)
+    em.deny_mode(12)  # LOITER too: the aircraft stays in AUTO, and the event says so
+    await async_wait_until(lambda: d.vehicle.snapshot.custom_mode == 10, 5.0, "AUTO seen")
+    d.state = "flying"  # (the stop above ended it: stopping again from flight)
+    await d._on_stop()
+    assert em.custom_mode == 10
+    await col.told("daemon stopping: failsafe return failed", "the aircraft stays in AUTO")
+
+
 async def test_malformed_detections_change_only_drop_counters(running):
     em, d, client, col = running
     assert (await _cmd(client, "start"))["ok"]
