@@ -255,6 +255,7 @@ class Daemon:
         # (pause holds the aircraft where it is; resume must not turn the return back into the survey).
         self._resume_to = "flying"
         self._seen_mode: int | None = None  # the autopilot's mode at the last tick (mode changes are edges)
+        self._seen_armed = False  # the vehicle armed at the last tick (a disarm in flight is an edge)
         self._feed_seen = False
         self._entered = False
         self._told_unverified = False  # the last mission_suspect the events told of
@@ -852,6 +853,8 @@ class Daemon:
             return
         if self.state == "link_lost":
             self.set_state(getattr(self, "_prev_state", "flying"), "autopilot link back")
+        if self._disarmed_in_flight(v.snapshot):
+            return
         if v.mission_suspect and v.mission_changing:
             return  # a change (an operator replan) is being written: step once it is verified or undone
         if self._mission_unverified(v.mission_suspect):
@@ -900,6 +903,29 @@ class Daemon:
         for cmd in res.commands:
             await self.apply(cmd)
         self.save_progress()
+
+    def _disarmed_in_flight(self, snap) -> bool:
+        """Whether the vehicle, armed when last seen, is disarmed now while the daemon believes it
+        in the air (flying, paused, returning, complete): the autopilot rebooted (ArduPlane comes
+        back disarmed, in INITIALISING then MANUAL, its mission as it stored it or none) or the
+        flight ended.  Then nothing the autonomy would command applies -- it would step on a
+        flight that is over and refuse ``start`` for ever ("state is flying") -- so the daemon
+        says so in an error event and goes back to ``ready``: no step, no command; ``start``
+        checks the take-off and reads the vehicle's mission back (uploading the last good one
+        again if it was lost or differs) before it arms.  Edges only: the arming seen at the
+        start's heartbeat, up to a heartbeat after the state became flying, counts from then."""
+        armed, was = snap.armed, self._seen_armed
+        self._seen_armed = armed
+        if armed or not was or self.state not in ("flying", "paused", "returning", "complete"):
+            return False
+        alt = f", {snap.rel_alt_m:.0f} m above home" if math.isfinite(snap.rel_alt_m) else ""
+        self.event("error", f"the vehicle disarmed in flight (mode {snap.mode}{alt}): the autopilot rebooted or the "
+                   "flight ended; the autonomy stands by, and start checks the vehicle's mission before it flies again")
+        self._failsafe_paused = False
+        self._replaced, self._replaced_reports = None, set()  # start flies this daemon's mission again
+        self.set_state("ready", "the vehicle is disarmed")
+        self.save_progress(force=True)
+        return True
 
     def _follow_mode(self, snap) -> None:
         """The autopilot's mode is the truth, whoever changed it (the pilot's switch, another
@@ -993,7 +1019,10 @@ class Daemon:
                 log.info("mission audit: %s; asking again in %g s", e, period)
                 continue
             self.mission_audits += 1
-            if got is not None and self._replaced is None:
+            # (judged again: the read-back takes a while, and a vehicle that rebooted meanwhile has
+            # lost or kept its mission for reasons of its own: start checks it before flying again)
+            if got is not None and self._replaced is None and v.snapshot.flying \
+                    and self.state in ("flying", "paused", "complete"):
                 self._stand_by_for_foreign_mission(len(got), f"read back, its {len(got)} items differ from the "
                                                    f"{len(v.last_good)} this daemon verified")
 

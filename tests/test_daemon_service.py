@@ -578,6 +578,38 @@ async def test_a_refused_rtl_failsafe_falls_back_to_loiter_and_says_so(running):
     await col.told("daemon stopping: failsafe return failed", "the aircraft stays in AUTO")
 
 
+async def test_an_autopilot_rebooted_in_flight_is_told_and_start_flies_the_checked_mission_again(running):
+    """ArduPlane rebooted in flight comes back disarmed, INITIALISING then MANUAL, here with its
+    mission lost.  The daemon must not go on believing the aircraft flies (it stepped on it, and
+    refused start for ever: "state is flying"): an error event, state ready, no step; start
+    uploads the last good mission again (the vehicle's is not it) before it arms and flies."""
+    em, d, client, col = running
+    assert (await _cmd(client, "start"))["ok"]
+    await async_wait_until(lambda: em.current_index >= 3, 60.0, "past the entry")
+    good = list(d.vehicle.last_good)
+    with em._lock:  # the reboot loses the stored mission (storage erased, a firmware update)
+        em._mission = [em._home_item()]
+        em._do_reboot()
+    em._wake()
+    await async_wait_until(lambda: d.state == "ready", 10.0, "ready after the reboot")
+    await col.told("the vehicle disarmed in flight")
+    steps = []
+    real_step = d.autonomy.step
+    d.autonomy.step = lambda *a, **k: (steps.append(1), real_step(*a, **k))[1]
+    await async_wait_until(lambda: em.custom_mode == 0, 10.0, "MANUAL after the boot")
+    await asyncio.sleep(1.0)
+    assert steps == [] and d.state == "ready" and not em.armed  # standing by, nothing commanded
+    r = await _cmd(client, "start")
+    assert r == {"ok": True, "error": ""}, r
+    assert em.armed and em.custom_mode == 10 and d.state == "flying"
+    from daemon.vehicle import same_mission
+
+    assert len(em.mission_items()) == len(good)  # the last good mission again, not the lost one
+    assert same_mission(d.vehicle.last_good, good)
+    await col.told("is not the one this daemon uploaded")
+    await async_wait_until(lambda: len(steps) > 0, 5.0, "stepping again")
+
+
 async def test_malformed_detections_change_only_drop_counters(running):
     em, d, client, col = running
     assert (await _cmd(client, "start"))["ok"]
