@@ -188,6 +188,10 @@ class EmulatorOptions:
     # last item (PX4's transactional upload), for tests of a client written for that.
     atomic_upload: bool = False
     reboot_s: float = 1.0  # real: silent while "rebooting"
+    # SYSID_THISMAV: the system id the autopilot sends from and answers to (ArduPilot ignores a
+    # command or mission message addressed to another system id; 0 is broadcast).  Not always 1:
+    # two aircraft on one radio network, or a vehicle configured so.
+    sysid: int = 1
     max_mission_items: int = 724  # ArduPilot's limit with the default storage
     streams_hz: dict[int, float] = field(default_factory=lambda: dict(DEFAULT_STREAMS_HZ))
 
@@ -264,10 +268,16 @@ class _Peer:
 class _Link:
     """A served URL; ``mav`` packs outgoing messages (own sequence numbers)."""
 
+    sysid = 1  # the autopilot's system id (EmulatorOptions.sysid, set by set_sysid)
+
     def __init__(self, url: str):
         self.url = url
-        self.mav = M.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.mav = M.MAVLink(None, srcSystem=self.sysid, srcComponent=1)
         self.tx_bytes = 0
+
+    def set_sysid(self, sysid: int) -> None:
+        self.sysid = int(sysid)
+        self.reset_seq()
 
     def pack(self, msg) -> bytes:
         buf = msg.pack(self.mav)
@@ -275,7 +285,7 @@ class _Link:
         return buf
 
     def reset_seq(self) -> None:
-        self.mav = M.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.mav = M.MAVLink(None, srcSystem=self.sysid, srcComponent=1)
 
 
 class _UdpOut(_Link):
@@ -559,6 +569,7 @@ class ArduPlaneEmulator:
         try:
             for url in self.urls:
                 self._links.append(open_link(url))
+                self._links[-1].set_sysid(self.options.sysid)
         except Exception:
             self._close_links()
             raise
@@ -1093,7 +1104,7 @@ class ArduPlaneEmulator:
             del self.received[:1000]
         # Only messages for us (or broadcast) matter.
         tgt = getattr(msg, "target_system", 0)
-        if tgt not in (0, 1):
+        if tgt not in (0, self.options.sysid):
             return
         h = self._HANDLERS.get(name)
         if h is not None:

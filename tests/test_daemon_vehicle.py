@@ -517,3 +517,34 @@ def test_someone_elses_mission_is_judged_on_two_reports_and_the_first_holds_the_
     assert report(8, 106.0) is True and d._replaced == (8, 7) and states == ["paused"]
     assert events[0][0] == "warning" and "someone else" in events[0][1]
     assert report(10, 107.0) is True and len(events) == 1  # standing by until resume / replan
+
+
+
+async def test_another_aircrafts_heartbeats_on_the_same_link_are_not_this_vehicles(make_emulator, emu_scenario):
+    """Two aircraft on one radio network (system ids 7 and 8): only the autopilot MAVSDK found
+    is this vehicle (MAVSDK's MavlinkDirect delivers only its messages): the other's HEARTBEATs
+    must neither change the mode seen nor keep a link whose autopilot fell silent looking alive."""
+    from sitl.emulator import ArduPlaneEmulator, EmulatorOptions
+
+    em, port = make_emulator(speedup=10.0, boot_s=1.0, gps_fix_s=2.0, sysid=7)
+    em.start()
+    async with VehicleLink(f"udpin://127.0.0.1:{port}", timeout_s=3.0, heartbeat_timeout_s=2.0,
+                           reconnect_after_s=30.0, upload_attempts=2, backoff_s=0.05) as v:
+        await v.wait_connected(T)
+        await v.wait_position(T)
+        assert em.pilot_mode(5) and not em.armed  # this one: FBWA, disarmed
+        await async_wait_until(lambda: v.snapshot.custom_mode == 5, 5.0, "FBWA seen")
+        other = ArduPlaneEmulator(emu_scenario, [f"udpout:127.0.0.1:{port}"], speedup=10.0,
+                                  options=EmulatorOptions(boot_s=1.0, gps_fix_s=2.0, sysid=8))
+        other.start()
+        try:
+            await async_wait_until(lambda: other.custom_mode == 0, 10.0, "the other booted")  # MANUAL
+            modes = set()
+            for _ in range(40):
+                modes.add(v.snapshot.custom_mode)
+                await asyncio.sleep(0.05)
+            assert modes == {5}, modes  # never the other aircraft's MANUAL or INITIALISING
+            em.go_silent(5.0)
+            await async_wait_until(lambda: not v.connected, 5.0, "this autopilot's silence seen")
+        finally:
+            other.stop()
