@@ -1098,6 +1098,10 @@ class Daemon:
                 continue
             s = v.snapshot
             if not (s.connected and s.position_valid):
+                # No telemetry: what the camera saw meanwhile is not known.  The sweep starts
+                # again where the aircraft is when the link is back (a chord from where it was
+                # before would count a straight line of ground as seen, 1.8 km after 60 s).
+                self._last_pos = None
                 continue
             try:
                 pos, _ = position_enu(s, self.scenario.frame, self.cfg.clock_scale)

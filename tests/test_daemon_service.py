@@ -610,6 +610,25 @@ async def test_an_autopilot_rebooted_in_flight_is_told_and_start_flies_the_check
     await async_wait_until(lambda: len(steps) > 0, 5.0, "stepping again")
 
 
+async def test_no_coverage_is_counted_across_a_link_loss(running):
+    """The autopilot silent for 8 s (40 s of flight at 5x, over a kilometre): what the camera saw
+    meanwhile is unknown, so the coverage sweep starts again where the aircraft is when the link
+    is back, instead of counting the straight chord from where it was before as seen."""
+    em, d, client, col = running
+    assert (await _cmd(client, "start"))["ok"]
+    await async_wait_until(lambda: em.current_index >= 3 and d._entered, 60.0, "past the entry")
+    segments = []
+    real_sweep = d.raster.sweep
+    d.raster.sweep = lambda p0, p1, r0, r1: (segments.append(float(np.hypot(*(np.asarray(p1)[:2] - np.asarray(p0)[:2])))),
+                                             real_sweep(p0, p1, r0, r1))[1]
+    em.go_silent(8.0)
+    await async_wait_until(lambda: not d.vehicle.connected, 10.0, "link lost")
+    await async_wait_until(lambda: d.vehicle.connected, 30.0, "link back")
+    n = len(segments)
+    await async_wait_until(lambda: len(segments) > n + 5, 10.0, "sweeping again")
+    assert segments and max(segments) < 200.0, max(segments)  # a tick's flight is ~15 m at 5x
+
+
 async def test_malformed_detections_change_only_drop_counters(running):
     em, d, client, col = running
     assert (await _cmd(client, "start"))["ok"]
