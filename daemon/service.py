@@ -264,6 +264,7 @@ class Daemon:
         self.mission_audits = 0  # in-flight read-backs of the vehicle's mission (see _mission_audit_loop)
         self._own_seq = FIRST_WAYPOINT_SEQ
         self._refusal_key: tuple | None = None  # what the last refused start was refused for (told once)
+        self._climb_out_told: str | None = None  # the clear climb-out last told (told when it changes)
         self._clear_headings: tuple | None = None  # ((buildings, wind e, wind n), "20-40, ... deg") of the last scan
         self._reattached = False
         self._mission_record = None  # (last_good, pending) the previous run left in MISSION_FILE
@@ -462,9 +463,14 @@ class Daemon:
                 sectors = await self._worker.submit(clear_takeoff_sectors_deg, a.scenario, world, (e, n, 0.0))
                 self._clear_headings = (key, format_sectors(sectors))
             return f"{exc} (clear headings: {self._clear_headings[1]})"
-        self.event("info", f"take-off climb-out on heading {snap.heading_deg:.0f} deg: clear of the known buildings "
-                   f"by {c.clearance_m:.0f} m" if math.isfinite(c.clearance_m) else
-                   f"take-off climb-out on heading {snap.heading_deg:.0f} deg: no known building")
+        told = (f"take-off climb-out on heading {snap.heading_deg:.0f} deg: clear of the known buildings "
+                f"by {c.clearance_m:.0f} m" if math.isfinite(c.clearance_m) else
+                f"take-off climb-out on heading {snap.heading_deg:.0f} deg: no known building")
+        # Said when it changes, not at every try: a start retried every 2 s (the arming or AUTO
+        # refused) told it 30 times a minute, pushing the refusal itself out of the event log.
+        if told != self._climb_out_told:
+            self._climb_out_told = told
+            self.event("info", told)
         return None
 
     async def _start(self) -> tuple[bool, str]:
@@ -472,6 +478,7 @@ class Daemon:
         if not v.snapshot.flying:
             blocked = await self._takeoff_blocked()
             if blocked is not None:
+                self._climb_out_told = None  # once clear again, said again
                 return False, blocked
             # What arms is what flies: a mission another ground station uploaded since this daemon's
             # would take off unprotected (the autonomy counts its progress on its own items).
@@ -492,6 +499,7 @@ class Daemon:
         except VehicleError as e:
             return False, str(e)
         self.set_state("flying", "armed, AUTO")
+        self._climb_out_told = None  # the next take-off (after a reboot on the ground) is told again
         return True, ""
 
     async def _reattach(self) -> None:

@@ -629,6 +629,24 @@ async def test_no_coverage_is_counted_across_a_link_loss(running):
     assert segments and max(segments) < 200.0, max(segments)  # a tick's flight is ~15 m at 5x
 
 
+async def test_a_start_retried_while_the_arming_is_refused_tells_each_thing_once(running):
+    """The arming refused (a pre-arm check): the start is retried every 2 s until it arms.  The
+    refusal is one error event, and the climb-out check that passes at every try one info event,
+    not one every 2 s (30 a minute pushed the refusal out of the event log); once armed, it flies."""
+    em, d, client, col = running
+    em.deny_command(400)  # MAV_CMD_COMPONENT_ARM_DISARM
+    r = await _cmd(client, "start")
+    assert r["ok"] is False and "did not arm" in r["error"], r
+    await asyncio.sleep(2.5)  # another retry or two
+    assert not em.armed and d.state == "ready"
+    climb = [m for m in (e["message"] for e in d.events) if m.startswith("take-off climb-out")]
+    refused = [m for m in (e["message"] for e in d.events) if m.startswith("start failed: arm: refused")]
+    assert len(climb) == 1 and len(refused) == 1, (climb, refused)
+    with em._lock:
+        em.faults.denied_commands.clear()
+    await async_wait_until(lambda: d.state == "flying" and em.armed and em.custom_mode == 10, 10.0, "flying")
+
+
 async def test_malformed_detections_change_only_drop_counters(running):
     em, d, client, col = running
     assert (await _cmd(client, "start"))["ok"]
