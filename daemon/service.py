@@ -411,13 +411,22 @@ class Daemon:
             return
         self._clear_progress()
         init = self.autonomy.initial_mission()
+        told = None
         while True:
             try:
                 await v.set_mission(self._items(init.waypoints), None)
                 break
             except MissionUploadError as e:
-                self.event("error", f"initial mission upload failed: {e}; retrying")
+                # Told once per reason, not every 3-4 s while the vehicle refuses (each round is
+                # in the log and in status mission_link.attempts_failed).
+                if str(e) != told:
+                    self.event("error", f"initial mission upload failed: {e}; retrying every 2 s")
+                    told = str(e)
+                else:
+                    log.warning("initial mission upload failed again: %s", e)
                 await asyncio.sleep(2.0)
+        if told is not None:
+            self.event("info", "initial mission upload done after the failures told")
         self.mission_changes += 1
         self.set_state("ready", "mission uploaded")
         self.save_progress(force=True)

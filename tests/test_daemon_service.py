@@ -647,6 +647,31 @@ async def test_a_start_retried_while_the_arming_is_refused_tells_each_thing_once
     await async_wait_until(lambda: d.state == "flying" and em.armed and em.custom_mode == 10, 10.0, "flying")
 
 
+async def test_an_initial_upload_refused_over_and_over_is_told_once_and_done_when_accepted(make_emulator, plan, tmp_path):
+    """The vehicle NACKs an item of every upload on the ground: the daemon retries (upload_attempts,
+    then every 2 s) and says so once, not an error event every 3-4 s; accepted, it is ready."""
+    em, port = make_emulator(speedup=5.0, boot_s=1.0, gps_fix_s=2.0, mission_retry_s=0.3, mission_timeout_s=1.5)
+    em.nack_mission_item(5)
+    em.start()
+    cfg = parse_config(_raw_cfg(port, _tcp_port(), tmp_path / "state"), "test")
+    d = Daemon(cfg, None, notifier=SdNotify(path=""), plan=plan)
+    stop = asyncio.Event()
+    task = asyncio.create_task(d.run(stop))
+    try:
+        await async_wait_until(lambda: d.vehicle is not None and d.vehicle.upload_failures >= 9, 30.0,
+                               "three rounds of refused uploads")
+        failed = [e["message"] for e in d.events if e["message"].startswith("initial mission upload failed")]
+        assert len(failed) == 1 and "PROTOCOL_ERROR" in failed[0], failed
+        assert d.state == "planning"
+        with em._lock:
+            em.faults.nack_items.clear()
+        await async_wait_until(lambda: d.state == "ready", 15.0, "uploaded once accepted")
+        assert len(em.mission_items()) == len(d.vehicle.last_good)
+    finally:
+        stop.set()
+        assert await asyncio.wait_for(task, 5.0) == 0
+
+
 async def test_malformed_detections_change_only_drop_counters(running):
     em, d, client, col = running
     assert (await _cmd(client, "start"))["ok"]
