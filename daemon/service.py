@@ -363,9 +363,17 @@ class Daemon:
         v = self.vehicle
         fs = self.cfg.failsafe.daemon_loss
         snap = v.snapshot if v else None
+        airborne = self.state in ("flying", "paused") or (
+            self.state == "link_lost" and getattr(self, "_prev_state", "flying") in ("flying", "paused"))
         if snap is not None and snap.connected and snap.flying and fs != "continue" \
                 and self.state in ("flying", "paused"):
             await self._failsafe_mode(fs, "daemon stopping", timeout_s=2.0)
+        elif fs != "continue" and airborne and not (snap is not None and snap.connected):
+            # Nothing can be commanded, and what the aircraft flies is not known: say so, instead
+            # of claiming it stays on its last good mission.
+            self.event("error", f"daemon stopping: failsafe {fs} not applied: no autopilot link; the aircraft flies "
+                       f"on as the autopilot decides (mode {snap.mode if snap else 'UNKNOWN'} when last heard, "
+                       "or its own failsafe)")
         else:
             self.event("info", "daemon stopping: the aircraft stays on its last good mission")
         self.save_progress(force=True)

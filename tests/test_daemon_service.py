@@ -672,6 +672,22 @@ async def test_an_initial_upload_refused_over_and_over_is_told_once_and_done_whe
         assert await asyncio.wait_for(task, 5.0) == 0
 
 
+async def test_a_daemon_stopping_during_a_link_loss_says_its_failsafe_was_not_applied(running):
+    """daemon_loss = loiter, stopped while the autopilot is silent: no mode can be commanded, and
+    the stop must say so, not that the aircraft stays on its last good mission."""
+    import dataclasses
+
+    em, d, client, col = running
+    assert (await _cmd(client, "start"))["ok"]
+    await async_wait_until(lambda: em.current_index >= 3, 60.0, "past the entry")
+    d.cfg = dataclasses.replace(d.cfg, failsafe=dataclasses.replace(d.cfg.failsafe, daemon_loss="loiter"))
+    em.go_silent(8.0)
+    await async_wait_until(lambda: d.state == "link_lost", 10.0, "link lost")
+    await d._on_stop()
+    await col.told("daemon stopping: failsafe loiter not applied: no autopilot link")
+    assert not any("stays on its last good mission" in m for m in col.messages())
+
+
 async def test_malformed_detections_change_only_drop_counters(running):
     em, d, client, col = running
     assert (await _cmd(client, "start"))["ok"]
