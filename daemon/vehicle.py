@@ -675,10 +675,6 @@ class VehicleLink:
                     raise VehicleError(f"mission read back differs from the upload ({len(got)} vs {len(items)} items)")
                 self.adopt_mission(items)
                 self.mission_suspect = False
-                if current_seq is not None:
-                    await self.set_current(current_seq)
-                self._record(None)  # done only now: killed before the set-current, a restart sets it again
-                return
             except VehicleError as e:
                 last = e
                 self.upload_failures += 1
@@ -688,6 +684,29 @@ class VehicleLink:
                 if attempt + 1 < self.upload_attempts:
                     await asyncio.sleep(delay)
                     delay *= 2.0
+                continue
+            # Verified on the vehicle: only its current item is left to set.  A refusal is retried
+            # as that command alone, within the attempts left (uploading the same mission again
+            # would only repeat what is done, seconds through a lossy link).
+            refused = None
+            while current_seq is not None:
+                try:
+                    await self.set_current(current_seq)
+                    refused = None
+                    break
+                except VehicleError as e:
+                    refused = last = e
+                    self.upload_failures += 1
+                    attempt += 1
+                    log.warning("mission change attempt %d/%d failed: %s", attempt, self.upload_attempts, e)
+                    if isinstance(e, LinkLost) or attempt >= self.upload_attempts:
+                        break
+                    await asyncio.sleep(delay)
+                    delay *= 2.0
+            if refused is None:
+                self._record(None)  # done only now: killed before the set-current, a restart sets it again
+                return
+            break
         # Every attempt failed: make sure what flies is a checked mission.
         if self.mission_suspect:
             if self.last_good is None:

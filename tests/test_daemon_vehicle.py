@@ -267,9 +267,16 @@ async def test_a_refused_current_item_leaves_the_verified_new_mission_as_the_las
     await v.set_mission(raw_items(emu_scenario, _pts((0, 300), (300, 300))), None)
     new = raw_items(emu_scenario, _pts((0, 200), (200, 200), (200, 0)))
     em.deny_command(224)  # MAV_CMD_DO_SET_MISSION_CURRENT
+    uploads = []
+    handlers = dict(em._HANDLERS)
+    count = handlers["MISSION_COUNT"]
+    handlers["MISSION_COUNT"] = lambda self, *a: (uploads.append(1), count(self, *a))[1]
+    em._HANDLERS = handlers
     with pytest.raises(MissionUploadError, match="DENIED|refused"):
         await v.set_mission(new, 3)
     assert v.last_good == new and not v.mission_suspect  # the new mission is on the vehicle, verified
+    # Uploaded once: only the refused set-current is tried again, not the whole upload each time.
+    assert len(uploads) == 1 and v.upload_failures == 3
     assert same_mission(await v.download(), new)
 
 
