@@ -1189,7 +1189,9 @@ class Daemon:
                     return True, ""
                 if self._replaced is not None:
                     ok, err = await self._replan()
-                    if not ok:  # e.g. someone else's mission took the aircraft where no route starts
+                    # (not ok, but no longer standing by: the new mission flies, only its current
+                    # item was refused -- AUTO as for any resume)
+                    if not ok and self._replaced is not None:  # e.g. no route starts where the aircraft is
                         return False, f"resume: {err} (still standing by: try again from elsewhere)"
                 await v.set_mode(MODE_AUTO)
                 self._failsafe_paused = False
@@ -1238,16 +1240,24 @@ class Daemon:
             # the operator whether trying again from elsewhere can help.
             why = next((d.detail["amendment_failed"] for d in res.decisions if d.detail.get("amendment_failed")), "")
             return False, f"replan: no safe amendment found{f' ({why})' if why else ''}; the mission is unchanged"
+        partly = ""
         for c in res.commands:
             if not await self.apply(c):
-                return False, "replan: the vehicle refused the new mission; the previous one keeps flying"
+                v = self.vehicle
+                if not (isinstance(c, SetMission) and v.last_good is not None
+                        and same_mission(v.last_good, self._items(c.waypoints))):
+                    return False, "replan: the vehicle refused the new mission; the previous one keeps flying"
+                # Verified on the vehicle, only its current item refused: the new mission flies
+                # (from the autopilot's old target on), and the operator must not hear otherwise.
+                partly = (f"replan: the new mission is on the vehicle, but its current item {c.current_seq} was not "
+                          "set: the autopilot flies its old target first")
         if self._replaced is not None:
             self._replaced = None
             self._replaced_reports = set()
             self.event("info", "the autonomy's mission is on the vehicle again: the survey goes on from here")
             if self.state == "paused":
                 self.set_state("flying", "replanned over someone else's mission")
-        return True, ""
+        return (False, partly) if partly else (True, "")
 
     # -- status, watchdog, failsafe ---------------------------------------------------------
 

@@ -431,6 +431,22 @@ async def test_a_mission_verified_on_the_vehicle_is_kept_when_only_its_current_i
     await col.told("current item 3 was not set")
 
 
+async def test_a_replan_whose_current_item_is_refused_says_the_new_mission_flies(running):
+    """The operator's replan uploaded and verified, only DO_SET_MISSION_CURRENT refused: the reply
+    must say the new mission is on the vehicle (it flies it, from its old target on), not that
+    the vehicle refused it and the previous one keeps flying."""
+    em, d, client, col = running
+    assert (await _cmd(client, "start"))["ok"]
+    await async_wait_until(lambda: em.current_index >= 3, 60.0, "past the entry")
+    em.deny_command(224)
+    r = await _cmd(client, "replan")
+    if "no safe amendment" in r["error"]:
+        pytest.skip(f"no amendment from here: {r['error']}")
+    assert r["ok"] is False and "the new mission is on the vehicle" in r["error"], r
+    assert "previous one keeps flying" not in r["error"]
+    assert len(em.mission_items()) == len(d.vehicle.last_good)
+
+
 def test_the_watchdog_is_petted_through_a_slow_mission_change_within_its_bound():
     """A tick awaiting a mission change through a lossy link (10 s at 10% loss) is not a hung loop:
     systemd's watchdog (5 s) would kill the daemon mid-upload and its restart write the mission
