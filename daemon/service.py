@@ -86,6 +86,7 @@ TICK_FAILURES_FAILSAFE = 3  # autonomy ticks failing in a row before the daemon_
 # test_simulate.py); through a link that loses messages each lost item costs ArduPilot's 1 s
 # re-request, and every reaction lands that much later.
 SLOW_CHANGE_S = 1.0
+FEED_RESUME_RETRY_S = 2.0  # the feed back, AUTO refused: asked again this often [s]
 WIND_WAIT_S = 15.0  # link up this long without a wind estimate: warn that predictions run in still air
 
 
@@ -1351,12 +1352,23 @@ class Daemon:
                 self.event("warning", f"the sensor feed is back, but the autopilot was switched to {snap.mode} "
                            "during the feed-loss LOITER: it stays there")
                 return
+            # AUTO refused: tried again every FEED_RESUME_RETRY_S, told once (this runs at the
+            # watchdog's rate: a refusal was a command and an error event every 0.67 s).
+            now = time.monotonic()
+            if now < getattr(self, "_feed_resume_next_mono", 0.0):
+                return
             try:
                 await self.vehicle.set_mode(MODE_AUTO)
                 self._failsafe_paused = False
-                self.set_state("flying", "sensor feed back")
+                self._feed_resume_next_mono, told = 0.0, getattr(self, "_feed_resume_told", None)
+                self._feed_resume_told = None
+                self.set_state("flying", "sensor feed back" + (" (AUTO accepted after a refusal)" if told else ""))
             except VehicleError as e:
-                self.event("error", f"resuming after the feed came back failed: {e}")
+                self._feed_resume_next_mono = now + FEED_RESUME_RETRY_S
+                if str(e) != getattr(self, "_feed_resume_told", None):
+                    self._feed_resume_told = str(e)
+                    self.event("error", f"resuming after the feed came back failed: {e}; the aircraft stays in "
+                               f"LOITER, AUTO asked again every {FEED_RESUME_RETRY_S:g} s")
 
     # -- persistence -----------------------------------------------------------------------
 

@@ -447,6 +447,36 @@ async def test_a_replan_whose_current_item_is_refused_says_the_new_mission_flies
     assert len(em.mission_items()) == len(d.vehicle.last_good)
 
 
+async def test_auto_refused_when_the_feed_is_back_is_told_once_and_asked_again_at_a_bounded_rate(running):
+    """feed_loss = loiter: the feed lost, LOITER; the feed back, AUTO refused.  The aircraft stays
+    in LOITER, the refusal is one error event (it was a command and an event at every watchdog
+    cycle, 0.67 s), and once AUTO is accepted the survey goes on."""
+    import dataclasses
+
+    em, d, client, col = running
+    assert (await _cmd(client, "start"))["ok"]
+    await async_wait_until(lambda: em.current_index >= 3, 60.0, "past the entry")
+    d.cfg = dataclasses.replace(d.cfg, failsafe=dataclasses.replace(d.cfg.failsafe, feed_loss="loiter"))
+    alive = [False]
+    d.feed_alive = lambda: alive[0]  # the feed as the failsafe sees it
+    d._feed_seen = True
+    await async_wait_until(lambda: d.state == "paused" and em.custom_mode == 12, 10.0, "feed-loss LOITER")
+    em.deny_mode(10)
+    modes = []
+    real_set_mode = d.vehicle.set_mode
+    d.vehicle.set_mode = lambda m: (modes.append(m), real_set_mode(m))[1]
+    alive[0] = True
+    await async_wait_until(lambda: modes, 5.0, "AUTO asked")
+    await asyncio.sleep(3.0)
+    assert em.custom_mode == 12 and d.state == "paused"
+    refused = [m for m in col.messages("error") if m.startswith("resuming after the feed came back failed")]
+    assert len(refused) == 1, refused
+    assert len(modes) <= 3, modes  # asked again every 2 s, not at every watchdog cycle (0.67 s)
+    with em._lock:
+        em.faults.denied_modes.clear()
+    await async_wait_until(lambda: d.state == "flying" and em.custom_mode == 10, 10.0, "AUTO again")
+
+
 def test_the_watchdog_is_petted_through_a_slow_mission_change_within_its_bound():
     """A tick awaiting a mission change through a lossy link (10 s at 10% loss) is not a hung loop:
     systemd's watchdog (5 s) would kill the daemon mid-upload and its restart write the mission
