@@ -829,7 +829,8 @@ class Daemon:
                            + ("" if mode == (MODE_LOITER if fs == "loiter" else MODE_RTL) else
                               f" refused, {'LOITER' if mode == MODE_LOITER else 'RTL'} instead"))
 
-    async def _failsafe_mode(self, fs: str, why: str, timeout_s: float | None = None) -> int | None:
+    async def _failsafe_mode(self, fs: str, why: str, timeout_s: float | None = None,
+                             tell_failure: bool = True) -> int | None:
         """The failsafe ``fs`` ("loiter" or "return") applied: its mode (LOITER / RTL), or the other
         safe one if the autopilot refuses it (ArduPlane refuses RTL without a home, a mode denied
         by a parameter or a failsafe of its own: a refused RTL must not leave the aircraft in AUTO
@@ -856,6 +857,9 @@ class Daemon:
                 self.event("error", f"{why}: failsafe {fs} refused ({errors[0]}): {names[mode]} instead")
             return mode
         snap = v.snapshot
+        if not tell_failure:
+            log.warning("%s: failsafe %s failed again: %s", why, fs, "; ".join(errors))
+            return None
         self.event("error", f"{why}: failsafe {fs} failed ({'; '.join(errors)}): the aircraft stays in {snap.mode}"
                    + (", flying its last good mission unprotected" if snap.custom_mode == MODE_AUTO else ""))
         return None
@@ -1335,17 +1339,27 @@ class Daemon:
             return
         alive = self.feed_alive()
         if not alive and self.state == "flying":
-            self.event("warning", f"sensor feed silent for {self.cfg.failsafe.feed_timeout_s:g} s: failsafe {fs}")
+            # Both safe modes refused: asked again every FEED_RESUME_RETRY_S, told once per outage
+            # (this runs at the watchdog's rate, 0.67 s).
+            now = time.monotonic()
+            retry = getattr(self, "_feed_failsafe_next_mono", None)
+            if retry is not None and now < retry:
+                return
+            if retry is None:
+                self.event("warning", f"sensor feed silent for {self.cfg.failsafe.feed_timeout_s:g} s: failsafe {fs}")
             if fs == "continue":
                 self._feed_seen = False  # warn once per outage
                 return
-            mode = await self._failsafe_mode(fs, "sensor feed lost")
+            mode = await self._failsafe_mode(fs, "sensor feed lost", tell_failure=retry is None)
+            self._feed_failsafe_next_mono = None if mode is not None else now + FEED_RESUME_RETRY_S
             if mode == MODE_LOITER:
                 self._failsafe_paused = True
                 self.set_state("paused", "sensor feed lost (LOITER)")
             elif mode == MODE_RTL:
                 self.set_state("returning", "sensor feed lost (RTL)")
-        elif alive and self.state == "paused" and self._failsafe_paused:
+        elif alive and getattr(self, "_feed_failsafe_next_mono", None) is not None:
+            self._feed_failsafe_next_mono = None  # the feed is back before the failsafe held: the outage is over
+        if alive and self.state == "paused" and self._failsafe_paused:
             snap = self.vehicle.snapshot
             if snap.custom_mode != MODE_LOITER:
                 self._failsafe_paused = False  # someone else changed the mode meanwhile: theirs stands

@@ -477,6 +477,35 @@ async def test_auto_refused_when_the_feed_is_back_is_told_once_and_asked_again_a
     await async_wait_until(lambda: d.state == "flying" and em.custom_mode == 10, 10.0, "AUTO again")
 
 
+async def test_a_feed_loss_failsafe_refused_in_both_modes_is_told_once_and_asked_again_at_a_bounded_rate(running):
+    """feed_loss = loiter, LOITER and RTL both refused: the aircraft stays in AUTO (said once, as
+    is the feed's silence), both modes are asked again every 2 s, not at every watchdog cycle,
+    and once LOITER is accepted the failsafe holds."""
+    import dataclasses
+
+    em, d, client, col = running
+    assert (await _cmd(client, "start"))["ok"]
+    await async_wait_until(lambda: em.current_index >= 3, 60.0, "past the entry")
+    d.cfg = dataclasses.replace(d.cfg, failsafe=dataclasses.replace(d.cfg.failsafe, feed_loss="loiter"))
+    em.deny_mode(12)
+    em.deny_mode(11)
+    modes = []
+    real_set_mode = d.vehicle.set_mode
+    d.vehicle.set_mode = lambda m: (modes.append(m), real_set_mode(m))[1]
+    d.feed_alive = lambda: False
+    d._feed_seen = True
+    await async_wait_until(lambda: modes, 5.0, "the failsafe tried")
+    await asyncio.sleep(3.0)
+    assert em.custom_mode == 10 and d.state == "flying"
+    failed = [m for m in col.messages("error") if m.startswith("sensor feed lost: failsafe loiter failed")]
+    silent = [m for m in col.messages("warning") if m.startswith("sensor feed silent")]
+    assert len(failed) == 1 and "stays in AUTO" in failed[0] and len(silent) == 1, (failed, silent)
+    assert len(modes) <= 6, modes  # LOITER and RTL every 2 s, not at every watchdog cycle (0.67 s)
+    with em._lock:
+        em.faults.denied_modes.clear()
+    await async_wait_until(lambda: d.state == "paused" and em.custom_mode == 12, 10.0, "LOITER at last")
+
+
 def test_the_watchdog_is_petted_through_a_slow_mission_change_within_its_bound():
     """A tick awaiting a mission change through a lossy link (10 s at 10% loss) is not a hung loop:
     systemd's watchdog (5 s) would kill the daemon mid-upload and its restart write the mission
