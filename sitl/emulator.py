@@ -713,9 +713,13 @@ class ArduPlaneEmulator:
             self.faults.silent_until_real = max(self.faults.silent_until_real, _now_real() + float(duration_s))
         self._wake()
 
-    def reboot(self) -> None:
-        """Reboot now: silent for ``options.reboot_s``, then state reset, initialising again; mission kept."""
+    def reboot(self, lose_mission: bool = False) -> None:
+        """Reboot now: silent for ``options.reboot_s``, then state reset, initialising again; the
+        mission kept, as ArduPilot keeps it in storage (``lose_mission``: erased, home only: a
+        storage fault, a firmware update that reformats it)."""
         with self._lock:
+            if lose_mission:
+                self._store_items([self._home_item()])
             self._do_reboot()
         self._wake()
 

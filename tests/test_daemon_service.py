@@ -662,10 +662,7 @@ async def test_an_autopilot_rebooted_in_flight_is_told_and_start_flies_the_check
     assert (await _cmd(client, "start"))["ok"]
     await async_wait_until(lambda: em.current_index >= 3, 60.0, "past the entry")
     good = list(d.vehicle.last_good)
-    with em._lock:  # the reboot loses the stored mission (storage erased, a firmware update)
-        em._mission = [em._home_item()]
-        em._do_reboot()
-    em._wake()
+    em.reboot(lose_mission=True)  # the stored mission erased (a storage fault, a firmware update)
     await async_wait_until(lambda: d.state == "ready", 10.0, "ready after the reboot")
     await col.told("the vehicle disarmed in flight")
     steps = []
