@@ -682,6 +682,7 @@ async def test_an_autopilot_rebooted_in_flight_is_told_and_start_flies_the_check
     await async_wait_until(lambda: len(steps) > 0, 5.0, "stepping again")
 
 
+@pytest.mark.slow
 async def test_no_coverage_is_counted_across_a_link_loss(running):
     """The autopilot silent for 8 s (40 s of flight at 5x, over a kilometre): what the camera saw
     meanwhile is unknown, so the coverage sweep starts again where the aircraft is when the link
