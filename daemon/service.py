@@ -509,16 +509,35 @@ class Daemon:
             except VehicleError as e:
                 self._refusal_key = ("mission check",)
                 return False, f"the vehicle's mission could not be checked before the take-off: {e}"
+        armed_here = False
         try:
             if not v.snapshot.armed:
                 await v.arm()
+                armed_here = True
             await v.set_current(1)
             await v.set_mode(MODE_AUTO)
         except VehicleError as e:
+            if armed_here and isinstance(e, CommandDenied):
+                return False, await self._disarm_after_failed_start(e)
             return False, str(e)
         self.set_state("flying", "armed, AUTO")
         self._climb_out_told = None  # the next take-off (after a reboot on the ground) is told again
         return True, ""
+
+    async def _disarm_after_failed_start(self, refused: VehicleError) -> str:
+        """The start armed the aircraft, then the autopilot refused the current item or AUTO: it
+        stands armed on the ground in its old mode, where nobody expects a live motor (with
+        auto_start until the next try, 2 s later).  Disarmed again; the reason to return.  Only
+        after a refusal: a command whose answer was lost may have switched to AUTO, and an
+        aircraft on its take-off roll is not disarmed from here."""
+        v = self.vehicle
+        if v.snapshot.flying or v.snapshot.custom_mode == MODE_AUTO:
+            return f"{refused} (the vehicle is in {v.snapshot.mode}: left armed)"
+        try:
+            await v.disarm()
+        except VehicleError as e:
+            return f"{refused}; disarming again failed ({e}): the aircraft stands ARMED on the ground"
+        return f"{refused} (disarmed again)"
 
     async def _reattach(self) -> None:
         """The vehicle is flying: take over its mission and the saved progress; never take off again."""

@@ -584,6 +584,10 @@ class VehicleLink:
     async def arm(self) -> None:
         await self.command_long(MAV_CMD_COMPONENT_ARM_DISARM, 1.0, what="arm")
 
+    async def disarm(self) -> None:
+        """Disarm (not forced: ArduPlane refuses it in the air)."""
+        await self.command_long(MAV_CMD_COMPONENT_ARM_DISARM, 0.0, what="disarm")
+
     async def set_current(self, seq: int) -> None:
         await self.command_long(MAV_CMD_DO_SET_MISSION_CURRENT, float(seq), what=f"set current item {seq}")
 

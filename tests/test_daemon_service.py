@@ -720,6 +720,23 @@ async def test_a_start_retried_while_the_arming_is_refused_tells_each_thing_once
     await async_wait_until(lambda: d.state == "flying" and em.armed and em.custom_mode == 10, 10.0, "flying")
 
 
+async def test_a_start_whose_auto_is_refused_disarms_the_aircraft_again(running):
+    """Armed, then AUTO refused: the aircraft stood armed on the ground in its old mode, a live
+    motor nobody expects, until the next try.  Now disarmed again, said once; AUTO allowed, it flies."""
+    em, d, client, col = running
+    em.deny_mode(10)  # AUTO
+    r = await _cmd(client, "start")
+    assert r["ok"] is False, r
+    await async_wait_until(lambda: any("disarmed again" in e["message"] for e in d.events), 10.0, "the refusal told")
+    await asyncio.sleep(2.5)  # another try: armed and disarmed again, not told again
+    assert not em.armed and em.custom_mode != 10 and d.state == "ready"
+    told = [e["message"] for e in d.events if e["message"].startswith("start failed")]
+    assert len(told) == 1 and "mode AUTO: refused" in told[0] and told[0].endswith("(disarmed again); retrying every 2 s"), told
+    with em._lock:
+        em.faults.denied_modes.clear()
+    await async_wait_until(lambda: d.state == "flying" and em.armed and em.custom_mode == 10, 10.0, "flying")
+
+
 async def test_an_initial_upload_refused_over_and_over_is_told_once_and_done_when_accepted(make_emulator, plan, tmp_path):
     """The vehicle NACKs an item of every upload on the ground: the daemon retries (upload_attempts,
     then every 2 s) and says so once, not an error event every 3-4 s; accepted, it is ready."""
