@@ -87,6 +87,7 @@ TICK_FAILURES_FAILSAFE = 3  # autonomy ticks failing in a row before the daemon_
 # re-request, and every reaction lands that much later.
 SLOW_CHANGE_S = 1.0
 FEED_RESUME_RETRY_S = 2.0  # the feed back, AUTO refused: asked again this often [s]
+FAILSAFE_RETRY_S = 2.0  # a failsafe whose safe modes were both refused: asked again this often [s]
 WIND_WAIT_S = 15.0  # link up this long without a wind estimate: warn that predictions run in still air
 
 
@@ -280,6 +281,8 @@ class Daemon:
         self.loop_ticks = 0
         self.tick_errors = 0  # autonomy ticks that raised (a defect): counted, told, survived
         self._tick_errors_in_row = 0
+        self._tick_failsafe_refused = False  # the failsafe of failing steps found both safe modes refused
+        self._tick_failsafe_next_mono = 0.0
         self._linked_since_mono: float | None = None  # the autopilot link up since (the wind check)
         self._wind_warned = False
 
@@ -833,15 +836,25 @@ class Daemon:
             log.error("autonomy tick failed", exc_info=e)
             self.event("error", f"autonomy step failed ({type(e).__name__}: {e}); the aircraft keeps its last "
                        "good mission")
-        if n != TICK_FAILURES_FAILSAFE:
+        if n < TICK_FAILURES_FAILSAFE:
             return
         fs = self.cfg.failsafe.daemon_loss
         snap = self.vehicle.snapshot if self.vehicle else None
-        if fs == "continue" or snap is None or not snap.flying or self.state not in ("flying", "complete"):
+        applicable = fs != "continue" and snap is not None and snap.flying and self.state in ("flying", "complete")
+        if n > TICK_FAILURES_FAILSAFE:
+            # Applied, or told that it could not be: with both safe modes refused it is asked
+            # again every FAILSAFE_RETRY_S while the steps go on failing (it was tried once, and
+            # the aircraft flew on unprotected however long the defect lasted), told once.
+            if not (applicable and self._tick_failsafe_refused and time.monotonic() >= self._tick_failsafe_next_mono):
+                return
+        elif not applicable:
             self.event("error", f"autonomy step failed {n} times in a row: the aircraft flies its last good "
                        f"mission unprotected (failsafe daemon_loss = {fs})")
             return
-        mode = await self._failsafe_mode(fs, f"autonomy step failed {n} times in a row")
+        mode = await self._failsafe_mode(fs, f"autonomy step failed {n} times in a row",
+                                         tell_failure=n == TICK_FAILURES_FAILSAFE)
+        self._tick_failsafe_refused = mode is None
+        self._tick_failsafe_next_mono = time.monotonic() + FAILSAFE_RETRY_S
         if mode is not None:
             self.set_state("paused" if mode == MODE_LOITER else "returning",
                            f"autonomy step failed {n} times in a row: failsafe {fs}"
@@ -1358,7 +1371,7 @@ class Daemon:
             return
         alive = self.feed_alive()
         if not alive and self.state == "flying":
-            # Both safe modes refused: asked again every FEED_RESUME_RETRY_S, told once per outage
+            # Both safe modes refused: asked again every FAILSAFE_RETRY_S, told once per outage
             # (this runs at the watchdog's rate, 0.67 s).
             now = time.monotonic()
             retry = getattr(self, "_feed_failsafe_next_mono", None)
@@ -1370,7 +1383,7 @@ class Daemon:
                 self._feed_seen = False  # warn once per outage
                 return
             mode = await self._failsafe_mode(fs, "sensor feed lost", tell_failure=retry is None)
-            self._feed_failsafe_next_mono = None if mode is not None else now + FEED_RESUME_RETRY_S
+            self._feed_failsafe_next_mono = None if mode is not None else now + FAILSAFE_RETRY_S
             if mode == MODE_LOITER:
                 self._failsafe_paused = True
                 self.set_state("paused", "sensor feed lost (LOITER)")

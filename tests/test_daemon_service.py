@@ -653,6 +653,32 @@ async def test_a_refused_rtl_failsafe_falls_back_to_loiter_and_says_so(running):
     await col.told("daemon stopping: failsafe return failed", "the aircraft stays in AUTO")
 
 
+async def test_the_failsafe_of_failing_steps_is_asked_again_while_both_modes_are_refused(running):
+    """Steps failing for good, LOITER and RTL both refused at the third: the failsafe was tried that
+    once, and the aircraft flew on in AUTO unprotected however long the defect lasted.  Now it is
+    asked again every 2 s, told once, and applied when the autopilot accepts the mode."""
+    import dataclasses
+
+    em, d, client, col = running
+    assert (await _cmd(client, "start"))["ok"]
+    await async_wait_until(lambda: em.current_index >= 3, 60.0, "past the entry")
+    d.cfg = dataclasses.replace(d.cfg, failsafe=dataclasses.replace(d.cfg.failsafe, daemon_loss="loiter"))
+    em.deny_mode(12)  # LOITER
+    em.deny_mode(11)  # RTL
+
+    def broken(*a, **k):
+        raise RuntimeError("boom")
+
+    d.autonomy.step = broken
+    await col.told("failsafe loiter failed", "the aircraft stays in AUTO")
+    await asyncio.sleep(3.0)  # more failing steps, another try or two: refused, not told again
+    assert em.custom_mode == 10 and d.state == "flying"
+    assert sum("failsafe loiter failed" in m for m in col.messages("error")) == 1
+    with em._lock:
+        em.faults.denied_modes.clear()
+    await async_wait_until(lambda: em.custom_mode == 12 and d.state == "paused", 5.0, "LOITER once accepted")
+
+
 async def test_an_autopilot_rebooted_in_flight_is_told_and_start_flies_the_checked_mission_again(running):
     """ArduPlane rebooted in flight comes back disarmed, INITIALISING then MANUAL, here with its
     mission lost.  The daemon must not go on believing the aircraft flies (it stepped on it, and
