@@ -168,7 +168,7 @@ def _train(args) -> int:
     from rich.console import Console
 
     from autonomy.mdp import default_policy_path, policy_to_json
-    from sitl.policy_train import TrainConfig, plot_curve, table, train
+    from sitl.policy_train import TrainConfig, plot_curve, train
 
     cfg = TrainConfig(seed=args.seed, iterations=args.iterations, population=args.population, n_train=args.n_train,
                       n_validation=args.n_validation, model_repeats=args.repeats, max_time_s=args.max_time_s,
@@ -184,12 +184,23 @@ def _train(args) -> int:
         res = train(cfg, progress=progress, log=bar.console.print)
     out = args.out or Path(str(default_policy_path()))
     out.write_text(policy_to_json(res.policy), encoding="utf-8")
+    said = Console(stderr=True) if args.json else con  # stdout holds the JSON alone
     if res.curve:
         plot_curve(res.curve, args.plot)
-        con.print(f"learning curve: {args.plot}")
-    con.print(f"policy: {out} ({len(res.policy.q)} states)")
-    _print_table(con, table(res.validation), "validation")
+        said.print(f"learning curve: {args.plot}")
+    said.print(f"policy: {out} ({len(res.policy.q)} states)")
+    _report(con, res.validation, "validation", args.json, policy=str(out))
     return 0
+
+
+def _report(con, runs, title, as_json: bool, **extra) -> None:
+    """The arbiters' table of ``runs``: rich on the terminal, or one JSON object on stdout."""
+    from sitl.policy_train import table
+
+    if as_json:
+        print(json.dumps({"table": table(runs), "runs": runs} | extra, default=str))
+    else:
+        _print_table(con, table(runs), title)
 
 
 def _print_table(con, rows, title):
@@ -209,17 +220,14 @@ def _print_table(con, rows, title):
 def _compare(args) -> int:
     from rich.console import Console
 
-    from sitl.policy_train import compare, table
+    from sitl.policy_train import compare
 
     pol = _load(args)
     con = Console()
     with _progress_bar() as bar:
         task = bar.add_task(f"{args.scenarios} scenarios x 2 arbiters", total=2 * args.scenarios)
         cmp = compare(pol, args.scenarios, args.workers, args.max_time_s, progress=lambda: bar.advance(task))
-    if args.json:
-        print(json.dumps({"table": table(cmp), "runs": cmp}, default=str))
-    else:
-        _print_table(con, table(cmp), f"MDP vs rules on validation scenarios {5000}..{5000 + args.scenarios - 1}")
+    _report(con, cmp, f"MDP vs rules on validation scenarios {5000}..{5000 + args.scenarios - 1}", args.json)
     return 0
 
 

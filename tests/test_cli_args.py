@@ -3,6 +3,8 @@ work starts; no traceback.  Argument checks only (fast: nothing plans or flies h
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from daemon.cli import build_parser, main
@@ -210,3 +212,21 @@ def test_policy_defaults_still_reach_the_action(monkeypatch):
     monkeypatch.setattr(sitl.policy_cli, "_show", lambda a: seen.update(vars(a)) or 0)
     assert main(["policy", "show", "--all"]) == 0
     assert seen["states"] == 25 and seen["all"] is True and seen["policy"] is None and seen["state_index"] is None
+
+
+def test_policy_train_json_prints_the_validation_table_as_json_alone(capsys, monkeypatch, tmp_path):
+    """train --json was accepted (its help: 'compare/train: print the comparison as JSON') and
+    ignored: the rich table was printed.  Now stdout is one JSON object, the other lines on stderr."""
+    import sitl.policy_train
+    from autonomy.mdp import load_policy
+
+    run = {"collisions": 0, "clearance_violations": 0, "coverage_fraction": 0.9, "path_length_m": 2000.0,
+           "completed": True, "score": 1.0}
+    result = sitl.policy_train.TrainResult(policy=load_policy(None), validation={"rules": [run], "mdp": [run]})
+    monkeypatch.setattr(sitl.policy_train, "train", lambda cfg, progress=None, log=None: result)
+    out = tmp_path / "p.json"
+    assert main(["policy", "train", "--json", "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    doc = json.loads(captured.out)
+    assert [r["arbiter"] for r in doc["table"]] == ["rules", "mdp"] and doc["policy"] == str(out)
+    assert f"policy: {out}" in captured.err and out.exists()
