@@ -990,14 +990,25 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     if a.child:
         return _child(a.child, a.timings, a.profile)
+    from sitl.run import _Signalled, restore_signals, stop_on_signals
+
+    # As `uav-survey bench daemon`: a signal reaches the with/finally that stops the daemon child
+    # (in a session of its own, it outlived a SIGTERM of this process).
+    handlers = stop_on_signals()
     out = {}
-    if a.what == "link":
-        out["link"] = bench_lossy_link(a.loss, changes=a.samples)
-    if a.what in ("latency", "both"):
-        out["latency"] = bench_latency(samples=a.samples, speedup=a.speedup, max_flights=a.max_flights,
-                                       link_loss=a.link_loss)
-    if a.what in ("cpu", "both"):
-        out["cpu"] = bench_cpu(window_s=a.window, profile=a.cpu_profile, timings=a.cpu_timings)
+    try:
+        if a.what == "link":
+            out["link"] = bench_lossy_link(a.loss, changes=a.samples)
+        if a.what in ("latency", "both"):
+            out["latency"] = bench_latency(samples=a.samples, speedup=a.speedup, max_flights=a.max_flights,
+                                           link_loss=a.link_loss)
+        if a.what in ("cpu", "both"):
+            out["cpu"] = bench_cpu(window_s=a.window, profile=a.cpu_profile, timings=a.cpu_timings)
+    except _Signalled as e:
+        print(f"sitl.bench_daemon: interrupted by {e}", file=sys.stderr)
+        return 128 + e.signum
+    finally:
+        restore_signals(handlers)
     print(json.dumps(out, indent=1))
     return 0
 

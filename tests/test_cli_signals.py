@@ -42,8 +42,12 @@ def _children(ppid: int, needle: str) -> list[int]:
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc")
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
-def test_bench_daemon_stops_its_daemon_child_on_a_signal(sig):
-    proc = subprocess.Popen([sys.executable, "-m", "daemon.cli", "bench", "daemon"], cwd=str(ROOT),
+@pytest.mark.parametrize("argv, said", [
+    (["daemon.cli", "bench", "daemon"], "uav-survey: bench daemon"),
+    (["sitl.bench_daemon", "cpu"], "sitl.bench_daemon"),  # run directly, as the README's latency rows are
+])
+def test_bench_daemon_stops_its_daemon_child_on_a_signal(sig, argv, said):
+    proc = subprocess.Popen([sys.executable, "-m", *argv], cwd=str(ROOT),
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     kids: list[int] = []
     try:
@@ -53,7 +57,7 @@ def test_bench_daemon_stops_its_daemon_child_on_a_signal(sig):
         # The old code died at once (SIGTERM: -15, the child left running under init).
         assert proc.returncode == 128 + sig, err
         lines = err.decode().strip().splitlines()
-        assert lines[-1] == f"uav-survey: bench daemon: interrupted by {signal.Signals(sig).name}", err
+        assert lines[-1] == f"{said}: interrupted by {signal.Signals(sig).name}", err
         assert "Traceback" not in err.decode()
         # The parent waited for the child before exiting: it is gone, not orphaned.
         assert not [k for k in kids if _alive(k)]
