@@ -170,6 +170,32 @@ def mavsdk_url_problem(url: str) -> str | None:
     return None
 
 
+# pymavlink-style link URLs: what the project's ArduPlane emulator serves, what the sensor feed opens.
+EMULATOR_URL_SCHEMES = ("udpout", "udpin", "udp", "tcpin")
+FEED_URL_SCHEMES = ("udpin", "udpout", "udp", "tcp", "tcpin")
+
+
+def pymavlink_url_problem(url: str, schemes: tuple[str, ...], serial_ok: bool = False) -> str | None:
+    """None for a pymavlink-style URL ``SCHEME:HOST:PORT`` (port 1-65535; no host: every
+    interface) of one of ``schemes``, or, with ``serial_ok``, a serial device path
+    (``/dev/ttyUSB0[,BAUD]``); else one line saying what is wrong.  A bare word is no URL:
+    pymavlink takes it for a serial device and retries opening it for ever."""
+    scheme, sep, rest = url.partition(":")
+    if sep and scheme.lower() in schemes:
+        host, sep, port = rest.rpartition(":")
+        if not sep:
+            return f"bad MAVLink URL {url!r}: expected {scheme}:HOST:PORT"
+        problem = port_problem(port) or (host_problem(host) if host else None)
+        return f"bad MAVLink URL {url!r}: {problem}" if problem else None
+    if serial_ok and url.startswith("/"):
+        baud = url.partition(",")[2]
+        if baud and not (baud.isascii() and baud.isdigit() and int(baud) > 0):
+            return f"bad MAVLink URL {url!r}: the baud rate must be an integer > 0"
+        return None
+    forms = ", ".join(f"{s}:HOST:PORT" for s in schemes) + (" or a serial device (/dev/ttyUSB0[,BAUD])" if serial_ok else "")
+    return f"bad MAVLink URL {url!r}: expected {forms}"
+
+
 def _unknown(src, prefix: str, data: dict, known) -> None:
     bad = sorted(set(data) - set(known))
     if bad:

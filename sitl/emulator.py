@@ -430,9 +430,12 @@ class _TcpIn(_Link):
 
 def open_link(url: str) -> _Link:
     """Open one pymavlink-style URL: ``udpout:HOST:PORT``, ``udpin:HOST:PORT`` (``udp:`` too), ``tcpin:HOST:PORT``."""
+    from daemon.config import EMULATOR_URL_SCHEMES, pymavlink_url_problem
+
+    problem = pymavlink_url_problem(url, EMULATOR_URL_SCHEMES)
+    if problem:
+        raise ValueError(problem)
     scheme, sep, rest = url.partition(":")
-    if not sep:
-        raise ValueError(f"bad MAVLink URL {url!r}")
     host, port = _split_hostport(url, rest)
     scheme = scheme.lower()
     if scheme == "udpout":

@@ -7,7 +7,7 @@ import sys
 import threading
 import time
 
-from daemon.argtypes import non_negative_int
+from daemon.argtypes import emulator_url, non_negative_float, non_negative_int
 
 
 def _mode_number(text: str) -> int:
@@ -30,11 +30,12 @@ def _at_duration(text: str) -> tuple[float, float]:
 
 
 def add_emulate_arguments(parser) -> None:
-    parser.add_argument("--mavlink", action="append", required=True, metavar="URL",
+    # Checked here, before the scenario loads: opened at start, a bad one was an internal error.
+    parser.add_argument("--mavlink", action="append", required=True, metavar="URL", type=emulator_url,
                         help="pymavlink URL to serve (repeatable): udpout:127.0.0.1:14550, udpin:0.0.0.0:14551, tcpin:127.0.0.1:5760")
     parser.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per real second")
-    parser.add_argument("--boot-s", type=float, default=3.0, help="simulated seconds of INITIALISING after boot")
-    parser.add_argument("--gps-fix-s", type=float, default=5.0, help="simulated seconds until the GPS fix")
+    parser.add_argument("--boot-s", type=non_negative_float, default=3.0, help="simulated seconds of INITIALISING after boot")
+    parser.add_argument("--gps-fix-s", type=non_negative_float, default=5.0, help="simulated seconds until the GPS fix")
     parser.add_argument("--drop-item", type=non_negative_int, action="append", default=[], metavar="SEQ",
                         help="fault: lose uploaded mission item SEQ once (repeat the flag to lose it more often)")
     parser.add_argument("--nack-item", type=non_negative_int, action="append", default=[], metavar="SEQ",
@@ -43,7 +44,7 @@ def add_emulate_arguments(parser) -> None:
                         help="fault: refuse changes to MODE (number or name, e.g. AUTO)")
     parser.add_argument("--silent", action="append", default=[], metavar="AT:DURATION",
                         help="fault: go silent DURATION real seconds, AT real seconds after start")
-    parser.add_argument("--reboot-at", type=float, action="append", default=[], metavar="T",
+    parser.add_argument("--reboot-at", type=non_negative_float, action="append", default=[], metavar="T",
                         help="fault: reboot T real seconds after start")
 
 

@@ -6,7 +6,7 @@ import asyncio
 import logging
 import sys
 
-from daemon.argtypes import non_negative_int
+from daemon.argtypes import feed_url, non_negative_int
 
 DEFAULT_ZENOH_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_VEHICLE_ID = "uav1"
@@ -15,7 +15,8 @@ log = logging.getLogger(__name__)
 
 
 def add_feed_arguments(parser) -> None:
-    parser.add_argument("--mavlink", required=True, metavar="URL",
+    # A bare word went to pymavlink as a serial device, reopened every second for ever.
+    parser.add_argument("--mavlink", required=True, metavar="URL", type=feed_url,
                         help="pymavlink URL of the vehicle: udpin:127.0.0.1:14551, tcp:127.0.0.1:5762")
     parser.add_argument("--zenoh", default=DEFAULT_ZENOH_ENDPOINT, metavar="ENDPOINT",
                         help=f"Zenoh endpoint to connect to (default {DEFAULT_ZENOH_ENDPOINT}); multicast scouting stays off")

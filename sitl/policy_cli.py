@@ -159,9 +159,12 @@ def _rules_action(rules, bins):
 
 
 def _progress_bar():
+    from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+    # On stderr: stdout is the result's (the --json object alone).
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    console=Console(stderr=True))
 
 
 def _train(args) -> int:
@@ -184,7 +187,7 @@ def _train(args) -> int:
         res = train(cfg, progress=progress, log=bar.console.print)
     out = args.out or Path(str(default_policy_path()))
     out.write_text(policy_to_json(res.policy), encoding="utf-8")
-    said = Console(stderr=True) if args.json else con  # stdout holds the JSON alone
+    said = Console(stderr=True, soft_wrap=True) if args.json else con  # stdout holds the JSON alone
     if res.curve:
         plot_curve(res.curve, args.plot)
         said.print(f"learning curve: {args.plot}")

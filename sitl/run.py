@@ -40,7 +40,8 @@ from pathlib import Path
 
 import numpy as np
 
-from daemon.argtypes import non_negative_int
+from daemon.argtypes import float_within, non_negative_int, zenoh_endpoint
+from daemon.config import CLOCK_SCALE_MAX
 
 log = logging.getLogger(__name__)
 
@@ -50,8 +51,10 @@ FIRST_WAYPOINT_SEQ = 2
 
 def add_sitl_arguments(parser) -> None:
     parser.add_argument("--vehicle", choices=("emulator", "arduplane"), default="emulator")
-    parser.add_argument("--speedup", type=float, default=1.0)
-    parser.add_argument("--zenoh", default=None, help="Zenoh endpoint the stack's peer listens on (default: a free loopback port)")
+    # The daemon runs at the vehicle's clock (clock_scale = speedup), which its config bounds.
+    parser.add_argument("--speedup", type=float_within(0.0, CLOCK_SCALE_MAX), default=1.0)
+    parser.add_argument("--zenoh", default=None, type=zenoh_endpoint,
+                        help="Zenoh endpoint the stack's peer listens on (default: a free loopback port)")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--timeout", type=float, default=None, metavar="S",
                         help="give up after S wall-clock seconds (default: 1200 s of simulated flight)")
@@ -193,8 +196,6 @@ def run_sitl(args, scenario) -> int:
         if find_arduplane_binary(args.ardupilot) is None:
             raise CliError("sitl --vehicle arduplane: no ArduPlane SITL binary (pass --ardupilot PATH or set ARDUPILOT_HOME "
                            "to an ArduPilot checkout built with ./waf configure --board sitl && ./waf plane)")
-    if not args.speedup > 0:
-        raise CliError("--speedup: must be > 0")
     scen_path = str(Path(resolve_scenario_path(args.scenario)).resolve())
     overrides = [s for s in (args.set or [])]
     endpoint = args.zenoh or f"tcp/127.0.0.1:{_free_tcp_port()}"

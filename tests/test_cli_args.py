@@ -227,6 +227,45 @@ def test_policy_train_json_prints_the_validation_table_as_json_alone(capsys, mon
     out = tmp_path / "p.json"
     assert main(["policy", "train", "--json", "--out", str(out)]) == 0
     captured = capsys.readouterr()
+    assert captured.out.startswith("{")  # the JSON alone: the progress bar is on stderr
     doc = json.loads(captured.out)
     assert [r["arbiter"] for r in doc["table"]] == ["rules", "mdp"] and doc["policy"] == str(out)
     assert f"policy: {out}" in captured.err and out.exists()
+
+
+@pytest.mark.parametrize("argv, needle", [
+    # Opened at start, a bad URL was an internal error (ValueError; OverflowError for the port).
+    (["emulate", "dtu-paper", "--mavlink", "bogus"], "uav-survey emulate: argument --mavlink: bad MAVLink URL 'bogus'"),
+    (["emulate", "dtu-paper", "--mavlink", "udpout:127.0.0.1:99999"], "uav-survey emulate: argument --mavlink: bad MAVLink URL"),
+    (["emulate", "dtu-paper", "--mavlink", "udpout:127.0.0.1:1", "--reboot-at", "-1"], "uav-survey emulate: argument --reboot-at"),
+    (["emulate", "dtu-paper", "--mavlink", "udpout:127.0.0.1:1", "--boot-s", "nan"], "uav-survey emulate: argument --boot-s"),
+    # pymavlink took a bare word for a serial device and retried opening it every second, for ever.
+    (["feed", "dtu-paper", "--mavlink", "bogus"], "uav-survey feed: argument --mavlink: bad MAVLink URL 'bogus'"),
+    (["feed", "dtu-paper", "--mavlink", "tcp:localhost:0"], "uav-survey feed: argument --mavlink: bad MAVLink URL"),
+    # The daemon's config refuses clock_scale > 1000: the stack started, then failed (exit 1).
+    (["sitl", "--speedup", "1e9"], "uav-survey sitl: argument --speedup: must be a number in (0, 1000]"),
+    (["sitl", "--zenoh", "bogus"], "uav-survey sitl: argument --zenoh: endpoint must look like"),  # was internal ZenohSettingsError
+])
+def test_link_urls_and_speedups_are_checked_before_anything_opens(capsys, monkeypatch, argv, needle):
+    import sitl.emulator
+    import sitl.feed
+
+    def nothing_opens(*a, **kw):
+        raise AssertionError("a link, a session or the stack was opened before the argument was checked")
+
+    monkeypatch.setattr(sitl.emulator, "ArduPlaneEmulator", nothing_opens)
+    monkeypatch.setattr(sitl.feed, "run_sensor_feed", nothing_opens)
+    monkeypatch.setattr("zenoh.open", nothing_opens)
+    assert main(argv) == 2
+    assert _one_line(capsys).startswith(needle)
+
+
+def test_a_serial_device_is_a_feed_url_not_an_emulator_one():
+    from daemon.config import EMULATOR_URL_SCHEMES, FEED_URL_SCHEMES, pymavlink_url_problem
+
+    assert pymavlink_url_problem("/dev/ttyUSB0", FEED_URL_SCHEMES, serial_ok=True) is None
+    assert pymavlink_url_problem("/dev/ttyUSB0,57600", FEED_URL_SCHEMES, serial_ok=True) is None
+    assert "baud" in pymavlink_url_problem("/dev/ttyUSB0,fast", FEED_URL_SCHEMES, serial_ok=True)
+    assert pymavlink_url_problem("udpin::14550", EMULATOR_URL_SCHEMES) is None
+    assert pymavlink_url_problem("udpout:localhost:14550", EMULATOR_URL_SCHEMES) is None
+    assert "bad MAVLink URL" in pymavlink_url_problem("/dev/ttyUSB0", EMULATOR_URL_SCHEMES)  # it serves no serial port
