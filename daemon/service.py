@@ -497,6 +497,14 @@ class Daemon:
     async def _start(self) -> tuple[bool, str]:
         v = self.vehicle
         if not v.snapshot.flying:
+            fs = self.cfg.failsafe.feed_loss
+            if fs != "continue" and not self.feed_alive():
+                # The feed-loss failsafe guards a feed lost in flight; one that never came (not
+                # started, another vehicle id, a dead sensor) let the aircraft take off blind.
+                self._refusal_key = ("no feed",)
+                return False, (f"no sensor feed (no valid detection message in the last "
+                               f"{self.cfg.failsafe.feed_timeout_s:g} s): the aircraft does not take off without one "
+                               f"(failsafe.feed_loss = {fs}; 'continue' flies without it)")
             blocked = await self._takeoff_blocked()
             if blocked is not None:
                 self._climb_out_told = None  # once clear again, said again

@@ -763,6 +763,24 @@ async def test_a_start_whose_auto_is_refused_disarms_the_aircraft_again(running)
     await async_wait_until(lambda: d.state == "flying" and em.armed and em.custom_mode == 10, 10.0, "flying")
 
 
+async def test_no_take_off_without_a_sensor_feed_when_its_loss_has_a_failsafe(running):
+    """feed_loss = loiter and no detection message ever (the feed not started, another vehicle id):
+    the failsafe guards only a feed lost in flight, and the aircraft took off blind.  Now the start
+    is refused, told once while it is retried; once the feed is alive, it flies."""
+    import dataclasses
+
+    em, d, client, col = running
+    d.cfg = dataclasses.replace(d.cfg, failsafe=dataclasses.replace(d.cfg.failsafe, feed_loss="loiter"))
+    r = await _cmd(client, "start")
+    assert r["ok"] is False, r
+    await asyncio.sleep(2.5)  # a retry: refused again, not told again
+    assert not em.armed and d.state == "ready"
+    told = [e["message"] for e in d.events if e["message"].startswith("start failed: no sensor feed")]
+    assert len(told) == 1 and "does not take off without one" in told[0], told
+    d.feed_alive = lambda: True  # the feed's messages arrive (their liveness is the feed tests')
+    await async_wait_until(lambda: d.state == "flying" and em.armed and em.custom_mode == 10, 10.0, "flying")
+
+
 async def test_an_initial_upload_refused_over_and_over_is_told_once_and_done_when_accepted(make_emulator, plan, tmp_path):
     """The vehicle NACKs an item of every upload on the ground: the daemon retries (upload_attempts,
     then every 2 s) and says so once, not an error event every 3-4 s; accepted, it is ready."""
