@@ -1375,7 +1375,12 @@ class Daemon:
 
     async def _feed_failsafe(self) -> None:
         fs = self.cfg.failsafe.feed_loss
-        if not self._feed_seen or self.state not in ("flying", "paused"):
+        if self.state not in ("flying", "paused"):
+            return
+        if not self._feed_seen and time.monotonic() - self._t0_mono < self.cfg.failsafe.feed_timeout_s:
+            # A feed never heard gets its timeout from the daemon's start, as a lost one from its
+            # last message (it was exempt for good: a daemon re-attached to a flying aircraft
+            # without a feed flew it blind, and no failsafe came).
             return
         alive = self.feed_alive()
         if not alive and self.state == "flying":
@@ -1385,11 +1390,14 @@ class Daemon:
             retry = getattr(self, "_feed_failsafe_next_mono", None)
             if retry is not None and now < retry:
                 return
+            if fs == "continue":
+                if not getattr(self, "_feed_outage_told", False):  # warn once per outage
+                    self._feed_outage_told = True
+                    self.event("warning", f"sensor feed silent for {self.cfg.failsafe.feed_timeout_s:g} s: "
+                               "failsafe continue")
+                return
             if retry is None:
                 self.event("warning", f"sensor feed silent for {self.cfg.failsafe.feed_timeout_s:g} s: failsafe {fs}")
-            if fs == "continue":
-                self._feed_seen = False  # warn once per outage
-                return
             mode = await self._failsafe_mode(fs, "sensor feed lost", tell_failure=retry is None)
             self._feed_failsafe_next_mono = None if mode is not None else now + FAILSAFE_RETRY_S
             if mode == MODE_LOITER:
@@ -1399,6 +1407,8 @@ class Daemon:
                 self.set_state("returning", "sensor feed lost (RTL)")
         elif alive and getattr(self, "_feed_failsafe_next_mono", None) is not None:
             self._feed_failsafe_next_mono = None  # the feed is back before the failsafe held: the outage is over
+        if alive:
+            self._feed_outage_told = False
         if alive and self.state == "paused" and self._failsafe_paused:
             snap = self.vehicle.snapshot
             if snap.custom_mode != MODE_LOITER:

@@ -498,7 +498,8 @@ async def test_a_feed_loss_failsafe_refused_in_both_modes_is_told_once_and_asked
     await asyncio.sleep(3.0)
     assert em.custom_mode == 10 and d.state == "flying"
     failed = [m for m in col.messages("error") if m.startswith("sensor feed lost: failsafe loiter failed")]
-    silent = [m for m in col.messages("warning") if m.startswith("sensor feed silent")]
+    # (with no feed in this test, "failsafe continue" was told before the loiter was configured)
+    silent = [m for m in col.messages("warning") if m.startswith("sensor feed silent") and m.endswith("failsafe loiter")]
     assert len(failed) == 1 and "stays in AUTO" in failed[0] and len(silent) == 1, (failed, silent)
     assert len(modes) <= 6, modes  # LOITER and RTL every 2 s, not at every watchdog cycle (0.67 s)
     with em._lock:
@@ -779,6 +780,21 @@ async def test_no_take_off_without_a_sensor_feed_when_its_loss_has_a_failsafe(ru
     assert len(told) == 1 and "does not take off without one" in told[0], told
     d.feed_alive = lambda: True  # the feed's messages arrive (their liveness is the feed tests')
     await async_wait_until(lambda: d.state == "flying" and em.armed and em.custom_mode == 10, 10.0, "flying")
+
+
+async def test_a_feed_never_heard_in_flight_meets_the_feed_loss_failsafe(running):
+    """The aircraft flying (here: started with feed_loss = continue), no detection message ever:
+    the failsafe applied only to a feed once heard, so a daemon re-attached to a flying aircraft
+    without its sensor flew it blind for good.  Now the timeout runs from the daemon's start."""
+    import dataclasses
+
+    em, d, client, col = running
+    assert (await _cmd(client, "start"))["ok"]
+    await async_wait_until(lambda: em.current_index >= 3, 60.0, "past the entry")
+    assert not d._feed_seen
+    d.cfg = dataclasses.replace(d.cfg, failsafe=dataclasses.replace(d.cfg.failsafe, feed_loss="loiter"))
+    await async_wait_until(lambda: em.custom_mode == 12 and d.state == "paused", 5.0, "the feed-loss LOITER")
+    await col.told("sensor feed silent", "failsafe loiter")
 
 
 async def test_an_initial_upload_refused_over_and_over_is_told_once_and_done_when_accepted(make_emulator, plan, tmp_path):
