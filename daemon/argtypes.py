@@ -92,3 +92,10 @@ def zenoh_endpoint(text: str) -> str:
 
     return checked_by(endpoint_problem, "endpoint")(text)
 
+
+def vehicle_id(text: str) -> str:
+    """A vehicle id: one chunk of the keys ``uav/<id>/...`` (the daemon's config rule)."""
+    from sensors.zenoh_config import vehicle_id_problem
+
+    return checked_by(vehicle_id_problem, "id")(text)
+

@@ -196,7 +196,7 @@ def cmd_bench(args) -> int:
     unknown = [n for n in names if n not in bench.BENCHMARKS]
     if unknown:
         raise CliError(f"bench: unknown benchmark {unknown[0]!r} (have: {', '.join(bench.BENCHMARKS)})")
-    from sitl.run import _Signalled, restore_signals, stop_on_signals
+    from sitl.run import Signalled, restore_signals, stop_on_signals
 
     # Benchmarks start children (bench daemon: the daemon, in a session of its own): a signal
     # must reach the with/finally that stops them, as in `uav-survey sitl`.
@@ -207,7 +207,7 @@ def cmd_bench(args) -> int:
             results[name] = bench.BENCHMARKS[name]()
             if not args.json:
                 print(bench.format_result(name, results[name]))
-    except _Signalled as e:
+    except Signalled as e:
         raise CliError(f"bench {name}: interrupted by {e}", status=128 + e.signum) from None
     finally:
         restore_signals(handlers)

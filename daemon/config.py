@@ -16,7 +16,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sensors.zenoh_config import ZenohSettings, ZenohSettingsError, check_files, host_problem, port_problem
+from sensors.zenoh_config import (ZenohSettings, ZenohSettingsError, check_files, host_problem, port_problem,
+                                  vehicle_id_problem)
 
 FAILSAFES = ("continue", "loiter", "return")
 # MAVSDK 4.x connection URLs (its cli_arg.cpp): udp:// and tcp:// are its deprecated forms.
@@ -212,8 +213,8 @@ def parse_config(raw: dict, source: str = "<config>", base_dir: Path | None = No
     if "vehicle_id" not in raw:
         raise ConfigError(src, "vehicle_id", "missing")
     vid = _str(src, "vehicle_id", raw["vehicle_id"])
-    if any(c in vid for c in "/*$?# ") or not vid.isprintable():
-        raise ConfigError(src, "vehicle_id", f"{vid!r} is not a valid Zenoh key chunk (no / * $ ? # or spaces)")
+    if vehicle_id_problem(vid):
+        raise ConfigError(src, "vehicle_id", vehicle_id_problem(vid))
     if "scenario" not in raw:
         raise ConfigError(src, "scenario", "missing (a scenario TOML path or a built-in name)")
     sc = _str(src, "scenario", raw["scenario"])

@@ -43,9 +43,11 @@ def run_daemon(args) -> int:
 
 
 def add_status_arguments(parser) -> None:
-    from daemon.argtypes import positive_float
+    from daemon.argtypes import positive_float, vehicle_id
 
-    parser.add_argument("--vehicle", default="uav1", help="vehicle id (default uav1)")
+    # The config's rule ('' was a Zenoh internal error, 'a/b' and 'a*' followed other keys and
+    # waited for a status that never came).
+    parser.add_argument("--vehicle", default="uav1", type=vehicle_id, help="vehicle id (default uav1)")
     parser.add_argument("--zenoh", default="tcp/127.0.0.1:7447", help="Zenoh endpoint to connect to")
     parser.add_argument("--once", action="store_true", help="query the status once, print it as JSON and exit")
     parser.add_argument("--command", choices=("start", "pause", "resume", "return", "replan"),
@@ -58,15 +60,8 @@ def run_status(args) -> int:
 
     from daemon.cli import CliError
     from daemon.status import run_status_view, send_command
-    from sensors.feed import _check_vehicle_id
     from sensors.zenoh_config import ZenohSettings, ZenohSettingsError, to_zenoh_config
 
-    try:
-        # The feed's rule: the id is one key-expression chunk ('' was a Zenoh internal error, 'a/b'
-        # and 'a*' followed other keys and waited for a status that never came).
-        _check_vehicle_id(args.vehicle)
-    except ValueError as e:
-        raise CliError(f"--vehicle: {e}") from None
     try:
         settings = ZenohSettings.connecting_to(args.zenoh)
     except ZenohSettingsError as e:

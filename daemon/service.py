@@ -59,6 +59,7 @@ from daemon.status import StatusBus, event_message, status_message
 from daemon.vehicle import (
     MODE_AUTO,
     MODE_LOITER,
+    MODE_NAMES,
     MODE_RTL,
     CommandDenied,
     MissionUploadError,
@@ -86,8 +87,9 @@ TICK_FAILURES_FAILSAFE = 3  # autonomy ticks failing in a row before the daemon_
 # test_simulate.py); through a link that loses messages each lost item costs ArduPilot's 1 s
 # re-request, and every reaction lands that much later.
 SLOW_CHANGE_S = 1.0
-FEED_RESUME_RETRY_S = 2.0  # the feed back, AUTO refused: asked again this often [s]
-FAILSAFE_RETRY_S = 2.0  # a failsafe whose safe modes were both refused: asked again this often [s]
+# A mode change the autopilot refused and the daemon still needs (a failsafe's LOITER / RTL, AUTO
+# when the feed is back): asked again this often [s], told once.
+MODE_RETRY_S = 2.0
 WIND_WAIT_S = 15.0  # link up this long without a wind estimate: warn that predictions run in still air
 
 
@@ -259,6 +261,10 @@ class Daemon:
         self._seen_mode: int | None = None  # the autopilot's mode at the last tick (mode changes are edges)
         self._seen_armed = False  # the vehicle armed at the last tick (a disarm in flight is an edge)
         self._feed_seen = False
+        self._feed_outage_told = False  # feed_loss = continue: the outage warned of
+        self._feed_failsafe_next_mono: float | None = None  # both safe modes refused: the next try
+        self._feed_resume_next_mono = 0.0  # feed back, AUTO refused: the next try
+        self._feed_resume_told: str | None = None  # the refusal of AUTO last told
         self._entered = False
         self._told_unverified = False  # the last mission_suspect the events told of
         self._replaced: tuple | None = None  # (items reported, own item then) once someone else's mission flies
@@ -851,7 +857,7 @@ class Daemon:
         applicable = fs != "continue" and snap is not None and snap.flying and self.state in ("flying", "complete")
         if n > TICK_FAILURES_FAILSAFE:
             # Applied, or told that it could not be: with both safe modes refused it is asked
-            # again every FAILSAFE_RETRY_S while the steps go on failing (it was tried once, and
+            # again every MODE_RETRY_S while the steps go on failing (it was tried once, and
             # the aircraft flew on unprotected however long the defect lasted), told once.
             if not (applicable and self._tick_failsafe_refused and time.monotonic() >= self._tick_failsafe_next_mono):
                 return
@@ -862,12 +868,10 @@ class Daemon:
         mode = await self._failsafe_mode(fs, f"autonomy step failed {n} times in a row",
                                          tell_failure=n == TICK_FAILURES_FAILSAFE)
         self._tick_failsafe_refused = mode is None
-        self._tick_failsafe_next_mono = time.monotonic() + FAILSAFE_RETRY_S
-        if mode is not None:
+        self._tick_failsafe_next_mono = time.monotonic() + MODE_RETRY_S
+        if mode is not None:  # (a fallback to the other mode is told by _failsafe_mode)
             self.set_state("paused" if mode == MODE_LOITER else "returning",
-                           f"autonomy step failed {n} times in a row: failsafe {fs}"
-                           + ("" if mode == (MODE_LOITER if fs == "loiter" else MODE_RTL) else
-                              f" refused, {'LOITER' if mode == MODE_LOITER else 'RTL'} instead"))
+                           f"autonomy step failed {n} times in a row: failsafe {fs} ({MODE_NAMES[mode]})")
 
     async def _failsafe_mode(self, fs: str, why: str, timeout_s: float | None = None,
                              tell_failure: bool = True) -> int | None:
@@ -880,21 +884,20 @@ class Daemon:
         v = self.vehicle
         first = MODE_LOITER if fs == "loiter" else MODE_RTL
         other = MODE_RTL if first == MODE_LOITER else MODE_LOITER
-        names = {MODE_LOITER: "LOITER", MODE_RTL: "RTL"}
         errors = []
         for mode in (first, other):
             try:
                 call = v.set_mode(mode)
                 await (wait_for(call, timeout_s) if timeout_s is not None else call)
             except (VehicleError, asyncio.TimeoutError) as e:
-                errors.append(f"{names[mode]}: {str(e) or 'no answer in time'}")
+                errors.append(f"{MODE_NAMES[mode]}: {str(e) or 'no answer in time'}")
                 if not isinstance(e, CommandDenied):
                     break  # no answer (the link): a second mode change would only hold the caller
                 continue
             if mode == first:
-                self.event("warning", f"{why}: failsafe {fs} ({names[mode]})")
+                self.event("warning", f"{why}: failsafe {fs} ({MODE_NAMES[mode]})")
             else:
-                self.event("error", f"{why}: failsafe {fs} refused ({errors[0]}): {names[mode]} instead")
+                self.event("error", f"{why}: failsafe {fs} refused ({errors[0]}): {MODE_NAMES[mode]} instead")
             return mode
         snap = v.snapshot
         if not tell_failure:
@@ -1384,14 +1387,14 @@ class Daemon:
             return
         alive = self.feed_alive()
         if not alive and self.state == "flying":
-            # Both safe modes refused: asked again every FAILSAFE_RETRY_S, told once per outage
+            # Both safe modes refused: asked again every MODE_RETRY_S, told once per outage
             # (this runs at the watchdog's rate, 0.67 s).
             now = time.monotonic()
-            retry = getattr(self, "_feed_failsafe_next_mono", None)
+            retry = self._feed_failsafe_next_mono
             if retry is not None and now < retry:
                 return
             if fs == "continue":
-                if not getattr(self, "_feed_outage_told", False):  # warn once per outage
+                if not self._feed_outage_told:  # warn once per outage
                     self._feed_outage_told = True
                     self.event("warning", f"sensor feed silent for {self.cfg.failsafe.feed_timeout_s:g} s: "
                                "failsafe continue")
@@ -1399,13 +1402,13 @@ class Daemon:
             if retry is None:
                 self.event("warning", f"sensor feed silent for {self.cfg.failsafe.feed_timeout_s:g} s: failsafe {fs}")
             mode = await self._failsafe_mode(fs, "sensor feed lost", tell_failure=retry is None)
-            self._feed_failsafe_next_mono = None if mode is not None else now + FAILSAFE_RETRY_S
+            self._feed_failsafe_next_mono = None if mode is not None else now + MODE_RETRY_S
             if mode == MODE_LOITER:
                 self._failsafe_paused = True
                 self.set_state("paused", "sensor feed lost (LOITER)")
             elif mode == MODE_RTL:
                 self.set_state("returning", "sensor feed lost (RTL)")
-        elif alive and getattr(self, "_feed_failsafe_next_mono", None) is not None:
+        elif alive and self._feed_failsafe_next_mono is not None:
             self._feed_failsafe_next_mono = None  # the feed is back before the failsafe held: the outage is over
         if alive:
             self._feed_outage_told = False
@@ -1416,23 +1419,23 @@ class Daemon:
                 self.event("warning", f"the sensor feed is back, but the autopilot was switched to {snap.mode} "
                            "during the feed-loss LOITER: it stays there")
                 return
-            # AUTO refused: tried again every FEED_RESUME_RETRY_S, told once (this runs at the
+            # AUTO refused: tried again every MODE_RETRY_S, told once (this runs at the
             # watchdog's rate: a refusal was a command and an error event every 0.67 s).
             now = time.monotonic()
-            if now < getattr(self, "_feed_resume_next_mono", 0.0):
+            if now < self._feed_resume_next_mono:
                 return
             try:
                 await self.vehicle.set_mode(MODE_AUTO)
                 self._failsafe_paused = False
-                self._feed_resume_next_mono, told = 0.0, getattr(self, "_feed_resume_told", None)
+                self._feed_resume_next_mono, told = 0.0, self._feed_resume_told
                 self._feed_resume_told = None
                 self.set_state("flying", "sensor feed back" + (" (AUTO accepted after a refusal)" if told else ""))
             except VehicleError as e:
-                self._feed_resume_next_mono = now + FEED_RESUME_RETRY_S
-                if str(e) != getattr(self, "_feed_resume_told", None):
+                self._feed_resume_next_mono = now + MODE_RETRY_S
+                if str(e) != self._feed_resume_told:
                     self._feed_resume_told = str(e)
                     self.event("error", f"resuming after the feed came back failed: {e}; the aircraft stays in "
-                               f"LOITER, AUTO asked again every {FEED_RESUME_RETRY_S:g} s")
+                               f"LOITER, AUTO asked again every {MODE_RETRY_S:g} s")
 
     # -- persistence -----------------------------------------------------------------------
 

@@ -35,7 +35,7 @@ from typing import Any
 
 from .aio import wait_for
 from .messages import DEFAULT_LIMITS, DetectionMessage, DropCounters, MessageLimits, parse_detections
-from .zenoh_config import ZenohSettings, to_zenoh_config
+from .zenoh_config import ZenohSettings, to_zenoh_config, vehicle_id_problem
 
 log = logging.getLogger(__name__)
 
@@ -59,9 +59,9 @@ def detections_key(vehicle_id: str) -> str:
 
 
 def _check_vehicle_id(vehicle_id: str) -> None:
-    # A key-expression chunk: no '/', no wildcards, no Zenoh reserved characters.
-    if not vehicle_id or any(c in vehicle_id for c in "/*$?#") or not vehicle_id.isprintable():
-        raise ValueError(f"vehicle id {vehicle_id!r} is not a valid key-expression chunk")
+    problem = vehicle_id_problem(vehicle_id)
+    if problem:
+        raise ValueError(problem)
 
 
 async def open_session(settings: ZenohSettings, timeout_s: float = OPEN_TIMEOUT_S):

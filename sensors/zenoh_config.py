@@ -187,6 +187,16 @@ def endpoint_problem(ep: Any) -> str | None:
     return f"{problem} in {ep!r}" if problem else None
 
 
+def vehicle_id_problem(vehicle_id: Any) -> str | None:
+    """None for a vehicle id that is one chunk of the keys ``uav/<id>/...``; else one line.  One
+    rule for the daemon's config, the sensor feed and the status view (the feed took spaces the
+    config refuses: a feed or a view with one could reach no daemon)."""
+    if not isinstance(vehicle_id, str) or not vehicle_id or any(c in vehicle_id for c in "/*$?# ") \
+            or not vehicle_id.isprintable():
+        return f"vehicle id {vehicle_id!r} is not a valid Zenoh key chunk (no / * $ ? # or spaces)"
+    return None
+
+
 def check_files(settings: ZenohSettings) -> None:
     """Each TLS file named exists and can be read (whatever the endpoints): ZenohSettingsError."""
     for key in ("tls_root_ca", "tls_cert", "tls_key"):

@@ -990,7 +990,7 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     if a.child:
         return _child(a.child, a.timings, a.profile)
-    from sitl.run import _Signalled, restore_signals, stop_on_signals
+    from sitl.run import Signalled, restore_signals, stop_on_signals
 
     # As `uav-survey bench daemon`: a signal reaches the with/finally that stops the daemon child
     # (in a session of its own, it outlived a SIGTERM of this process).
@@ -1004,7 +1004,7 @@ def main(argv: list[str] | None = None) -> int:
                                            link_loss=a.link_loss)
         if a.what in ("cpu", "both"):
             out["cpu"] = bench_cpu(window_s=a.window, profile=a.cpu_profile, timings=a.cpu_timings)
-    except _Signalled as e:
+    except Signalled as e:
         print(f"sitl.bench_daemon: interrupted by {e}", file=sys.stderr)
         return 128 + e.signum
     finally:

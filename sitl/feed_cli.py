@@ -6,7 +6,7 @@ import asyncio
 import logging
 import sys
 
-from daemon.argtypes import feed_url, non_negative_int
+from daemon.argtypes import feed_url, non_negative_int, vehicle_id
 
 DEFAULT_ZENOH_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_VEHICLE_ID = "uav1"
@@ -20,7 +20,7 @@ def add_feed_arguments(parser) -> None:
                         help="pymavlink URL of the vehicle: udpin:127.0.0.1:14551, tcp:127.0.0.1:5762")
     parser.add_argument("--zenoh", default=DEFAULT_ZENOH_ENDPOINT, metavar="ENDPOINT",
                         help=f"Zenoh endpoint to connect to (default {DEFAULT_ZENOH_ENDPOINT}); multicast scouting stays off")
-    parser.add_argument("--vehicle-id", default=DEFAULT_VEHICLE_ID, metavar="ID",
+    parser.add_argument("--vehicle-id", default=DEFAULT_VEHICLE_ID, metavar="ID", type=vehicle_id,
                         help=f"publish on uav/ID/detections (default {DEFAULT_VEHICLE_ID})")
     parser.add_argument("--time-base", choices=("start", "armed", "boot"), default="start",
                         help="mission time zero for pop-ups and encounters: first pose received (default), "

@@ -149,7 +149,7 @@ def _emulator_main() -> None:
     em.stop()
 
 
-class _Signalled(Exception):
+class Signalled(Exception):
     """SIGINT or SIGTERM reached ``uav-survey sitl``: stop what it started, exit 128 + the signal."""
 
     def __init__(self, signum: int):
@@ -161,11 +161,11 @@ def _stop_on_signal(signum, _frame) -> None:
     # Once: a second signal during the stop must not cut the stop short (and leave processes behind).
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, signal.SIG_IGN)
-    raise _Signalled(signum)
+    raise Signalled(signum)
 
 
 def stop_on_signals() -> dict:
-    """SIGINT and SIGTERM raise ``_Signalled`` from here on, so that the ``finally`` / ``__exit__``
+    """SIGINT and SIGTERM raise ``Signalled`` from here on, so that the ``finally`` / ``__exit__``
     that stops the children runs (SIGTERM's default kills this process alone and leaves them, in
     sessions of their own, running).  The old handlers, to put back; none off the main thread
     (signal handlers are the main thread's)."""
@@ -300,8 +300,8 @@ def run_sitl(args, scenario) -> int:
             if rec.mode == 11 and rec.seq > FIRST_WAYPOINT_SEQ and st in ("returning",):
                 result = "returning"
                 break
-    except (KeyboardInterrupt, _Signalled) as e:
-        signalled = e.signum if isinstance(e, _Signalled) else signal.SIGINT
+    except (KeyboardInterrupt, Signalled) as e:
+        signalled = e.signum if isinstance(e, Signalled) else signal.SIGINT
         result = f"interrupted by {signal.Signals(signalled).name}"
     finally:
         if handlers:  # a signal now (the run ended first) must not cut the stop short either

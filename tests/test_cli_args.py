@@ -154,9 +154,9 @@ def test_plan_and_simulate_outputs_are_checked_before_planning(capsys, tmp_path,
 
 
 @pytest.mark.parametrize("argv, needle", [
-    (["--vehicle", "a/b", "--once"], "uav-survey: --vehicle: vehicle id 'a/b' is not a valid key-expression chunk"),
-    (["--vehicle", "a*"], "uav-survey: --vehicle: vehicle id 'a*' is not a valid key-expression chunk"),
-    (["--vehicle", "", "--command", "pause"], "uav-survey: --vehicle: vehicle id '' is not a valid key-expression chunk"),
+    (["--vehicle", "a/b", "--once"], "uav-survey status: argument --vehicle: vehicle id 'a/b' is not a valid Zenoh key chunk"),
+    (["--vehicle", "a*"], "uav-survey status: argument --vehicle: vehicle id 'a*' is not a valid Zenoh key chunk"),
+    (["--vehicle", "", "--command", "pause"], "uav-survey status: argument --vehicle: vehicle id '' is not a valid Zenoh key chunk"),
     (["--duration", "nan"], "uav-survey status: argument --duration: must be a finite number > 0, got 'nan'"),
     (["--duration", "-1"], "uav-survey status: argument --duration: must be a finite number > 0, got '-1'"),
     (["--duration", "0"], "uav-survey status: argument --duration: must be a finite number > 0, got '0'"),
@@ -242,6 +242,9 @@ def test_policy_train_json_prints_the_validation_table_as_json_alone(capsys, mon
     # pymavlink took a bare word for a serial device and retried opening it every second, for ever.
     (["feed", "dtu-paper", "--mavlink", "bogus"], "uav-survey feed: argument --mavlink: bad MAVLink URL 'bogus'"),
     (["feed", "dtu-paper", "--mavlink", "tcp:localhost:0"], "uav-survey feed: argument --mavlink: bad MAVLink URL"),
+    # The daemon's config refuses a space in its id: a feed publishing under one reached no daemon.
+    (["feed", "dtu-paper", "--mavlink", "udpin:127.0.0.1:1", "--vehicle-id", "uav 1"],
+     "uav-survey feed: argument --vehicle-id: vehicle id 'uav 1' is not a valid Zenoh key chunk"),
     # The daemon's config refuses clock_scale > 1000: the stack started, then failed (exit 1).
     (["sitl", "--speedup", "1e9"], "uav-survey sitl: argument --speedup: must be a number in (0, 1000]"),
     (["sitl", "--zenoh", "bogus"], "uav-survey sitl: argument --zenoh: endpoint must look like"),  # was internal ZenohSettingsError

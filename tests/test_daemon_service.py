@@ -403,6 +403,8 @@ def test_the_feed_loss_loiter_does_not_switch_back_to_auto_over_a_pilot():
 
     snap = types.SimpleNamespace(custom_mode=5, flying=True, mode="FBWA")  # the pilot switched during the LOITER
     d = types.SimpleNamespace(state="paused", _failsafe_paused=True, _feed_seen=True, feed_alive=lambda: True,
+                              _feed_outage_told=False, _feed_failsafe_next_mono=None, _feed_resume_next_mono=0.0,
+                              _feed_resume_told=None,
                               cfg=types.SimpleNamespace(failsafe=types.SimpleNamespace(feed_loss="loiter")),
                               vehicle=types.SimpleNamespace(snapshot=snap, set_mode=set_mode),
                               event=lambda kind, message, **f: events.append((kind, message)),

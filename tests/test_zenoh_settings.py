@@ -7,7 +7,7 @@ from __future__ import annotations
 import ipaddress
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from sensors.zenoh_config import ZenohSettings, ZenohSettingsError, config_items, endpoint_problem
@@ -127,7 +127,13 @@ def test_every_port_out_of_range_is_refused(host, port):
 
 @settings(max_examples=500, deadline=None)
 @given(ep=st.one_of(st.text(max_size=40), st.builds(lambda p, t: f"{p}/{t}", st.sampled_from(["tcp", "udp", "ws"]),
-                                                     st.text(max_size=30))))
+                                                     st.text(max_size=30)),
+                    # well-formed ones too, some with metadata, so that the accepted branch is judged
+                    st.builds(lambda p, h, n, tail: f"{p}/{h}:{n}{tail}", st.sampled_from(["tcp", "udp", "ws"]),
+                              _hosts, st.integers(1, 65535), st.sampled_from(["", "?iface=lo", "#rel=1"]))))
+@example(ep="tcp/127.0.0.1:7447")
+@example(ep="udp/[::1]:7447?iface=lo")
+@example(ep="tcp/127.0.0.1:0")
 def test_any_text_is_accepted_or_refused_in_one_line(ep):
     """Arbitrary text: accepted only as a well-formed endpoint, else ZenohSettingsError (never anything else)."""
     try:
