@@ -279,6 +279,8 @@ class Autonomy:
         self._dodge_side: int | None = None
         self._last_action: Action | None = None
         self.speed_target_mps = scenario.uav.cruise_speed_mps
+        self._speed_held_for: tuple | None = None  # (mission id, target): a refused speed change, said once
+        self._speed_check_cache: tuple | None = None  # (key, prediction time, problem): _speed_change_problem
         self._origin: tuple[int, np.ndarray] | None = None  # (seq made current, position then)
         self._track_cache = None
         self._fence_cache = None  # (the prediction, its points outside the fence): Autonomy._fence_watch
@@ -499,7 +501,7 @@ class Autonomy:
         if action in (Action.GLOBAL_REPLAN, Action.SKIP_MILESTONE) and now_s < self._amend_retry_s:
             res = StepResult()  # the last amendment failed moments ago: the dodge or the escape below, if any
         else:
-            res = self._act(now_s, vehicle, i, world, situation, dodge, dodge_error, action, reason)
+            res = self._act(now_s, vehicle, i, world, moving, situation, dodge, dodge_error, action, reason)
         if (not res.commands and conflicts and dodge is not None
                 and action in (Action.GLOBAL_REPLAN, Action.SKIP_MILESTONE)):
             # The arbiter preferred an amendment and it failed (it would wait out the cooldown,
@@ -630,12 +632,19 @@ class Autonomy:
         action = Action.DODGE_PITCH if dodge[2].kind == "pitch" else Action.DODGE_YAW
         return self._command(now_s, action, reason, cmd, detail={"kind": dodge[2].kind})
 
-    def _act(self, now_s, vehicle, i, world, situation, dodge, dodge_error, action, reason) -> StepResult:
+    def _act(self, now_s, vehicle, i, world, moving, situation, dodge, dodge_error, action, reason) -> StepResult:
         """Carry out the arbiter's action."""
         if action is Action.CONTINUE:
             cruise = self.scenario.uav.cruise_speed_mps
             if not situation.conflict and abs(self.speed_target_mps - cruise) > 1e-6:
+                # The conflict cleared at the speed flown now; at cruise speed the same mission
+                # turns wider and meets an aircraft at another time (Monte Carlo 1051: back to
+                # cruise 1.3 s before a building 3.6 s ahead that no dodge could answer).
+                problem = self._speed_change_problem(vehicle, i, world, moving, cruise, static_only=False)
+                if problem is not None:
+                    return self._speed_held(now_s, cruise, problem)
                 self.speed_target_mps = cruise
+                self._speed_held_for = None
                 return self._command(now_s, Action.CONTINUE, "conflict cleared: back to cruise speed",
                                      SetSpeed(cruise, "conflict cleared"))
             return StepResult()
@@ -658,9 +667,62 @@ class Autonomy:
             target = self.scenario.uav.cruise_speed_mps * factor
             if abs(target - self.speed_target_mps) < 1e-6:
                 return StepResult()  # already flying that speed
+            # A speed change answers an aircraft; it must not carry the mission's turns into a
+            # building or out of the fence (faster turns are wider).
+            problem = self._speed_change_problem(vehicle, i, world, moving, target, static_only=True)
+            if problem is not None:
+                return self._speed_held(now_s, target, f"{reason}; not changed: {problem}", action)
             self.speed_target_mps = target
+            self._speed_held_for = None
             return self._command(now_s, action, reason, SetSpeed(target, reason))
         return self._log(now_s, action, reason + " (not carried out by this autonomy)", None)
+
+    def _speed_change_problem(self, vehicle: VehicleState, i: int, world: World, moving, target_mps: float, *,
+                              static_only: bool) -> str | None:
+        """None when the current mission flown at ``target_mps`` [m/s] (predicted over the horizon)
+        keeps the safety clearance from every building (and, unless ``static_only``, every
+        aircraft) and breaches the fence no deeper than it does at the speed flown now; else why not."""
+        # Asked every step while the aircraft flies slow with nothing in the way: judged again
+        # with the current mission's own prediction (every repredict_s), not every 0.1 s.
+        key = (id(self.mission), vehicle.mission_seq, self.speed_target_mps, target_mps, static_only,
+               len(moving), id(world))
+        c = self._speed_check_cache
+        if c is not None and c[0] == key and self._track_cache is not None and c[1] == self._track_cache[1]:
+            return c[2]
+        problem = self._speed_change_problem_now(vehicle, i, world, moving, target_mps, static_only)
+        self._speed_check_cache = (key, None if self._track_cache is None else self._track_cache[1], problem)
+        return problem
+
+    def _speed_change_problem_now(self, vehicle: VehicleState, i: int, world: World, moving, target_mps: float,
+                                  static_only: bool) -> str | None:
+        origin = self._leg_origin(vehicle, i)
+        new = self._predict(vehicle, self.mission[i:], origin, airspeed_target_mps=target_mps)
+        bad = self._conflicts((new.t_s, new.pos_m, new.index), world, () if static_only else moving)
+        if bad:
+            c = bad[0]
+            return (f"at {target_mps:.1f} m/s the flight would pass {c.miss_distance_m:.1f} m from "
+                    f"{c.kind} obstacle {c.obstacle_id} in {c.t_s:.1f} s")
+        if self._before_entry(vehicle):
+            return None  # the run-in may lie outside the fence by design
+        poly = self.scenario.fence.polygon_enu_m
+        out_new = float(edge_breaches_m(poly, new.pos_m).max(initial=0.0))
+        if out_new <= 0.0:
+            return None
+        now = self._predict(vehicle, self.mission[i:], origin)
+        out_now = float(edge_breaches_m(poly, now.pos_m).max(initial=0.0))
+        if out_new > out_now + 1.0:
+            return f"at {target_mps:.1f} m/s the flight would leave the fence by {out_new:.1f} m ({out_now:.1f} m now)"
+        return None
+
+    def _speed_held(self, now_s: float, target_mps: float, why: str, action: Action = Action.CONTINUE) -> StepResult:
+        """The speed change to ``target_mps`` refused for ``why``: said once per mission and
+        target (the step asks again every cycle, and says nothing new)."""
+        key = (id(self.mission), round(target_mps, 3))
+        if self._speed_held_for == key:
+            return StepResult()
+        self._speed_held_for = key
+        return self._log(now_s, action, f"keeping {self.speed_target_mps:.1f} m/s: {why}", None,
+                         {"speed_held_mps": self.speed_target_mps})
 
     # -- prediction ------------------------------------------------------------------
 
@@ -706,9 +768,11 @@ class Autonomy:
         return None if past else np.asarray(old, float).copy()
 
     def _predict(self, vehicle: VehicleState, waypoints, origin, horizon_s: float | None = None,
-                 loiter_max_s: float | None = None, both_ways: bool = False, hold: Hold | None = None) -> PredictedTrack:
+                 loiter_max_s: float | None = None, both_ways: bool = False, hold: Hold | None = None,
+                 airspeed_target_mps: float | None = None) -> PredictedTrack:
         """The predicted flight of ``waypoints``; a last waypoint of role "hold" is circled as
-        ``hold`` (default: the autonomy's hold)."""
+        ``hold`` (default: the autonomy's hold); flown at ``airspeed_target_mps`` (default: the
+        speed the autopilot was last told)."""
         hold = self.hold if hold is None else hold
         loiter_r = hold.loiter_param_m if (hold is not None and len(waypoints) and waypoints[-1].role == "hold") else None
         return predict_track(
@@ -716,7 +780,7 @@ class Autonomy:
             np.array([w.pos_enu_m for w in waypoints]).reshape(-1, 3), leg_origin_m=origin,
             horizon_s=self.params.horizon_s if horizon_s is None else horizon_s, dt_s=self.params.predict_dt_s,
             wp_radius_m=self.scenario.uav.wp_radius_m,
-            airspeed_target_mps=self.speed_target_mps,
+            airspeed_target_mps=self.speed_target_mps if airspeed_target_mps is None else airspeed_target_mps,
             loiter_last_radius_m=loiter_r,
             roll_rad=float(vehicle.roll_rad),
             loiter_max_s=loiter_max_s,
@@ -726,7 +790,8 @@ class Autonomy:
     def _predicted(self, now_s: float, vehicle: VehicleState, i: int):
         """The predicted flight of the current mission from the vehicle (re-predicted at most every
         ``repredict_s`` unless the mission or the item changed); times shifted to now."""
-        key = (id(self.mission), vehicle.mission_seq)
+        # A speed change is a new flight too: turns at 30 m/s are 1.8x as wide as at 0.75 of it.
+        key = (id(self.mission), vehicle.mission_seq, self.speed_target_mps)
         c = self._track_cache
         if c is None or c[0] != key or now_s - c[1] > self.params.repredict_s:
             # Both ways at a target straight behind: the fence watch judges both (_fence_watch).

@@ -619,3 +619,113 @@ def test_an_amendment_never_insets_the_fence_past_the_aircraft():
                 if "connects to no roadmap node" in d["reason"]]
     assert not isolated
     assert r.report["collisions"] == 0 and r.report["fence_breaches"] == 0
+
+
+def _slowed_on_a_leg(autonomy_parts, slow_mps: float = 22.5):
+    """An autonomy (rules) whose aircraft flies the start of the first survey leg of >= 150 m at
+    ``slow_mps`` after a slow-down (told to the autopilot: speed_target_mps), nothing in its way."""
+    from dataclasses import replace
+
+    s, plan = autonomy_parts
+    a = Autonomy(replace(s, arbiter="rules"), plan)
+    first = int(a.entry_seq - FIRST_WAYPOINT_SEQ) + 1
+    i = next(q for q in range(first, len(a.mission) - 1)
+             if np.linalg.norm(a.mission[q].pos_enu_m - a.mission[q - 1].pos_enu_m) >= 150.0)
+    p0, p1 = a.mission[i - 1].pos_enu_m, a.mission[i].pos_enu_m
+    u = (p1 - p0) / np.linalg.norm(p1 - p0)
+    a.speed_target_mps = slow_mps
+    vs = VehicleState(80.0, p0.copy(), u * slow_mps, slow_mps, FIRST_WAYPOINT_SEQ + i,
+                      wind_enu_mps=s.wind.velocity_enu_mps)
+    return a, s, i, p0, u, vs
+
+
+def _flown_at(a, vs, i, p0, airspeed_mps):
+    """The current mission's predicted flight with the autopilot told ``airspeed_mps``."""
+    told = a.speed_target_mps
+    a.speed_target_mps = airspeed_mps
+    try:
+        return a._predict(vs, a.mission[i:], p0)
+    finally:
+        a.speed_target_mps = told
+
+
+def test_back_to_cruise_speed_waits_while_the_cruise_flight_would_meet_an_aircraft(autonomy_parts):
+    """Monte Carlo 1051 (sensor seeds 0, 1052, 1053) and 1004 (sensor seed 1006) collided: a
+    slow-down cleared the conflict with an aircraft, and the next step, seeing no conflict at the
+    slow speed, went back to cruise speed, which brought the meeting back (or swung a turn into a
+    building).  An aircraft crossing the leg where the cruise-speed flight meets it and the
+    slow flight passes behind it: no speed change, one decision saying why, not repeated."""
+    a, s, i, p0, u, vs = _slowed_on_a_leg(autonomy_parts)
+    cruise = _flown_at(a, vs, i, p0, s.uav.cruise_speed_mps)
+    slow = a._predict(vs, a.mission[i:], p0)
+    t_hit = 5.0
+    meet = cruise.pos_m[int(np.searchsorted(cruise.t_s, t_hit))]
+    v_int = 30.0 * np.array([-u[1], u[0], 0.0])  # crossing the leg square on
+    start, radius = meet - v_int * t_hit, 5.0
+    horizon = a.params.dynamic_horizon_s
+    seen_c, seen_s = cruise.t_s <= horizon, slow.t_s <= horizon
+    assert _min_distance_to(cruise.pos_m[seen_c], cruise.t_s[seen_c], start, v_int, radius) < 0.0
+    # ... and the slow flight clear of the step's conflict buffer (clearance + tracking margin).
+    assert _min_distance_to(slow.pos_m[seen_s], slow.t_s[seen_s], start, v_int, radius) > s.planner.planning_clearance_m + 3.0
+    track = [_Track("T1", start, v_int, radius)]
+    res = a.step(80.0, vs, track)
+    assert not res.commands, [d.reason for d in res.decisions]
+    assert len(res.decisions) == 1 and res.decisions[0].reason.startswith("keeping 22.5 m/s: at 30.0 m/s the flight"), \
+        res.decisions[0].reason
+    assert "dynamic obstacle T1" in res.decisions[0].reason
+    assert a.speed_target_mps == 22.5
+    later = VehicleState(80.1, vs.pos_enu_m + 0.1 * vs.vel_enu_mps, vs.vel_enu_mps, vs.airspeed_mps, vs.mission_seq,
+                         wind_enu_mps=vs.wind_enu_mps)
+    again = a.step(80.1, later, [_Track("T1", start + 0.1 * v_int, v_int, radius)])
+    assert not again.commands and not again.decisions  # said once, still held
+
+
+def test_back_to_cruise_speed_once_the_cruise_flight_is_clear(autonomy_parts):
+    """The same slowed aircraft with the crossing aircraft gone (the control of the test above):
+    back to cruise speed, as before."""
+    from autonomy.core import SetSpeed
+
+    a, s, i, p0, u, vs = _slowed_on_a_leg(autonomy_parts)
+    res = a.step(80.0, vs, [])
+    speeds = [c for c in res.commands if isinstance(c, SetSpeed)]
+    assert speeds and speeds[0].airspeed_mps == s.uav.cruise_speed_mps, [d.reason for d in res.decisions]
+    assert a.speed_target_mps == s.uav.cruise_speed_mps
+
+
+def test_a_speed_change_is_predicted_anew(autonomy_parts):
+    """The current mission's prediction is cached for repredict_s; a speed told to the autopilot
+    makes another flight (wider turns, other meeting times) and is predicted at once."""
+    a, s, i, p0, u, vs = _slowed_on_a_leg(autonomy_parts)
+    t_slow = a._predicted(80.0, vs, i)
+    a.speed_target_mps = s.uav.cruise_speed_mps
+    t_cruise = a._predicted(80.0, vs, i)
+    k = int(np.searchsorted(t_slow[0], 5.0))
+    ahead = lambda tr: float(np.dot(tr[1][k, :2] - vs.pos_enu_m[:2], u[:2]))  # noqa: E731
+    assert ahead(t_cruise) > ahead(t_slow) + 20.0  # 5 s at 30 m/s is > 30 m beyond 5 s at 22.5 m/s
+
+
+def test_a_speed_change_that_would_swing_a_turn_into_a_building_is_refused(autonomy_parts):
+    """A speed-up is the arbiter's answer to an aircraft; the faster flight turns wider at the
+    next corner.  A building (known to the step as a track) just outside where the slow flight
+    turns and on the fast flight: the faster speed is refused (the static check the speed-up and
+    the slow-down get), the current one is judged clear."""
+    a, s, i, p0, u, vs = _slowed_on_a_leg(autonomy_parts, slow_mps=18.0)
+    fast_mps = s.uav.cruise_speed_mps * 1.15
+    horizon = a.params.horizon_s
+    fast = _flown_at(a, vs, i, p0, fast_mps)
+    slow = a._predict(vs, a.mission[i:], p0)
+    f, sl = fast.pos_m[fast.t_s <= horizon], slow.pos_m[slow.t_s <= horizon]
+    gap = np.array([np.hypot(*(sl[:, :2] - p[:2]).T).min() for p in f])
+    k = int(np.argmax(gap))
+    radius, clear = 5.0, s.planner.safety_clearance_m
+    assert gap[k] > 2 * (radius + 2.0) + clear + 5.0, gap[k]  # the two flights part by enough at the corner
+    # The building's centre beyond the fast flight's point, away from the slow flight.
+    near = sl[int(np.argmin(np.hypot(*(sl[:, :2] - f[k, :2]).T))), :2]
+    away = (f[k, :2] - near) / np.linalg.norm(f[k, :2] - near)
+    xy = f[k, :2] + away * (radius + 2.0 - 1.0)  # the track grows by 2 sigmas: the wall 1 m past the fast point
+    world = a.world()
+    a._ingest(80.0, [_BuildingTrack("B1", xy, radius)])
+    world = a.world()
+    assert a._speed_change_problem(vs, i, world, [], vs.airspeed_mps, static_only=True) is None
+    why = a._speed_change_problem(vs, i, world, [], fast_mps, static_only=True)
+    assert why is not None and "static obstacle" in why, why
