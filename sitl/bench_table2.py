@@ -224,7 +224,9 @@ def segments_risk_profile(a_m, b_m, grid) -> tuple[np.ndarray, np.ndarray]:
     t[:, 0] = 0.0
     if k:
         planes = first[:, :, None] + np.arange(k)  # (N, 3, k) candidate planes on each axis
-        with np.errstate(divide="ignore", invalid="ignore"):
+        # fd is 0 (or a few ulps) on an axis the segment does not cross: inf, nan or an overflow
+        # there, all replaced or clipped below.
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             tp = (planes - f0[:, :, None]) / fd[:, :, None]
         tp = np.where(planes < hi[:, :, None], tp, 1.0)
         np.clip(tp, 0.0, 1.0, out=tp)
