@@ -280,6 +280,7 @@ class Autonomy:
         self._last_action: Action | None = None
         self.speed_target_mps = scenario.uav.cruise_speed_mps
         self._speed_held_for: tuple | None = None  # (mission id, target): a refused speed change, said once
+        self._speed_before_change = self.speed_target_mps  # what a refused SetSpeed leaves flying
         self._speed_check_cache: tuple | None = None  # (key, prediction time, problem): _speed_change_problem
         self._origin: tuple[int, np.ndarray] | None = None  # (seq made current, position then)
         self._track_cache = None
@@ -643,8 +644,7 @@ class Autonomy:
                 problem = self._speed_change_problem(vehicle, i, world, moving, cruise, static_only=False)
                 if problem is not None:
                     return self._speed_held(now_s, cruise, problem)
-                self.speed_target_mps = cruise
-                self._speed_held_for = None
+                self._speed_told(cruise)
                 return self._command(now_s, Action.CONTINUE, "conflict cleared: back to cruise speed",
                                      SetSpeed(cruise, "conflict cleared"))
             return StepResult()
@@ -672,8 +672,7 @@ class Autonomy:
             problem = self._speed_change_problem(vehicle, i, world, moving, target, static_only=True)
             if problem is not None:
                 return self._speed_held(now_s, target, f"{reason}; not changed: {problem}", action)
-            self.speed_target_mps = target
-            self._speed_held_for = None
+            self._speed_told(target)
             return self._command(now_s, action, reason, SetSpeed(target, reason))
         return self._log(now_s, action, reason + " (not carried out by this autonomy)", None)
 
@@ -713,6 +712,17 @@ class Autonomy:
         if out_new > out_now + 1.0:
             return f"at {target_mps:.1f} m/s the flight would leave the fence by {out_new:.1f} m ({out_now:.1f} m now)"
         return None
+
+    def _speed_told(self, target_mps: float) -> None:
+        """A SetSpeed to ``target_mps`` is returned: predictions fly it from now on."""
+        self._speed_before_change = self.speed_target_mps
+        self.speed_target_mps = target_mps
+        self._speed_held_for = None
+
+    def speed_rejected(self) -> None:
+        """The vehicle refused the last SetSpeed: it flies the speed it was told before, and the
+        predictions (the speed changes' checks among them) must too."""
+        self.speed_target_mps = self._speed_before_change
 
     def _speed_held(self, now_s: float, target_mps: float, why: str, action: Action = Action.CONTINUE) -> StepResult:
         """The speed change to ``target_mps`` refused for ``why``: said once per mission and

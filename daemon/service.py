@@ -1145,7 +1145,9 @@ class Daemon:
                 await v.set_speed(cmd.airspeed_mps)
                 return True
             except VehicleError as e:
-                self.event("warning", f"speed change to {cmd.airspeed_mps:.1f} m/s failed: {e}")
+                a.speed_rejected()
+                self.event("warning", f"speed change to {cmd.airspeed_mps:.1f} m/s failed, the autonomy predicts "
+                           f"the flight at {a.speed_target_mps:.1f} m/s: {e}")
         return False
 
     def _timed_change(self, took_s: float, failed_attempts: int) -> None:

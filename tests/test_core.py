@@ -729,3 +729,16 @@ def test_a_speed_change_that_would_swing_a_turn_into_a_building_is_refused(auton
     assert a._speed_change_problem(vs, i, world, [], vs.airspeed_mps, static_only=True) is None
     why = a._speed_change_problem(vs, i, world, [], fast_mps, static_only=True)
     assert why is not None and "static obstacle" in why, why
+
+
+def test_a_refused_speed_change_leaves_the_predictions_at_the_speed_flown(autonomy_parts):
+    """The daemon tells the autonomy when the vehicle refuses a SetSpeed (DO_CHANGE_SPEED NACKed):
+    the speed told before is what the autopilot flies, and what the predictions must fly."""
+    from autonomy.core import SetSpeed
+
+    a, s, i, p0, u, vs = _slowed_on_a_leg(autonomy_parts)
+    res = a.step(80.0, vs, [])
+    assert any(isinstance(c, SetSpeed) for c in res.commands)
+    assert a.speed_target_mps == s.uav.cruise_speed_mps
+    a.speed_rejected()
+    assert a.speed_target_mps == 22.5

@@ -433,6 +433,24 @@ async def test_a_mission_verified_on_the_vehicle_is_kept_when_only_its_current_i
     await col.told("current item 3 was not set")
 
 
+async def test_a_refused_speed_change_is_told_and_undone_in_the_autonomy(running):
+    """DO_CHANGE_SPEED refused by the vehicle: a warning naming the speed the autonomy now predicts
+    with, which is the speed told before (not the refused one)."""
+    from autonomy.core import SetSpeed
+
+    em, d, client, col = running
+    assert (await _cmd(client, "start"))["ok"]
+    await async_wait_until(lambda: em.current_index >= 3, 60.0, "past the entry")
+    a = d.autonomy
+    cruise = a.speed_target_mps
+    a._speed_told(0.75 * cruise)  # as Autonomy._act leaves it when it returns the command
+    em.deny_command(178)  # MAV_CMD_DO_CHANGE_SPEED
+    assert await d.apply(SetSpeed(0.75 * cruise, "test")) is False
+    assert a.speed_target_mps == cruise
+    em.clear_faults()
+    await col.told(f"the autonomy predicts the flight at {cruise:.1f} m/s")
+
+
 async def test_a_replan_whose_current_item_is_refused_says_the_new_mission_flies(running):
     """The operator's replan uploaded and verified, only DO_SET_MISSION_CURRENT refused: the reply
     must say the new mission is on the vehicle (it flies it, from its old target on), not that
