@@ -281,7 +281,7 @@ class Autonomy:
         self.speed_target_mps = scenario.uav.cruise_speed_mps
         self._speed_held_for: tuple | None = None  # (mission id, target): a refused speed change, said once
         self._speed_before_change = self.speed_target_mps  # what a refused SetSpeed leaves flying
-        self._speed_check_cache: tuple | None = None  # (key, prediction time, problem): _speed_change_problem
+        self._speed_track_cache: tuple | None = None  # (key, made at [s], flight, fence excess [m]): _speed_change_problem
         self._origin: tuple[int, np.ndarray] | None = None  # (seq made current, position then)
         self._track_cache = None
         self._fence_cache = None  # (the prediction, its points outside the fence): Autonomy._fence_watch
@@ -641,7 +641,7 @@ class Autonomy:
                 # The conflict cleared at the speed flown now; at cruise speed the same mission
                 # turns wider and meets an aircraft at another time (Monte Carlo 1051: back to
                 # cruise 1.3 s before a building 3.6 s ahead that no dodge could answer).
-                problem = self._speed_change_problem(vehicle, i, world, moving, cruise, static_only=False)
+                problem = self._speed_change_problem(now_s, vehicle, i, world, moving, cruise, static_only=False)
                 if problem is not None:
                     return self._speed_held(now_s, cruise, problem)
                 self._speed_told(cruise)
@@ -669,48 +669,44 @@ class Autonomy:
                 return StepResult()  # already flying that speed
             # A speed change answers an aircraft; it must not carry the mission's turns into a
             # building or out of the fence (faster turns are wider).
-            problem = self._speed_change_problem(vehicle, i, world, moving, target, static_only=True)
+            problem = self._speed_change_problem(now_s, vehicle, i, world, moving, target, static_only=True)
             if problem is not None:
                 return self._speed_held(now_s, target, f"{reason}; not changed: {problem}", action)
             self._speed_told(target)
             return self._command(now_s, action, reason, SetSpeed(target, reason))
         return self._log(now_s, action, reason + " (not carried out by this autonomy)", None)
 
-    def _speed_change_problem(self, vehicle: VehicleState, i: int, world: World, moving, target_mps: float, *,
-                              static_only: bool) -> str | None:
+    def _speed_change_problem(self, now_s: float, vehicle: VehicleState, i: int, world: World, moving,
+                              target_mps: float, *, static_only: bool) -> str | None:
         """None when the current mission flown at ``target_mps`` [m/s] (predicted over the horizon)
         keeps the safety clearance from every building (and, unless ``static_only``, every
-        aircraft) and breaches the fence no deeper than it does at the speed flown now; else why not."""
-        # Asked every step while the aircraft flies slow with nothing in the way: judged again
-        # with the current mission's own prediction (every repredict_s), not every 0.1 s.
-        key = (id(self.mission), vehicle.mission_seq, self.speed_target_mps, target_mps, static_only,
-               len(moving), id(world))
-        c = self._speed_check_cache
-        if c is not None and c[0] == key and self._track_cache is not None and c[1] == self._track_cache[1]:
-            return c[2]
-        problem = self._speed_change_problem_now(vehicle, i, world, moving, target_mps, static_only)
-        self._speed_check_cache = (key, None if self._track_cache is None else self._track_cache[1], problem)
-        return problem
+        aircraft) and breaches the fence no deeper than it does at the speed flown now; else why not.
 
-    def _speed_change_problem_now(self, vehicle: VehicleState, i: int, world: World, moving, target_mps: float,
-                                  static_only: bool) -> str | None:
-        origin = self._leg_origin(vehicle, i)
-        new = self._predict(vehicle, self.mission[i:], origin, airspeed_target_mps=target_mps)
-        bad = self._conflicts((new.t_s, new.pos_m, new.index), world, () if static_only else moving)
+        Asked every step while the aircraft flies slow with nothing in the way: the flight at
+        ``target_mps`` is predicted as often as the current mission's own (every repredict_s), its
+        conflicts with the obstacles as tracked now judged at every call."""
+        key = (id(self.mission), vehicle.mission_seq, self.speed_target_mps, target_mps)
+        c = self._speed_track_cache
+        if c is None or c[0] != key or now_s - c[1] > self.params.repredict_s:
+            flight = self._predict(vehicle, self.mission[i:], self._leg_origin(vehicle, i), airspeed_target_mps=target_mps)
+            beyond_m = 0.0
+            if not self._before_entry(vehicle):  # the run-in may lie outside the fence by design
+                poly = self.scenario.fence.polygon_enu_m
+                now_m = float(edge_breaches_m(poly, self._predicted(now_s, vehicle, i)[1]).max(initial=0.0))
+                new_m = float(edge_breaches_m(poly, flight.pos_m).max(initial=0.0))
+                beyond_m = new_m if new_m > now_m + 1.0 else 0.0
+            c = (key, now_s, flight, beyond_m)
+            self._speed_track_cache = c
+        _, made_s, flight, beyond_m = c
+        keep = flight.t_s >= now_s - made_s
+        bad = self._conflicts((flight.t_s[keep] - (now_s - made_s), flight.pos_m[keep], flight.index[keep]), world,
+                              () if static_only else moving)
         if bad:
-            c = bad[0]
-            return (f"at {target_mps:.1f} m/s the flight would pass {c.miss_distance_m:.1f} m from "
-                    f"{c.kind} obstacle {c.obstacle_id} in {c.t_s:.1f} s")
-        if self._before_entry(vehicle):
-            return None  # the run-in may lie outside the fence by design
-        poly = self.scenario.fence.polygon_enu_m
-        out_new = float(edge_breaches_m(poly, new.pos_m).max(initial=0.0))
-        if out_new <= 0.0:
-            return None
-        now = self._predict(vehicle, self.mission[i:], origin)
-        out_now = float(edge_breaches_m(poly, now.pos_m).max(initial=0.0))
-        if out_new > out_now + 1.0:
-            return f"at {target_mps:.1f} m/s the flight would leave the fence by {out_new:.1f} m ({out_now:.1f} m now)"
+            b = bad[0]
+            return (f"at {target_mps:.1f} m/s the flight would pass {b.miss_distance_m:.1f} m from "
+                    f"{b.kind} obstacle {b.obstacle_id} in {b.t_s:.1f} s")
+        if beyond_m > 0.0:
+            return f"at {target_mps:.1f} m/s the flight would leave the fence by {beyond_m:.1f} m (more than now)"
         return None
 
     def _speed_told(self, target_mps: float) -> None:

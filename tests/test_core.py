@@ -726,8 +726,8 @@ def test_a_speed_change_that_would_swing_a_turn_into_a_building_is_refused(auton
     world = a.world()
     a._ingest(80.0, [_BuildingTrack("B1", xy, radius)])
     world = a.world()
-    assert a._speed_change_problem(vs, i, world, [], vs.airspeed_mps, static_only=True) is None
-    why = a._speed_change_problem(vs, i, world, [], fast_mps, static_only=True)
+    assert a._speed_change_problem(80.0, vs, i, world, [], vs.airspeed_mps, static_only=True) is None
+    why = a._speed_change_problem(80.0, vs, i, world, [], fast_mps, static_only=True)
     assert why is not None and "static obstacle" in why, why
 
 
