@@ -279,6 +279,7 @@ class Autonomy:
         self._dodge_side: int | None = None
         self._last_action: Action | None = None
         self.speed_target_mps = scenario.uav.cruise_speed_mps
+        self._hold_stuck_in: World | None = None  # the world in which no other hold fits (said once)
         self._speed_held_for: tuple | None = None  # (mission id, target): a refused speed change, said once
         self._speed_before_change = self.speed_target_mps  # what a refused SetSpeed leaves flying
         self._speed_track_cache: tuple | None = None  # (key, made at [s], flight, fence excess [m]): _speed_change_problem
@@ -463,6 +464,16 @@ class Autonomy:
                 moved = self._moved_hold(now_s)
                 if moved is not None:
                     return moved
+        elif self.hold is not None and self._found_since_change and not hold_is_clear(self.scenario, self.world(), self.hold):
+            # A building found near the hold before the aircraft gets there: the hold moves now,
+            # one item, the flight to it unchanged.  Left to the conflict search, the flight's
+            # circles of the hold met the building and each amendment of the tour grew that
+            # building until no route was left ("no flyable path from the aircraft back to the
+            # entry": 5 of 68 buildings placed 250-550 m ahead on dtu-paper's legs), the mission
+            # held meanwhile.
+            moved = self._moved_hold(now_s, current_seq=vehicle.mission_seq)
+            if moved is not None:
+                return moved
         cooling = now_s - self._last_change_s < self.params.cooldown_s
         if cooling and not self._found_since_change and not moving:
             return StepResult()
@@ -744,17 +755,24 @@ class Autonomy:
             return self._origin[1]
         return self.mission[i - 1].pos_enu_m if i >= 1 else None
 
-    def _moved_hold(self, now_s: float) -> StepResult | None:
-        """A building found in flight touches the hold circle: hold elsewhere (nearest clear circle)."""
+    def _moved_hold(self, now_s: float, current_seq: int | None = None) -> StepResult | None:
+        """A building found in flight touches the hold circle: hold elsewhere (nearest clear circle).
+        ``current_seq``: the item the autopilot flies, kept current (default: the hold itself).
+        None when no other circle fits (said once per world)."""
+        world = self.world()
         try:
-            new = plan_hold(self.scenario, self.world(), self.mission[-2].pos_enu_m if len(self.mission) > 1 else None,
+            new = plan_hold(self.scenario, world, self.mission[-2].pos_enu_m if len(self.mission) > 1 else None,
                             self.hold.radius_m, approach_m=_hold_approach_m(self.mission[:-1]))
         except PlanningError as exc:
+            if self._hold_stuck_in is world:
+                return None
+            self._hold_stuck_in = world
             return self._log(now_s, Action.CONTINUE, f"the hold circle is no longer clear and no other fits ({exc})", None)
         self.hold = new
         wps = self.mission[:-1] + (MissionWaypoint(np.asarray(new.center_enu_m, float).copy(), "hold"),)
-        i = len(self.mission) - 1
-        cmd = self._set_mission(wps, FIRST_WAYPOINT_SEQ + i, FIRST_WAYPOINT_SEQ + i, "hold circle moved clear of a found building")
+        hold_seq = FIRST_WAYPOINT_SEQ + len(self.mission) - 1
+        current = hold_seq if current_seq is None else current_seq
+        cmd = self._set_mission(wps, current, min(current, hold_seq), "hold circle moved clear of a found building")
         return self._command(now_s, Action.CONTINUE, cmd.reason, cmd)
 
     def _set_current_origin(self, vehicle: VehicleState, i: int, new_mission):

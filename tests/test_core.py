@@ -742,3 +742,36 @@ def test_a_refused_speed_change_leaves_the_predictions_at_the_speed_flown(autono
     assert a.speed_target_mps == s.uav.cruise_speed_mps
     a.speed_rejected()
     assert a.speed_target_mps == 22.5
+
+
+@pytest.mark.parametrize("leg_from_end", [2, 4, 6])
+def test_a_building_found_on_the_hold_circle_before_the_hold_moves_the_hold_alone(autonomy_parts, leg_from_end):
+    """A building found on the hold circle while the aircraft still flies the tour: one mission
+    change moves the hold clear of it and keeps every other waypoint and the current item (before,
+    the prediction's circles of the hold met the building, no dodge applied, and the amendments
+    grew the building until "no flyable path from the aircraft back to the entry": the mission
+    held, the step's search 50-100 ms each time).  The new hold's circle is clear of the building."""
+    from autonomy.hold import hold_is_clear
+
+    s, plan = autonomy_parts
+    a = Autonomy(s, plan)
+    i = len(a.mission) - leg_from_end
+    vs = _flying_toward(a, s, i)
+    c = np.asarray(a.hold.center_enu_m, float)
+    xy = c[:2] + a.hold.radius_m * np.array([0.0, 1.0])  # on the circle, north of its centre
+    track = _BuildingTrack("B1", xy, 15.0)
+    res = a.step(90.0, vs, [track])
+    missions = [m for m in res.commands if isinstance(m, SetMission)]
+    assert len(missions) == 1, [d.reason for d in res.decisions]
+    new = missions[0]
+    assert new.current_seq == vs.mission_seq
+    assert "hold circle moved" in res.decisions[0].reason
+    assert len(new.waypoints) == len(a._previous_mission)
+    for w_old, w_new in zip(a._previous_mission[:-1], new.waypoints[:-1]):
+        assert np.allclose(w_old.pos_enu_m, w_new.pos_enu_m) and w_old.role == w_new.role
+    assert new.waypoints[-1].role == "hold" and not np.allclose(new.waypoints[-1].pos_enu_m, c)
+    assert hold_is_clear(s, a.world(), a.hold)
+    assert np.allclose(a.hold.center_enu_m, new.waypoints[-1].pos_enu_m)
+    later = VehicleState(90.1, vs.pos_enu_m + 0.1 * vs.vel_enu_mps, vs.vel_enu_mps, vs.airspeed_mps, vs.mission_seq,
+                         wind_enu_mps=vs.wind_enu_mps)
+    assert not [m for m in a.step(90.1, later, [track]).commands if isinstance(m, SetMission)]  # done: no second change
