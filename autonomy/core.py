@@ -280,6 +280,7 @@ class Autonomy:
         self._last_action: Action | None = None
         self.speed_target_mps = scenario.uav.cruise_speed_mps
         self._hold_stuck_in: World | None = None  # the world in which no other hold fits (said once)
+        self._hold_judged: tuple | None = None  # (world, hold, unclear): Autonomy._hold_unclear
         self._speed_held_for: tuple | None = None  # (mission id, target): a refused speed change, said once
         self._speed_before_change = self.speed_target_mps  # what a refused SetSpeed leaves flying
         self._speed_track_cache: tuple | None = None  # (key, made at [s], flight, fence excess [m]): _speed_change_problem
@@ -464,14 +465,14 @@ class Autonomy:
                 moved = self._moved_hold(now_s)
                 if moved is not None:
                     return moved
-        elif self.hold is not None and self._found_since_change and not hold_is_clear(self.scenario, self.world(), self.hold):
+        elif self.hold_seq is not None and self._hold_unclear():
             # A building found near the hold before the aircraft gets there: the hold moves now,
             # one item, the flight to it unchanged.  Left to the conflict search, the flight's
             # circles of the hold met the building and each amendment of the tour grew that
             # building until no route was left ("no flyable path from the aircraft back to the
             # entry": 5 of 68 buildings placed 250-550 m ahead on dtu-paper's legs), the mission
             # held meanwhile.
-            moved = self._moved_hold(now_s, current_seq=vehicle.mission_seq)
+            moved = self._hold_moved_ahead(now_s, vehicle, i, moving)
             if moved is not None:
                 return moved
         cooling = now_s - self._last_change_s < self.params.cooldown_s
@@ -754,6 +755,27 @@ class Autonomy:
         if self._origin is not None and self._origin[0] == vehicle.mission_seq:
             return self._origin[1]
         return self.mission[i - 1].pos_enu_m if i >= 1 else None
+
+    def _hold_unclear(self) -> bool:
+        """Whether the hold's circle is no longer clear in the current world (judged once per
+        world and hold: a World is a value, the same object until a building is found)."""
+        world = self.world()
+        judged = self._hold_judged
+        if judged is None or judged[0] is not world or judged[1] is not self.hold:
+            judged = (world, self.hold, not hold_is_clear(self.scenario, world, self.hold))
+            self._hold_judged = judged
+        return judged[2]
+
+    def _hold_moved_ahead(self, now_s: float, vehicle: VehicleState, i: int, moving) -> StepResult | None:
+        """The hold moved while the aircraft flies the tour (its current item kept), unless the
+        current mission's predicted flight meets something before the hold: that conflict is
+        answered first, the hold at a later step."""
+        world = self.world()
+        hold_index = len(self.mission) - 1 - i  # in the prediction's waypoint indices
+        if any(int(c.path_index) < hold_index
+               for c in self._conflicts(self._predicted(now_s, vehicle, i), world, moving)):
+            return None
+        return self._moved_hold(now_s, current_seq=vehicle.mission_seq)
 
     def _moved_hold(self, now_s: float, current_seq: int | None = None) -> StepResult | None:
         """A building found in flight touches the hold circle: hold elsewhere (nearest clear circle).

@@ -775,3 +775,21 @@ def test_a_building_found_on_the_hold_circle_before_the_hold_moves_the_hold_alon
     later = VehicleState(90.1, vs.pos_enu_m + 0.1 * vs.vel_enu_mps, vs.vel_enu_mps, vs.airspeed_mps, vs.mission_seq,
                          wind_enu_mps=vs.wind_enu_mps)
     assert not [m for m in a.step(90.1, later, [track]).commands if isinstance(m, SetMission)]  # done: no second change
+
+
+def test_a_conflict_before_the_hold_is_answered_before_the_hold_moves(autonomy_parts):
+    """Two buildings found at once, one on the leg ahead and one on the hold circle: the step
+    answers the one ahead (a local dodge, the hold kept); the hold moves at a later step."""
+    s, plan = autonomy_parts
+    a = Autonomy(s, plan)
+    q, i = _legs_with_a_routing_start(a, int(a.entry_seq - FIRST_WAYPOINT_SEQ))[0]
+    w0, w1 = a.mission[q].pos_enu_m, a.mission[q + 1].pos_enu_m
+    ahead = (w0 + 30.0 * (w1 - w0) / np.linalg.norm(w1 - w0))[:2]
+    c = np.asarray(a.hold.center_enu_m, float)
+    on_hold = c[:2] + a.hold.radius_m * np.array([0.0, 1.0])
+    vs = _flying_toward(a, s, i)
+    hold_before = a.hold
+    res = a.step(90.0, vs, [_BuildingTrack("B1", ahead, 25.0), _BuildingTrack("B2", on_hold, 15.0)])
+    assert res.commands and res.decisions[0].kind == "local", [d.reason for d in res.decisions]
+    assert a.hold is hold_before and a._hold_unclear()
+    assert np.allclose(res.commands[0].waypoints[-1].pos_enu_m, c)
