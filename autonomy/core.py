@@ -465,22 +465,15 @@ class Autonomy:
                 moved = self._moved_hold(now_s)
                 if moved is not None:
                     return moved
-        elif self.hold_seq is not None and self._hold_unclear():
-            # A building found near the hold before the aircraft gets there: the hold moves now,
-            # one item, the flight to it unchanged.  Left to the conflict search, the flight's
-            # circles of the hold met the building and each amendment of the tour grew that
-            # building until no route was left ("no flyable path from the aircraft back to the
-            # entry": 5 of 68 buildings placed 250-550 m ahead on dtu-paper's legs), the mission
-            # held meanwhile.
-            moved = self._hold_moved_ahead(now_s, vehicle, i, moving)
-            if moved is not None:
-                return moved
         cooling = now_s - self._last_change_s < self.params.cooldown_s
         if cooling and not self._found_since_change and not moving:
             return StepResult()
         world = self.world()
         track = self._predicted(now_s, vehicle, i)
         conflicts = self._conflicts(track, world, moving)
+        moved = self._hold_moved_ahead(now_s, vehicle, i, conflicts)
+        if moved is not None:
+            return moved
         if cooling:
             # The cooldown keeps the mission from thrashing, but not against a collision that
             # is about to happen: a building that popped up right ahead, an aircraft closing in;
@@ -766,14 +759,18 @@ class Autonomy:
             self._hold_judged = judged
         return judged[2]
 
-    def _hold_moved_ahead(self, now_s: float, vehicle: VehicleState, i: int, moving) -> StepResult | None:
-        """The hold moved while the aircraft flies the tour (its current item kept), unless the
-        current mission's predicted flight meets something before the hold: that conflict is
-        answered first, the hold at a later step."""
-        world = self.world()
+    def _hold_moved_ahead(self, now_s: float, vehicle: VehicleState, i: int, conflicts) -> StepResult | None:
+        """A building found near the hold before the aircraft gets there: the hold moves now, one
+        item, the current item and the flight to it kept -- unless ``conflicts`` (the current
+        mission's) meet something before the hold: that is answered first, the hold at a later
+        step.  Left to the conflict search, the flight's circles of the hold met the building and
+        each amendment of the tour grew that building until no route was left ("no flyable path
+        from the aircraft back to the entry": 5 of 68 buildings placed 250-550 m ahead on
+        dtu-paper's legs), the mission held meanwhile."""
+        if self._holding(i) or self.hold_seq is None or not self._hold_unclear():
+            return None
         hold_index = len(self.mission) - 1 - i  # in the prediction's waypoint indices
-        if any(int(c.path_index) < hold_index
-               for c in self._conflicts(self._predicted(now_s, vehicle, i), world, moving)):
+        if any(int(c.path_index) < hold_index for c in conflicts):
             return None
         return self._moved_hold(now_s, current_seq=vehicle.mission_seq)
 

@@ -213,8 +213,9 @@ def parse_config(raw: dict, source: str = "<config>", base_dir: Path | None = No
     if "vehicle_id" not in raw:
         raise ConfigError(src, "vehicle_id", "missing")
     vid = _str(src, "vehicle_id", raw["vehicle_id"])
-    if vehicle_id_problem(vid):
-        raise ConfigError(src, "vehicle_id", vehicle_id_problem(vid))
+    problem = vehicle_id_problem(vid)
+    if problem:
+        raise ConfigError(src, "vehicle_id", problem)
     if "scenario" not in raw:
         raise ConfigError(src, "scenario", "missing (a scenario TOML path or a built-in name)")
     sc = _str(src, "scenario", raw["scenario"])

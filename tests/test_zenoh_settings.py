@@ -5,6 +5,7 @@ at run time, and nothing a string could turn on (``bool("no")`` is True)."""
 from __future__ import annotations
 
 import ipaddress
+import re
 
 import pytest
 from hypothesis import example, given, settings
@@ -125,6 +126,34 @@ def test_every_port_out_of_range_is_refused(host, port):
         ZenohSettings(connect=(f"tcp/{host}:{port}",))
 
 
+def _well_formed(ep: str) -> bool:
+    """An oracle written apart from sensors.zenoh_config: ``proto/host:port[?meta][#conf]`` with a
+    known protocol, a port 1-65535 in digits, and an IPv4 address, a bracketed IPv6 address or an
+    RFC 1123 host name of at most 253 characters (underscores allowed), or ``unixsock-stream/PATH``."""
+    if ep.startswith("unixsock-stream/"):
+        path = ep[len("unixsock-stream/"):].split("#", 1)[0].split("?", 1)[0]
+        return path != "" and ep.isprintable() and not any(c.isspace() for c in ep)
+    m = re.fullmatch(r"(tcp|udp|tls|quic|ws)/([^?#\s]+):([0-9]+)([?#]\S*)?", ep)
+    if m is None or not 1 <= int(m.group(3)) <= 65535:
+        return False
+    host = m.group(2)
+    if host.startswith("[") and host.endswith("]"):
+        try:
+            ipaddress.IPv6Address(host[1:-1])
+            return True
+        except ValueError:
+            return False
+    try:
+        ipaddress.IPv4Address(host)
+        return True
+    except ValueError:
+        pass
+    name = host[:-1] if host.endswith(".") else host
+    label = r"[A-Za-z0-9_]([A-Za-z0-9_-]{0,61}[A-Za-z0-9_])?"  # RFC 1123, and "_" as resolvers take it
+    return (len(name) <= 253 and re.fullmatch(rf"{label}(\.{label})*", name) is not None
+            and not all(part.isdigit() for part in name.split(".")))
+
+
 @settings(max_examples=500, deadline=None)
 @given(ep=st.one_of(st.text(max_size=40), st.builds(lambda p, t: f"{p}/{t}", st.sampled_from(["tcp", "udp", "ws"]),
                                                      st.text(max_size=30)),
@@ -135,18 +164,16 @@ def test_every_port_out_of_range_is_refused(host, port):
 @example(ep="udp/[::1]:7447?iface=lo")
 @example(ep="tcp/127.0.0.1:0")
 def test_any_text_is_accepted_or_refused_in_one_line(ep):
-    """Arbitrary text: accepted only as a well-formed endpoint, else ZenohSettingsError (never anything else)."""
+    """Arbitrary text: accepted exactly when the oracle calls it well-formed, else refused with
+    ZenohSettingsError in one line (never another exception)."""
     try:
         ZenohSettings(connect=(ep,))
+        accepted, why = True, ""
     except ZenohSettingsError as e:
-        assert str(e).startswith("zenoh.connect: ") and "\n" not in str(e)
-        return
-    proto, addr = ep.split("/", 1)
-    if proto != "unixsock-stream":
-        host, _, port = addr.split("?", 1)[0].split("#", 1)[0].rpartition(":")
-        assert 1 <= int(port) <= 65535 and host and " " not in host
-        if host.startswith("["):
-            ipaddress.IPv6Address(host[1:-1])
+        accepted, why = False, str(e)
+        assert why.startswith("zenoh.connect: "), why
+        assert "\n" not in why, why
+    assert accepted == _well_formed(ep), (ep, why)
 
 
 def test_a_host_name_longer_than_253_characters_is_refused():
