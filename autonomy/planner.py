@@ -1184,9 +1184,42 @@ def replan_route(
     if safe and reorder:
         order = order_tour(start, plan.all_milestones_m[safe], return_to_start=False).order
         safe = [safe[int(i)] for i in order]
+    behind = start - np.array([math.cos(heading_rad), math.sin(heading_rad), 0.0]) * (2.0 * uav.min_turn_radius_m)
+    # The heading-constrained search keeps the turns' fit but not their fillets' clearance: a
+    # corner whose turn swings into a building's clearance (Monte Carlo 1037: 3.6 m from it,
+    # every amendment for 20 s failing) takes its node out of the roadmap, and the search runs
+    # again without it -- lazily, as only the path found is checked.
+    protected = {start_node, int(plan.entry_node)} | {int(plan.milestone_nodes[m]) for m in safe}
+    blocked = np.zeros(roadmap.n_nodes, bool)
+    searched = roadmap
+    first_failure: PlanningError | None = None  # what was wrong with the path first found: the error told
+    for _ in range(_AMEND_CORNER_ROUNDS):
+        route, failure, bad_nodes = _amended_route(plan, scenario, world, searched, node_risk, start_node, start,
+                                                   behind, safe, unsafe, start_clearance)
+        if route is not None:
+            return route
+        first_failure = first_failure or failure
+        bad_nodes = [n for n in bad_nodes if n < roadmap.n_nodes and n not in protected and not blocked[n]]
+        if not bad_nodes:
+            break
+        blocked[bad_nodes] = True
+        e = roadmap.edges()
+        searched = sub_roadmap(roadmap, ~(blocked[e[:, 0]] | blocked[e[:, 1]]))
+    raise first_failure
+
+
+# Rounds of replan_route's search, each without the nodes whose corners did not fly in the last.
+_AMEND_CORNER_ROUNDS = 3
+
+
+def _amended_route(plan, scenario, world, roadmap, node_risk, start_node, start, behind, safe, unsafe,
+                   start_clearance):
+    """One search of :func:`replan_route` on ``roadmap``: (Route, None, ()) or (None, the failure,
+    the roadmap nodes of the searched path whose corners do not fly)."""
+    p = scenario.planner
+    uav = scenario.uav
     resolution = plan.grid.resolution_m
     search = _LegSearch(roadmap, node_risk, p.revisit_penalty, resolution, uav.min_turn_radius_m, world, scenario)
-    behind = start - np.array([math.cos(heading_rad), math.sin(heading_rad), 0.0]) * (2.0 * uav.min_turn_radius_m)
     search.extra_points.append(behind.tolist())
     base = np.array([roadmap.n_nodes, start_node], np.int64)
     visits = np.zeros(roadmap.n_nodes, dtype=np.int64)
@@ -1194,7 +1227,7 @@ def replan_route(
     dropped = tuple(safe[i] for i in dropped_idx)
     kept = [m for m in safe if m not in dropped]
     if not legs:
-        raise NoPathError("no flyable path from the aircraft back to the entry", milestone_index=None)
+        return None, NoPathError("no flyable path from the aircraft back to the entry", milestone_index=None), ()
     pts_all = search.points()
     nodes = [start_node] + [int(n) for leg in legs for n in leg[1:]]
     pts = pts_all[nodes]
@@ -1232,6 +1265,25 @@ def replan_route(
         # behind it only gives the heading; it is not flown, so it enters no clearance check).
         t = fillet_tangent_lengths_m(np.vstack([behind[None, :], pts2]), uav.min_turn_radius_m)
         if len(pts2) <= 1 or t[1] + t[2] <= float(np.linalg.norm((pts2[1] - pts2[0])[:2])) + 1e-6:
-            return Route(pts2[1:].copy(), tuple(roles2[1:]), tuple(ms_ids2[1:]), dropped, unsafe)
+            return Route(pts2[1:].copy(), tuple(roles2[1:]), tuple(ms_ids2[1:]), dropped, unsafe), None, ()
         failure = failure or NoPathError("the amended path's first turn is tighter than R_min", milestone_index=None)
-    raise failure
+    return None, failure, [nodes[k] for k in _unflyable_corners(pts, world, scenario, start_clearance)]
+
+
+def _unflyable_corners(pts: np.ndarray, world: World, scenario: Scenario, clearance_m: float) -> list[int]:
+    """Indices of the inner corners of ``pts`` whose R_min fillet does not fit its legs, comes
+    closer than ``clearance_m`` to an obstacle or leaves the fence (the corners
+    :func:`valid_mission_from_corners` draws at R_min keep what that fillet keeps)."""
+    from .validate import arcs_clearance_inside
+
+    radius = scenario.uav.min_turn_radius_m
+    bad: set[int] = set()
+    arcs = fillet_arcs_m(pts, radius)
+    if arcs:
+        idx, clear, inside = arcs_clearance_inside(arcs, world)
+        bad |= {int(k) for k, c, ok in zip(idx, clear, inside) if c < clearance_m or not ok}
+    t = fillet_tangent_lengths_m(pts, radius)
+    lh = np.linalg.norm(np.diff(pts[:, :2], axis=0), axis=1)
+    for k in np.flatnonzero(t[:-1] + t[1:] > lh + 1e-6):
+        bad |= {int(k), int(k) + 1}
+    return sorted(k for k in bad if 0 < k < len(pts) - 1)

@@ -541,3 +541,50 @@ def test_the_edges_inside_an_inset_fence_are_those_segment_inside_accepts(dtu):
         assert np.array_equal(got, want)
         rejected += int((keep & ~got).sum())
     assert rejected > 100
+
+
+def test_amendment_searches_again_without_a_corner_whose_turn_meets_a_building():
+    """Monte Carlo 1037 (sensor seeds 1037-1039): with one fence edge inset by 8.8 m (the
+    amendment's first try was predicted 3.8 m out), the heading-constrained search found a path
+    whose corner at (286, -97) turns at R_min 2.7-4.1 m from a building (the search keeps the
+    turns' fit, not their fillets' clearance), and every amendment for 20 s failed on it ("amended
+    path is not flyable"; a fence breach followed at seed 1038).  The corner's node is taken out
+    and the search runs again: a route comes back, and it keeps every invariant."""
+    import math
+
+    import autonomy.planner as planner
+    from autonomy.mdp import configure
+    from autonomy.world import ObstacleSet
+
+    s, _, _ = configure(random_scenario(1037), tune_planner=True)
+    plan = plan_global(s)
+    world = World.known_from(s)
+    inset = np.zeros(len(s.fence.polygon_enu_m))
+    inset[2] = 3.8 + 5.0  # as core.Autonomy._global insets an edge the amendment's flight left by 3.8 m
+    inset_world = planner._planning_world(world, np.zeros(len(world.obstacles.cyl_radius_m)), inset)
+    world = World(inset_world.fence, world.obstacles)
+    start = np.array([-10.785, -31.837, 167.785])
+    heading = 0.5556
+    ms = [1, 9, 4, 2, 7, 3, 5, 0, 8, 6]
+    # The path first found turns at a corner that does not fly (what the old code failed on).
+    found = planner._amended_route
+    first = []
+
+    def recorded(*a, **kw):
+        out = found(*a, **kw)
+        first.append(out)
+        return out
+
+    import unittest.mock
+
+    with unittest.mock.patch.object(planner, "_amended_route", recorded):
+        route = planner.replan_route(plan, s, world, ObstacleSet.from_obstacles([]), start, heading, ms)
+    assert first[0][0] is None and "not flyable" in str(first[0][1]) and first[0][2], first[0][1]
+    assert len(first) >= 2
+    assert not route.dropped and not route.unsafe
+    pts = np.vstack([start[None, :], route.waypoints_m])
+    assert_path_valid(pts, s, world)
+    # Flown from the aircraft's heading: the first turn fits R_min.
+    behind = start - 2.0 * s.uav.min_turn_radius_m * np.array([math.cos(heading), math.sin(heading), 0.0])
+    t = planner.fillet_tangent_lengths_m(np.vstack([behind[None, :], pts]), s.uav.min_turn_radius_m)
+    assert t[1] + t[2] <= float(np.linalg.norm((pts[1] - pts[0])[:2])) + 1e-6
