@@ -516,9 +516,17 @@ class Autonomy:
             why = f"the amendment failed: {c0.kind} obstacle predicted {c0.miss_distance_m:.1f} m from the path in {c0.t_s:.1f} s"
             extra = self._dodge_command(now_s, i, dodge, why, f"{why}: dodging ({dodge[3]})")
             res = StepResult(res.commands + extra.commands, res.decisions + extra.decisions)
+        c0 = conflicts[0] if conflicts else None
+        # A building the flight is predicted to hit, and the amendment failed in this very step:
+        # the escape fan from the conflict horizon on, a clear escape only (validation 5002: a
+        # run-in turn cutting through a known building 21 s ahead failed ten amendments in a row,
+        # and the fan was tried only 8 s before it).
+        far_escape = (c0 is not None and c0.kind == "static" and c0.t_s > self.params.static_escape_within_s
+                      and c0.miss_distance_m < self.scenario.planner.safety_clearance_m
+                      and any("amendment_failed" in d.detail for d in res.decisions))
         if (not res.commands and conflicts and action in (Action.GLOBAL_REPLAN, Action.SKIP_MILESTONE)
-                and conflicts[0].t_s <= self.params.static_escape_within_s):
-            extra = self._escape_after_failure(now_s, vehicle, i, world, moving, conflicts[0], situation)
+                and (c0.t_s <= self.params.static_escape_within_s or far_escape)):
+            extra = self._escape_after_failure(now_s, vehicle, i, world, moving, c0, situation, clear_only=far_escape)
             res = StepResult(res.commands + extra.commands, res.decisions + extra.decisions)
         return StepResult(res.commands, returned_log + res.decisions) if returned_log else res
 
@@ -616,12 +624,12 @@ class Autonomy:
         failed_on, _, not_before, failed_keeping = self._fence_watch_failed
         return failed_on is self.mission and now_s < not_before and (keep_milestones or not failed_keeping)
 
-    def _escape_after_failure(self, now_s, vehicle, i, world, moving, c, situation) -> StepResult:
+    def _escape_after_failure(self, now_s, vehicle, i, world, moving, c, situation, clear_only: bool = False) -> StepResult:
         """The amendment failed (often: the aircraft, next to a building that just appeared, reaches
         no roadmap node) while a collision is predicted close ahead: the escape fan is the last
-        answer before doing nothing."""
+        answer before doing nothing (``clear_only``: no best-effort escape)."""
         k = min(i + int(c.path_index), len(self.mission) - 1)
-        esc = self._escape(vehicle, i, world, moving, c, k, "the amendment failed")
+        esc = self._escape(vehicle, i, world, moving, c, k, "the amendment failed", clear_only=clear_only)
         if not isinstance(esc, tuple):
             return StepResult()
         self._decided_on = situation
@@ -1159,7 +1167,7 @@ class Autonomy:
                         return found
         return None
 
-    def _escape(self, vehicle, i, world, moving, c, k: int, why: str):
+    def _escape(self, vehicle, i, world, moving, c, k: int, why: str, clear_only: bool = False):
         """The fallback when the paper's dodge geometry gives no mission that flies clear: one dodge
         point off the current course (a fan of yaw offsets, then a climb and a descent), each judged
         by the predicted flight of the spliced mission, smallest deviation first.
@@ -1173,6 +1181,7 @@ class Autonomy:
         standard deviations of the intruder's position at the closest approach (a head-on
         aircraft 1.9 s out, confirmed from three detections, predicted to pass 4.0 m off with
         sigma 1.5 m, passed 2.7 m off while the escapes that promised 4 m more were declined).
+        ``clear_only``: never the best-effort candidate (a building found far ahead, the amendment failed).
         Returns (insert_at, remove_to, DodgeResult, note) or the one-line reason none exists."""
         uav = self.scenario.uav
         pp = self.params
@@ -1231,7 +1240,7 @@ class Autonomy:
             return found
         # A collision about to happen takes any real improvement; further out, only a clear one.
         gain = pp.escape_min_gain_m if not urgent else pp.escape_min_gain_urgent_m
-        if best is not None and best[0] >= current_miss + gain:
+        if best is not None and best[0] >= current_miss + gain and not clear_only:
             miss, a, b, res = best
             return (a, b, res, f"best-effort {res.kind} dodge {math.degrees(res.delta_angle_rad):.0f} deg off course: "
                                f"predicted miss {miss:.1f} m instead of {current_miss:.1f} m")

@@ -793,3 +793,35 @@ def test_a_conflict_before_the_hold_is_answered_before_the_hold_moves(autonomy_p
     assert res.commands and res.decisions[0].kind == "local", [d.reason for d in res.decisions]
     assert a.hold is hold_before and a._hold_unclear()
     assert np.allclose(res.commands[0].waypoints[-1].pos_enu_m, c)
+
+
+@pytest.mark.parametrize("ahead_s", [12.0, 18.0])
+def test_a_building_hit_far_ahead_with_no_amendment_is_escaped_in_the_same_step(autonomy_parts, monkeypatch, ahead_s):
+    """Validation 5002: the run-in's turn was predicted through a known building 21 s ahead, no
+    dodge fit and ten amendments in a row failed; the escape fan was tried only once the building
+    was 8 s ahead (static_escape_within_s).  Now a building the flight is predicted to hit, the
+    amendment failed in this step, gets the escape fan at once -- a clear escape only."""
+    import autonomy.core as core
+    from autonomy.errors import PlanningError
+
+    s, plan = autonomy_parts
+    monkeypatch.setattr(core, "replan_route", lambda *a, **k: (_ for _ in ()).throw(PlanningError("no route (test)")))
+    a = Autonomy(s, plan, arbiter=_AlwaysAmend())
+    monkeypatch.setattr(a, "_try_dodge", lambda *args: "no dodge (test)")
+    first = int(a.entry_seq - FIRST_WAYPOINT_SEQ) + 2
+    vs = _flying_toward(a, s, first)
+    cur = a._predict(vs, a.mission[first:], a.mission[first - 1].pos_enu_m, horizon_s=a.params.horizon_s)
+    xy = cur.pos_m[int(np.searchsorted(cur.t_s, ahead_s)), :2]
+    b = _BuildingTrack("B1", xy, 20.0)
+    res = a.step(90.0, vs, [b])
+    reasons = [d.reason for d in res.decisions]
+    assert any("amendment failed" in r for r in reasons), reasons
+    cmds = [c for c in res.commands if isinstance(c, SetMission)]
+    assert cmds, reasons
+    assert "the amendment failed: escaping (escape " in reasons[-1], reasons
+    # The escaped mission's predicted flight keeps the planning clearance of the building.
+    new = cmds[-1]
+    k = new.current_seq - FIRST_WAYPOINT_SEQ
+    flown = a._predict(vs, new.waypoints[k:], a._set_current_origin(vs, k, new.waypoints), horizon_s=a.params.horizon_s)
+    miss = np.hypot(*(flown.pos_m[:, :2] - xy).T).min() - 20.0
+    assert miss >= s.planner.planning_clearance_m, miss
