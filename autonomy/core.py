@@ -601,7 +601,7 @@ class Autonomy:
         reason = f"{which} leaves the fence by {beyond:.1f} m in {t_out:.1f} s: amending the global path"
         mission = self.mission
         res = self._global(now_s, vehicle, i, world, Action.GLOBAL_REPLAN, reason,
-                           keep_milestones=keep_milestones, both_ways=other_only)
+                           keep_milestones=keep_milestones, both_ways=other_only, fence_answer=True)
         if res.commands:
             self._fence_watch_failed = (None, 0, -math.inf, False)
         else:
@@ -1349,13 +1349,17 @@ class Autonomy:
         return self._set_mission(new, FIRST_WAYPOINT_SEQ + i, FIRST_WAYPOINT_SEQ + min(insert_at, i), reason)
 
     def _global(self, now_s, vehicle, i, world, action, reason, keep_milestones: bool = False,
-                reorder: bool = False, both_ways: bool = False) -> StepResult:
+                reorder: bool = False, both_ways: bool = False, fence_answer: bool = False) -> StepResult:
         """Amend the rest of the tour (replan_route from the aircraft, or from the entry before it).
         ``keep_milestones``: an amendment that drops a milestone or declares one unsafe counts as
         failed (the fence watch, for a breach predicted within the prediction's error).
         ``reorder``: the milestones left nearest first (always so for a skipped milestone).
         ``both_ways``: the amendment's flight is judged both ways at a target straight behind (the
-        fence watch, for a breach only the other way gives: else it would amend again at once)."""
+        fence watch, for a breach only the other way gives: else it would amend again at once).
+        ``fence_answer``: the amendment answers a predicted breach (the fence watch).  Otherwise a
+        try that passes every building but leaves the fence no deeper than the current mission
+        flown on would is taken when no try keeps inside: it answers what it was made for, and the
+        fence watch sees its breach within the horizon as on any mission."""
         ms = [w.milestone for w in self.mission[i:] if w.milestone is not None
               and w.milestone not in self.visited and w.milestone not in self.unsafe]
         # Before the entry the amendment starts at the entry (the aircraft may be outside the
@@ -1381,6 +1385,7 @@ class Autonomy:
         why = ""
         base = amendment_base(self.plan, self.scenario, start)  # one roadmap adjacency for every try
         flight = _amendment_flights(self, vehicle, i, world, hold_s, both_ways)
+        shallowest = None  # (breach [m], route): the try clear of buildings that leaves the fence least
         for _ in range(self.params.amend_attempts):
             try:
                 cand = replan_route(self.plan, self.scenario, grown_world, extra, start,
@@ -1397,6 +1402,8 @@ class Autonomy:
             if not bad and not np.any(beyond > 0):
                 route = cand
                 break
+            if not bad and (shallowest is None or float(beyond.max()) < shallowest[0]):
+                shallowest = (float(beyond.max()), cand)
             if not bad and in_hold:
                 # Only the hold's capture from the amended tour's last leg leaves the fence (the
                 # hold was chosen for the tour's old end; validation 5060 flew it 8.8 m out):
@@ -1428,6 +1435,12 @@ class Autonomy:
                 if inset_world is None:
                     break
                 grown_world = World(inset_world.fence, grown_world.obstacles)
+        if route is None and shallowest is not None and not fence_answer:
+            now_breach_m = self._flown_on_breach_m(vehicle, i, hold_s, both_ways)
+            if shallowest[0] <= now_breach_m + 1e-6:
+                route = shallowest[1]
+                reason += (f"; its predicted flight leaves the fence by {shallowest[0]:.1f} m, no deeper than "
+                           f"the current mission's ({now_breach_m:.1f} m)")
         if route is not None and keep_milestones and (route.dropped or route.unsafe):
             why = f"it drops milestones {sorted(set(route.dropped) | set(route.unsafe))}"
             route = None
@@ -1453,6 +1466,16 @@ class Autonomy:
                                 reason)
         detail = {"unsafe": sorted(route.unsafe), "dropped": sorted(route.dropped)}
         return self._command(now_s, action, reason, cmd, detail)
+
+    def _flown_on_breach_m(self, vehicle: VehicleState, i: int, hold_s, both_ways: bool) -> float:
+        """How far [m] the current mission's whole predicted flight from here leaves the fence (0: never),
+        predicted as an amendment's is (:meth:`_amendment_flight`)."""
+        remaining_m = np.vstack([vehicle.pos_enu_m[None, :], [w.pos_enu_m for w in self.mission[i:]]])
+        flights = self._predict(vehicle, self.mission[i:], self._leg_origin(vehicle, i),
+                                horizon_s=mission_horizon_s(self.scenario, remaining_m), loiter_max_s=hold_s,
+                                both_ways=both_ways).both_ways()
+        poly = self.scenario.fence.polygon_enu_m
+        return max(float(edge_breaches_m(poly, self._from_entry(tr, self.mission[i:], 0)).max()) for tr in flights)
 
     def _amendment_flight(self, vehicle: VehicleState, i: int, new, world: World, hold_s, both_ways: bool,
                           hold: Hold | None = None):

@@ -825,3 +825,45 @@ def test_a_building_hit_far_ahead_with_no_amendment_is_escaped_in_the_same_step(
     flown = a._predict(vs, new.waypoints[k:], a._set_current_origin(vs, k, new.waypoints), horizon_s=a.params.horizon_s)
     miss = np.hypot(*(flown.pos_m[:, :2] - xy).T).min() - 20.0
     assert miss >= s.planner.planning_clearance_m, miss
+
+
+def test_an_amendment_no_deeper_out_of_the_fence_than_flying_on_is_taken_but_not_by_the_fence_watch():
+    """From mid-leg on wide-834x577 (rules' tour, leg 11, three quarters along), every try of an
+    amendment passes the buildings but is predicted 2.4 m out of the fence, and the amendment
+    failed: the mission it was to change kept flying, though flown on it leaves the fence
+    deeper.  Now the shallowest try is taken when it is no deeper than flying on; an amendment
+    that answers a predicted breach (the fence watch) still takes none that leaves the fence."""
+    from autonomy.arbiter import Action
+
+    s = load_scenario(builtin_scenario_path("wide-834x577"))
+    plan = plan_global(s)
+
+    def flying(i=11, frac=0.75):
+        a = Autonomy(s, plan)
+        p0, p1 = a.mission[i - 1].pos_enu_m, a.mission[i].pos_enu_m
+        v = p1 - p0
+        a.visited.update(w.milestone for w in a.mission[:i] if w.milestone is not None)
+        vs = VehicleState(90.0, p0 + frac * v, 30.0 * v / np.linalg.norm(v), 30.0, FIRST_WAYPOINT_SEQ + i,
+                          wind_enu_mps=s.wind.velocity_enu_mps)
+        a._vehicle = vs
+        return a, vs, i
+
+    a, vs, i = flying()
+    res = a._global(90.0, vs, i, a.world(), Action.GLOBAL_REPLAN, "test")
+    assert res.commands, [d.reason for d in res.decisions]
+    reason = res.decisions[-1].reason
+    assert "no deeper than the current mission's" in reason, reason
+    told, now = [float(x.split(" m")[0]) for x in reason.split("leaves the fence by ")[1].split("current mission's (")]
+    assert 0.0 < told <= now
+    # The new mission's own predicted flight, judged apart: no deeper out than the old one flown on.
+    hold_s = a.params.amend_hold_circles * 2.0 * np.pi * a.hold.radius_m / s.uav.cruise_speed_mps
+    old_mission = a._previous_mission
+    b, _, _ = flying()
+    assert [w.pos_enu_m.tolist() for w in b.mission] == [w.pos_enu_m.tolist() for w in old_mission]
+    flown_on = b._flown_on_breach_m(vs, i, hold_s, False)
+    _, beyond, _ = b._amendment_flight(vs, i, res.commands[0].waypoints, b.world(), hold_s, False)
+    assert float(beyond.max()) <= flown_on + 1e-6 and flown_on == pytest.approx(now, abs=0.05)
+    # The fence watch's amendment (made for the breach) takes no try that leaves the fence.
+    c, _, _ = flying()
+    res = c._global(90.0, vs, i, c.world(), Action.GLOBAL_REPLAN, "test", fence_answer=True)
+    assert not res.commands and "amendment failed" in res.decisions[-1].reason
