@@ -178,6 +178,13 @@ class AutonomyParams:
     escape_min_gain_urgent_m: float = 1.0  # ... or this much when a collision is predicted within urgent_s
     escape_urgent_run_s: float = 3.0  # and the fan also tries this short hold then
     static_escape_within_s: float = 8.0  # buildings: the fan only when the conflict is this close
+    # ... or, further out, for a building the flight would hit once this many amendments in a row
+    # failed, turning at most far_escape_max_deg off course (a single failure is often followed by
+    # a route a step later: the threshold sweep's 0.2 run 8 escaped 120 deg off course 21 s before
+    # a building, one step before an amendment would have routed round it, and met the head-on
+    # aircraft on a straight leg later).
+    far_escape_after_failures: int = 2
+    far_escape_max_deg: float = 50.0
     # A dodge's predicted flight must stay this far inside the fence (or as far as the aircraft
     # is now, if less): the prediction is 3-6 m off after 3-6 s (measured on the shipped and
     # random scenarios), and a dodge that grazes the edge on the prediction breaches it in flight.
@@ -272,6 +279,7 @@ class Autonomy:
         self.decisions: list[Decision] = []
         self._last_change_s = -math.inf
         self._amend_retry_s = -math.inf  # a failed amendment is not tried again before this
+        self._amend_failures_in_row = 0  # amendments failed since the last mission change
         # Fence watch: (mission it failed on, consecutive failures, not again before) (Autonomy._fence_watch).
         self._fence_watch_failed: tuple = (None, 0, -math.inf, False)  # mission, fails, not before [s], kept milestones
         self._found_at_s = -math.inf  # when the last building not on the map was added
@@ -517,13 +525,14 @@ class Autonomy:
             extra = self._dodge_command(now_s, i, dodge, why, f"{why}: dodging ({dodge[3]})")
             res = StepResult(res.commands + extra.commands, res.decisions + extra.decisions)
         c0 = conflicts[0] if conflicts else None
-        # A building the flight is predicted to hit, and the amendment failed in this very step:
-        # the escape fan from the conflict horizon on, a clear escape only (validation 5002: a
-        # run-in turn cutting through a known building 21 s ahead failed ten amendments in a row,
-        # and the fan was tried only 8 s before it).
+        # A building the flight is predicted to hit, and the amendment failed in this very step
+        # (and in the ones before it): the escape fan from the conflict horizon on, a clear and
+        # gentle escape only (validation 5002: a run-in turn cutting through a known building 21 s
+        # ahead failed ten amendments in a row, and the fan was tried only 8 s before it).
         far_escape = (c0 is not None and c0.kind == "static" and c0.t_s > self.params.static_escape_within_s
                       and c0.miss_distance_m < self.scenario.planner.safety_clearance_m
-                      and any("amendment_failed" in d.detail for d in res.decisions))
+                      and any("amendment_failed" in d.detail for d in res.decisions)
+                      and self._amend_failures_in_row >= self.params.far_escape_after_failures)
         if (not res.commands and conflicts and action in (Action.GLOBAL_REPLAN, Action.SKIP_MILESTONE)
                 and (c0.t_s <= self.params.static_escape_within_s or far_escape)):
             extra = self._escape_after_failure(now_s, vehicle, i, world, moving, c0, situation, clear_only=far_escape)
@@ -629,7 +638,8 @@ class Autonomy:
         no roadmap node) while a collision is predicted close ahead: the escape fan is the last
         answer before doing nothing (``clear_only``: no best-effort escape)."""
         k = min(i + int(c.path_index), len(self.mission) - 1)
-        esc = self._escape(vehicle, i, world, moving, c, k, "the amendment failed", clear_only=clear_only)
+        esc = self._escape(vehicle, i, world, moving, c, k, "the amendment failed", clear_only=clear_only,
+                           max_deviation_rad=math.radians(self.params.far_escape_max_deg) if clear_only else math.inf)
         if not isinstance(esc, tuple):
             return StepResult()
         self._decided_on = situation
@@ -1167,7 +1177,8 @@ class Autonomy:
                         return found
         return None
 
-    def _escape(self, vehicle, i, world, moving, c, k: int, why: str, clear_only: bool = False):
+    def _escape(self, vehicle, i, world, moving, c, k: int, why: str, clear_only: bool = False,
+                max_deviation_rad: float = math.inf):
         """The fallback when the paper's dodge geometry gives no mission that flies clear: one dodge
         point off the current course (a fan of yaw offsets, then a climb and a descent), each judged
         by the predicted flight of the spliced mission, smallest deviation first.
@@ -1181,7 +1192,8 @@ class Autonomy:
         standard deviations of the intruder's position at the closest approach (a head-on
         aircraft 1.9 s out, confirmed from three detections, predicted to pass 4.0 m off with
         sigma 1.5 m, passed 2.7 m off while the escapes that promised 4 m more were declined).
-        ``clear_only``: never the best-effort candidate (a building found far ahead, the amendment failed).
+        ``clear_only``: never the best-effort candidate, and ``max_deviation_rad``: no yaw offset beyond
+        it (both for a building far ahead, the amendments failed).
         Returns (insert_at, remove_to, DodgeResult, note) or the one-line reason none exists."""
         uav = self.scenario.uav
         pp = self.params
@@ -1191,7 +1203,7 @@ class Autonomy:
         sides = [self._dodge_side or -1]
         sides.append(-sides[0])
         cands = []  # (deviation rad, kind, side, psi_c, gamma_c)
-        for off in pp.escape_offsets_deg:
+        for off in (o for o in pp.escape_offsets_deg if math.radians(o) <= max_deviation_rad + 1e-9):
             for sd in sides:
                 cands.append((math.radians(off), "yaw", sd, vehicle.course_rad + sd * math.radians(off), 0.0))
         gam = uav.max_flight_path_angle_rad
@@ -1450,6 +1462,7 @@ class Autonomy:
             # aircraft at -0.5 m when dodges went on meanwhile, +1.8 m this way), and even an
             # urgent conflict that bypasses the cooldown does not search again before then.
             self._amend_retry_s = now_s + self.params.cooldown_s
+            self._amend_failures_in_row += 1
             self._last_change_s = now_s
             return self._log(now_s, action, f"{reason}; amendment failed ({why}): keeping the current mission", None,
                              {"amendment_failed": why})
@@ -1552,6 +1565,7 @@ class Autonomy:
                 origin = np.asarray(self._vehicle.pos_enu_m, float).copy()
         self._previous_mission = self.mission
         self.mission = waypoints
+        self._amend_failures_in_row = 0
         if origin is not None:
             self._origin = (current_seq, origin)
         self._track_cache = None

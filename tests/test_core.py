@@ -796,11 +796,12 @@ def test_a_conflict_before_the_hold_is_answered_before_the_hold_moves(autonomy_p
 
 
 @pytest.mark.parametrize("ahead_s", [12.0, 18.0])
-def test_a_building_hit_far_ahead_with_no_amendment_is_escaped_in_the_same_step(autonomy_parts, monkeypatch, ahead_s):
+def test_a_building_hit_far_ahead_is_escaped_gently_once_amendments_keep_failing(autonomy_parts, monkeypatch, ahead_s):
     """Validation 5002: the run-in's turn was predicted through a known building 21 s ahead, no
     dodge fit and ten amendments in a row failed; the escape fan was tried only once the building
     was 8 s ahead (static_escape_within_s).  Now a building the flight is predicted to hit, the
-    amendment failed in this step, gets the escape fan at once -- a clear escape only."""
+    amendment failed in this step and the one before (one failure is often followed by a route a
+    step later), gets the escape fan at once -- a clear escape, at most 50 deg off course."""
     import autonomy.core as core
     from autonomy.errors import PlanningError
 
@@ -814,11 +815,15 @@ def test_a_building_hit_far_ahead_with_no_amendment_is_escaped_in_the_same_step(
     xy = cur.pos_m[int(np.searchsorted(cur.t_s, ahead_s)), :2]
     b = _BuildingTrack("B1", xy, 20.0)
     res = a.step(90.0, vs, [b])
+    assert not res.commands and "amendment failed" in res.decisions[-1].reason  # the first failure: no escape
+    res = a.step(90.0 + a.params.cooldown_s + 0.05, vs, [b])  # (the same position: the test's aircraft stands still)
     reasons = [d.reason for d in res.decisions]
     assert any("amendment failed" in r for r in reasons), reasons
     cmds = [c for c in res.commands if isinstance(c, SetMission)]
     assert cmds, reasons
     assert "the amendment failed: escaping (escape " in reasons[-1], reasons
+    if "escape yaw dodge " in reasons[-1]:
+        assert int(reasons[-1].split("escape yaw dodge ")[1].split(" deg")[0]) <= a.params.far_escape_max_deg
     # The escaped mission's predicted flight keeps the planning clearance of the building.
     new = cmds[-1]
     k = new.current_seq - FIRST_WAYPOINT_SEQ
