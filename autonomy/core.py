@@ -178,11 +178,11 @@ class AutonomyParams:
     escape_min_gain_urgent_m: float = 1.0  # ... or this much when a collision is predicted within urgent_s
     escape_urgent_run_s: float = 3.0  # and the fan also tries this short hold then
     static_escape_within_s: float = 8.0  # buildings: the fan only when the conflict is this close
-    # ... or, further out, for a building the flight would hit once this many amendments in a row
-    # failed, turning at most far_escape_max_deg off course (a single failure is often followed by
-    # a route a step later: the threshold sweep's 0.2 run 8 escaped 120 deg off course 21 s before
-    # a building, one step before an amendment would have routed round it, and met the head-on
-    # aircraft on a straight leg later).
+    # ... or, further out, for a building the flight would pass within its safety clearance, once
+    # this many amendments in a row failed, turning at most far_escape_max_deg off course (one
+    # failure is often followed by a route a step later: the threshold sweep's 0.2 run 8 escaped
+    # 120 deg off course 21 s before a building, one step before an amendment would have routed
+    # round it, and met the head-on aircraft on a straight leg later).
     far_escape_after_failures: int = 2
     far_escape_max_deg: float = 50.0
     # A dodge's predicted flight must stay this far inside the fence (or as far as the aircraft
@@ -525,10 +525,11 @@ class Autonomy:
             extra = self._dodge_command(now_s, i, dodge, why, f"{why}: dodging ({dodge[3]})")
             res = StepResult(res.commands + extra.commands, res.decisions + extra.decisions)
         c0 = conflicts[0] if conflicts else None
-        # A building the flight is predicted to hit, and the amendment failed in this very step
-        # (and in the ones before it): the escape fan from the conflict horizon on, a clear and
-        # gentle escape only (validation 5002: a run-in turn cutting through a known building 21 s
-        # ahead failed ten amendments in a row, and the fan was tried only 8 s before it).
+        # A building the flight is predicted to pass within its safety clearance (or to hit), and the
+        # amendment failed in this very step (and in the ones before it): the escape fan from the
+        # conflict horizon on, a clear and gentle escape only (validation 5002: a run-in turn cutting
+        # through a known building 21 s ahead failed ten amendments in a row, and the fan was tried
+        # only 8 s before it).
         far_escape = (c0 is not None and c0.kind == "static" and c0.t_s > self.params.static_escape_within_s
                       and c0.miss_distance_m < self.scenario.planner.safety_clearance_m
                       and any("amendment_failed" in d.detail for d in res.decisions)
