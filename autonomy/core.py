@@ -1399,13 +1399,21 @@ class Autonomy:
         base = amendment_base(self.plan, self.scenario, start)  # one roadmap adjacency for every try
         flight = _amendment_flights(self, vehicle, i, world, hold_s, both_ways)
         shallowest = None  # (breach [m], route): the try clear of buildings that leaves the fence least
+        before = None  # (world, new obstacles, inset) before the last growth or inset
+        backed_off = False
         for _ in range(self.params.amend_attempts):
             try:
                 cand = replan_route(self.plan, self.scenario, grown_world, extra, start,
                                     heading, ms, reorder=reorder or action is Action.SKIP_MILESTONE, base=base)
             except PlanningError as exc:
                 why = str(exc)
-                break
+                if before is None or backed_off:
+                    break
+                # The growth or the inset closed every route (the latency bench: a building found
+                # 3-4 s ahead grown over the aircraft's way out): once, halfway back.
+                backed_off = True
+                grown_world, extra, fence_inset = self._halfway(before, (grown_world, extra, fence_inset))
+                continue
             first = 1 if pre_entry else 0  # from the entry: the route's start is the entry itself
             new = self._with_hold(self.mission[:keep] + tuple(MissionWaypoint(p, r, m) for p, r, m in
                                               list(zip(cand.waypoints_m, cand.roles, cand.milestone_ids))[first:]))
@@ -1429,6 +1437,8 @@ class Autonomy:
                         break
                 if route is not None:
                     break
+            if bad or np.any(beyond > 0):
+                before = (grown_world, extra, fence_inset)
             if bad:
                 # The amendment flown by the autopilot comes too close to a building: grow it and retry.
                 why = f"its predicted flight passes {bad[0].miss_distance_m:.1f} m from {bad[0].obstacle_id}"
@@ -1480,6 +1490,21 @@ class Autonomy:
                                 reason)
         detail = {"unsafe": sorted(route.unsafe), "dropped": sorted(route.dropped)}
         return self._command(now_s, action, reason, cmd, detail)
+
+    def _halfway(self, a, b):
+        """(world, new obstacles, fence inset) halfway between two of _global's tries: the buildings'
+        radii and heights and the edges' insets the means of both (b grew from a)."""
+        (wa, _, ia), (wb, _, ib) = a, b
+        oa, ob = wa.obstacles, wb.obstacles
+        r = 0.5 * (oa.cyl_radius_m + ob.cyl_radius_m)
+        h = 0.5 * (oa.cyl_height_m + ob.cyl_height_m)
+        obstacles = ObstacleSet(ob.cyl_xy_m, r, h, ob.sph_xyz_m, ob.sph_radius_m)
+        inset = 0.5 * (ia + ib)
+        fence = self.scenario.fence
+        if np.any(inset > 0):
+            inset_world = _planning_world(World(fence, obstacles), np.zeros(len(r)), inset)
+            fence = inset_world.fence if inset_world is not None else wa.fence
+        return World(fence, obstacles), ObstacleSet(ob.cyl_xy_m, r, h), inset
 
     def _flown_on_breach_m(self, vehicle: VehicleState, i: int, hold_s, both_ways: bool) -> float:
         """How far [m] the current mission's whole predicted flight from here leaves the fence (0: never),

@@ -872,3 +872,43 @@ def test_an_amendment_no_deeper_out_of_the_fence_than_flying_on_is_taken_but_not
     c, _, _ = flying()
     res = c._global(90.0, vs, i, c.world(), Action.GLOBAL_REPLAN, "test", fence_answer=True)
     assert not res.commands and "amendment failed" in res.decisions[-1].reason
+
+
+def test_an_amendment_whose_growth_closed_every_route_backs_off_halfway():
+    """Recorded in the latency bench (dtu-paper, six buildings found on one flight, the fence
+    watch amending for a breach predicted 70.6 m deep in 3.7 s): the first try's flight passed
+    two buildings; grown by their shortfall + 10 m (one 35 -> 74.9 m) they left no route back to
+    the entry, and the amendment failed (the mission held for the cooldown, the aircraft flying
+    on out of the fence).  Now a try that routes nothing after a growth or an inset is made
+    once more halfway back, and the amendment goes through; its flight keeps clear and inside."""
+    import json
+    from pathlib import Path
+
+    from autonomy.arbiter import Action
+    from autonomy.core import MissionWaypoint
+    from autonomy.mdp import configure
+
+    d = json.loads((Path(__file__).parent / "data" / "amendment_backoff_case.json").read_text())
+    s, arb, params = configure(load_scenario(builtin_scenario_path("dtu-paper")), tune_planner=True)
+    a = Autonomy(s, plan_global(s), arbiter=arb, params=params)
+    a.restore([MissionWaypoint(np.array(p), r, m) for p, r, m in d["mission"]], d["visited"], d["unsafe"],
+              hold_loiter_param_m=d["hold"][3])
+    # Tracked radii as the bench's daemon held them (2 m more than the track's own, its uncertainty).
+    a._ingest(d["now_s"] - 5.0, [_BuildingTrack(f"T{k + 1}", xy, r - 2.0) for k, (xy, r, _) in enumerate(d["found"])])
+    assert np.allclose(a.world().obstacles.cyl_radius_m[-len(d["found"]):], [r for _, r, _ in d["found"]], atol=0.01)
+    v = d["vehicle"]
+    vs = VehicleState(v["t_s"], np.array(v["pos_enu_m"]), np.array(v["vel_enu_mps"]), v["airspeed_mps"],
+                      v["mission_seq"], mode=d["mode"], wind_enu_mps=np.array(v["wind_enu_mps"]), roll_rad=d["roll_rad"])
+    a._origin = (d["origin"][0], np.array(d["origin"][1]))
+    a._vehicle = vs
+    i = d["i"]
+    res = a._global(d["now_s"], vs, i, a.world(), Action.GLOBAL_REPLAN, d["reason"], fence_answer=True)
+    assert res.commands, res.decisions[-1].reason
+    new = res.commands[0].waypoints
+    hold_s = a.params.amend_hold_circles * 2.0 * np.pi * a.hold.radius_m / s.uav.cruise_speed_mps
+    b = Autonomy(s, a.plan, arbiter=arb, params=params)  # judged by an autonomy that did not plan it
+    b.restore(a._previous_mission, d["visited"], d["unsafe"], hold_loiter_param_m=d["hold"][3])
+    b._ingest(d["now_s"] - 5.0, [_BuildingTrack(f"T{k + 1}", xy, r - 2.0) for k, (xy, r, _) in enumerate(d["found"])])
+    b._origin, b._vehicle, b.hold = a._origin, vs, a.hold
+    bad, beyond, _ = b._amendment_flight(vs, i, new, b.world(), hold_s, False)
+    assert not bad and float(beyond.max()) <= 0.0
