@@ -524,19 +524,8 @@ class Autonomy:
             why = f"the amendment failed: {c0.kind} obstacle predicted {c0.miss_distance_m:.1f} m from the path in {c0.t_s:.1f} s"
             extra = self._dodge_command(now_s, i, dodge, why, f"{why}: dodging ({dodge[3]})")
             res = StepResult(res.commands + extra.commands, res.decisions + extra.decisions)
-        c0 = conflicts[0] if conflicts else None
-        # A building the flight is predicted to pass within its safety clearance (or to hit), and the
-        # amendment failed in this very step (and in the ones before it): the escape fan from the
-        # conflict horizon on, a clear and gentle escape only (validation 5002: a run-in turn cutting
-        # through a known building 21 s ahead failed ten amendments in a row, and the fan was tried
-        # only 8 s before it).
-        far_escape = (c0 is not None and c0.kind == "static" and c0.t_s > self.params.static_escape_within_s
-                      and c0.miss_distance_m < self.scenario.planner.safety_clearance_m
-                      and any("amendment_failed" in d.detail for d in res.decisions)
-                      and self._amend_failures_in_row >= self.params.far_escape_after_failures)
-        if (not res.commands and conflicts and action in (Action.GLOBAL_REPLAN, Action.SKIP_MILESTONE)
-                and (c0.t_s <= self.params.static_escape_within_s or far_escape)):
-            extra = self._escape_after_failure(now_s, vehicle, i, world, moving, c0, situation, clear_only=far_escape)
+        if not res.commands and conflicts and action in (Action.GLOBAL_REPLAN, Action.SKIP_MILESTONE):
+            extra = self._escape_after_failure(now_s, vehicle, i, world, moving, conflicts[0], situation, res)
             res = StepResult(res.commands + extra.commands, res.decisions + extra.decisions)
         return StepResult(res.commands, returned_log + res.decisions) if returned_log else res
 
@@ -634,13 +623,23 @@ class Autonomy:
         failed_on, _, not_before, failed_keeping = self._fence_watch_failed
         return failed_on is self.mission and now_s < not_before and (keep_milestones or not failed_keeping)
 
-    def _escape_after_failure(self, now_s, vehicle, i, world, moving, c, situation, clear_only: bool = False) -> StepResult:
-        """The amendment failed (often: the aircraft, next to a building that just appeared, reaches
-        no roadmap node) while a collision is predicted close ahead: the escape fan is the last
-        answer before doing nothing (``clear_only``: no best-effort escape)."""
+    def _escape_after_failure(self, now_s, vehicle, i, world, moving, c, situation, res: StepResult) -> StepResult:
+        """The arbiter's amendment gave nothing (``res``: this step's result so far; often the
+        aircraft, next to a building that just appeared, reaches no roadmap node) while ``c`` is
+        predicted: the escape fan is the last answer before doing nothing -- for a conflict within
+        static_escape_within_s, or for a building the flight would pass within its safety clearance
+        (or hit) further out once the amendment failed in this step and far_escape_after_failures
+        times in a row, then a clear and gentle escape only (validation 5002: a run-in turn cutting
+        through a known building 21 s ahead failed ten amendments in a row, and the fan was tried
+        only 8 s before it)."""
+        pp = self.params
+        far = c.t_s > pp.static_escape_within_s
+        if far and not (c.kind == "static" and c.miss_distance_m < self.scenario.planner.safety_clearance_m
+                        and any("amendment_failed" in d.detail for d in res.decisions)
+                        and self._amend_failures_in_row >= pp.far_escape_after_failures):
+            return StepResult()
         k = min(i + int(c.path_index), len(self.mission) - 1)
-        esc = self._escape(vehicle, i, world, moving, c, k, "the amendment failed", clear_only=clear_only,
-                           max_deviation_rad=math.radians(self.params.far_escape_max_deg) if clear_only else math.inf)
+        esc = self._escape(vehicle, i, world, moving, c, k, "the amendment failed", far_ahead=far)
         if not isinstance(esc, tuple):
             return StepResult()
         self._decided_on = situation
@@ -1178,8 +1177,7 @@ class Autonomy:
                         return found
         return None
 
-    def _escape(self, vehicle, i, world, moving, c, k: int, why: str, clear_only: bool = False,
-                max_deviation_rad: float = math.inf):
+    def _escape(self, vehicle, i, world, moving, c, k: int, why: str, far_ahead: bool = False):
         """The fallback when the paper's dodge geometry gives no mission that flies clear: one dodge
         point off the current course (a fan of yaw offsets, then a climb and a descent), each judged
         by the predicted flight of the spliced mission, smallest deviation first.
@@ -1193,8 +1191,8 @@ class Autonomy:
         standard deviations of the intruder's position at the closest approach (a head-on
         aircraft 1.9 s out, confirmed from three detections, predicted to pass 4.0 m off with
         sigma 1.5 m, passed 2.7 m off while the escapes that promised 4 m more were declined).
-        ``clear_only``: never the best-effort candidate, and ``max_deviation_rad``: no yaw offset beyond
-        it (both for a building far ahead, the amendments failed).
+        ``far_ahead`` (a building beyond static_escape_within_s, the amendments failed): a clear
+        escape at most far_escape_max_deg off course, never the best-effort candidate.
         Returns (insert_at, remove_to, DodgeResult, note) or the one-line reason none exists."""
         uav = self.scenario.uav
         pp = self.params
@@ -1204,7 +1202,7 @@ class Autonomy:
         sides = [self._dodge_side or -1]
         sides.append(-sides[0])
         cands = []  # (deviation rad, kind, side, psi_c, gamma_c)
-        for off in (o for o in pp.escape_offsets_deg if math.radians(o) <= max_deviation_rad + 1e-9):
+        for off in (o for o in pp.escape_offsets_deg if not far_ahead or o <= pp.far_escape_max_deg):
             for sd in sides:
                 cands.append((math.radians(off), "yaw", sd, vehicle.course_rad + sd * math.radians(off), 0.0))
         gam = uav.max_flight_path_angle_rad
@@ -1253,7 +1251,7 @@ class Autonomy:
             return found
         # A collision about to happen takes any real improvement; further out, only a clear one.
         gain = pp.escape_min_gain_m if not urgent else pp.escape_min_gain_urgent_m
-        if best is not None and best[0] >= current_miss + gain and not clear_only:
+        if best is not None and best[0] >= current_miss + gain and not far_ahead:
             miss, a, b, res = best
             return (a, b, res, f"best-effort {res.kind} dodge {math.degrees(res.delta_angle_rad):.0f} deg off course: "
                                f"predicted miss {miss:.1f} m instead of {current_miss:.1f} m")
@@ -1453,13 +1451,12 @@ class Autonomy:
                     # is inset closer than 2 m to where the route starts.
                     fence_inset = np.minimum(fence_inset, np.maximum(
                         self.scenario.fence.distance_to_each_edge_m(start[:2]) - 2.0, 0.0))
-                inset_world = _planning_world(World(self.scenario.fence, grown_world.obstacles),
-                                              np.zeros(len(grown_world.obstacles.cyl_radius_m)), fence_inset)
-                if inset_world is None:
+                fence = self._inset_fence(grown_world.obstacles, fence_inset)
+                if fence is None:
                     break
-                grown_world = World(inset_world.fence, grown_world.obstacles)
+                grown_world = World(fence, grown_world.obstacles)
         if route is None and shallowest is not None and not fence_answer:
-            now_breach_m = self._flown_on_breach_m(vehicle, i, hold_s, both_ways)
+            now_breach_m = self._flown_on_breach_m(vehicle, i, world, hold_s, both_ways)
             if shallowest[0] <= now_breach_m + 1e-6:
                 route = shallowest[1]
                 reason += (f"; its predicted flight leaves the fence by {shallowest[0]:.1f} m, no deeper than "
@@ -1500,21 +1497,20 @@ class Autonomy:
         h = 0.5 * (oa.cyl_height_m + ob.cyl_height_m)
         obstacles = ObstacleSet(ob.cyl_xy_m, r, h, ob.sph_xyz_m, ob.sph_radius_m)
         inset = 0.5 * (ia + ib)
-        fence = self.scenario.fence
-        if np.any(inset > 0):
-            inset_world = _planning_world(World(fence, obstacles), np.zeros(len(r)), inset)
-            fence = inset_world.fence if inset_world is not None else wa.fence
-        return World(fence, obstacles), ObstacleSet(ob.cyl_xy_m, r, h), inset
+        fence = self._inset_fence(obstacles, inset) if np.any(inset > 0) else self.scenario.fence
+        return World(fence or wa.fence, obstacles), ObstacleSet(ob.cyl_xy_m, r, h), inset
 
-    def _flown_on_breach_m(self, vehicle: VehicleState, i: int, hold_s, both_ways: bool) -> float:
+    def _inset_fence(self, obstacles: ObstacleSet, inset_m: np.ndarray) -> Fence | None:
+        """The scenario's fence with each edge moved in by ``inset_m`` [m] (None: not possible)."""
+        inset_world = _planning_world(World(self.scenario.fence, obstacles), np.zeros(len(obstacles.cyl_radius_m)), inset_m)
+        return None if inset_world is None else inset_world.fence
+
+    def _flown_on_breach_m(self, vehicle: VehicleState, i: int, world: World, hold_s, both_ways: bool) -> float:
         """How far [m] the current mission's whole predicted flight from here leaves the fence (0: never),
-        predicted as an amendment's is (:meth:`_amendment_flight`)."""
-        remaining_m = np.vstack([vehicle.pos_enu_m[None, :], [w.pos_enu_m for w in self.mission[i:]]])
-        flights = self._predict(vehicle, self.mission[i:], self._leg_origin(vehicle, i),
-                                horizon_s=mission_horizon_s(self.scenario, remaining_m), loiter_max_s=hold_s,
-                                both_ways=both_ways).both_ways()
-        poly = self.scenario.fence.polygon_enu_m
-        return max(float(edge_breaches_m(poly, self._from_entry(tr, self.mission[i:], 0)).max()) for tr in flights)
+        predicted as an amendment's is, from where its L1 leg starts now."""
+        _, beyond, _ = self._judged_flight(vehicle, i, self.mission, self._leg_origin(vehicle, i), world, hold_s,
+                                           both_ways)
+        return float(beyond.max())
 
     def _amendment_flight(self, vehicle: VehicleState, i: int, new, world: World, hold_s, both_ways: bool,
                           hold: Hold | None = None):
@@ -1524,8 +1520,14 @@ class Autonomy:
         the tour, and nothing else checks its far end against the fence.  Buildings within the
         conflict horizon (beyond it the step's own checks see them in time, as they do on every
         mission), the fence along all of it; both ways at a target straight behind (``both_ways``)."""
+        return self._judged_flight(vehicle, i, new, self._set_current_origin(vehicle, i, new), world, hold_s,
+                                   both_ways, hold)
+
+    def _judged_flight(self, vehicle: VehicleState, i: int, new, origin, world: World, hold_s, both_ways: bool,
+                       hold: Hold | None = None):
+        """:meth:`_amendment_flight` with the L1 leg to new[i] starting at ``origin``."""
         remaining_m = np.vstack([vehicle.pos_enu_m[None, :], [w.pos_enu_m for w in new[i:]]])
-        flights = self._predict(vehicle, new[i:], self._set_current_origin(vehicle, i, new),
+        flights = self._predict(vehicle, new[i:], origin,
                                 horizon_s=mission_horizon_s(self.scenario, remaining_m), loiter_max_s=hold_s,
                                 both_ways=both_ways, hold=hold).both_ways()
         poly = self.scenario.fence.polygon_enu_m

@@ -50,7 +50,8 @@ from .scenario import Fence, Scenario, inset_polygon, points_in_polygon, with_pl
 from .search import astar_roadmap
 from .predict import predict_track
 from .turns import corner_radii_m, densify_corners
-from .validate import check_path, fillet_arcs_m, fillet_tangent_lengths_m, raise_violations, require_valid
+from .validate import (arcs_clearance_inside, check_path, fillet_arcs_m, fillet_tangent_lengths_m, raise_violations,
+                       require_valid)
 from .world import ObstacleSet, World
 
 
@@ -934,8 +935,6 @@ def _local_turns_ok(pts: np.ndarray, a: int, b: int, world: World, scenario: Sce
         k = seg - lo
         if 0 <= k < len(lh) and seg >= 0 and t[k] + t[k + 1] > lh[k] + 1e-6:
             return False
-    from .validate import arcs_clearance_inside  # (the module imports stay as they are)
-
     # An arc depends only on its corner and the two neighbours: build just the two needed.
     lo2 = max(0, a - 1)
     arcs = [arc for arc in fillet_arcs_m(pts[lo2 : min(len(pts), b + 2)], radius) if arc[0] + lo2 in (a, b)]
@@ -1191,6 +1190,7 @@ def replan_route(
     # again without it -- lazily, as only the path found is checked.
     protected = {start_node, int(plan.entry_node)} | {int(plan.milestone_nodes[m]) for m in safe}
     blocked = np.zeros(roadmap.n_nodes, bool)
+    edges = roadmap.edges()
     searched = roadmap
     first_failure: PlanningError | None = None  # what was wrong with the path first found: the error told
     for _ in range(_AMEND_CORNER_ROUNDS):
@@ -1203,8 +1203,7 @@ def replan_route(
         if not bad_nodes:
             break
         blocked[bad_nodes] = True
-        e = roadmap.edges()
-        searched = sub_roadmap(roadmap, ~(blocked[e[:, 0]] | blocked[e[:, 1]]))
+        searched = sub_roadmap(roadmap, ~(blocked[edges[:, 0]] | blocked[edges[:, 1]]))
     raise first_failure
 
 
@@ -1274,8 +1273,6 @@ def _unflyable_corners(pts: np.ndarray, world: World, scenario: Scenario, cleara
     """Indices of the inner corners of ``pts`` whose R_min fillet does not fit its legs, comes
     closer than ``clearance_m`` to an obstacle or leaves the fence (the corners
     :func:`valid_mission_from_corners` draws at R_min keep what that fillet keeps)."""
-    from .validate import arcs_clearance_inside
-
     radius = scenario.uav.min_turn_radius_m
     bad: set[int] = set()
     arcs = fillet_arcs_m(pts, radius)

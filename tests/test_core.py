@@ -865,7 +865,7 @@ def test_an_amendment_no_deeper_out_of_the_fence_than_flying_on_is_taken_but_not
     old_mission = a._previous_mission
     b, _, _ = flying()
     assert [w.pos_enu_m.tolist() for w in b.mission] == [w.pos_enu_m.tolist() for w in old_mission]
-    flown_on = b._flown_on_breach_m(vs, i, hold_s, False)
+    flown_on = b._flown_on_breach_m(vs, i, b.world(), hold_s, False)
     _, beyond, _ = b._amendment_flight(vs, i, res.commands[0].waypoints, b.world(), hold_s, False)
     assert float(beyond.max()) <= flown_on + 1e-6 and flown_on == pytest.approx(now, abs=0.05)
     # The fence watch's amendment (made for the breach) takes no try that leaves the fence.
