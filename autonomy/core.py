@@ -15,6 +15,13 @@ progress through the milestones and the decision log.  Each step it
    invariant, falls back to the global amendment; a failed amendment keeps
    the mission flying and is logged.
 
+A building track the tracker has not confirmed yet (one or two hits of three)
+that the predicted flight would meet is answered ahead: the step is made on a
+copy of the object as if the track were confirmed, its radius grown by 0.5
+more position sigma, and the copy's commands are sent at the scan that
+confirms the track inside that cylinder, if nothing else changed and their
+flight from the state then meets nothing closer (Autonomy._speculate).
+
 Mission layout on the autopilot (ArduPilot): seq 0 home, seq 1 NAV_TAKEOFF,
 seq 2.. the waypoints of :attr:`Autonomy.mission`.  Its last waypoint is the
 *hold* (role "hold", :mod:`autonomy.hold`): a NAV_LOITER_UNLIM near the entry
@@ -30,6 +37,7 @@ Pure: time is passed in, nothing is read from a clock, no I/O.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 from dataclasses import dataclass, field
@@ -155,6 +163,17 @@ class AutonomyParams:
     urgent_s: float = 5.0  # ... unless a collision is predicted within this
     known_match_m: float = 10.0  # a tracked building this close to a mapped one is the mapped one
     track_radius_margin_sigmas: float = 2.0  # tracked building radius grown by this many position sigmas
+    # Speculation (Autonomy._speculate): a building track the tracker has not confirmed yet that
+    # the predicted flight would meet is answered ahead, as if confirmed, on a copy of the
+    # autonomy, its radius grown by this many more of its position sigmas; the answer is sent
+    # when the track is confirmed inside that cylinder (else the step decides anew) and no older
+    # than speculation_max_age_s: the tracker confirms within 5 scans (0.4 s at 10 Hz; a daemon
+    # at clock_scale 3, as in the latency bench, counts 1.2 s), and the answer's flight is
+    # judged again from the state at confirmation anyway.
+    speculate: bool = True
+    speculation_margin_sigmas: float = 0.5
+    speculation_max_age_s: float = 1.5
+    speculation_slack_m: float = 1.0  # the answer's flight from the state now may pass a conflict this much closer
     dodge_buffer_extra_m: float = 2.0  # dodges keep d_buff + this (room for tracking error)
     dodge_buffer_steps_m: tuple[float, ...] = (0.0, 10.0, 25.0)  # static dodges retried with these extra buffers
     dodge_earlier_starts: int = 3  # ... and from up to this many waypoints earlier (or the aircraft)
@@ -228,6 +247,33 @@ def _amendment_flights(autonomy: "Autonomy", vehicle, i: int, world: World, hold
     return flight
 
 
+@dataclass(frozen=True)
+class _Speculation:
+    """A step made ahead on a tentative building track (Autonomy._speculate)."""
+
+    shadow: "Autonomy"  # the copy that made it, its state after the step
+    result: StepResult  # what it commanded and logged
+    track_id: str
+    cylinder: Cylinder  # the building it answered (the track's estimate then, grown)
+    made_s: float
+    state_key: tuple  # Autonomy._state_key when made
+    misses_m: dict  # obstacle id -> the closest miss [m] of each conflict on the answer's own flight then
+    aircraft: frozenset  # the ids of the aircraft tracked then
+    mission_seq: int  # the item the aircraft flew to then
+
+
+def _same_waypoint(a, b, j: int) -> bool:
+    """Whether waypoint ``j`` of two missions is the same (position, role, milestone)."""
+    return (j < len(a) and j < len(b) and a[j].role == b[j].role and a[j].milestone == b[j].milestone
+            and np.array_equal(a[j].pos_enu_m, b[j].pos_enu_m))
+
+
+def _cylinder_within(outer: Cylinder, xy, radius_m: float, height_m: float) -> bool:
+    """Whether the cylinder (xy, radius_m, height_m) lies inside ``outer``."""
+    d = math.hypot(float(xy[0] - outer.center_enu_m[0]), float(xy[1] - outer.center_enu_m[1]))
+    return d + radius_m <= outer.radius_m + 1e-9 and height_m <= outer.height_m + 1e-9
+
+
 class Autonomy:
     """See the module docstring."""
 
@@ -297,6 +343,8 @@ class Autonomy:
         self._fence_cache = None  # (the prediction, its points outside the fence): Autonomy._fence_watch
         self._vehicle: VehicleState | None = None
         self._milestone_cache = None  # (world, milestone id, unsafe, risk)
+        self._speculation: _Speculation | None = None  # a step made ahead on a tentative building track
+        self._speculated: dict[str, Cylinder] = {}  # tentative tracks answered ahead: the cylinder each was
 
     # -- mission bookkeeping -------------------------------------------------
 
@@ -420,10 +468,12 @@ class Autonomy:
         if replans:
             self.replans.update({k: int(v) for k, v in replans.items() if k in self.replans})
         self._track_cache = None
+        self._speculation = None
 
     def mission_rejected(self) -> None:
         """The vehicle refused the last SetMission: the previous mission keeps flying."""
         self.mission = self._previous_mission
+        self._speculation = None
 
     def world(self) -> World:
         """The map plus every building found in flight."""
@@ -435,16 +485,30 @@ class Autonomy:
     # -- the step -------------------------------------------------------------
 
     def step(self, now_s: float, vehicle: VehicleState, tracks: Sequence[TrackLike] = ()) -> StepResult:
+        """One decision: ``tracks`` are the tracker's live tracks (tentative ones too: a building
+        track about to be confirmed is answered ahead, :meth:`_speculate`; only confirmed tracks
+        are acted on)."""
+        spec, self._speculation = self._speculation, None
+        if spec is not None:
+            adopted, keep, _ = self._adopted(spec, now_s, vehicle, tracks)
+            if adopted is not None:
+                return adopted
+            if keep:
+                self._speculation = spec
+        res = self._step(now_s, vehicle, tracks)
+        if res.commands or res.decisions:
+            self._speculation = None  # made on a state this step has changed
+        elif self.params.speculate and self._speculation is None:
+            self._speculation = self._speculate(now_s, vehicle, tracks)
+        return res
+
+    def _step(self, now_s: float, vehicle: VehicleState, tracks: Sequence[TrackLike]) -> StepResult:
         self._decided_on = None
         self._vehicle = vehicle
         i = self._progress(vehicle)
         if self._ingest(now_s, tracks):
             self._found_at_s = now_s
-        moving = [
-            MovingObstacle(np.asarray(t.pos_enu_m, float), np.asarray(t.vel_enu_mps, float), float(t.radius_m),
-                           np.asarray(t.pos_cov, float), t.id)
-            for t in tracks if t.kind == "sphere" and t.confirmed
-        ]
+        moving = self._moving(tracks)
         if vehicle.mission_seq < FIRST_WAYPOINT_SEQ:
             # Taking off: the autopilot flies NAV_TAKEOFF; a mission change now would skip it
             # (setting a later item current), and a prediction from the ground means nothing --
@@ -528,6 +592,13 @@ class Autonomy:
             extra = self._escape_after_failure(now_s, vehicle, i, world, moving, conflicts[0], situation, res)
             res = StepResult(res.commands + extra.commands, res.decisions + extra.decisions)
         return StepResult(res.commands, returned_log + res.decisions) if returned_log else res
+
+    @staticmethod
+    def _moving(tracks) -> list[MovingObstacle]:
+        """The confirmed aircraft tracks, as the local planner propagates them."""
+        return [MovingObstacle(np.asarray(t.pos_enu_m, float), np.asarray(t.vel_enu_mps, float), float(t.radius_m),
+                               np.asarray(t.pos_cov, float), t.id)
+                for t in tracks if t.kind == "sphere" and t.confirmed]
 
     def _takeoff_watch(self, now_s, vehicle: VehicleState, moving) -> StepResult:
         """NAV_TAKEOFF flies straight on at its climb until the take-off altitude; a building or an
@@ -954,32 +1025,210 @@ class Autonomy:
             return False
         return self._first_found_s.get(sid[6:], -math.inf) > self._last_change_s
 
-    def _ingest(self, now_s: float, tracks) -> bool:
-        """Add confirmed tracks of buildings that are not on the map; never remove one."""
-        added = False
+    def _track_sigma_m(self, t: TrackLike) -> float:
+        """A track's horizontal position sigma [m] (the mean of its two axes' variances)."""
+        return math.sqrt(max(float(np.trace(np.asarray(t.pos_cov)[:2, :2])) / 2.0, 0.0))
+
+    def _track_cylinder(self, t: TrackLike) -> tuple[np.ndarray, float, float]:
+        """(centre xy [m], radius [m], height [m]) a building track adds to the world: its radius
+        grown by track_radius_margin_sigmas position sigmas; no height known: above the fence."""
+        radius = float(t.radius_m) + self.params.track_radius_margin_sigmas * self._track_sigma_m(t)
+        height = float(t.height_m) if t.height_m else self.scenario.fence.max_alt_m + 100.0
+        return np.asarray(t.pos_enu_m, float)[:2].copy(), radius, height
+
+    def _unmapped(self, cyl: list) -> np.ndarray:
+        """Per building track of ``cyl``: not one of the map's (none closer than known_match_m)."""
         known = self.map_world.obstacles
-        cyl = [t for t in tracks if t.kind == "cylinder" and t.confirmed]
-        if not cyl:
-            return False
+        if not cyl or not len(known.cyl_radius_m):
+            return np.ones(len(cyl), bool)
         xys = np.array([np.asarray(t.pos_enu_m, float)[:2] for t in cyl])
-        # Tracks of mapped buildings, all at once (the same norms as one track at a time).
-        mapped = (np.any(np.linalg.norm(known.cyl_xy_m[None, :, :] - xys[:, None, :], axis=2) - known.cyl_radius_m
-                         < self.params.known_match_m, axis=1) if len(known.cyl_radius_m) else np.zeros(len(cyl), bool))
-        for t, xy, on_map in zip(cyl, xys, mapped):
-            if on_map:
+        # All at once (the same norms as one track at a time).
+        return ~np.any(np.linalg.norm(known.cyl_xy_m[None, :, :] - xys[:, None, :], axis=2) - known.cyl_radius_m
+                       < self.params.known_match_m, axis=1)
+
+    def _building_news(self, tracks) -> list[tuple[str, Cylinder, bool]]:
+        """(track id, cylinder, first time) for each confirmed building track not on the map that the
+        world lacks or has more than 0.5 m smaller (radius or height): what :meth:`_ingest` adds."""
+        cyl = [t for t in tracks if t.kind == "cylinder" and t.confirmed]
+        news = []
+        for t, free in zip(cyl, self._unmapped(cyl)):
+            if not free:
                 continue
-            sigma = math.sqrt(max(float(np.trace(np.asarray(t.pos_cov)[:2, :2])) / 2.0, 0.0))
-            radius = float(t.radius_m) + self.params.track_radius_margin_sigmas * sigma
-            height = float(t.height_m) if t.height_m else self.scenario.fence.max_alt_m + 100.0
+            xy, radius, height = self._track_cylinder(t)
             old = self._found.get(t.id)
-            if old is None:
-                self._first_found_s[t.id] = now_s
             if old is None or radius > old.radius_m + 0.5 or height > old.height_m + 0.5:
                 r = max(radius, old.radius_m) if old else radius
                 h = max(height, old.height_m) if old else height
-                self._found[t.id] = Cylinder(xy.copy(), r, h, known=False, name=f"track-{t.id}")
-                added = True
-        return added
+                news.append((t.id, Cylinder(xy, r, h, known=False, name=f"track-{t.id}"), old is None))
+        return news
+
+    def _ingest(self, now_s: float, tracks) -> bool:
+        """Add confirmed tracks of buildings that are not on the map; never remove one."""
+        news = self._building_news(tracks)
+        for tid, cyl, first in news:
+            if first:
+                self._first_found_s[tid] = now_s
+            self._found[tid] = cyl
+        return bool(news)
+
+    # -- speculation ---------------------------------------------------------------
+
+    def _state_key(self, vehicle: VehicleState) -> tuple:
+        """What a speculation is made on: a command, a decision logged, a building found, a
+        milestone counted unsafe or another speed told since make it stale (the item flown is
+        judged apart, :meth:`_adopted`)."""
+        return (("mission", id(self.mission)), ("decisions", len(self.decisions)),
+                ("last change", self._last_change_s), ("found", self._found_at_s, tuple(self._found)),
+                ("speed", self.speed_target_mps), ("unsafe", len(self.unsafe)),
+                ("returning", self.returning), ("finished", self.finished), ("hold", id(self.hold)))
+
+    def _speculate(self, now_s: float, vehicle: VehicleState, tracks) -> "_Speculation | None":
+        """This step made again, on a copy of the autonomy, as if a tentative building track that the
+        current mission's predicted flight would meet were confirmed now (its radius grown by
+        speculation_margin_sigmas more position sigmas); None when there is no such track or the
+        copy commands nothing.  :meth:`_adopted` sends the copy's commands at the scan that
+        confirms the track inside that cylinder, with the same aircraft tracked, if its flight
+        from the state then meets no obstacle closer than its flight judged now did.
+
+        Why: an amendment is 100-300 ms of route search and predicted flights; made at the track's
+        first scans, the tracker's confirmation (3 hits, 0.2 s at 10 Hz) is answered at once
+        instead.  One copy per step, one per track while its estimate stays inside."""
+        if vehicle.mission_seq < FIRST_WAYPOINT_SEQ:
+            return None
+        tentative = [t for t in tracks if t.kind == "cylinder" and not t.confirmed and t.id not in self._found]
+        if not tentative:
+            return None
+        i = self._progress(vehicle)
+        if i >= len(self.mission):
+            return None
+        p = self.params
+        d_buff = self.scenario.planner.planning_clearance_m + p.dodge_buffer_extra_m
+        t_s, pos, _ = self._predicted(now_s, vehicle, i)
+        near = pos[t_s <= p.horizon_s]
+        for t, free in zip(tentative, self._unmapped(tentative)):
+            if not free:
+                continue
+            xy, radius, height = self._track_cylinder(t)
+            radius += p.speculation_margin_sigmas * self._track_sigma_m(t)
+            tried = self._speculated.get(t.id)
+            if tried is not None and _cylinder_within(tried, xy, radius, height):
+                continue  # answered ahead already (the copy commanded nothing) and the estimate stays inside
+            miss = np.hypot(near[:, 0] - xy[0], near[:, 1] - xy[1]) - radius
+            if not np.any((miss < d_buff) & (near[:, 2] < height + d_buff)):
+                continue
+            cyl = Cylinder(xy, radius, height, known=False, name=f"track-{t.id}")
+            self._speculated[t.id] = cyl
+            key = self._state_key(vehicle)
+            shadow = self._copy()
+            shadow._found[t.id] = cyl
+            shadow._first_found_s[t.id] = now_s
+            shadow._found_at_s = now_s
+            res = shadow._step(now_s, vehicle, tracks)
+            if not res.commands:
+                return None
+            # The answer's own flight from this state: at confirmation it is judged against it.
+            misses: dict = {}
+            moving = self._moving(tracks)
+            if shadow.mission is not self.mission:
+                bad, _ = shadow._flight_conflicts(vehicle, i, shadow.mission, shadow.world(), moving, both_ways=True)
+                for c in bad:
+                    misses[c.obstacle_id] = min(misses.get(c.obstacle_id, math.inf), c.miss_distance_m)
+            return _Speculation(shadow, res, t.id, cyl, now_s, key, misses, frozenset(m.id for m in moving),
+                                vehicle.mission_seq)
+        return None
+
+    def _adopted(self, spec: "_Speculation", now_s: float, vehicle: VehicleState, tracks) -> tuple:
+        """(this step's result, keep the speculation, why in a few words): the speculation's commands when its track is
+        confirmed inside the cylinder it was answered for, nothing else changed (the same aircraft
+        tracked; with any, a mission change alone) and the mission it sets, predicted from the
+        state now, meets no obstacle more than speculation_slack_m closer than it did from the
+        state it was made on; (None, True) while the track is still tentative inside that
+        cylinder; (None, False): stale, the step decides anew."""
+        age = now_s - spec.made_s
+        if not 0.0 <= age <= self.params.speculation_max_age_s:
+            return None, False, "stale: too old"
+        key = self._state_key(vehicle)
+        if key != spec.state_key:
+            return None, False, "stale: " + ", ".join(a[0] for a, b in zip(key, spec.state_key) if a != b) + " changed"
+        moving = self._moving(tracks)
+        if frozenset(m.id for m in moving) != spec.aircraft:
+            return None, False, "stale: another set of aircraft"  # the copy did not decide on it
+        t = next((t for t in tracks if t.id == spec.track_id and t.kind == "cylinder"), None)
+        if t is None:
+            return None, False, "the track is gone"
+        xy, radius, height = self._track_cylinder(t)
+        if not _cylinder_within(spec.cylinder, xy, radius, height):
+            return None, False, "the track moved out of the building answered"
+        if not t.confirmed:
+            return None, True, ""
+        if any(tid != t.id for tid, _, _ in self._building_news(tracks)):
+            return None, False, "stale: another building found"  # at this scan: the copy did not see it
+        sets = [c for c in spec.result.commands if isinstance(c, SetMission)]
+        if moving and len(sets) != len(spec.result.commands):
+            return None, False, "stale: a speed change"  # answers aircraft, whose estimates moved since
+        commands = spec.result.commands
+        if vehicle.mission_seq != spec.mission_seq:
+            # Items passed meanwhile (a turn polygon's points lie 20-30 m apart): sent only when the
+            # answer leaves them as they were, made current from the item flown to now.
+            passed = range(spec.mission_seq - FIRST_WAYPOINT_SEQ, vehicle.mission_seq - FIRST_WAYPOINT_SEQ)
+            if (vehicle.mission_seq < spec.mission_seq or len(sets) != len(commands) or not sets
+                    or not all(_same_waypoint(sets[-1].waypoints, self.mission, j) for j in passed)):
+                return None, False, "stale: the answer changes an item passed since"
+            commands = tuple(dataclasses.replace(c, current_seq=max(c.current_seq, vehicle.mission_seq)) for c in commands)
+            sets = list(commands)
+        shadow = spec.shadow
+        found = Cylinder(xy, radius, height, known=False, name=f"track-{t.id}")
+        shadow._found[t.id] = found  # the world as confirmed (the answer keeps clear of the larger one)
+        given_up = sorted(shadow.unsafe - self.unsafe)
+        if given_up and np.any(shadow.world().clearance_m(self.plan.all_milestones_m[given_up])
+                               >= node_clearance_m(self.scenario)):
+            # The larger building answered cost a milestone that the one confirmed leaves safe
+            # (Monte Carlo 1008: one of ten milestones, 2.9 points of coverage).
+            return None, False, "the answer gives up a milestone the building confirmed leaves"
+        shadow._first_found_s[t.id] = now_s
+        shadow._found_at_s = now_s
+        if sets:
+            # Set current now, from here: its leg, and its flight judged again from this state.
+            i = sets[-1].current_seq - FIRST_WAYPOINT_SEQ
+            origin = self._set_current_origin(vehicle, i, shadow.mission)
+            shadow._origin = (sets[-1].current_seq,
+                              origin if origin is not None else np.asarray(vehicle.pos_enu_m, float).copy())
+            shadow._track_cache = None
+            # The answer met its own criteria on the state it was made on (an amendment's fence
+            # test is not a dodge's margin; a hold moved clear may still leave a conflict to the
+            # next step) and the fence watch judges the mission flown at every step: what the
+            # older state can have hidden is a building met closer, or one not met then.
+            bad, _ = shadow._flight_conflicts(vehicle, i, shadow.mission, shadow.world(), moving, both_ways=True)
+            if any(c.miss_distance_m < spec.misses_m.get(c.obstacle_id, math.inf) - self.params.speculation_slack_m
+                   for c in bad):
+                return None, False, "its flight from the state now meets an obstacle closer"
+        if commands:
+            shadow._last_change_s = now_s
+        if shadow._amend_retry_s >= spec.made_s:
+            shadow._amend_retry_s += age
+        note = f" (answered {age:.2f} s ahead, at the building's first sightings)"
+        decisions = tuple(dataclasses.replace(d, t_s=now_s, reason=d.reason + note) for d in spec.result.decisions)
+        log, visited = self.decisions, self.visited
+        self.__dict__.update(shadow.__dict__)
+        log.extend(decisions)
+        self.decisions = log
+        self.visited |= visited  # milestones passed meanwhile
+        self._progress(vehicle)
+        self._vehicle = vehicle
+        self._speculation = None
+        return StepResult(commands, decisions), False, "sent"
+
+    def _copy(self) -> "Autonomy":
+        """A deep copy sharing the immutable scenario, plan, arbiter, parameters and map, with an
+        empty decision log (the speculation's copy)."""
+        shared = (self.scenario, self.plan, self.arbiter, self.params, self.map_world, self._run_in_fence)
+        memo = {id(x): x for x in shared}
+        log, spec = self.decisions, self._speculation
+        self.decisions, self._speculation = [], None
+        try:
+            return copy.deepcopy(self, memo)
+        finally:
+            self.decisions, self._speculation = log, spec
 
     def _beyond_buffer(self, k: int, world: World, cyl: Cylinder, d_buff: float) -> int:
         """The first mission index from ``k`` whose waypoint lies outside the building's buffer

@@ -254,6 +254,7 @@ class Daemon:
         self._poked = False  # a track became confirmed: step now, not at the next tick
         self._wake: asyncio.Future | None = None  # what the autonomy loop waits on between ticks
         self._confirmed_ids: frozenset = frozenset()
+        self._building_ids: frozenset = frozenset()  # live building tracks, tentative ones too
         self._failsafe_paused = False
         # What the operator's resume goes back to: "returning" for a pause taken during a return
         # (pause holds the aircraft where it is; resume must not turn the return back into the survey).
@@ -741,9 +742,13 @@ class Daemon:
             t = self.stamp_to_mission_s(msg.stamp_s)
             tracks = self.tracker.update(t, msg.detections)
             confirmed = frozenset(tr.id for tr in tracks if tr.confirmed)
-            if confirmed - self._confirmed_ids:
-                self._poke_autonomy()  # a new obstacle: step now, not at the next tick
+            buildings = frozenset(tr.id for tr in tracks if tr.kind == "cylinder")
+            if confirmed - self._confirmed_ids or buildings - self._building_ids:
+                # A new obstacle, or a building's first sighting (the step answers it ahead of its
+                # confirmation, Autonomy._speculate): step now, not at the next tick.
+                self._poke_autonomy()
             self._confirmed_ids = confirmed
+            self._building_ids = buildings
             # uav/<id>/tracks at TRACKS_HZ, and only while someone subscribes (encoding 20 tracks
             # costs about 0.9 ms: 0.4% of a core at 5 Hz, for nobody when no ground station listens).
             if time.monotonic() - last_pub >= 1.0 / TRACKS_HZ:
@@ -964,7 +969,9 @@ class Daemon:
             return
         async with self._autonomy_lock:
             try:
-                res = await self._worker.submit(a.step, now, vs, self.tracker.confirmed_tracks())
+                # Every live track: the step acts on confirmed ones and answers a building about
+                # to be confirmed ahead (Autonomy._speculate).
+                res = await self._worker.submit(a.step, now, vs, self.tracker.tracks())
             except WorkerBusy as e:
                 log.warning("autonomy step skipped: %s", e)
                 return

@@ -353,6 +353,13 @@ def _sample_breakdown(rec: dict, t_pub: float, t_ack: float, t_cur: float) -> di
         out["step_parts_ms"] = {k: round(v[1] * 1e3, 3) for k, v in detail["parts"].items()}
         out["step_part_calls"] = {k: v[0] for k, v in detail["parts"].items()}
         out["conflict"] = detail.get("conflict")
+    # An answer made ahead at the building's first sightings (up to 1.5 s before), and what the
+    # commanding step did with it ("sent", or why it decided anew; None: none was left to it).
+    out["speculated"] = any(_detail(r).get("speculated") for r in rec.get("step", []) if t_pub - 1.5 <= r[0] < t_pub)
+    out["speculation"] = detail.get("speculation") if detail else None
+    out["speculation_trail"] = [_detail(r).get("speculation", "") + ("+made" if _detail(r).get("speculated") else "")
+                                for r in rec.get("step", []) if t_pub - 1.5 <= r[0] <= st[0]
+                                and (_detail(r).get("speculation") or _detail(r).get("speculated"))]
     # The steps between the confirmation and the commanding step: why they did not change the mission.
     between = [r for r in rec.get("step", []) if tu[1] - 1e-4 <= r[0] < st[0]]
     nxt = next((r for r in rec.get("step", []) if r[0] >= tu[1] - 1e-4), None)
@@ -521,6 +528,10 @@ def bench_latency(samples: int = 50, per_flight: int = 10, *, speedup: float = 3
                            "calls_max": max(r["step_part_calls"].get(name, 0) for r in rs)}
         step_parts[act] = {"n": len(rs), "step_ms_p50": float(np.percentile([r["step_ms"] for r in rs], 50)),
                            "step_ms_max": float(np.max([r["step_ms"] for r in rs])), "parts_ms": parts}
+    speculation: dict[str, int] = {}
+    for r in rows:
+        key = r.get("speculation") or ("made, then dropped" if r.get("speculated") else "none made")
+        speculation[key] = speculation.get(key, 0) + 1
     outcomes: dict[str, int] = {}
     for r in rows:
         for k, n in r.get("before_outcomes", {}).items():
@@ -531,7 +542,7 @@ def bench_latency(samples: int = 50, per_flight: int = 10, *, speedup: float = 3
                     "new mission's MISSION_ACK",
         "current_ms": cur, "ack_ms": ack, "from_conflict_ms": from_conflict, "phases_ms": phases,
         "actions": actions, "skipped": skips,
-        "step_parts_by_action": step_parts, "steps_before_change": outcomes,
+        "step_parts_by_action": step_parts, "steps_before_change": outcomes, "answered_ahead": speculation,
         "target_p99_ms": TARGET_LATENCY_MS, "ok": bool(len(rows) and cur["p99_ms"] <= TARGET_LATENCY_MS),
         "rows": [{k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()
                   if k not in ("t_pub", "t_ack", "t_cur")} for r in rows],
@@ -801,6 +812,28 @@ def _instrument(rec: dict) -> None:
                 st["decided"] = out[0].value if hasattr(out[0], "value") else str(out[0])
             return out
         cls.decide = decide_noted
+
+    # Answers made ahead on a tentative building track (Autonomy._speculate) and what became of
+    # them at the next steps (Autonomy._adopted's why: "sent", or why the step decided anew).
+    speculate, adopted = Autonomy._speculate, Autonomy._adopted
+
+    @functools.wraps(speculate)
+    def speculate_noted(self, *a, **kw):
+        out = speculate(self, *a, **kw)
+        st = getattr(tls, "step", None)
+        if st is not None and out is not None:
+            st["speculated"] = True
+        return out
+    Autonomy._speculate = speculate_noted
+
+    @functools.wraps(adopted)
+    def adopted_noted(self, *a, **kw):
+        out = adopted(self, *a, **kw)
+        st = getattr(tls, "step", None)
+        if st is not None and out[2]:
+            st["speculation"] = out[2]
+        return out
+    Autonomy._adopted = adopted_noted
 
     step = Autonomy.step
 

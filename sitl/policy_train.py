@@ -146,6 +146,9 @@ def _autonomy_class(params):
         def __init__(self, scenario, plan, arbiter=None, params=None, _tuned=params):
             # The tuned parameters of this rollout win over what run_simulation passes.
             super().__init__(scenario, plan, arbiter, params=_tuned)
+            # The recording arbiter keeps every decision it is asked for (and draws its exploration
+            # for it): a speculation's copy (Autonomy._speculate) would add decisions never flown.
+            self.params = replace(self.params, speculate=False)
 
         def step(self, now_s, vehicle, tracks=()):
             if isinstance(self.arbiter, RecordingArbiter):

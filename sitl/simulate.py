@@ -206,8 +206,7 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
         if n % autonomy_every == 0 and pending is None:
             vs = VehicleState(t, state.pos_enu_m, state.vel_enu_mps, state.airspeed_mps, nav.current_index,
                               wind_enu_mps=wind_estimate, roll_rad=state.roll_rad)
-            confirmed = tuple(tr for tr in tracks if tr.confirmed)
-            res = autonomy.step(t, vs, confirmed)
+            res = autonomy.step(t, vs, tracks)  # every live track, as the daemon passes them
             if res.commands:
                 pending = (n + latency_steps, t, res.commands)
             if progress is not None and n % (autonomy_every * 50) == 0:

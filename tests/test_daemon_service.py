@@ -1036,3 +1036,46 @@ def test_a_daemon_killed_mid_upload_restores_the_half_written_mission_at_its_res
             p.send_signal(signal.SIGTERM)
             p.wait(10.0)
         log.close()
+
+
+async def test_a_buildings_first_sighting_wakes_the_loop_whose_step_answers_it_ahead(running):
+    """The daemon passes every live track to the step and steps at once on a building's first
+    detection: the step answers the tentative track ahead (Autonomy._speculate), and the two
+    detections that confirm it change the mission."""
+    from autonomy.core import FIRST_WAYPOINT_SEQ
+    from sensors.messages import Detection, DetectionMessage, encode_detections
+
+    em, d, client, col = running
+    assert (await _cmd(client, "start"))["ok"]
+    a = d.autonomy
+    await async_wait_until(lambda: em.current_index > a.entry_seq + 1, 90.0, "surveying")
+    sc = d.scenario
+    xy = None
+    while xy is None:
+        vs = d.vehicle_state(d.now_s())
+        i = vs.mission_seq - FIRST_WAYPOINT_SEQ
+        assert i < len(a.mission) - 3, "the tour ended before a building could be placed"
+        tr = a._predict(vs, a.mission[i:], a._leg_origin(vs, i), horizon_s=15.0)
+        pts = np.array([w.pos_enu_m[:2] for w in a.mission])
+        for p in tr.pos_m[tr.t_s >= 6.0, :2]:
+            if (np.min(np.hypot(*(pts - p).T)) > 40.0 and sc.fence.contains_xy(p[None, :])[0]
+                    and float(sc.fence.distance_to_edge_m(p)) > 60.0
+                    and all(np.hypot(*(p - c.center_enu_m[:2])) > 70.0 for c in sc.cylinders)):
+                xy = p
+                break
+        else:
+            await asyncio.sleep(0.2)
+    lat, lon, _ = sc.frame.enu_to_point(np.array([xy[0], xy[1], 0.0]))
+    det = Detection("cylinder", lat, lon, None, 15.0, 400.0, None, 1.0, "b1")
+    pub = client.declare_publisher("uav/t1/detections")
+    await asyncio.sleep(0.5)  # the subscriber's declaration reaches this session first
+    mission = a.mission
+    pub.put(encode_detections(DetectionMessage(1, time.time(), "test", (det,))))
+    await async_wait_until(lambda: a._speculated, 5.0, "answered ahead on the tentative track")
+    assert a.mission is mission and not a._found
+    for _ in range(2):
+        pub.put(encode_detections(DetectionMessage(1, time.time(), "test", (det,))))
+        await asyncio.sleep(0.02)
+    await async_wait_until(lambda: a.mission is not mission, 10.0, "the mission changed")
+    assert a._found
+    pub.undeclare()

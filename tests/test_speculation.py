@@ -1,0 +1,256 @@
+"""A building track about to be confirmed is answered ahead (Autonomy._speculate / _adopted).
+
+The step that confirms the track sends the answer made at its first sighting when the
+confirmed building lies inside the one answered (and nothing else changed); else it decides
+anew.  Either way only confirmed tracks are acted on.
+"""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from autonomy.core import FIRST_WAYPOINT_SEQ, Autonomy, SetMission, VehicleState
+from autonomy.planner import plan_global
+from autonomy.scenario import builtin_scenario_path, load_scenario
+from tests.test_core import _Track, _building_far_ahead
+
+
+class _Building:
+    """A building track as sensors.tracker.Track gives it: tentative or confirmed, its position
+    sigma ``sigma_m`` per axis."""
+
+    def __init__(self, xy, radius, confirmed, sigma_m=1.0, ident="B1"):
+        self.id, self.kind = ident, "cylinder"
+        self.pos_enu_m, self.vel_enu_mps = np.array([xy[0], xy[1], 0.0]), np.zeros(3)
+        self.pos_cov = np.diag([sigma_m**2, sigma_m**2, 0.0])
+        self.radius_m, self.height_m = float(radius), 400.0
+        self.confirmed, self.static = confirmed, True
+
+
+@pytest.fixture(scope="module")
+def parts():
+    s = load_scenario(builtin_scenario_path("dtu-paper"))
+    return s, plan_global(s)
+
+
+def _counting_steps(monkeypatch):
+    """Count the decisions made from scratch (Autonomy._step) by any Autonomy."""
+    calls = []
+    real = Autonomy._step
+
+    def counted(self, *args):
+        calls.append(self)
+        return real(self, *args)
+
+    monkeypatch.setattr(Autonomy, "_step", counted)
+    return calls
+
+
+def _missions(res):
+    return [c for c in res.commands if isinstance(c, SetMission)]
+
+
+def test_the_answer_made_at_first_sight_is_sent_at_confirmation_as_a_fresh_step_would_make_it(parts, monkeypatch):
+    """Scan 1 (one hit): nothing is sent, the answer is made on a copy.  Scan 2: still tentative,
+    nothing.  Scan 3 confirms it: that answer is sent without deciding again, stamped now, and it
+    is the mission a fresh autonomy sends for the building as answered (the track's radius grown
+    by 2 + 0.5 sigmas); the building in the world is the one confirmed."""
+    s, plan = parts
+    a = Autonomy(s, plan)
+    vs, xy = _building_far_ahead(a, s)
+    before = a.mission
+    assert a.step(90.0, vs, [_Building(xy, 25.0, confirmed=False)]).commands == ()
+    assert a._speculation is not None and a.mission is before and not a._found
+    assert a.step(90.1, vs, [_Building(xy, 25.0, confirmed=False, sigma_m=0.8)]).commands == ()
+    assert a._speculation is not None
+    calls = _counting_steps(monkeypatch)
+    res = a.step(90.2, vs, [_Building(xy, 25.0, confirmed=True, sigma_m=0.6)])
+    assert calls == []  # sent as made
+    (sent,) = _missions(res)
+    assert res.decisions[0].t_s == 90.2 and "answered 0.20 s ahead" in res.decisions[0].reason
+    assert a.mission is sent.waypoints and a._last_change_s == 90.2
+    assert a._found["B1"].radius_m == pytest.approx(25.0 + 2.0 * 0.6)  # the world as confirmed
+
+    b = Autonomy(s, plan)  # the building as answered: its radius 25 + 2 sigma' = 25 + (2 + 0.5) sigma
+    sigma = (a.params.track_radius_margin_sigmas + a.params.speculation_margin_sigmas) / a.params.track_radius_margin_sigmas
+    res_b = b.step(90.0, vs, [_Building(xy, 25.0, confirmed=True, sigma_m=sigma)])
+    (fresh,) = _missions(res_b)
+    assert (sent.current_seq, sent.replace_from_seq) == (fresh.current_seq, fresh.replace_from_seq)
+    assert [(tuple(w.pos_enu_m), w.role, w.milestone) for w in sent.waypoints] == \
+           [(tuple(w.pos_enu_m), w.role, w.milestone) for w in fresh.waypoints]
+    assert a.unsafe == b.unsafe and a.replans == b.replans
+
+
+@pytest.mark.parametrize("moved_m", [3.0, 6.0])
+def test_a_building_confirmed_outside_the_one_answered_is_decided_anew(parts, monkeypatch, moved_m):
+    """The estimate moved more than the answer's margin (0.5 sigma of the first sighting, plus
+    what the shrinking sigma frees): the confirming step decides from scratch on the building
+    confirmed."""
+    s, plan = parts
+    a = Autonomy(s, plan)
+    vs, xy = _building_far_ahead(a, s)
+    a.step(90.0, vs, [_Building(xy, 25.0, confirmed=False)])
+    assert a._speculation is not None
+    calls = _counting_steps(monkeypatch)
+    moved = np.asarray(xy) + np.array([moved_m, 0.0])
+    res = a.step(90.2, vs, [_Building(moved, 25.0, confirmed=True, sigma_m=0.6)])
+    assert calls == [a]
+    assert _missions(res) and "ahead" not in res.decisions[0].reason
+    assert np.allclose(a._found["B1"].center_enu_m, moved)
+
+
+def test_a_speculation_goes_stale_with_any_change_made_meanwhile(parts, monkeypatch):
+    """A refused mission, an aircraft tracked, a second building confirmed, or an answer older
+    than speculation_max_age_s: decided anew (items passed meanwhile: the test below)."""
+    s, plan = parts
+    base = Autonomy(s, plan)
+    vs, xy = _building_far_ahead(base, s)
+    confirmed = _Building(xy, 25.0, confirmed=True, sigma_m=0.6)
+    far = _Track("A1", vs.pos_enu_m + np.array([0.0, 0.0, 2000.0]), np.zeros(3), 10.0)
+    other = _Building(np.asarray(xy) + np.array([0.0, 900.0]), 10.0, confirmed=True, ident="B2")
+    cases = {
+        "too old": (90.0 + base.params.speculation_max_age_s + 0.1, vs, [confirmed]),
+        "aircraft": (90.2, vs, [confirmed, far]),
+        "second building": (90.2, vs, [confirmed, other]),
+    }
+    for name, (t, v, tracks) in cases.items():
+        a = Autonomy(s, plan)
+        a.step(90.0, vs, [_Building(xy, 25.0, confirmed=False)])
+        assert a._speculation is not None, name
+        calls = _counting_steps(monkeypatch)
+        a.step(t, v, tracks)
+        assert calls == [a], name
+        monkeypatch.undo()
+
+    a = Autonomy(s, plan)
+    a.step(90.0, vs, [_Building(xy, 25.0, confirmed=False)])
+    a.mission_rejected()
+    assert a._speculation is None
+
+
+def test_with_an_aircraft_tracked_the_answer_is_sent_if_its_flight_meets_nothing_closer(parts, monkeypatch):
+    """An aircraft tracked at first sight and at confirmation, far from the flight: the answer is
+    sent as made; the same aircraft closing on the answer's flight meanwhile: decided anew."""
+    s, plan = parts
+    a = Autonomy(s, plan)
+    vs, xy = _building_far_ahead(a, s)
+    far = _Track("A1", vs.pos_enu_m + np.array([0.0, 0.0, 2000.0]), np.zeros(3), 10.0)
+    a.step(90.0, vs, [_Building(xy, 25.0, confirmed=False), far])
+    assert a._speculation is not None and a._speculation.aircraft == {"A1"}
+    calls = _counting_steps(monkeypatch)
+    res = a.step(90.2, vs, [_Building(xy, 25.0, confirmed=True, sigma_m=0.6), far])
+    assert calls == [] and _missions(res)
+    monkeypatch.undo()
+
+    b = Autonomy(s, plan)
+    b.step(90.0, vs, [_Building(xy, 25.0, confirmed=False), far])
+    shadow_mission = b._speculation.shadow.mission
+    k = b._speculation.result.commands[0].current_seq - FIRST_WAYPOINT_SEQ
+    ahead = shadow_mission[k].pos_enu_m  # the answer's next waypoint: the aircraft sits on it
+    near = _Track("A1", ahead, np.zeros(3), 10.0)
+    calls = _counting_steps(monkeypatch)
+    b.step(90.2, vs, [_Building(xy, 25.0, confirmed=True, sigma_m=0.6), near])
+    assert calls == [b]
+
+
+def test_no_speculation_for_a_building_clear_of_the_flight(parts):
+    s, plan = parts
+    a = Autonomy(s, plan)
+    vs, xy = _building_far_ahead(a, s)
+    side = np.array([-vs.vel_enu_mps[1], vs.vel_enu_mps[0]]) / 30.0
+    for d in (300.0, -300.0, 200.0, -200.0):
+        aside = np.asarray(xy) + d * side
+        if s.fence.contains_xy(aside[None, :])[0]:
+            break
+    else:
+        pytest.skip("no point of the fence beside the building")
+    a.step(90.0, vs, [_Building(aside, 10.0, confirmed=False)])
+    assert a._speculation is None and a._speculated == {}
+
+
+def test_an_answer_no_longer_clear_from_the_state_now_is_decided_anew(parts, monkeypatch):
+    """The answer's mission is predicted again from the aircraft's state at confirmation; a
+    building met there more than speculation_slack_m closer than on its own flight when it was
+    made (here: forced) sends nothing made ahead."""
+    s, plan = parts
+    a = Autonomy(s, plan)
+    vs, xy = _building_far_ahead(a, s)
+    a.step(90.0, vs, [_Building(xy, 25.0, confirmed=False)])
+    assert a._speculation is not None
+    real = Autonomy._flight_conflicts
+    forced = [SimpleNamespace(kind="static", obstacle_id="track-B1", miss_distance_m=-30.0, t_s=5.0)]
+
+    def once_closer(self, *args, **kw):  # the re-check at confirmation meets the building closer
+        bad, beyond = real(self, *args, **kw)
+        extra = tuple(forced)
+        forced.clear()
+        return extra + bad, beyond
+
+    monkeypatch.setattr(Autonomy, "_flight_conflicts", once_closer)
+    calls = _counting_steps(monkeypatch)
+    a.step(90.2, vs, [_Building(xy, 25.0, confirmed=True, sigma_m=0.6)])
+    assert calls == [a]
+
+
+def test_a_tentative_track_alone_changes_nothing_on_the_autonomy(parts):
+    """Speculating leaves the autonomy itself as it was: mission, world, log, timers."""
+    s, plan = parts
+    a = Autonomy(s, plan)
+    vs, xy = _building_far_ahead(a, s)
+    mission, log = a.mission, list(a.decisions)
+    for k in range(4):
+        assert a.step(90.0 + 0.1 * k, vs, [_Building(xy, 25.0, confirmed=False)]).commands == ()
+    assert a.mission is mission and a.decisions == log and not a._found
+    assert a._last_change_s == -np.inf and a.replans == {"speed": 0, "local": 0, "global": 0}
+    assert a._speculation is not None and a._speculation.shadow is not a
+    assert a._speculation.shadow.plan is a.plan and a._speculation.shadow.scenario is a.scenario
+
+
+def test_items_passed_meanwhile_are_kept_only_when_the_answer_leaves_them_as_they_were(parts, monkeypatch):
+    """The aircraft passed items between the first sighting and the confirmation: the answer is
+    sent, made current from the item flown to now, when it keeps every item passed as it was;
+    one that changed an item passed since is decided anew (it could send the aircraft back)."""
+    from autonomy.core import _same_waypoint
+
+    s, plan = parts
+    a0 = Autonomy(s, plan)
+    vs, xy = _building_far_ahead(a0, s)
+    a0.step(90.0, vs, [_Building(xy, 25.0, confirmed=False)])
+    (cmd,) = a0._speculation.result.commands
+    i0 = vs.mission_seq - FIRST_WAYPOINT_SEQ
+    j0 = next(j for j in range(i0, len(cmd.waypoints)) if not _same_waypoint(cmd.waypoints, a0.mission, j))
+
+    def flown_to(seq):
+        return VehicleState(vs.t_s, vs.pos_enu_m, vs.vel_enu_mps, vs.airspeed_mps, seq, wind_enu_mps=vs.wind_enu_mps)
+
+    confirmed = [_Building(xy, 25.0, confirmed=True, sigma_m=0.6)]
+    if j0 > i0:  # items kept before the change: passing them keeps the answer
+        a = Autonomy(s, plan)
+        a.step(90.0, vs, [_Building(xy, 25.0, confirmed=False)])
+        (made,) = a._speculation.result.commands
+        (sent,) = _missions(a.step(90.2, flown_to(FIRST_WAYPOINT_SEQ + j0), confirmed))
+        assert sent.current_seq == max(made.current_seq, FIRST_WAYPOINT_SEQ + j0) > made.current_seq
+        assert sent.waypoints is made.waypoints and a.mission is made.waypoints
+    b = Autonomy(s, plan)
+    b.step(90.0, vs, [_Building(xy, 25.0, confirmed=False)])
+    assert b._adopted(b._speculation, 90.2, flown_to(FIRST_WAYPOINT_SEQ + j0 + 1), confirmed)[2] == \
+        "stale: the answer changes an item passed since"
+
+
+def test_an_answer_that_gives_up_a_milestone_the_confirmed_building_leaves_is_decided_anew(parts):
+    """Answered for the larger building, a milestone near its clearance was counted unsafe; the
+    building confirmed smaller leaves it safe: sending the answer would lose that milestone's
+    coverage (Monte Carlo 1008), so the step decides anew."""
+    s, plan = parts
+    a = Autonomy(s, plan)
+    vs, xy = _building_far_ahead(a, s)
+    a.step(90.0, vs, [_Building(xy, 25.0, confirmed=False)])
+    spec = a._speculation
+    far = max((m for m in a.milestone_ids if m not in spec.shadow.unsafe),
+              key=lambda m: float(np.hypot(*(plan.all_milestones_m[m, :2] - xy))))
+    spec.shadow.unsafe.add(far)  # as if the answer had given it up
+    confirmed = [_Building(xy, 25.0, confirmed=True, sigma_m=0.6)]
+    assert a._adopted(spec, 90.2, vs, confirmed)[2] == "the answer gives up a milestone the building confirmed leaves"
+    spec.shadow.unsafe.discard(far)
+    assert a._adopted(spec, 90.2, vs, confirmed)[2] == "sent"
