@@ -490,11 +490,14 @@ class Autonomy:
         are acted on)."""
         spec, self._speculation = self._speculation, None
         if spec is not None:
-            adopted, keep, _ = self._adopted(spec, now_s, vehicle, tracks)
+            adopted, keep, why = self._adopted(spec, now_s, vehicle, tracks)
             if adopted is not None:
                 return adopted
             if keep:
                 self._speculation = spec
+            elif why.startswith("stale"):
+                # Made on a state that is gone: a track still tentative is answered again below.
+                self._speculated.pop(spec.track_id, None)
         res = self._step(now_s, vehicle, tracks)
         if res.commands or res.decisions:
             self._speculation = None  # made on a state this step has changed
@@ -1159,23 +1162,24 @@ class Autonomy:
         xy, radius, height = self._track_cylinder(t)
         if not _cylinder_within(spec.cylinder, xy, radius, height):
             return None, False, "the track moved out of the building answered"
-        if not t.confirmed:
-            return None, True, ""
-        if any(tid != t.id for tid, _, _ in self._building_news(tracks)):
-            return None, False, "stale: another building found"  # at this scan: the copy did not see it
         sets = [c for c in spec.result.commands if isinstance(c, SetMission)]
-        if moving and len(sets) != len(spec.result.commands):
-            return None, False, "stale: a speed change"  # answers aircraft, whose estimates moved since
         commands = spec.result.commands
         if vehicle.mission_seq != spec.mission_seq:
             # Items passed meanwhile (a turn polygon's points lie 20-30 m apart): sent only when the
-            # answer leaves them as they were, made current from the item flown to now.
+            # answer leaves them as they were, made current from the item flown to now.  Found while
+            # the track is still tentative, the step answers it again from here (Autonomy.step).
             passed = range(spec.mission_seq - FIRST_WAYPOINT_SEQ, vehicle.mission_seq - FIRST_WAYPOINT_SEQ)
             if (vehicle.mission_seq < spec.mission_seq or len(sets) != len(commands) or not sets
                     or not all(_same_waypoint(sets[-1].waypoints, self.mission, j) for j in passed)):
                 return None, False, "stale: the answer changes an item passed since"
             commands = tuple(dataclasses.replace(c, current_seq=max(c.current_seq, vehicle.mission_seq)) for c in commands)
             sets = list(commands)
+        if not t.confirmed:
+            return None, True, ""
+        if any(tid != t.id for tid, _, _ in self._building_news(tracks)):
+            return None, False, "stale: another building found"  # at this scan: the copy did not see it
+        if moving and len(sets) != len(commands):
+            return None, False, "stale: a speed change"  # answers aircraft, whose estimates moved since
         shadow = spec.shadow
         found = Cylinder(xy, radius, height, known=False, name=f"track-{t.id}")
         shadow._found[t.id] = found  # the world as confirmed (the answer keeps clear of the larger one)

@@ -251,7 +251,7 @@ class Daemon:
         self._last_decision: dict | None = None
         self._start_evt = asyncio.Event()
         self._status_dirty = asyncio.Event()
-        self._poked = False  # a track became confirmed: step now, not at the next tick
+        self._poked = False  # a track confirmed, or a building first seen: step now, not at the next tick
         self._wake: asyncio.Future | None = None  # what the autonomy loop waits on between ticks
         self._confirmed_ids: frozenset = frozenset()
         self._building_ids: frozenset = frozenset()  # live building tracks, tentative ones too
@@ -813,9 +813,10 @@ class Daemon:
         return roll
 
     async def _autonomy_loop(self) -> None:
-        """``tick`` at ``loop_hz``, and at once when the feed confirms a new track: an obstacle the
-        autonomy has not seen yet should not wait up to a period for its step (the detection ->
-        changed mission latency).  Such an extra step does not move the schedule."""
+        """``tick`` at ``loop_hz``, and at once when the feed confirms a new track or first sees a
+        building (answered ahead of its confirmation): an obstacle the autonomy has not seen yet
+        should not wait up to a period for its step (the detection -> changed mission latency).
+        Such an extra step does not move the schedule."""
         period = 1.0 / self.cfg.loop_hz
         next_t = time.monotonic() + period
         loop = asyncio.get_running_loop()
@@ -913,7 +914,7 @@ class Daemon:
         return None
 
     def _poke_autonomy(self) -> None:
-        """Step at once (event loop thread): the feed confirmed a new track."""
+        """Step at once (event loop thread): the feed confirmed a new track or first saw a building."""
         self._poked = True
         if self._wake is not None:
             _wake_up(self._wake)

@@ -254,3 +254,26 @@ def test_an_answer_that_gives_up_a_milestone_the_confirmed_building_leaves_is_de
     assert a._adopted(spec, 90.2, vs, confirmed)[2] == "the answer gives up a milestone the building confirmed leaves"
     spec.shadow.unsafe.discard(far)
     assert a._adopted(spec, 90.2, vs, confirmed)[2] == "sent"
+
+
+def test_an_answer_gone_stale_while_the_track_is_tentative_is_made_again(parts):
+    """An item the answer changes passed before the track is confirmed is found at once (not only
+    at confirmation), and an answer gone stale while the track is still tentative is made again
+    from the state of that step (here: grown too old)."""
+    from autonomy.core import _same_waypoint
+
+    s, plan = parts
+    a = Autonomy(s, plan)
+    vs, xy = _building_far_ahead(a, s)
+    tentative = [_Building(xy, 25.0, confirmed=False)]
+    a.step(90.0, vs, tentative)
+    (cmd,) = a._speculation.result.commands
+    i0 = vs.mission_seq - FIRST_WAYPOINT_SEQ
+    j0 = next(j for j in range(i0, len(cmd.waypoints)) if not _same_waypoint(cmd.waypoints, a.mission, j))
+    later = VehicleState(vs.t_s, vs.pos_enu_m, vs.vel_enu_mps, vs.airspeed_mps, FIRST_WAYPOINT_SEQ + j0 + 1,
+                         wind_enu_mps=vs.wind_enu_mps)
+    assert a._adopted(a._speculation, 90.1, later, tentative)[:2] == (None, False)
+
+    t_old = 90.0 + a.params.speculation_max_age_s + 0.1
+    assert a.step(t_old, vs, tentative).commands == ()
+    assert a._speculation is not None and a._speculation.made_s == t_old
