@@ -344,7 +344,7 @@ class Autonomy:
         self._vehicle: VehicleState | None = None
         self._milestone_cache = None  # (world, milestone id, unsafe, risk)
         self._speculation: _Speculation | None = None  # a step made ahead on a tentative building track
-        self._speculated: dict[str, Cylinder] = {}  # tentative tracks answered ahead: the cylinder each was
+        self._speculated: dict[str, Cylinder] = {}  # live tentative tracks answered ahead: the cylinder each was
 
     # -- mission bookkeeping -------------------------------------------------
 
@@ -490,12 +490,12 @@ class Autonomy:
         are acted on)."""
         spec, self._speculation = self._speculation, None
         if spec is not None:
-            adopted, keep, why = self._adopted(spec, now_s, vehicle, tracks)
+            adopted, keep, _ = self._adopted(spec, now_s, vehicle, tracks)
             if adopted is not None:
                 return adopted
             if keep:
                 self._speculation = spec
-            elif why.startswith("stale"):
+            else:
                 # Made on a state that is gone: a track still tentative is answered again below.
                 self._speculated.pop(spec.track_id, None)
         res = self._step(now_s, vehicle, tracks)
@@ -1099,6 +1099,9 @@ class Autonomy:
         if vehicle.mission_seq < FIRST_WAYPOINT_SEQ:
             return None
         tentative = [t for t in tracks if t.kind == "cylinder" and not t.confirmed and t.id not in self._found]
+        if self._speculated:  # only live tentative tracks can be answered again
+            live = {t.id for t in tentative}
+            self._speculated = {k: c for k, c in self._speculated.items() if k in live}
         if not tentative:
             return None
         i = self._progress(vehicle)
@@ -1130,12 +1133,8 @@ class Autonomy:
             if not res.commands:
                 return None
             # The answer's own flight from this state: at confirmation it is judged against it.
-            misses: dict = {}
             moving = self._moving(tracks)
-            if shadow.mission is not self.mission:
-                bad, _ = shadow._flight_conflicts(vehicle, i, shadow.mission, shadow.world(), moving, both_ways=True)
-                for c in bad:
-                    misses[c.obstacle_id] = min(misses.get(c.obstacle_id, math.inf), c.miss_distance_m)
+            misses = shadow._closest_misses_m(vehicle, i, moving) if shadow.mission is not self.mission else {}
             return _Speculation(shadow, res, t.id, cyl, now_s, key, misses, frozenset(m.id for m in moving),
                                 vehicle.mission_seq)
         return None
@@ -1202,9 +1201,8 @@ class Autonomy:
             # test is not a dodge's margin; a hold moved clear may still leave a conflict to the
             # next step) and the fence watch judges the mission flown at every step: what the
             # older state can have hidden is a building met closer, or one not met then.
-            bad, _ = shadow._flight_conflicts(vehicle, i, shadow.mission, shadow.world(), moving, both_ways=True)
-            if any(c.miss_distance_m < spec.misses_m.get(c.obstacle_id, math.inf) - self.params.speculation_slack_m
-                   for c in bad):
+            now_m = shadow._closest_misses_m(vehicle, i, moving)
+            if any(m < spec.misses_m.get(k, math.inf) - self.params.speculation_slack_m for k, m in now_m.items()):
                 return None, False, "its flight from the state now meets an obstacle closer"
         if commands:
             shadow._last_change_s = now_s
@@ -1221,6 +1219,15 @@ class Autonomy:
         self._vehicle = vehicle
         self._speculation = None
         return StepResult(commands, decisions), False, "sent"
+
+    def _closest_misses_m(self, vehicle: VehicleState, i: int, moving) -> dict:
+        """Obstacle id -> the closest miss [m] of its conflicts on the predicted flight of this
+        autonomy's mission set current at index i (both ways at a target straight behind)."""
+        bad, _ = self._flight_conflicts(vehicle, i, self.mission, self.world(), moving, both_ways=True)
+        misses: dict = {}
+        for c in bad:
+            misses[c.obstacle_id] = min(misses.get(c.obstacle_id, math.inf), c.miss_distance_m)
+        return misses
 
     def _copy(self) -> "Autonomy":
         """A deep copy sharing the immutable scenario, plan, arbiter, parameters and map, with an
