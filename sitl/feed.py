@@ -24,8 +24,11 @@ Pieces:
   A vehicle reboot (``time_boot_ms`` going backwards) does not move mission
   time backwards: it continues from where it was.
 * :func:`run_sensor_feed` -- the real-time loop at ``[sensor] rate_hz`` (wall
-  clock): sense around the latest pose, publish on ``uav/<id>/detections``
-  with the wall-clock unix stamp.  When MAVLink falls silent for
+  clock): sense the world now around the latest pose carried forward to now,
+  publish on ``uav/<id>/detections`` with the wall-clock unix stamp, and
+  optionally write the world it realised (:class:`TruthLog`: the mission
+  clock's anchor and the encounter spawns) for the runner that judges the
+  flight.  When MAVLink falls silent for
   ``silence_s`` the feed stops publishing (stale poses would place obstacles
   wrongly relative to a moving aircraft) and logs once; it logs again when
   the link comes back.
@@ -40,7 +43,9 @@ has a fix) and ignored.
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -127,6 +132,11 @@ class MissionClock:
     @property
     def started(self) -> bool:
         return self._anchor_s is not None
+
+    @property
+    def anchor_vehicle_s(self) -> float | None:
+        """The vehicle's time [s since boot, continued across reboots] of mission time 0, once started."""
+        return self._anchor_s
 
 
 class MavlinkPoseReader:
@@ -244,6 +254,82 @@ def _can_send(conn) -> bool:
     return not hasattr(conn, "last_address") or conn.last_address is not None
 
 
+class TruthLog:
+    """The world as the feed realised it, as JSON lines, for whoever judges the flight.
+
+    The mission clock's anchor (``{"anchor_vehicle_s": ..}``, the vehicle's time of mission time
+    0) and each encounter spawn (``{"spawn": id, "t_s", "pos_enu_m", "vel_enu_mps",
+    "uav_pos_enu_m", "track_rad"}``).  A runner that recomputed them from its own MAVLink
+    samples would judge another world: its samples come at other instants, so its mission
+    clock starts up to one position period apart (1.5-3 m along a 15 m/s aircraft's path) and
+    its encounter spawns from another heading.  Write errors are logged once and end the log;
+    they never stop the sensor.
+    """
+
+    def __init__(self, path):
+        self.path = path
+        self._f = None
+        if path is not None:
+            try:
+                self._f = open(path, "w", buffering=1, encoding="utf-8")
+            except OSError as e:
+                log.warning("feed: truth log %s: %s; not written", path, e)
+
+    def write(self, record: dict) -> None:
+        if self._f is None:
+            return
+        try:
+            self._f.write(json.dumps(record) + "\n")
+        except (OSError, ValueError) as e:
+            log.warning("feed: truth log %s: %s; no more written", self.path, e)
+            self.close()
+
+    def anchor(self, vehicle_s: float) -> None:
+        self.write({"anchor_vehicle_s": float(vehicle_s)})
+
+    def spawn(self, sphere_id: str, sp) -> None:
+        self.write({"spawn": sphere_id, "t_s": float(sp.t_s), "pos_enu_m": [float(x) for x in sp.pos_enu_m],
+                    "vel_enu_mps": [float(x) for x in sp.vel_enu_mps],
+                    "uav_pos_enu_m": [float(x) for x in sp.uav_pos_enu_m], "track_rad": float(sp.track_rad)})
+
+    def close(self) -> None:
+        if self._f is not None:
+            try:
+                self._f.close()
+            except OSError:
+                pass
+            self._f = None
+
+
+def read_truth_log(path) -> tuple[float | None, dict]:
+    """(anchor_vehicle_s or None, {sphere id: sitl.truth.Spawn}) from a :class:`TruthLog` file.
+
+    Lines that do not parse (a feed killed mid-line) are skipped; a missing file reads as
+    (None, {}).
+    """
+    from .truth import Spawn
+
+    anchor, spawns = None, {}
+    try:
+        lines = open(path, encoding="utf-8").read().splitlines()
+    except OSError:
+        return None, {}
+    for line in lines:
+        try:
+            r = json.loads(line)
+            if "anchor_vehicle_s" in r:
+                a = float(r["anchor_vehicle_s"])
+                anchor = a if math.isfinite(a) else anchor
+            elif "spawn" in r:
+                vecs = [np.asarray(r[k], float).reshape(3) for k in ("pos_enu_m", "vel_enu_mps", "uav_pos_enu_m")]
+                sp = Spawn(float(r["t_s"]), vecs[0], vecs[1], vecs[2], float(r["track_rad"]))
+                if all(np.isfinite(v).all() for v in vecs) and math.isfinite(sp.t_s):
+                    spawns[str(r["spawn"])] = sp
+        except (ValueError, TypeError, KeyError, AttributeError):
+            continue
+    return anchor, spawns
+
+
 @dataclass
 class FeedStats:
     published: int = 0
@@ -264,14 +350,26 @@ async def run_sensor_feed(
     silence_s: float = 2.0,
     duration_s: float | None = None,
     rate_hz: float | None = None,
+    speedup: float = 1.0,
+    truth_log=None,
     stop: asyncio.Event | None = None,
 ) -> FeedStats:
     """Run the simulated sensor until ``stop`` is set or ``duration_s`` (wall) has passed.
 
     Publishes one detection message per tick at ``rate_hz`` (default the
-    scenario's ``[sensor] rate_hz``) while poses are fresh.
+    scenario's ``[sensor] rate_hz``) while poses are fresh.  Each tick senses the world at
+    *now*: the latest pose carried forward along its velocity by the time since it arrived
+    (``speedup`` times the wall time, the vehicle's clock), stamped with the wall time now.
+    Sensing at the pose's own time and stamping it now would place every moving obstacle up to
+    one position period (0.1-0.2 s, 1.5-3 m at 15 m/s) behind where the stamp says, and a
+    tick that found no new pose would sense the same instant again with a new noise draw (a
+    free hit towards a track's confirmation).  ``truth_log``: a path for :class:`TruthLog`.
     """
+    if not (math.isfinite(speedup) and speedup > 0):
+        raise ValueError(f"speedup must be > 0, got {speedup}")
     clock = MissionClock(time_base)
+    record = TruthLog(truth_log)
+    t_sensed = -math.inf
     rate = float(rate_hz or scenario.sensor.rate_hz)
     period = 1.0 / rate
     truth = TruthWorld(scenario, seed=seed)
@@ -298,12 +396,23 @@ async def run_sensor_feed(
                     if silent:
                         log.info("feed: MAVLink pose %s", "back" if heard else "received")
                     silent, heard = False, True
+                    was_started = clock.started
                     t = clock.update(pose)
-                    spawned = truth.advance(t, pose.pos_enu_m, pose.vel_enu_mps)
+                    if clock.started and not was_started:
+                        record.anchor(clock.anchor_vehicle_s)
+                    # The pose carried forward to now (0 before the clock starts: nothing moves then).
+                    ahead_s = max(0.0, now - pose.rx_mono_s) * speedup if clock.started else 0.0
+                    t = max(t + ahead_s, t_sensed)  # never back: the truth's clock is monotonic
+                    t_sensed = t
+                    pos = pose.pos_enu_m + pose.vel_enu_mps * ahead_s
+                    spawned = truth.advance(t, pos, pose.vel_enu_mps)
                     if spawned:
                         stats.spawned.extend(spawned)
+                        spawns = truth.spawns
+                        for ident in spawned:
+                            record.spawn(ident, spawns[ident])
                         log.info("feed: t=%.1f s spawned %s", t, ", ".join(spawned))
-                    msg = truth.sense(t, pose.pos_enu_m, stamp_s=time.time())
+                    msg = truth.sense(t, pos, stamp_s=time.time())
                     if pub.put(encode_detections(msg)):
                         stats.published += 1
                     else:
@@ -316,6 +425,7 @@ async def run_sensor_feed(
                     delay = 0.0
                 await _sleep_or_stop(max(delay, 0.0), stop)
     finally:
+        record.close()
         await asyncio.to_thread(reader.stop)
     return stats
 
@@ -336,6 +446,8 @@ __all__ = [
     "MissionClock",
     "Pose",
     "TIME_BASES",
+    "TruthLog",
     "pose_from_global_position_int",
+    "read_truth_log",
     "run_sensor_feed",
 ]

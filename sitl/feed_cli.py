@@ -32,6 +32,9 @@ def add_feed_arguments(parser) -> None:
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S wall-clock seconds")
     parser.add_argument("--silence", type=float, default=2.0, metavar="S",
                         help="stop publishing when no pose arrived for S seconds (default 2)")
+    parser.add_argument("--truth-log", default=None, metavar="PATH",
+                        help="write the world as sensed (mission clock anchor, encounter spawns) to PATH as JSON "
+                             "lines, for judging the flight against it")
 
 
 def run_feed(args, scenario) -> int:
@@ -52,7 +55,7 @@ def run_feed(args, scenario) -> int:
             run_sensor_feed(
                 scenario, args.mavlink, settings, args.vehicle_id, time_base=args.time_base, seed=args.seed,
                 silence_s=args.silence, duration_s=args.duration,
-                rate_hz=scenario.sensor.rate_hz * args.speedup,
+                rate_hz=scenario.sensor.rate_hz * args.speedup, speedup=args.speedup, truth_log=args.truth_log,
             )
         )
     except KeyboardInterrupt:

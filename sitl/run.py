@@ -18,10 +18,14 @@ daemon's status, and when the daemon reports the tour complete (or the
 vehicle is back in RTL past the mission) prints the flight report: the
 fields of ``simulate --json``, computed with
 :func:`autonomy.coverage.flight_metrics` and :class:`sitl.truth.TruthWorld`
-(replayed along the recorded track) for the separations.
+(replayed along the recorded track) for the separations.  The replay takes
+the world as the feed realised it (``truth.jsonl``: its mission clock's
+anchor and its encounter spawns), so the flight is judged against the
+obstacles the aircraft was shown.  ``--keep-logs DIR`` keeps the processes'
+logs, ``truth.jsonl`` and the recorded track (``track.csv``).
 
-``--vehicle arduplane`` is not wired yet (sitl.arduplane launches ArduPlane
-SITL; its ports differ): the emulator is used.
+``--vehicle arduplane`` runs ArduPlane SITL (sitl.arduplane) in the
+emulator's place: its SERIAL0-2 serve the daemon, the feed and the recorder.
 """
 
 from __future__ import annotations
@@ -180,12 +184,26 @@ def restore_signals(handlers: dict) -> None:
         signal.signal(sig, h)
 
 
+def truth_as_sensed(scenario, feed_spawns: dict):
+    """A TruthWorld of ``scenario`` holding the sensor feed's encounter spawns (ids it does not
+    know are warned about and left out: the feed ran another scenario)."""
+    from sitl.truth import TruthWorld
+
+    truth = TruthWorld(scenario, seed=0)
+    for ident, sp in feed_spawns.items():
+        try:
+            truth.adopt_spawn(ident, sp)
+        except ValueError as e:
+            print(f"warning: sitl: the sensor feed's truth log: {e}", file=sys.stderr)
+    return truth
+
+
 def run_sitl(args, scenario) -> int:
     from autonomy.coverage import flight_metrics, flight_report, flight_report_json
     from autonomy.scenario import resolve_scenario_path
     from daemon.cli import CliError
     from sensors.zenoh_config import ZenohSettings, to_zenoh_config
-    from sitl.truth import TruthWorld
+    from sitl.feed import read_truth_log
 
     import zenoh
 
@@ -258,7 +276,8 @@ def run_sitl(args, scenario) -> int:
         "emulator": [py, "-c", "from sitl.run import _emulator_main; _emulator_main()", scen_path, str(args.speedup),
                      "1" if args.trust_turn_radius else "0"] + [f"udpout:127.0.0.1:{p}" for p in ports],
         "feed": [py, "-m", "daemon.cli", "feed", scen_path, *trust, *sets, "--mavlink", feed_url,
-                 "--zenoh", endpoint, "--vehicle-id", VEHICLE_ID, "--time-base", "armed", "--speedup", str(args.speedup)],
+                 "--zenoh", endpoint, "--vehicle-id", VEHICLE_ID, "--time-base", "armed", "--speedup", str(args.speedup),
+                 "--truth-log", str(logdir / "truth.jsonl")],
         "daemon": [py, "-m", "daemon.cli", "run", "--config", str(tmp / "daemon.toml")],
     }
     procs: dict[str, subprocess.Popen] = {}
@@ -342,12 +361,22 @@ def run_sitl(args, scenario) -> int:
                        status=1 if signalled is None else 128 + int(signalled))
 
     s = np.array(rec.samples, float).reshape(-1, 8)
-    t0 = rec.armed_boot_s or (s[0, 0] if len(s) else 0.0)
+    if args.keep_logs:
+        np.savetxt(logdir / "track.csv", s, delimiter=",", fmt="%.3f",
+                   header=f"armed heartbeat after the sample at t_boot_s = {rec.armed_boot_s}\n"
+                          "t_boot_s,east_m,north_m,up_m,v_east_mps,v_north_mps,v_up_mps,mission_seq")
+    # Judge the flight against the world the sensor realised: the feed's mission clock and its
+    # encounter spawns (sitl.feed.TruthLog), not ones recomputed from this recorder's samples.
+    anchor_s, feed_spawns = read_truth_log(logdir / "truth.jsonl")
+    if anchor_s is None:
+        print("warning: sitl: the sensor feed wrote no mission clock; the flight is judged on the recorder's",
+              file=sys.stderr)
+    t0 = anchor_s if anchor_s is not None else (rec.armed_boot_s or (s[0, 0] if len(s) else 0.0))
     s = s[s[:, 0] >= t0]
     with lock:
         entry_seq = int(status.get("entry_seq", FIRST_WAYPOINT_SEQ))  # past a run-in "approach" item
     entered = np.nonzero(s[:, 7] > entry_seq)[0]
-    truth = TruthWorld(scenario, seed=0)
+    truth = truth_as_sensed(scenario, feed_spawns)
     seps = np.empty(len(s))
     seps_b = np.empty(len(s))
     for k in range(len(s)):

@@ -224,6 +224,20 @@ class TruthWorld:
             spawned.append(e.id)
         return tuple(spawned)
 
+    def adopt_spawn(self, sphere_id: str, spawn: Spawn) -> None:
+        """Take an encounter spawn made by another TruthWorld of the same scenario (the sensor
+        feed's, in another process): :meth:`advance` then never spawns that sphere itself.
+
+        Whoever judges a flight must judge it against the encounter the sensor saw; spawning it
+        again from its own sample of the UAV's state (another instant, another heading) puts
+        the sphere metres away from the one the aircraft avoided.  Raises ``ValueError`` for an
+        id that is no encounter sphere of this scenario.
+        """
+        if sphere_id not in {e.id for e in self._encounters}:
+            raise ValueError(f"no encounter sphere {sphere_id!r} in scenario {self.scenario.name!r}")
+        self._spawns[sphere_id] = spawn
+        self._sph_cache = None
+
     @property
     def spawns(self) -> dict[str, Spawn]:
         """Encounter spawns so far, by sphere id (a copy)."""

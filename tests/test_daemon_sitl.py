@@ -33,8 +33,15 @@ def test_sitl_dtu_paper_matches_simulate(tmp_path):
     env = dict(os.environ, TMPDIR=str(tmp_path))
     run = lambda *a: subprocess.run([sys.executable, "-m", "daemon.cli", *a], cwd=str(ROOT), capture_output=True,  # noqa: E731
                                     text=True, timeout=400, env=env)
-    r = run("sitl", "dtu-paper", "--speedup", "2", "--json")
+    r = run("sitl", "dtu-paper", "--speedup", "2", "--json", "--keep-logs", str(tmp_path / "logs"))
     assert r.returncode == 0, r.stderr[-2000:]
+    # Judged against the world the feed realised: its mission clock and its spawn of the aircraft.
+    from sitl.feed import read_truth_log
+
+    anchor, spawns = read_truth_log(tmp_path / "logs" / "truth.jsonl")
+    assert anchor is not None and list(spawns) == ["sphere-5"] and 150.0 <= spawns["sphere-5"].t_s < 151.0
+    assert "feed wrote no mission clock" not in r.stderr
+    assert (tmp_path / "logs" / "track.csv").stat().st_size > 0
     rep = json.loads(r.stdout)
     sim = json.loads(run("simulate", "dtu-paper", "--json").stdout)
     assert rep["collisions"] == 0

@@ -29,12 +29,14 @@ def free_port(kind=socket.SOCK_STREAM) -> int:
 class FakeVehicle:
     """A pymavlink position source: HEARTBEAT at 1 Hz, GLOBAL_POSITION_INT at 20 Hz, at home on the ground."""
 
-    def __init__(self, url: str, lat: float, lon: float, relative_alt_m: float = 0.0, armed: bool = True):
+    def __init__(self, url: str, lat: float, lon: float, relative_alt_m: float = 0.0, armed: bool = True,
+                 pose_period_s: float = 0.05):
         from pymavlink import mavutil
 
         self.conn = mavutil.mavlink_connection(url, source_system=1, source_component=1)
         self.lat, self.lon, self.alt = lat, lon, relative_alt_m
         self.armed = armed
+        self.pose_period_s = pose_period_s
         self.sending = threading.Event()
         self.sending.set()
         self._stop = threading.Event()
@@ -53,7 +55,7 @@ class FakeVehicle:
     def _run(self):
         from pymavlink import mavutil
 
-        last_hb = 0.0
+        last_hb = last_pose = -1e9
         while not self._stop.is_set():
             try:
                 while self.conn.recv_match(blocking=False) is not None:  # tcpin accepts here; drain requests
@@ -69,10 +71,12 @@ class FakeVehicle:
                     self.conn.mav.heartbeat_send(
                         mavutil.mavlink.MAV_TYPE_FIXED_WING, mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, mode, 0, 4
                     )
-                self.conn.mav.global_position_int_send(
-                    boot_ms, int(self.lat * 1e7), int(self.lon * 1e7), int((DTU.home_alt_amsl_m + self.alt) * 1000),
-                    int(self.alt * 1000), 0, 0, 0, 0,
-                )
+                if now - last_pose >= self.pose_period_s - 1e-3:
+                    last_pose = now
+                    self.conn.mav.global_position_int_send(
+                        boot_ms, int(self.lat * 1e7), int(self.lon * 1e7), int((DTU.home_alt_amsl_m + self.alt) * 1000),
+                        int(self.alt * 1000), 0, 0, 0, 0,
+                    )
             self._stop.wait(0.05)
 
 
@@ -153,6 +157,75 @@ async def test_feed_over_tcp_mavlink():
             stop.set()
             await asyncio.wait_for(task, 5.0)
     assert sorted(d.id for d in msg.detections) == ["cylinder-0", "cylinder-1"]
+
+
+async def test_feed_senses_the_world_at_its_stamp_between_slow_poses(tmp_path):
+    """Poses at 1 Hz, the sensor at 10 Hz: each message shows a passing aircraft where it is at the
+    message's stamp (the pose carried forward to now), not where it was at the last pose; and the
+    truth log holds the mission clock's anchor for the runner that judges the flight."""
+    from sitl.feed import read_truth_log
+
+    d = scenario_dict("dtu-paper")
+    home = np.array([0.0, 0.0, 60.0])
+    lat, lon, alt = DTU.frame.to_geodetic(np.array([-150.0, 150.0]) + home[0], np.zeros(2), np.full(2, home[2]))
+    d["obstacle"] = [{"kind": "sphere", "name": "passer", "radius_m": 5.0, "speed_mps": 15.0, "loop": True,
+                      "path": [[float(a), float(b), float(c)] for a, b, c in zip(lat, lon, alt)]}]
+    scen = scenario_from_dict(d)
+    zport, mport = free_port(), free_port(socket.SOCK_DGRAM)
+    endpoint = f"tcp/127.0.0.1:{zport}"
+    stop = asyncio.Event()
+    log_path = tmp_path / "truth.jsonl"
+    async with DetectionFeed(ZenohSettings.listening_on(endpoint), VEHICLE, queue_size=1000) as feed:
+        with FakeVehicle(f"udpout:127.0.0.1:{mport}", DTU.home_lat_deg, DTU.home_lon_deg, pose_period_s=1.0):
+            task = asyncio.create_task(
+                run_sensor_feed(scen, f"udpin:127.0.0.1:{mport}", ZenohSettings.connecting_to(endpoint), VEHICLE,
+                                seed=3, truth_log=log_path, stop=stop)
+            )
+            msgs = [await feed.get(timeout_s=10.0)] + await collect(feed, 3.5)
+            stop.set()
+            await asyncio.wait_for(task, 5.0)
+    stamps, east = [], []
+    for m in msgs:
+        for det in m.detections:
+            if det.id == "passer":
+                stamps.append(m.stamp_s)
+                east.append(_east_of(det, scen.frame))
+    assert len(stamps) >= 25  # 3.5 s at 10 Hz, over 3 or 4 poses
+    stamps, east = np.array(stamps), np.array(east)
+    slope, icept = np.polyfit(stamps - stamps[0], east, 1)
+    resid = east - (icept + slope * (stamps - stamps[0]))
+    # 1 m of noise per axis.  Sensed at the pose's time the aircraft would stand still for 10
+    # messages and jump 15 m: a residual of 4.3 m rms about the line, and a slope a tenth off.
+    assert slope == pytest.approx(15.0, abs=1.5)
+    assert float(np.sqrt(np.mean(resid ** 2))) < 2.0
+    anchor, spawns = read_truth_log(log_path)
+    assert anchor is not None and anchor >= 0.0 and spawns == {}
+
+
+def _east_of(det, frame) -> float:
+    return float(frame.to_enu(det.lat_deg, det.lon_deg, det.alt_m or 0.0)[0])
+
+
+def test_truth_log_round_trip_skips_a_torn_line_and_reads_a_missing_file_as_nothing(tmp_path):
+    from sitl.feed import TruthLog, read_truth_log
+    from sitl.truth import TruthWorld
+
+    tw = TruthWorld(DTU, seed=0)
+    tw.advance(150.0, np.array([10.0, 20.0, 180.0]), np.array([0.0, -30.0, 0.0]))
+    log = TruthLog(tmp_path / "t.jsonl")
+    log.anchor(4.579)
+    log.spawn("sphere-5", tw.spawns["sphere-5"])
+    log.close()
+    with open(tmp_path / "t.jsonl", "a") as f:
+        f.write('{"spawn": "sphere-9", "t_s": 1')  # a feed killed mid-line
+    anchor, spawns = read_truth_log(tmp_path / "t.jsonl")
+    assert anchor == 4.579 and list(spawns) == ["sphere-5"]
+    got, want = spawns["sphere-5"], tw.spawns["sphere-5"]
+    assert got.t_s == want.t_s and got.track_rad == want.track_rad
+    for k in ("pos_enu_m", "vel_enu_mps", "uav_pos_enu_m"):
+        np.testing.assert_array_equal(getattr(got, k), getattr(want, k))
+    assert read_truth_log(tmp_path / "missing.jsonl") == (None, {})
+    TruthLog(tmp_path / "no" / "such" / "dir.jsonl").anchor(1.0)  # unwritable: a warning, no error
 
 
 # -- mission clock (pure) ------------------------------------------------------------

@@ -248,3 +248,21 @@ def test_encounter_spawns_once_at_at_s_and_flies_head_on():
         assert ident == "sphere-5" and d == pytest.approx(105.0 - 15.0 * dt - 30.0, abs=1e-6)
     with pytest.raises(ValueError):
         tw.advance(100.0, uav, vel)
+
+
+def test_an_adopted_encounter_spawn_is_the_one_judged_and_never_spawned_again():
+    """The runner judges a whole-stack flight against the feed's spawn (sitl.feed.TruthLog): the
+    same scenario spawned from its own sample of the UAV would put the sphere elsewhere."""
+    feed = TruthWorld(DTU, seed=0)
+    uav, vel = np.array([10.0, 20.0, 180.0]), np.array([0.0, -30.0, 0.0])
+    feed.advance(150.03, uav, vel)
+    (spawn,) = feed.spawns.values()
+    judge = TruthWorld(DTU, seed=0)
+    judge.adopt_spawn("sphere-5", spawn)
+    # The judge's own sample comes 0.1 s later, turning: it must not spawn again from there.
+    assert judge.advance(150.13, uav + [0.3, -3.0, 0.0], np.array([5.0, -29.5, 0.0])) == ()
+    for t in (150.5, 152.0):
+        np.testing.assert_array_equal(judge.sphere_states(t).pos_enu_m, feed.sphere_states(t).pos_enu_m)
+        assert judge.separation_m(t, uav) == feed.separation_m(t, uav)
+    with pytest.raises(ValueError, match="no encounter sphere 'cylinder-0'"):
+        judge.adopt_spawn("cylinder-0", spawn)
