@@ -95,6 +95,9 @@ class TrackLike(Protocol):
     height_m: float | None
     confirmed: bool
     static: bool
+    # Optional (read as 0 when absent): consecutive scans without an update, as
+    # sensors.tracker.Track.misses; a coasting building brings no news (Autonomy._building_news).
+    # misses: int
 
 
 @dataclass(frozen=True)
@@ -1051,8 +1054,16 @@ class Autonomy:
 
     def _building_news(self, tracks) -> list[tuple[str, Cylinder, bool]]:
         """(track id, cylinder, first time) for each confirmed building track not on the map that the
-        world lacks or has more than 0.5 m smaller (radius or height): what :meth:`_ingest` adds."""
-        cyl = [t for t in tracks if t.kind == "cylinder" and t.confirmed]
+        world lacks or has more than 0.5 m smaller (radius or height): what :meth:`_ingest` adds.
+
+        A building track coasting (missed at its last scans: out of range, or out of view) brings
+        no news once found: its covariance then grows with the constant-velocity model's velocity
+        uncertainty, which a building does not have (seen 3 times: sigma 0.6 m at the last hit, 2.2 m
+        after 1 s of coasting, 4.1 m after 2 s), and the cylinder grown by it would be kept for
+        the rest of the flight -- 7 m wider after a 2 s coast -- and would count as a new
+        building at every scan it grows by 0.5 m."""
+        cyl = [t for t in tracks if t.kind == "cylinder" and t.confirmed
+               and not (getattr(t, "misses", 0) and t.id in self._found)]
         news = []
         for t, free in zip(cyl, self._unmapped(cyl)):
             if not free:

@@ -22,7 +22,8 @@ fields of ``simulate --json``, computed with
 the world as the feed realised it (``truth.jsonl``: its mission clock's
 anchor and its encounter spawns), so the flight is judged against the
 obstacles the aircraft was shown.  ``--keep-logs DIR`` keeps the processes'
-logs, ``truth.jsonl`` and the recorded track (``track.csv``).
+logs, ``truth.jsonl``, the recorded track (``track.csv``) and the daemon's
+events as received on ``uav/sitl/events`` (``events.jsonl``).
 
 ``--vehicle arduplane`` runs ArduPlane SITL (sitl.arduplane) in the
 emulator's place: its SERIAL0-2 serve the daemon, the feed and the recorder.
@@ -50,6 +51,7 @@ from daemon.config import CLOCK_SCALE_MAX
 log = logging.getLogger(__name__)
 
 VEHICLE_ID = "sitl"
+MAX_EVENTS_KEPT = 100_000  # --keep-logs: events.jsonl (a flight logs a few hundred)
 FIRST_WAYPOINT_SEQ = 2
 
 
@@ -62,7 +64,8 @@ def add_sitl_arguments(parser) -> None:
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--timeout", type=float, default=None, metavar="S",
                         help="give up after S wall-clock seconds (default: 1200 s of simulated flight)")
-    parser.add_argument("--keep-logs", metavar="DIR", help="write the processes' logs into DIR")
+    parser.add_argument("--keep-logs", metavar="DIR", help="write the processes' logs into DIR, with the sensor feed's truth.jsonl, "
+                             "the recorded track.csv and the daemon's events.jsonl")
     parser.add_argument("--ardupilot", metavar="PATH", help="--vehicle arduplane: ArduPilot checkout or arduplane binary "
                         "(default: $ARDUPILOT_HOME/build/sitl/bin/arduplane)")
     parser.add_argument("--model", choices=("plane", "jsbsim"), default="plane",
@@ -263,6 +266,14 @@ def run_sitl(args, scenario) -> int:
             status.update(v)
 
     sub = session.declare_subscriber(f"uav/{VEHICLE_ID}/status", on_status)
+    # The daemon's events (every decision, replan, warning), for --keep-logs: events.jsonl.
+    events: list[bytes] = []
+
+    def on_event(sample):
+        if len(events) < MAX_EVENTS_KEPT:
+            events.append(sample.payload.to_bytes())
+
+    events_sub = session.declare_subscriber(f"uav/{VEHICLE_ID}/events", on_event) if args.keep_logs else None
     if args.vehicle == "arduplane":
         sitl_vehicle = ArduPlaneSitl(scenario, ardupilot=args.ardupilot, model=args.model, instance=args.instance,
                                      speedup=args.speedup, workdir=logdir / "arduplane")
@@ -343,12 +354,19 @@ def run_sitl(args, scenario) -> int:
             final = dict(status)
         try:
             sub.undeclare()
+            if events_sub is not None:
+                events_sub.undeclare()
             session.close()
         except Exception:  # noqa: BLE001
             pass
         for f in logs.values():
             f.close()
         restore_signals(handlers)
+        if args.keep_logs:
+            try:
+                (logdir / "events.jsonl").write_bytes(b"".join(e.rstrip(b"\n") + b"\n" for e in events))
+            except OSError as e:
+                print(f"warning: sitl: {logdir / 'events.jsonl'}: {e}", file=sys.stderr)
     if result not in ("complete", "returning"):
         tail = ""
         for name in ("daemon", "feed", "emulator"):

@@ -46,6 +46,8 @@ def test_sitl_dtu_paper_matches_simulate(tmp_path):
     sim = json.loads(run("simulate", "dtu-paper", "--json").stdout)
     assert rep["collisions"] == 0
     assert rep["replans"]["local"] >= 1  # the head-on aircraft, met on the hold circle
+    events = [json.loads(line) for line in (tmp_path / "logs" / "events.jsonl").read_text().splitlines()]
+    assert sum(e.get("kind") == "replan" for e in events) >= sum(rep["replans"].values())  # every replan, kept
     assert rep["completed"]
     # 10 Hz of detection messages in simulated time for the whole flight (~182 s from take-off)
     assert rep["feed_messages_ok"] > 1500

@@ -20,12 +20,13 @@ class _Building:
     """A building track as sensors.tracker.Track gives it: tentative or confirmed, its position
     sigma ``sigma_m`` per axis."""
 
-    def __init__(self, xy, radius, confirmed, sigma_m=1.0, ident="B1"):
+    def __init__(self, xy, radius, confirmed, sigma_m=1.0, ident="B1", misses=0):
         self.id, self.kind = ident, "cylinder"
         self.pos_enu_m, self.vel_enu_mps = np.array([xy[0], xy[1], 0.0]), np.zeros(3)
         self.pos_cov = np.diag([sigma_m**2, sigma_m**2, 0.0])
         self.radius_m, self.height_m = float(radius), 400.0
         self.confirmed, self.static = confirmed, True
+        self.misses = misses
 
 
 @pytest.fixture(scope="module")
@@ -277,3 +278,28 @@ def test_an_answer_gone_stale_while_the_track_is_tentative_is_made_again(parts):
     t_old = 90.0 + a.params.speculation_max_age_s + 0.1
     assert a.step(t_old, vs, tentative).commands == ()
     assert a._speculation is not None and a._speculation.made_s == t_old
+
+
+def test_a_building_found_before_and_coasting_now_is_no_news(parts, monkeypatch):
+    """A building found earlier, out of view now: its track coasts and its sigma grows (the
+    constant-velocity model's velocity uncertainty; a building has none).  That is no news: the
+    world keeps the cylinder of its last update, and the answer made ahead for a new building is
+    sent at its confirmation (bench daemon at 1x: 16 of 50 answers decided anew as "another
+    building found", the last sample's building coasting).  Seen again, larger, it is news."""
+    s, plan = parts
+    a = Autonomy(s, plan)
+    vs, xy = _building_far_ahead(a, s)
+    old_xy = np.asarray(xy) + np.array([0.0, 900.0])
+    a._ingest(85.0, [_Building(old_xy, 10.0, confirmed=True, sigma_m=0.6, ident="B0")])
+    found = a._found["B0"]
+    coasting = [_Building(old_xy, 10.0, confirmed=True, sigma_m=s_m, ident="B0", misses=m)
+                for s_m, m in ((2.2, 10), (3.2, 15), (4.1, 20))]
+    a.step(90.0, vs, [coasting[0], _Building(xy, 25.0, confirmed=False)])
+    a.step(90.1, vs, [coasting[1], _Building(xy, 25.0, confirmed=False, sigma_m=0.8)])
+    calls = _counting_steps(monkeypatch)
+    res = a.step(90.2, vs, [coasting[2], _Building(xy, 25.0, confirmed=True, sigma_m=0.6)])
+    assert calls == [] and "ahead" in res.decisions[0].reason  # sent as made
+    assert a._found["B0"].radius_m == found.radius_m == pytest.approx(10.0 + 2.0 * 0.6)
+    seen_again = _Building(old_xy, 12.0, confirmed=True, sigma_m=0.6, ident="B0")
+    assert a._building_news([seen_again]) and a._ingest(95.0, [seen_again])
+    assert a._found["B0"].radius_m == pytest.approx(12.0 + 2.0 * 0.6)
