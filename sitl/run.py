@@ -26,7 +26,8 @@ logs, ``truth.jsonl``, the recorded track (``track.csv``) and the daemon's
 events as received on ``uav/sitl/events`` (``events.jsonl``).
 
 ``--vehicle arduplane`` runs ArduPlane SITL (sitl.arduplane) in the
-emulator's place: its SERIAL0-2 serve the daemon, the feed and the recorder.
+emulator's place: its SERIAL0-2 serve the daemon, the feed and the recorder
+(not flown on the project's machine, which has no ArduPlane binary).
 """
 
 from __future__ import annotations
@@ -380,9 +381,12 @@ def run_sitl(args, scenario) -> int:
 
     s = np.array(rec.samples, float).reshape(-1, 8)
     if args.keep_logs:
-        np.savetxt(logdir / "track.csv", s, delimiter=",", fmt="%.3f",
-                   header=f"armed heartbeat after the sample at t_boot_s = {rec.armed_boot_s}\n"
-                          "t_boot_s,east_m,north_m,up_m,v_east_mps,v_north_mps,v_up_mps,mission_seq")
+        try:
+            np.savetxt(logdir / "track.csv", s, delimiter=",", fmt="%.3f",
+                       header=f"armed heartbeat after the sample at t_boot_s = {rec.armed_boot_s}\n"
+                              "t_boot_s,east_m,north_m,up_m,v_east_mps,v_north_mps,v_up_mps,mission_seq")
+        except OSError as e:
+            print(f"warning: sitl: {logdir / 'track.csv'}: {e}", file=sys.stderr)
     # Judge the flight against the world the sensor realised: the feed's mission clock and its
     # encounter spawns (sitl.feed.TruthLog), not ones recomputed from this recorder's samples.
     anchor_s, feed_spawns = read_truth_log(logdir / "truth.jsonl")
