@@ -323,7 +323,7 @@ def read_truth_log(path) -> tuple[float | None, dict]:
             elif "spawn" in r:
                 vecs = [np.asarray(r[k], float).reshape(3) for k in ("pos_enu_m", "vel_enu_mps", "uav_pos_enu_m")]
                 sp = Spawn(float(r["t_s"]), vecs[0], vecs[1], vecs[2], float(r["track_rad"]))
-                if all(np.isfinite(v).all() for v in vecs) and math.isfinite(sp.t_s):
+                if all(np.isfinite(v).all() for v in vecs) and math.isfinite(sp.t_s) and math.isfinite(sp.track_rad):
                     spawns[str(r["spawn"])] = sp
         except (ValueError, TypeError, KeyError, AttributeError):
             continue

@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import asyncio
+import json
+import math
 import socket
 import threading
 import time
 
 import numpy as np
 import pytest
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
 
 from autonomy.scenario import scenario_from_dict
 from sensors.feed import DetectionFeed
@@ -310,3 +314,37 @@ def test_feed_cli_publishes_at_the_sensor_rate_of_simulated_time(monkeypatch):
     assert seen["rate_hz"] == pytest.approx(DTU.sensor.rate_hz)
     with pytest.raises(CliError, match="^--speedup: must be > 0$"):
         run_feed(parser.parse_args(["--mavlink", "udpin:127.0.0.1:1", "--speedup", "0"]), DTU)
+
+
+_json_values = st.recursive(
+    st.none() | st.booleans() | st.floats(allow_nan=True) | st.integers() | st.text(max_size=12),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(
+        st.sampled_from(["anchor_vehicle_s", "spawn", "t_s", "pos_enu_m", "vel_enu_mps", "uav_pos_enu_m", "track_rad", "x"]),
+        inner, max_size=7),
+    max_leaves=12)
+
+
+_vec = st.lists(st.floats(allow_nan=True, allow_infinity=True), min_size=2, max_size=4)
+_spawn_like = st.fixed_dictionaries(
+    {"spawn": st.text(max_size=8) | st.integers(), "t_s": st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=4),
+     "pos_enu_m": _vec, "vel_enu_mps": _vec, "uav_pos_enu_m": _vec, "track_rad": st.floats(allow_nan=True)})
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.one_of(st.text(max_size=40), _json_values.map(json.dumps), _spawn_like.map(json.dumps),
+                          st.floats(allow_nan=True, allow_infinity=True).map(lambda a: json.dumps({"anchor_vehicle_s": a}))),
+                max_size=8))
+@example(['{"spawn": "s", "t_s": 1.0, "pos_enu_m": [0, 0, 0], "vel_enu_mps": [0, 0, 0], "uav_pos_enu_m": [0, 0, 0], '
+          '"track_rad": NaN}', '{"anchor_vehicle_s": Infinity}'])
+def test_a_truth_log_of_any_lines_reads_without_error_and_only_finite_values(tmp_path_factory, lines):
+    """Whatever a torn or foreign truth log holds, reading it never raises; what it returns is finite."""
+    from sitl.feed import read_truth_log
+
+    path = tmp_path_factory.mktemp("truth") / "t.jsonl"
+    path.write_text("\n".join(line.replace("\n", " ") for line in lines), encoding="utf-8")
+    anchor, spawns = read_truth_log(path)
+    assert anchor is None or math.isfinite(anchor)
+    for ident, sp in spawns.items():
+        assert isinstance(ident, str) and math.isfinite(sp.t_s) and math.isfinite(sp.track_rad)
+        assert all(np.isfinite(getattr(sp, k)).all() and getattr(sp, k).shape == (3,)
+                   for k in ("pos_enu_m", "vel_enu_mps", "uav_pos_enu_m"))
