@@ -471,12 +471,12 @@ class Autonomy:
         if replans:
             self.replans.update({k: int(v) for k, v in replans.items() if k in self.replans})
         self._track_cache = None
-        self._speculation = None
+        self._drop_speculation()
 
     def mission_rejected(self) -> None:
         """The vehicle refused the last SetMission: the previous mission keeps flying."""
         self.mission = self._previous_mission
-        self._speculation = None
+        self._drop_speculation()
 
     def world(self) -> World:
         """The map plus every building found in flight."""
@@ -491,19 +491,15 @@ class Autonomy:
         """One decision: ``tracks`` are the tracker's live tracks (tentative ones too: a building
         track about to be confirmed is answered ahead, :meth:`_speculate`; only confirmed tracks
         are acted on)."""
-        spec, self._speculation = self._speculation, None
-        if spec is not None:
-            adopted, keep, _ = self._adopted(spec, now_s, vehicle, tracks)
+        if self._speculation is not None:
+            adopted, keep, _ = self._adopted(self._speculation, now_s, vehicle, tracks)
             if adopted is not None:
                 return adopted
-            if keep:
-                self._speculation = spec
-            else:
-                # Made on a state that is gone: a track still tentative is answered again below.
-                self._speculated.pop(spec.track_id, None)
+            if not keep:
+                self._drop_speculation()
         res = self._step(now_s, vehicle, tracks)
         if res.commands or res.decisions:
-            self._speculation = None  # made on a state this step has changed
+            self._drop_speculation()  # made on a state this step has changed
         elif self.params.speculate and self._speculation is None:
             self._speculation = self._speculate(now_s, vehicle, tracks)
         return res
@@ -1230,6 +1226,13 @@ class Autonomy:
         self._vehicle = vehicle
         self._speculation = None
         return StepResult(commands, decisions), False, "sent"
+
+    def _drop_speculation(self) -> None:
+        """Forget the answer made ahead: it was made on a state that is gone, so its track, while
+        still tentative, is answered again (Autonomy._speculate skips tracks in _speculated)."""
+        if self._speculation is not None:
+            self._speculated.pop(self._speculation.track_id, None)
+            self._speculation = None
 
     def _closest_misses_m(self, vehicle: VehicleState, i: int, moving) -> dict:
         """Obstacle id -> the closest miss [m] of its conflicts on the predicted flight of this

@@ -355,11 +355,11 @@ def _sample_breakdown(rec: dict, t_pub: float, t_ack: float, t_cur: float) -> di
         out["conflict"] = detail.get("conflict")
     # An answer made ahead at the building's first sightings (up to 1.5 s before), and what the
     # commanding step did with it ("sent", or why it decided anew; None: none was left to it).
-    out["speculated"] = any(_detail(r).get("speculated") for r in rec.get("step", []) if t_pub - 1.5 <= r[0] < t_pub)
+    recent = [(r[0], _detail(r)) for r in rec.get("step", []) if t_pub - 1.5 <= r[0] <= st[0]]
+    out["speculated"] = any(d.get("speculated") for t, d in recent if t < t_pub)
     out["speculation"] = detail.get("speculation") if detail else None
-    out["speculation_trail"] = [_detail(r).get("speculation", "") + ("+made" if _detail(r).get("speculated") else "")
-                                for r in rec.get("step", []) if t_pub - 1.5 <= r[0] <= st[0]
-                                and (_detail(r).get("speculation") or _detail(r).get("speculated"))]
+    out["speculation_trail"] = [d.get("speculation", "") + ("+made" if d.get("speculated") else "")
+                                for _, d in recent if d.get("speculation") or d.get("speculated")]
     # The steps between the confirmation and the commanding step: why they did not change the mission.
     between = [r for r in rec.get("step", []) if tu[1] - 1e-4 <= r[0] < st[0]]
     nxt = next((r for r in rec.get("step", []) if r[0] >= tu[1] - 1e-4), None)

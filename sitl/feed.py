@@ -311,7 +311,8 @@ def read_truth_log(path) -> tuple[float | None, dict]:
 
     anchor, spawns = None, {}
     try:
-        lines = open(path, encoding="utf-8").read().splitlines()
+        with open(path, encoding="utf-8", errors="replace") as f:
+            lines = f.read().splitlines()
     except OSError:
         return None, {}
     for line in lines:

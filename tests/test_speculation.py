@@ -303,3 +303,19 @@ def test_a_building_found_before_and_coasting_now_is_no_news(parts, monkeypatch)
     seen_again = _Building(old_xy, 12.0, confirmed=True, sigma_m=0.6, ident="B0")
     assert a._building_news([seen_again]) and a._ingest(95.0, [seen_again])
     assert a._found["B0"].radius_m == pytest.approx(12.0 + 2.0 * 0.6)
+
+
+def test_an_answer_dropped_by_a_change_of_state_is_made_again_for_its_tentative_track(parts):
+    """A refused mission (or any command or decision of the step) drops the answer made ahead; the
+    track, still tentative with the same estimate, is answered again at the next step, not left
+    to be decided only at its confirmation."""
+    s, plan = parts
+    a = Autonomy(s, plan)
+    vs, xy = _building_far_ahead(a, s)
+    a.step(90.0, vs, [_Building(xy, 25.0, confirmed=False)])
+    first = a._speculation
+    assert first is not None
+    a.mission_rejected()
+    assert a._speculation is None and "B1" not in a._speculated
+    a.step(90.1, vs, [_Building(xy, 25.0, confirmed=False)])
+    assert a._speculation is not None and a._speculation is not first
