@@ -21,6 +21,8 @@ copy of the object as if the track were confirmed, its radius grown by 0.5
 more position sigma, and the copy's commands are sent at the scan that
 confirms the track inside that cylinder, if nothing else changed and their
 flight from the state then meets nothing closer (Autonomy._speculate).
+Milestones the answer gave up that the building confirmed leaves safe are
+taken back by an amendment after the cooldown (Autonomy._recover).
 
 Mission layout on the autopilot (ArduPilot): seq 0 home, seq 1 NAV_TAKEOFF,
 seq 2.. the waypoints of :attr:`Autonomy.mission`.  Its last waypoint is the
@@ -177,6 +179,11 @@ class AutonomyParams:
     speculation_margin_sigmas: float = 0.5
     speculation_max_age_s: float = 1.5
     speculation_slack_m: float = 1.0  # the answer's flight from the state now may pass a conflict this much closer
+    # Milestones an answer sent at confirmation gave up, safe for the building confirmed, are taken
+    # back by an amendment after the cooldown, tried this many times (waits doubling from
+    # cooldown_s: the aircraft beside the building often reaches no roadmap node at first) before
+    # they count unsafe (Autonomy._recover).
+    recover_tries: int = 3
     dodge_buffer_extra_m: float = 2.0  # dodges keep d_buff + this (room for tracking error)
     dodge_buffer_steps_m: tuple[float, ...] = (0.0, 10.0, 25.0)  # static dodges retried with these extra buffers
     dodge_earlier_starts: int = 3  # ... and from up to this many waypoints earlier (or the aircraft)
@@ -348,6 +355,12 @@ class Autonomy:
         self._milestone_cache = None  # (world, milestone id, unsafe, risk)
         self._speculation: _Speculation | None = None  # a step made ahead on a tentative building track
         self._speculated: dict[str, Cylinder] = {}  # live tentative tracks answered ahead: the cylinder each was
+        # Milestones an answer sent at a building's confirmation gave up for the larger building it
+        # was made for, which the building confirmed leaves safe: an amendment after the cooldown
+        # takes them back into the tour, or counts them unsafe (Autonomy._recover).
+        self._recoverable: set[int] = set()
+        self._recover_order: tuple[int, ...] = ()  # the tour's milestone order before that answer
+        self._recover_failed: tuple[int, float] = (0, -math.inf)  # (tries failed, not again before [s])
 
     # -- mission bookkeeping -------------------------------------------------
 
@@ -471,6 +484,8 @@ class Autonomy:
         if replans:
             self.replans.update({k: int(v) for k, v in replans.items() if k in self.replans})
         self._track_cache = None
+        self._recoverable = set()  # not in the restored mission, not unsafe: the mission's end counts them
+        self._recover_failed = (0, -math.inf)
         self._drop_speculation()
 
     def mission_rejected(self) -> None:
@@ -561,6 +576,10 @@ class Autonomy:
             watched = self._fence_watch(now_s, vehicle, i, world, track)
             if watched is not None:
                 return watched
+            if self._recoverable and not self._sighting(tracks):
+                recovered = self._recover(now_s, vehicle, i, world)
+                if recovered.commands or recovered.decisions:
+                    return recovered
         situation, dodge = self._situation(vehicle, i, world, moving, conflicts, track)
         self._decided_on = situation
         dodge_error = dodge if isinstance(dodge, str) else None
@@ -1188,13 +1207,23 @@ class Autonomy:
             return None, False, "stale: a speed change"  # answers aircraft, whose estimates moved since
         shadow = spec.shadow
         found = Cylinder(xy, radius, height, known=False, name=f"track-{t.id}")
+        # Milestones the answer gave up that the building confirmed leaves safe: within the node
+        # clearance of the larger building answered, or dropped by a route search that the
+        # building a sigma smaller lets keep them (Monte Carlo 1008: one of ten, 2.9 points of
+        # coverage; in the latency bench 3 of 50 samples, 37-60 m from the building).  Deciding
+        # anew would cost a global amendment (100-300 ms of flight on towards the building); the
+        # answer keeps clear of the larger one, so it is sent now and they are taken back by an
+        # amendment after the cooldown (Autonomy._recover), off the collision's clock.
         shadow._found[t.id] = found  # the world as confirmed (the answer keeps clear of the larger one)
         given_up = sorted(shadow.unsafe - self.unsafe)
-        if given_up and np.any(shadow.world().clearance_m(self.plan.all_milestones_m[given_up])
-                               >= node_clearance_m(self.scenario)):
-            # The larger building answered cost a milestone that the one confirmed leaves safe
-            # (Monte Carlo 1008: one of ten milestones, 2.9 points of coverage).
-            return None, False, "the answer gives up a milestone the building confirmed leaves"
+        safe_again: list[int] = []
+        if given_up:
+            clear_m = np.atleast_1d(shadow.world().clearance_m(self.plan.all_milestones_m[given_up]))
+            safe_again = [m for m, c in zip(given_up, clear_m) if c >= node_clearance_m(self.scenario)]
+        if safe_again:
+            shadow.unsafe.difference_update(safe_again)
+            shadow._recoverable.update(safe_again)
+            shadow._recover_order = tuple(w.milestone for w in self.mission if w.milestone is not None)
         shadow._first_found_s[t.id] = now_s
         shadow._found_at_s = now_s
         if sets:
@@ -1216,6 +1245,8 @@ class Autonomy:
         if shadow._amend_retry_s >= spec.made_s:
             shadow._amend_retry_s += age
         note = f" (answered {age:.2f} s ahead, at the building's first sightings)"
+        if safe_again:
+            note += f"; milestones {safe_again}, given up for the building answered, are safe for the one confirmed: taken back after the cooldown"
         decisions = tuple(dataclasses.replace(d, t_s=now_s, reason=d.reason + note) for d in spec.result.decisions)
         log, visited = self.decisions, self.visited
         self.__dict__.update(shadow.__dict__)
@@ -1226,6 +1257,56 @@ class Autonomy:
         self._vehicle = vehicle
         self._speculation = None
         return StepResult(commands, decisions), False, "sent"
+
+    def _sighting(self, tracks) -> bool:
+        """Whether a building not found yet is being sighted (a tentative track, maybe answered
+        ahead): news a search of 100-300 ms that only regains coverage must not hold up."""
+        return self._speculation is not None or any(t.kind == "cylinder" and not t.confirmed and t.id not in self._found
+                                                    for t in tracks)
+
+    def _recover(self, now_s: float, vehicle: VehicleState, i: int, world: World) -> StepResult:
+        """Take the milestones of _recoverable back into the tour: a global amendment from here
+        (the milestones in the tour's order before the answer gave them up, as a decision anew
+        would have kept them) that keeps every milestone of the tour.  A failed one is tried again
+        (recover_tries in all, the waits doubling from cooldown_s), then they count unsafe, as
+        the answer sent at the building's confirmation counted them; so they do at once once the
+        tour is returning.  Called with no conflict predicted, the cooldown over and no building
+        being sighted (:meth:`_sighting`): the aircraft flies a mission that is safe, this only
+        regains coverage."""
+        flown = {w.milestone for w in self.mission[i:]}
+        back = sorted(m for m in self._recoverable if m not in self.visited and m not in self.unsafe and m not in flown)
+        self._recoverable = set(back)
+        if not back:
+            self._recover_failed = (0, -math.inf)
+            return StepResult()
+        fails, not_before_s = self._recover_failed
+        if self.returning:
+            return self._recovery_given_up(now_s, back, "the tour is returning")
+        if now_s < max(not_before_s, self._amend_retry_s):
+            return StepResult()
+        reason = (f"milestones {back}, given up for a building answered ahead of its confirmation, are safe "
+                  "for the building confirmed: amending the global path to take them back")
+        waits = (self._amend_retry_s, self._amend_failures_in_row, self._last_change_s)
+        res = self._global(now_s, vehicle, i, world, Action.GLOBAL_REPLAN, reason, keep_milestones=True,
+                           extra_milestones=back, order=self._recover_order)
+        if res.commands:
+            self._recoverable, self._recover_failed = set(), (0, -math.inf)
+            return res
+        # A failed amendment waits out the cooldown and counts towards the far escape: both are for
+        # conflicts, which this search was not; the next conflict is answered as before it.
+        self._amend_retry_s, self._amend_failures_in_row, self._last_change_s = waits
+        fails += 1
+        if fails >= self.params.recover_tries:
+            given_up = self._recovery_given_up(now_s, back, f"{fails} amendments failed")
+            return StepResult(res.commands, res.decisions + given_up.decisions)
+        self._recover_failed = (fails, now_s + self.params.cooldown_s * 2.0 ** fails)
+        return res
+
+    def _recovery_given_up(self, now_s: float, back: list[int], why: str) -> StepResult:
+        self.unsafe.update(back)
+        self._recoverable, self._recover_failed = set(), (0, -math.inf)
+        return self._log(now_s, Action.CONTINUE, f"milestones {back}, given up for a building answered ahead: "
+                         f"not taken back ({why}), counted unsafe", None)
 
     def _drop_speculation(self) -> None:
         """Forget the answer made ahead: it was made on a state that is gone, so its track, while
@@ -1634,19 +1715,25 @@ class Autonomy:
         return self._set_mission(new, FIRST_WAYPOINT_SEQ + i, FIRST_WAYPOINT_SEQ + min(insert_at, i), reason)
 
     def _global(self, now_s, vehicle, i, world, action, reason, keep_milestones: bool = False,
-                reorder: bool = False, both_ways: bool = False, fence_answer: bool = False) -> StepResult:
+                reorder: bool = False, both_ways: bool = False, fence_answer: bool = False,
+                extra_milestones: Sequence[int] = (), order: Sequence[int] = ()) -> StepResult:
         """Amend the rest of the tour (replan_route from the aircraft, or from the entry before it).
         ``keep_milestones``: an amendment that drops a milestone or declares one unsafe counts as
         failed (the fence watch, for a breach predicted within the prediction's error).
         ``reorder``: the milestones left nearest first (always so for a skipped milestone).
         ``both_ways``: the amendment's flight is judged both ways at a target straight behind (the
         fence watch, for a breach only the other way gives: else it would amend again at once).
-        ``fence_answer``: the amendment answers a predicted breach (the fence watch).  Otherwise a
+        ``extra_milestones``: milestones the mission no longer flies to that the tour takes back
+        (Autonomy._recover), in ``order`` with the others (the tour's order before they were given up).  ``fence_answer``: the amendment answers a predicted breach (the fence watch).  Otherwise a
         try that passes every building but leaves the fence no deeper than the current mission
         flown on would is taken when no try keeps inside: it answers what it was made for, and the
         fence watch sees its breach within the horizon as on any mission."""
         ms = [w.milestone for w in self.mission[i:] if w.milestone is not None
               and w.milestone not in self.visited and w.milestone not in self.unsafe]
+        ms += [m for m in extra_milestones if m not in ms and m not in self.visited and m not in self.unsafe]
+        if order:
+            rank = {m: k for k, m in enumerate(order)}
+            ms.sort(key=lambda m: rank.get(m, len(rank)))
         # Before the entry the amendment starts at the entry (the aircraft may be outside the
         # fence, where the roadmap reaches nothing, and the survey must still start there): the
         # run-in and the entry are kept, the tour after it is planned anew.

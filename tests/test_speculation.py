@@ -2,7 +2,8 @@
 
 The step that confirms the track sends the answer made at its first sighting when the
 confirmed building lies inside the one answered (and nothing else changed); else it decides
-anew.  Either way only confirmed tracks are acted on.
+anew.  Either way only confirmed tracks are acted on.  Milestones the answer gave up that the
+building confirmed leaves safe are taken back by an amendment after the cooldown.
 """
 
 from types import SimpleNamespace
@@ -239,22 +240,127 @@ def test_items_passed_meanwhile_are_kept_only_when_the_answer_leaves_them_as_the
         "stale: the answer changes an item passed since"
 
 
-def test_an_answer_that_gives_up_a_milestone_the_confirmed_building_leaves_is_decided_anew(parts):
-    """Answered for the larger building, a milestone near its clearance was counted unsafe; the
-    building confirmed smaller leaves it safe: sending the answer would lose that milestone's
-    coverage (Monte Carlo 1008), so the step decides anew."""
+def test_an_answer_that_gives_up_milestones_the_confirmed_building_leaves_is_sent_and_they_are_kept(parts):
+    """Answered for the larger building, milestones were given up: one within its node clearance,
+    one far from it (a route search that dropped it, as in Monte Carlo 1008, where the decision
+    anew kept it: 2.9 points of coverage).  The building confirmed a sigma smaller leaves both
+    safe.  Deciding anew would cost a global amendment while the aircraft flies on at the
+    building; it is sent at once, both kept to be taken back after the cooldown, not counted
+    unsafe.  One unsafe for another building found stays given up."""
+    import dataclasses
+
+    from autonomy.planner import node_clearance_m
+
     s, plan = parts
+    need = node_clearance_m(s)
     a = Autonomy(s, plan)
     vs, xy = _building_far_ahead(a, s)
+    confirmed = [_Building(xy, 25.0, confirmed=True, sigma_m=0.6)]
+    grown = 25.0 + a.params.track_radius_margin_sigmas * 0.6  # the building confirmed, as the world holds it
+    dist = {m: float(np.hypot(*(plan.all_milestones_m[m, :2] - xy))) for m in a.milestone_ids}
     a.step(90.0, vs, [_Building(xy, 25.0, confirmed=False)])
     spec = a._speculation
-    far = max((m for m in a.milestone_ids if m not in spec.shadow.unsafe),
-              key=lambda m: float(np.hypot(*(plan.all_milestones_m[m, :2] - xy))))
-    spec.shadow.unsafe.add(far)  # as if the answer had given it up
-    confirmed = [_Building(xy, 25.0, confirmed=True, sigma_m=0.6)]
-    assert a._adopted(spec, 90.2, vs, confirmed)[2] == "the answer gives up a milestone the building confirmed leaves"
-    spec.shadow.unsafe.discard(far)
-    assert a._adopted(spec, 90.2, vs, confirmed)[2] == "sent"
+    left = sorted((m for m in a.milestone_ids if m not in spec.shadow.unsafe), key=dist.get)
+    near = next(m for m in left if dist[m] >= grown + need + 2.0)
+    far, other = left[-1], left[-2]
+    # The building answered this much larger: the near milestone 1 m inside its node clearance.
+    big = dataclasses.replace(spec.cylinder, radius_m=dist[near] - need + 1.0)
+    a._speculation = spec = dataclasses.replace(spec, cylinder=big)
+    spec.shadow._found["B1"] = big
+    # Another building found on a milestone: unsafe whatever this one is.
+    spec.shadow._found["B2"] = dataclasses.replace(big, center_enu_m=plan.all_milestones_m[other, :2].copy(),
+                                                    radius_m=20.0, name="track-B2")
+    spec.shadow.unsafe.update({near, far, other})  # as if the answer had given them up
+    res = a.step(90.2, vs, confirmed)
+    (sent,) = _missions(res)
+    assert sent.waypoints is spec.shadow.mission and a.mission is sent.waypoints
+    assert a._recoverable == {near, far} and not {near, far} & a.unsafe and other in a.unsafe
+    assert (f"milestones {sorted([near, far])}, given up for the building answered, are safe for the one confirmed"
+            in res.decisions[0].reason)
+
+
+def _without_milestone(s, plan):
+    """(autonomy, vehicle state, milestone): the aircraft on the survey, a milestone ahead taken out
+    of its mission and kept to be taken back, as an answer sent at confirmation leaves it."""
+    a = Autonomy(s, plan)
+    vs, _ = _building_far_ahead(a, s)
+    i = vs.mission_seq - FIRST_WAYPOINT_SEQ
+    ahead = [j for j in range(i + 2, len(a.mission) - 2) if a.mission[j].milestone is not None]
+    j = ahead[len(ahead) // 2]
+    m = a.mission[j].milestone
+    a.mission = a.mission[:j] + a.mission[j + 1:]
+    a._recoverable = {m}
+    return a, vs, m
+
+
+def test_a_milestone_kept_to_be_taken_back_is_amended_back_into_the_tour_after_the_cooldown(parts):
+    """Within the cooldown after the answer nothing happens, nor while a building is being
+    sighted; after it, with no conflict predicted, one global amendment takes the milestone back
+    into the tour, keeping every other milestone."""
+    s, plan = parts
+    a, vs, m = _without_milestone(s, plan)
+    a._last_change_s = 89.5
+    assert a.step(90.0, vs, []).commands == () and a._recoverable == {m}
+    before = {w.milestone for w in a.mission[vs.mission_seq - FIRST_WAYPOINT_SEQ:] if w.milestone is not None}
+    later = VehicleState(91.0, vs.pos_enu_m, vs.vel_enu_mps, vs.airspeed_mps, vs.mission_seq, wind_enu_mps=vs.wind_enu_mps)
+    # A building being sighted far off (a tentative track) is news: the search waits for it.
+    off = _Building(vs.pos_enu_m[:2] + np.array([2000.0, 2000.0]), 20.0, confirmed=False, ident="far")
+    assert a.step(90.9, later, [off]).decisions == () and a._recoverable == {m}
+    res = a.step(91.0, later, [])
+    (cmd,) = _missions(res)
+    d = res.decisions[0]
+    assert d.kind == "global" and f"milestones [{m}]" in d.reason and "take them back" in d.reason
+    after = {w.milestone for w in cmd.waypoints[cmd.current_seq - FIRST_WAYPOINT_SEQ:] if w.milestone is not None}
+    assert after == before | {m}
+    assert not a._recoverable and m not in a.unsafe
+
+
+def test_a_milestone_that_cannot_be_taken_back_is_tried_again_then_counts_unsafe(parts, monkeypatch):
+    """The amendment fails (no route): the current mission stays, and the next conflict does not
+    wait out a cooldown for it (it answered none).  It is tried again 2 and 4 cooldowns later (beside
+    the building the aircraft often reaches no roadmap node at first), not in between; after the
+    third failure the milestone counts unsafe (the tour can complete), as the answer counted it.
+    Waiting for a real amendment's failure it is not tried; once the tour returns it counts unsafe."""
+    import autonomy.core as core
+    from autonomy.errors import PlanningError
+
+    s, plan = parts
+    a, vs, m = _without_milestone(s, plan)
+    tries = []
+
+    def no_route(*args, **kwargs):
+        tries.append(args)
+        raise PlanningError("no route (test)")
+
+    monkeypatch.setattr(core, "replan_route", no_route)
+    mission = a.mission
+
+    def at(t):
+        return VehicleState(t, vs.pos_enu_m, vs.vel_enu_mps, vs.airspeed_mps, vs.mission_seq, wind_enu_mps=vs.wind_enu_mps)
+
+    res = a.step(90.0, at(90.0), [])
+    assert _missions(res) == [] and a.mission is mission and tries
+    assert "amendment failed (no route (test))" in res.decisions[0].reason
+    assert m not in a.unsafe and a._recoverable == {m}
+    assert (a._amend_retry_s, a._amend_failures_in_row, a._last_change_s) == (-np.inf, 0, -np.inf)
+    n = len(tries)
+    wait = a.params.cooldown_s
+    t2, t3 = 90.0 + 2 * wait, 90.0 + 6 * wait  # 2 and 4 cooldowns after the failures
+    assert a.step(t2 - 0.1, at(t2 - 0.1), []).decisions == () and len(tries) == n
+    assert "amendment failed" in a.step(t2, at(t2), []).decisions[0].reason and len(tries) > n
+    assert a.step(t3 - 0.1, at(t3 - 0.1), []).decisions == () and m not in a.unsafe
+    res = a.step(t3, at(t3), [])
+    assert m in a.unsafe and not a._recoverable
+    assert "not taken back (3 amendments failed), counted unsafe" in res.decisions[-1].reason
+    assert a.step(t3 + 5.0, at(t3 + 5.0), []).decisions == ()
+
+    b, vs, m = _without_milestone(s, plan)
+    b._amend_retry_s = 90.5  # a real amendment failed moments ago
+    n = len(tries)
+    assert b.step(90.0, vs, []).decisions == () and len(tries) == n and b._recoverable == {m}
+    b.returning = True
+    res = b.step(90.6, at(90.6), [])
+    assert m in b.unsafe and "not taken back (the tour is returning)" in res.decisions[0].reason and len(tries) == n
 
 
 def test_an_answer_gone_stale_while_the_track_is_tentative_is_made_again(parts):
