@@ -180,8 +180,8 @@ class AutonomyParams:
     speculation_max_age_s: float = 1.5
     speculation_slack_m: float = 1.0  # the answer's flight from the state now may pass a conflict this much closer
     # Milestones an answer sent at confirmation gave up, safe for the building confirmed, are taken
-    # back by an amendment after the cooldown, tried this many times (waits doubling from
-    # cooldown_s: the aircraft beside the building often reaches no roadmap node at first) before
+    # back by an amendment after the cooldown, tried this many times (again after 2, then 4
+    # cooldowns: the aircraft beside the building often reaches no roadmap node at first) before
     # they count unsafe (Autonomy._recover).
     recover_tries: int = 3
     dodge_buffer_extra_m: float = 2.0  # dodges keep d_buff + this (room for tracking error)
@@ -1268,9 +1268,9 @@ class Autonomy:
         """Take the milestones of _recoverable back into the tour: a global amendment from here
         (the milestones in the tour's order before the answer gave them up, as a decision anew
         would have kept them) that keeps every milestone of the tour.  A failed one is tried again
-        (recover_tries in all, the waits doubling from cooldown_s), then they count unsafe, as
-        the answer sent at the building's confirmation counted them; so they do at once once the
-        tour is returning.  Called with no conflict predicted, the cooldown over and no building
+        (recover_tries in all, after 2 and then 4 cooldowns), then they count unsafe, as the
+        answer sent at the building's confirmation counted them, and at once when the tour is
+        returning.  Called with no conflict predicted, the cooldown over and no building
         being sighted (:meth:`_sighting`): the aircraft flies a mission that is safe, this only
         regains coverage."""
         flown = {w.milestone for w in self.mission[i:]}
