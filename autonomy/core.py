@@ -1219,7 +1219,8 @@ class Autonomy:
         safe_again: list[int] = []
         if given_up:
             clear_m = np.atleast_1d(shadow.world().clearance_m(self.plan.all_milestones_m[given_up]))
-            safe_again = [m for m, c in zip(given_up, clear_m) if c >= node_clearance_m(self.scenario)]
+            need_m = node_clearance_m(self.scenario)
+            safe_again = [m for m, c in zip(given_up, clear_m) if c >= need_m]
         if safe_again:
             shadow.unsafe.difference_update(safe_again)
             shadow._recoverable.update(safe_again)
@@ -1279,22 +1280,19 @@ class Autonomy:
         if not back:
             self._recover_failed = (0, -math.inf)
             return StepResult()
-        fails, not_before_s = self._recover_failed
         if self.returning:
             return self._recovery_given_up(now_s, back, "the tour is returning")
+        fails, not_before_s = self._recover_failed
         if now_s < max(not_before_s, self._amend_retry_s):
             return StepResult()
         reason = (f"milestones {back}, given up for a building answered ahead of its confirmation, are safe "
                   "for the building confirmed: amending the global path to take them back")
-        waits = (self._amend_retry_s, self._amend_failures_in_row, self._last_change_s)
+        # It answers no conflict: a failure holds up none (no cooldown, no count towards the far escape).
         res = self._global(now_s, vehicle, i, world, Action.GLOBAL_REPLAN, reason, keep_milestones=True,
-                           extra_milestones=back, order=self._recover_order)
+                           extra_milestones=back, order=self._recover_order, answers_conflict=False)
         if res.commands:
             self._recoverable, self._recover_failed = set(), (0, -math.inf)
             return res
-        # A failed amendment waits out the cooldown and counts towards the far escape: both are for
-        # conflicts, which this search was not; the next conflict is answered as before it.
-        self._amend_retry_s, self._amend_failures_in_row, self._last_change_s = waits
         fails += 1
         if fails >= self.params.recover_tries:
             given_up = self._recovery_given_up(now_s, back, f"{fails} amendments failed")
@@ -1716,7 +1714,8 @@ class Autonomy:
 
     def _global(self, now_s, vehicle, i, world, action, reason, keep_milestones: bool = False,
                 reorder: bool = False, both_ways: bool = False, fence_answer: bool = False,
-                extra_milestones: Sequence[int] = (), order: Sequence[int] = ()) -> StepResult:
+                extra_milestones: Sequence[int] = (), order: Sequence[int] = (),
+                answers_conflict: bool = True) -> StepResult:
         """Amend the rest of the tour (replan_route from the aircraft, or from the entry before it).
         ``keep_milestones``: an amendment that drops a milestone or declares one unsafe counts as
         failed (the fence watch, for a breach predicted within the prediction's error).
@@ -1724,7 +1723,10 @@ class Autonomy:
         ``both_ways``: the amendment's flight is judged both ways at a target straight behind (the
         fence watch, for a breach only the other way gives: else it would amend again at once).
         ``extra_milestones``: milestones the mission no longer flies to that the tour takes back
-        (Autonomy._recover), in ``order`` with the others (the tour's order before they were given up).  ``fence_answer``: the amendment answers a predicted breach (the fence watch).  Otherwise a
+        (Autonomy._recover), in ``order`` with the others (the tour's order before they were given up).
+        ``answers_conflict`` False: a failure neither waits out the cooldown nor counts towards the
+        far escape (a search that only regains coverage, Autonomy._recover).
+        ``fence_answer``: the amendment answers a predicted breach (the fence watch).  Otherwise a
         try that passes every building but leaves the fence no deeper than the current mission
         flown on would is taken when no try keeps inside: it answers what it was made for, and the
         fence watch sees its breach within the horizon as on any mission."""
@@ -1830,9 +1832,10 @@ class Autonomy:
             # on nothing new for that long has flown the validation scenarios safer: 5037 met an
             # aircraft at -0.5 m when dodges went on meanwhile, +1.8 m this way), and even an
             # urgent conflict that bypasses the cooldown does not search again before then.
-            self._amend_retry_s = now_s + self.params.cooldown_s
-            self._amend_failures_in_row += 1
-            self._last_change_s = now_s
+            if answers_conflict:
+                self._amend_retry_s = now_s + self.params.cooldown_s
+                self._amend_failures_in_row += 1
+                self._last_change_s = now_s
             return self._log(now_s, action, f"{reason}; amendment failed ({why}): keeping the current mission", None,
                              {"amendment_failed": why})
         self.unsafe.update(route.unsafe)
