@@ -272,6 +272,9 @@ class _Speculation:
     mission_seq: int  # the item the aircraft flew to then
 
 
+_SET_CURRENT = object()  # a leg origin: where a set-current starts the leg (Autonomy._set_current_origin)
+
+
 def _same_waypoint(a, b, j: int) -> bool:
     """Whether waypoint ``j`` of two missions is the same (position, role, milestone)."""
     return (j < len(a) and j < len(b) and a[j].role == b[j].role and a[j].milestone == b[j].milestone
@@ -904,18 +907,19 @@ class Autonomy:
         cmd = self._set_mission(wps, current, min(current, hold_seq), "hold circle moved clear of a found building")
         return self._command(now_s, Action.CONTINUE, cmd.reason, cmd)
 
-    def _set_current_origin(self, vehicle: VehicleState, i: int, new_mission):
+    def _set_current_origin(self, vehicle: VehicleState, i: int, new_mission, flying_i: int | None = None):
         """Where the L1 leg to ``new_mission[i]`` starts once that mission is set current at index i.
 
         ArduPlane's set_next_WP on a set-current keeps cross-tracking: the new leg runs from the
-        waypoint the autopilot was flying to (the current mission's item i), not from where the
-        aircraft is, and its altitude slopes from that waypoint's altitude; only when the aircraft
-        is already past the new waypoint along that line does it start from here (None).
-        Predicting the new leg from the aircraft's position instead is tens of metres wrong
-        within seconds when the old target lies off the new course."""
-        if i >= len(self.mission) or i >= len(new_mission):
+        waypoint the autopilot was flying to (the current mission's item ``flying_i``, by default
+        i), not from where the aircraft is, and its altitude slopes from that waypoint's altitude;
+        only when the aircraft is already past the new waypoint along that line does it start from
+        here (None).  Predicting the new leg from the aircraft's position instead is tens of
+        metres wrong within seconds when the old target lies off the new course."""
+        flying_i = i if flying_i is None else flying_i
+        if flying_i >= len(self.mission) or i >= len(new_mission):
             return None
-        old = self.mission[i].pos_enu_m
+        old = self.mission[flying_i].pos_enu_m
         # The navigator's own test (1 also when the same target is set again: restarted from here).
         past = _line_path_proportion(old, new_mission[i].pos_enu_m, vehicle.pos_enu_m) >= 1.0
         return None if past else np.asarray(old, float).copy()
@@ -974,15 +978,17 @@ class Autonomy:
         return tuple(sorted(out, key=lambda c: c.t_s))
 
     def _flight_conflicts(self, vehicle: VehicleState, i: int, new_mission, world: World, moving,
-                          both_ways: bool = False):
+                          both_ways: bool = False, leg_origin=_SET_CURRENT):
         """(conflicts, how far [m] beyond the fence) on the predicted flight of ``new_mission`` set
-        current at index i; ``both_ways``: on either flight when it meets a target straight behind
-        (PredictedTrack.other_way)."""
+        current at index i, its leg starting at ``leg_origin`` [m, ENU] (None: from here; by
+        default where the set-current starts it, :meth:`_set_current_origin`); ``both_ways``: on
+        either flight when it meets a target straight behind (PredictedTrack.other_way)."""
         fence = self.scenario.fence
         bad: tuple = ()
         beyond = 0.0
-        for tr in self._predict(vehicle, new_mission[i:], self._set_current_origin(vehicle, i, new_mission),
-                                both_ways=both_ways).both_ways():
+        if leg_origin is _SET_CURRENT:
+            leg_origin = self._set_current_origin(vehicle, i, new_mission)
+        for tr in self._predict(vehicle, new_mission[i:], leg_origin, both_ways=both_ways).both_ways():
             out = float(edge_breaches_m(fence.polygon_enu_m, self._from_entry(tr, new_mission, i)).max(initial=0.0))
             if out <= 0.0 and self.params.fence_margin_m > 0.0:
                 here = float(fence.distance_to_edge_m(vehicle.pos_enu_m[:2])) if bool(fence.contains_xy(vehicle.pos_enu_m[:2])) else 0.0
@@ -1189,15 +1195,27 @@ class Autonomy:
             return None, False, "the track moved out of the building answered"
         sets = [c for c in spec.result.commands if isinstance(c, SetMission)]
         commands = spec.result.commands
+        flying_i = None  # the item the autopilot flies to, when the answer is set current before it
         if vehicle.mission_seq != spec.mission_seq:
-            # Items passed meanwhile (a turn polygon's points lie 20-30 m apart): sent only when the
-            # answer leaves them as they were, made current from the item flown to now.  Found while
-            # the track is still tentative, the step answers it again from here (Autonomy.step).
-            passed = range(spec.mission_seq - FIRST_WAYPOINT_SEQ, vehicle.mission_seq - FIRST_WAYPOINT_SEQ)
-            if (vehicle.mission_seq < spec.mission_seq or len(sets) != len(commands) or not sets
-                    or not all(_same_waypoint(sets[-1].waypoints, self.mission, j) for j in passed)):
+            # Items passed meanwhile (a turn polygon's points lie 20-30 m apart; at the SITL's 3x, 2-3
+            # of 50 answers in the latency bench).  An answer that leaves them as they were is made
+            # current from the item flown to now.  One that changed some is made current at its
+            # first item ahead of the aircraft (:meth:`_rebase`): its flight from this state, from
+            # the leg ArduPlane starts, is judged below as any answer's is.  Making it again would hold the confirmation up 40-70 ms, deciding anew 100-300 ms.
+            # Refused, the step answers the track again from here while it is tentative
+            # (Autonomy.step).
+            if vehicle.mission_seq < spec.mission_seq or len(sets) != len(commands) or not sets:
                 return None, False, "stale: the answer changes an item passed since"
-            commands = tuple(dataclasses.replace(c, current_seq=max(c.current_seq, vehicle.mission_seq)) for c in commands)
+            passed = range(spec.mission_seq - FIRST_WAYPOINT_SEQ, vehicle.mission_seq - FIRST_WAYPOINT_SEQ)
+            changed = next((j for j in passed if not _same_waypoint(sets[-1].waypoints, self.mission, j)), None)
+            current_seq = vehicle.mission_seq
+            if changed is not None:
+                k = self._rebase(vehicle, sets[-1], changed)
+                if isinstance(k, str):
+                    return None, False, f"stale: the answer changes an item passed since ({k})"
+                flying_i, current_seq = vehicle.mission_seq - FIRST_WAYPOINT_SEQ, FIRST_WAYPOINT_SEQ + k
+            commands = tuple(dataclasses.replace(c, current_seq=current_seq if flying_i is not None
+                                                 else max(c.current_seq, current_seq)) for c in commands)
             sets = list(commands)
         if not t.confirmed:
             return None, True, ""
@@ -1230,7 +1248,7 @@ class Autonomy:
         if sets:
             # Set current now, from here: its leg, and its flight judged again from this state.
             i = sets[-1].current_seq - FIRST_WAYPOINT_SEQ
-            origin = self._set_current_origin(vehicle, i, shadow.mission)
+            origin = self._set_current_origin(vehicle, i, shadow.mission, flying_i)
             shadow._origin = (sets[-1].current_seq,
                               origin if origin is not None else np.asarray(vehicle.pos_enu_m, float).copy())
             shadow._track_cache = None
@@ -1238,7 +1256,9 @@ class Autonomy:
             # test is not a dodge's margin; a hold moved clear may still leave a conflict to the
             # next step) and the fence watch judges the mission flown at every step: what the
             # older state can have hidden is a building met closer, or one not met then.
-            now_m = shadow._closest_misses_m(vehicle, i, moving)
+            # Set current before the item flown, the leg starts at that item (ArduPlane cross-tracks
+            # from its target), not where the answer was judged from when made.
+            now_m = shadow._closest_misses_m(vehicle, i, moving, origin if flying_i is not None else _SET_CURRENT)
             if any(m < spec.misses_m.get(k, math.inf) - self.params.speculation_slack_m for k, m in now_m.items()):
                 return None, False, "its flight from the state now meets an obstacle closer"
         if commands:
@@ -1246,6 +1266,8 @@ class Autonomy:
         if shadow._amend_retry_s >= spec.made_s:
             shadow._amend_retry_s += age
         note = f" (answered {age:.2f} s ahead, at the building's first sightings)"
+        if flying_i is not None:
+            note += "; items it changed were passed since: set current at its first item ahead"
         if safe_again:
             note += f"; milestones {safe_again}, given up for the building answered, are safe for the one confirmed: taken back after the cooldown"
         decisions = tuple(dataclasses.replace(d, t_s=now_s, reason=d.reason + note) for d in spec.result.decisions)
@@ -1258,6 +1280,31 @@ class Autonomy:
         self._vehicle = vehicle
         self._speculation = None
         return StepResult(commands, decisions), False, "sent"
+
+    def _rebase(self, vehicle: VehicleState, cmd: SetMission, changed: int) -> int | str:
+        """Where to set current an answer that changed items from index ``changed`` on, which the
+        aircraft has passed since the answer was made: the index of its first item from ``changed``
+        on that lies ahead of the aircraft, beyond the acceptance radius (the items before it lay
+        between the aircraft then and where it flies now: a dodge's turn points are sampled from
+        the position it was made at).  Or why it cannot: a milestone or a dodge point would be
+        skipped, a milestone passed since would be flown back to (one the answer changed), or one
+        of the answer's items before the item flown would count visited (:meth:`_progress`)."""
+        flying_i = vehicle.mission_seq - FIRST_WAYPOINT_SEQ
+        if any(w.milestone is not None for w in self.mission[changed:flying_i]):
+            return "a milestone passed"
+        pos = np.asarray(vehicle.pos_enu_m, float)[:2]
+        ground = np.asarray(vehicle.vel_enu_mps, float)[:2]
+        radius_m = self.scenario.uav.wp_radius_m
+        for k in range(changed, len(cmd.waypoints)):
+            w = cmd.waypoints[k]
+            to_item = np.asarray(w.pos_enu_m, float)[:2] - pos
+            if float(np.hypot(*to_item)) > radius_m and float(to_item @ ground) > 0.0:
+                if any(v.milestone is not None for v in cmd.waypoints[k:flying_i]):
+                    return "a milestone before the item flown"
+                return k
+            if w.milestone is not None or w.role in ("dodge", "hold"):
+                return f"its {w.role} item {k} is not ahead"
+        return "no item of it ahead"
 
     def _sighting(self, tracks) -> bool:
         """Whether a building not found yet is being sighted (a tentative track, maybe answered
@@ -1313,10 +1360,12 @@ class Autonomy:
             self._speculated.pop(self._speculation.track_id, None)
             self._speculation = None
 
-    def _closest_misses_m(self, vehicle: VehicleState, i: int, moving) -> dict:
+    def _closest_misses_m(self, vehicle: VehicleState, i: int, moving, leg_origin=_SET_CURRENT) -> dict:
         """Obstacle id -> the closest miss [m] of its conflicts on the predicted flight of this
-        autonomy's mission set current at index i (both ways at a target straight behind)."""
-        bad, _ = self._flight_conflicts(vehicle, i, self.mission, self.world(), moving, both_ways=True)
+        autonomy's mission set current at index i (both ways at a target straight behind), its leg
+        starting at ``leg_origin`` (:meth:`_flight_conflicts`)."""
+        bad, _ = self._flight_conflicts(vehicle, i, self.mission, self.world(), moving, both_ways=True,
+                                        leg_origin=leg_origin)
         misses: dict = {}
         for c in bad:
             misses[c.obstacle_id] = min(misses.get(c.obstacle_id, math.inf), c.miss_distance_m)

@@ -6,6 +6,7 @@ anew.  Either way only confirmed tracks are acted on.  Milestones the answer gav
 building confirmed leaves safe are taken back by an amendment after the cooldown.
 """
 
+import dataclasses
 from types import SimpleNamespace
 
 import numpy as np
@@ -211,8 +212,8 @@ def test_a_tentative_track_alone_changes_nothing_on_the_autonomy(parts):
 
 def test_items_passed_meanwhile_are_kept_only_when_the_answer_leaves_them_as_they_were(parts, monkeypatch):
     """The aircraft passed items between the first sighting and the confirmation: the answer is
-    sent, made current from the item flown to now, when it keeps every item passed as it was;
-    one that changed an item passed since is decided anew (it could send the aircraft back)."""
+    sent, made current from the item flown to now, when it keeps every item passed as it was.
+    With the autopilot flying an item before the one the answer was made at, it is decided anew."""
     from autonomy.core import _same_waypoint
 
     s, plan = parts
@@ -236,8 +237,87 @@ def test_items_passed_meanwhile_are_kept_only_when_the_answer_leaves_them_as_the
         assert sent.waypoints is made.waypoints and a.mission is made.waypoints
     b = Autonomy(s, plan)
     b.step(90.0, vs, [_Building(xy, 25.0, confirmed=False)])
-    assert b._adopted(b._speculation, 90.2, flown_to(FIRST_WAYPOINT_SEQ + j0 + 1), confirmed)[2] == \
-        "stale: the answer changes an item passed since"
+    assert b._adopted(b._speculation, 90.2, flown_to(vs.mission_seq - 1), confirmed)[2] == \
+        "stale: the answer changes an item passed since"  # the autopilot flies an item before it
+
+
+def _answer_changing_the_item_flown(s, plan, ahead_m=250.0, frac=0.3):
+    """(autonomy with its answer made ahead, the vehicle then, the building's xy, i): a building
+    ``ahead_m`` along the tour from an aircraft ``frac`` of the way along the leg to mission[i],
+    whose answer changes mission[i] itself (the first such leg of the tour)."""
+    a0 = Autonomy(s, plan)
+    pts_all = np.array([w.pos_enu_m for w in a0.mission])
+    for i in range(a0.entry_seq - FIRST_WAYPOINT_SEQ + 2, len(a0.mission) - 4):
+        if a0.mission[i].milestone is not None:
+            continue
+        d = pts_all[i] - pts_all[i - 1]
+        pos = pts_all[i - 1] + frac * d
+        pts = np.vstack([pos, pts_all[i:]])
+        seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        cum = np.concatenate([[0.0], np.cumsum(seg)])
+        k = int(np.searchsorted(cum, ahead_m))
+        xy = (pts[k - 1] + (ahead_m - cum[k - 1]) * (pts[k] - pts[k - 1]) / seg[k - 1])[:2]
+        vs = VehicleState(90.0, pos, 30.0 * d / np.linalg.norm(d), 30.0, FIRST_WAYPOINT_SEQ + i,
+                          wind_enu_mps=s.wind.velocity_enu_mps)
+        a = Autonomy(s, plan)
+        a.step(90.0, vs, [_Building(xy, 25.0, confirmed=False)])
+        if a._speculation is None or not a._speculation.result.commands:
+            continue
+        (cmd,) = a._speculation.result.commands
+        if cmd.current_seq == vs.mission_seq and cmd.waypoints[i].pos_enu_m.tolist() != a.mission[i].pos_enu_m.tolist():
+            return a, vs, xy, i
+    raise AssertionError("no leg of the tour fits")
+
+
+def test_an_answer_that_changed_items_passed_since_is_set_current_at_its_first_item_ahead(parts):
+    """The answer (made 250 m short of the building) changed the item the aircraft flew to, and
+    the aircraft has passed that item since (a turn polygon's points lie 20-30 m apart): it is
+    sent as made, set current at its first item ahead of the aircraft, its predicted flight
+    judged from the leg ArduPlane flies then (from the item flown to).  With the aircraft beyond
+    every item up to the answer's dodge point or first milestone, it is decided anew (it would
+    turn the aircraft round); so it is when a milestone was passed, or one of the answer's items
+    before the item flown would count visited."""
+    s, plan = parts
+    a, vs, xy, i = _answer_changing_the_item_flown(s, plan)
+    confirmed = [_Building(xy, 25.0, confirmed=True, sigma_m=0.6)]
+    (made,) = a._speculation.result.commands
+    w0, w1 = a.mission[i].pos_enu_m, a.mission[i + 1].pos_enu_m
+    u = (w1 - w0) / np.linalg.norm(w1 - w0)
+
+    def at(seq, pos, vel=30.0 * u):
+        return VehicleState(90.2, np.asarray(pos, float), vel, 30.0, seq, wind_enu_mps=vs.wind_enu_mps)
+
+    now = at(FIRST_WAYPOINT_SEQ + i + 1, w0 + 3.0 * u)  # just past the item flown then
+    res = a.step(90.2, now, confirmed)
+    (sent,) = _missions(res)
+    assert sent.waypoints is made.waypoints and a.mission is made.waypoints
+    k = sent.current_seq - FIRST_WAYPOINT_SEQ
+    ahead = [(w.pos_enu_m[:2] - now.pos_enu_m[:2]) @ now.vel_enu_mps[:2] > 0 for w in made.waypoints]
+    assert k >= i and ahead[k] and not any(ahead[i:k])  # its first item ahead, from the one changed
+    assert all(w.milestone is None and w.role != "dodge" for w in made.waypoints[i:k])
+    assert "passed since: set current at its first item ahead" in res.decisions[0].reason
+    origin = a._origin[1]  # ArduPlane's leg: from the item it flew to, or from here once past the new one
+    assert a._origin[0] == sent.current_seq
+    assert np.allclose(origin, w1) or np.allclose(origin, now.pos_enu_m)
+
+    # Beyond every item up to its dodge point or first milestone: decided anew.
+    b, vs_b, _, _ = _answer_changing_the_item_flown(s, plan)
+    stop = next(j for j, w in enumerate(made.waypoints) if j >= i and (w.milestone is not None or w.role == "dodge"))
+    on = made.waypoints[stop].pos_enu_m - made.waypoints[i].pos_enu_m
+    on = on / np.linalg.norm(on) if stop > i else u  # on along the answer, 60 m past that item
+    beyond = at(FIRST_WAYPOINT_SEQ + i + 1, made.waypoints[stop].pos_enu_m + 60.0 * on, 30.0 * on)
+    why = b._adopted(b._speculation, 90.2, beyond, confirmed)[2]
+    role = "milestone" if made.waypoints[stop].milestone is not None else made.waypoints[stop].role
+    assert why == f"stale: the answer changes an item passed since (its {role} item {stop} is not ahead)"
+
+    # Milestones: one passed among the items the answer changed; one of the answer's own items
+    # before the item flown.
+    c = Autonomy(s, plan)
+    m_old = next(j for j in range(i, len(c.mission)) if c.mission[j].milestone is not None)
+    assert c._rebase(at(FIRST_WAYPOINT_SEQ + m_old + 1, now.pos_enu_m), made, i) == "a milestone passed"
+    m_new = next(j for j in range(k, len(made.waypoints)) if made.waypoints[j].milestone is not None)
+    c.mission = tuple(dataclasses.replace(w, milestone=None) for w in c.mission)  # none passed
+    assert c._rebase(at(FIRST_WAYPOINT_SEQ + m_new + 1, now.pos_enu_m), made, i) == "a milestone before the item flown"
 
 
 def test_an_answer_that_gives_up_milestones_the_confirmed_building_leaves_is_sent_and_they_are_kept(parts):
