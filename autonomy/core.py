@@ -339,6 +339,10 @@ class Autonomy:
         self._last_change_s = -math.inf
         self._amend_retry_s = -math.inf  # a failed amendment is not tried again before this
         self._amend_failures_in_row = 0  # amendments failed since the last mission change
+        # (building track id, until [s]): an amendment answering a building found since the last
+        # mission change failed with no dodge to fall back on; the steps until then still look for
+        # a dodge of it (Autonomy._redodging).
+        self._redodge: tuple[str, float] | None = None
         # Fence watch: (mission it failed on, consecutive failures, not again before) (Autonomy._fence_watch).
         self._fence_watch_failed: tuple = (None, 0, -math.inf, False)  # mission, fails, not before [s], kept milestones
         self._found_at_s = -math.inf  # when the last building not on the map was added
@@ -558,7 +562,8 @@ class Autonomy:
                 if moved is not None:
                     return moved
         cooling = now_s - self._last_change_s < self.params.cooldown_s
-        if cooling and not self._found_since_change and not moving:
+        redodge = self._redodge if self._redodge is not None and now_s < self._redodge[1] else None
+        if cooling and not self._found_since_change and not moving and redodge is None:
             return StepResult()
         world = self.world()
         track = self._predicted(now_s, vehicle, i)
@@ -566,14 +571,18 @@ class Autonomy:
         moved = self._hold_moved_ahead(now_s, vehicle, i, conflicts)
         if moved is not None:
             return moved
+        redo_only = False  # a step that only looks for the dodge of a building whose amendment failed
         if cooling:
             # The cooldown keeps the mission from thrashing, but not against a collision that
             # is about to happen: a building that popped up right ahead, an aircraft closing in;
             # nor against a building first found since the change, which no step has answered
             # yet (news, not a second thought on the same picture).
             c0 = conflicts[0] if conflicts else None
-            if c0 is None or not (self._new_since_change(c0)
-                                  or (c0.t_s <= self.params.urgent_s and c0.miss_distance_m < 0.0)):
+            if c0 is None:
+                return StepResult()
+            answered = self._new_since_change(c0) or (c0.t_s <= self.params.urgent_s and c0.miss_distance_m < 0.0)
+            redo_only = not answered and self._redodging(c0, redodge)
+            if not (answered or redo_only):
                 return StepResult()
         if not conflicts and not cooling:
             watched = self._fence_watch(now_s, vehicle, i, world, track)
@@ -587,6 +596,15 @@ class Autonomy:
         self._decided_on = situation
         dodge_error = dodge if isinstance(dodge, str) else None
         dodge = dodge if isinstance(dodge, tuple) else None
+        if redo_only:
+            # Only the dodge of the building whose amendment failed (Autonomy._redodge): the arbiter
+            # chose the amendment, which waits out the cooldown; its fallback is this dodge.
+            if dodge is None:
+                return StepResult()
+            c0 = conflicts[0]
+            why = (f"the amendment failed: {c0.kind} obstacle predicted {c0.miss_distance_m:.1f} m from the path "
+                   f"in {c0.t_s:.1f} s, a dodge valid now")
+            return self._dodge_command(now_s, i, dodge, why, f"{why}: dodging ({dodge[3]})")
         action, reason = self.arbiter.decide(situation)
         returned_log = ()
         if action is Action.RETURN:
@@ -600,6 +618,7 @@ class Autonomy:
             action, reason = self.arbiter.decide(situation)
             if action is Action.RETURN:
                 return StepResult((), returned_log)
+        news = bool(conflicts) and self._new_since_change(conflicts[0])
         if action in (Action.GLOBAL_REPLAN, Action.SKIP_MILESTONE) and now_s < self._amend_retry_s:
             res = StepResult()  # the last amendment failed moments ago: the dodge or the escape below, if any
         else:
@@ -615,7 +634,20 @@ class Autonomy:
         if not res.commands and conflicts and action in (Action.GLOBAL_REPLAN, Action.SKIP_MILESTONE):
             extra = self._escape_after_failure(now_s, vehicle, i, world, moving, conflicts[0], situation, res)
             res = StepResult(res.commands + extra.commands, res.decisions + extra.decisions)
+        if not res.commands and news and conflicts[0].kind == "static" and any("amendment_failed" in d.detail for d in res.decisions):
+            # A building just found, its amendment failed and no dodge of it was valid from here (the
+            # aircraft beside it often reaches no roadmap node, and a dodge's validation fails on a
+            # turn it is in).  The amendment waits out the cooldown; the dodge, 10-30 ms, is looked
+            # for again at every step until then instead of the aircraft flying on at the building
+            # for the whole cooldown (the latency bench: 0.5 s at 3x, 1.35 s at 1x, before a dodge
+            # the step after it found valid).
+            self._redodge = (str(conflicts[0].obstacle_id), now_s + self.params.cooldown_s)
         return StepResult(res.commands, returned_log + res.decisions) if returned_log else res
+
+    @staticmethod
+    def _redodging(c, redodge) -> bool:
+        """Whether conflict ``c`` is with the building whose amendment failed (Autonomy._redodge)."""
+        return redodge is not None and c.kind == "static" and str(c.obstacle_id) == redodge[0]
 
     @staticmethod
     def _moving(tracks) -> list[MovingObstacle]:
@@ -2014,6 +2046,7 @@ class Autonomy:
 
     def _command(self, now_s, action: Action, reason, cmd, detail=None) -> StepResult:
         self._last_change_s = now_s
+        self._redodge = None  # a change made: the cooldown holds second thoughts again
         res = self._log(now_s, action, reason, cmd, detail)
         return res
 

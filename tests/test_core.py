@@ -382,6 +382,65 @@ def test_a_building_first_found_within_the_cooldown_is_answered_at_once(autonomy
     assert [c for c in res.commands if isinstance(c, SetMission)], [d.reason for d in res.decisions]
 
 
+def test_a_building_whose_amendment_failed_with_no_dodge_is_dodged_once_a_dodge_is_valid(autonomy_parts, monkeypatch):
+    """A building just found: the amendment fails and no dodge of it is valid from here.  The
+    amendment waits out the cooldown, but the dodge is looked for again at every step meanwhile
+    and flown the first step it is valid (the latency bench: the aircraft flew on at the building
+    for the whole cooldown, 1.35 s at 1x, before that dodge).  Only the dodge: no amendment is
+    tried before the cooldown is over, and with no dodge valid the window passes as before."""
+    import autonomy.core as core
+    from autonomy.errors import PlanningError
+
+    s, plan = autonomy_parts
+    searches = []
+
+    def no_route(*a, **kw):
+        searches.append(1)
+        raise PlanningError("no flyable path (test)")
+
+    monkeypatch.setattr(core, "replan_route", no_route)
+    real_dodge = Autonomy._try_dodge
+    valid_from = {"t": math.inf}
+
+    def dodge_valid_later(self, vehicle, *rest):
+        return real_dodge(self, vehicle, *rest) if vehicle.t_s >= valid_from["t"] else "no valid dodge (test)"
+
+    monkeypatch.setattr(Autonomy, "_try_dodge", dodge_valid_later)
+    for later_s in (0.3, math.inf):
+        a = Autonomy(s, plan)
+        vs, xy = _building_far_ahead(a, s)
+        searches.clear()
+        valid_from["t"] = 90.0 + later_s
+
+        def at(t):
+            return VehicleState(t, vs.pos_enu_m, vs.vel_enu_mps, vs.airspeed_mps, vs.mission_seq, wind_enu_mps=vs.wind_enu_mps)
+
+        first = a.step(90.0, at(90.0), [_BuildingTrack("B1", xy, 25.0)])
+        assert first.commands == () and any("amendment_failed" in d.detail for d in first.decisions)
+        assert searches and a._redodge == ("track-B1", 90.0 + a.params.cooldown_s)
+        n = len(searches)
+        sent = None
+        for k in range(1, int(a.params.cooldown_s / 0.1)):
+            res = a.step(90.0 + 0.1 * k, at(90.0 + 0.1 * k), [_BuildingTrack("B1", xy, 25.0)])
+            assert len(searches) == n  # the amendment waits out the cooldown
+            if res.commands:
+                sent = (90.0 + 0.1 * k, res)
+                break
+            assert res.decisions == ()
+        if later_s == math.inf:
+            assert sent is None
+            res = a.step(90.0 + a.params.cooldown_s + 0.05, at(90.0 + a.params.cooldown_s + 0.05),
+                         [_BuildingTrack("B1", xy, 25.0)])
+            assert len(searches) > n  # the cooldown over: the amendment is tried again
+        else:
+            t, res = sent
+            assert t == pytest.approx(90.3)
+            (cmd,) = [c for c in res.commands if isinstance(c, SetMission)]
+            assert res.decisions[0].action in ("dodge_yaw", "dodge_pitch")
+            assert "the amendment failed" in res.decisions[0].reason and "a dodge valid now" in res.decisions[0].reason
+            assert a._redodge is None and a._last_change_s == t
+
+
 def _heading_out_of_the_fence(a, s, edge: int, inside_m: float):
     """The aircraft ``inside_m`` inside the middle of fence edge ``edge``, flying straight out of the
     fence, its current waypoint 250 m back inside (a mission it cannot turn onto in time)."""
