@@ -81,6 +81,10 @@ MISSION_FILE = "mission.json"
 STOP_BUDGET_S = 4.5  # SIGTERM -> exit [s]: the clean stop, or a forced one with a stack dump
 TRACKS_HZ = 2.0  # uav/<id>/tracks rate (while subscribed)
 DEAD_RECKON_MAX_S = 1.0  # a position sample older than this [s of flight] is not carried further
+# The coverage sweep's rate [Hz of flight] (no faster than loop_hz): a 0.2 s chord of a 50 m turn
+# lies 0.09 m inside its arc, and each sweep costs a wakeup of the loop, a geodetic conversion
+# and the raster's update, 0.3-0.4 ms of CPU cold (the CPU bench: 0.55% of a core at 10 Hz).
+COVERAGE_HZ = 5.0
 TICK_FAILURES_FAILSAFE = 3  # autonomy ticks failing in a row before the daemon_loss failsafe applies
 # A mission change taking longer than this [s] is told as a warning: on a clean link it takes
 # tens of ms, and the flight was measured safe with commands landing 0.6 s late (tests/
@@ -278,6 +282,7 @@ class Daemon:
         self._reattached = False
         self._mission_record = None  # (last_good, pending) the previous run left in MISSION_FILE
         self._last_pos: np.ndarray | None = None
+        self._last_radius_m = 0.0  # the camera footprint's radius at _last_pos [m]
         self._last_saved = None
         self.raster = CoverageRaster.for_fence(self.scenario.fence, 5.0)
         self.state_dir = Path(config.state_dir)
@@ -1172,7 +1177,7 @@ class Daemon:
         interrupted one; swept only after such a wait, its seconds of flight counted as one
         straight chord, not the arc a turn flies.  From the survey entry on, which the tick judges
         (:meth:`_judge_entry`)."""
-        period = 1.0 / self.cfg.loop_hz
+        period = 1.0 / min(self.cfg.loop_hz, COVERAGE_HZ * self.cfg.clock_scale)
         failures = 0
         while True:
             await asyncio.sleep(period)
@@ -1205,9 +1210,11 @@ class Daemon:
         """Coverage from the last position to ``pos_enu_m`` [m, ENU], once the survey entry is passed."""
         p = np.asarray(pos_enu_m, float)
         if self._entered and self._last_pos is not None:
-            cam = self.scenario.camera
-            r0, r1 = (float(cam.footprint_radius_m(np.array([max(0.0, z)]))[0]) for z in (self._last_pos[2], p[2]))
-            self.raster.sweep(self._last_pos, p, r0, r1)
+            r1 = float(self.scenario.camera.footprint_radius_m(np.array([max(0.0, p[2])]))[0])
+            self.raster.sweep(self._last_pos, p, self._last_radius_m, r1)
+            self._last_radius_m = r1
+        else:
+            self._last_radius_m = float(self.scenario.camera.footprint_radius_m(np.array([max(0.0, p[2])]))[0])
         self._last_pos = p
 
     # -- commands -----------------------------------------------------------------------------

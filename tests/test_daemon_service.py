@@ -571,7 +571,7 @@ async def test_a_change_whose_final_ack_is_lost_is_done_and_its_slowness_told(ru
 
 async def test_the_coverage_is_swept_while_the_tick_awaits_a_slow_mission_change(running):
     """A change the autonomy step commands holds its tick for as long as the change takes (here a
-    lost final MISSION_ACK: seconds); the camera's coverage is still swept meanwhile, at the loop's
+    lost final MISSION_ACK: seconds); the camera's coverage is still swept meanwhile, at its own
     rate, not as one chord from before the change to after it."""
     from autonomy.core import SetMission, StepResult
 
@@ -605,8 +605,10 @@ async def test_the_coverage_is_swept_while_the_tick_awaits_a_slow_mission_change
     took_s = time.monotonic() - t0
     assert d.loop_ticks in (ticks, ticks + 1)  # the tick awaited the change
     assert took_s > 1.0
-    # Swept at the loop's rate (10 Hz) as the aircraft flew, not once after the change.
-    assert len(swept) >= 0.5 * took_s * d.cfg.loop_hz, (len(swept), took_s)
+    # Swept at its rate (5 Hz of flight) as the aircraft flew, not once after the change.
+    from daemon.service import COVERAGE_HZ
+
+    assert len(swept) >= 0.5 * took_s * min(d.cfg.loop_hz, COVERAGE_HZ * d.cfg.clock_scale), (len(swept), took_s)
     assert len({p for _, p in swept}) >= 0.5 * len(swept)
     assert d.raster.fraction > fraction0
     await col.told("the mission change took")
