@@ -585,7 +585,7 @@ class Autonomy:
             if not (answered or redo_only):
                 return StepResult()
         if not conflicts and not cooling:
-            watched = self._fence_watch(now_s, vehicle, i, world, track)
+            watched = self._fence_watch(now_s, vehicle, i, world, track, moving)
             if watched is not None:
                 return watched
             if self._recoverable and not self._sighting(tracks):
@@ -689,7 +689,7 @@ class Autonomy:
         cmd = self._set_mission(self.mission, FIRST_WAYPOINT_SEQ, FIRST_WAYPOINT_SEQ, reason)
         return self._command(now_s, Action.DODGE_YAW, reason, cmd)
 
-    def _fence_watch(self, now_s, vehicle, i, world, track) -> StepResult | None:
+    def _fence_watch(self, now_s, vehicle, i, world, track, moving=()) -> StepResult | None:
         """No obstacle in the way, but the current mission's predicted flight leaves the fence within
         the horizon: amend the rest of the tour (the amendment's whole predicted flight is kept
         inside the fence, :meth:`_global`).  ArduPlane answers a breach with its fence action (RTL),
@@ -730,11 +730,56 @@ class Autonomy:
                            keep_milestones=keep_milestones, both_ways=other_only, fence_answer=True)
         if res.commands:
             self._fence_watch_failed = (None, 0, -math.inf, False)
-        else:
-            fails = fails + 1 if failed_on is mission and failed_keeping == keep_milestones else 1
-            wait = self.params.cooldown_s * min(2 ** (fails - 1), self.params.fence_watch_backoff_max)
-            self._fence_watch_failed = (mission, fails, now_s + wait, keep_milestones)
+            return res
+        fails = fails + 1 if failed_on is mission and failed_keeping == keep_milestones else 1
+        wait = self.params.cooldown_s * min(2 ** (fails - 1), self.params.fence_watch_backoff_max)
+        self._fence_watch_failed = (mission, fails, now_s + wait, keep_milestones)
+        if t_out <= self.params.fence_watch_trust_s:
+            # No amendment keeps inside and the breach is near enough to be trusted: ArduPlane's
+            # fence action (RTL) would end the survey there.  One point off the course that the
+            # predicted flight keeps inside is the last answer before flying on out.
+            esc = self._fence_escape(vehicle, i, world, moving, both_ways=other_only)
+            if isinstance(esc, tuple):
+                why = f"predicted flight leaves the fence by {beyond:.1f} m in {t_out:.1f} s, the amendment failed"
+                extra = self._dodge_command(now_s, i, esc, why, f"{why}: escaping ({esc[3]})")
+                if extra.commands:
+                    self._fence_watch_failed = (None, 0, -math.inf, False)
+                return StepResult(res.commands + extra.commands, res.decisions + extra.decisions)
         return res
+
+    def _fence_escape(self, vehicle, i, world, moving, both_ways: bool = False):
+        """The fence watch's last answer: one dodge point off the current course (the escape fan's
+        yaw offsets, smallest first, both sides; a turn at R_min then ``escape_runs_s`` straight,
+        :func:`autonomy.local.turn_then_straight_m`) inserted before item i, the rest of the
+        mission kept, taken when the spliced mission's predicted flight meets no obstacle and keeps
+        inside the fence by its margin (:meth:`_flight_conflicts`; ``both_ways``: on either flight
+        when it meets a target straight behind, as the watch judged the breach).  Returns (insert_at,
+        remove_to, DodgeResult, note) or the one-line reason none exists."""
+        uav = self.scenario.uav
+        pp = self.params
+        speed = max(float(np.linalg.norm(vehicle.vel_enu_mps[:2])), 1.0)
+        p0 = np.asarray(vehicle.pos_enu_m, float)
+        fence = world.fence
+        sides = [self._dodge_side or -1]
+        sides.append(-sides[0])
+        offsets = np.radians(np.array(pp.escape_offsets_deg, float))
+        psi = np.array([vehicle.course_rad + sd * off for off in offsets for sd in sides])
+        runs = np.array(pp.escape_runs_s, float)
+        (x, y, z), _ = turn_then_straight_m(p0, vehicle.course_rad, speed, uav.min_turn_radius_m, psi,
+                                            np.zeros_like(psi), runs, (fence.min_alt_m + 5.0, fence.max_alt_m - 5.0))
+        z = np.broadcast_to(z, x.shape)
+        for k in range(len(psi)):
+            off, sd = offsets[k // len(sides)], sides[k % len(sides)]
+            for r in range(len(runs)):
+                pt = np.array([x[k, r], y[k, r], z[k, r]])
+                if not bool(world.inside(pt)) or float(world.clearance_m(pt)) < self.scenario.planner.planning_clearance_m:
+                    continue
+                res = DodgeResult("ok", "yaw", pt[None, :], float(off), float(np.linalg.norm(pt - p0)), int(sd))
+                bad, beyond = self._flight_conflicts(vehicle, i, self._spliced(i, i, res.points_m), world, moving,
+                                                     both_ways=both_ways)
+                if not bad and beyond <= 0.0:
+                    return (i, i, res, f"escape yaw dodge {math.degrees(off):.0f} deg off course, inside the fence")
+        return "no point off the course keeps the predicted flight inside the fence"
 
     def _fence_watch_keeps_milestones(self, beyond_m: float, t_out_s: float) -> bool:
         """Whether the fence watch's amendment must keep every milestone: a breach deeper than the

@@ -16,7 +16,7 @@
   mission change (:meth:`daemon.vehicle.VehicleLink.set_mission`), a refused
   one ``Autonomy.mission_rejected()`` (the old mission keeps flying); a
   SetSpeed becomes DO_CHANGE_SPEED; every decision is an event;
-* ``coverage``: the camera footprint swept into the coverage raster at 10 Hz
+* ``coverage``: the camera footprint swept into the coverage raster at COVERAGE_HZ (5 Hz)
   from telemetry, whatever the autonomy tick awaits;
 * ``status``: ``uav/<id>/status`` at ``status_hz`` and on change, tracks;
 * ``watchdog``: sd_notify WATCHDOG=1 only while the autonomy loop ticks;

@@ -577,6 +577,26 @@ def test_an_amendment_whose_hold_capture_leaves_the_fence_moves_the_hold():
     assert off.report["fence_breaches"] >= 1
 
 
+def test_a_breach_no_amendment_answers_is_escaped_by_a_point_off_the_course(monkeypatch):
+    """Validation 5080 at 128.8 s: returning to the entry, the mission's predicted flight leaves the
+    fence by 5.5 m in 7.6 s and neither of the fence watch's two amendments finds a route ("no
+    flyable path from the aircraft back to the entry"); the aircraft flew on and left the fence by
+    5.9 m.  Now the fence watch, its amendment failed and the breach within fence_watch_trust_s,
+    inserts one point off the course whose predicted flight keeps inside (Autonomy._fence_escape):
+    no breach.  Without that point the same flight still breaches."""
+    from sitl.scenario_gen import random_scenario
+    from sitl.simulate import SimConfig, run_simulation
+
+    sc = random_scenario(5080)
+    r = run_simulation(sc, config=SimConfig(seed=5080))
+    assert r.report["fence_breaches"] == 0 and r.report["collisions"] == 0 and r.report["completed"]
+    escaped = [d for d in r.autonomy.decisions if d.reason.endswith("inside the fence)")]
+    assert escaped and escaped[0].kind == "local" and "the amendment failed: escaping" in escaped[0].reason
+    monkeypatch.setattr(Autonomy, "_fence_escape", lambda self, *a, **k: "disabled")
+    off = run_simulation(sc, config=SimConfig(seed=5080))
+    assert off.report["fence_breaches"] >= 1
+
+
 def test_a_building_on_the_run_in_outside_the_fence_is_dodged_there():
     """Monte Carlo seed 1004 at 31.9 s: the aircraft, 800 m outside the fence, flies its run-in
     toward the approach point straight at a mapped building (predicted -6 m, 21 s ahead).  The run-in
