@@ -553,13 +553,14 @@ def test_the_fence_watch_keeps_a_random_scenario_inside_the_fence():
 
 
 @pytest.mark.slow
-def test_an_amendment_whose_hold_capture_leaves_the_fence_moves_the_hold():
+def test_an_amendment_whose_hold_capture_leaves_the_fence_moves_the_hold(monkeypatch):
     """Validation scenario 5060: from 100 s the fence watch predicts the aircraft out of the fence
     5.6-7.0 m where it captures the hold, chosen for the tour's original end; every amendment of
     the route ended in the same capture and failed, and the flight breached by 8.8 m.  Now the
     amendment whose only breach is the hold's capture is judged again with other holds for its
-    end (Autonomy._holds_for), and one is flown: no breach.  With no other hold to try, the
-    same flight still breaches."""
+    end (Autonomy._holds_for), and one is flown: no breach.  With no other hold to try, the fence
+    watch's point off the course answers it (Autonomy._fence_escape); with neither, the same
+    flight still breaches."""
     import dataclasses
 
     from autonomy.mdp import configure
@@ -572,11 +573,16 @@ def test_an_amendment_whose_hold_capture_leaves_the_fence_moves_the_hold():
     moved = [d for d in r.autonomy.decisions if "the hold moved for the amended tour's end" in d.reason]
     assert moved and moved[0].kind == "global"
     tuned_sc, arbiter, tuned = configure(sc, tune_planner=True)
-    off = run_simulation(tuned_sc, config=SimConfig(seed=5060), arbiter=arbiter,
-                         params=dataclasses.replace(tuned, amend_hold_candidates=0))
+    no_hold = dataclasses.replace(tuned, amend_hold_candidates=0)
+    escaped = run_simulation(tuned_sc, config=SimConfig(seed=5060), arbiter=arbiter, params=no_hold)
+    assert escaped.report["fence_breaches"] == 0
+    assert any(d.reason.endswith("inside the fence)") for d in escaped.autonomy.decisions)
+    monkeypatch.setattr(Autonomy, "_fence_escape", lambda self, *a, **k: "disabled")
+    off = run_simulation(tuned_sc, config=SimConfig(seed=5060), arbiter=arbiter, params=no_hold)
     assert off.report["fence_breaches"] >= 1
 
 
+@pytest.mark.slow
 def test_a_breach_no_amendment_answers_is_escaped_by_a_point_off_the_course(monkeypatch):
     """Validation 5080 at 128.8 s: returning to the entry, the mission's predicted flight leaves the
     fence by 5.5 m in 7.6 s and neither of the fence watch's two amendments finds a route ("no
