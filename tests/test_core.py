@@ -303,21 +303,28 @@ class _AlwaysAmend:
         return (Action.GLOBAL_REPLAN, "amend") if s.conflict else (Action.CONTINUE, "no conflict")
 
 
+def _no_route(monkeypatch, message: str) -> list:
+    """Every route search of an amendment fails with PlanningError(message); the returned list
+    grows by one per search."""
+    import autonomy.core as core
+    from autonomy.errors import PlanningError
+
+    searches = []
+
+    def no_route(*a, **kw):
+        searches.append(1)
+        raise PlanningError(message)
+
+    monkeypatch.setattr(core, "replan_route", no_route)
+    return searches
+
+
 def test_a_failed_amendment_falls_back_to_the_feasible_dodge_and_is_not_retried_at_once(autonomy_parts, monkeypatch):
     """The arbiter wants a global amendment, the roadmap finds none: the feasible dodge is flown
     in the same step (not a cooldown later with the aircraft still heading for the building),
     and a failed amendment is not searched again before the cooldown is over."""
-    import autonomy.core as core
-    from autonomy.errors import PlanningError
-
     s, plan = autonomy_parts
-    calls = []
-
-    def no_route(*a, **k):
-        calls.append(1)
-        raise PlanningError("no route (test)")
-
-    monkeypatch.setattr(core, "replan_route", no_route)
+    calls = _no_route(monkeypatch, "no route (test)")
     a = Autonomy(s, plan, arbiter=_AlwaysAmend())
     legs = [(q, i) for q, i in _legs_with_a_routing_start(a, int(a.entry_seq - FIRST_WAYPOINT_SEQ) + 1) if q - i >= 3]
     q, i = legs[0]
@@ -388,17 +395,8 @@ def test_a_building_whose_amendment_failed_with_no_dodge_is_dodged_once_a_dodge_
     and flown the first step it is valid (the latency bench: the aircraft flew on at the building
     for the whole cooldown, 1.35 s at 1x, before that dodge).  Only the dodge: no amendment is
     tried before the cooldown is over, and with no dodge valid the window passes as before."""
-    import autonomy.core as core
-    from autonomy.errors import PlanningError
-
     s, plan = autonomy_parts
-    searches = []
-
-    def no_route(*a, **kw):
-        searches.append(1)
-        raise PlanningError("no flyable path (test)")
-
-    monkeypatch.setattr(core, "replan_route", no_route)
+    searches = _no_route(monkeypatch, "no flyable path (test)")
     real_dodge = Autonomy._try_dodge
     valid_from = {"t": math.inf}
 
