@@ -755,30 +755,10 @@ class Autonomy:
         inside the fence by its margin (:meth:`_flight_conflicts`; ``both_ways``: on either flight
         when it meets a target straight behind, as the watch judged the breach).  Returns (insert_at,
         remove_to, DodgeResult, note) or the one-line reason none exists."""
-        uav = self.scenario.uav
-        pp = self.params
-        speed = max(float(np.linalg.norm(vehicle.vel_enu_mps[:2])), 1.0)
-        p0 = np.asarray(vehicle.pos_enu_m, float)
-        fence = world.fence
-        sides = [self._dodge_side or -1]
-        sides.append(-sides[0])
-        offsets = np.radians(np.array(pp.escape_offsets_deg, float))
-        psi = np.array([vehicle.course_rad + sd * off for off in offsets for sd in sides])
-        runs = np.array(pp.escape_runs_s, float)
-        (x, y, z), _ = turn_then_straight_m(p0, vehicle.course_rad, speed, uav.min_turn_radius_m, psi,
-                                            np.zeros_like(psi), runs, (fence.min_alt_m + 5.0, fence.max_alt_m - 5.0))
-        z = np.broadcast_to(z, x.shape)
-        for k in range(len(psi)):
-            off, sd = offsets[k // len(sides)], sides[k % len(sides)]
-            for r in range(len(runs)):
-                pt = np.array([x[k, r], y[k, r], z[k, r]])
-                if not bool(world.inside(pt)) or float(world.clearance_m(pt)) < self.scenario.planner.planning_clearance_m:
-                    continue
-                res = DodgeResult("ok", "yaw", pt[None, :], float(off), float(np.linalg.norm(pt - p0)), int(sd))
-                bad, beyond = self._flight_conflicts(vehicle, i, self._spliced(i, i, res.points_m), world, moving,
-                                                     both_ways=both_ways)
-                if not bad and beyond <= 0.0:
-                    return (i, i, res, f"escape yaw dodge {math.degrees(off):.0f} deg off course, inside the fence")
+        tries = [(cd, run_s) for cd in self._yaw_escapes(vehicle) for run_s in self.params.escape_runs_s]
+        found, _ = self._escape_tries(vehicle, i, i, world, moving, tries, both_ways=both_ways)
+        if found is not None:
+            return found[:3] + (found[3] + ", inside the fence",)
         return "no point off the course keeps the predicted flight inside the fence"
 
     def _fence_watch_keeps_milestones(self, beyond_m: float, t_out_s: float) -> bool:
@@ -1677,18 +1657,11 @@ class Autonomy:
         pp = self.params
         speed = max(float(np.linalg.norm(vehicle.vel_enu_mps[:2])), 1.0)
         world = self._dodge_world(vehicle, world)
-        fence = world.fence
-        sides = [self._dodge_side or -1]
-        sides.append(-sides[0])
-        cands = []  # (deviation rad, kind, side, psi_c, gamma_c)
-        for off in (o for o in pp.escape_offsets_deg if not far_ahead or o <= pp.far_escape_max_deg):
-            for sd in sides:
-                cands.append((math.radians(off), "yaw", sd, vehicle.course_rad + sd * math.radians(off), 0.0))
+        cands = self._yaw_escapes(vehicle, pp.far_escape_max_deg if far_ahead else math.inf)
         gam = uav.max_flight_path_angle_rad
         cands.insert(min(2, len(cands)), (gam, "pitch", 0, vehicle.course_rad, gam))
         cands.insert(min(3, len(cands)), (uav.max_descent_angle_rad, "pitch", 0, vehicle.course_rad,
                                           -uav.max_descent_angle_rad))
-        p0 = np.asarray(vehicle.pos_enu_m, float)
         ranked = self._escape_ranked(vehicle, c, cands, speed, moving)
         remove_to = min(max(k, i), len(self.mission) - 1)
         if self._before_entry(vehicle):
@@ -1696,43 +1669,23 @@ class Autonomy:
         current_miss = c.miss_distance_m
         # Within urgent_s a collision the tracker's uncertainty allows is treated as predicted.
         urgent = c.t_s <= pp.urgent_s and self._plausible_miss_m(c, moving) < 0.0
-        best = None  # (miss, insert_at, remove_to, DodgeResult)
         runs = pp.escape_runs_s if c.t_s > pp.urgent_s else (pp.escape_urgent_run_s, *pp.escape_runs_s)
-
-        def fly(subset):
-            nonlocal best
-            for run_s in runs:
-                for dev, kind, sd, psi_c, gamma_c in subset:
-                    (x, y, z), _ = turn_then_straight_m(p0, vehicle.course_rad, speed, uav.min_turn_radius_m,
-                                                        np.array([psi_c]), np.array([gamma_c]), np.array([run_s]),
-                                                        (fence.min_alt_m + 5.0, fence.max_alt_m - 5.0))
-                    pt = np.array([x[0, 0], y[0, 0], z[0, 0]])
-                    if not bool(world.inside(pt)) or float(world.clearance_m(pt)) < self.scenario.planner.planning_clearance_m:
-                        continue
-                    res = DodgeResult("ok", kind, pt[None, :], float(dev), float(np.linalg.norm(pt - p0)), int(sd))
-                    new = self._spliced(i, remove_to, res.points_m)
-                    bad, beyond = self._flight_conflicts(vehicle, i, new, world, moving)
-                    if not bad and beyond <= 0.0:
-                        return (i, remove_to, res, f"escape {kind} dodge {math.degrees(dev):.0f} deg off course")
-                    # Leaving the fence is a breach, not a collision: it costs less than any shortfall
-                    # of the miss, and the candidate still ranks by its miss.
-                    miss = min((b.miss_distance_m for b in bad), default=self.scenario.planner.safety_clearance_m) - 0.1 * beyond
-                    if best is None or miss > best[0]:
-                        best = (miss, i, remove_to, res)
-            return None
-
-        found = fly(ranked)
+        found, best = self._escape_tries(vehicle, i, remove_to, world, moving,
+                                         [(cd, run_s) for run_s in runs for cd in ranked])
         if found is None and (current_miss < 0.0 or urgent):
             # A collision is predicted and the promising few do not fly clear: the whole fan (the
             # cheap ranking knows neither the autopilot's turn nor the other obstacles).
-            found = fly([cd for cd in cands if cd not in ranked])
+            found, rest = self._escape_tries(vehicle, i, remove_to, world, moving,
+                                             [(cd, run_s) for run_s in runs for cd in cands if cd not in ranked])
+            if rest is not None and (best is None or rest[0] > best[0]):
+                best = rest
         if found is not None:
             return found
         # A collision about to happen takes any real improvement; further out, only a clear one.
         gain = pp.escape_min_gain_m if not urgent else pp.escape_min_gain_urgent_m
         if best is not None and best[0] >= current_miss + gain and not far_ahead:
-            miss, a, b, res = best
-            return (a, b, res, f"best-effort {res.kind} dodge {math.degrees(res.delta_angle_rad):.0f} deg off course: "
+            miss, res = best
+            return (i, remove_to, res, f"best-effort {res.kind} dodge {math.degrees(res.delta_angle_rad):.0f} deg off course: "
                                f"predicted miss {miss:.1f} m instead of {current_miss:.1f} m")
         return why + "; no escape off the course flies clear either"
 
@@ -1745,6 +1698,45 @@ class Autonomy:
         if mv is None:
             return float(c.miss_distance_m)
         return float(c.miss_distance_m) - K_SIGMA * float(mv.sigma_h_m(max(float(c.t_closest_s), 0.0)))
+
+    def _yaw_escapes(self, vehicle, max_deg: float = math.inf) -> list:
+        """The escape fan's yaw candidates, (deviation [rad], "yaw", side, course [rad], 0.0) for each
+        of escape_offsets_deg up to ``max_deg``, smallest first, the last dodge's side first."""
+        sides = [self._dodge_side or -1]
+        sides.append(-sides[0])
+        return [(math.radians(off), "yaw", sd, vehicle.course_rad + sd * math.radians(off), 0.0)
+                for off in self.params.escape_offsets_deg if off <= max_deg for sd in sides]
+
+    def _escape_tries(self, vehicle, i, remove_to, world, moving, tries, both_ways: bool = False):
+        """Each ((deviation, kind, side, course, flight-path angle), run [s]) of ``tries`` in turn: one
+        dodge point where a turn at R_min onto that course then ``run`` straight ends
+        (:func:`autonomy.local.turn_then_straight_m`), spliced in place of items i..remove_to, kept
+        when it lies inside the fence with the planning clearance.  Returns (the first whose
+        predicted flight meets no obstacle and keeps inside the fence by its margin, as
+        (insert_at, remove_to, DodgeResult, note), or None; the best of the others as (predicted
+        miss [m], DodgeResult), a breach costing 0.1 m per m, or None)."""
+        uav = self.scenario.uav
+        speed = max(float(np.linalg.norm(vehicle.vel_enu_mps[:2])), 1.0)
+        p0 = np.asarray(vehicle.pos_enu_m, float)
+        band = (world.fence.min_alt_m + 5.0, world.fence.max_alt_m - 5.0)
+        best = None
+        for (dev, kind, sd, psi_c, gamma_c), run_s in tries:
+            (x, y, z), _ = turn_then_straight_m(p0, vehicle.course_rad, speed, uav.min_turn_radius_m,
+                                                np.array([psi_c]), np.array([gamma_c]), np.array([run_s]), band)
+            pt = np.array([x[0, 0], y[0, 0], z[0, 0]])
+            if not bool(world.inside(pt)) or float(world.clearance_m(pt)) < self.scenario.planner.planning_clearance_m:
+                continue
+            res = DodgeResult("ok", kind, pt[None, :], float(dev), float(np.linalg.norm(pt - p0)), int(sd))
+            bad, beyond = self._flight_conflicts(vehicle, i, self._spliced(i, remove_to, res.points_m), world, moving,
+                                                 both_ways=both_ways)
+            if not bad and beyond <= 0.0:
+                return (i, remove_to, res, f"escape {kind} dodge {math.degrees(dev):.0f} deg off course"), best
+            # Leaving the fence is a breach, not a collision: it costs less than any shortfall of
+            # the miss, and the candidate still ranks by its miss.
+            miss = min((b.miss_distance_m for b in bad), default=self.scenario.planner.safety_clearance_m) - 0.1 * beyond
+            if best is None or miss > best[0]:
+                best = (miss, res)
+        return None, best
 
     def _escape_ranked(self, vehicle, c, cands, speed_mps: float, moving):
         """The escape candidates worth the predicted flight (3-5 ms each; all 14 candidates x 2-3

@@ -1209,13 +1209,10 @@ class Daemon:
     def _sweep(self, pos_enu_m: np.ndarray) -> None:
         """Coverage from the last position to ``pos_enu_m`` [m, ENU], once the survey entry is passed."""
         p = np.asarray(pos_enu_m, float)
+        radius_m = float(self.scenario.camera.footprint_radius_m(np.array([max(0.0, p[2])]))[0])
         if self._entered and self._last_pos is not None:
-            r1 = float(self.scenario.camera.footprint_radius_m(np.array([max(0.0, p[2])]))[0])
-            self.raster.sweep(self._last_pos, p, self._last_radius_m, r1)
-            self._last_radius_m = r1
-        else:
-            self._last_radius_m = float(self.scenario.camera.footprint_radius_m(np.array([max(0.0, p[2])]))[0])
-        self._last_pos = p
+            self.raster.sweep(self._last_pos, p, self._last_radius_m, radius_m)
+        self._last_pos, self._last_radius_m = p, radius_m
 
     # -- commands -----------------------------------------------------------------------------
 
