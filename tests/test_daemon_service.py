@@ -443,10 +443,13 @@ async def test_a_refused_speed_change_is_told_and_undone_in_the_autonomy(running
     await async_wait_until(lambda: em.current_index >= 3, 60.0, "past the entry")
     a = d.autonomy
     cruise = a.speed_target_mps
-    a._speed_told(0.75 * cruise)  # as Autonomy._act leaves it when it returns the command
     em.deny_command(178)  # MAV_CMD_DO_CHANGE_SPEED
-    assert await d.apply(SetSpeed(0.75 * cruise, "test")) is False
-    assert a.speed_target_mps == cruise
+    # Under the autonomy lock, as a tick holds it: else a tick in between can see the slow speed
+    # with no conflict, tell cruise again, and the refusal then undoes that one (a flaky 22.5 m/s).
+    async with d._autonomy_lock:
+        a._speed_told(0.75 * cruise)  # as Autonomy._act leaves it when it returns the command
+        assert await d.apply(SetSpeed(0.75 * cruise, "test")) is False
+        assert a.speed_target_mps == cruise
     em.clear_faults()
     await col.told(f"the autonomy predicts the flight at {cruise:.1f} m/s")
 

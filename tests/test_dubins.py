@@ -47,7 +47,9 @@ def _check_chain_geometry(xy_yaw: np.ndarray, ds_h: np.ndarray, radius_m: float)
     # a curve of curvature <= 1/r covering ds has chord in [2r sin(ds/2r), ds]
     assert np.all(chord <= ds_h + 1e-9)
     assert np.all(chord >= 2 * radius_m * np.sin(np.minimum(ds_h / (2 * radius_m), np.pi / 2)) - 1e-7)
-    assert np.all(dyaw * radius_m <= ds_h + 1e-9)
+    # 1e-8 m: a goal 1e-10 rad off the start's heading at the same point gives a 2e-9 m arc sampled
+    # as 1e-9 m (hypothesis, 2026-12-25): float noise a nanometre long, not a tighter turn.
+    assert np.all(dyaw * radius_m <= ds_h + 1e-8)
     # the tangent turns by at most ds / r, and the chord direction lies among the tangents; a
     # chord's direction is known only to (position error) / chord: with the 1e-9 m of the checks
     # above, on a 10 um path 1e-4 rad (the solver's feasibility tolerance reaches ends 1e-10 m off)
@@ -235,6 +237,8 @@ def test_vertical_climb_is_a_helix():
 @given(config4, config4, radius, gamma, st.one_of(st.none(), gamma))
 # Found by hypothesis in a full run: a 10 um path whose goal lies 1e-10 m off the start's heading line.
 @example(start=(-1e-05, 0.0, 0.0, -1e-05), goal=(0.0, 0.0, 0.0, -1e-05), r=4.0, gmax=0.5, gdesc=None)
+# ... and (2026-12-25) a goal at the start, its heading 1e-10 rad off.
+@example(start=(0.0, 0.0, 0.0, 0.0), goal=(0.0, 0.0, 0.0, 1e-10), r=20.0, gmax=0.5, gdesc=None)
 def test_dubins_airplane_invariants(start, goal, r, gmax, gdesc):
     p = dubins_airplane(start, goal, r, gmax, gdesc)
     dz = goal[2] - start[2]
