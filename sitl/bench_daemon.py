@@ -52,6 +52,13 @@ vehicle adapter, with a share of every MAVLink message lost either way: the time
 change takes there is ArduPilot's mission protocol (a lost item costs its 1 s re-request), not
 the daemon's.
 
+**The step's share, in-process** (:func:`bench_step_latency`, ``step-latency``).  The latency
+bench's buildings in the in-process closed loop (``sitl.simulate`` on dtu-paper, its hooks
+``extra_detections`` and ``step_observer``): the wall time of the autonomy steps from the scan
+that confirms a building to the step that commands, with no daemon, link or upload.  20
+flights give ~200 samples in ~1.5 min: a change of the step's decisions is judged on its tail
+(which samples were answered ahead, which decided anew, and why) on one machine, run to run.
+
 **Where a latency sample's step time goes.**  With ``--timings`` each
 ``Autonomy.step`` of the child also records the inclusive wall time of its
 parts (:data:`STEP_PARTS`: the current mission's prediction, conflict
@@ -286,29 +293,36 @@ class _Stack:
 
 
 def _place_ahead(stack: _Stack, ahead_m: float, radius_m: float, avoid_xy: list) -> np.ndarray | None:
-    """A point on the aircraft's predicted flight of its mission (autonomy.predict, from the
-    emulator's state) ``ahead_m`` (or up to 300 m further) ahead, >= radius + 20 m from every
-    mission waypoint, 60 m from the fence edge and 70 m from other buildings.
+    """:func:`point_ahead` on the emulator's aircraft and the mission it flies."""
+    pts, k = stack.mission_enu()
+    pos, vel, airspeed, roll = stack.state_enu()
+    return point_ahead(stack.scenario, pts, k, pos, vel, airspeed, roll, ahead_m, radius_m, avoid_xy)
+
+
+def point_ahead(scenario, pts: np.ndarray, k: int, pos, vel, airspeed_mps: float, roll_rad: float, ahead_m: float,
+                radius_m: float, avoid_xy: list) -> np.ndarray | None:
+    """A point on the aircraft's predicted flight (autonomy.predict, from ``pos`` / ``vel`` [m, m/s
+    ENU], ``airspeed_mps``, ``roll_rad``) of the mission waypoints ``pts`` [m ENU] from index ``k``
+    (the one flown to), ``ahead_m`` (or up to 300 m further) ahead, >= radius + 20 m from every
+    mission waypoint, 60 m from the fence edge and 70 m from ``avoid_xy`` and the scenario's buildings.
 
     On the predicted flight, not on the mission's polyline: L1 guidance cuts the corners by
     tens of metres, and a building on the polyline the aircraft is predicted to pass clear of
     asks for no change (the samples would time the flight toward it, not the reaction)."""
     from autonomy.predict import predict_track
 
-    pts, k = stack.mission_enu()
     if k >= len(pts):
         return None
-    pos, vel, airspeed, roll = stack.state_enu()
-    uav = stack.scenario.uav
+    uav = scenario.uav
     speed = uav.cruise_speed_mps
-    tr = predict_track(uav, stack.scenario.wind.velocity_enu_mps, pos, vel, airspeed, pts[k:],
+    tr = predict_track(uav, scenario.wind.velocity_enu_mps, pos, vel, airspeed_mps, pts[k:],
                        leg_origin_m=pts[k - 1] if k >= 1 else None, horizon_s=(ahead_m + 300.0) / speed + 1.0,
-                       wp_radius_m=uav.wp_radius_m, roll_rad=roll)
+                       wp_radius_m=uav.wp_radius_m, roll_rad=roll_rad)
     track = tr.pos_m[:, :2]
     cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(track, axis=0).T))])
-    fence = stack.scenario.fence
+    fence = scenario.fence
     others = [np.asarray(o, float) for o in avoid_xy]
-    others += [np.asarray(c.center_enu_m, float)[:2] for c in stack.scenario.cylinders]
+    others += [np.asarray(c.center_enu_m, float)[:2] for c in scenario.cylinders]
     for d in np.arange(ahead_m, ahead_m + 300.0, 10.0):
         if d > cum[-1]:
             return None
@@ -547,6 +561,131 @@ def bench_latency(samples: int = 50, per_flight: int = 10, *, speedup: float = 3
         "rows": [{k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()
                   if k not in ("t_pub", "t_ack", "t_cur")} for r in rows],
     }
+
+
+# ---------------------------------------------------------------------------
+# the step's share of the latency, in-process (step-latency)
+# ---------------------------------------------------------------------------
+
+
+class _StepLatencyProbe:
+    """The latency bench's buildings in the in-process closed loop (sitl.simulate): after a quiet
+    spell (no command for ``quiet_s``, drawn per sample), a building is placed ``ahead_m`` ahead on
+    the predicted flight (:func:`point_ahead`) and added to every sensor scan until a command
+    answers it (or ``give_up_s``).  A sample is the wall time of the autonomy steps from the scan
+    that confirms the track (the tracker's confirm_hits-th) to the step that commands."""
+
+    def __init__(self, scenario, *, ahead_m: float, radius_m: float, quiet_s: tuple[float, float], seed: int,
+                 give_up_s: float = 3.0):
+        from sensors.tracker import TrackerParams
+
+        self.scenario, self.ahead_m, self.radius_m = scenario, ahead_m, radius_m
+        self.quiet_s, self.give_up_s = quiet_s, give_up_s
+        self.confirm_hits = TrackerParams().confirm_hits
+        self.rng = np.random.default_rng(seed)
+        self.quiet = float(self.rng.uniform(*quiet_s))
+        self.last_command_s = 0.0
+        self.placed: list[np.ndarray] = []
+        self.active: dict | None = None
+        self.samples: list[dict] = []
+        self.skips: dict[str, int] = {}
+        self.autonomy = None
+
+    def detections(self, t_s, state, autonomy):
+        self.autonomy = autonomy  # (a scan comes before the step of its tick: observe places on its mission)
+        if self.active is None:
+            return ()
+        self.active["scans"] += 1
+        if self.active["scans"] == self.confirm_hits:
+            self.active["confirmed_s"] = t_s
+        return (self.active["detection"],)
+
+    def _skip(self, why: str) -> None:
+        self.skips[why] = self.skips.get(why, 0) + 1
+
+    def observe(self, t_s, vehicle, res, wall_s) -> None:
+        from autonomy.core import FIRST_WAYPOINT_SEQ
+
+        act = self.active
+        if act is not None:
+            act["steps"].append((t_s, wall_s * 1e3, res))
+        if res.commands:
+            self.last_command_s = t_s
+            if act is not None:
+                if "confirmed_s" not in act:
+                    self._skip("change_before_confirmation")
+                else:
+                    after = [(ts, ms, r) for ts, ms, r in act["steps"] if ts >= act["confirmed_s"] - 1e-9]
+                    reasons = [d.reason for d in res.decisions]
+                    self.samples.append({
+                        "t_s": round(act["placed_s"], 2), "step_ms": sum(ms for _, ms, _ in after), "steps": len(after),
+                        "action": res.decisions[-1].action if res.decisions else "?",
+                        "answered_ahead": any("at the building's first sightings" in r for r in reasons),
+                        "reason": reasons[-1] if reasons else ""})
+                self.active = None
+                self.quiet = float(self.rng.uniform(*self.quiet_s))
+            return
+        if act is not None:
+            if t_s - act["placed_s"] > self.give_up_s:
+                self._skip("no_change")
+                self.active = None
+            return
+        autonomy = self.autonomy
+        k = vehicle.mission_seq - FIRST_WAYPOINT_SEQ
+        if t_s - self.last_command_s < self.quiet or vehicle.mission_seq <= autonomy.entry_seq or k >= len(autonomy.mission) - 2:
+            return
+        pts = np.array([w.pos_enu_m for w in autonomy.mission])
+        xy = point_ahead(self.scenario, pts, k, vehicle.pos_enu_m, vehicle.vel_enu_mps, vehicle.airspeed_mps,
+                         vehicle.roll_rad, self.ahead_m, self.radius_m, self.placed)
+        if xy is None:
+            self._skip("no_place")
+            self.last_command_s = t_s  # look again after another quiet spell
+            return
+        from sensors.messages import Detection
+
+        self.placed.append(xy)
+        lat, lon, _ = self.scenario.frame.enu_to_point(np.array([xy[0], xy[1], 0.0]))
+        self.active = {"placed_s": t_s, "scans": 0, "steps": [],
+                       "detection": Detection("cylinder", lat, lon, None, self.radius_m, 400.0, None, 1.0,
+                                              f"b{len(self.placed)}")}
+
+
+def bench_step_latency(flights: int = 6, *, ahead_m: float = 250.0, radius_m: float = 15.0,
+                       quiet_s: tuple[float, float] = (1.5, 4.5), seed: int = 0) -> dict:
+    """The autonomy's share of the latency bench's reaction, in-process and deterministic but for
+    the wall clock: dtu-paper flown in sitl.simulate (sensor seed = flight), the latency bench's
+    buildings placed ahead (:class:`_StepLatencyProbe`); per sample the wall time of the steps
+    from the confirming scan to the commanding one.  No daemon, link or upload: what a change of
+    the step's decisions does to the tail, A/B on one machine, in a minute or two per flight."""
+    from autonomy.scenario import builtin_scenario_path, load_scenario
+    from sitl.simulate import SimConfig, run_simulation
+
+    scenario = load_scenario(builtin_scenario_path("dtu-paper"))
+    rows: list[dict] = []
+    skips: dict[str, int] = {}
+    for f in range(flights):
+        probe = _StepLatencyProbe(scenario, ahead_m=ahead_m, radius_m=radius_m, quiet_s=quiet_s, seed=seed + f)
+
+        run_simulation(scenario, config=SimConfig(seed=seed + f), extra_detections=probe.detections,
+                       step_observer=probe.observe)
+        for r in probe.samples:
+            r["flight"] = f
+        rows.extend(probe.samples)
+        for k, n in probe.skips.items():
+            skips[k] = skips.get(k, 0) + n
+    ms = [r["step_ms"] for r in rows]
+    slow = sorted((r for r in rows if r["step_ms"] > TARGET_LATENCY_MS), key=lambda r: -r["step_ms"])
+    return {"name": "step_latency", "samples": len(rows), "flights": flights, "ahead_m": ahead_m, "radius_m": radius_m,
+            "measured": "wall time of the autonomy steps from the scan confirming the building to the step commanding",
+            **_pcts(ms), "within_50_ms": sum(1 for x in ms if x <= TARGET_LATENCY_MS),
+            "answered_ahead": sum(1 for r in rows if r["answered_ahead"]),
+            "actions": {a: sum(1 for r in rows if r["action"] == a) for a in sorted({r["action"] for r in rows})},
+            "skipped": skips, "over_target": [_rounded(r) for r in slow],
+            "rows": [{k: v for k, v in _rounded(r).items() if k != "reason"} for r in rows]}
+
+
+def _rounded(row: dict) -> dict:
+    return {k: (round(v, 2) if isinstance(v, float) else v) for k, v in row.items()}
 
 
 # ---------------------------------------------------------------------------
@@ -1009,7 +1148,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--child", metavar="CONFIG", help=argparse.SUPPRESS)
     p.add_argument("--timings", help=argparse.SUPPRESS)
     p.add_argument("--profile", help=argparse.SUPPRESS)
-    p.add_argument("what", nargs="?", choices=("latency", "cpu", "both", "link"), default="both")
+    p.add_argument("what", nargs="?", choices=("latency", "cpu", "both", "link", "step-latency"), default="both")
+    p.add_argument("--flights", type=int, default=6, help="step-latency: in-process flights of dtu-paper")
     p.add_argument("--samples", type=int, default=50)
     p.add_argument("--window", type=float, default=60.0)
     p.add_argument("--speedup", type=float, default=3.0)
@@ -1032,6 +1172,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if a.what == "link":
             out["link"] = bench_lossy_link(a.loss, changes=a.samples)
+        if a.what == "step-latency":
+            out["step_latency"] = bench_step_latency(flights=a.flights)
         if a.what in ("latency", "both"):
             out["latency"] = bench_latency(samples=a.samples, speedup=a.speedup, max_flights=a.max_flights,
                                            link_loss=a.link_loss)

@@ -137,8 +137,14 @@ def nav_items(scenario: Scenario, waypoints: tuple[MissionWaypoint, ...], loiter
 
 
 def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbiter=None, config: SimConfig = SimConfig(),
-                   progress=None, params: AutonomyParams | None = None) -> SimResult:
-    """Fly the scenario; ``progress(t_s)`` is called now and then (for a progress bar)."""
+                   progress=None, params: AutonomyParams | None = None, extra_detections=None,
+                   step_observer=None) -> SimResult:
+    """Fly the scenario; ``progress(t_s)`` is called now and then (for a progress bar).
+
+    Probes (``sitl.bench_daemon step-latency``): ``extra_detections(t_s, plane_state, autonomy)``
+    returns detections added to each sensor scan (objects not in the truth, as a bench publishes
+    them); ``step_observer(t_s, vehicle_state, step_result, wall_s)`` sees every autonomy step
+    and the wall time it took."""
     wall0 = time.perf_counter()
     plan_time_s = 0.0
     if arbiter is None:
@@ -202,11 +208,17 @@ def run_simulation(scenario: Scenario, *, plan: GlobalPlan | None = None, arbite
         truth.advance(t, state.pos_enu_m, state.vel_enu_mps)
         if n % sensor_every == 0:
             msg = truth.sense(t, state.pos_enu_m)
-            tracks = tracker.update(msg.stamp_s, msg.detections)
+            dets = msg.detections
+            if extra_detections is not None:
+                dets = tuple(dets) + tuple(extra_detections(t, state, autonomy))
+            tracks = tracker.update(msg.stamp_s, dets)
         if n % autonomy_every == 0 and pending is None:
             vs = VehicleState(t, state.pos_enu_m, state.vel_enu_mps, state.airspeed_mps, nav.current_index,
                               wind_enu_mps=wind_estimate, roll_rad=state.roll_rad)
+            wall_step0 = time.perf_counter()
             res = autonomy.step(t, vs, tracks)  # every live track, as the daemon passes them
+            if step_observer is not None:
+                step_observer(t, vs, res, time.perf_counter() - wall_step0)
             if res.commands:
                 pending = (n + latency_steps, t, res.commands)
             if progress is not None and n % (autonomy_every * 50) == 0:

@@ -40,3 +40,25 @@ def test_cpu_runs_and_reports():
             "ok"} <= set(r)
     assert 0.0 < r["cpu_fraction"] < 2.0 and r["scans_published"] >= 20
     assert r["daemon_status"].get("state") == "flying"
+
+
+@pytest.mark.slow
+def test_step_latency_probe_runs_and_reports():
+    """The in-process probe (no daemon): the latency bench's buildings placed ahead in sitl.simulate.
+    Every sample is answered by a command after the confirming scan; one answered ahead is sent by
+    the confirming step itself."""
+    from sitl.bench_daemon import TARGET_LATENCY_MS, bench_step_latency
+
+    r = bench_step_latency(flights=1)
+    assert {"samples", "p50_ms", "p99_ms", "max_ms", "within_50_ms", "answered_ahead", "actions", "skipped",
+            "over_target"} <= set(r)
+    assert r["samples"] >= 3
+    assert sum(r["actions"].values()) == r["samples"] and r["within_50_ms"] <= r["samples"]
+    assert all(a in ("dodge_yaw", "dodge_pitch", "global_replan", "skip_milestone", "slow_down") for a in r["actions"])
+    assert r["max_ms"] >= r["p99_ms"] >= r["p50_ms"] > 0.0
+    assert len(r["over_target"]) == r["samples"] - r["within_50_ms"]
+    assert all(row["step_ms"] > TARGET_LATENCY_MS for row in r["over_target"])
+    assert len(r["rows"]) == r["samples"] and sum(row["answered_ahead"] for row in r["rows"]) == r["answered_ahead"]
+    for row in r["rows"]:
+        assert row["steps"] >= 1 and row["step_ms"] > 0.0
+        assert not row["answered_ahead"] or row["steps"] == 1
