@@ -179,6 +179,11 @@ class AutonomyParams:
     speculation_margin_sigmas: float = 0.5
     speculation_max_age_s: float = 1.5
     speculation_slack_m: float = 1.0  # the answer's flight from the state now may pass a conflict this much closer
+    # Back to cruise speed (no conflict asks for it) only when the flight at cruise keeps the safety
+    # clearance plus this much from every obstacle: the predicted flight at a new speed errs by
+    # ~0.6 m 1.5 s ahead (unseen draw 1051 / sensor seed 1054: predicted 3.16 m from a building at
+    # cruise, flown 2.52 m -- a clearance violation for an optional change).
+    speed_return_margin_m: float = 1.0
     # Milestones an answer sent at confirmation gave up, safe for the building confirmed, are taken
     # back by an amendment after the cooldown, tried this many times (again after 2, then 4
     # cooldowns: the aircraft beside the building often reaches no roadmap node at first) before
@@ -816,7 +821,8 @@ class Autonomy:
                 # The conflict cleared at the speed flown now; at cruise speed the same mission
                 # turns wider and meets an aircraft at another time (Monte Carlo 1051: back to
                 # cruise 1.3 s before a building 3.6 s ahead that no dodge could answer).
-                problem = self._speed_change_problem(now_s, vehicle, i, world, moving, cruise, static_only=False)
+                problem = self._speed_change_problem(now_s, vehicle, i, world, moving, cruise, static_only=False,
+                                                     margin_m=self.params.speed_return_margin_m)
                 if problem is not None:
                     return self._speed_held(now_s, cruise, problem)
                 self._speed_told(cruise)
@@ -852,10 +858,10 @@ class Autonomy:
         return self._log(now_s, action, reason + " (not carried out by this autonomy)", None)
 
     def _speed_change_problem(self, now_s: float, vehicle: VehicleState, i: int, world: World, moving,
-                              target_mps: float, *, static_only: bool) -> str | None:
+                              target_mps: float, *, static_only: bool, margin_m: float = 0.0) -> str | None:
         """None when the current mission flown at ``target_mps`` [m/s] (predicted over the horizon)
-        keeps the safety clearance from every building (and, unless ``static_only``, every
-        aircraft) and breaches the fence no deeper than it does at the speed flown now; else why not.
+        keeps the safety clearance (+ ``margin_m``) from every building (and, unless ``static_only``,
+        every aircraft) and breaches the fence no deeper than it does at the speed flown now; else why not.
 
         Asked every step while the aircraft flies slow with nothing in the way: the flight at
         ``target_mps`` is predicted as often as the current mission's own (every repredict_s), its
@@ -875,7 +881,8 @@ class Autonomy:
         _, made_s, flight, beyond_m = c
         keep = flight.t_s >= now_s - made_s
         bad = self._conflicts((flight.t_s[keep] - (now_s - made_s), flight.pos_m[keep], flight.index[keep]), world,
-                              () if static_only else moving)
+                              () if static_only else moving,
+                              buffer_m=self.scenario.planner.safety_clearance_m + margin_m)
         if bad:
             b = bad[0]
             return (f"at {target_mps:.1f} m/s the flight would pass {b.miss_distance_m:.1f} m from "

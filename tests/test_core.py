@@ -775,6 +775,48 @@ def test_back_to_cruise_speed_once_the_cruise_flight_is_clear(autonomy_parts):
     assert a.speed_target_mps == s.uav.cruise_speed_mps
 
 
+def test_back_to_cruise_speed_keeps_a_margin_beyond_the_safety_clearance(autonomy_parts):
+    """Unseen draw 1051 / sensor seed 1054: slowed for an aircraft, the step went back to cruise
+    when the flight at cruise was predicted 3.16 m from a building (the safety clearance 3 m),
+    and flew 2.52 m from it: a clearance violation for a change no conflict asked for.  Now the
+    flight at cruise must keep speed_return_margin_m more; a building that the slow flight passes
+    well clear and the cruise flight passes between the clearance and the clearance + margin
+    holds the slow speed, and with no margin the same step goes back to cruise."""
+    from dataclasses import replace
+
+    from autonomy.core import SetSpeed
+
+    def slowed():
+        return _slowed_on_a_leg(autonomy_parts, slow_mps=18.0)
+
+    a, s, i, p0, u, vs = slowed()
+    cruise = _flown_at(a, vs, i, p0, s.uav.cruise_speed_mps).pos_m
+    slow = a._predict(vs, a.mission[i:], p0).pos_m
+    gap = np.array([np.hypot(*(slow[:, :2] - p[:2]).T).min() for p in cruise])
+    k = int(np.argmax(gap))
+    near = slow[int(np.argmin(np.hypot(*(slow[:, :2] - cruise[k, :2]).T))), :2]
+    away = (cruise[k, :2] - near) / np.linalg.norm(cruise[k, :2] - near)
+    radius, clear, margin = 5.0, s.planner.safety_clearance_m, a.params.speed_return_margin_m
+    assert margin > 0.0
+    _, grown, _ = a._track_cylinder(_BuildingTrack("B1", cruise[k, :2], radius))  # the track's cylinder grows
+    xy = cruise[k, :2] + away * (grown + clear + 0.5 * margin)
+    miss_cruise = np.hypot(*(cruise[:, :2] - xy).T).min() - grown
+    miss_slow = np.hypot(*(slow[:, :2] - xy).T).min() - grown
+    assert clear < miss_cruise < clear + margin, miss_cruise
+    assert miss_slow > clear + 10.0, miss_slow
+    res = a.step(80.0, vs, [_BuildingTrack("B1", xy, radius)])
+    assert not any(isinstance(c, SetSpeed) for c in res.commands), [d.reason for d in res.decisions]
+    assert a.speed_target_mps == 18.0
+    assert any(d.reason.startswith("keeping 18.0 m/s: at 30.0 m/s the flight would pass") and "track-B1" in d.reason
+               for d in res.decisions), [d.reason for d in res.decisions]
+
+    b, *_ = slowed()
+    b.params = replace(b.params, speed_return_margin_m=0.0)
+    res = b.step(80.0, vs, [_BuildingTrack("B1", xy, radius)])
+    speeds = [c for c in res.commands if isinstance(c, SetSpeed)]
+    assert speeds and speeds[0].airspeed_mps == s.uav.cruise_speed_mps, [d.reason for d in res.decisions]
+
+
 def test_a_speed_change_is_predicted_anew(autonomy_parts):
     """The current mission's prediction is cached for repredict_s; a speed told to the autopilot
     makes another flight (wider turns, other meeting times) and is predicted at once."""
