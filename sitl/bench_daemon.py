@@ -65,7 +65,10 @@ parts (:data:`STEP_PARTS`: the current mission's prediction, conflict
 search, the dodge with its geometry, predicted-flight validation and escape
 fan, the global amendment), what the arbiter decided and the conflict it
 decided on; a sample reports the parts of its commanding step and why the
-steps between the confirmation and that step changed nothing.
+steps between the confirmation and that step changed nothing, and, when a
+step was still running as the confirming scan was tracked, how much longer
+it ran (``busy_ms``) and how long its answer made ahead took
+(``busy_speculating_ms``).
 """
 
 from __future__ import annotations
@@ -376,6 +379,12 @@ def _sample_breakdown(rec: dict, t_pub: float, t_ack: float, t_cur: float) -> di
                                 for _, d in recent if d.get("speculation") or d.get("speculated")]
     # The steps between the confirmation and the commanding step: why they did not change the mission.
     between = [r for r in rec.get("step", []) if tu[1] - 1e-4 <= r[0] < st[0]]
+    # The loop's step still running when the confirming scan was tracked: the confirmation waits
+    # for it (an answer made ahead at an earlier sighting is a whole step on a copy).
+    busy = next((r for r in rec.get("step", []) if r[0] < tu[1] < r[1]), None)
+    if busy is not None:
+        out["busy_ms"] = (busy[1] - tu[1]) * 1e3
+        out["busy_speculating_ms"] = _detail(busy).get("speculate_ms", 0.0)
     nxt = next((r for r in rec.get("step", []) if r[0] >= tu[1] - 1e-4), None)
     if nxt is not None:
         out["react_ms"] = (nxt[0] - tu[1]) * 1e3  # confirmation -> the first step that sees the track
@@ -958,10 +967,13 @@ def _instrument(rec: dict) -> None:
 
     @functools.wraps(speculate)
     def speculate_noted(self, *a, **kw):
+        t0 = time.perf_counter()
         out = speculate(self, *a, **kw)
         st = getattr(tls, "step", None)
-        if st is not None and out is not None:
-            st["speculated"] = True
+        if st is not None:
+            st["speculate_ms"] = round((time.perf_counter() - t0) * 1e3, 3)  # the copy's step, if one was made
+            if out is not None:
+                st["speculated"] = True
         return out
     Autonomy._speculate = speculate_noted
 
