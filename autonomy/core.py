@@ -61,6 +61,11 @@ from .world import ObstacleSet, World
 FIRST_WAYPOINT_SEQ = 2  # 0 = home, 1 = NAV_TAKEOFF
 
 
+# In the reason of every decision sent from an answer made ahead (Autonomy._adopted): what tells
+# such a decision from one decided at the scan (the step-latency probe counts them by it).
+ANSWERED_AHEAD_NOTE = "at the building's first sightings"
+
+
 @dataclass(frozen=True)
 class MissionWaypoint:
     pos_enu_m: np.ndarray  # (3,)
@@ -1329,7 +1334,7 @@ class Autonomy:
             shadow._last_change_s = now_s
         if shadow._amend_retry_s >= spec.made_s:
             shadow._amend_retry_s += age
-        note = f" (answered {age:.2f} s ahead, at the building's first sightings)"
+        note = f" (answered {age:.2f} s ahead, {ANSWERED_AHEAD_NOTE})"
         if flying_i is not None:
             note += "; items it changed were passed since: set current at its first item ahead"
         if safe_again:

@@ -613,23 +613,23 @@ class _StepLatencyProbe:
         self.skips[why] = self.skips.get(why, 0) + 1
 
     def observe(self, t_s, vehicle, res, wall_s) -> None:
-        from autonomy.core import FIRST_WAYPOINT_SEQ
+        from autonomy.core import ANSWERED_AHEAD_NOTE, FIRST_WAYPOINT_SEQ
 
         act = self.active
         if act is not None:
-            act["steps"].append((t_s, wall_s * 1e3, res))
+            act["steps"].append((t_s, wall_s * 1e3))
         if res.commands:
             self.last_command_s = t_s
             if act is not None:
                 if "confirmed_s" not in act:
                     self._skip("change_before_confirmation")
                 else:
-                    after = [(ts, ms, r) for ts, ms, r in act["steps"] if ts >= act["confirmed_s"] - 1e-9]
+                    after = [ms for ts, ms in act["steps"] if ts >= act["confirmed_s"] - 1e-9]
                     reasons = [d.reason for d in res.decisions]
                     self.samples.append({
-                        "t_s": round(act["placed_s"], 2), "step_ms": sum(ms for _, ms, _ in after), "steps": len(after),
+                        "t_s": round(act["placed_s"], 2), "step_ms": sum(after), "steps": len(after),
                         "action": res.decisions[-1].action if res.decisions else "?",
-                        "answered_ahead": any("at the building's first sightings" in r for r in reasons),
+                        "answered_ahead": any(ANSWERED_AHEAD_NOTE in r for r in reasons),
                         "reason": reasons[-1] if reasons else ""})
                 self.active = None
                 self.quiet = float(self.rng.uniform(*self.quiet_s))

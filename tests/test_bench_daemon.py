@@ -53,6 +53,7 @@ def test_step_latency_probe_runs_and_reports():
     assert {"samples", "p50_ms", "p99_ms", "max_ms", "within_50_ms", "answered_ahead", "actions", "skipped",
             "over_target"} <= set(r)
     assert r["samples"] >= 3
+    assert r["answered_ahead"] >= 1  # (counted by the note autonomy.core gives such decisions)
     assert sum(r["actions"].values()) == r["samples"] and r["within_50_ms"] <= r["samples"]
     assert all(a in ("dodge_yaw", "dodge_pitch", "global_replan", "skip_milestone", "slow_down") for a in r["actions"])
     assert r["max_ms"] >= r["p99_ms"] >= r["p50_ms"] > 0.0
