@@ -353,6 +353,7 @@ class Autonomy:
         # mission change failed with no dodge to fall back on; the steps until then still look for
         # a dodge of it (Autonomy._redodging).
         self._redodge: tuple[str, float] | None = None
+        self._takeoff_warned: set[str] = set()  # obstacles told of in the climb below the break-off height
         # Fence watch: (mission it failed on, consecutive failures, not again before) (Autonomy._fence_watch).
         self._fence_watch_failed: tuple = (None, 0, -math.inf, False)  # mission, fails, not before [s], kept milestones
         self._found_at_s = -math.inf  # when the last building not on the map was added
@@ -673,9 +674,10 @@ class Autonomy:
         known buildings were checked before arming (autonomy.takeoff); this answers the ones found
         and the aircraft met in the climb."""
         alt_m = float(vehicle.pos_enu_m[2])
-        if vehicle.mission_seq != FIRST_WAYPOINT_SEQ - 1 or alt_m < self.params.takeoff_breakoff_min_alt_m:
+        if vehicle.mission_seq != FIRST_WAYPOINT_SEQ - 1:
             return StepResult()
-        if now_s - self._last_change_s < self.params.cooldown_s:
+        low = alt_m < self.params.takeoff_breakoff_min_alt_m
+        if not low and now_s - self._last_change_s < self.params.cooldown_s:
             return StepResult()  # broken off already: the command is on its way
         v = np.asarray(vehicle.vel_enu_mps, float)
         if float(np.hypot(v[0], v[1])) < 0.5 * self.scenario.uav.cruise_speed_mps:
@@ -694,10 +696,27 @@ class Autonomy:
         if not conflicts:
             return StepResult()
         c = conflicts[0]
+        if low:
+            return self._takeoff_warning(now_s, c, alt_m)
         reason = (f"{c.kind} obstacle predicted {c.miss_distance_m:.1f} m from the take-off climb in {c.t_s:.1f} s: "
                   f"take-off broken off at {alt_m:.0f} m, flying the mission from its first waypoint")
         cmd = self._set_mission(self.mission, FIRST_WAYPOINT_SEQ, FIRST_WAYPOINT_SEQ, reason)
         return self._command(now_s, Action.DODGE_YAW, reason, cmd)
+
+    def _takeoff_warning(self, now_s, c, alt_m: float) -> StepResult:
+        """An obstacle in the way of the climb below takeoff_breakoff_min_alt_m: no manoeuvre this
+        close to the ground (the take-off holds its heading and climbs on), but the operator is told
+        at once -- a pilot may take over -- once per obstacle; the watch breaks the take-off off
+        from that height on if the obstacle is still in the way."""
+        key = str(c.obstacle_id)
+        if key in self._takeoff_warned:
+            return StepResult()
+        self._takeoff_warned.add(key)
+        floor_m = self.params.takeoff_breakoff_min_alt_m
+        reason = (f"{c.kind} obstacle predicted {c.miss_distance_m:.1f} m from the take-off climb in {c.t_s:.1f} s, "
+                  f"at {alt_m:.0f} m: below {floor_m:.0f} m the climb goes on straight (no turn this close to the "
+                  f"ground); broken off from {floor_m:.0f} m if still in the way")
+        return self._log(now_s, Action.CONTINUE, reason, None)
 
     def _fence_watch(self, now_s, vehicle, i, world, track, moving=()) -> StepResult | None:
         """No obstacle in the way, but the current mission's predicted flight leaves the fence within

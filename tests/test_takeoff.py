@@ -154,8 +154,13 @@ def test_an_aircraft_in_the_climb_breaks_the_take_off_off_above_the_minimum_heig
     h = runway_heading_rad(scenario)  # climbing out on the runway, clear of the known buildings
     plan = plan_for(scenario)
     a = Autonomy(scenario, plan)
-    low = a.step(20.0, _climbing(20.0, h), [_intruder_ahead(200.0, h, alt_m=20.0)])
-    assert low.commands == ()  # 20 m above home: no manoeuvre that close to the ground
+    low = a.step(20.0, _climbing(20.0, h), [_intruder_ahead(200.0, h, alt_m=55.0)])  # met at ~57 m
+    assert low.commands == ()  # 20 m above home: no manoeuvre that close to the ground ...
+    # ... but the operator is told at once, once per obstacle.
+    assert [d.action for d in low.decisions] == ["continue"] and low.decisions[0].kind is None
+    assert "from the take-off climb" in low.decisions[0].reason and "below 30 m the climb goes on" in low.decisions[0].reason
+    again = a.step(20.05, _climbing(21.0, h), [_intruder_ahead(190.0, h, alt_m=55.0)])
+    assert again.commands == () and again.decisions == ()
     res = a.step(20.1, _climbing(60.0, h), [_intruder_ahead(200.0, h, alt_m=90.0)])  # where the climb meets it
     assert len(res.commands) == 1 and isinstance(res.commands[0], SetMission)
     assert res.commands[0].current_seq == FIRST_WAYPOINT_SEQ
