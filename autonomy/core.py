@@ -716,7 +716,8 @@ class Autonomy:
         reason = (f"{c.kind} obstacle predicted {c.miss_distance_m:.1f} m from the take-off climb in {c.t_s:.1f} s, "
                   f"at {alt_m:.0f} m: below {floor_m:.0f} m the climb goes on straight (no turn this close to the "
                   f"ground); broken off from {floor_m:.0f} m if still in the way")
-        return self._log(now_s, Action.CONTINUE, reason, None)
+        # detail "warning": the daemon publishes it as a warning event (an operator's cue), not a decision.
+        return self._log(now_s, Action.CONTINUE, reason, None, {"warning": True})
 
     def _fence_watch(self, now_s, vehicle, i, world, track, moving=()) -> StepResult | None:
         """No obstacle in the way, but the current mission's predicted flight leaves the fence within

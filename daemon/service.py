@@ -173,6 +173,14 @@ class AutonomyWorker:
                 pass  # the loop has closed: the daemon stopped, nobody waits for this result
 
 
+def decision_event_kind(d) -> str:
+    """The ``uav/<id>/events`` kind a step's decision is published as: "replan" for one that changed
+    the mission or the speed, "warning" for one the autonomy flags for the operator (a threat it
+    cannot answer yet: an obstacle in the take-off climb below the break-off height), else
+    "decision"."""
+    return "replan" if d.kind else "warning" if d.detail.get("warning") else "decision"
+
+
 def _wake_up(fut: asyncio.Future) -> None:
     if not fut.done():
         fut.set_result(None)
@@ -983,7 +991,7 @@ class Daemon:
                 return
         for d in res.decisions:
             self._last_decision = {"action": d.action, "reason": d.reason, "stamp": time.time()}
-            self.event("replan" if d.kind else "decision", f"{d.action}: {d.reason}", action=d.action,
+            self.event(decision_event_kind(d), f"{d.action}: {d.reason}", action=d.action,
                        reason=d.reason, t_s=d.t_s, replan_kind=d.kind, situation=d.detail.get("situation"))
             self._status_dirty.set()
         for cmd in res.commands:

@@ -159,12 +159,16 @@ def test_an_aircraft_in_the_climb_breaks_the_take_off_off_above_the_minimum_heig
     # ... but the operator is told at once, once per obstacle.
     assert [d.action for d in low.decisions] == ["continue"] and low.decisions[0].kind is None
     assert "from the take-off climb" in low.decisions[0].reason and "below 30 m the climb goes on" in low.decisions[0].reason
+    from daemon.service import decision_event_kind
+
+    assert decision_event_kind(low.decisions[0]) == "warning"  # published as a warning event, the operator's cue
     again = a.step(20.05, _climbing(21.0, h), [_intruder_ahead(190.0, h, alt_m=55.0)])
     assert again.commands == () and again.decisions == ()
     res = a.step(20.1, _climbing(60.0, h), [_intruder_ahead(200.0, h, alt_m=90.0)])  # where the climb meets it
     assert len(res.commands) == 1 and isinstance(res.commands[0], SetMission)
     assert res.commands[0].current_seq == FIRST_WAYPOINT_SEQ
     assert "take-off broken off at 60 m" in res.decisions[-1].reason
+    assert decision_event_kind(res.decisions[-1]) == "replan"
     # Nothing in the way (the intruder behind, flying away): the take-off goes on.
     b = Autonomy(scenario, plan)
     away = _intruder_ahead(200.0, heading_rad=h + math.pi)
