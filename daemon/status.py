@@ -21,6 +21,7 @@ import collections
 import json
 import logging
 import math
+import sys
 import threading
 import time
 from typing import Any, Awaitable, Callable
@@ -304,16 +305,40 @@ def query_status(session, vehicle_id: str, timeout_s: float = 5.0) -> dict | Non
 # -- `uav-survey status` ----------------------------------------------------------
 
 
-def _render(status: dict | None, events: list[dict], tracks: dict | None):
+# The daemon publishes its status at 1 Hz or faster: this long without one, the view says that what
+# it shows is old (the daemon stopped, or the ground link is down), not only that it waits.
+STATUS_STALE_S = 3.0
+
+
+def _connection_line(peers: int | None, endpoint: str | None) -> str:
+    at = f" at {endpoint}" if endpoint else ""
+    if peers is None:
+        return ""
+    if peers == 0:
+        return f"[bold red]no Zenoh peer or router reached{at}[/] (is the daemon's Zenoh listening there?)"
+    return f"Zenoh: connected{at} ({peers} peer{'s' if peers != 1 else ''} or router{'s' if peers != 1 else ''})"
+
+
+def _render(status: dict | None, events: list[dict], tracks: dict | None, *, vehicle_id: str = "<id>",
+            status_age_s: float | None = None, peers: int | None = None, endpoint: str | None = None):
+    """The live view: ``status_age_s`` [s] since the last status arrived (None: not known),
+    ``peers`` the Zenoh peers and routers the session reaches (None: not known)."""
     from rich.console import Group
     from rich.panel import Panel
     from rich.table import Table
 
+    conn = _connection_line(peers, endpoint)
     if status is None:
-        return Panel("waiting for uav/<id>/status ...", title="uav-survey status")
+        text = f"waiting for uav/{vehicle_id}/status ..."
+        return Panel(text + ("\n" + conn if conn else ""), title="uav-survey status")
     t = Table.grid(padding=(0, 2))
     t.add_column(style="bold")
     t.add_column()
+    if status_age_s is not None and status_age_s > STATUS_STALE_S:
+        t.add_row("[bold red]STALE[/]", f"[bold red]no status for {status_age_s:.0f} s: everything below is as "
+                  "it was then[/] (the daemon stopped, or the link to it is down)")
+    if conn and (peers == 0 or (status_age_s is not None and status_age_s > STATUS_STALE_S)):
+        t.add_row("link here", conn)
     p = status.get("position", {})
     m = status.get("mission", {})
     link = status.get("link", {})
@@ -353,6 +378,14 @@ def _render(status: dict | None, events: list[dict], tracks: dict | None):
     return Group(Panel(t, title="uav-survey status"), tr, ev)
 
 
+def _peer_count(session) -> int | None:
+    """Zenoh peers and routers the session is connected to (None if the session cannot say)."""
+    try:
+        return len(list(session.info.peers_zid())) + len(list(session.info.routers_zid()))
+    except Exception:  # noqa: BLE001 - informational only: the view goes on without it
+        return None
+
+
 def run_status_view(vehicle_id: str, endpoint: str, once: bool = False, duration_s: float | None = None) -> int:
     """Follow a vehicle live (rich); ``once`` prints the queried status as JSON and returns."""
     import threading
@@ -366,8 +399,13 @@ def run_status_view(vehicle_id: str, endpoint: str, once: bool = False, duration
     try:
         if once:
             st = query_status(session, vehicle_id)
-            print(json.dumps(st, indent=2) if st is not None else "no status")
-            return 0 if st is not None else 1
+            if st is not None:
+                print(json.dumps(st, indent=2))
+                return 0
+            peers = _peer_count(session)
+            why = f"; no Zenoh peer or router reached at {endpoint}" if peers == 0 else ""
+            print(f"uav-survey: status: no answer from uav/{vehicle_id}/status{why}", file=sys.stderr)
+            return 1
         lock = threading.Lock()
         state: dict[str, Any] = {"status": None, "tracks": None, "events": []}
         k = keys(vehicle_id)
@@ -383,17 +421,30 @@ def run_status_view(vehicle_id: str, endpoint: str, once: bool = False, duration
                         state["events"] = (state["events"] + [v])[-50:]
                     else:
                         state[which] = v
+                        if which == "status":
+                            state["status_mono"] = time.monotonic()
             return cb
 
         subs = [session.declare_subscriber(k[w], on(w)) for w in ("status", "tracks", "events")]
-        state["status"] = query_status(session, vehicle_id, timeout_s=2.0)
+        first = query_status(session, vehicle_id, timeout_s=2.0)
+        with lock:
+            if state["status"] is None and first is not None:
+                state["status"], state["status_mono"] = first, time.monotonic()
         t_end = None if duration_s is None else time.monotonic() + duration_s
-        with Live(_render(None, [], None), refresh_per_second=4) as live:
+
+        def view():
+            peers = _peer_count(session)
+            with lock:
+                st, since = state["status"], state.get("status_mono")
+                age = None if since is None else time.monotonic() - since
+                return _render(st, list(state["events"]), state["tracks"], vehicle_id=vehicle_id,
+                               status_age_s=age, peers=peers, endpoint=endpoint)
+
+        with Live(view(), refresh_per_second=4) as live:
             try:
                 while t_end is None or time.monotonic() < t_end:
                     time.sleep(0.25)
-                    with lock:
-                        live.update(_render(state["status"], list(state["events"]), state["tracks"]))
+                    live.update(view())
             except KeyboardInterrupt:
                 pass
         for s in subs:
