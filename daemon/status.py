@@ -378,7 +378,7 @@ def _render(status: dict | None, events: list[dict], tracks: dict | None, *, veh
     return Group(Panel(t, title="uav-survey status"), tr, ev)
 
 
-def _peer_count(session) -> int | None:
+def peer_count(session) -> int | None:
     """Zenoh peers and routers the session is connected to (None if the session cannot say)."""
     try:
         return len(list(session.info.peers_zid())) + len(list(session.info.routers_zid()))
@@ -402,7 +402,7 @@ def run_status_view(vehicle_id: str, endpoint: str, once: bool = False, duration
             if st is not None:
                 print(json.dumps(st, indent=2))
                 return 0
-            peers = _peer_count(session)
+            peers = peer_count(session)
             why = f"; no Zenoh peer or router reached at {endpoint}" if peers == 0 else ""
             print(f"uav-survey: status: no answer from uav/{vehicle_id}/status{why}", file=sys.stderr)
             return 1
@@ -433,7 +433,7 @@ def run_status_view(vehicle_id: str, endpoint: str, once: bool = False, duration
         t_end = None if duration_s is None else time.monotonic() + duration_s
 
         def view():
-            peers = _peer_count(session)
+            peers = peer_count(session)
             with lock:
                 st, since = state["status"], state.get("status_mono")
                 age = None if since is None else time.monotonic() - since

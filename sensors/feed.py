@@ -35,7 +35,7 @@ from typing import Any
 
 from .aio import wait_for
 from .messages import DEFAULT_LIMITS, DetectionMessage, DropCounters, MessageLimits, parse_detections
-from .zenoh_config import ZenohSettings, to_zenoh_config, vehicle_id_problem
+from .zenoh_config import ZenohSettings, to_zenoh_config, vehicle_id_problem, zenoh_error_text
 
 log = logging.getLogger(__name__)
 
@@ -74,7 +74,7 @@ async def open_session(settings: ZenohSettings, timeout_s: float = OPEN_TIMEOUT_
     except asyncio.TimeoutError as e:
         raise FeedError(f"zenoh: session did not open within {timeout_s:g} s ({settings.connect or settings.listen})") from e
     except zenoh.ZError as e:
-        raise FeedError(f"zenoh: cannot open session: {e}") from e
+        raise FeedError(f"zenoh: cannot open session: {zenoh_error_text(e)}") from e
 
 
 async def close_quietly(*entities: Any, session: Any = None, timeout_s: float = CLOSE_TIMEOUT_S) -> bool:

@@ -253,3 +253,14 @@ def to_zenoh_config(settings: ZenohSettings):
         except Exception as e:  # zenoh.ZError is not a subclass of anything more specific
             raise ZenohSettingsError(f"zenoh: cannot set {key} = {value!r}: {e}") from e
     return config
+
+
+_RUST_SOURCE_AT = re.compile(r"\s+at\s+/\S+\.rs:\d+(:\d+)?\.?")
+
+
+def zenoh_error_text(exc: BaseException) -> str:
+    """A Zenoh error as one short line: without the Rust source locations (``at /root/.cargo/...rs:95.``)
+    and the unbalanced brackets Zenoh leaves around nested causes."""
+    text = _RUST_SOURCE_AT.sub("", str(exc)).replace("\n", " ").strip()
+    text = text.replace("[", "").replace("]", "")
+    return re.sub(r"\s{2,}", " ", text).rstrip(".") or type(exc).__name__

@@ -206,7 +206,7 @@ def run_sitl(args, scenario) -> int:
     from autonomy.coverage import flight_metrics, flight_report, flight_report_json
     from autonomy.scenario import resolve_scenario_path
     from daemon.cli import CliError
-    from sensors.zenoh_config import ZenohSettings, to_zenoh_config
+    from sensors.zenoh_config import ZenohSettings, to_zenoh_config, zenoh_error_text
     from sitl.feed import read_truth_log
 
     import zenoh
@@ -254,7 +254,12 @@ def run_sitl(args, scenario) -> int:
     cfg += [f"{k} = {v}" for k, v in planner.items()]
     (tmp / "daemon.toml").write_text("\n".join(cfg) + "\n")
 
-    session = zenoh.open(to_zenoh_config(ZenohSettings.listening_on(endpoint)))
+    try:
+        session = zenoh.open(to_zenoh_config(ZenohSettings.listening_on(endpoint)))
+    except zenoh.ZError as e:  # an endpoint this machine cannot listen on: bad input, nothing started yet
+        if not args.keep_logs:
+            shutil.rmtree(tmp, ignore_errors=True)
+        raise CliError(f"--zenoh {endpoint}: cannot listen there ({zenoh_error_text(e)})") from None
     status: dict = {}
     lock = threading.Lock()
 

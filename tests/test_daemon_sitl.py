@@ -104,3 +104,31 @@ def test_sigterm_stops_the_whole_stack(tmp_path):
     assert all(_gone(k) for k in kids)
     (logs,) = tmp_path.glob("uav-survey-sitl-*")
     assert (logs / "daemon.log").exists() and str(logs) in err
+
+
+def test_sitl_on_an_endpoint_it_cannot_listen_on_is_one_line_and_exit_2(capsys, tmp_path, monkeypatch):
+    """192.0.2.1 (TEST-NET-1) is no address of this machine: binding fails before any process is
+    started or packet sent; the error is Zenoh's reason without its Rust source locations, and the
+    run's temporary directory is removed."""
+    import tempfile
+
+    from daemon.cli import main
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    assert main(["sitl", "dtu-paper", "--zenoh", "tcp/192.0.2.1:7447"]) == 2
+    err = [ln for ln in capsys.readouterr().err.strip().splitlines() if not ln.startswith("warning:")]
+    assert len(err) == 1 and err[0].startswith("uav-survey: --zenoh tcp/192.0.2.1:7447: cannot listen there (")
+    assert ".rs:" not in err[0] and "cargo" not in err[0]
+    assert not list(tmp_path.glob("uav-survey-sitl-*"))
+
+
+def test_zenoh_error_text_drops_the_rust_source_locations():
+    from sensors.zenoh_config import zenoh_error_text
+
+    raw = ("Can not create a new TCP listener bound to tcp/8.8.8.8:7447: [8.8.8.8:7447: Cannot assign requested "
+           "address (os error 99) at /root/.cargo/git/checkouts/zenoh-9c599d5ef3e0480e/cc83980/io/zenoh-link-commons/"
+           "src/tcp.rs:61.] at /root/.cargo/git/checkouts/zenoh-9c599d5ef3e0480e/cc83980/io/zenoh-links/zenoh-link-tcp/"
+           "src/unicast.rs:338.")
+    assert zenoh_error_text(RuntimeError(raw)) == ("Can not create a new TCP listener bound to tcp/8.8.8.8:7447: "
+                                                   "8.8.8.8:7447: Cannot assign requested address (os error 99)")
+    assert zenoh_error_text(RuntimeError("")) == "RuntimeError"
