@@ -7,6 +7,29 @@ import os
 from pathlib import Path
 
 
+def _write_probe(path: Path, directory: bool) -> str | None:
+    """Why nothing can be written at ``path`` (None: it can), found by writing: permission bits do
+    not tell for root, nor on a read-only mount or a pseudo file system (/proc), and those fail only
+    at the write, after the work.  A directory is probed with a temporary file in it, a file by
+    opening it for appending (an existing one is not changed) or creating it and removing it."""
+    import tempfile
+
+    try:
+        if directory:
+            with tempfile.NamedTemporaryFile(dir=path, prefix=".uav-survey-probe-"):
+                pass
+        elif path.exists():
+            with open(path, "ab"):
+                pass
+        else:
+            with open(path, "xb"):
+                pass
+            path.unlink()
+    except OSError as e:
+        return e.strerror or type(e).__name__
+    return None
+
+
 def _nearest_existing(path: Path) -> Path:
     p = path.absolute()
     while not p.exists() and p != p.parent:
@@ -27,6 +50,9 @@ def check_output_dir(path, option: str) -> Path:
         raise CliError(f"{option} {out}: {base} is not a directory")
     if not os.access(base, os.W_OK | os.X_OK):
         raise CliError(f"{option} {out}: {base} is not writable")
+    why = _write_probe(base, directory=True)
+    if why:
+        raise CliError(f"{option} {out}: {base} is not writable ({why})")
     return out
 
 
@@ -43,6 +69,9 @@ def check_output_file(path, option: str) -> Path:
         raise CliError(f"{option} {out}: {'no directory' if not parent.exists() else 'not a directory:'} {parent}")
     if not os.access(parent, os.W_OK | os.X_OK) or (out.exists() and not os.access(out, os.W_OK)):
         raise CliError(f"{option} {out}: not writable")
+    why = _write_probe(out, directory=False)
+    if why:
+        raise CliError(f"{option} {out}: not writable ({why})")
     return out
 
 

@@ -115,7 +115,8 @@ def test_sweep_points_times_runs_are_capped(capsys, tmp_path, no_sweep_runs):
     assert f"200 values x 10 runs = 2000 runs; at most {MAX_SWEEP_RUNS} in one sweep" in _one_line(capsys)
 
 
-@pytest.mark.parametrize("out, needle", [("file", "exists and is not a directory"), ("file/sub", "is not a directory")])
+@pytest.mark.parametrize("out, needle", [("file", "exists and is not a directory"), ("file/sub", "is not a directory"),
+                                         ("/proc/sweep", "/proc is not writable")])
 def test_sweep_output_that_cannot_be_a_directory_is_refused_first(capsys, tmp_path, no_sweep_runs, out, needle):
     (tmp_path / "file").write_text("")
     assert main(["sweep", "--set", "planner.milestones=4:6:1", "-o", str(tmp_path / out)]) == 2
@@ -134,6 +135,10 @@ def test_sweep_output_that_cannot_be_a_directory_is_refused_first(capsys, tmp_pa
     (["plan", "--set", "name=..", "--out-dir", "{tmp}/out"], "--out-dir: the scenario's name '..': cannot be a file name"),
     (["simulate", "--plot", "{tmp}/flight.xyz"], "--plot {tmp}/flight.xyz: matplotlib cannot write .xyz files"),
     (["simulate", "--plot", "{tmp}/missing/flight.png"], "--plot {tmp}/missing/flight.png: no directory {tmp}/missing"),
+    # Where the permission bits may say yes (root) and the write fails: /proc takes no new files.
+    (["simulate", "--plot", "/proc/flight.png"], "--plot /proc/flight.png: not writable"),
+    (["plan", "-o", "/proc/plan.json"], "-o /proc/plan.json: not writable"),
+    (["plan", "--out-dir", "/proc/out"], "--out-dir /proc/out: /proc is not writable"),
 ])
 def test_plan_and_simulate_outputs_are_checked_before_planning(capsys, tmp_path, monkeypatch, argv, needle):
     import sitl.simulate
@@ -272,3 +277,21 @@ def test_a_serial_device_is_a_feed_url_not_an_emulator_one():
     assert pymavlink_url_problem("udpin::14550", EMULATOR_URL_SCHEMES) is None
     assert pymavlink_url_problem("udpout:localhost:14550", EMULATOR_URL_SCHEMES) is None
     assert "bad MAVLink URL" in pymavlink_url_problem("/dev/ttyUSB0", EMULATOR_URL_SCHEMES)  # it serves no serial port
+
+
+def test_the_write_probe_leaves_no_file_and_changes_no_existing_one(tmp_path):
+    """Outputs are probed by writing (daemon.outputs._write_probe): a new path is created and
+    removed, an existing file opened for appending keeps its bytes and its modification time."""
+    import os
+
+    from daemon.outputs import check_output_dir, check_output_file
+
+    check_output_file(tmp_path / "new.json", "-o")
+    assert not (tmp_path / "new.json").exists()
+    old = tmp_path / "old.json"
+    old.write_text("kept")
+    os.utime(old, (1_000_000_000, 1_000_000_000))
+    check_output_file(old, "-o")
+    assert old.read_text() == "kept" and old.stat().st_mtime == 1_000_000_000
+    check_output_dir(tmp_path / "a" / "b", "-o")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["old.json"]
