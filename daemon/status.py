@@ -289,16 +289,29 @@ class StatusBus:
 def send_command(session, vehicle_id: str, command: str, timeout_s: float = 10.0) -> dict:
     """Client side (blocking): ask ``uav/<id>/command`` and return its reply ``{"ok", "error"}``."""
     replies = session.get(keys(vehicle_id)["command"], payload=_dumps({"command": command}), timeout=timeout_s)
+    malformed = False
     for r in replies:
         if r.ok is not None:
-            return json.loads(r.ok.payload.to_bytes())
-    return {"ok": False, "error": "no reply"}
+            try:
+                v = json.loads(r.ok.payload.to_bytes())
+            except ValueError:
+                v = None
+            if isinstance(v, dict) and isinstance(v.get("ok"), bool):
+                return v
+            malformed = True
+    return {"ok": False, "error": "a malformed reply (not {\"ok\", \"error\"})" if malformed else "no reply"}
 
 
 def query_status(session, vehicle_id: str, timeout_s: float = 5.0) -> dict | None:
+    """The status ``uav/<id>/status`` answers (a JSON object), or None: no answer, or none that is one."""
     for r in session.get(keys(vehicle_id)["status"], timeout=timeout_s):
         if r.ok is not None:
-            return json.loads(r.ok.payload.to_bytes())
+            try:
+                v = json.loads(r.ok.payload.to_bytes())
+            except ValueError:
+                continue
+            if isinstance(v, dict):
+                return v
     return None
 
 
@@ -319,17 +332,41 @@ def _connection_line(peers: int | None, endpoint: str | None) -> str:
     return f"Zenoh: connected{at} ({peers} peer{'s' if peers != 1 else ''} or router{'s' if peers != 1 else ''})"
 
 
+def _dict(v) -> dict:
+    return v if isinstance(v, dict) else {}
+
+
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _fmt(v, spec: str, none: str = "-") -> str:
+    """A number from a message formatted with ``spec``; "-" when absent, "?" when not a number."""
+    if v is None:
+        return none
+    return format(v, spec) if _number(v) else "?"
+
+
+def _text(v) -> str:
+    """Foreign text shown as it is (rich markup in it escaped)."""
+    from rich.markup import escape
+
+    return escape(str(v))
+
+
 def _render(status: dict | None, events: list[dict], tracks: dict | None, *, vehicle_id: str = "<id>",
-            status_age_s: float | None = None, peers: int | None = None, endpoint: str | None = None):
+            status_age_s: float | None = None, peers: int | None = None, endpoint: str | None = None,
+            dropped: int = 0):
     """The live view: ``status_age_s`` [s] since the last status arrived (None: not known),
-    ``peers`` the Zenoh peers and routers the session reaches (None: not known)."""
+    ``peers`` the Zenoh peers and routers the session reaches (None: not known), ``dropped`` the
+    messages on the vehicle's keys that were not JSON objects.  Never raises on what a message holds."""
     from rich.console import Group
     from rich.panel import Panel
     from rich.table import Table
 
     conn = _connection_line(peers, endpoint)
     if status is None:
-        text = f"waiting for uav/{vehicle_id}/status ..."
+        text = f"waiting for uav/{_text(vehicle_id)}/status ..."
         return Panel(text + ("\n" + conn if conn else ""), title="uav-survey status")
     t = Table.grid(padding=(0, 2))
     t.add_column(style="bold")
@@ -339,22 +376,25 @@ def _render(status: dict | None, events: list[dict], tracks: dict | None, *, veh
                   "it was then[/] (the daemon stopped, or the link to it is down)")
     if conn and (peers == 0 or (status_age_s is not None and status_age_s > STATUS_STALE_S)):
         t.add_row("link here", conn)
-    p = status.get("position", {})
-    m = status.get("mission", {})
-    link = status.get("link", {})
-    fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
-    t.add_row("vehicle", f"{status.get('vehicle_id')}   state [bold]{status.get('state')}[/]   mode {status.get('mode', '-')}")
+    # Everything below comes off the network: a field of the wrong type shows as "?" and foreign
+    # text is escaped (a "[/]" in a reason would be rich markup, and raise), never a traceback.
+    p, m, link = _dict(status.get("position")), _dict(status.get("mission")), _dict(status.get("link"))
+    fmt = _fmt
+    t.add_row("vehicle", f"{_text(status.get('vehicle_id'))}   state [bold]{_text(status.get('state'))}[/]   "
+              f"mode {_text(status.get('mode', '-'))}")
     t.add_row("position", f"{fmt(p.get('lat'), '.6f')}, {fmt(p.get('lon'), '.6f')}, {fmt(p.get('alt_m'), '.1f')} m")
     unverified = "   [bold red]UNVERIFIED on the vehicle (an interrupted change)[/]" \
         if status.get("mission_verified") is False else ""
-    t.add_row("mission", f"item {m.get('current')}/{m.get('total')}   milestones {m.get('milestones_done')}/"
-              f"{m.get('milestones_total')}{unverified}")
-    t.add_row("coverage", f"{100 * status.get('coverage_fraction', 0):.1f} %")
+    t.add_row("mission", f"item {_text(m.get('current'))}/{_text(m.get('total'))}   milestones "
+              f"{_text(m.get('milestones_done'))}/{_text(m.get('milestones_total'))}{unverified}")
+    cov = status.get("coverage_fraction", 0)
+    t.add_row("coverage", f"{fmt(100 * cov if _number(cov) else None, '.1f', '?')} %")
     w = status.get("wind")
     t.add_row("wind", "[bold]none from the autopilot: predicting in still air[/]" if not isinstance(w, dict) else
               f"from {fmt(w.get('from_deg'), '.0f')} deg at {fmt(w.get('speed_mps'), '.1f')} m/s "
               f"({fmt(w.get('age_s'), '.0f')} s old)")
-    t.add_row("links", f"autopilot {'up' if link.get('autopilot') else 'DOWN'}   sensors {'up' if link.get('sensors') else 'DOWN'}")
+    t.add_row("links", f"autopilot {'up' if link.get('autopilot') is True else 'DOWN'}   "
+              f"sensors {'up' if link.get('sensors') is True else 'DOWN'}")
     errors = status.get("tick_errors")
     if isinstance(errors, int) and errors > 0:
         t.add_row("autonomy", f"[bold red]{errors} failed steps[/] (see the error events; 3 in a row apply the "
@@ -362,19 +402,22 @@ def _render(status: dict | None, events: list[dict], tracks: dict | None, *, veh
     lost = status.get("events_dropped")
     if isinstance(lost, int) and lost > 0:
         t.add_row("events", f"[bold]{lost} dropped[/] (the ground link stalled: the event log here is incomplete)")
-    ld = status.get("last_decision") or {}
-    t.add_row("last decision", f"{ld.get('action')}: {ld.get('reason')}")
-    tr = Table(title=f"tracks ({status.get('tracks', 0)})", expand=True)
+    if dropped:
+        t.add_row("dropped here", f"[bold]{dropped} malformed messages[/] (not JSON objects) on this vehicle's keys")
+    ld = _dict(status.get("last_decision"))
+    t.add_row("last decision", f"{_text(ld.get('action'))}: {_text(ld.get('reason'))}")
+    tr = Table(title=f"tracks ({_text(status.get('tracks', 0))})", expand=True)
     for c in ("id", "kind", "lat", "lon", "alt_m", "radius_m"):
         tr.add_column(c)
-    for x in (tracks or {}).get("tracks", [])[:10]:
-        tr.add_row(str(x.get("id")), str(x.get("kind")), fmt(x.get("lat"), ".6f"), fmt(x.get("lon"), ".6f"),
+    rows = _dict(tracks).get("tracks")
+    for x in [x for x in rows if isinstance(x, dict)][:10] if isinstance(rows, list) else ():
+        tr.add_row(_text(x.get("id")), _text(x.get("kind")), fmt(x.get("lat"), ".6f"), fmt(x.get("lon"), ".6f"),
                    fmt(x.get("alt_m"), ".1f"), fmt(x.get("radius_m"), ".1f"))
     ev = Table(title="last events", expand=True)
     ev.add_column("kind")
     ev.add_column("message")
-    for e in events[-8:]:
-        ev.add_row(str(e.get("kind")), str(e.get("message"))[:120])
+    for e in [e for e in events if isinstance(e, dict)][-8:]:
+        ev.add_row(_text(e.get("kind")), _text(str(e.get("message"))[:120]))
     return Group(Panel(t, title="uav-survey status"), tr, ev)
 
 
@@ -407,7 +450,7 @@ def run_status_view(vehicle_id: str, endpoint: str, once: bool = False, duration
             print(f"uav-survey: status: no answer from uav/{vehicle_id}/status{why}", file=sys.stderr)
             return 1
         lock = threading.Lock()
-        state: dict[str, Any] = {"status": None, "tracks": None, "events": []}
+        state: dict[str, Any] = {"status": None, "tracks": None, "events": [], "dropped": 0}
         k = keys(vehicle_id)
 
         def on(which):
@@ -415,8 +458,11 @@ def run_status_view(vehicle_id: str, endpoint: str, once: bool = False, duration
                 try:
                     v = json.loads(sample.payload.to_bytes())
                 except ValueError:
-                    return
+                    v = None
                 with lock:
+                    if not isinstance(v, dict):  # not JSON, or JSON but no object: counted, shown, dropped
+                        state["dropped"] += 1
+                        return
                     if which == "events":
                         state["events"] = (state["events"] + [v])[-50:]
                     else:
@@ -428,7 +474,7 @@ def run_status_view(vehicle_id: str, endpoint: str, once: bool = False, duration
         subs = [session.declare_subscriber(k[w], on(w)) for w in ("status", "tracks", "events")]
         first = query_status(session, vehicle_id, timeout_s=2.0)
         with lock:
-            if state["status"] is None and first is not None:
+            if state["status"] is None and isinstance(first, dict):
                 state["status"], state["status_mono"] = first, time.monotonic()
         t_end = None if duration_s is None else time.monotonic() + duration_s
 
@@ -438,7 +484,7 @@ def run_status_view(vehicle_id: str, endpoint: str, once: bool = False, duration
                 st, since = state["status"], state.get("status_mono")
                 age = None if since is None else time.monotonic() - since
                 return _render(st, list(state["events"]), state["tracks"], vehicle_id=vehicle_id,
-                               status_age_s=age, peers=peers, endpoint=endpoint)
+                               status_age_s=age, peers=peers, endpoint=endpoint, dropped=state["dropped"])
 
         with Live(view(), refresh_per_second=4) as live:
             try:

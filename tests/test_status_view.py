@@ -79,3 +79,87 @@ def test_a_command_with_nobody_there_says_no_peer_was_reached(capsys):
     assert main(["status", "--vehicle", "uav1", "--zenoh", f"tcp/127.0.0.1:{port}", "--command", "pause"]) == 1
     reply = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert reply == {"ok": False, "error": f"no reply: no Zenoh peer or router reached at tcp/127.0.0.1:{port}"}
+
+
+import hypothesis.strategies as st  # noqa: E402
+from hypothesis import given, settings  # noqa: E402
+
+_json = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False, allow_infinity=False)
+    | st.text(alphabet=st.sampled_from("ab[]/ =\\\n"), max_size=12),
+    lambda kids: st.lists(kids, max_size=3) | st.dictionaries(st.text(max_size=6), kids, max_size=3),
+    max_leaves=12)
+_STATUS_KEYS = ("vehicle_id", "state", "mode", "position", "mission", "coverage_fraction", "wind", "link",
+                "tick_errors", "events_dropped", "last_decision", "tracks", "mission_verified")
+
+
+@settings(max_examples=300, deadline=None)
+@given(status=st.dictionaries(st.sampled_from(_STATUS_KEYS), _json, max_size=len(_STATUS_KEYS)),
+       nested=st.dictionaries(st.sampled_from(("position", "mission", "link", "last_decision", "wind")),
+                              st.dictionaries(st.sampled_from(("lat", "lon", "alt_m", "current", "total", "action",
+                                                               "reason", "autopilot", "from_deg", "age_s")),
+                                              _json, max_size=4), max_size=5),
+       tracks=_json, events=st.lists(_json, max_size=4), age=st.none() | st.floats(0.0, 1e6))
+def test_the_status_view_renders_whatever_a_message_holds(status, nested, tracks, events, age):
+    """The view's messages come off the network (another publisher on the key, another version):
+    a field of any JSON type, rich markup in text, renders -- never a traceback."""
+    from rich.console import Console
+
+    from daemon.status import _render
+
+    con = Console(record=True, width=120)
+    con.print(_render(status | nested, events, tracks, vehicle_id="uav[/]1", status_age_s=age, peers=0,
+                      endpoint="tcp/127.0.0.1:1", dropped=2))
+    con.print(_render(None, events, tracks, vehicle_id="uav[/]1", peers=None))
+    assert "uav-survey status" in con.export_text()
+
+
+def test_garbage_on_the_vehicles_keys_is_dropped_and_counted_by_a_real_view(capsys):
+    """A foreign peer on loopback publishes non-objects on uav/<id>/status and answers the status
+    and command queries with garbage: the live view runs its time and exits 0, ``--once`` says
+    there is no status in one line, a command reports a malformed reply."""
+    import socket
+    import threading
+    import time
+
+    import zenoh
+
+    from daemon.status import run_status_view, send_command
+    from sensors.zenoh_config import ZenohSettings, to_zenoh_config
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    endpoint = f"tcp/127.0.0.1:{port}"
+    foreign = zenoh.open(to_zenoh_config(ZenohSettings.listening_on(endpoint)))
+    stop = threading.Event()
+    try:
+        answer = lambda q: q.reply(q.key_expr, b"[1, 2")  # noqa: E731 - not JSON
+        qs = [foreign.declare_queryable("uav/g1/status", answer), foreign.declare_queryable("uav/g1/command", answer)]
+
+        def spam():
+            while not stop.is_set():
+                for payload in (b"[]", b"nope", b"3", b'"x"'):
+                    foreign.put("uav/g1/status", payload)
+                    foreign.put("uav/g1/events", payload)
+                stop.wait(0.05)
+
+        th = threading.Thread(target=spam, daemon=True)
+        th.start()
+        assert run_status_view("g1", endpoint, duration_s=1.5) == 0
+        assert run_status_view("g1", endpoint, once=True) == 1
+        assert capsys.readouterr().err.strip().splitlines()[-1] == "uav-survey: status: no answer from uav/g1/status"
+        client = zenoh.open(to_zenoh_config(ZenohSettings.connecting_to(endpoint)))
+        try:
+            deadline = time.monotonic() + 5.0
+            reply = send_command(client, "g1", "pause", timeout_s=2.0)
+            while reply["error"] == "no reply" and time.monotonic() < deadline:
+                reply = send_command(client, "g1", "pause", timeout_s=2.0)
+            assert reply == {"ok": False, "error": 'a malformed reply (not {"ok", "error"})'}
+        finally:
+            client.close()
+        for q in qs:
+            q.undeclare()
+    finally:
+        stop.set()
+        foreign.close()
