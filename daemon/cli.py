@@ -338,7 +338,12 @@ def main(argv: list[str] | None = None) -> int:
             sub.choices.get(getattr(args, "command", None), ap).error(f"unrecognized arguments: {' '.join(extra)}")
     except SystemExit as exc:  # --help (0) or an argument error (2, its one line already printed)
         return exc.code if isinstance(exc.code, int) else EXIT_BAD_INPUT
-    logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2), format="%(levelname)s %(name)s: %(message)s")
+    # The daemon logs its states, decisions, replans and events at INFO by default: under systemd
+    # the journal is the aircraft's record of the flight (warnings alone left no trace of what it
+    # decided).  The other subcommands print their results: warnings only, unless asked.
+    base = logging.INFO if getattr(args, "command", None) == "run" else logging.WARNING
+    logging.basicConfig(level=max(logging.DEBUG, base - 10 * min(args.verbose, 2)),
+                        format="%(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args) or 0)
     except (ScenarioError, PolicyFileError) as exc:

@@ -359,6 +359,10 @@ class Daemon:
                     vehicle.on_mission_record = self._save_mission_record
                     self.notify.notify("READY=1")
                     self.notify.notify("STATUS=connecting to the autopilot")
+                    z = self.cfg.zenoh
+                    log.info("vehicle %s: connecting to the autopilot at %s; Zenoh %s%s%s", self.cfg.vehicle_id, ap.url,
+                             z.mode, f", listening on {', '.join(z.listen)}" if z.listen else "",
+                             f", connecting to {', '.join(z.connect)}" if z.connect else "")
                     try:
                         async with asyncio.TaskGroup() as tg:
                             tasks = [tg.create_task(c, name=n) for n, c in (

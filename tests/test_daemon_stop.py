@@ -110,3 +110,45 @@ def test_sigusr1_dumps_the_stacks_of_a_running_daemon_without_stopping_it():
             p.kill()
     assert p.returncode == 0
     assert b"Current thread" in err or b"Thread 0x" in err
+
+
+def test_the_daemon_logs_at_info_by_default_and_stops_on_sigterm_while_connecting(tmp_path):
+    """Under systemd the journal is the flight's record: `uav-survey run` logs its states and
+    events at INFO without -v (warnings alone left no trace of what it decided), starting with
+    where it looks for the autopilot; SIGTERM while no autopilot answers stops it cleanly."""
+    import socket
+    import time
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        udp = s.getsockname()[1]
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        tcp = s.getsockname()[1]
+    cfg = tmp_path / "daemon.toml"
+    cfg.write_text(f'vehicle_id = "u1"\nscenario = "dtu-paper"\nstate_dir = "{tmp_path / "state"}"\n'
+                   f'[autopilot]\nurl = "udpin://127.0.0.1:{udp}"\n'
+                   f'[zenoh]\nlisten = ["tcp/127.0.0.1:{tcp}"]\nmulticast_scouting = false\n')
+    p = subprocess.Popen([sys.executable, "-m", "daemon.cli", "run", "--config", str(cfg)], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, cwd=ROOT, text=True)
+    try:
+        lines = []
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline:
+            line = p.stderr.readline()
+            if not line:
+                break
+            lines.append(line)
+            if "connecting to the autopilot" in line:
+                break
+        want = f"INFO daemon.service: vehicle u1: connecting to the autopilot at udpin://127.0.0.1:{udp}; Zenoh peer, " \
+               f"listening on tcp/127.0.0.1:{tcp}\n"
+        assert want in lines, lines
+        p.send_signal(signal.SIGTERM)
+        _, err = p.communicate(timeout=10)
+        assert p.returncode == 0, err
+        assert "INFO daemon.service: state: connecting -> stopped" in err
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
