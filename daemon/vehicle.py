@@ -220,6 +220,7 @@ class VehicleLink:
         self.upload_attempts = int(upload_attempts)
         self.backoff_s = float(backoff_s)
         self._snap = VehicleSnapshot()
+        self._ever_lost = False  # the heartbeat was lost once: its return is a warning, the first link up is not
         self._mavsdk = None
         self._system = None
         self._tasks: list[asyncio.Task] = []
@@ -352,7 +353,13 @@ class VehicleLink:
                 ok = hb is not None and now - hb < self.heartbeat_timeout_s
                 if ok != self._snap.connected:
                     self._update(connected=ok)
-                    log.warning("autopilot link %s", "up" if ok else "LOST")
+                    if not ok:
+                        self._ever_lost = True
+                        log.warning("autopilot link LOST")
+                    elif self._ever_lost:
+                        log.warning("autopilot link back")
+                    else:
+                        log.info("autopilot link up")
                     if ok:
                         self._lost_evt.clear()
                         self._tasks = [t for t in self._tasks if not t.done()]
