@@ -244,11 +244,6 @@ class AutonomyParams:
     fence_watch_trust_s: float = 12.0
     slow_factor: float = 0.75  # SLOW_DOWN flies this share of cruise speed
     fast_factor: float = 1.15
-    # During NAV_TAKEOFF (which no dodge can change) an obstacle in the way of the rest of the
-    # climb breaks the take-off off: the first waypoint is set current and the steps after it
-    # protect the aircraft as on any leg.  Not below this height above home [m] (ArduPlane banks
-    # freely once out of its take-off stage: no manoeuvre close to the ground).
-    takeoff_breakoff_min_alt_m: float = 30.0
 
 
 def _amendment_flights(autonomy: "Autonomy", vehicle, i: int, world: World, hold_s, both_ways: bool):
@@ -676,7 +671,7 @@ class Autonomy:
         alt_m = float(vehicle.pos_enu_m[2])
         if vehicle.mission_seq != FIRST_WAYPOINT_SEQ - 1:
             return StepResult()
-        low = alt_m < self.params.takeoff_breakoff_min_alt_m
+        low = alt_m < self.scenario.uav.takeoff_breakoff_min_alt_m
         if not low and now_s - self._last_change_s < self.params.cooldown_s:
             return StepResult()  # broken off already: the command is on its way
         v = np.asarray(vehicle.vel_enu_mps, float)
@@ -704,7 +699,7 @@ class Autonomy:
         return self._command(now_s, Action.DODGE_YAW, reason, cmd)
 
     def _takeoff_warning(self, now_s, c, alt_m: float) -> StepResult:
-        """An obstacle in the way of the climb below takeoff_breakoff_min_alt_m: no manoeuvre this
+        """An obstacle in the way of the climb below uav.takeoff_breakoff_min_alt_m: no manoeuvre this
         close to the ground (the take-off holds its heading and climbs on), but the operator is told
         at once -- a pilot may take over -- once per obstacle; the watch breaks the take-off off
         from that height on if the obstacle is still in the way."""
@@ -712,7 +707,7 @@ class Autonomy:
         if key in self._takeoff_warned:
             return StepResult()
         self._takeoff_warned.add(key)
-        floor_m = self.params.takeoff_breakoff_min_alt_m
+        floor_m = self.scenario.uav.takeoff_breakoff_min_alt_m
         reason = (f"{c.kind} obstacle predicted {c.miss_distance_m:.1f} m from the take-off climb in {c.t_s:.1f} s, "
                   f"at {alt_m:.0f} m: below {floor_m:.0f} m the climb goes on straight (no turn this close to the "
                   f"ground); broken off from {floor_m:.0f} m if still in the way")

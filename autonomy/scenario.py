@@ -59,6 +59,11 @@ class UavLimits:
     l1_period_s: float
     declared_turn_radius_m: float
     airframe_turn_radius_m: float = 0.0  # bank-limited (or declared, if trusted); sets the risk grid
+    # During NAV_TAKEOFF an obstacle in the way of the climb breaks the take-off off (the first
+    # waypoint set current) only above this height over home [m]: ArduPlane banks freely once out
+    # of its take-off stage, and how low that is safe is the airframe's (its span, its stall margin
+    # in a turn).  Below it the operator is told.  Optional in [uav]; 30 m by default.
+    takeoff_breakoff_min_alt_m: float = 30.0
 
     @property
     def grid_turn_radius_m(self) -> float:
@@ -454,6 +459,7 @@ _TABLE_KEYS: dict[str, dict[str, tuple[str, bool]]] = {
         "min_pitch_deg": ("angle_neg", True),
         "l1_damping": ("pos", True),
         "l1_period_s": ("pos", True),
+        "takeoff_breakoff_min_alt_m": ("nonneg", False),
     },
     "camera": {"fov_deg": ("fov", True), "survey_alt_m": ("pos", True)},
     "sensor": {"range_m": ("pos", True), "rate_hz": ("pos", True), "position_sigma_m": ("nonneg", True)},
@@ -829,6 +835,7 @@ def _build(data: dict, r: _Reader, trust_turn_radius: bool, set_keys: frozenset 
         l1_period_s=u["l1_period_s"],
         declared_turn_radius_m=u["min_turn_radius_m"],
         airframe_turn_radius_m=airframe_radius,
+        takeoff_breakoff_min_alt_m=u.get("takeoff_breakoff_min_alt_m", 30.0),
     )
     if u["max_climb_rate_mps"] >= u["cruise_speed_mps"]:
         raise r.fail("uav.max_climb_rate_mps", "must be below cruise_speed_mps")

@@ -328,3 +328,13 @@ def test_wind_from_its_velocity_is_the_same_wind(speed_mps, from_deg):
     assert 0.0 <= w.from_deg < 360.0
     if speed_mps > 1e-6:
         assert abs((w.from_deg - from_deg + 180.0) % 360.0 - 180.0) < 1e-6
+
+
+def test_the_take_off_break_off_height_is_optional_in_uav_and_checked():
+    from autonomy.scenario import ScenarioError, builtin_scenario_path, load_scenario
+
+    path = builtin_scenario_path("dtu-paper")
+    assert load_scenario(path).uav.takeoff_breakoff_min_alt_m == 30.0
+    assert load_scenario(path, overrides={"uav.takeoff_breakoff_min_alt_m": 12.5}).uav.takeoff_breakoff_min_alt_m == 12.5
+    with pytest.raises(ScenarioError, match="uav.takeoff_breakoff_min_alt_m: must be >= 0"):
+        load_scenario(path, overrides={"uav.takeoff_breakoff_min_alt_m": -1.0})

@@ -164,6 +164,12 @@ def test_an_aircraft_in_the_climb_breaks_the_take_off_off_above_the_minimum_heig
     assert decision_event_kind(low.decisions[0]) == "warning"  # published as a warning event, the operator's cue
     again = a.step(20.05, _climbing(21.0, h), [_intruder_ahead(190.0, h, alt_m=55.0)])
     assert again.commands == () and again.decisions == ()
+    # The height is the airframe's (uav.takeoff_breakoff_min_alt_m): at 15 m the same climb at 20 m
+    # is broken off.
+    low_floor = dataclasses.replace(scenario, uav=dataclasses.replace(scenario.uav, takeoff_breakoff_min_alt_m=15.0))
+    lower = Autonomy(low_floor, plan).step(20.0, _climbing(20.0, h), [_intruder_ahead(200.0, h, alt_m=55.0)])
+    assert len(lower.commands) == 1 and lower.commands[0].current_seq == FIRST_WAYPOINT_SEQ
+    assert "take-off broken off at 20 m" in lower.decisions[-1].reason
     res = a.step(20.1, _climbing(60.0, h), [_intruder_ahead(200.0, h, alt_m=90.0)])  # where the climb meets it
     assert len(res.commands) == 1 and isinstance(res.commands[0], SetMission)
     assert res.commands[0].current_seq == FIRST_WAYPOINT_SEQ
