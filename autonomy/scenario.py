@@ -835,7 +835,7 @@ def _build(data: dict, r: _Reader, trust_turn_radius: bool, set_keys: frozenset 
         l1_period_s=u["l1_period_s"],
         declared_turn_radius_m=u["min_turn_radius_m"],
         airframe_turn_radius_m=airframe_radius,
-        takeoff_breakoff_min_alt_m=u.get("takeoff_breakoff_min_alt_m", 30.0),
+        takeoff_breakoff_min_alt_m=u.get("takeoff_breakoff_min_alt_m", UavLimits.takeoff_breakoff_min_alt_m),
     )
     if u["max_climb_rate_mps"] >= u["cruise_speed_mps"]:
         raise r.fail("uav.max_climb_rate_mps", "must be below cruise_speed_mps")

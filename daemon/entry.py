@@ -69,13 +69,9 @@ def run_status(args) -> int:
     if args.command:
         import zenoh
 
-        from daemon.status import peer_count
-
         session = zenoh.open(to_zenoh_config(settings))
         try:
-            reply = send_command(session, args.vehicle, args.command)
-            if not reply.get("ok") and reply.get("error") == "no reply" and peer_count(session) == 0:
-                reply["error"] = f"no reply: no Zenoh peer or router reached at {args.zenoh}"
+            reply = send_command(session, args.vehicle, args.command, endpoint=args.zenoh)
         finally:
             session.close()
         print(json.dumps(reply))

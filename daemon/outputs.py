@@ -3,7 +3,6 @@ minutes and then cannot write its result has thrown the work away (one line, exi
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 
@@ -48,8 +47,6 @@ def check_output_dir(path, option: str) -> Path:
     base = _nearest_existing(out)
     if not base.is_dir():
         raise CliError(f"{option} {out}: {base} is not a directory")
-    if not os.access(base, os.W_OK | os.X_OK):
-        raise CliError(f"{option} {out}: {base} is not writable")
     why = _write_probe(base, directory=True)
     if why:
         raise CliError(f"{option} {out}: {base} is not writable ({why})")
@@ -67,8 +64,6 @@ def check_output_file(path, option: str) -> Path:
     parent = out.absolute().parent
     if not parent.is_dir():
         raise CliError(f"{option} {out}: {'no directory' if not parent.exists() else 'not a directory:'} {parent}")
-    if not os.access(parent, os.W_OK | os.X_OK) or (out.exists() and not os.access(out, os.W_OK)):
-        raise CliError(f"{option} {out}: not writable")
     why = _write_probe(out, directory=False)
     if why:
         raise CliError(f"{option} {out}: not writable ({why})")

@@ -286,8 +286,14 @@ class StatusBus:
             log.warning("command query: %s", e)
 
 
-def send_command(session, vehicle_id: str, command: str, timeout_s: float = 10.0) -> dict:
-    """Client side (blocking): ask ``uav/<id>/command`` and return its reply ``{"ok", "error"}``."""
+def no_peer_text(endpoint: str | None) -> str:
+    """What the client side says when its Zenoh session reaches nobody."""
+    return "no Zenoh peer or router reached" + (f" at {endpoint}" if endpoint else "")
+
+
+def send_command(session, vehicle_id: str, command: str, timeout_s: float = 10.0, endpoint: str | None = None) -> dict:
+    """Client side (blocking): ask ``uav/<id>/command`` and return its reply ``{"ok", "error"}``; with
+    no reply and no Zenoh peer reached the error says so (``endpoint``: where it was looked for)."""
     replies = session.get(keys(vehicle_id)["command"], payload=_dumps({"command": command}), timeout=timeout_s)
     malformed = False
     for r in replies:
@@ -299,7 +305,9 @@ def send_command(session, vehicle_id: str, command: str, timeout_s: float = 10.0
             if isinstance(v, dict) and isinstance(v.get("ok"), bool):
                 return v
             malformed = True
-    return {"ok": False, "error": "a malformed reply (not {\"ok\", \"error\"})" if malformed else "no reply"}
+    if malformed:
+        return {"ok": False, "error": 'a malformed reply (not {"ok", "error"})'}
+    return {"ok": False, "error": "no reply" + (f": {no_peer_text(endpoint)}" if peer_count(session) == 0 else "")}
 
 
 def query_status(session, vehicle_id: str, timeout_s: float = 5.0) -> dict | None:
@@ -328,8 +336,8 @@ def _connection_line(peers: int | None, endpoint: str | None) -> str:
     if peers is None:
         return ""
     if peers == 0:
-        return f"[bold red]no Zenoh peer or router reached{at}[/] (is the daemon's Zenoh listening there?)"
-    return f"Zenoh: connected{at} ({peers} peer{'s' if peers != 1 else ''} or router{'s' if peers != 1 else ''})"
+        return f"[bold red]{_text(no_peer_text(endpoint))}[/] (is the daemon's Zenoh listening there?)"
+    return f"Zenoh: connected{_text(at)} ({peers} peer{'s' if peers != 1 else ''} or router{'s' if peers != 1 else ''})"
 
 
 def _dict(v) -> dict:
@@ -445,8 +453,7 @@ def run_status_view(vehicle_id: str, endpoint: str, once: bool = False, duration
             if st is not None:
                 print(json.dumps(st, indent=2))
                 return 0
-            peers = peer_count(session)
-            why = f"; no Zenoh peer or router reached at {endpoint}" if peers == 0 else ""
+            why = f"; {no_peer_text(endpoint)}" if peer_count(session) == 0 else ""
             print(f"uav-survey: status: no answer from uav/{vehicle_id}/status{why}", file=sys.stderr)
             return 1
         lock = threading.Lock()

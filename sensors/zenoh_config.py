@@ -255,12 +255,20 @@ def to_zenoh_config(settings: ZenohSettings):
     return config
 
 
-_RUST_SOURCE_AT = re.compile(r"\s+at\s+/\S+\.rs:\d+(:\d+)?\.?")
+_RUST_AT = r"\s+at\s+/\S+\.rs:\d+(?::\d+)?\.?"
+_RUST_SOURCE_AT = re.compile(_RUST_AT)
+# "[cause at /...rs:61.]", the cause itself free to hold bracketed text such as an IPv6 address.
+_LOCATED_CAUSE = re.compile(r"\[((?:[^\[\]]|\[[^\[\]]*\])*?)" + _RUST_AT + r"\]")
 
 
 def zenoh_error_text(exc: BaseException) -> str:
     """A Zenoh error as one short line: without the Rust source locations (``at /root/.cargo/...rs:95.``)
-    and the unbalanced brackets Zenoh leaves around nested causes."""
-    text = _RUST_SOURCE_AT.sub("", str(exc)).replace("\n", " ").strip()
-    text = text.replace("[", "").replace("]", "")
+    and the brackets Zenoh puts round each located cause (an endpoint's own, ``tcp/[::1]:7447``, stay)."""
+    text = str(exc).replace("\n", " ")
+    while True:
+        unwrapped = _LOCATED_CAUSE.sub(r"\1", text)
+        if unwrapped == text:
+            break
+        text = unwrapped
+    text = _RUST_SOURCE_AT.sub("", text).strip()
     return re.sub(r"\s{2,}", " ", text).rstrip(".") or type(exc).__name__

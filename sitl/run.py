@@ -257,8 +257,7 @@ def run_sitl(args, scenario) -> int:
     try:
         session = zenoh.open(to_zenoh_config(ZenohSettings.listening_on(endpoint)))
     except zenoh.ZError as e:  # an endpoint this machine cannot listen on: bad input, nothing started yet
-        if not args.keep_logs:
-            shutil.rmtree(tmp, ignore_errors=True)
+        shutil.rmtree(tmp, ignore_errors=True)  # this run's own (--keep-logs writes elsewhere), as at its end
         raise CliError(f"--zenoh {endpoint}: cannot listen there ({zenoh_error_text(e)})") from None
     status: dict = {}
     lock = threading.Lock()

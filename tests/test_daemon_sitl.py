@@ -132,3 +132,7 @@ def test_zenoh_error_text_drops_the_rust_source_locations():
     assert zenoh_error_text(RuntimeError(raw)) == ("Can not create a new TCP listener bound to tcp/8.8.8.8:7447: "
                                                    "8.8.8.8:7447: Cannot assign requested address (os error 99)")
     assert zenoh_error_text(RuntimeError("")) == "RuntimeError"
+    # An endpoint's own brackets (IPv6) are not Zenoh's around a cause: kept.
+    v6 = "Can not create a new TCP listener bound to tcp/[::2]:7447: [[::2]:7447: Cannot assign requested address at /x/tcp.rs:61.]"
+    assert zenoh_error_text(RuntimeError(v6)) == ("Can not create a new TCP listener bound to tcp/[::2]:7447: "
+                                                  "[::2]:7447: Cannot assign requested address")
